@@ -1,0 +1,1 @@
+"""hw_sim: a simulated utility vehicle, its world and its sensors, on natnav's real wire protocols."""

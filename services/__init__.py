@@ -1,0 +1,1 @@
+"""natnav services: gateway, extractor, localizer, map service, and their shared runtime."""
