@@ -9,7 +9,7 @@ nominal rate used by health checks and hw_sim (0 for event-driven streams).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 #: Root of every natnav key expression.
 ROOT = "natnav"
@@ -17,7 +17,7 @@ ROOT = "natnav"
 DEFAULT_VEHICLE_ID = "ute1"
 
 
-class StreamKind(str, Enum):
+class StreamKind(StrEnum):
     """How a stream is carried over Zenoh."""
 
     PUBLICATION = "pub"  # put/subscribe
