@@ -1,0 +1,330 @@
+"""Vehicle profiles: geometry and raw-count calibration, loaded from commented TOML.
+
+The DBC carries raw counts only; this module turns them into physical units. Profiles
+live in ``protocol/vehicles/<name>.toml``; :func:`load_profile` accepts that name or a
+path. Every key is required and checked (type, finiteness, sign); an unknown or bad key
+raises :class:`VehicleProfileError` naming it as ``section.key``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from protocol.paths import PROTOCOL_DIR
+
+#: Folder of the shipped vehicle profiles.
+VEHICLES_DIR = PROTOCOL_DIR / "vehicles"
+
+
+class VehicleProfileError(ValueError):
+    """A vehicle profile file is missing, unreadable, or has a bad key."""
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    """The scanning laser of a vehicle (SICK LMS2xx).
+
+    Attributes:
+        beams: beams per scan.
+        angle_min_rad: bearing of beam 0 in the laser frame (x forward, y left, CCW).
+        angle_increment_rad: angle between consecutive beams.
+        range_bits: low bits of a raw word holding the range in cm.
+        range_code_min_cm: raw ranges at or above this are status codes, not ranges.
+        range_min_m: closest usable range.
+        masked_beams: beam indices that see the vehicle itself.
+        reflector_min_intensity: intensity level at or above which a return is a reflector.
+        scan_rate_hz: nominal scan rate of the logged data.
+    """
+
+    beams: int
+    angle_min_rad: float
+    angle_increment_rad: float
+    range_bits: int
+    range_code_min_cm: int
+    range_min_m: float
+    masked_beams: tuple[int, ...]
+    reflector_min_intensity: int
+    scan_rate_hz: float
+
+    @property
+    def range_max_m(self) -> float:
+        """Largest usable range, metres (the first status code value)."""
+        return self.range_code_min_cm / 100.0
+
+    @property
+    def angle_max_rad(self) -> float:
+        """Bearing of the last beam in the laser frame."""
+        return self.angle_min_rad + (self.beams - 1) * self.angle_increment_rad
+
+
+@dataclass(frozen=True)
+class VehicleProfile:
+    """Geometry and calibration of one vehicle (see ``protocol/vehicles/acfr_ute.toml``).
+
+    Attributes:
+        name: profile name.
+        description: free text.
+        wheelbase_m: L, rear to front axle.
+        encoder_offset_m: H, lateral offset of the encoder wheel (rear left).
+        laser_a_m: a, laser ahead of the rear axle.
+        laser_b_m: b, laser left of the centreline.
+        speed_scale_mps_per_count: ACFR speed scale (before correction).
+        speed_correction: ACFR correction factor; ``mps = raw * scale * (1 - corr)``.
+        sample_period_s: period the raw speed count refers to.
+        ticks_per_m: encoder ticks per metre of wheel travel.
+        ticks_bits: width of the wrapping tick counter.
+        steer_gain, steer_centre_counts, steer_rad_per_count, steer_offset_rad: steering
+            calibration ``steer_rad = gain * (raw - centre) * rad_per_count + offset``.
+        steer_raw_max_counts: largest raw steering value (12-bit A/D: 4095).
+        steer_limit_rad: mechanical steering limit.
+        laser: the scanning laser.
+    """
+
+    name: str
+    description: str
+    wheelbase_m: float
+    encoder_offset_m: float
+    laser_a_m: float
+    laser_b_m: float
+    speed_scale_mps_per_count: float
+    speed_correction: float
+    sample_period_s: float
+    ticks_per_m: float
+    ticks_bits: int
+    steer_gain: float
+    steer_centre_counts: float
+    steer_rad_per_count: float
+    steer_offset_rad: float
+    steer_raw_max_counts: int
+    steer_limit_rad: float
+    laser: LaserConfig
+
+    @property
+    def speed_mps_per_count(self) -> float:
+        """Wheel speed per raw speed count, m/s (0.024970 * (1 - 0.21) for the ute)."""
+        return self.speed_scale_mps_per_count * (1.0 - self.speed_correction)
+
+    def wheel_speed_mps(self, speed_raw: float) -> float:
+        """Return the encoder wheel's speed in m/s from the raw speed count."""
+        return speed_raw * self.speed_mps_per_count
+
+    def speed_raw(self, wheel_speed_mps: float) -> int:
+        """Return the nearest raw speed count for a wheel speed in m/s (inverse)."""
+        return int(round(wheel_speed_mps / self.speed_mps_per_count))
+
+    def ticks_to_m(self, ticks: float) -> float:
+        """Return the wheel travel in metres for a tick difference."""
+        return ticks / self.ticks_per_m
+
+    def steer_rad(self, steer_raw: float) -> float:
+        """Return the steering angle in rad (positive left) from raw LVDT counts."""
+        return (
+            self.steer_gain * (steer_raw - self.steer_centre_counts) * self.steer_rad_per_count
+            + self.steer_offset_rad
+        )
+
+    def steer_raw_from_rad(self, steer_rad: float) -> float:
+        """Return the exact (fractional) raw count for a steering angle: inverse of
+        :meth:`steer_rad`."""
+        return (steer_rad - self.steer_offset_rad) / (
+            self.steer_gain * self.steer_rad_per_count
+        ) + self.steer_centre_counts
+
+    def steer_raw(self, steer_rad: float) -> int:
+        """Return the raw count an A/D would report for ``steer_rad``: rounded and
+        clipped to ``0..steer_raw_max_counts``."""
+        raw = int(round(self.steer_raw_from_rad(steer_rad)))
+        return min(max(raw, 0), self.steer_raw_max_counts)
+
+    def axle_speed_mps(self, wheel_speed_mps: float, steer_rad: float) -> float:
+        """Return the rear-axle-centre speed ``vc = ve / (1 - tan(steer) * H / L)``.
+
+        Args:
+            wheel_speed_mps: speed of the encoder wheel (rear left), m/s.
+            steer_rad: steering angle, rad, positive left.
+        """
+        return wheel_speed_mps / (
+            1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
+        )
+
+    def wheel_speed_from_axle_mps(self, axle_speed_mps: float, steer_rad: float) -> float:
+        """Return the encoder wheel speed for a rear-axle-centre speed (inverse)."""
+        return axle_speed_mps * (
+            1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
+        )
+
+
+# ---- loading -------------------------------------------------------------------------
+
+# Per section: key -> (kind, constraint). Kinds: "float", "int", "str", "ints".
+# Constraints: "pos" (> 0), "nonneg" (>= 0), "any".
+_SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
+    "vehicle": {"name": ("str", "any"), "description": ("str", "any")},
+    "geometry": {
+        "wheelbase_m": ("float", "pos"),
+        "encoder_offset_m": ("float", "nonneg"),
+        "laser_a_m": ("float", "any"),
+        "laser_b_m": ("float", "any"),
+    },
+    "wheel_encoder": {
+        "speed_scale_mps_per_count": ("float", "pos"),
+        "speed_correction": ("float", "any"),
+        "sample_period_s": ("float", "pos"),
+        "ticks_per_m": ("float", "pos"),
+        "ticks_bits": ("int", "pos"),
+    },
+    "steering": {
+        "gain": ("float", "pos"),
+        "centre_counts": ("float", "nonneg"),
+        "rad_per_count": ("float", "pos"),
+        "offset_rad": ("float", "any"),
+        "raw_max_counts": ("int", "pos"),
+        "limit_rad": ("float", "pos"),
+    },
+    "laser": {
+        "beams": ("int", "pos"),
+        "angle_min_deg": ("float", "any"),
+        "angle_increment_deg": ("float", "pos"),
+        "range_bits": ("int", "pos"),
+        "range_code_min_cm": ("int", "pos"),
+        "range_min_m": ("float", "nonneg"),
+        "masked_beams": ("ints", "nonneg"),
+        "reflector_min_intensity": ("int", "nonneg"),
+        "scan_rate_hz": ("float", "pos"),
+    },
+}
+
+
+def _check_number(where: str, v: Any, kind: str, constraint: str) -> float | int:
+    if isinstance(v, bool):
+        raise VehicleProfileError(f"{where}: expected a number, got {v!r}")
+    if kind == "int":
+        if not isinstance(v, int):
+            raise VehicleProfileError(f"{where}: expected an integer, got {v!r}")
+    elif not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise VehicleProfileError(f"{where}: expected a finite number, got {v!r}")
+    if constraint == "pos" and not v > 0:
+        raise VehicleProfileError(f"{where}: must be > 0, got {v!r}")
+    if constraint == "nonneg" and not v >= 0:
+        raise VehicleProfileError(f"{where}: must be >= 0, got {v!r}")
+    return v
+
+
+def _checked(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    extra_sections = sorted(set(doc) - set(_SCHEMA))
+    if extra_sections:
+        raise VehicleProfileError(f"unknown section(s): {', '.join(extra_sections)}")
+    out: dict[str, dict[str, Any]] = {}
+    for section, keys in _SCHEMA.items():
+        table = doc.get(section)
+        if not isinstance(table, dict):
+            raise VehicleProfileError(f"{section}: missing section [{section}]")
+        extra = sorted(set(table) - set(keys))
+        if extra:
+            raise VehicleProfileError(f"{section}.{extra[0]}: unknown key")
+        values: dict[str, Any] = {}
+        for key, (kind, constraint) in keys.items():
+            where = f"{section}.{key}"
+            if key not in table:
+                raise VehicleProfileError(f"{where}: missing key")
+            v = table[key]
+            if kind == "str":
+                if not isinstance(v, str):
+                    raise VehicleProfileError(f"{where}: expected a string, got {v!r}")
+                values[key] = v
+            elif kind == "ints":
+                if not isinstance(v, list):
+                    raise VehicleProfileError(f"{where}: expected a list of integers")
+                values[key] = tuple(
+                    int(_check_number(f"{where}[{i}]", x, "int", constraint))
+                    for i, x in enumerate(v)
+                )
+            else:
+                values[key] = _check_number(where, v, kind, constraint)
+        out[section] = values
+    return out
+
+
+def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
+    """Build a profile from a parsed TOML document (tables as dicts).
+
+    Raises:
+        VehicleProfileError: a section or key is missing, unknown, or invalid.
+    """
+    s = _checked(doc)
+    g, w, st, la = s["geometry"], s["wheel_encoder"], s["steering"], s["laser"]
+    if not 0.0 <= w["speed_correction"] < 1.0:
+        raise VehicleProfileError("wheel_encoder.speed_correction: must be in [0, 1)")
+    if g["encoder_offset_m"] >= g["wheelbase_m"]:
+        raise VehicleProfileError("geometry.encoder_offset_m: must be < wheelbase_m")
+    if la["range_bits"] > 16:
+        raise VehicleProfileError("laser.range_bits: must be <= 16")
+    if la["range_code_min_cm"] > (1 << la["range_bits"]):
+        raise VehicleProfileError("laser.range_code_min_cm: does not fit in range_bits")
+    bad_beams = [b for b in la["masked_beams"] if b >= la["beams"]]
+    if bad_beams:
+        raise VehicleProfileError(f"laser.masked_beams: beam {bad_beams[0]} >= beams")
+    laser = LaserConfig(
+        beams=int(la["beams"]),
+        angle_min_rad=math.radians(la["angle_min_deg"]),
+        angle_increment_rad=math.radians(la["angle_increment_deg"]),
+        range_bits=int(la["range_bits"]),
+        range_code_min_cm=int(la["range_code_min_cm"]),
+        range_min_m=float(la["range_min_m"]),
+        masked_beams=tuple(la["masked_beams"]),
+        reflector_min_intensity=int(la["reflector_min_intensity"]),
+        scan_rate_hz=float(la["scan_rate_hz"]),
+    )
+    return VehicleProfile(
+        name=s["vehicle"]["name"],
+        description=s["vehicle"]["description"],
+        wheelbase_m=float(g["wheelbase_m"]),
+        encoder_offset_m=float(g["encoder_offset_m"]),
+        laser_a_m=float(g["laser_a_m"]),
+        laser_b_m=float(g["laser_b_m"]),
+        speed_scale_mps_per_count=float(w["speed_scale_mps_per_count"]),
+        speed_correction=float(w["speed_correction"]),
+        sample_period_s=float(w["sample_period_s"]),
+        ticks_per_m=float(w["ticks_per_m"]),
+        ticks_bits=int(w["ticks_bits"]),
+        steer_gain=float(st["gain"]),
+        steer_centre_counts=float(st["centre_counts"]),
+        steer_rad_per_count=float(st["rad_per_count"]),
+        steer_offset_rad=float(st["offset_rad"]),
+        steer_raw_max_counts=int(st["raw_max_counts"]),
+        steer_limit_rad=float(st["limit_rad"]),
+        laser=laser,
+    )
+
+
+def profile_path(name_or_path: str | Path) -> Path:
+    """Resolve a profile name (``"acfr_ute"``) or a path to a TOML file path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.parent != Path("."):
+        return p
+    return VEHICLES_DIR / f"{name_or_path}.toml"
+
+
+def load_profile(name_or_path: str | Path) -> VehicleProfile:
+    """Load a vehicle profile by name (``protocol/vehicles/<name>.toml``) or path.
+
+    Raises:
+        VehicleProfileError: file missing, not TOML, or a bad key (named in the message).
+    """
+    path = profile_path(name_or_path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise VehicleProfileError(f"cannot read vehicle profile {path}: {e}") from e
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise VehicleProfileError(f"{path}: not valid TOML: {e}") from e
+    try:
+        return profile_from_dict(doc)
+    except VehicleProfileError as e:
+        raise VehicleProfileError(f"{path}: {e}") from e
