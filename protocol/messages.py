@@ -80,10 +80,19 @@ def _dec_int(lo: int, hi: int) -> Callable[[Any, str], int]:
     return dec
 
 
-def _enc_int(v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int | np.integer):
-        raise EncodeError(f"expected int, got {type(v).__name__}")
-    return int(v)
+def _enc_int(lo: int, hi: int) -> Callable[[Any], int]:
+    def enc(v: Any) -> int:
+        if isinstance(v, bool) or not isinstance(v, int | np.integer):
+            raise EncodeError(f"expected int, got {type(v).__name__}")
+        if not lo <= v <= hi:
+            raise EncodeError(f"{v} outside [{lo}, {hi}]")
+        return int(v)
+
+    return enc
+
+
+def _int(lo: int, hi: int) -> _F:
+    return _F(_enc_int(lo, hi), _dec_int(lo, hi))
 
 
 def _dec_float(finite: bool) -> Callable[[Any, str], float]:
@@ -245,10 +254,9 @@ def _matrix(n: int) -> _F:
     return _F(enc, dec)
 
 
-_U32 = _F(_enc_int, _dec_int(0, 2**32 - 1))
-_I32 = _F(_enc_int, _dec_int(-(2**31), 2**31 - 1))
-_I64 = _F(_enc_int, _dec_int(-(2**63), _MAX_I64))
-_U64 = _F(_enc_int, _dec_int(0, _MAX_U64))
+_U32 = _int(0, 2**32 - 1)
+_I32 = _int(-(2**31), 2**31 - 1)
+_U64 = _int(0, _MAX_U64)
 _FLOAT = _F(_enc_float(True), _dec_float(True))
 _FLOAT_NAN = _F(_enc_float(False), _dec_float(False))
 _STR = _F(_enc_str, _dec_str)
