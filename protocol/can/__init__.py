@@ -5,7 +5,7 @@ Frames of the ACFR ute (standard 11-bit ids, DLC 8, Intel byte order, raw counts
 ================  ======  ==========================================================
 frame             id      signals (bits)
 ================  ======  ==========================================================
-``WheelEncoder``  0x110   ``encoder_ticks`` int16 (0-15), ``speed_raw_counts`` int16
+``WheelEncoder``  0x110   ``encoder_ticks`` u16 (0-15), ``speed_raw_counts`` int16
                           (16-31), ``counter`` u4 (48-51), ``checksum`` u8 (56-63)
 ``SteeringLvdt``  0x120   ``steer_raw_counts`` u12 (0-11), ``counter`` u4 (48-51),
                           ``checksum`` u8 (56-63)

@@ -13,8 +13,6 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-import cantools
-
 from protocol.paths import PROTOCOL_DIR
 
 #: The DBC of the ACFR ute shipped with natnav.
@@ -80,6 +78,10 @@ def _spec(message: Any) -> FrameSpec:
 
 @lru_cache(maxsize=8)
 def _load(path: str) -> tuple[FrameSpec, ...]:
+    # Imported here: cantools' package __init__ pulls in python-can (cantools.tester),
+    # which only code that really loads a DBC should pay for.
+    import cantools
+
     try:
         db = cantools.database.load_file(path, database_format="dbc")
     except (OSError, cantools.database.errors.Error) as e:

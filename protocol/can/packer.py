@@ -79,8 +79,14 @@ class CanPacker:
         return spec.frame_id, bytes(data)
 
     def encode_wheel_encoder(self, encoder_ticks: int, speed_raw_counts: int) -> tuple[int, bytes]:
-        """Pack a ``WheelEncoder`` frame (ticks wrap to signed 16 bit before packing)."""
-        ticks = ((encoder_ticks + 0x8000) & 0xFFFF) - 0x8000
+        """Pack a ``WheelEncoder`` frame.
+
+        Args:
+            encoder_ticks: cumulative tick count, any int; reduced mod 2^16 (so the
+                ACFR log's signed ``counts_raw`` can be given as is).
+            speed_raw_counts: ticks in the last 25 ms sample, -32768..32767.
+        """
+        ticks = encoder_ticks & 0xFFFF
         return self.pack(
             "WheelEncoder", {"encoder_ticks": ticks, "speed_raw_counts": speed_raw_counts}
         )

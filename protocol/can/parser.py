@@ -25,7 +25,7 @@ from protocol.errors import (
 def ticks_delta(new_ticks: int, old_ticks: int, *, bits: int = 16) -> int:
     """Return the signed difference ``new - old`` of a wrapping ``bits``-bit counter.
 
-    The result lies in ``[-2**(bits-1), 2**(bits-1))``; e.g. ``ticks_delta(-32768, 32767)``
+    The result lies in ``[-2**(bits-1), 2**(bits-1))``; e.g. ``ticks_delta(0, 65535)``
     is 1.
     """
     span = 1 << bits
