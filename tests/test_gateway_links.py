@@ -1,0 +1,179 @@
+"""Gateway links: slcan on a pty, serial pty, UDP, python-can virtual; reconnection."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from protocol.can import CanPacker
+from protocol.lms import encode_measured_values
+from services.gateway.backoff import Backoff
+from services.gateway.links import CanFrame, CanLink, SerialLink, UdpLink
+from tests.test_gateway_helpers import PtyPort, slcan_line, wait_until
+
+FILTERS = [{"can_id": 0x110, "can_mask": 0x7FF, "extended": False},
+           {"can_id": 0x120, "can_mask": 0x7FF, "extended": False}]
+
+
+def _fast() -> Backoff:
+    return Backoff(initial_s=0.02, max_s=0.2)
+
+
+class _Sink:
+    """Collects the first argument of each call (a frame, a chunk, a datagram)."""
+
+    def __init__(self) -> None:
+        self.items: list[Any] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, item: Any, *_: Any) -> None:
+        with self.lock:
+            self.items.append(item)
+
+    def nbytes(self) -> int:
+        with self.lock:
+            return sum(len(c) for c in self.items)
+
+    def __len__(self) -> int:
+        with self.lock:
+            return len(self.items)
+
+
+def test_backoff_grows_caps_and_resets() -> None:
+    b = Backoff(initial_s=0.1, max_s=1.0, factor=2.0)
+    assert [b.next_delay_s() for _ in range(6)] == [0.1, 0.2, 0.4, 0.8, 1.0, 1.0]
+    for _ in range(5000):  # no overflow however long the outage
+        assert b.next_delay_s() == 1.0
+    b.reset()
+    assert b.next_delay_s() == 0.1 and b.failures == 1
+    with pytest.raises(ValueError):
+        Backoff(initial_s=1.0, max_s=0.5)
+
+
+def test_slcan_pty_frames_filters_and_reconnect(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "slcan0")
+    sink = _Sink()
+    link = CanLink(interface="slcan", channel=str(port.path), bitrate=500000,
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), hw_timestamps=False,
+                   bus_kwargs={"sleep_after_open": 0.0})
+    packer = CanPacker()
+    try:
+        link.start()
+        assert wait_until(lambda: link.status.up)
+        i, d = packer.encode_steering(2022)
+        port.write(slcan_line(i, d) + slcan_line(0x321, b"\x01\x02") + b"tXYZ\r")
+        assert wait_until(lambda: len(sink) >= 1)
+        assert wait_until(lambda: link.bad_lines == 1)
+        frame = sink.items[0]
+        assert isinstance(frame, CanFrame)
+        assert (frame.arbitration_id, frame.data, frame.hw_stamp_ns) == (i, d, None)
+        assert frame.rx_stamp_ns > 0
+        # The device disappears: the link goes down and keeps retrying ...
+        port.vanish()
+        assert wait_until(lambda: not link.status.up)
+        assert wait_until(lambda: link.status.failures >= 3)
+        assert link.status.down_since_ns > 0 and link.status.last_error
+        # ... and comes back: the link reopens it and frames flow again.
+        port.reappear()
+        assert wait_until(lambda: link.status.up and link.status.reconnects == 1)
+        port.write(slcan_line(*packer.encode_steering(2023)))
+        assert wait_until(lambda: len(sink) == 2)
+        assert len(sink) == 2  # the 0x321 frame never passed the filter
+    finally:
+        link.stop()
+        port.close()
+    assert not link.status.up
+
+
+def test_virtual_bus_in_process() -> None:
+    sink = _Sink()
+    link = CanLink(interface="virtual", channel="gw-test-virtual", bitrate=500000,
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), hw_timestamps=False)
+    link.start()
+    try:
+        assert wait_until(lambda: link.status.up)
+        with can.Bus(interface="virtual", channel="gw-test-virtual") as tx:
+            i, d = CanPacker().encode_wheel_encoder(5, 5)
+            tx.send(can.Message(arbitration_id=i, data=d, is_extended_id=False))
+            tx.send(can.Message(arbitration_id=0x7FF, data=d, is_extended_id=False))
+            tx.send(can.Message(arbitration_id=0x110, data=d, is_extended_id=True))
+            assert wait_until(lambda: len(sink) >= 1)
+    finally:
+        link.stop()
+    assert [f.arbitration_id for f in sink.items] == [0x110]
+
+
+def test_callback_errors_are_counted_not_fatal() -> None:
+    calls: list[int] = []
+
+    def bad(frame: CanFrame) -> None:
+        calls.append(1)
+        raise RuntimeError("boom")
+
+    link = CanLink(interface="virtual", channel="gw-test-cb", bitrate=500000,
+                   can_filters=FILTERS, on_frame=bad, backoff=_fast(), hw_timestamps=False)
+    link.start()
+    try:
+        assert wait_until(lambda: link.status.up)
+        with can.Bus(interface="virtual", channel="gw-test-cb") as tx:
+            for _ in range(3):
+                tx.send(can.Message(arbitration_id=0x120, data=bytes(8), is_extended_id=False))
+            assert wait_until(lambda: link.status.callback_errors == 3)
+        assert link.status.up and "boom" in link.status.last_error
+    finally:
+        link.stop()
+
+
+def test_serial_pty_chunks_and_truncation_on_vanish(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "lms0")
+    sink = _Sink()
+    downs: list[int] = []
+    link = SerialLink(port=str(port.path), baud=38400, on_chunk=sink,
+                      on_down=lambda: downs.append(1), backoff=_fast())
+    tel = encode_measured_values(np.arange(361, dtype=np.uint16))
+    try:
+        link.start()
+        assert wait_until(lambda: link.status.up)
+        port.write(tel)
+        assert wait_until(lambda: sink.nbytes() == len(tel))
+        got = b"".join(sink.items)
+        assert got == tel
+        port.vanish()
+        assert wait_until(lambda: downs == [1])
+        port.reappear()
+        assert wait_until(lambda: link.status.up and link.status.reconnects == 1)
+        port.write(tel)
+        assert wait_until(lambda: sink.nbytes() == 2 * len(tel))
+    finally:
+        link.stop()
+        port.close()
+
+
+def test_udp_datagrams_and_bind_failure_retry(free_port: Callable[[], int]) -> None:
+    port = free_port()
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", port))  # the port is taken: the link must retry
+    sink = _Sink()
+    link = UdpLink(host="127.0.0.1", port=port, on_datagram=sink, backoff=_fast())
+    try:
+        link.start()
+        assert wait_until(lambda: link.status.failures >= 2)
+        assert not link.status.up and "Errno" in link.status.last_error
+        blocker.close()
+        assert wait_until(lambda: link.status.up)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            for k in range(3):
+                tx.sendto(bytes([k]) * 10, ("127.0.0.1", port))
+            assert wait_until(lambda: len(sink) == 3)
+        assert [c[0] for c in sink.items] == [0, 1, 2]
+        assert link.status.reconnects == 0  # first successful open
+    finally:
+        link.stop()
+        blocker.close()
