@@ -1,0 +1,1 @@
+"""Scoring localization on real data: ``natnav eval acfr`` (see :mod:`.cli`)."""

@@ -1,0 +1,137 @@
+"""Landmark observations of a scan for the evaluation.
+
+``css`` uses the project's CSS extractor (:mod:`services.extractor.core`); ``simple``
+is a small geometric stand-in (reflector centroids, foreground segment ends and
+polyline corners) used when the extractor is not available and as a cross-check.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Range jump that separates two segments (m).
+SEGMENT_JUMP_M = 0.5
+#: Douglas-Peucker tolerance for corners inside a segment (m).
+CORNER_TOL_M = 0.10
+#: Minimum turn of the polyline at a corner (rad).
+CORNER_MIN_TURN_RAD = math.radians(45.0)
+#: Minimum points of a segment to yield features.
+MIN_SEGMENT_POINTS = 4
+#: Missing beams bridged inside a segment.
+MAX_GAP_BEAMS = 2
+
+
+@dataclass(frozen=True)
+class ScanFeatures:
+    """Features of one scan: range_m (M,), bearing_rad (M,), kind (M,) small ints
+    (0 corner, 1 segment end, 2 reflector, 3 CSS dominant point)."""
+
+    range_m: np.ndarray
+    bearing_rad: np.ndarray
+    kind: np.ndarray
+
+
+FeatureFn = Callable[[np.ndarray, np.ndarray, np.ndarray], ScanFeatures]
+
+
+def _dp(points: np.ndarray, tol: float) -> list[int]:
+    """Douglas-Peucker: indices of the kept vertices of a (N, 2) polyline."""
+    keep = [0, len(points) - 1]
+    stack = [(0, len(points) - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        p, q = points[i], points[j]
+        d = q - p
+        n = math.hypot(d[0], d[1])
+        seg = points[i + 1 : j] - p
+        dist = np.abs(seg[:, 0] * d[1] - seg[:, 1] * d[0]) / n if n > 0 else np.hypot(
+            seg[:, 0], seg[:, 1])
+        k = int(np.argmax(dist))
+        if dist[k] > tol:
+            keep.append(i + 1 + k)
+            stack += [(i, i + 1 + k), (i + 1 + k, j)]
+    return sorted(keep)
+
+
+def simple_features(range_m: np.ndarray, bearing_rad: np.ndarray,
+                    intensity: np.ndarray) -> ScanFeatures:
+    """Reflector centroids, foreground segment ends and corners of one scan.
+
+    Args:
+        range_m: (B,) ranges with NaN for no return; bearing_rad: (B,) bearings;
+        intensity: (B,) reflectivity levels (> 0 = retro-reflector).
+    """
+    rr: list[float] = []
+    bb: list[float] = []
+    kk: list[int] = []
+    ok = np.isfinite(range_m)
+    # reflectors: runs of consecutive beams with intensity > 0
+    refl = ok & (intensity > 0)
+    j = 0
+    n = len(range_m)
+    while j < n:
+        if refl[j]:
+            k = j
+            while k + 1 < n and refl[k + 1]:
+                k += 1
+            rr.append(float(np.mean(range_m[j : k + 1])) + 0.05)  # to the pole's centre
+            bb.append(float(np.mean(bearing_rad[j : k + 1])))
+            kk.append(2)
+            j = k + 1
+        else:
+            j += 1
+    # segments
+    idx = np.flatnonzero(ok)
+    if len(idx):
+        breaks = np.flatnonzero((np.diff(idx) > MAX_GAP_BEAMS + 1)
+                                | (np.abs(np.diff(range_m[idx])) > SEGMENT_JUMP_M))
+        starts = np.concatenate([[0], breaks + 1])
+        ends = np.concatenate([breaks, [len(idx) - 1]])
+        for s, e in zip(starts, ends, strict=True):
+            beams = idx[s : e + 1]
+            if len(beams) < MIN_SEGMENT_POINTS:
+                continue
+            r = range_m[beams]
+            b = bearing_rad[beams]
+            pts = np.stack([r * np.cos(b), r * np.sin(b)], axis=1)
+            for end, nb in ((beams[0], beams[0] - 1), (beams[-1], beams[-1] + 1)):
+                # the neighbour beam is farther or has no return: an occluding edge
+                if 0 <= nb < n and not (range_m[nb] <= range_m[end] + SEGMENT_JUMP_M):
+                    rr.append(float(range_m[end]))
+                    bb.append(float(bearing_rad[end]))
+                    kk.append(1)
+            keep = _dp(pts, CORNER_TOL_M)
+            for a, c, d in zip(keep[:-2], keep[1:-1], keep[2:], strict=True):
+                v1 = pts[c] - pts[a]
+                v2 = pts[d] - pts[c]
+                turn = abs(math.atan2(v1[0] * v2[1] - v1[1] * v2[0], float(v1 @ v2)))
+                if turn >= CORNER_MIN_TURN_RAD and c - a >= 2 and d - c >= 2:
+                    rr.append(float(r[c]))
+                    bb.append(float(b[c]))
+                    kk.append(0)
+    return ScanFeatures(np.array(rr), np.array(bb), np.array(kk, dtype=np.int64))
+
+
+def css_feature_fn(params: object | None = None) -> FeatureFn:
+    """Feature function backed by the project's CSS extractor (raises ImportError)."""
+    from services.extractor import core as css_core  # noqa: PLC0415 - optional module
+    from services.extractor.params import CssParams  # noqa: PLC0415
+
+    p = params if params is not None else CssParams()
+
+    def fn(range_m: np.ndarray, bearing_rad: np.ndarray, intensity: np.ndarray) -> ScanFeatures:
+        res = css_core.extract(range_m, bearing_rad, p)
+        pts = list(res.points)
+        return ScanFeatures(
+            np.array([q.range_m for q in pts], dtype=float),
+            np.array([q.bearing_rad for q in pts], dtype=float),
+            np.full(len(pts), 3, dtype=np.int64),
+        )
+
+    return fn

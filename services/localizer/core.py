@@ -1,0 +1,434 @@
+"""The localizer as a pure class: inputs ``(t_ns, kind, payload)`` in, pose estimates out.
+
+No clock, no I/O: the caller passes the arrival time ``t_ns`` and each payload carries
+its own ``stamp_ns``. Inputs are ordered by stamp inside a reorder window; an input
+older than what was already processed is counted and dropped.
+
+Status, decided from evidence:
+- ``tracking``: a landmark matched within ``tracking_timeout_s`` and the windowed NIS
+  is inside its bound;
+- ``dead_reckoning``: no match for ``tracking_timeout_s`` of motion (or odometry
+  timed out);
+- ``lost``: no match for ``lost_after_s`` of motion, or the position std exceeds
+  ``lost_pos_std_m``, or the windowed mean NIS is above its chi-square bound, or the
+  filter was reset by the divergence guard and has not matched since.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.stats import chi2
+
+from services.localizer.ekf import gate_threshold
+from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
+from services.localizer.mapview import MapIndex, MapView
+from services.localizer.model import (
+    ACFR_UTE,
+    ObservationNoise,
+    ProcessNoise,
+    VehicleGeometry,
+)
+
+NS_PER_S = 1_000_000_000
+Status = Literal["tracking", "dead_reckoning", "lost"]
+InputKind = Literal["odometry", "landmarks", "set_pose"]
+
+
+@dataclass(frozen=True)
+class OdometryInput:
+    """Wheel odometry sample.
+
+    Attributes:
+        stamp_ns: sample time.
+        speed_mps: speed of the encoder wheel (``is_encoder_wheel``) or of the
+            rear-axle centre.
+        steer_rad: steering angle, positive left.
+        is_encoder_wheel: convert with ``vc = ve / (1 - tan(g) H / L)`` when True.
+    """
+
+    stamp_ns: int
+    speed_mps: float
+    steer_rad: float
+    is_encoder_wheel: bool = True
+
+
+@dataclass(frozen=True)
+class LandmarksInput:
+    """Landmark observations of one scan in the laser frame.
+
+    Attributes:
+        stamp_ns: scan time.
+        range_m: (M,) ranges; bearing_rad: (M,) bearings (CCW from laser x).
+        cov_rb: (M, 2, 2) range/bearing covariances, or None for the configured R.
+    """
+
+    stamp_ns: int
+    range_m: np.ndarray
+    bearing_rad: np.ndarray
+    cov_rb: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SetPoseInput:
+    """Re-initialise the pose: (3,) ``pose`` and (3, 3) ``cov`` at ``stamp_ns``."""
+
+    stamp_ns: int
+    pose: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """One output of the localizer.
+
+    Attributes:
+        stamp_ns: time the pose refers to.
+        pose: (3,) laser-point pose ``[x_m, y_m, phi_rad]``; cov: (3, 3).
+        status: tracking / dead_reckoning / lost.
+        status_reason: the evidence behind the status (e.g. ``no_match``,
+            ``nis_window``, ``position_std``, ``diverged_reset``).
+        source: ``odometry`` (after a prediction) or ``update`` (after a scan).
+        nis: NIS of each update of this scan (empty for odometry outputs).
+        matched: landmarks used in this scan; rejected: observations not used.
+        flags: event names of this step (e.g. ``odometry_gap``, ``diverged_reset``).
+    """
+
+    stamp_ns: int
+    pose: np.ndarray
+    cov: np.ndarray
+    status: Status
+    status_reason: str
+    source: str
+    nis: tuple[float, ...] = ()
+    matched: int = 0
+    rejected: int = 0
+    flags: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Localizer parameters (units in the names; thresholds as probabilities/seconds).
+
+    Attributes:
+        geometry: vehicle geometry (L, H, a, b).
+        process_noise: control noise of the prediction.
+        observation_noise: range/bearing noise used when a scan carries no covariance.
+        gate_probability: chi-square (2 dof) probability of the association gate.
+        max_range_m: observations beyond this range are ignored.
+        reorder_window_s: inputs are held this long to be sorted by stamp.
+        odometry_gap_s: an odometry interval longer than this is flagged.
+        odometry_timeout_s: no odometry for this long means dead reckoning is stale.
+        max_predict_s: a prediction step longer than this is clamped (and flagged).
+        moving_speed_mps: the no-match timers run only while faster than this (a
+            standing vehicle does not drift).
+        tracking_timeout_s: no match for this long (moving) -> dead_reckoning.
+        lost_after_s: no match for this long (moving) -> lost.
+        lost_pos_std_m: position std (sqrt of the larger eigenvalue) above this -> lost.
+        nis_window_s: window of the NIS consistency check.
+        nis_window_min: minimum updates in the window before it is judged.
+        nis_bound_probability: two-sided chi-square probability of the windowed mean.
+        initial_pose: (3,) start pose; initial_cov: (3, 3) its covariance.
+        reset_cov: covariance after a divergence reset.
+    """
+
+    geometry: VehicleGeometry = ACFR_UTE
+    process_noise: ProcessNoise = field(default_factory=ProcessNoise)
+    observation_noise: ObservationNoise = field(default_factory=ObservationNoise)
+    gate_probability: float = 0.99
+    max_range_m: float = 30.0
+    reorder_window_s: float = 0.05
+    odometry_gap_s: float = 0.1
+    odometry_timeout_s: float = 0.5
+    max_predict_s: float = 1.0
+    moving_speed_mps: float = 0.2
+    tracking_timeout_s: float = 2.0
+    lost_after_s: float = 15.0
+    lost_pos_std_m: float = 2.0
+    nis_window_s: float = 5.0
+    nis_window_min: int = 10
+    nis_bound_probability: float = 0.999
+    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_cov: tuple[float, float, float] = (0.1**2, 0.1**2, math.radians(2.0) ** 2)
+    reset_cov: tuple[float, float, float] = (5.0**2, 5.0**2, math.radians(30.0) ** 2)
+
+
+@dataclass
+class LocalizerStats:
+    """Counters published with the health of the localizer."""
+
+    odometry: int = 0
+    scans: int = 0
+    matched: int = 0
+    rejected: int = 0
+    ambiguous: int = 0
+    dropped_late: int = 0
+    odometry_gaps: int = 0
+    odometry_timeouts: int = 0
+    clamped_predictions: int = 0
+    resets: int = 0
+    set_poses: int = 0
+
+
+MapProvider = Callable[[np.ndarray], MapView]
+
+
+class Localizer:
+    """EKF localizer against a landmark map (or SLAM with a SLAM backend).
+
+    Args:
+        config: parameters.
+        map_view: the map to localise in (may be replaced with :meth:`set_map`).
+        map_provider: optional callable ``pose (3,) -> MapView`` asked before each scan
+            (the node's cache); when it returns a view with another version the index
+            is rebuilt.
+        backend: filter backend (default :class:`MapFilter`).
+    """
+
+    def __init__(
+        self,
+        config: LocalizerConfig | None = None,
+        map_view: MapView | None = None,
+        map_provider: MapProvider | None = None,
+        backend: FilterBackend | None = None,
+    ) -> None:
+        self.config = config or LocalizerConfig()
+        c = self.config
+        x0 = np.asarray(c.initial_pose, dtype=float)
+        P0 = np.diag(c.initial_cov)
+        self.filter: FilterBackend = backend if backend is not None else MapFilter(x0, P0)
+        self.match = MatchParams(gate=gate_threshold(c.gate_probability), max_range_m=c.max_range_m)
+        self.stats = LocalizerStats()
+        self._provider = map_provider
+        self._index = MapIndex(map_view or MapView.empty())
+        self._heap: list[tuple[int, int, str, object]] = []
+        self._seq = 0
+        self._newest_ns: int | None = None
+        self._processed_ns: int | None = None  # stamp of the last processed input
+        self._filter_ns: int | None = None  # time the filter state refers to
+        self._last_odom_ns: int | None = None
+        self._last_odom_arrival_ns: int | None = None
+        self._u: tuple[float, float] = (0.0, 0.0)  # axle speed, steer held (ZOH)
+        self._last_match_ns: int | None = None
+        self._unmatched_motion_s = 0.0  # time moving since the last match
+        self._start_ns: int | None = None
+        self._diverged = False
+        self._nis_window: deque[tuple[int, float]] = deque()
+        self._last_good = (x0.copy(), P0.copy())
+        self.status: Status = "dead_reckoning"
+        self.status_reason = "start"
+
+    # ----------------------------------------------------------------- inputs
+    def set_map(self, view: MapView) -> None:
+        """Replace the map used for association."""
+        self._index = MapIndex(view)
+
+    @property
+    def map_version(self) -> int:
+        """Version of the map in use."""
+        return self._index.view.version
+
+    def handle(self, t_ns: int, kind: InputKind, payload: object) -> list[PoseEstimate]:
+        """Take one input arriving at ``t_ns``; return the poses it released.
+
+        Args:
+            t_ns: arrival time (ns, the caller's clock).
+            kind: ``odometry`` (:class:`OdometryInput`), ``landmarks``
+                (:class:`LandmarksInput`) or ``set_pose`` (:class:`SetPoseInput`).
+            payload: the input.
+        """
+        stamp = int(getattr(payload, "stamp_ns"))  # noqa: B009 - payload is any input type
+        if kind not in ("odometry", "landmarks", "set_pose"):
+            raise ValueError(f"unknown input kind {kind!r}")
+        if self._processed_ns is not None and stamp < self._processed_ns:
+            self.stats.dropped_late += 1
+            return []
+        if kind == "odometry":
+            self._last_odom_arrival_ns = t_ns
+        heapq.heappush(self._heap, (stamp, self._seq, kind, payload))
+        self._seq += 1
+        self._newest_ns = stamp if self._newest_ns is None else max(self._newest_ns, stamp)
+        release_until = self._newest_ns - int(self.config.reorder_window_s * NS_PER_S)
+        out: list[PoseEstimate] = []
+        while self._heap and self._heap[0][0] <= release_until:
+            item = heapq.heappop(self._heap)
+            out.extend(self._process(item[0], item[2], item[3]))
+        return out
+
+    def flush(self) -> list[PoseEstimate]:
+        """Process every held input regardless of the reorder window."""
+        out: list[PoseEstimate] = []
+        while self._heap:
+            item = heapq.heappop(self._heap)
+            out.extend(self._process(item[0], item[2], item[3]))
+        return out
+
+    def check_timeouts(self, t_ns: int) -> list[str]:
+        """Flags due at caller time ``t_ns`` with no input (e.g. ``odometry_timeout``)."""
+        flags: list[str] = []
+        if self._last_odom_arrival_ns is not None and (
+            t_ns - self._last_odom_arrival_ns > self.config.odometry_timeout_s * NS_PER_S
+        ):
+            flags.append("odometry_timeout")
+        return flags
+
+    # ----------------------------------------------------------- processing
+    def _process(self, stamp: int, kind: str, payload: object) -> list[PoseEstimate]:
+        self._processed_ns = stamp
+        if self._start_ns is None:
+            self._start_ns = stamp
+        if kind == "set_pose":
+            assert isinstance(payload, SetPoseInput)
+            self.filter.reset(payload.pose, payload.cov)
+            self._filter_ns = stamp
+            self._diverged = False
+            self._last_good = (np.array(payload.pose, dtype=float), np.array(payload.cov))
+            self.stats.set_poses += 1
+            return [self._estimate(stamp, "set_pose", None, ("set_pose",))]
+        flags: list[str] = []
+        if kind == "odometry":
+            assert isinstance(payload, OdometryInput)
+            flags += self._advance(stamp)
+            if self._last_odom_ns is not None:
+                gap_s = (stamp - self._last_odom_ns) / NS_PER_S
+                if gap_s > self.config.odometry_timeout_s:
+                    self.stats.odometry_timeouts += 1
+                    flags.append("odometry_timeout")
+                elif gap_s > self.config.odometry_gap_s:
+                    self.stats.odometry_gaps += 1
+                    flags.append("odometry_gap")
+            self._last_odom_ns = stamp
+            g = self.config.geometry
+            v = (
+                g.axle_speed_mps(payload.speed_mps, payload.steer_rad)
+                if payload.is_encoder_wheel
+                else payload.speed_mps
+            )
+            self._u = (v, payload.steer_rad)
+            self.stats.odometry += 1
+            flags += self._guard()
+            return [self._estimate(stamp, "odometry", None, tuple(flags))]
+        assert isinstance(payload, LandmarksInput)
+        flags += self._advance(stamp)
+        corr = self._correct(stamp, payload)
+        flags += self._guard()
+        return [self._estimate(stamp, "update", corr, tuple(flags))]
+
+    def _advance(self, stamp: int) -> list[str]:
+        """Predict from the filter time to ``stamp`` with the held controls."""
+        if self._filter_ns is None:
+            self._filter_ns = stamp
+            return []
+        dt_s = (stamp - self._filter_ns) / NS_PER_S
+        self._filter_ns = stamp
+        if dt_s <= 0.0:
+            return []
+        flags = []
+        if dt_s > self.config.max_predict_s:
+            dt_s = self.config.max_predict_s
+            self.stats.clamped_predictions += 1
+            flags.append("prediction_clamped")
+        v, steer = self._u
+        if abs(v) >= self.config.moving_speed_mps:
+            self._unmatched_motion_s += dt_s
+        Q = self.config.process_noise.q(v, dt_s)
+        self.filter.predict(v, steer, dt_s, self.config.geometry, Q)
+        return flags
+
+    def _correct(self, stamp: int, obs: LandmarksInput) -> Correction:
+        if self._provider is not None:
+            view = self._provider(self.filter.pose.copy())
+            if view is not self._index.view:
+                self._index = MapIndex(view)
+        r = np.asarray(obs.range_m, dtype=float).reshape(-1)
+        b = np.asarray(obs.bearing_rad, dtype=float).reshape(-1)
+        keep = np.isfinite(r) & np.isfinite(b) & (r > 0.0) & (r <= self.config.max_range_m)
+        z = np.stack([r[keep], b[keep]], axis=1)
+        if obs.cov_rb is not None:
+            R = np.asarray(obs.cov_rb, dtype=float).reshape(-1, 2, 2)[keep]
+        else:
+            R = np.broadcast_to(self.config.observation_noise.r(), (z.shape[0], 2, 2)).copy()
+        corr = self.filter.correct(stamp, z, R, self._index, self.match)
+        self.stats.scans += 1
+        self.stats.matched += corr.matched
+        self.stats.rejected += corr.rejected
+        self.stats.ambiguous += corr.ambiguous
+        if corr.matched:
+            self._last_match_ns = stamp
+            self._unmatched_motion_s = 0.0
+            self._diverged = False
+        for q in corr.nis:
+            self._nis_window.append((stamp, q))
+        horizon = stamp - int(self.config.nis_window_s * NS_PER_S)
+        while self._nis_window and self._nis_window[0][0] < horizon:
+            self._nis_window.popleft()
+        return corr
+
+    def _guard(self) -> list[str]:
+        """Divergence guard: non-finite state -> reset to the last good pose, flag."""
+        if self.filter.healthy():
+            self._last_good = (self.filter.pose[:3].copy(), self.filter.cov[:3, :3].copy())
+            return []
+        x_good = self._last_good[0]
+        self.filter.reset(x_good, np.diag(self.config.reset_cov))
+        self.stats.resets += 1
+        self._diverged = True
+        self._nis_window.clear()
+        return ["diverged_reset"]
+
+    # --------------------------------------------------------------- status
+    def windowed_nis_bounds(self, n: int) -> tuple[float, float]:
+        """Two-sided bounds of the mean of ``n`` NIS values (2 dof each)."""
+        p = self.config.nis_bound_probability
+        lo = float(chi2.ppf((1.0 - p) / 2.0, 2 * n)) / n
+        hi = float(chi2.ppf(1.0 - (1.0 - p) / 2.0, 2 * n)) / n
+        return lo, hi
+
+    def _decide_status(self, stamp: int) -> tuple[Status, str]:
+        """Status and the evidence that decided it."""
+        c = self.config
+        if self._diverged:
+            return "lost", "diverged_reset"
+        P = self.filter.cov[:2, :2]
+        if float(np.sqrt(max(np.linalg.eigvalsh(P)))) > c.lost_pos_std_m:
+            return "lost", "position_std"
+        no_match_s = self._unmatched_motion_s
+        if no_match_s >= c.lost_after_s:
+            return "lost", "no_match"
+        n = len(self._nis_window)
+        if n >= c.nis_window_min:
+            mean = sum(q for _, q in self._nis_window) / n
+            if mean > self.windowed_nis_bounds(n)[1]:
+                return "lost", "nis_window"
+        if self._last_match_ns is None:
+            return "dead_reckoning", "no_match_yet"
+        if no_match_s >= c.tracking_timeout_s:
+            return "dead_reckoning", "no_match"
+        if self._last_odom_ns is not None and (
+            stamp - self._last_odom_ns > c.odometry_timeout_s * NS_PER_S
+        ):
+            return "dead_reckoning", "odometry_timeout"
+        return "tracking", "matching"
+
+    def _estimate(
+        self, stamp: int, source: str, corr: Correction | None, flags: tuple[str, ...]
+    ) -> PoseEstimate:
+        self.status, self.status_reason = self._decide_status(stamp)
+        return PoseEstimate(
+            stamp_ns=stamp,
+            pose=self.filter.pose[:3].copy(),
+            cov=self.filter.cov[:3, :3].copy(),
+            status=self.status,
+            status_reason=self.status_reason,
+            source=source,
+            nis=tuple(corr.nis) if corr else (),
+            matched=corr.matched if corr else 0,
+            rejected=corr.rejected if corr else 0,
+            flags=flags,
+        )

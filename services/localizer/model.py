@@ -1,0 +1,97 @@
+"""Vehicle geometry, state layout and noise parameters of the localizer.
+
+The state is the pose of the LASER point in the world frame (x east, y north):
+``x = [x_m, y_m, phi_rad]`` with ``phi`` the vehicle heading, CCW from east.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Named slices of the vehicle state vector (textbook layout, not magic indices).
+STATE_DIM = 3
+POS = slice(0, 2)
+X_M = 0
+Y_M = 1
+PHI_RAD = 2
+#: Dimension of one range/bearing observation.
+OBS_DIM = 2
+
+
+@dataclass(frozen=True)
+class VehicleGeometry:
+    """Kinematic geometry of an Ackermann vehicle with an offset laser.
+
+    Attributes:
+        wheelbase_m: L, rear axle to front axle.
+        encoder_offset_m: H, lateral offset of the encoder wheel from the centreline
+            (positive = left wheel).
+        laser_ahead_m: a, laser ahead of the rear axle.
+        laser_left_m: b, laser left of the centreline.
+    """
+
+    wheelbase_m: float = 2.83
+    encoder_offset_m: float = 0.76
+    laser_ahead_m: float = 3.78
+    laser_left_m: float = 0.50
+
+    def axle_speed_mps(self, encoder_speed_mps: float, steer_rad: float) -> float:
+        """Rear-axle centre speed from the encoder wheel speed.
+
+        ``vc = ve / (1 - tan(steer) H / L)`` (the ACFR ute's rear-left encoder).
+        """
+        denom = 1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
+        return encoder_speed_mps / denom
+
+    def slip_angle_rad(self, steer_rad: float) -> float:
+        """Angle between the laser point's velocity and the heading ``phi`` (rad).
+
+        From the laser-point kinematics: track = phi + atan2(a tan g / L, 1 - b tan g / L)
+        for forward motion. Used to turn a GPS track angle into a heading.
+        """
+        t = math.tan(steer_rad) / self.wheelbase_m
+        return math.atan2(self.laser_ahead_m * t, 1.0 - self.laser_left_m * t)
+
+
+#: The ACFR car-park ute (data/acfr-carpark-2001/README.md).
+ACFR_UTE = VehicleGeometry()
+
+
+@dataclass(frozen=True)
+class ProcessNoise:
+    """Control noise of the prediction, ``Q = diag(speed_std**2, steer_std**2)``.
+
+    Attributes:
+        speed_std_mps: std of the axle speed error at one odometry period.
+        speed_scale_std: extra std proportional to speed (fraction of |v|).
+        steer_std_rad: std of the steering angle error at one odometry period.
+        ref_period_s: odometry period the stds are given at; for another ``dt`` the
+            variances scale by ``ref_period_s / dt`` so that the covariance growth per
+            second does not depend on the odometry rate (white control noise).
+    """
+
+    speed_std_mps: float = 0.05
+    speed_scale_std: float = 0.05
+    steer_std_rad: float = math.radians(5.0)
+    ref_period_s: float = 0.025
+
+    def q(self, speed_mps: float, dt_s: float) -> np.ndarray:
+        """Return the (2, 2) control covariance for one step of ``dt_s`` seconds."""
+        scale = self.ref_period_s / dt_s if dt_s > 0.0 else 1.0
+        var_v = self.speed_std_mps**2 + (self.speed_scale_std * speed_mps) ** 2
+        return np.diag([var_v * scale, self.steer_std_rad**2 * scale])
+
+
+@dataclass(frozen=True)
+class ObservationNoise:
+    """Range/bearing noise ``R = diag(range_std**2, bearing_std**2)`` (m, rad)."""
+
+    range_std_m: float = 0.10
+    bearing_std_rad: float = math.radians(1.0)
+
+    def r(self) -> np.ndarray:
+        """Return the (2, 2) observation covariance."""
+        return np.diag([self.range_std_m**2, self.bearing_std_rad**2])
