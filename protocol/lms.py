@@ -41,6 +41,8 @@ CMD_MEASURED_VALUES = 0xB0
 HOST_ADDRESS = 0x80
 #: Bit of the address byte set in every host-bound (device to host) telegram.
 HOST_BOUND_BIT = 0x80
+#: Bit set in the command byte of every LMS response (response = request + 0x80).
+RESPONSE_BIT = 0x80
 #: Status byte the LMS usually sends with measured values (no error).
 DEFAULT_STATUS = 0x10
 #: CRC generator polynomial of the SICK routine.
@@ -328,8 +330,8 @@ class LmsStreamStats:
         telegrams: measured-values telegrams delivered.
         telegram_bytes: bytes of the delivered telegrams.
         crc_errors: candidate telegrams whose CRC did not match.
-        framing_errors: candidates with an impossible header (host bit clear, LEN too
-            short, 0xB0 count disagreeing with LEN) or a well-formed CRC but bad body.
+        framing_errors: candidates with an impossible header (host or response bit
+            clear, LEN too short, 0xB0 count disagreeing with LEN) or a well-formed CRC but bad body.
         oversize: candidates whose LEN exceeds :data:`MAX_LEN`.
         other_telegrams: CRC-valid telegrams of another command (skipped whole).
         other_bytes: bytes of those.
@@ -355,9 +357,9 @@ class LmsStreamStats:
 class LmsStreamParser:
     """Finds measured-values telegrams in a byte stream (serial port, TCP, file).
 
-    Resynchronisation: at each STX the header is checked (host-bound address bit when
-    ``require_host_bit``, ``MIN_LEN <= LEN <= MAX_LEN``, and for command 0xB0 the value
-    count against LEN); a failed check or a bad CRC drops that STX byte only and the
+    Resynchronisation: at each STX the header is checked (when ``require_host_bit``: the
+    address byte's host-bound bit and the command byte's response bit 0x80; always
+    ``MIN_LEN <= LEN <= MAX_LEN``, and for command 0xB0 the value count against LEN); a failed check or a bad CRC drops that STX byte only and the
     search restarts at the next byte, so a telegram hidden behind a false STX is still
     found. The pending buffer never holds more than ``MAX_TELEGRAM_BYTES - 1`` bytes
     between calls.
@@ -404,7 +406,8 @@ class LmsStreamParser:
                 continue
             cmd = data[pos + 4]
             bad_header = length < MIN_LEN or (
-                self.require_host_bit and not data[pos + 1] & HOST_BOUND_BIT
+                self.require_host_bit
+                and not (data[pos + 1] & HOST_BOUND_BIT and cmd & RESPONSE_BIT)
             )
             if not bad_header and cmd == CMD_MEASURED_VALUES:
                 count = (data[pos + 5] | (data[pos + 6] << 8)) & _COUNT_MASK

@@ -277,8 +277,10 @@ def test_telegram_behind_a_false_stx_with_plausible_header(acfr_raw: np.ndarray)
     p = LmsStreamParser()
     out = p.feed(fake + tel)
     assert len(out) == 1 and np.array_equal(out[0].words, acfr_raw[0])
-    # two false candidates: the fake STX, and the 0x02 high byte of its LEN (0x02D6)
-    assert p.stats.crc_errors == 2
+    # two false candidates: the fake STX (fails its CRC), and the 0x02 high byte of its
+    # LEN 0x02D6 (address 0xB0, command 0x01: no response bit, rejected at the header)
+    assert p.stats.crc_errors == 1
+    assert p.stats.framing_errors == 1
     assert p.stats.garbage_bytes == len(fake)
 
 
@@ -294,8 +296,21 @@ def test_other_commands_are_skipped_and_counted(acfr_raw: np.ndarray) -> None:
 
 def test_host_bit_check_can_be_disabled() -> None:
     tel = encode_measured_values(np.array([5, 6], np.uint16), address=0x00)
-    assert LmsStreamParser().feed(tel) == []
+    p = LmsStreamParser()
+    assert p.feed(tel) == []
+    assert p.stats.framing_errors == 2  # the real STX, and the count word's 0x02 byte
     assert len(LmsStreamParser(require_host_bit=False).feed(tel)) == 1
+
+
+def test_request_telegrams_are_not_waited_for(acfr_raw: np.ndarray) -> None:
+    """A host-to-LMS request (command without the response bit) is rejected at once,
+    so a false header promising many bytes does not delay the next real telegram."""
+    request_like = bytes.fromhex("02 80 20 03 30")  # LEN 800, command 0x30
+    tel = encode_measured_values(acfr_raw[2])
+    p = LmsStreamParser()
+    out = p.feed(request_like + tel)
+    assert len(out) == 1 and p.pending_bytes == 0
+    assert p.stats.framing_errors == 1 and p.stats.crc_errors == 0
 
 
 def test_buffer_stays_bounded_on_noise() -> None:

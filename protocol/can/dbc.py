@@ -86,6 +86,8 @@ def _load(path: str) -> tuple[FrameSpec, ...]:
         db = cantools.database.load_file(path, database_format="dbc")
     except (OSError, cantools.database.errors.Error) as e:
         raise DbcError(f"cannot load DBC {path}: {e}") from e
+    if not isinstance(db, cantools.database.can.Database):
+        raise DbcError(f"{path} is not a CAN database")
     return tuple(_spec(m) for m in db.messages)
 
 
