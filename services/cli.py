@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("services.recorder.report", "write the paper's figures from a recording"),
     "view": ("services.recorder.view", "Foxglove WebSocket bridge of the live streams"),
     "certs": ("services.runtime.certs", "make a private CA and TLS certificates for the router"),
+    "heartbeat": ("services.runtime.heartbeat", "a minimal node publishing only its health (runtime tests)"),
 }
 
 
