@@ -1,0 +1,155 @@
+"""The transports of the HIL contract suite, behind one small interface.
+
+A :class:`CanLink` is one CAN bus as the tests see it: a *bus side* that puts frames on
+the wire (``send``), a way to open a python-can bus on the *gateway side*
+(``open_bus``), and the cable (``down``/``up``).
+
+- :class:`SocketcanLink`: real SocketCAN on ``vcan0``; both sides are python-can
+  ``socketcan`` buses; ``down``/``up`` run ``ip link set vcan0 down|up``; filters are
+  kernel filters (``CAN_RAW_FILTER``).
+- :class:`SlcanLink`: python-can's ``slcan`` interface on a pseudo-terminal served by a
+  Lawicel adapter (:mod:`tests.hil.lawicel`); ``down``/``up`` unplug and replug the
+  adapter; filters are python-can's (the adapter passes everything).
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+from typing import Protocol
+
+import can
+
+from tests.hil.lawicel import LawicelAdapter
+
+#: The SocketCAN interface the suite uses.
+VCAN_NAME = "vcan0"
+
+
+def vcan_present(name: str = VCAN_NAME) -> bool:
+    """True when a CAN network interface ``name`` exists (ARPHRD_CAN = 280)."""
+    try:
+        return Path(f"/sys/class/net/{name}/type").read_text().strip() == "280"
+    except OSError:
+        return False
+
+
+class CanLink(Protocol):
+    """One CAN bus with a bus side, a gateway side and a cable."""
+
+    name: str
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        """Put one frame on the bus; return False when the link refused it (down)."""
+        ...
+
+    def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
+        """Open a new gateway-side python-can bus with these filters (caller closes it)."""
+        ...
+
+    def ready(self) -> bool:
+        """True when a frame sent now reaches an open gateway-side bus."""
+        ...
+
+    def down(self) -> None:
+        """Take the link down (interface down, adapter unplugged)."""
+        ...
+
+    def up(self) -> None:
+        """Bring the link back."""
+        ...
+
+    def close(self) -> None:
+        """Free the link's resources and leave it up."""
+        ...
+
+
+def _ip_link(name: str, state: str) -> None:
+    subprocess.run(["ip", "link", "set", name, state], check=True, capture_output=True)
+
+
+class SocketcanLink:
+    """Real SocketCAN: a sender socket and receiver sockets on one vcan interface."""
+
+    name = "socketcan"
+
+    def __init__(self, channel: str = VCAN_NAME) -> None:
+        if not vcan_present(channel):
+            raise RuntimeError(
+                f"transport socketcan requested but {channel} does not exist "
+                "(modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0)"
+            )
+        self.channel = channel
+        _ip_link(channel, "up")
+        # The sender never reads: a filter that matches no standard id keeps its queue empty.
+        self._tx = can.Bus(
+            interface="socketcan",
+            channel=channel,
+            can_filters=[{"can_id": 0x1FFFFFFF, "can_mask": 0x1FFFFFFF, "extended": True}],
+        )
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self._tx.send(msg, timeout=1.0)
+        except (OSError, can.CanError):
+            return False
+        return True
+
+    def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
+        return can.Bus(interface="socketcan", channel=self.channel, can_filters=can_filters)
+
+    def ready(self) -> bool:
+        return Path(f"/sys/class/net/{self.channel}/operstate").read_text().strip() != "down"
+
+    def down(self) -> None:
+        _ip_link(self.channel, "down")
+
+    def up(self) -> None:
+        _ip_link(self.channel, "up")
+
+    def close(self) -> None:
+        self._tx.shutdown()
+        _ip_link(self.channel, "up")
+
+
+class SlcanLink:
+    """python-can ``slcan`` on a pty, the bus side being a simulated Lawicel adapter."""
+
+    name = "slcan"
+
+    def __init__(self, folder: Path) -> None:
+        self.adapter = LawicelAdapter(folder / "ttyCAN0")
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        return self.adapter.inject(arbitration_id, data)
+
+    def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
+        return can.Bus(
+            interface="slcan",
+            channel=str(self.adapter.path),
+            bitrate=1_000_000,
+            sleep_after_open=0.0,
+            can_filters=can_filters,
+        )
+
+    def ready(self) -> bool:
+        return self.adapter.channel_open
+
+    def down(self) -> None:
+        self.adapter.unplug()
+
+    def up(self) -> None:
+        self.adapter.replug()
+
+    def close(self) -> None:
+        self.adapter.close()
+
+
+def open_link(name: str, folder: Path) -> CanLink:
+    """Open the link for transport ``name`` (``socketcan`` or ``slcan``)."""
+    if name == "socketcan":
+        return SocketcanLink()
+    if name == "slcan":
+        return SlcanLink(folder)
+    raise ValueError(f"unknown HIL transport {name!r} (socketcan, slcan)")

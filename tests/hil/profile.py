@@ -1,0 +1,70 @@
+"""Rates and lengths of the HIL scenarios, per transport and per machine.
+
+The assertions never change (zero loss, every bad frame counted); only how hard and how
+long the link is driven does. The ACFR ute sends two frames (encoder, steering) at
+40 Hz: 80 frames/s is the nominal rate everywhere. The burst is the issue's full
+1 Mbit/s bus load (about 8,000 frames/s for 10 s) where the machine can carry it, and
+scaled down inside the QEMU guest, whose software CPU runs Python 15 to 45 times slower
+than the host (see docs/hil.md for the measured rates).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: Frames per second the vehicle puts on the bus (2 frames at 40 Hz).
+NOMINAL_RATE_HZ = 80.0
+#: Full load of a 1 Mbit/s bus with 8-byte standard frames (~125 bits each with
+#: stuffing), frames per second.
+FULL_LOAD_RATE_HZ = 8000.0
+#: Duration of the full-load burst in the issue, seconds.
+FULL_LOAD_DURATION_S = 10.0
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How one run drives the link.
+
+    Attributes:
+        nominal_rate_hz: frames/s of the nominal-rate scenario.
+        nominal_duration_s: its length, seconds.
+        burst_rate_hz: frames/s of the burst scenario.
+        burst_duration_s: its length, seconds.
+        settle_timeout_s: how long a test waits for the last frame to arrive.
+    """
+
+    nominal_rate_hz: float
+    nominal_duration_s: float
+    burst_rate_hz: float
+    burst_duration_s: float
+    settle_timeout_s: float
+
+    @property
+    def nominal_frames(self) -> int:
+        """Frames sent by the nominal-rate scenario."""
+        return round(self.nominal_rate_hz * self.nominal_duration_s)
+
+    @property
+    def burst_frames(self) -> int:
+        """Frames sent by the burst scenario."""
+        return round(self.burst_rate_hz * self.burst_duration_s)
+
+
+#: Real SocketCAN on a host kernel with vcan: the issue's figures.
+NATIVE_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 3.0, FULL_LOAD_RATE_HZ, FULL_LOAD_DURATION_S, 30.0)
+#: Real SocketCAN inside the QEMU guest (software CPU): same nominal rate, shorter,
+#: and a burst scaled to what Python sustains there with zero loss.
+GUEST_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 2.0, 600.0, 2.0, 60.0)
+#: slcan over a pty on the host: python-can's slcan reads byte by byte, which caps it.
+HOST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 1000.0, 2.0, 30.0)
+#: slcan over a pty inside the guest.
+GUEST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 100.0, 2.0, 60.0)
+
+
+def profile_for(transport: str, in_guest: bool) -> Profile:
+    """Return the profile of ``transport`` (``socketcan``/``slcan``) on this machine."""
+    if transport == "socketcan":
+        return GUEST_SOCKETCAN if in_guest else NATIVE_SOCKETCAN
+    if transport == "slcan":
+        return GUEST_SLCAN if in_guest else HOST_SLCAN
+    raise ValueError(f"unknown HIL transport {transport!r}")
