@@ -1,0 +1,30 @@
+"""Typed errors of hw_sim."""
+
+from __future__ import annotations
+
+
+class HwSimError(Exception):
+    """Root of hw_sim errors."""
+
+
+class ScenarioError(HwSimError, ValueError):
+    """A scenario file is malformed; ``key`` names the offending TOML key (dotted path).
+
+    Attributes:
+        key: dotted path of the bad key, e.g. ``"world.car_rows[2].count"``.
+        path: the scenario file, or "" for an in-memory scenario.
+    """
+
+    def __init__(self, key: str, message: str, path: str = "") -> None:
+        self.key = key
+        self.path = path
+        where = f"{path}: " if path else ""
+        super().__init__(f"{where}{key}: {message}")
+
+
+class DatasetError(HwSimError, ValueError):
+    """A dataset folder is missing a file or a column."""
+
+
+class TransportError(HwSimError, OSError):
+    """A sink (CAN bus, pty, UDP socket, Zenoh) could not be opened or written."""
