@@ -27,6 +27,7 @@ The same bytes travel one telegram per UDP datagram (:func:`encode_datagram`,
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,6 +65,8 @@ UNIT_CM = 0
 UNIT_MM = 1
 
 _COUNT_MASK = 0x03FF
+# STX, address, LEN, command, count word.
+_HEADER = struct.Struct("<BBHBH")
 _PSCAN_INDEX_SHIFT = 11
 _PSCAN_FLAG = 1 << 13
 _UNIT_SHIFT = 14
@@ -229,20 +232,13 @@ def encode_measured_values(
         n, unit=UNIT_MM if unit_mm else UNIT_CM, partial_scan=partial_scan,
         partial_scan_index=partial_scan_index,
     )
-    out = bytearray(HEADER_BYTES + length + CRC_BYTES)
-    out[0] = STX
-    out[1] = address
-    out[2] = length & 0xFF
-    out[3] = length >> 8
-    out[4] = CMD_MEASURED_VALUES
-    out[5] = cw & 0xFF
-    out[6] = cw >> 8
-    out[7 : 7 + 2 * n] = arr.astype("<u2", copy=False).tobytes()
-    out[7 + 2 * n] = status
-    crc = crc16(memoryview(out)[: HEADER_BYTES + length])
-    out[-2] = crc & 0xFF
-    out[-1] = crc >> 8
-    return bytes(out)
+    body = (
+        _HEADER.pack(STX, address, length, CMD_MEASURED_VALUES, cw)
+        + arr.astype("<u2", copy=False).tobytes()
+        + bytes((status,))
+    )
+    crc = crc16(body)
+    return body + bytes((crc & 0xFF, crc >> 8))
 
 
 def _decode_body(data: bytes | memoryview, start: int, length: int) -> LmsTelegram:

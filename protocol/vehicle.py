@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from protocol.paths import PROTOCOL_DIR
 
 #: Folder of the shipped vehicle profiles.
@@ -59,6 +61,27 @@ class LaserConfig:
     def angle_max_rad(self) -> float:
         """Bearing of the last beam in the laser frame."""
         return self.angle_min_rad + (self.beams - 1) * self.angle_increment_rad
+
+    def ranges_from_words(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Split raw LMS words (cm mode) into ranges and intensities.
+
+        Args:
+            words: (N,) uint16 measured-value words as sent by the LMS.
+
+        Returns:
+            ``(ranges_m, intensity)``: (N,) float32 ranges in m with NaN for status codes
+            (>= ``range_code_min_cm``), returns closer than ``range_min_m`` and masked
+            beams; (N,) uint8 flag bits above the range field.
+        """
+        w = np.asarray(words, dtype=np.uint16)
+        range_cm = w & np.uint16((1 << self.range_bits) - 1)
+        ranges_m = range_cm.astype(np.float32) * np.float32(0.01)
+        bad = (range_cm >= self.range_code_min_cm) | (ranges_m < self.range_min_m)
+        ranges_m[bad] = np.nan
+        masked = [b for b in self.masked_beams if b < w.shape[0]]
+        ranges_m[masked] = np.nan
+        intensity = (w >> np.uint16(self.range_bits)).astype(np.uint8)
+        return ranges_m, intensity
 
 
 @dataclass(frozen=True)

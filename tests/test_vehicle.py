@@ -172,3 +172,16 @@ def test_profile_file_comments_every_key() -> None:
     for i, line in enumerate(lines):
         if "=" in line and not line.lstrip().startswith("#"):
             assert lines[i - 1].lstrip().startswith("#"), f"uncommented key: {line}"
+
+
+def test_ranges_from_words_masks_codes_and_vehicle(ute: VehicleProfile) -> None:
+    with np.load(DATA_DIR / "run1_laser.npz") as z:
+        raw, range_cm, intensity = z["raw"][50], z["range_cm"][50], z["intensity"][50]
+    ranges_m, inten = ute.laser.ranges_from_words(raw)
+    assert ranges_m.dtype == np.float32 and inten.dtype == np.uint8
+    assert np.array_equal(inten, intensity)
+    expect_nan = (range_cm >= 8000) | (range_cm < 10)
+    expect_nan[:7] = True
+    assert np.array_equal(np.isnan(ranges_m), expect_nan)
+    ok = ~expect_nan
+    assert np.allclose(ranges_m[ok], range_cm[ok] / 100.0)
