@@ -1,0 +1,223 @@
+"""The CSS natural landmark extractor of one scan (Section 2.1.1): pure, no I/O.
+
+``extract(ranges_m, angles_rad, params)`` segments the scan (A1), runs the curvature
+scale space on every curve segment (A2-A5) and turns small isolated segments into
+point landmarks. Angles are in the LASER frame (x forward, y left, CCW from x).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from services.extractor import css
+from services.extractor.params import CssParams
+from services.extractor.refine import covariance_xy, refine_corners
+from services.extractor.segment import Segments, check_scan, segment_scan
+from services.extractor.types import (
+    DominantPoint,
+    ExtractionResult,
+    SegmentScaleSpace,
+)
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+
+DEFAULT_PARAMS = CssParams()
+
+
+def extract(
+    ranges_m: npt.ArrayLike,
+    angles_rad: npt.ArrayLike,
+    params: CssParams = DEFAULT_PARAMS,
+    *,
+    want_scale_space: bool = False,
+) -> ExtractionResult:
+    """Dominant points of one scan.
+
+    ranges_m: (N,) float, metres; NaN, <= 0, < min_range_m or >= max_range_m are gaps.
+    angles_rad: (N,) bearing of each beam in the laser frame (finite).
+    Returns an :class:`ExtractionResult` (empty when no beam is usable). Raises
+    :class:`ExtractorError` for arrays of the wrong dimension or unequal sizes.
+    """
+    r, a = check_scan(ranges_m, angles_rad)
+    segs = segment_scan(r, a, params)
+    nseg = int(segs.starts.size)
+    if nseg == 0:
+        return ExtractionResult([], 0, [] if want_scale_space else None)
+    npts = segs.ends - segs.starts
+    small = _small_mask(segs, params)
+    curve = np.flatnonzero((npts >= params.min_curve_points) & ~small)
+    points: list[DominantPoint] = []
+    spaces: list[SegmentScaleSpace] | None = [] if want_scale_space else None
+    if curve.size:
+        points += _css_points(segs, curve, params, spaces)
+    if params.small_objects:
+        points += _small_points(segs, small & segs.isolated, params)
+    return ExtractionResult(points, nseg, spaces)
+
+
+def _small_mask(segs: Segments, params: CssParams) -> npt.NDArray[np.bool_]:
+    if not params.small_objects:
+        return np.zeros(segs.starts.shape, dtype=bool)
+    ext = _extent(segs)
+    npts = segs.ends - segs.starts
+    return np.asarray((ext <= params.small_extent_m) & (npts >= params.small_min_points))
+
+
+def _extent(segs: Segments) -> FloatArray:
+    """Diagonal of the axis-aligned bounding box of every segment (m)."""
+    st = segs.starts
+    dx = np.maximum.reduceat(segs.x_m, st) - np.minimum.reduceat(segs.x_m, st)
+    dy = np.maximum.reduceat(segs.y_m, st) - np.minimum.reduceat(segs.y_m, st)
+    return np.asarray(np.hypot(dx, dy))
+
+
+def _small_points(segs: Segments, which: npt.NDArray[np.bool_], params: CssParams) -> list[DominantPoint]:
+    """Point landmarks at the centre of small isolated segments (poles, trunks).
+
+    The centre is the centroid moved away from the sensor by pi/4 of the visible
+    radius (the centroid of the visible half of a circle of radius R, sampled evenly
+    across its apparent width, lies pi R / 4 in front of the centre).
+    """
+    idx = np.flatnonzero(which)
+    if idx.size == 0:
+        return []
+    st = segs.starts
+    cnt = (segs.ends - st).astype(np.float64)
+    mx = np.add.reduceat(segs.x_m, st)[idx] / cnt[idx]
+    my = np.add.reduceat(segs.y_m, st)[idx] / cnt[idx]
+    ext = _extent(segs)[idx]
+    rr = np.hypot(mx, my)
+    push = 0.25 * math.pi * 0.5 * ext
+    cx = mx + push * mx / rr
+    cy = my + push * my / rr
+    cov = covariance_xy(cx, cy, 0.25 * ext, params)
+    out = []
+    for i in range(idx.size):
+        out.append(
+            DominantPoint(
+                x_m=float(cx[i]),
+                y_m=float(cy[i]),
+                range_m=float(math.hypot(cx[i], cy[i])),
+                bearing_rad=float(math.atan2(cy[i], cx[i])),
+                cov_xy=cov[i],
+                sigma_identified=math.nan,
+                kappa_abs=0.0,
+                segment_id=int(idx[i]),
+                kind="point",
+                s=0.5,
+            )
+        )
+    return out
+
+
+def _css_points(
+    segs: Segments,
+    curve: IntArray,
+    params: CssParams,
+    spaces: list[SegmentScaleSpace] | None,
+) -> list[DominantPoint]:
+    rs = css.resample(segs.x_m, segs.y_m, segs.starts, segs.ends, curve, params)
+    if rs.n.size == 0:
+        return []
+    x1, y1, x2, y2 = css.derivatives(rs, params)
+    kabs = np.abs(css.curvature(x1, y1, x2, y2))
+    ext = css.extrema_mask(kabs, rs, params)
+    strong = kabs * css.sigma_arc(rs, params) >= params.min_kappa_sigma
+    sample_seg = np.repeat(np.arange(rs.n.size), rs.n)
+    tracks = css.track(ext, kabs, strong, sample_seg, params, rs.sigma_samples)
+    if spaces is not None:
+        spaces += _scale_space(segs, rs, ext, kabs, params)
+    if not tracks:
+        return []
+    return _localise(segs, rs, kabs, sample_seg, tracks, params)
+
+
+def _localise(
+    segs: Segments,
+    rs: css.Resampled,
+    kabs: FloatArray,
+    sample_seg: IntArray,
+    tracks: list[css.Track],
+    params: CssParams,
+) -> list[DominantPoint]:
+    pos = np.array([t.pos for t in tracks], dtype=np.intp)
+    ident = np.array([t.scale_idx for t in tracks], dtype=np.intp)
+    k = sample_seg[pos]
+    local = pos - rs.off[k]
+    # sub-sample position of the |kappa| maximum at sigma_min (parabola through 3)
+    a0 = kabs[pos - 1, 0]
+    a1 = kabs[pos, 0]
+    a2 = kabs[pos + 1, 0]
+    den = a0 - 2.0 * a1 + a2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(den < 0.0, 0.5 * (a0 - a2) / den, 0.0)
+    delta = np.clip(np.nan_to_num(delta), -0.5, 0.5)
+    u = rs.u0_m[k] + (local + delta) * rs.step_m[k]
+    seg_id = rs.seg[k]
+    start = segs.starts[seg_id]
+    end = segs.ends[seg_id]
+    q = rs.cum_m[start] + u
+    px = np.interp(q, rs.cum_m, segs.x_m)
+    py = np.interp(q, rs.cum_m, segs.y_m)
+    if params.refine_corners:
+        px, py = refine_corners(segs.x_m, segs.y_m, rs.cum_m, start, end, q, px, py, params)
+    sig = np.asarray(params.sigmas())
+    sig_min_arc = sig[0] if params.sigma_unit == "arc_m" else sig[0] * rs.length_m[k]
+    cov = covariance_xy(px, py, params.loc_std_per_sigma * np.broadcast_to(sig_min_arc, px.shape), params)
+    s_norm = u / rs.length_m[k]
+    out = []
+    for i in range(pos.size):
+        out.append(
+            DominantPoint(
+                x_m=float(px[i]),
+                y_m=float(py[i]),
+                range_m=float(math.hypot(px[i], py[i])),
+                bearing_rad=float(math.atan2(py[i], px[i])),
+                cov_xy=cov[i],
+                sigma_identified=float(sig[ident[i]]),
+                kappa_abs=float(a1[i]),
+                segment_id=int(seg_id[i]),
+                kind="corner",
+                s=float(s_norm[i]),
+            )
+        )
+    return out
+
+
+def _scale_space(
+    segs: Segments,
+    rs: css.Resampled,
+    ext: npt.NDArray[np.bool_],
+    kabs: FloatArray,
+    params: CssParams,
+) -> list[SegmentScaleSpace]:
+    out = []
+    sig = params.sigmas()
+    for k in range(rs.n.size):
+        o, n = int(rs.off[k]), int(rs.n[k])
+        sid = int(rs.seg[k])
+        length = float(rs.length_m[k])
+        s_grid = (rs.u0_m[k] + np.arange(n) * rs.step_m[k]) / length
+        e = ext[o : o + n]
+        kk = kabs[o : o + n]
+        st, en = int(segs.starts[sid]), int(segs.ends[sid])
+        s_raw = (rs.cum_m[st:en] - rs.cum_m[st]) / length
+        out.append(
+            SegmentScaleSpace(
+                segment_id=sid,
+                length_m=length,
+                sigmas=sig,
+                s_at_scale=[s_grid[e[:, j]] for j in range(len(sig))],
+                kappa_at_scale=[kk[e[:, j], j] for j in range(len(sig))],
+                x_m=segs.x_m[st:en].copy(),
+                y_m=segs.y_m[st:en].copy(),
+                s_raw=s_raw,
+                s_grid=s_grid,
+                kappa_grid=kk.copy(),
+            )
+        )
+    return out

@@ -1,0 +1,242 @@
+"""A2-A5 for all curve segments of a scan at once (pure, vectorised).
+
+The segments are parametrised by chord length (A2), resampled at equal arc length,
+extended at both ends by point reflection (so a straight end stays straight and makes
+no curvature), and convolved with the Gaussian-derivative bank of every scale in ONE
+matrix product (A3). Curvature uses the full formula of Eq. A.2 without the unit-speed
+assumption (A4); |kappa| extrema follow the paper's rule (greater than the two
+neighbours on each side). Extrema are identified at coarse scale and tracked down to
+sigma_min, taking the higher-curvature candidate (A5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from numpy.lib.stride_tricks import sliding_window_view
+
+from services.extractor.kernels import derivative_bank
+from services.extractor.params import CssParams
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+
+#: chord length put between segments in the global parameter array (any positive value).
+_SEG_GAP = 1.0
+#: fewest resampled samples a segment needs for the 2-neighbour extremum rule.
+MIN_SAMPLES = 5
+
+
+@dataclass(frozen=True, slots=True)
+class Resampled:
+    """Equal-arc-length samples of the curve segments, concatenated.
+
+    ``x_m``, ``y_m`` (T,); segment k covers ``off[k]:off[k]+n[k]`` with step
+    ``step_m[k]`` starting at arc length ``u0_m[k]`` from its first raw point.
+    ``seg`` are the indices of these segments in :class:`Segments`.
+    """
+
+    x_m: FloatArray
+    y_m: FloatArray
+    seg: IntArray
+    n: IntArray
+    off: IntArray
+    step_m: FloatArray
+    u0_m: FloatArray
+    length_m: FloatArray
+    cum_m: FloatArray  # (M,) global chord-length parameter of the raw points
+    sigma_samples: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Track:
+    """A dominant point found by tracking: sample index at sigma_min and the scale
+    index at which its track was identified."""
+
+    pos: int
+    scale_idx: int
+
+
+def chord_parameter(x_m: FloatArray, y_m: FloatArray, starts: IntArray) -> FloatArray:
+    """A2: cumulative chord length over all raw points (M,), segments joined by a fixed gap.
+
+    Within a segment, ``cum[i] - cum[start]`` is the paper's D_p s_i (metres).
+    """
+    d = np.hypot(np.diff(x_m), np.diff(y_m))
+    if starts.size > 1:
+        d[starts[1:] - 1] = _SEG_GAP
+    return np.concatenate(([0.0], np.cumsum(d)))
+
+
+def resample(
+    x_m: FloatArray,
+    y_m: FloatArray,
+    starts: IntArray,
+    ends: IntArray,
+    chosen: IntArray,
+    params: CssParams,
+) -> Resampled:
+    """Resample the chosen segments at equal arc length (linear on the raw polyline)."""
+    cum = chord_parameter(x_m, y_m, starts)
+    c0 = cum[starts[chosen]]
+    length = cum[ends[chosen] - 1] - c0
+    sig = params.sigmas()
+    if params.sigma_unit == "arc_m":
+        h = params.resample_step_m
+        n = np.floor(length / h + 1e-9).astype(np.intp) + 1
+        step = np.full(n.shape, h)
+        u0 = 0.5 * (length - (n - 1) * h)
+        sigma_samples = tuple(s / h for s in sig)
+    else:
+        n = np.full(chosen.shape, params.resample_n, dtype=np.intp)
+        step = np.asarray(length / (params.resample_n - 1), dtype=np.float64)
+        u0 = np.zeros(chosen.shape)
+        sigma_samples = tuple(s * (params.resample_n - 1) for s in sig)
+    keep = (n >= MIN_SAMPLES) & (length > 0)
+    chosen, n = chosen[keep], n[keep]
+    step, u0, length, c0 = step[keep], u0[keep], length[keep], c0[keep]
+    off = np.concatenate(([0], np.cumsum(n)[:-1])).astype(np.intp)
+    total = int(n.sum())
+    k = np.arange(total) - np.repeat(off, n)
+    q = np.repeat(c0 + u0, n) + k * np.repeat(step, n)
+    xs = np.interp(q, cum, x_m)
+    ys = np.interp(q, cum, y_m)
+    return Resampled(xs, ys, chosen, n, off, step, u0, length, cum, sigma_samples)
+
+
+def _padded_index(n: IntArray, p: int) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
+    """Index/coefficient arrays of the point-reflected extension of every segment.
+
+    Sample k (any integer, -P <= k < n + P) of the extension of f on 0..n-1 is
+    ``sign * f[src] + c_last * f[n-1] + c_first * f[0]`` (repeated point reflection
+    about both ends: f(-k) = 2 f(0) - f(k), f(n-1+k) = 2 f(n-1) - f(n-1-k)).
+    Returns (src, seg_of_sample, sign, c_first, c_last), each (sum(n + 2P),), with
+    ``src`` a local index.
+    """
+    npad = n + 2 * p
+    tot = int(npad.sum())
+    poff = np.concatenate(([0], np.cumsum(npad)[:-1]))
+    segi = np.repeat(np.arange(n.size), npad)
+    k = np.arange(tot) - poff[segi] - p
+    nn = n[segi]
+    per = 2 * (nn - 1)
+    q, r = np.divmod(k, per)
+    mirror = r > nn - 1
+    src = np.where(mirror, per - r, r)
+    sign = np.where(mirror, -1.0, 1.0)
+    c_last = np.where(mirror, 2.0, 0.0) + 2.0 * q
+    c_first = -2.0 * q
+    return src, segi, sign, c_first, c_last
+
+
+def derivatives(rs: Resampled, params: CssParams) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """A3: X', Y', X'', Y'' (per sample; shape (T, S) each) by one matrix product."""
+    bank = derivative_bank(rs.sigma_samples, params.kernel_half_width_sigma)
+    p = (bank.shape[0] - 1) // 2
+    s = len(rs.sigma_samples)
+    src, segi, sign, c_first, c_last = _padded_index(rs.n, p)
+    base = rs.off[segi]
+    first = base
+    last = base + rs.n[segi] - 1
+    gi = base + src
+    xp = sign * rs.x_m[gi] + c_first * rs.x_m[first] + c_last * rs.x_m[last]
+    yp = sign * rs.y_m[gi] + c_first * rs.y_m[first] + c_last * rs.y_m[last]
+    # window of every real sample: padded samples [centre - P, centre + P]
+    npad = rs.n + 2 * p
+    poff = np.concatenate(([0], np.cumsum(npad)[:-1]))
+    total = int(rs.n.sum())
+    wstart = np.repeat(poff - rs.off, rs.n) + np.arange(total)
+    both = np.concatenate((xp, yp))
+    w = sliding_window_view(both, 2 * p + 1)[np.concatenate((wstart, wstart + xp.size))]
+    out = w @ bank  # (2T, 2S)
+    x1, y1 = out[:total, :s], out[total:, :s]
+    x2, y2 = out[:total, s:], out[total:, s:]
+    return x1, y1, x2, y2
+
+
+def curvature(x1: FloatArray, y1: FloatArray, x2: FloatArray, y2: FloatArray) -> FloatArray:
+    """A4, Eq. A.2 without unit speed: (x'y'' - y'x'') / (x'^2 + y'^2)^(3/2), 1/m."""
+    speed2 = x1 * x1 + y1 * y1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = (x1 * y2 - y1 * x2) / (speed2 * np.sqrt(speed2))
+    return np.where(np.isfinite(k), k, 0.0)
+
+
+def sigma_arc(rs: Resampled, params: CssParams) -> FloatArray:
+    """Scale of every (sample, scale) in metres of arc length, shape (T, S)."""
+    sig = np.asarray(params.sigmas())
+    if params.sigma_unit == "arc_m":
+        return np.broadcast_to(sig[None, :], (int(rs.n.sum()), sig.size))
+    return np.repeat(rs.length_m, rs.n)[:, None] * sig[None, :]
+
+
+def extrema_mask(kabs: FloatArray, rs: Resampled, params: CssParams) -> npt.NDArray[np.bool_]:
+    """|kappa| extrema of every scale, (T, S) bool.
+
+    The paper's rule: |k_i| > |k_{i-1}|, |k_{i+1}|, |k_{i-2}|, |k_{i+2}|; also
+    sigma_arc |k_i| >= extremum_floor (a numerical floor for flat curvature) and at
+    least max(2, end_margin_sigma * sigma) samples from either end of the segment.
+    """
+    t, s = kabs.shape
+    c = kabs[2:-2]
+    m = np.zeros((t, s), dtype=bool)
+    if t >= 5:
+        m[2:-2] = (c > kabs[1:-3]) & (c > kabs[3:-1]) & (c > kabs[:-4]) & (c > kabs[4:])
+    m &= kabs * sigma_arc(rs, params) >= params.extremum_floor
+    margin = np.maximum(2, np.ceil(params.end_margin_sigma * np.asarray(rs.sigma_samples))).astype(np.intp)
+    local = np.arange(t) - np.repeat(rs.off, rs.n)
+    nloc = np.repeat(rs.n, rs.n)
+    m &= (local[:, None] >= margin[None, :]) & (local[:, None] <= nloc[:, None] - 1 - margin[None, :])
+    return m
+
+
+def track(
+    ext: npt.NDArray[np.bool_],
+    kabs: FloatArray,
+    strong: npt.NDArray[np.bool_],
+    sample_seg: IntArray,
+    params: CssParams,
+    sigma_samples: tuple[float, ...],
+) -> list[Track]:
+    """A5: identify at coarse scale and track each extremum down to sigma_min.
+
+    Tracks start at the top scale from the ``strong`` extrema; in "above_tr" mode also
+    every strong extremum at a scale >= sigma_tr that no track from above reached.
+    Going one scale finer, a track moves to the extremum within
+    ``track_gate_sigma * sigma`` (samples, coarser scale) of highest |kappa|, or stays.
+    Tracks that end on the same sample are merged (keeping the coarsest identification).
+    """
+    n_s = ext.shape[1]
+    sig = params.sigmas()
+    if params.identify == "above_tr":
+        j_tr = next(j for j in range(n_s) if sig[j] >= params.sigma_tr * (1 - 1e-9))
+    else:
+        j_tr = n_s - 1
+    top = n_s - 1
+    pos = np.flatnonzero(ext[:, top] & strong[:, top])
+    ident = np.full(pos.shape, top, dtype=np.intp)
+    for j in range(top - 1, -1, -1):
+        e = np.flatnonzero(ext[:, j])
+        claimed = np.zeros(e.shape, dtype=bool)
+        if pos.size and e.size:
+            gate = max(2.0, params.track_gate_sigma * sigma_samples[j + 1])
+            d = np.abs(pos[:, None] - e[None, :])
+            ok = (d <= gate) & (sample_seg[pos][:, None] == sample_seg[e][None, :])
+            score = np.where(ok, kabs[e, j][None, :], -1.0)
+            best = np.argmax(score, axis=1)
+            has = ok[np.arange(pos.size), best]
+            pos = np.where(has, e[best], pos)
+            claimed[best[has]] = True
+        if j >= j_tr and e.size:
+            new = e[~claimed & strong[e, j]]
+            if new.size:
+                pos = np.concatenate((pos, new))
+                ident = np.concatenate((ident, np.full(new.shape, j, dtype=np.intp)))
+    if pos.size == 0:
+        return []
+    order = np.lexsort((-ident, pos))
+    pos, ident = pos[order], ident[order]
+    first = np.concatenate(([True], pos[1:] != pos[:-1]))
+    return [Track(int(p), int(i)) for p, i in zip(pos[first], ident[first], strict=True)]

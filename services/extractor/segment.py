@@ -1,0 +1,117 @@
+"""A1: validity of beams and segmentation of a scan at range discontinuities (pure)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from services.extractor.errors import ExtractorError
+from services.extractor.params import CssParams
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+
+
+@dataclass(frozen=True, slots=True)
+class Segments:
+    """The valid points of a scan cut into segments.
+
+    Point arrays have shape (M,) (M valid beams, in beam order). Segment ``i`` is the
+    slice ``starts[i]:ends[i]`` of them. Coordinates are in the laser frame (m).
+    """
+
+    x_m: FloatArray
+    y_m: FloatArray
+    range_m: FloatArray
+    bearing_rad: FloatArray
+    beam: IntArray
+    starts: IntArray
+    ends: IntArray
+    #: per segment: True if no closer surface borders it (both neighbour beams invalid
+    #: or farther than the segment's nearest point).
+    isolated: npt.NDArray[np.bool_]
+
+
+def check_scan(ranges_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Validate shapes: two 1-D arrays of equal length N. Returns float64 copies/views.
+
+    Raises :class:`ExtractorError` on a wrong shape or size mismatch.
+    """
+    try:
+        r = np.asarray(ranges_m, dtype=np.float64)
+        a = np.asarray(angles_rad, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ExtractorError(f"scan arrays are not numeric: {exc}") from exc
+    if r.ndim != 1 or a.ndim != 1:
+        raise ExtractorError(f"ranges and angles must be 1-D, got shapes {r.shape}, {a.shape}")
+    if r.shape != a.shape:
+        raise ExtractorError(f"ranges ({r.size}) and angles ({a.size}) differ in size")
+    if not np.all(np.isfinite(a)):
+        raise ExtractorError("angles must be finite")
+    return r, a
+
+
+def valid_mask(ranges_m: FloatArray, params: CssParams) -> npt.NDArray[np.bool_]:
+    """True for usable beams: finite, > 0, >= min_range_m and < max_range_m."""
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(ranges_m) & (ranges_m > 0.0)
+        ok &= (ranges_m >= params.min_range_m) & (ranges_m < params.max_range_m)
+    return ok
+
+
+def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams) -> Segments:
+    """Cut the valid beams into segments (A1).
+
+    Consecutive valid beams j-1, j belong to one segment when at most
+    ``max_gap_beams`` invalid beams lie between them and the distance between their
+    points is at most ``seg_abs_m + seg_rel * min(r_{j-1}, r_j)``.
+    """
+    ok = valid_mask(ranges_m, params)
+    beam = np.flatnonzero(ok)
+    r = ranges_m[beam]
+    b = angles_rad[beam]
+    x = r * np.cos(b)
+    y = r * np.sin(b)
+    m = beam.size
+    if m == 0:
+        empty = np.zeros(0, dtype=np.intp)
+        return Segments(x, y, r, b, beam, empty, empty, np.zeros(0, dtype=bool))
+    gap = np.diff(beam) - 1
+    step = np.hypot(np.diff(x), np.diff(y))
+    thresh = params.seg_abs_m + params.seg_rel * np.minimum(r[1:], r[:-1])
+    brk = (gap > params.max_gap_beams) | (step > thresh)
+    cut = np.flatnonzero(brk) + 1
+    starts = np.concatenate(([0], cut)).astype(np.intp)
+    ends = np.concatenate((cut, [m])).astype(np.intp)
+    isolated = _isolation(ranges_m, ok, beam, r, starts, ends)
+    return Segments(x, y, r, b, beam, starts, ends, isolated)
+
+
+def _isolation(
+    ranges_m: FloatArray,
+    ok: npt.NDArray[np.bool_],
+    beam: IntArray,
+    r: FloatArray,
+    starts: IntArray,
+    ends: IntArray,
+) -> npt.NDArray[np.bool_]:
+    n = ranges_m.size
+    seg_min = np.minimum.reduceat(r, starts)
+    left = beam[starts] - 1
+    right = beam[ends - 1] + 1
+    has_l = left >= 0
+    has_r = right < n
+    lc = np.clip(left, 0, n - 1)
+    rc = np.clip(right, 0, n - 1)
+    free_l = has_l & (~ok[lc] | (ranges_m[lc] > seg_min))
+    free_r = has_r & (~ok[rc] | (ranges_m[rc] > seg_min))
+    with np.errstate(invalid="ignore"):
+        return np.asarray(free_l & free_r, dtype=bool)
+
+
+def require_1d(name: str, arr: FloatArray, size: int) -> None:
+    """Raise :class:`ExtractorError` unless ``arr`` has shape (size,)."""
+    if arr.shape != (size,):
+        raise ExtractorError(f"{name} must have shape ({size},), got {arr.shape}")

@@ -1,0 +1,261 @@
+"""CSS extractor on synthetic scans: corners, rectangles, walls, arcs, noise, the
+scale-space property, the oracle and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.extractor import NORMALISED_DEFAULTS, CssParams, ExtractorError, extract
+from services.extractor.synth import World, car_park, lms_angles, raycast, rectangle
+from tests.css_oracle import extract_oracle
+
+P = CssParams()
+#: the L of a parked car: corner at the origin, legs of 4.5 m (+x) and 1.8 m (+y).
+L_WORLD = World(np.array([[4.5, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.8]]))
+
+
+def to_laser(pose: tuple[float, float, float], x: float, y: float) -> tuple[float, float]:
+    """World point -> laser frame of a laser at ``pose``."""
+    lx, ly, phi = pose
+    c, s = math.cos(phi), math.sin(phi)
+    return c * (x - lx) + s * (y - ly), -s * (x - lx) + c * (y - ly)
+
+
+def corner_poses(rng: np.random.Generator, res_deg: float, n: int) -> list[tuple[float, float, float]]:
+    """Laser poses 5-27 m from the L's corner, incidence on both legs <= 60 deg at the
+    corner, from which each leg gets >= 4 beams,
+    all within 30 m (both legs well seen), with random heading offsets."""
+    a = lms_angles(res_deg)
+    out: list[tuple[float, float, float]] = []
+    while len(out) < n:
+        rng_m = rng.uniform(5.0, 27.0)
+        ang = rng.uniform(math.radians(210), math.radians(240))
+        lx, ly = rng_m * math.cos(ang), rng_m * math.sin(ang)
+        phi = math.atan2(-ly, -lx) + rng.uniform(-0.6, 0.6)
+        r = raycast(L_WORLD, (lx, ly, phi), a)
+        ok = np.isfinite(r)
+        xs, ys = r * np.cos(a + phi) + lx, r * np.sin(a + phi) + ly
+        on_a = ok & (np.abs(ys) < 1e-6)
+        on_b = ok & (np.abs(xs) < 1e-6)
+        if on_a.sum() >= 4 and on_b.sum() >= 4 and np.nanmax(r) < 29.5:
+            out.append((lx, ly, phi))
+    return out
+
+
+def corner_errors(res_deg: float, noise_m: float, n: int, seed: int) -> list[float]:
+    rng = np.random.default_rng(seed)
+    a = lms_angles(res_deg)
+    errs = []
+    for pose in corner_poses(rng, res_deg, n):
+        r = raycast(L_WORLD, pose, a, range_noise_m=noise_m, rng=rng)
+        pts = extract(r, a, P).points
+        tx, ty = to_laser(pose, 0.0, 0.0)
+        errs.append(min((math.hypot(q.x_m - tx, q.y_m - ty) for q in pts), default=math.inf))
+    return errs
+
+
+@pytest.mark.parametrize("res_deg", [0.25, 0.5, 1.0])
+def test_right_angle_corner_no_noise_within_3cm(res_deg: float) -> None:
+    errs = corner_errors(res_deg, 0.0, 40, seed=int(res_deg * 100))
+    assert max(errs) <= 0.03, sorted(errs)[-5:]
+
+
+@pytest.mark.parametrize("res_deg", [0.25, 0.5, 1.0])
+def test_right_angle_corner_1cm_noise_median_5cm(res_deg: float) -> None:
+    errs = corner_errors(res_deg, 0.01, 40, seed=7 + int(res_deg * 100))
+    assert np.median(errs) <= 0.05
+    assert np.mean(np.asarray(errs) <= 0.30) >= 0.9  # detected
+
+
+def test_corner_covariance_and_fields() -> None:
+    a = lms_angles(0.5)
+    pose = (-8.0, -6.0, math.atan2(6.0, 8.0))
+    r = raycast(L_WORLD, pose, a)
+    pts = [q for q in extract(r, a, P).points if q.kind == "corner"]
+    assert len(pts) == 1
+    q = pts[0]
+    assert q.cov_xy.shape == (2, 2)
+    assert np.allclose(q.cov_xy, q.cov_xy.T)
+    assert np.all(np.linalg.eigvalsh(q.cov_xy) > 0)
+    assert math.isclose(q.range_m, math.hypot(q.x_m, q.y_m))
+    assert math.isclose(q.bearing_rad, math.atan2(q.y_m, q.x_m))
+    assert q.sigma_identified >= P.sigma_tr
+    assert q.kappa_abs > 1.0  # a sharp corner at sigma_min = 0.1 m
+    assert 0.0 < q.s < 1.0
+
+
+def visible_corners(rect: np.ndarray, pose: tuple[float, float, float]) -> list[tuple[float, float]]:
+    """Vertices of a convex polygon whose two adjacent sides both face the laser."""
+    lx, ly, _ = pose
+    centre = rect[:, :2].mean(axis=0)
+    faces = []
+    for x0, y0, x1, y1 in rect:
+        nx, ny = y1 - y0, -(x1 - x0)
+        mx, my = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        if (mx - centre[0]) * nx + (my - centre[1]) * ny < 0:
+            nx, ny = -nx, -ny
+        faces.append((lx - mx) * nx + (ly - my) * ny > 0)
+    out = []
+    for i in range(4):
+        if faces[i] and faces[i - 1]:
+            out.append((float(rect[i, 0]), float(rect[i, 1])))
+    return out
+
+
+@pytest.mark.parametrize(
+    "car",
+    [(10.0, 3.0, -0.6), (8.0, -4.0, 0.2), (15.0, 0.0, 0.8), (6.0, 5.0, 0.3), (12.0, -6.0, -0.9), (7.0, 2.0, 2.5)],
+)
+def test_rectangle_gives_its_visible_corners(car: tuple[float, float, float]) -> None:
+    rect = rectangle(car[0], car[1], 4.5, 1.8, car[2])
+    world = World(rect)
+    a = lms_angles(0.5)
+    pose = (0.0, 0.0, 0.0)
+    pts = [q for q in extract(raycast(world, pose, a), a, P).points if q.kind == "corner"]
+    expected = visible_corners(rect, pose)
+    assert expected, "test geometry must show at least one corner"
+    for ex, ey in expected:
+        d = min(math.hypot(q.x_m - ex, q.y_m - ey) for q in pts)
+        assert d <= 0.05, (ex, ey, d)
+    assert len(pts) == len(expected)
+
+
+def test_straight_wall_and_circular_arcs_give_no_dominant_point() -> None:
+    a = lms_angles(0.5)
+    for d, phi in [(5.0, 0.0), (10.0, 0.4), (15.0, -0.3)]:
+        r = raycast(World(np.array([[d, -20.0, d, 20.0]])), (0.0, 0.0, phi), a)
+        assert [q for q in extract(r, a, P).points if q.sigma_identified >= P.sigma_tr] == []
+    for radius in (6.0, 10.0):
+        world = World(circles=np.array([[radius + 8.0, 1.0, radius]]))
+        r = raycast(world, (0.0, 0.0, 0.0), a)
+        assert np.isfinite(r).sum() > 50
+        assert extract(r, a, P).points == []
+
+
+def test_noisy_wall_rarely_gives_a_false_corner() -> None:
+    rng = np.random.default_rng(3)
+    a = lms_angles(0.5)
+    trials, false = 200, 0
+    for _ in range(trials):
+        d, phi = rng.uniform(4.0, 12.0), rng.uniform(-0.6, 0.6)
+        r = raycast(World(np.array([[d, -20.0, d, 20.0]])), (0.0, 0.0, phi), a, range_noise_m=0.03, rng=rng)
+        pts = extract(r, a, P).points
+        false += any(q.kind == "corner" and q.sigma_identified >= P.sigma_tr for q in pts)
+    assert false / trials <= 0.01
+
+
+def test_pole_becomes_a_point_landmark_at_its_centre() -> None:
+    a = lms_angles(0.5)
+    world = World(np.array([[20.0, -20.0, 20.0, 20.0]]), np.array([[8.0, 1.0, 0.1]]))
+    pts = extract(raycast(world, (0.0, 0.0, 0.0), a), a, P).points
+    poles = [q for q in pts if q.kind == "point"]
+    assert len(poles) == 1
+    assert math.hypot(poles[0].x_m - 8.0, poles[0].y_m - 1.0) <= 0.03
+    assert math.isnan(poles[0].sigma_identified)
+    off = extract(raycast(world, (0.0, 0.0, 0.0), a), a, P.with_(small_objects=False)).points
+    assert [q for q in off if q.kind == "point"] == []
+
+
+@st.composite
+def polylines(draw: st.DrawFn) -> World:
+    nv = draw(st.integers(3, 6))
+    xs = [draw(st.floats(4.0, 15.0)) for _ in range(nv)]
+    ys = sorted(draw(st.floats(-8.0, 8.0)) for _ in range(nv))
+    walls = np.array([[xs[i], ys[i], xs[i + 1], ys[i + 1]] for i in range(nv - 1)])
+    return World(walls)
+
+
+@settings(max_examples=60, deadline=None)
+@given(polylines())
+def test_number_of_extrema_never_grows_with_sigma(world: World) -> None:
+    a = lms_angles(0.5)
+    res = extract(raycast(world, (0.0, 0.0, 0.0), a), a, P, want_scale_space=True)
+    assert res.scale_space is not None
+    for ss in res.scale_space:
+        counts = [len(s) for s in ss.s_at_scale]
+        assert all(counts[j + 1] <= counts[j] for j in range(len(counts) - 1)), counts
+
+
+@pytest.mark.parametrize("params", [P, NORMALISED_DEFAULTS, P.with_(identify="sigma_max")])
+def test_fast_core_matches_the_oracle(params: CssParams) -> None:
+    params = params.with_(refine_corners=False)
+    rng = np.random.default_rng(11)
+    a = lms_angles(0.5)
+    compared = 0
+    for seed in range(12):
+        pose = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.3, 0.3))
+        r = raycast(car_park(seed=seed), pose, a, range_noise_m=0.01, rng=rng)
+        fast = [q for q in extract(r, a, params).points if q.kind == "corner"]
+        ref = extract_oracle(r, a, params)
+        assert len(fast) == len(ref)
+        fs = sorted(fast, key=lambda q: (q.segment_id, q.s))
+        rs = sorted(ref, key=lambda q: (q["segment"], q["s"]))
+        for f, o in zip(fs, rs, strict=True):
+            assert f.segment_id == o["segment"]
+            assert f.s == pytest.approx(o["s"], abs=1e-9)
+            assert f.sigma_identified == pytest.approx(o["sigma"])
+            assert f.kappa_abs == pytest.approx(o["kappa"], rel=1e-9)
+            assert math.hypot(f.x_m - o["x_m"], f.y_m - o["y_m"]) < 1e-9
+        compared += len(fast)
+    assert compared >= 10
+
+
+# --- bad input -------------------------------------------------------------------
+def test_empty_scan() -> None:
+    res = extract(np.zeros(0), np.zeros(0), P)
+    assert res.points == [] and res.n_segments == 0
+
+
+@pytest.mark.parametrize("fill", [np.nan, 0.0, -1.0, 80.0, np.inf])
+def test_all_invalid_scan_is_empty(fill: float) -> None:
+    a = lms_angles(0.5)
+    assert extract(np.full(a.size, fill), a, P).points == []
+
+
+def test_nan_and_negative_ranges_are_gaps() -> None:
+    a = lms_angles(0.5)
+    r = raycast(L_WORLD, (-8.0, -6.0, math.atan2(6.0, 8.0)), a)
+    clean = [q for q in extract(r, a, P).points if q.kind == "corner"]
+    dirty = r.copy()
+    hit = np.flatnonzero(np.isfinite(r))
+    dirty[hit[:2]] = np.nan
+    dirty[hit[-2:]] = -3.0
+    got = [q for q in extract(dirty, a, P).points if q.kind == "corner"]
+    assert len(got) == len(clean) == 1
+    assert math.hypot(got[0].x_m - clean[0].x_m, got[0].y_m - clean[0].y_m) < 0.01
+
+
+def test_one_point_segments() -> None:
+    a = lms_angles(0.5)
+    r = np.full(a.size, np.nan)
+    r[::2] = 10.0 + 5.0 * (np.arange(r[::2].size) % 2)  # every other beam, alternating range
+    res = extract(r, a, P)
+    assert res.n_segments > 100
+    assert [q for q in res.points if q.kind == "corner"] == []
+    assert [q for q in extract(r, a, P.with_(small_min_points=1)).points if q.kind == "point"]
+
+
+@pytest.mark.parametrize(
+    ("ranges", "angles"),
+    [
+        (np.ones(10), np.ones(11)),
+        (np.ones((2, 5)), np.ones((2, 5))),
+        (np.ones(5), np.array([0.0, 1.0, np.nan, 2.0, 3.0])),
+        (np.array(["a", "b"]), np.ones(2)),
+    ],
+)
+def test_wrong_input_raises_typed_error(ranges: np.ndarray, angles: np.ndarray) -> None:
+    with pytest.raises(ExtractorError):
+        extract(ranges, angles, P)
+
+
+def test_invalid_params_raise() -> None:
+    with pytest.raises(ExtractorError):
+        CssParams(sigma_min=0.5, sigma_max=0.1)
+    with pytest.raises(ExtractorError):
+        CssParams(persist_k=4, persist_n=3)
