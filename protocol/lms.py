@@ -363,7 +363,7 @@ class LmsStreamParser:
 
     require_host_bit: bool = True
     stats: LmsStreamStats = field(default_factory=LmsStreamStats)
-    _pending: bytes = b""
+    _pending: bytes = field(default=b"", init=False, repr=False)
 
     @property
     def pending_bytes(self) -> int:

@@ -41,7 +41,9 @@ def crc8_j1850(data: Iterable[int]) -> int:
     return crc ^ CRC8_XOROUT
 
 
-def frame_checksum(arbitration_id: int, data: bytes | bytearray, checksum_byte: int) -> int:
+def frame_checksum(
+    arbitration_id: int, data: bytes | bytearray | memoryview, checksum_byte: int
+) -> int:
     """Return the checksum of one frame.
 
     Args:

@@ -155,7 +155,10 @@ class CanParser:
             state.last_good_stamp_ns = stamp_ns
 
     def parse(
-        self, arbitration_id: int, data: bytes | bytearray, stamp_ns: int | None = None
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray | memoryview,
+        stamp_ns: int | None = None,
     ) -> ParsedFrame:
         """Verify and decode one frame.
 
