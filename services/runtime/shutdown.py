@@ -30,11 +30,14 @@ def signal_name(signum: int) -> str:
 
 
 @contextmanager
-def shutdown_signals(on_signal: Callable[[int], None]) -> Iterator[None]:
+def shutdown_signals(
+    on_signal: Callable[[int], None], on_second: Callable[[int], None] | None = None
+) -> Iterator[None]:
     """Call ``on_signal(signum)`` on the first SIGINT/SIGTERM inside the block.
 
-    A second stop signal exits the process immediately (``os._exit(128 + signum)``).
-    Previous handlers are restored on exit from the block.
+    A second stop signal calls ``on_second(signum)`` if given (e.g. the launcher
+    kills its children at once), else exits the process immediately
+    (``os._exit(128 + signum)``). Previous handlers are restored on exit from the block.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -42,6 +45,9 @@ def shutdown_signals(on_signal: Callable[[int], None]) -> Iterator[None]:
     received: list[int] = []
 
     def handler(signum: int, frame: FrameType | None) -> None:
+        if received and on_second is not None:
+            on_second(signum)
+            return
         if received:
             sys.stderr.write(f"natnav: second {signal_name(signum)}, exiting now\n")
             sys.stderr.flush()
