@@ -327,7 +327,8 @@ class LmsStreamStats:
         telegram_bytes: bytes of the delivered telegrams.
         crc_errors: candidate telegrams whose CRC did not match.
         framing_errors: candidates with an impossible header (host or response bit
-            clear, LEN too short, 0xB0 count disagreeing with LEN) or a well-formed CRC but bad body.
+            clear, LEN too short, 0xB0 count disagreeing with LEN) or with a good CRC
+            but a bad 0xB0 body (reserved unit).
         oversize: candidates whose LEN exceeds :data:`MAX_LEN`.
         other_telegrams: CRC-valid telegrams of another command (skipped whole).
         other_bytes: bytes of those.
@@ -355,8 +356,9 @@ class LmsStreamParser:
 
     Resynchronisation: at each STX the header is checked (when ``require_host_bit``: the
     address byte's host-bound bit and the command byte's response bit 0x80; always
-    ``MIN_LEN <= LEN <= MAX_LEN``, and for command 0xB0 the value count against LEN); a failed check or a bad CRC drops that STX byte only and the
-    search restarts at the next byte, so a telegram hidden behind a false STX is still
+    ``MIN_LEN <= LEN <= MAX_LEN``, and for command 0xB0 the value count against LEN); a
+    failed check or a bad CRC drops that STX byte only and the search restarts at the
+    next byte, so a telegram hidden behind a false STX is still
     found. The pending buffer never holds more than ``MAX_TELEGRAM_BYTES - 1`` bytes
     between calls.
     """
