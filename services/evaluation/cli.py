@@ -15,14 +15,19 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+
+import numpy as np
 
 from protocol.paths import DATA_DIR
 from services.evaluation.acfr import load_run
 from services.evaluation.features import FeatureFn, css_feature_fn, simple_features
 from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score
 from services.localizer.core import LocalizerConfig
+from services.localizer.filters import FilterBackend
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks
 
@@ -98,7 +103,7 @@ def cli(argv: list[str]) -> int:
         runs.append((run, extract_run(run, feature_fn, progress)))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
                         cov_of_mean=False)
-    lms = map_from_runs(runs, geom, build) if runs else Landmarks.make([])
+    lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
     progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
     feats = extract_run(target, feature_fn, progress)
@@ -109,14 +114,14 @@ def cli(argv: list[str]) -> int:
         observation_noise=ObservationNoise(args.range_std, math.radians(args.bearing_std_deg)),
         gate_probability=args.gate_probability,
     )
-    factory = None
+    factory: Callable[[np.ndarray, np.ndarray], FilterBackend] | None = None
     if args.slam:
-        from services.localizer.slam import SlamFilter  # noqa: PLC0415
-
         prior = lms.to_view()
 
-        def factory(x0, P0):  # type: ignore[no-untyped-def]
+        def slam_factory(x0: np.ndarray, P0: np.ndarray) -> FilterBackend:
             return SlamFilter(x0, P0, prior=prior)
+
+        factory = slam_factory
 
     traj = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
                         progress=progress)

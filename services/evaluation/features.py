@@ -10,8 +10,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from services.extractor.params import CssParams
 
 #: Range jump that separates two segments (m).
 SEGMENT_JUMP_M = 0.5
@@ -118,7 +122,7 @@ def simple_features(range_m: np.ndarray, bearing_rad: np.ndarray,
     return ScanFeatures(np.array(rr), np.array(bb), np.array(kk, dtype=np.int64))
 
 
-def css_feature_fn(params: object | None = None) -> FeatureFn:
+def css_feature_fn(params: CssParams | None = None) -> FeatureFn:
     """Feature function backed by the project's CSS extractor (raises ImportError)."""
     from services.extractor import core as css_core  # noqa: PLC0415 - optional module
     from services.extractor.params import CssParams  # noqa: PLC0415
