@@ -209,19 +209,19 @@ def test_damaged_chunk_stops_reading_there(tmp_path: Path) -> None:
     for i, (key, data) in enumerate(samples):
         w.write(key, data, i)
     w.close()
-    data = bytearray(buf.getvalue())
+    blob = bytearray(buf.getvalue())
     # Flip a byte in the payload of the third chunk record (opcode 0x06).
     chunks = []
     pos = 8
-    while pos + 9 <= len(data):
-        opcode, length = struct.unpack_from("<BQ", data, pos)
+    while pos + 9 <= len(blob):
+        opcode, length = struct.unpack_from("<BQ", blob, pos)
         if opcode == 0x06:
             chunks.append((pos + 9, length))
         pos += 9 + length
     start, length = chunks[2]
-    data[start + length - 10] ^= 0xFF
+    blob[start + length - 10] ^= 0xFF
     p = tmp_path / "bad.mcap"
-    p.write_bytes(bytes(data))
+    p.write_bytes(bytes(blob))
     rec = read_recording(p)
     assert rec.damaged
     raw = rec.raw()

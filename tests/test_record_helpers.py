@@ -101,7 +101,7 @@ def wait_line(proc: subprocess.Popen[str], needle: str, timeout_s: float = 30.0)
     """Read ``proc``'s stdout until a line containing ``needle``; AssertionError on exit/timeout."""
     assert proc.stdout is not None
     deadline = time.monotonic() + timeout_s
-    seen = []
+    seen: list[str] = []
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if not line:
