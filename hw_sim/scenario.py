@@ -430,13 +430,16 @@ def min_clearance_m(scenario: Scenario, t_s: np.ndarray, body_length_m: float = 
     rear = tr.rear_at(t_s)
     best = math.inf
     cars = scenario.world.car_corners()
+    centres = cars.mean(axis=1)
+    discs = np.vstack([scenario.world.poles, scenario.world.trees]).reshape(-1, 3)
+    near_m = body_length_m + 6.0  # objects farther than this cannot be the closest
     for x, y, phi in rear:
         cx = x + (0.5 * body_length_m - rear_overhang_m) * math.cos(phi)
         cy = y + (0.5 * body_length_m - rear_overhang_m) * math.sin(phi)
         body = rectangle_corners(cx, cy, phi, body_length_m, body_width_m)
-        for poly in cars:
-            best = min(best, _poly_distance(body, poly))
-        for px, py, r in np.vstack([scenario.world.poles, scenario.world.trees]).reshape(-1, 3):
+        for k in np.flatnonzero(np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < near_m):
+            best = min(best, _poly_distance(body, cars[k]))
+        for px, py, r in discs[np.hypot(discs[:, 0] - cx, discs[:, 1] - cy) < near_m]:
             best = min(best, _point_poly_distance(np.array([px, py]), body) - r)
     return best
 
