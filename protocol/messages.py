@@ -82,6 +82,8 @@ def _dec_int(lo: int, hi: int) -> Callable[[Any, str], int]:
 
 def _enc_int(lo: int, hi: int) -> Callable[[Any], int]:
     def enc(v: Any) -> int:
+        if type(v) is int and lo <= v <= hi:  # fast path
+            return v
         if isinstance(v, bool) or not isinstance(v, int | np.integer):
             raise EncodeError(f"expected int, got {type(v).__name__}")
         if not lo <= v <= hi:
@@ -112,6 +114,8 @@ def _dec_float(finite: bool) -> Callable[[Any, str], float]:
 
 def _enc_float(finite: bool) -> Callable[[Any], float]:
     def enc(v: Any) -> float:
+        if type(v) is float and (not finite or math.isfinite(v)):  # fast path
+            return v
         if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
             raise EncodeError(f"expected float, got {type(v).__name__}")
         f = float(v)
@@ -770,6 +774,9 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | None = None) 
         lengths = {len(kwargs[n]) for n in group}
         if len(lengths) > 1:
             raise ArraySizeError(f"{cls.KIND}: arrays {group} differ in length")
-    msg = cls(header, **kwargs)
+    # Every field was validated above: fill the frozen instance without re-running
+    # __init__ (a third of the decode time of a scan).
+    msg = object.__new__(cls)
+    msg.__dict__.update(kwargs, header=header)
     msg._check()
     return msg  # type: ignore[return-value]
