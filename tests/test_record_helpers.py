@@ -128,3 +128,13 @@ def stop(proc: subprocess.Popen[str], timeout_s: float = 20.0) -> tuple[int, str
         proc.kill()
         out, err = proc.communicate()
     return proc.returncode, out, err
+
+
+def run_to_end(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> tuple[int, str, str]:
+    """Wait for ``proc`` to exit on its own (killed after ``timeout_s``)."""
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err
