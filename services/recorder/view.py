@@ -1,0 +1,138 @@
+"""``natnav view``: a Foxglove WebSocket server bridging the live Zenoh streams.
+
+Open the Foxglove (or Lichtblick) app, "Open connection", Foxglove WebSocket,
+``ws://<host>:8765``. Every recorded registry stream of the vehicle is subscribed and
+shown on the Foxglove topics of :mod:`services.recorder.foxglove_map` (``/scan``,
+``/pose``, ``/pose/uncertainty``, ``/tf``, ``/landmarks``, ``/map``, ...). A channel is
+advertised when its first message arrives.
+
+Binds 127.0.0.1 by default: to view a vehicle from another machine, run
+``natnav view`` on the operator's machine with the secure client config
+(``--zenoh-config deploy/zenoh/secure/operator.json5``), not with ``--host 0.0.0.0``
+on the vehicle; with ``--tls-cert`` / ``--tls-key`` the server accepts ``wss://`` only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import foxglove
+
+from protocol import messages as pm
+from protocol.errors import DecodeError
+from services.recorder.channels import subscription_keys
+from services.recorder.foxglove_map import schema_for, to_foxglove
+from services.runtime.config import ConfigError, parse_args
+from services.runtime.node import Node
+from services.runtime.shutdown import shutdown_signals
+
+SERVICE = "view"
+DEFAULT_PORT = 8765
+DEFAULTS = {
+    "host": "127.0.0.1",  # str: address the WebSocket server binds (127.0.0.1 = this machine only)
+    "port": DEFAULT_PORT,  # int: WebSocket port (0 = any free port; printed at start)
+    "backlog": 256,  # int: messages buffered per client; the oldest is dropped beyond
+}
+
+
+class Bridge:
+    """Zenoh samples -> Foxglove channels of one foxglove ``Context``.
+
+    Thread-safe: Zenoh calls :meth:`on_payload` from its threads.
+    """
+
+    def __init__(self, context: foxglove.Context) -> None:
+        self._context = context
+        self._channels: dict[str, foxglove.Channel] = {}
+        self._lock = threading.Lock()
+        self.forwarded = 0
+        self.undecodable = 0
+
+    def _channel(self, topic: str) -> foxglove.Channel:
+        with self._lock:
+            chan = self._channels.get(topic)
+            if chan is None:
+                s = schema_for(topic)
+                chan = foxglove.Channel(
+                    topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=s.data),
+                    message_encoding=s.message_encoding, context=self._context)
+                self._channels[topic] = chan
+            return chan
+
+    def on_payload(self, payload: bytes, log_time_ns: int) -> int:
+        """Forward one natnav payload; returns the number of Foxglove messages logged."""
+        try:
+            msg = pm.decode(payload)
+        except DecodeError:
+            self.undecodable += 1
+            return 0
+        outs = to_foxglove(msg)
+        for out in outs:
+            self._channel(out.topic).log(out.data, log_time=log_time_ns)
+        self.forwarded += len(outs)
+        return len(outs)
+
+    def topics(self) -> list[str]:
+        with self._lock:
+            return sorted(self._channels)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="natnav view", description=__doc__.split("\n\n")[0])
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help=f"port (default {DEFAULT_PORT})")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--tls-cert", type=Path, default=None, help="PEM certificate: serve wss:// only")
+    p.add_argument("--tls-key", type=Path, default=None, help="PEM PKCS#8 key of --tls-cert")
+    return p
+
+
+def cli(argv: list[str]) -> int:
+    """Entry point of ``natnav view``; returns the exit code."""
+    try:
+        config, ns = parse_args(SERVICE, DEFAULTS, argv, parser=_parser())
+    except ConfigError as exc:
+        sys.stderr.write(f"natnav view: {exc}\n")
+        return 2
+    host = ns.host if ns.host is not None else config.get_str("host")
+    port = ns.port if ns.port is not None else config.get_int("port")
+    if (ns.tls_cert is None) != (ns.tls_key is None):
+        sys.stderr.write("natnav view: --tls-cert and --tls-key go together\n")
+        return 2
+    tls: dict[str, Any] = {}
+    if ns.tls_cert is not None:
+        tls = {"tls_cert": ns.tls_cert.read_bytes(), "tls_key": ns.tls_key.read_bytes()}
+    context = foxglove.Context()
+    bridge = Bridge(context)
+    server = foxglove.start_server(name=f"natnav {config.vehicle_id}", host=host, port=port,
+                                   context=context,
+                                   message_backlog_size=config.get_int("backlog"), **tls)
+    try:
+        with Node(SERVICE, config) as node:
+            def on_sample(sample: Any) -> None:
+                node.health.message_in("bridged")
+                bridge.on_payload(sample.payload.to_bytes(), time.time_ns())
+
+            for key in subscription_keys(config.vehicle_id):
+                node.session.declare_subscriber(key, on_sample)
+            scheme = "wss" if tls else "ws"
+            sys.stdout.write(f"natnav view: Foxglove WebSocket server on "
+                             f"{scheme}://{host}:{server.port} (vehicle {config.vehicle_id})\n")
+            sys.stdout.flush()
+            deadline = None if ns.duration is None else time.monotonic() + ns.duration
+            with shutdown_signals(node.stop):
+                while not node.wait(0.5):
+                    node.health.metric("forwarded", bridge.forwarded)
+                    if deadline is not None and time.monotonic() >= deadline:
+                        break
+    finally:
+        server.stop()
+    sys.stdout.write(f"natnav view: forwarded {bridge.forwarded} messages on "
+                     f"{len(bridge.topics())} topics\n")
+    return 0

@@ -1,0 +1,121 @@
+"""``natnav view``: a real WebSocket client speaks the Foxglove protocol to the bridge."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import struct
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from websockets.sync.client import connect
+
+from protocol.messages import encode
+from protocol.streams import key_for
+from services.runtime.session import open_session
+from tests.test_record_helpers import (
+    decode_protobuf,
+    natnav,
+    pose,
+    scan,
+    stop,
+    wait_line,
+    yaw_of,
+)
+
+VID = "ute1"
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+#: Binary opcode of a message-data frame (server -> client).
+OP_MESSAGE_DATA = 0x01
+
+
+class Feed:
+    """Publishes poses (and scans) at 20 Hz from a listening peer session."""
+
+    def __init__(self, port: int) -> None:
+        self.session = open_session(listen=[f"tcp/127.0.0.1:{port}"], mode="peer")
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.05):
+            self.session.put(key_for("pose", VID), encode(pose(self.sent)))
+            if self.sent % 4 == 0:
+                self.session.put(key_for("scan", VID), encode(scan(self.sent)))
+            self.sent += 1
+
+    def __enter__(self) -> Feed:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.session.close()
+
+
+def _recv_json_until(ws: Any, want: Callable[[dict[str, Any]], bool], timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        frame = ws.recv(timeout=max(0.01, deadline - time.monotonic()))
+        if isinstance(frame, str):
+            obj = json.loads(frame)
+            if want(obj):
+                return obj
+    raise AssertionError("expected JSON message did not arrive")
+
+
+def test_websocket_client_subscribes_and_decodes_a_pose(free_port: Callable[[], int]) -> None:
+    zport = free_port()
+    with Feed(zport) as feed:
+        proc = natnav(["view", "--port", "0", "--connect", f"tcp/127.0.0.1:{zport}"])
+        try:
+            line = wait_line(proc, "WebSocket server on")
+            m = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+            assert m, line
+            url = f"ws://127.0.0.1:{m.group(1)}"
+            with connect(url, subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:  # type: ignore[arg-type]
+                assert ws.subprotocol in SUBPROTOCOLS
+                info = _recv_json_until(ws, lambda o: o.get("op") == "serverInfo", 10)
+                assert "natnav" in info["name"]
+                # Channels are advertised once their first message arrives.
+                channels: dict[str, dict[str, Any]] = {}
+
+                def has_pose(o: dict[str, Any]) -> bool:
+                    if o.get("op") == "advertise":
+                        channels.update({c["topic"]: c for c in o["channels"]})
+                    return "/pose" in channels
+
+                _recv_json_until(ws, has_pose, 20)
+                chan = channels["/pose"]
+                assert chan["encoding"] == "protobuf"
+                assert chan["schemaName"] == "foxglove.PoseInFrame"
+                ws.send(json.dumps({"op": "subscribe",
+                                    "subscriptions": [{"id": 7, "channelId": chan["id"]}]}))
+                deadline = time.monotonic() + 20
+                decoded = None
+                while decoded is None and time.monotonic() < deadline:
+                    frame = ws.recv(timeout=10)
+                    if isinstance(frame, bytes) and frame[0] == OP_MESSAGE_DATA:
+                        sub_id, log_time_ns = struct.unpack_from("<IQ", frame, 1)
+                        assert sub_id == 7 and log_time_ns > 0
+                        decoded = decode_protobuf(chan["schemaName"],
+                                                  base64.b64decode(chan["schema"]), frame[13:])
+                assert decoded is not None, "no pose message data frame"
+        finally:
+            rc, out, err = stop(proc)
+        sent = feed.sent
+    assert rc == 0, err
+    assert "forwarded" in out
+    assert decoded.frame_id == "world"
+    # It is one of the poses the feed published: recover its seq from x, then check y, yaw.
+    seq = round((decoded.pose.position.x - 10.0) / 0.1)
+    assert 0 <= seq < sent
+    expected = pose(seq)
+    assert decoded.pose.position.y == pytest.approx(expected.y_m)
+    assert yaw_of(decoded.pose.orientation) == pytest.approx(expected.phi_rad)
