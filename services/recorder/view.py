@@ -67,7 +67,7 @@ class Bridge:
     def on_payload(self, payload: bytes, log_time_ns: int) -> int:
         """Forward one natnav payload; returns the number of Foxglove messages logged."""
         try:
-            msg = pm.decode(payload)
+            msg: pm.Message = pm.decode(payload)
         except DecodeError:
             self.undecodable += 1
             return 0
