@@ -20,8 +20,8 @@ from hw_sim.schedule import Stream, merge, sample_times_ns
 from hw_sim.sim import Run, simulate
 from hw_sim.transports.can_bus import PythonCanSink
 from hw_sim.transports.factory import open_can_sink, open_laser_sink
-from hw_sim.transports.lawicel import LawicelDevice, decode_frame, encode_frame
 from hw_sim.transports.laser_link import PtyLaserSink, UdpLaserSink
+from hw_sim.transports.lawicel import LawicelDevice, decode_frame, encode_frame
 from hw_sim.transports.slcan import SlcanAdapter
 from protocol.lms import LmsStreamParser, decode_datagram
 from protocol.messages import GroundTruth, decode
