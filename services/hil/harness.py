@@ -45,6 +45,8 @@ DONE_MARKER = "natnav-hil: done status="
 STATUS_FILE = "status"
 #: File (in the results folder) the harness writes the guest console to.
 CONSOLE_FILE = "console.log"
+#: File (in the results folder) listing the guest's network interfaces.
+LINKS_FILE = "links.txt"
 #: Name of the CAN interface the guest creates.
 VCAN_NAME = "vcan0"
 #: Default guest size: 2 vCPUs (multi-threaded TCG), 2 GiB of RAM.
@@ -129,7 +131,8 @@ finish() {{
     echo "{DONE_MARKER}$1"
     sync
     echo o > /proc/sysrq-trigger
-    sleep 30
+    # Wait for the power-off without touching the (going) 9p root: exiting would panic.
+    while :; do read -r _ < /dev/console || :; done
 }}
 mount -t proc proc /proc || finish 120
 mount -t sysfs sysfs /sys || finish 121
@@ -149,6 +152,7 @@ modprobe can-raw || finish 127
 ip link set lo up || finish 128
 ip link add dev {vcan_name} type vcan || finish 129
 ip link set up {vcan_name} || finish 130
+ls /sys/class/net > "$R/{LINKS_FILE}"
 {exports}
 cd {shlex.quote(str(spec.cwd))} || finish 131
 {{ {command} 2>&1; echo $? > /run/command.rc; }} | tee "$R/command.log"
@@ -230,7 +234,9 @@ def run_in_guest(
         HilSetupError: QEMU, the kernel package or busybox is missing.
     """
     if shutil.which("qemu-system-x86_64") is None:
-        raise HilSetupError("qemu-system-x86_64 not found; install qemu-system-x86 (.ci/apt-hil.sh)")
+        raise HilSetupError(
+            "qemu-system-x86_64 not found; install qemu-system-x86 (.ci/apt-hil.sh)"
+        )
     results_dir = spec.results_dir.resolve()
     if results_dir == Path("/"):
         raise ValueError("results_dir must not be the root")

@@ -88,8 +88,12 @@ def find_guest_kernel(
             "install linux-image-amd64 (not -cloud-) with .ci/apt-hil.sh"
         )
     # Version strings sort well enough within one Debian release; prefer the newest.
-    return sorted(found, key=lambda k: [int(p) if p.isdigit() else p for p in
-                                        k.version.replace("-", ".").split(".")])[-1]
+    return sorted(
+        found,
+        key=lambda k: [
+            int(p) if p.isdigit() else p for p in k.version.replace("-", ".").split(".")
+        ],
+    )[-1]
 
 
 def _module_name(rel: str) -> str:
@@ -155,9 +159,7 @@ def read_module(path: Path) -> bytes:
         zstd = shutil.which("zstd")
         if zstd is None:
             raise HilSetupError(f"{path} is zstd-compressed and no zstd binary is installed")
-        return subprocess.run(
-            [zstd, "-dc", str(path)], check=True, capture_output=True
-        ).stdout
+        return subprocess.run([zstd, "-dc", str(path)], check=True, capture_output=True).stdout
     return raw
 
 
@@ -247,9 +249,7 @@ fatal "switch_root"
 """
 
 
-def build_initramfs(
-    kernel: GuestKernel, cache_dir: Path, busybox: Path = BUSYBOX_PATH
-) -> Path:
+def build_initramfs(kernel: GuestKernel, cache_dir: Path, busybox: Path = BUSYBOX_PATH) -> Path:
     """Build (or reuse from ``cache_dir``) the initramfs for ``kernel``; return its path.
 
     The archive name carries a hash of its content, so concurrent runs and kernel

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pytest
 
+from services.hil.native import vcan_present
 from tests.hil.ledger import LEDGER, LEDGER_ENV, Ledger
-from tests.hil.links import CanLink, open_link, vcan_present
+from tests.hil.links import CanLink, open_link
 from tests.hil.profile import Profile, profile_for
 
 TRANSPORT_ENV = "NATNAV_HIL_TRANSPORT"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 from protocol.can import CanPacker
 
@@ -85,11 +86,12 @@ class SendResult:
         return self.sent / self.elapsed_s if self.elapsed_s > 0 else float("inf")
 
 
-class Sink:
+class Sink(Protocol):
     """Anything with ``send(arbitration_id, data) -> bool`` (a :class:`CanLink`)."""
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:  # pragma: no cover - protocol
-        raise NotImplementedError
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        """Put one frame on the bus; False when refused."""
+        ...
 
 
 def send_paced(link: Sink, frames: list[tuple[int, bytes]], rate_hz: float) -> SendResult:

@@ -15,6 +15,7 @@ Anything else is answered with BEL (error).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import threading
@@ -134,10 +135,9 @@ class LawicelAdapter:
     def _reply(self, data: bytes) -> None:
         with self._lock:
             if self._master is not None:
-                try:
+                # A host that is not reading loses the reply, as with a real adapter.
+                with contextlib.suppress(BlockingIOError):
                     os.write(self._master, data)
-                except BlockingIOError:
-                    pass  # the host is not reading; a real adapter drops the reply too
 
     def _command(self, line: bytes) -> None:
         if not line:

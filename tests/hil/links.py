@@ -14,24 +14,22 @@ the wire (``send``), a way to open a python-can bus on the *gateway side*
 
 from __future__ import annotations
 
+import socket
 import subprocess
 from pathlib import Path
 from typing import Protocol
 
 import can
+from can.interfaces.socketcan import SocketcanBus
 
+from services.hil.native import VCAN_NAME, vcan_present
 from tests.hil.lawicel import LawicelAdapter
 
-#: The SocketCAN interface the suite uses.
-VCAN_NAME = "vcan0"
-
-
-def vcan_present(name: str = VCAN_NAME) -> bool:
-    """True when a CAN network interface ``name`` exists (ARPHRD_CAN = 280)."""
-    try:
-        return Path(f"/sys/class/net/{name}/type").read_text().strip() == "280"
-    except OSError:
-        return False
+#: Receive queue of a gateway-side SocketCAN socket, bytes: bursts queue in the kernel
+#: while the (slow, in the guest) Python loop catches up, as a gateway would configure.
+RCVBUF_BYTES = 8 * 1024 * 1024
+#: ``SO_RCVBUFFORCE`` (linux/asm-generic/socket.h); not exported by Python's socket module.
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
 class CanLink(Protocol):
@@ -62,6 +60,19 @@ class CanLink(Protocol):
     def close(self) -> None:
         """Free the link's resources and leave it up."""
         ...
+
+
+def set_receive_buffer(sock: socket.socket, size_bytes: int) -> int:
+    """Enlarge a socket's receive queue (``candump -r``); return the size the kernel took.
+
+    As root ``SO_RCVBUFFORCE`` passes ``net.core.rmem_max``; otherwise ``SO_RCVBUF`` is
+    capped by it. A CAN frame costs about 1 KiB of queue (skb overhead included).
+    """
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size_bytes)
+    except PermissionError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size_bytes)
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
 def _ip_link(name: str, state: str) -> None:
@@ -97,7 +108,9 @@ class SocketcanLink:
         return True
 
     def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
-        return can.Bus(interface="socketcan", channel=self.channel, can_filters=can_filters)
+        bus = SocketcanBus(channel=self.channel, can_filters=can_filters)
+        set_receive_buffer(bus.socket, RCVBUF_BYTES)
+        return bus
 
     def ready(self) -> bool:
         return Path(f"/sys/class/net/{self.channel}/operstate").read_text().strip() != "down"

@@ -59,8 +59,9 @@ def test_nominal_rate_zero_loss(
     result = send_paced(link, _wire(frames), profile.nominal_rate_hz)
     receiver.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
     ledger.record(
-        LedgerEntry("nominal", transport, result.sent, receiver.counts.decoded,
-                    rate_hz=result.rate_hz)
+        LedgerEntry(
+            "nominal", transport, result.sent, receiver.counts.decoded, rate_hz=result.rate_hz
+        )
     )
     assert result.refused == 0
     assert result.sent == len(frames)
@@ -97,17 +98,23 @@ def test_bad_frames_counted_and_dropped(
         injected[kind] += 1
     result = send_paced(link, wire, profile.nominal_rate_hz * 4)
     n_bad = sum(injected.values())
-    receiver.wait_for(
-        lambda c: c.decoded + c.rejected >= result.sent, profile.settle_timeout_s
-    )
+    receiver.wait_for(lambda c: c.decoded + c.rejected >= result.sent, profile.settle_timeout_s)
     counts = receiver.counts
     ledger.record(
-        LedgerEntry("bad_frames", transport, len(good), counts.decoded,
-                    bad_frames_sent=n_bad, bad_frames_rejected=counts.rejected)
+        LedgerEntry(
+            "bad_frames",
+            transport,
+            len(good),
+            counts.decoded,
+            bad_frames_sent=n_bad,
+            bad_frames_rejected=counts.rejected,
+        )
     )
     assert result.sent == len(wire)
     assert (counts.checksum, counts.counter, counts.dlc) == (
-        injected["checksum"], injected["counter"], injected["dlc"]
+        injected["checksum"],
+        injected["counter"],
+        injected["dlc"],
     )
     assert counts.decoded == len(good)
     assert _decoded_values(receiver) == _truth(good)
@@ -127,8 +134,14 @@ def test_unknown_ids_ignored_by_filters(
     receiver.wait_for(lambda c: c.decoded >= len(good), profile.settle_timeout_s)
     counts = receiver.counts
     ledger.record(
-        LedgerEntry("unknown_ids", transport, len(good), counts.decoded,
-                    bad_frames_sent=len(good), bad_frames_rejected=len(good) - counts.unexpected_id)
+        LedgerEntry(
+            "unknown_ids",
+            transport,
+            len(good),
+            counts.decoded,
+            bad_frames_sent=len(good),
+            bad_frames_rejected=len(good) - counts.unexpected_id,
+        )
     )
     assert result.sent == len(wire)
     assert counts.unexpected_id == 0
@@ -160,9 +173,7 @@ def test_link_down_then_up_recovers(
     second = send_paced(link, _wire(after), profile.nominal_rate_hz)
     receiver.wait_for(lambda c: c.decoded >= first.sent + second.sent, profile.settle_timeout_s)
     counts = receiver.counts
-    ledger.record(
-        LedgerEntry("link_down_up", transport, first.sent + second.sent, counts.decoded)
-    )
+    ledger.record(LedgerEntry("link_down_up", transport, first.sent + second.sent, counts.decoded))
     assert (first.sent, second.sent) == (len(before), len(after))
     assert counts.outages == 1
     assert counts.reconnects == 1

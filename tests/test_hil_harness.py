@@ -1,0 +1,139 @@
+"""The HIL suite on real SocketCAN, in CI, on a host kernel without CAN.
+
+Boots the throw-away QEMU guest (software CPU, the installed Debian kernel, real vcan0),
+runs ``tests/hil`` in it with ``NATNAV_HIL_TRANSPORT=socketcan``, and checks what came
+back: pytest's exit status and junit counts, the frame ledger (zero loss, counted at both
+ends), and that the guest had no network but loopback and vcan0. If the guest cannot
+boot, this test fails; it is never skipped. The host-side pieces (initramfs, cpio, the
+stage-2 script, the report parsing) are checked here too, without booting.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from services.hil.harness import GuestSpec, qemu_command, stage2_script
+from services.hil.initramfs import (
+    CpioEntry,
+    GuestKernel,
+    find_guest_kernel,
+    init_script,
+    load_order,
+    newc_archive,
+)
+from services.hil.suite import SuiteCounts, parse_junit, run_guest, summarise
+
+#: Tests the socketcan half of tests/hil has (one per contract test).
+CONTRACT_TESTS = 5
+#: Hard limit of the guest run; a healthy run takes about a minute.
+GUEST_TIMEOUT_S = 600.0
+
+MODULES_DEP = """\
+kernel/fs/9p/9p.ko.xz: kernel/fs/netfs/netfs.ko.xz kernel/net/9p/9pnet.ko.xz kernel/fs/fscache/fscache.ko.xz
+kernel/net/9p/9pnet.ko.xz:
+kernel/net/9p/9pnet_virtio.ko.xz: kernel/net/9p/9pnet.ko.xz kernel/drivers/virtio/virtio_ring.ko.xz kernel/drivers/virtio/virtio.ko.xz
+kernel/fs/netfs/netfs.ko.xz:
+kernel/fs/fscache/fscache.ko.xz: kernel/fs/netfs/netfs.ko.xz
+kernel/drivers/virtio/virtio.ko.xz:
+kernel/drivers/virtio/virtio_ring.ko.xz:
+"""
+
+
+def test_load_order_puts_dependencies_first_once() -> None:
+    order = load_order(MODULES_DEP, ["9pnet_virtio", "9p", "virtio_pci"])
+    names = [p.rsplit("/", 1)[-1].split(".ko")[0] for p in order]
+    assert sorted(names) == sorted(set(names))
+    for module, deps in (
+        ("9pnet_virtio", ["9pnet", "virtio_ring", "virtio"]),
+        ("9p", ["netfs", "9pnet", "fscache"]),
+        ("fscache", ["netfs"]),
+    ):
+        assert all(names.index(d) < names.index(module) for d in deps), (module, names)
+    assert "virtio_pci" not in names  # not in modules.dep: built in, skipped
+
+
+def test_newc_archive_lists_with_cpio(tmp_path: Path) -> None:
+    archive = newc_archive(
+        [
+            CpioEntry("bin", 0o755),
+            CpioEntry("bin/tool", 0o755, b"#!/bin/sh\n"),
+            CpioEntry("x", 0o644, b"abc"),
+        ]
+    )
+    assert len(archive) % 4 == 0
+    listed = subprocess.run(
+        ["cpio", "-t", "--quiet"], input=archive, capture_output=True, check=True
+    ).stdout.decode()
+    assert listed.split() == ["bin", "bin/tool", "x"]
+    subprocess.run(["cpio", "-id", "--quiet"], input=archive, cwd=tmp_path, check=True)
+    assert (tmp_path / "x").read_bytes() == b"abc"
+    assert (tmp_path / "bin" / "tool").stat().st_mode & 0o777 == 0o755
+
+
+def test_installed_kernel_has_vcan_and_initramfs_modules() -> None:
+    kernel = find_guest_kernel()
+    assert kernel.vmlinuz.is_file()
+    order = load_order((kernel.modules_dir / "modules.dep").read_text(), ["9pnet_virtio", "9p"])
+    assert any(p.split("/")[-1].startswith("9p.ko") for p in order)
+
+
+def test_guest_scripts_and_command_keep_the_guest_offline(tmp_path: Path) -> None:
+    kernel = GuestKernel("6.1.0-test-amd64", Path("/boot/vmlinuz-x"), Path("/lib/modules/x"))
+    argv = qemu_command(kernel, tmp_path / "initrd", tmp_path / "s2.sh", tmp_path)
+    assert argv[argv.index("-nic") + 1] == "none"
+    assert "-netdev" not in argv
+    assert argv[argv.index("-cpu") + 1] == "max"
+    assert "readonly=on" in argv[argv.index("-fsdev") + 1]
+    spec = GuestSpec(argv=["true"], cwd=tmp_path, results_dir=tmp_path, env={"A": "b c"})
+    script = stage2_script(spec)
+    assert "ip link add dev vcan0 type vcan" in script
+    assert "export A='b c'" in script
+    assert "sysrq-trigger" in script
+    assert "insmod /lib/modules/$m.ko" in init_script(["virtio", "9p"])
+
+
+def test_parse_junit_and_summary() -> None:
+    xml = (
+        '<testsuites><testsuite name="pytest" errors="1" failures="2" skipped="0" tests="9">'
+        "</testsuite></testsuites>"
+    )
+    counts = parse_junit(xml)
+    assert counts == SuiteCounts(passed=6, failed=2, errors=1, skipped=0)
+    ledger = {
+        "transports": ["socketcan"],
+        "frames_sent": 10,
+        "frames_decoded": 9,
+        "entries": [{"test": "burst", "transport": "socketcan", "rate_hz": 600.0}],
+    }
+    report = summarise(
+        ledger, SuiteCounts(passed=5), requested=["socketcan"], in_guest=True,
+        exit_status=0, timed_out=False, wall_s=1.0, boot_s=0.5, results_dir=Path("/r"),
+    )  # fmt: skip
+    assert report.transport == "socketcan"
+    assert report.burst_rate_hz == {"socketcan": 600.0}
+    assert not report.ok  # one frame lost
+    assert report.as_json()["failed"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.hil
+@pytest.mark.timeout(GUEST_TIMEOUT_S + 120)
+def test_hil_suite_passes_on_real_vcan_in_the_guest(tmp_path: Path) -> None:
+    report = run_guest(tmp_path, timeout_s=GUEST_TIMEOUT_S)
+    console = (tmp_path / "console.log").read_text(errors="replace")
+    tail = "\n".join(console.splitlines()[-60:])
+    assert not report.timed_out, f"guest hit the {GUEST_TIMEOUT_S} s timeout:\n{tail}"
+    assert report.exit_status == 0, f"guest pytest exit {report.exit_status}:\n{tail}"
+    assert report.in_guest
+    assert report.transport == "socketcan"
+    assert report.transports == ("socketcan",)
+    assert report.tests == SuiteCounts(passed=CONTRACT_TESTS), tail
+    assert report.frames_sent > 0
+    assert report.frames_decoded == report.frames_sent
+    assert report.bad_frames_rejected == report.bad_frames_sent > 0
+    assert report.ok
+    links = (tmp_path / "links.txt").read_text().split()
+    assert sorted(links) == ["lo", "vcan0"], f"guest network interfaces: {links}"
