@@ -127,27 +127,25 @@ def _css_points(
     kabs = np.abs(css.curvature(x1, y1, x2, y2))
     ext = css.extrema_mask(kabs, rs, params)
     strong = kabs * css.sigma_arc(rs, params) >= params.min_kappa_sigma
-    sample_seg = np.repeat(np.arange(rs.n.size), rs.n)
-    tracks = css.track(ext, kabs, strong, sample_seg, params, rs.sigma_samples)
+    tracks = css.track(ext, kabs, strong, rs.sseg, params, rs.sigma_samples)
     if spaces is not None:
         spaces += _scale_space(segs, rs, ext, kabs, params)
     if not tracks:
         return []
-    return _localise(segs, rs, kabs, sample_seg, tracks, params)
+    return _localise(segs, rs, kabs, tracks, params)
 
 
 def _localise(
     segs: Segments,
     rs: css.Resampled,
     kabs: FloatArray,
-    sample_seg: IntArray,
     tracks: list[css.Track],
     params: CssParams,
 ) -> list[DominantPoint]:
     pos = np.array([t.pos for t in tracks], dtype=np.intp)
     ident = np.array([t.scale_idx for t in tracks], dtype=np.intp)
-    k = sample_seg[pos]
-    local = pos - rs.off[k]
+    k = rs.sseg[pos]
+    local = rs.local[pos]
     # sub-sample position of the |kappa| maximum at sigma_min (parabola through 3)
     a0 = kabs[pos - 1, 0]
     a1 = kabs[pos, 0]

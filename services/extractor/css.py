@@ -12,6 +12,7 @@ sigma_min, taking the higher-curvature candidate (A5).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
@@ -35,7 +36,8 @@ class Resampled:
 
     ``x_m``, ``y_m`` (T,); segment k covers ``off[k]:off[k]+n[k]`` with step
     ``step_m[k]`` starting at arc length ``u0_m[k]`` from its first raw point.
-    ``seg`` are the indices of these segments in :class:`Segments`.
+    ``seg`` are the indices of these segments in :class:`Segments`. Per sample:
+    ``sseg`` (T,) the index k of its segment, ``local`` (T,) its index within it.
     """
 
     x_m: FloatArray
@@ -48,6 +50,8 @@ class Resampled:
     length_m: FloatArray
     cum_m: FloatArray  # (M,) global chord-length parameter of the raw points
     sigma_samples: tuple[float, ...]
+    sseg: IntArray
+    local: IntArray
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,71 +101,85 @@ def resample(
     keep = (n >= MIN_SAMPLES) & (length > 0)
     chosen, n = chosen[keep], n[keep]
     step, u0, length, c0 = step[keep], u0[keep], length[keep], c0[keep]
-    off = np.concatenate(([0], np.cumsum(n)[:-1])).astype(np.intp)
-    total = int(n.sum())
-    k = np.arange(total) - np.repeat(off, n)
-    q = np.repeat(c0 + u0, n) + k * np.repeat(step, n)
+    cs = np.cumsum(n)
+    off = (cs - n).astype(np.intp)
+    total = int(cs[-1]) if cs.size else 0
+    sseg = np.repeat(np.arange(n.size), n)
+    local = np.arange(total) - off[sseg]
+    q = (c0 + u0)[sseg] + local * step[sseg]
     xs = np.interp(q, cum, x_m)
     ys = np.interp(q, cum, y_m)
-    return Resampled(xs, ys, chosen, n, off, step, u0, length, cum, sigma_samples)
+    return Resampled(xs, ys, chosen, n, off, step, u0, length, cum, sigma_samples, sseg, local)
 
 
-def _padded_index(n: IntArray, p: int) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
-    """Index/coefficient arrays of the point-reflected extension of every segment.
+@lru_cache(maxsize=1024)
+def _pad_pattern(n: int, p: int) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
+    """Local pattern of the point-reflected extension of a segment of n samples by p.
 
-    Sample k (any integer, -P <= k < n + P) of the extension of f on 0..n-1 is
-    ``sign * f[src] + c_last * f[n-1] + c_first * f[0]`` (repeated point reflection
-    about both ends: f(-k) = 2 f(0) - f(k), f(n-1+k) = 2 f(n-1) - f(n-1-k)).
-    Returns (src, seg_of_sample, sign, c_first, c_last), each (sum(n + 2P),), with
-    ``src`` a local index.
+    Sample k (-p <= k < n + p) of the extension of f on 0..n-1 follows from repeated
+    point reflection about both ends, f(-k) = 2 f(0) - f(k), f(n-1+k) = 2 f(n-1) -
+    f(n-1-k): it is ``sign * f[src] + c_last * f[n-1] + c_first * f[0]`` (q, r =
+    divmod(k, 2(n-1)); the extension is periodic plus a drift of 2 (f(n-1) - f(0))).
     """
-    npad = n + 2 * p
-    tot = int(npad.sum())
-    poff = np.concatenate(([0], np.cumsum(npad)[:-1]))
-    segi = np.repeat(np.arange(n.size), npad)
-    k = np.arange(tot) - poff[segi] - p
-    nn = n[segi]
-    per = 2 * (nn - 1)
-    q, r = np.divmod(k, per)
-    mirror = r > nn - 1
-    src = np.where(mirror, per - r, r)
+    k = np.arange(-p, n + p)
+    q, r = np.divmod(k, 2 * (n - 1))
+    mirror = r > n - 1
+    src = np.where(mirror, 2 * (n - 1) - r, r).astype(np.intp)
     sign = np.where(mirror, -1.0, 1.0)
     c_last = np.where(mirror, 2.0, 0.0) + 2.0 * q
     c_first = -2.0 * q
-    return src, segi, sign, c_first, c_last
+    for a in (src, sign, c_last, c_first):
+        a.setflags(write=False)
+    return src, sign, c_last, c_first
+
+
+def padded_xy(rs: Resampled, p: int) -> FloatArray:
+    """The point-reflected extension (see :func:`_pad_pattern`) of every segment by
+    ``p`` samples at each end. Returns (2, sum(n + 2p)): rows x and y, segments one
+    after another."""
+    pats = [_pad_pattern(int(ni), p) for ni in rs.n]
+    npad = rs.n + 2 * p
+    first = np.repeat(rs.off, npad)
+    last = first + np.repeat(rs.n - 1, npad)
+    src = np.concatenate([pt[0] for pt in pats]) + first
+    sign = np.concatenate([pt[1] for pt in pats])
+    c_last = np.concatenate([pt[2] for pt in pats])
+    c_first = np.concatenate([pt[3] for pt in pats])
+    x, y = rs.x_m, rs.y_m
+    out = np.empty((2, src.size))
+    out[0] = sign * x[src] + c_last * x[last] + c_first * x[first]
+    out[1] = sign * y[src] + c_last * y[last] + c_first * y[first]
+    return out
 
 
 def derivatives(rs: Resampled, params: CssParams) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """A3: X', Y', X'', Y'' (per sample; shape (T, S) each) by one matrix product."""
+    """A3: X', Y', X'', Y'' (per sample; shape (T, S) each) by one matrix product.
+
+    Every sample's window of 2P+1 padded samples (x and y) is multiplied with the
+    kernel bank of all scales at once: (2T, 2P+1) @ (2P+1, 2S).
+    """
     bank = derivative_bank(rs.sigma_samples, params.kernel_half_width_sigma)
     p = (bank.shape[0] - 1) // 2
     s = len(rs.sigma_samples)
-    src, segi, sign, c_first, c_last = _padded_index(rs.n, p)
-    base = rs.off[segi]
-    first = base
-    last = base + rs.n[segi] - 1
-    gi = base + src
-    xp = sign * rs.x_m[gi] + c_first * rs.x_m[first] + c_last * rs.x_m[last]
-    yp = sign * rs.y_m[gi] + c_first * rs.y_m[first] + c_last * rs.y_m[last]
-    # window of every real sample: padded samples [centre - P, centre + P]
-    npad = rs.n + 2 * p
-    poff = np.concatenate(([0], np.cumsum(npad)[:-1]))
-    total = int(rs.n.sum())
-    wstart = np.repeat(poff - rs.off, rs.n) + np.arange(total)
-    both = np.concatenate((xp, yp))
-    w = sliding_window_view(both, 2 * p + 1)[np.concatenate((wstart, wstart + xp.size))]
-    out = w @ bank  # (2T, 2S)
-    x1, y1 = out[:total, :s], out[total:, :s]
-    x2, y2 = out[:total, s:], out[total:, s:]
-    return x1, y1, x2, y2
+    xy = padded_xy(rs, p)
+    total = rs.x_m.size
+    # window of sample i of segment k starts at padded index (off[k] + 2 p k) + local
+    wstart = rs.off[rs.sseg] + 2 * p * rs.sseg + rs.local
+    flat = xy.ravel()
+    win = sliding_window_view(flat, 2 * p + 1)[np.concatenate((wstart, wstart + xy.shape[1]))]
+    out = win @ bank  # (2T, 2S): rows x of all samples, then y
+    return out[:total, :s], out[total:, :s], out[:total, s:], out[total:, s:]
 
 
 def curvature(x1: FloatArray, y1: FloatArray, x2: FloatArray, y2: FloatArray) -> FloatArray:
     """A4, Eq. A.2 without unit speed: (x'y'' - y'x'') / (x'^2 + y'^2)^(3/2), 1/m."""
     speed2 = x1 * x1 + y1 * y1
+    speed2 *= np.sqrt(speed2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        k = (x1 * y2 - y1 * x2) / (speed2 * np.sqrt(speed2))
-    return np.where(np.isfinite(k), k, 0.0)
+        k: FloatArray = (x1 * y2 - y1 * x2) / speed2
+    if not np.isfinite(k).all():  # a resampled curve has non-zero speed; be safe
+        k = np.where(np.isfinite(k), k, 0.0)
+    return k
 
 
 def sigma_arc(rs: Resampled, params: CssParams) -> FloatArray:
@@ -185,10 +203,9 @@ def extrema_mask(kabs: FloatArray, rs: Resampled, params: CssParams) -> npt.NDAr
     if t >= 5:
         m[2:-2] = (c > kabs[1:-3]) & (c > kabs[3:-1]) & (c > kabs[:-4]) & (c > kabs[4:])
     m &= kabs * sigma_arc(rs, params) >= params.extremum_floor
-    margin = np.maximum(2, np.ceil(params.end_margin_sigma * np.asarray(rs.sigma_samples))).astype(np.intp)
-    local = np.arange(t) - np.repeat(rs.off, rs.n)
-    nloc = np.repeat(rs.n, rs.n)
-    m &= (local[:, None] >= margin[None, :]) & (local[:, None] <= nloc[:, None] - 1 - margin[None, :])
+    margin = np.maximum(2, np.ceil(params.end_margin_sigma * np.asarray(rs.sigma_samples)))
+    edge = np.minimum(rs.local, rs.n[rs.sseg] - 1 - rs.local)
+    m &= edge[:, None] >= margin[None, :]
     return m
 
 

@@ -29,21 +29,21 @@ class CssParams:
     sigma_unit: SigmaUnit = "arc_m"
     sigma_min: float = 0.10
     sigma_tr: float = 0.30
-    sigma_max: float = 0.60
+    sigma_max: float = 0.40
     n_scales: int = 8
     #: "sigma_max": identify at the coarsest scale only; "above_tr": every extremum
     #: present at some scale >= sigma_tr starts a track (the paper's Section 2.2).
     identify: IdentifyMode = "above_tr"
     #: resampling step along the arc (m) in "arc_m" mode.
-    resample_step_m: float = 0.05
+    resample_step_m: float = 0.0625
     #: samples per segment in "normalised" mode (s = 0, 1/(N-1), ..., 1).
-    resample_n: int = 128
+    resample_n: int = 64
     #: kernel half-width in sigmas (truncation of the Gaussian).
-    kernel_half_width_sigma: float = 4.0
+    kernel_half_width_sigma: float = 3.0
     #: extrema closer than this many sigmas (of their scale) to a segment end are ignored.
     end_margin_sigma: float = 2.0
     #: an identified extremum needs sigma_arc * |kappa| >= this (dimensionless).
-    min_kappa_sigma: float = 0.20
+    min_kappa_sigma: float = 0.30
     #: an extremum of the scale-space map needs sigma_arc * |kappa| >= this.
     extremum_floor: float = 1e-3
     #: tracking gate between adjacent scales, in sigmas of the coarser scale.
@@ -114,5 +114,5 @@ class CssParams:
 
 #: Parameters with the paper's normalised path length as the unit of sigma.
 NORMALISED_DEFAULTS = CssParams(
-    sigma_unit="normalised", sigma_min=0.01, sigma_tr=0.03, sigma_max=0.06
+    sigma_unit="normalised", sigma_min=0.03, sigma_tr=0.08, sigma_max=0.15
 )
