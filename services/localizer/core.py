@@ -16,6 +16,7 @@ Status, decided from evidence:
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
 from collections import deque
@@ -179,6 +180,14 @@ class LocalizerStats:
 MapProvider = Callable[[np.ndarray], MapView]
 
 
+@functools.lru_cache(maxsize=4096)
+def _nis_mean_bounds(n: int, probability: float) -> tuple[float, float]:
+    """Two-sided ``probability`` bounds of the mean of ``n`` chi-square(2) values."""
+    lo = float(chi2.ppf((1.0 - probability) / 2.0, 2 * n)) / n
+    hi = float(chi2.ppf(1.0 - (1.0 - probability) / 2.0, 2 * n)) / n
+    return lo, hi
+
+
 class Localizer:
     """EKF localizer against a landmark map (or SLAM with a SLAM backend).
 
@@ -220,6 +229,7 @@ class Localizer:
         self._start_ns: int | None = None
         self._diverged = False
         self._nis_window: deque[tuple[int, float]] = deque()
+        self._nis_sum = 0.0
         self._last_good = (x0.copy(), P0.copy())
         self.status: Status = "dead_reckoning"
         self.status_reason = "start"
@@ -365,9 +375,10 @@ class Localizer:
             self._diverged = False
         for q in corr.nis:
             self._nis_window.append((stamp, q))
+            self._nis_sum += q
         horizon = stamp - int(self.config.nis_window_s * NS_PER_S)
         while self._nis_window and self._nis_window[0][0] < horizon:
-            self._nis_window.popleft()
+            self._nis_sum -= self._nis_window.popleft()[1]
         return corr
 
     def _guard(self) -> list[str]:
@@ -380,30 +391,30 @@ class Localizer:
         self.stats.resets += 1
         self._diverged = True
         self._nis_window.clear()
+        self._nis_sum = 0.0
         return ["diverged_reset"]
 
     # --------------------------------------------------------------- status
     def windowed_nis_bounds(self, n: int) -> tuple[float, float]:
         """Two-sided bounds of the mean of ``n`` NIS values (2 dof each)."""
-        p = self.config.nis_bound_probability
-        lo = float(chi2.ppf((1.0 - p) / 2.0, 2 * n)) / n
-        hi = float(chi2.ppf(1.0 - (1.0 - p) / 2.0, 2 * n)) / n
-        return lo, hi
+        return _nis_mean_bounds(n, self.config.nis_bound_probability)
 
     def _decide_status(self, stamp: int) -> tuple[Status, str]:
         """Status and the evidence that decided it."""
         c = self.config
         if self._diverged:
             return "lost", "diverged_reset"
-        P = self.filter.cov[:2, :2]
-        if float(np.sqrt(max(np.linalg.eigvalsh(P)))) > c.lost_pos_std_m:
+        P = self.filter.cov
+        half_tr = 0.5 * (P[0, 0] + P[1, 1])
+        big = half_tr + math.sqrt(max(0.25 * (P[0, 0] - P[1, 1]) ** 2 + P[0, 1] ** 2, 0.0))
+        if not math.isfinite(big) or math.sqrt(max(big, 0.0)) > c.lost_pos_std_m:
             return "lost", "position_std"
         no_match_s = self._unmatched_motion_s
         if no_match_s >= c.lost_after_s:
             return "lost", "no_match"
         n = len(self._nis_window)
         if n >= c.nis_window_min:
-            mean = sum(q for _, q in self._nis_window) / n
+            mean = self._nis_sum / n
             if mean > self.windowed_nis_bounds(n)[1]:
                 return "lost", "nis_window"
         if self._last_match_ns is None:

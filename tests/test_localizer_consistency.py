@@ -1,0 +1,116 @@
+"""Filter consistency: Monte Carlo NEES and NIS on the simulated trial (>= 50 runs).
+
+The drive and the landmarks (car corners, poles) are hw_sim's paper trial; odometry
+and observation noise are drawn from the filter's own Q and R (see
+services/localizer/synthetic.py), so a correct filter is chi-square consistent.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from hw_sim.scenario import load_scenario
+from services.localizer.core import (
+    LandmarksInput,
+    Localizer,
+    LocalizerConfig,
+    OdometryInput,
+    PoseEstimate,
+)
+from services.localizer.ekf import wrap_angle
+from services.localizer.mapview import MapView
+from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.synthetic import SyntheticTrial, make_trial
+
+RUNS = 50
+DURATION_S = 30.0
+PROCESS = ProcessNoise(speed_std_mps=0.05, speed_scale_std=0.0, steer_std_rad=math.radians(1.0))
+OBS = ObservationNoise(range_std_m=0.05, bearing_std_rad=math.radians(0.5))
+P0_DIAG = (0.05**2, 0.05**2, math.radians(1.0) ** 2)
+
+
+@pytest.fixture(scope="module")
+def world() -> tuple[object, np.ndarray]:
+    sc = load_scenario()
+    lms = np.vstack([sc.world.corners_xy()[::4], sc.world.point_landmarks_xy()])
+    return sc, lms
+
+
+def run_once(seed: int, sc: object, lms: np.ndarray) -> tuple[list[float], list[float]]:
+    """One Monte Carlo run: (NEES at each scan, NIS of each update)."""
+    rng = np.random.default_rng(seed)
+    x0_true = np.array(sc.start_laser_pose, dtype=float)  # type: ignore[attr-defined]
+    trial: SyntheticTrial = make_trial(
+        rng, lms, sc.drive.inputs_at, DURATION_S, x0_true, ACFR_UTE, PROCESS, OBS,  # type: ignore[attr-defined]
+    )
+    x0 = x0_true + rng.normal(0.0, np.sqrt(P0_DIAG))
+    cfg = LocalizerConfig(process_noise=PROCESS, observation_noise=OBS, gate_probability=0.9999,
+                          initial_pose=tuple(x0), initial_cov=P0_DIAG, reorder_window_s=0.0)
+    loc = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    events = [(int(t), 0, k) for k, t in enumerate(trial.odom_t_ns)]
+    events += [(int(t), 1, k) for k, t in enumerate(trial.scan_t_ns)]
+    nees: list[float] = []
+    nis: list[float] = []
+    for t, kind, k in sorted(events):
+        if kind == 0:
+            loc.handle(t, "odometry", OdometryInput(t, float(trial.speed_mps[k]),
+                                                    float(trial.steer_rad[k]), False))
+            continue
+        out: list[PoseEstimate] = loc.handle(
+            t, "landmarks", LandmarksInput(t, trial.obs_range_m[k], trial.obs_bearing_rad[k]))
+        e = out[-1]
+        err = e.pose - trial.truth_scan[k]
+        err[2] = wrap_angle(float(err[2]))
+        nees.append(float(err @ np.linalg.solve(e.cov, err)))
+        nis.extend(e.nis)
+    return nees, nis
+
+
+def test_monte_carlo_nees_and_nis(world: tuple[object, np.ndarray]) -> None:
+    sc, lms = world
+    all_nees = []
+    all_nis = []
+    for seed in range(RUNS):
+        nees, nis = run_once(seed, sc, lms)
+        all_nees.append(nees)
+        all_nis.append(np.mean(nis))
+    A = np.array(all_nees)  # (runs, scans)
+    # per scan, the mean NEES over the runs must be in the 95 % interval of chi2(3 N)/N
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * RUNS) / RUNS
+    per_scan = A.mean(axis=0)
+    inside = float(np.mean((per_scan >= lo) & (per_scan <= hi)))
+    assert inside >= 0.90, f"only {inside:.2%} of scans consistent (mean NEES {per_scan.mean():.2f})"
+    assert lo <= per_scan.mean() <= hi
+    # the run-averaged NIS (2 dof) likewise, with the interval of its many samples
+    nis_mean = float(np.mean(all_nis))
+    assert 2.0 * 0.9 <= nis_mean <= 2.0 * 1.1, nis_mean
+
+
+def test_overconfident_filter_fails_the_nees_check(world: tuple[object, np.ndarray]) -> None:
+    """The check can fail: a filter assuming 10x less odometry noise is inconsistent."""
+    sc, lms = world
+    rng = np.random.default_rng(99)
+    x0 = np.array(sc.start_laser_pose, dtype=float)  # type: ignore[attr-defined]
+    trial = make_trial(rng, lms, sc.drive.inputs_at, DURATION_S, x0, ACFR_UTE,  # type: ignore[attr-defined]
+                       ProcessNoise(0.5, 0.0, math.radians(10.0)), OBS)
+    cfg = LocalizerConfig(process_noise=PROCESS, observation_noise=OBS, gate_probability=0.9999,
+                          initial_pose=tuple(x0), initial_cov=P0_DIAG, reorder_window_s=0.0)
+    loc = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    events = sorted([(int(t), 0, k) for k, t in enumerate(trial.odom_t_ns)]
+                    + [(int(t), 1, k) for k, t in enumerate(trial.scan_t_ns)])
+    nees = []
+    for t, kind, k in events:
+        if kind == 0:
+            loc.handle(t, "odometry", OdometryInput(t, float(trial.speed_mps[k]),
+                                                    float(trial.steer_rad[k]), False))
+        else:
+            e = loc.handle(t, "landmarks", LandmarksInput(t, trial.obs_range_m[k],
+                                                          trial.obs_bearing_rad[k]))[-1]
+            err = e.pose - trial.truth_scan[k]
+            err[2] = wrap_angle(float(err[2]))
+            nees.append(float(err @ np.linalg.solve(e.cov, err)))
+    assert np.mean(nees) > chi2.ppf(0.975, 3 * len(nees)) / len(nees)

@@ -1,0 +1,193 @@
+"""The Localizer class: input ordering, gaps, set-pose, divergence guard, status."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.localizer.core import (
+    LandmarksInput,
+    Localizer,
+    LocalizerConfig,
+    OdometryInput,
+    PoseEstimate,
+    SetPoseInput,
+)
+from services.localizer.ekf import observe_many
+from services.localizer.mapview import MapView
+from services.localizer.model import ObservationNoise
+
+MS = 1_000_000
+LMS = np.array([[10.0, 3.0], [12.0, -4.0], [20.0, 1.0], [15.0, 6.0]])
+
+
+def odo(t_ms: int, v: float = 1.0, steer: float = 0.0) -> OdometryInput:
+    return OdometryInput(t_ms * MS, v, steer, is_encoder_wheel=False)
+
+
+def scan_from(pose: np.ndarray, t_ms: int, lms: np.ndarray = LMS) -> LandmarksInput:
+    z, _ = observe_many(pose, lms)
+    return LandmarksInput(t_ms * MS, z[:, 0], z[:, 1])
+
+
+def make(**kw: object) -> Localizer:
+    cfg = LocalizerConfig(**kw)  # type: ignore[arg-type]
+    return Localizer(cfg, map_view=MapView.from_arrays(LMS))
+
+
+def test_reorder_window_sorts_and_drops_late_inputs() -> None:
+    loc = make(reorder_window_s=0.1)
+    out: list[PoseEstimate] = []
+    out += loc.handle(0, "odometry", odo(0))
+    out += loc.handle(1, "odometry", odo(50))
+    out += loc.handle(2, "odometry", odo(25))  # out of order, inside the window
+    assert out == []  # nothing is older than newest - window yet
+    out += loc.handle(3, "odometry", odo(200))
+    assert [e.stamp_ns // MS for e in out] == [0, 25, 50]
+    out += loc.handle(4, "odometry", odo(10))  # older than what was processed
+    assert loc.stats.dropped_late == 1
+    rest = loc.flush()
+    assert [e.stamp_ns // MS for e in rest] == [200]
+
+
+def test_prediction_holds_controls_and_flags_gaps() -> None:
+    loc = make(reorder_window_s=0.0, initial_pose=(0.0, 0.0, 0.0))
+    loc.handle(0, "odometry", odo(0, v=2.0))
+    e = loc.handle(500 * MS, "odometry", odo(500, v=2.0))[-1]  # 0.5 s gap: flagged
+    assert "odometry_gap" in e.flags and loc.stats.odometry_gaps == 1
+    assert e.pose[0] == pytest.approx(1.0)
+    e = loc.handle(2000 * MS, "odometry", odo(2000, v=0.0))[-1]
+    assert "odometry_timeout" in e.flags and loc.stats.odometry_timeouts == 1
+    assert e.pose[0] == pytest.approx(1.0 + 2.0 * 1.0)  # clamped to max_predict_s = 1 s
+    assert "prediction_clamped" in e.flags
+    assert loc.check_timeouts(2000 * MS + 600 * MS) == ["odometry_timeout"]
+    assert loc.check_timeouts(2000 * MS + 100 * MS) == []
+
+
+def test_set_pose_reinitialises() -> None:
+    loc = make(reorder_window_s=0.0)
+    loc.handle(0, "odometry", odo(0))
+    e = loc.handle(0, "set_pose", SetPoseInput(10 * MS, np.array([5.0, 6.0, 1.0]),
+                                               np.diag([1.0, 1.0, 0.1])))[-1]
+    np.testing.assert_allclose(e.pose, [5.0, 6.0, 1.0])
+    np.testing.assert_allclose(e.cov, np.diag([1.0, 1.0, 0.1]))
+    assert "set_pose" in e.flags
+
+
+def test_updates_correct_a_bad_pose_and_report_nis() -> None:
+    truth = np.array([0.0, 0.0, 0.0])
+    loc = make(reorder_window_s=0.0, initial_pose=(0.3, -0.2, 0.02),
+               initial_cov=(0.3**2, 0.3**2, 0.03**2))
+    loc.handle(0, "odometry", odo(0, v=0.0))
+    e = None
+    for k in range(1, 6):
+        loc.handle(0, "odometry", odo(200 * k - 100, v=0.0))
+        e = loc.handle(0, "landmarks", scan_from(truth, 200 * k))[-1]
+        assert e.source == "update" and e.matched == 4 and len(e.nis) == 4
+    assert e is not None
+    assert np.hypot(*e.pose[:2]) < 0.05 and abs(e.pose[2]) < 0.005  # from 0.36 m, 0.02 rad
+    assert e.status == "tracking"
+
+
+def test_divergence_guard_resets_and_flags() -> None:
+    loc = make(reorder_window_s=0.0, initial_pose=(1.0, 2.0, 0.5))
+    loc.handle(0, "odometry", odo(0, v=1.0))
+    loc.handle(0, "odometry", odo(25, v=float("nan")))
+    e = loc.handle(0, "odometry", odo(50, v=1.0))[-1]  # NaN speed was held for this step
+    assert "diverged_reset" in e.flags
+    assert loc.stats.resets == 1
+    assert np.all(np.isfinite(e.pose)) and np.all(np.isfinite(e.cov))
+    assert e.status == "lost" and e.status_reason == "diverged_reset"
+    assert e.cov[0, 0] == pytest.approx(25.0)  # reset covariance (5 m std)
+    # with 5 m std every observation gates with several landmarks: none is used
+    e2 = loc.handle(0, "landmarks", scan_from(e.pose, 100))[-1]
+    assert e2.matched == 0 and e2.status == "lost"
+    # a set-pose request brings it back; the next matched scan is tracking
+    loc.handle(0, "set_pose", SetPoseInput(150 * MS, e.pose, np.diag([0.01, 0.01, 1e-4])))
+    e3 = loc.handle(0, "landmarks", scan_from(e.pose, 200))[-1]
+    assert e3.matched == 4 and e3.status == "tracking"
+
+
+def test_status_flips_on_no_match_while_moving() -> None:
+    loc = make(reorder_window_s=0.0, tracking_timeout_s=1.0, lost_after_s=3.0,
+               initial_pose=(0.0, 0.0, 0.0))
+    pose = np.zeros(3)
+    loc.handle(0, "odometry", odo(0, v=0.0))
+    assert loc.handle(0, "landmarks", scan_from(pose, 100))[-1].status == "tracking"
+    statuses = {}
+    # drive away from the map's direction at 1 m/s with scans that see nothing
+    for t in range(125, 5000, 25):
+        e = loc.handle(0, "odometry", odo(t, v=1.0))[-1]
+        statuses[t] = e.status
+    assert statuses[1000] == "tracking"
+    assert statuses[1200] == "dead_reckoning"
+    assert statuses[3000] == "dead_reckoning"
+    assert statuses[3200] == "lost"
+
+
+def test_standing_still_is_not_lost() -> None:
+    loc = make(reorder_window_s=0.0, lost_after_s=2.0)
+    for t in range(0, 10000, 25):
+        e = loc.handle(0, "odometry", odo(t, v=0.0))[-1]
+    assert e.status == "dead_reckoning" and e.status_reason == "no_match_yet"
+
+
+def test_windowed_nis_marks_lost_when_inconsistent() -> None:
+    # range std 1 cm while the observations are 6 cm off: every NIS ~ 36 / ... > bound
+    loc = Localizer(LocalizerConfig(reorder_window_s=0.0, gate_probability=0.999999,
+                                    nis_window_min=5, initial_cov=(1e-6, 1e-6, 1e-8),
+                                    observation_noise=ObservationNoise(0.01, 1e-3)),
+                    map_view=MapView.from_arrays(LMS))
+    loc.handle(0, "odometry", odo(0, v=0.0))
+    biased = LMS * 1.004
+    e = None
+    for k in range(1, 6):
+        e = loc.handle(0, "landmarks", scan_from(np.zeros(3), 200 * k, biased))[-1]
+    assert e is not None and e.matched > 0
+    assert e.status == "lost" and e.status_reason == "nis_window"
+
+
+def test_map_provider_is_asked_and_version_followed() -> None:
+    calls = []
+    views = {1: MapView.from_arrays(LMS[:2], version=1), 2: MapView.from_arrays(LMS, version=2)}
+    current = {"v": 1}
+
+    def provider(pose: np.ndarray) -> MapView:
+        calls.append(pose.copy())
+        return views[current["v"]]
+
+    loc = Localizer(LocalizerConfig(reorder_window_s=0.0), map_provider=provider)
+    loc.handle(0, "odometry", odo(0, v=0.0))
+    e = loc.handle(0, "landmarks", scan_from(np.zeros(3), 100))[-1]
+    assert e.matched == 2 and loc.map_version == 1
+    current["v"] = 2
+    e = loc.handle(0, "landmarks", scan_from(np.zeros(3), 300))[-1]
+    assert e.matched == 4 and loc.map_version == 2
+    assert len(calls) == 2
+
+
+def test_far_and_invalid_observations_are_ignored() -> None:
+    loc = make(reorder_window_s=0.0, max_range_m=15.0)
+    loc.handle(0, "odometry", odo(0, v=0.0))
+    z, _ = observe_many(np.zeros(3), LMS)
+    r = np.concatenate([z[:, 0], [np.nan, -1.0]])
+    b = np.concatenate([z[:, 1], [0.0, 0.0]])
+    e = loc.handle(0, "landmarks", LandmarksInput(100 * MS, r, b))[-1]
+    # landmarks at 20.0 and 16.2 m are beyond max_range_m; NaN and negative ranges dropped
+    assert e.matched == 2 and e.rejected == 0
+
+
+def test_encoder_wheel_speed_is_converted() -> None:
+    loc = make(reorder_window_s=0.0, initial_pose=(0.0, 0.0, 0.0))
+    steer = math.radians(10.0)
+    loc.handle(0, "odometry", OdometryInput(0, 1.0, steer, is_encoder_wheel=True))
+    e = loc.handle(0, "odometry", OdometryInput(25 * MS, 1.0, steer, True))[-1]
+    vc = 1.0 / (1.0 - math.tan(steer) * 0.76 / 2.83)
+    assert e.pose[2] == pytest.approx(0.025 * vc * math.tan(steer) / 2.83)
+
+
+def test_unknown_kind_raises() -> None:
+    with pytest.raises(ValueError):
+        make().handle(0, "gps", odo(0))  # type: ignore[arg-type]
