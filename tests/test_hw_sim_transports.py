@@ -12,6 +12,7 @@ import can
 import numpy as np
 import pytest
 import serial
+from can.interfaces.slcan import slcanBus
 
 from hw_sim.clock import ClockMode, Pacer
 from hw_sim.player import play
@@ -97,6 +98,7 @@ def test_slcan_pty_round_trip_with_python_can(short_run: Run) -> None:
     adapter = open_can_sink("slcan")
     assert isinstance(adapter, SlcanAdapter)
     rx = can.Bus(interface="slcan", channel=adapter.channel, bitrate=500_000, sleep_after_open=0)
+    assert isinstance(rx, slcanBus)
     try:
         assert adapter.wait_open(2.0)
         got: list[can.Message] = []
@@ -182,7 +184,7 @@ def test_ground_truth_over_zenoh(short_run: Run, free_port: Callable[[], int]) -
         sink = ZenohTruthSink("simtest", connect=[endpoint])
         try:
             sub = sub_session.declare_subscriber(
-                sink.key, lambda s: got.append(decode(bytes(s.payload))))  # type: ignore[arg-type]
+                sink.key, lambda s: got.append(decode(bytes(s.payload))))
             time.sleep(0.5)  # let the peers meet and the subscription propagate
             stats = play(short_run, Pacer(ClockMode.parse("fast")), truth=sink, stamp_base_ns=10**18)
             deadline = time.monotonic() + 5.0

@@ -1,0 +1,117 @@
+"""Dataset source: the ACFR car-park logs as a :class:`~hw_sim.sim.Run`.
+
+Any folder in the layout of ``data/acfr-carpark-2001/`` works: ``runN_ute.csv``
+(40 Hz raw counts), ``runN_laser.npz`` (raw LMS words) and ``runN_gps.csv`` (RTK fixes),
+optionally ``survey_points.csv``. The logged raw values are carried unchanged: each ute
+sample becomes a ``WheelEncoder`` frame (``counts_raw`` as the 16-bit tick counter,
+``speed_raw``) and a ``SteeringLvdt`` frame (``steer_raw``), each logged scan's words
+become one LMS telegram at its logged time, and each GPS fix a ground-truth message.
+All times are relative to the earliest stamp of the three logs (one logger clock).
+Truth fields a log does not have (true pose, true speed) are NaN.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hw_sim.errors import DatasetError
+from hw_sim.sensors import steer_from_counts, words_to_ranges
+from hw_sim.sim import Run
+from protocol.can import CanPacker
+from protocol.vehicle import load_profile
+
+_UTE_COLUMNS = ("time_ms", "counts_raw", "steer_raw", "speed_raw")
+_GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m")
+
+
+def _csv(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise DatasetError(f"missing dataset file {path}")
+    data = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
+    names = data.dtype.names or ()
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise DatasetError(f"{path}: missing column(s) {', '.join(missing)}")
+    return {c: np.atleast_1d(data[c]) for c in columns}
+
+
+def load_dataset(folder: str | Path, run: int, profile: str = "acfr_ute") -> Run:
+    """Read run ``run`` of a dataset folder into a :class:`Run`.
+
+    Raises:
+        DatasetError: a file or a column is missing, or the laser file is malformed.
+    """
+    root = Path(folder)
+    ute = _csv(root / f"run{run}_ute.csv", _UTE_COLUMNS)
+    gps = _csv(root / f"run{run}_gps.csv", _GPS_COLUMNS)
+    laser_path = root / f"run{run}_laser.npz"
+    if not laser_path.is_file():
+        raise DatasetError(f"missing dataset file {laser_path}")
+    with np.load(laser_path) as z:
+        if "t_ms" not in z or "raw" not in z:
+            raise DatasetError(f"{laser_path}: needs arrays t_ms and raw")
+        scan_t_ms = z["t_ms"].astype(np.int64)
+        words = z["raw"].astype(np.uint16)
+    if words.ndim != 2 or len(words) != len(scan_t_ms):
+        raise DatasetError(f"{laser_path}: raw must be (K, N) with K = len(t_ms)")
+    prof = load_profile(profile)
+
+    ute_t_ms = ute["time_ms"].astype(np.int64)
+    gps_t_ms = gps["time_ms"].astype(np.int64)
+    t0 = int(min(ute_t_ms[0], scan_t_ms[0], gps_t_ms[0]))
+    counts = ute["counts_raw"].astype(np.int64)
+    speed_raw = ute["speed_raw"].astype(np.int64)
+    steer_raw = ute["steer_raw"].astype(np.int64)
+
+    packer = CanPacker()
+    m = len(ute_t_ms)
+    can_id = np.zeros(2 * m, dtype=np.int64)
+    can_data = np.zeros((2 * m, 8), dtype=np.uint8)
+    for k in range(m):
+        fid, data = packer.encode_wheel_encoder(int(counts[k]), int(speed_raw[k]))
+        can_id[2 * k], can_data[2 * k] = fid, np.frombuffer(data, np.uint8)
+        fid, data = packer.encode_steering(int(steer_raw[k]))
+        can_id[2 * k + 1], can_data[2 * k + 1] = fid, np.frombuffer(data, np.uint8)
+
+    ranges, intensity = words_to_ranges(words)
+    k_scans, n_beams = words.shape
+    period_ms = float(np.median(np.diff(scan_t_ms))) if k_scans > 1 else 200.0
+    nan3 = np.full((k_scans, 3), np.nan)
+    survey = root / "survey_points.csv"
+    poles = np.zeros((0, 2))
+    if survey.is_file():
+        s = _csv(survey, ("x_east_m_median", "y_north_m_median"))
+        poles = np.column_stack([s["x_east_m_median"], s["y_north_m_median"]])
+    return Run(
+        name=f"{root.name}/run{run}",
+        seed=0,
+        scan_rate_hz=1000.0 / period_ms,
+        angles_rad=prof.laser.angle_min_rad + prof.laser.angle_increment_rad * np.arange(n_beams),
+        scan_t_s=(scan_t_ms - t0) / 1000.0,
+        ranges_m=ranges,
+        intensity=intensity,
+        range_words=words,
+        true_ranges_m=np.full(words.shape, np.nan, dtype=np.float32),
+        scan_pose=nan3,
+        odom_t_s=(ute_t_ms - t0) / 1000.0,
+        odom_wheel_speed_mps=speed_raw * prof.speed_mps_per_count,
+        odom_steer_rad=steer_from_counts(steer_raw, prof),
+        encoder_ticks=counts,
+        speed_raw_counts=speed_raw,
+        steer_raw_counts=steer_raw,
+        true_speed_mps=np.full(m, np.nan),
+        true_steer_rad=np.full(m, np.nan),
+        odom_pose=np.full((m, 3), np.nan),
+        can_t_ns=np.repeat((ute_t_ms - t0) * 1_000_000, 2),
+        can_id=can_id,
+        can_data=can_data,
+        gps_t_s=(gps_t_ms - t0) / 1000.0,
+        gps_xy_m=np.column_stack([gps["x_east_m"], gps["y_north_m"]]),
+        gps_phi_rad=np.full(len(gps_t_ms), np.nan),
+        gps_sigma_m=np.maximum(gps["sigma_lat_m"], gps["sigma_lon_m"]),
+        gps_true=np.full((len(gps_t_ms), 3), np.nan),
+        corners_xy=np.zeros((0, 2)),
+        poles_xy=poles,
+    )
