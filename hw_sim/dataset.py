@@ -13,6 +13,7 @@ Truth fields a log does not have (true pose, true speed) are NaN.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,12 +30,12 @@ _GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m"
 def _csv(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DatasetError(f"missing dataset file {path}")
-    data = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
+    data: Any = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
     names = data.dtype.names or ()
     missing = [c for c in columns if c not in names]
     if missing:
         raise DatasetError(f"{path}: missing column(s) {', '.join(missing)}")
-    return {c: np.atleast_1d(data[c]) for c in columns}
+    return {c: np.atleast_1d(np.asarray(data[c], dtype=np.float64)) for c in columns}
 
 
 def load_dataset(folder: str | Path, run: int, profile: str = "acfr_ute") -> Run:

@@ -33,7 +33,8 @@ def test_dataset_reproduces_the_log_bit_for_bit(data_dir: Path, run_no: int) -> 
     ute, gps, laser = _log(data_dir, run_no)
     run = load_dataset(data_dir, run_no)
     parser = CanParser()
-    enc, steer = [], []
+    enc: list[dict[str, int]] = []
+    steer: list[dict[str, int]] = []
     for fid, data in zip(run.can_id.tolist(), run.can_data, strict=True):
         f = parser.parse(fid, data.tobytes())
         (enc if f.name == "WheelEncoder" else steer).append(f.values)
@@ -56,10 +57,13 @@ def test_dataset_reproduces_the_log_bit_for_bit(data_dir: Path, run_no: int) -> 
     t0 = min(ute["time_ms"][0], gps["time_ms"][0], laser["t_ms"][0])
     np.testing.assert_array_equal(run.scan_t_ns, ((laser["t_ms"] - t0) * 1e6).astype(np.int64))
     np.testing.assert_array_equal(run.can_t_ns[::2], ((ute["time_ms"] - t0) * 1e6).astype(np.int64))
-    msgs = [decode(encode(truth_message(run, k, k, 0))) for k in range(len(run.gps_t_s))]
-    assert all(isinstance(m, GroundTruth) for m in msgs)
-    np.testing.assert_array_equal([m.x_m for m in msgs], gps["x_east_m"])  # type: ignore[attr-defined]
-    np.testing.assert_array_equal([m.y_m for m in msgs], gps["y_north_m"])  # type: ignore[attr-defined]
+    msgs: list[GroundTruth] = []
+    for k in range(len(run.gps_t_s)):
+        fix = decode(encode(truth_message(run, k, k, 0)))
+        assert isinstance(fix, GroundTruth)
+        msgs.append(fix)
+    np.testing.assert_array_equal([g.x_m for g in msgs], gps["x_east_m"])
+    np.testing.assert_array_equal([g.y_m for g in msgs], gps["y_north_m"])
 
 
 def test_dataset_plays_through_a_bus_in_log_order(data_dir: Path) -> None:
