@@ -206,13 +206,12 @@ def test_gateway_process_robustness_and_reconnection(
 
         def drops_seen() -> bool:
             h = bus.last_health()
-            return h is not None and all(h.drops.get(r, 0) >= 1 for r in
-                                         ("bad_checksum", "bad_dlc", "bad_crc"))
+            return (h is not None
+                    and all(h.drops.get(r, 0) >= 1 for r in ("bad_checksum", "bad_dlc", "bad_crc"))
+                    and h.counts.get("can_bad_lines", 0) >= 1
+                    and h.counts.get("laser_garbage_bytes", 0) >= 1000)
         assert wait_until(drops_seen, 10), bus.last_health()
         assert wait_until(lambda: bus.n("scans") >= scans_before + 2, 10)
-        h = bus.last_health()
-        assert h is not None
-        assert h.counts["can_bad_lines"] >= 1 and h.counts["laser_garbage_bytes"] >= 1000
         assert proc.poll() is None  # nothing crashed
 
         # --- the CAN device disappears: health reports the outage ...
@@ -265,14 +264,15 @@ def test_gateway_process_udp_laser(
             tx.sendto(bytes(bad), ("127.0.0.1", uport))
             tx.sendto(b"\x02\x80junk", ("127.0.0.1", uport))
             h = bus.last_health()
-            return bus.n("scans") >= 3 and h is not None and h.drops.get("bad_framing", 0) >= 1
+            return (bus.n("scans") >= 3 and h is not None and h.drops.get("bad_framing", 0) >= 1
+                    and h.metrics.get("laser_up") == 1.0 and h.counts.get("laser_scans_out", 0) >= 3)
         assert wait_until(send_and_wait, 20, step_s=0.1), (proc.poll(), bus.n("scans"))
         with bus.lock:
             scan = bus.scans[-1]
         assert scan.ranges_m[100] == pytest.approx(12.34, abs=1e-4)
         h = bus.last_health()
         assert h is not None and h.drops.get("bad_crc", 0) >= 1
-        assert "can_up" not in h.metrics and h.metrics["laser_up"] == 1.0
+        assert "can_up" not in h.metrics and h.counts["laser_telegrams"] >= 3
     finally:
         tx.close()
         code, err = stop_gateway(proc)
