@@ -59,7 +59,7 @@ def test_dataset_reproduces_the_log_bit_for_bit(data_dir: Path, run_no: int) -> 
     np.testing.assert_array_equal(run.can_t_ns[::2], ((ute["time_ms"] - t0) * 1e6).astype(np.int64))
     msgs: list[GroundTruth] = []
     for k in range(len(run.gps_t_s)):
-        fix = decode(encode(truth_message(run, k, k, 0)))
+        fix = decode(encode(truth_message(run, k, k, 0)), GroundTruth)
         assert isinstance(fix, GroundTruth)
         msgs.append(fix)
     np.testing.assert_array_equal([g.x_m for g in msgs], gps["x_east_m"])

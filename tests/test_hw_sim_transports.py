@@ -184,7 +184,7 @@ def test_ground_truth_over_zenoh(short_run: Run, free_port: Callable[[], int]) -
         sink = ZenohTruthSink("simtest", connect=[endpoint])
         try:
             sub = sub_session.declare_subscriber(
-                sink.key, lambda s: got.append(decode(bytes(s.payload))))
+                sink.key, lambda s: got.append(decode(bytes(s.payload), GroundTruth)))
             time.sleep(0.5)  # let the peers meet and the subscription propagate
             stats = play(short_run, Pacer(ClockMode.parse("fast")), truth=sink, stamp_base_ns=10**18)
             deadline = time.monotonic() + 5.0
