@@ -177,3 +177,24 @@ def test_udp_datagrams_and_bind_failure_retry(free_port: Callable[[], int]) -> N
     finally:
         link.stop()
         blocker.close()
+
+
+def test_bus_off_error_frame_reopens_the_bus() -> None:
+    # No filters here: on virtual/slcan python-can filters in software and would hide
+    # error frames; on socketcan the kernel delivers them beside the id filters.
+    sink = _Sink()
+    link = CanLink(interface="virtual", channel="gw-test-busoff", bitrate=500000,
+                   can_filters=[], on_frame=sink, backoff=_fast(), hw_timestamps=False)
+    link.start()
+    try:
+        assert wait_until(lambda: link.status.up)
+        with can.Bus(interface="virtual", channel="gw-test-busoff") as tx:
+            tx.send(can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes(8)))
+            assert wait_until(lambda: link.error_frames == 1)
+            assert link.status.reconnects == 0  # controller problem: counted only
+            tx.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
+            assert wait_until(lambda: link.status.reconnects == 1 and link.status.up)
+        assert link.bus_off == 1 and "bus-off" in link.status.last_error
+        assert len(sink) == 0
+    finally:
+        link.stop()
