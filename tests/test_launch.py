@@ -120,6 +120,7 @@ def test_kill_9_of_a_service_restarts_it_and_status_sees_it_again(
     launcher: tuple[Launcher, io.StringIO], endpoint: str,
 ) -> None:
     lau, out = launcher
+    assert lau.wait_alive(timeout_s=20.0), out.getvalue()
     with open_session("client", connect=[endpoint]) as s:
         views: dict[str, ServiceView] = {}
 

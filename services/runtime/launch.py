@@ -353,6 +353,25 @@ class Launcher:
             parts.append(f"{s.name} {s.state}{extra}")
         return f"up {time.monotonic() - self._t0:.0f} s | " + " | ".join(parts)
 
+    def wait_alive(self, names: Sequence[str] | None = None, timeout_s: float = 20.0) -> bool:
+        """Supervise (``poll``) until every service in ``names`` (default: all) holds a
+        liveliness token on the hub endpoint, or ``timeout_s`` passes. Needs a router
+        profile (it connects to the hub in client mode). Returns True when all are alive.
+        """
+        from services.runtime.session import open_session
+        from services.runtime.status import collect
+
+        wanted = set(names if names is not None else (p.name for p in self.processes))
+        deadline = time.monotonic() + timeout_s
+        with open_session("client", connect=[self.endpoint]) as session:
+            while time.monotonic() < deadline:
+                self.poll()
+                alive = {v.service for v in collect(session, self.vehicle_id, 0.2) if v.alive}
+                if wanted <= alive:
+                    return True
+                time.sleep(0.1)
+        return False
+
     def running(self) -> bool:
         """True while some service is running or waiting to restart."""
         return any(p.state in ("running", "backoff") for p in self.processes)
