@@ -19,7 +19,7 @@ from pathlib import Path
 
 from services.hil import native
 from services.hil.initramfs import HilSetupError
-from services.hil.suite import CACHE_DIR, SuiteReport, run_guest, run_native
+from services.hil.suite import CACHE_DIR, SuiteReport, probe_rates, run_guest, run_native
 
 #: Run folders kept under ``.hil/runs`` (older ones are removed).
 KEEP_RUNS = 5
@@ -40,6 +40,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--results", type=Path, default=None,
         help="results folder (default .hil/runs/<stamp>; holds junit.xml, frames.json, console.log)",
+    )  # fmt: skip
+    p.add_argument(
+        "--rates", action="store_true",
+        help="instead of the suite, measure the frames/s sustained with zero loss",
+    )  # fmt: skip
+    p.add_argument(
+        "--transport", choices=("socketcan", "slcan"), default="socketcan",
+        help="transport of --rates (default socketcan)",
     )  # fmt: skip
     p.add_argument("-v", "--verbose", action="store_true", help="stream the guest console")
     return p
@@ -76,11 +84,46 @@ def _print_human(report: SuiteReport) -> None:
         print("  the run hit its hard timeout and was killed")
 
 
+def _stream(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _rates(args: argparse.Namespace, results: Path, *, in_guest: bool) -> int:
+    try:
+        out = probe_rates(
+            results, in_guest=in_guest, transport=args.transport, timeout_s=args.timeout_s,
+            on_line=_stream if args.verbose else None,
+        )  # fmt: skip
+    except HilSetupError as e:
+        print(f"natnav hil: cannot boot the guest: {e}", file=sys.stderr)
+        return 2
+    if out is None:
+        print(f"natnav hil: the rate probe failed; see {results}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(out))
+    else:
+        where = "QEMU guest" if in_guest else "this machine"
+        print(
+            f"natnav hil: {out['transport']} on {where} sustains "
+            f"{out['max_sustained_hz']:.0f} frames/s with zero loss"
+        )
+        for step in out["steps"]:
+            print(
+                f"  {step['rate_hz']:>7.0f} Hz: achieved {step['achieved_hz']:>7.1f}, "
+                f"lost {step['lost']}, drain {step['drain_s']:.3f} s, "
+                f"{'ok' if step['sustained'] else 'NOT sustained'}"
+            )
+    return 0
+
+
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav hil``; returns the exit status."""
     args = _parser().parse_args(argv)
     results = args.results or _default_results()
     use_native = args.where == "native" or (args.where == "auto" and native.ensure_vcan())
+    if args.rates:
+        return _rates(args, results, in_guest=not use_native and args.transport == "socketcan")
     if use_native:
         if not native.ensure_vcan():
             print(
@@ -91,14 +134,10 @@ def cli(argv: list[str]) -> int:
             return 2
         report = run_native(results, timeout_s=args.timeout_s, echo=not args.json)
     else:
-
-        def stream(line: str) -> None:
-            print(line, file=sys.stderr, flush=True)
-
         verbose = args.verbose or not args.json
         try:
             report = run_guest(
-                results, timeout_s=args.timeout_s, on_line=stream if verbose else None
+                results, timeout_s=args.timeout_s, on_line=_stream if verbose else None
             )
         except HilSetupError as e:
             print(f"natnav hil: cannot boot the guest: {e}", file=sys.stderr)

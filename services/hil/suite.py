@@ -30,6 +30,7 @@ SUITE_PATH = "tests/hil"
 #: Report files the suite writes into the results folder.
 JUNIT_FILE = "junit.xml"
 FRAMES_FILE = "frames.json"
+RATES_FILE = "rates.json"
 #: Environment the suite reads (see ``tests/hil/conftest.py``).
 TRANSPORT_ENV = "NATNAV_HIL_TRANSPORT"
 FRAMES_ENV = "NATNAV_HIL_FRAMES"
@@ -177,6 +178,49 @@ def suite_argv(python: str, results_dir: Path, pytest_args: Sequence[str] = ()) 
         python, "-m", "pytest", SUITE_PATH, "-q", "-p", "no:cacheprovider",
         f"--junitxml={results_dir / JUNIT_FILE}", *pytest_args,
     ]  # fmt: skip
+
+
+def probe_argv(python: str, transport: str, results_dir: Path) -> list[str]:
+    """Return the rate-probe command (``tests/hil/rate_probe.py``), JSON to ``rates.json``."""
+    return [
+        python, "-m", "tests.hil.rate_probe", "--transport", transport,
+        "--out", str(results_dir / RATES_FILE),
+    ]  # fmt: skip
+
+
+def probe_rates(
+    results_dir: Path,
+    *,
+    in_guest: bool,
+    transport: str = "socketcan",
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    on_line: Callable[[str], None] | None = None,
+    cache_dir: Path = CACHE_DIR,
+    python: str = sys.executable,
+) -> dict[str, Any] | None:
+    """Run the rate probe natively or in the guest; return its JSON (None if it failed).
+
+    The result gains ``in_guest``, ``wall_s`` and (in the guest) ``boot_s``.
+    """
+    results_dir = _fresh(results_dir)
+    (results_dir / RATES_FILE).unlink(missing_ok=True)
+    argv = probe_argv(python, transport, results_dir)
+    start = time.monotonic()
+    boot_s: float | None = None
+    if in_guest:
+        spec = GuestSpec(argv=argv, cwd=REPO_ROOT, results_dir=results_dir, timeout_s=timeout_s)
+        guest = run_in_guest(spec, cache_dir, on_line=on_line)
+        boot_s = guest.boot_s
+    else:
+        subprocess.run(
+            argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, timeout=timeout_s, check=False
+        )
+    try:
+        out: dict[str, Any] = json.loads((results_dir / RATES_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    out.update(in_guest=in_guest, wall_s=round(time.monotonic() - start, 2), boot_s=boot_s)
+    return out
 
 
 def suite_env(transports: Sequence[str], results_dir: Path) -> dict[str, str]:
