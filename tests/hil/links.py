@@ -5,11 +5,14 @@ the wire (``send``), a way to open a python-can bus on the *gateway side*
 (``open_bus``), and the cable (``down``/``up``).
 
 - :class:`SocketcanLink`: real SocketCAN on ``vcan0``; both sides are python-can
-  ``socketcan`` buses; ``down``/``up`` run ``ip link set vcan0 down|up``; filters are
-  kernel filters (``CAN_RAW_FILTER``).
-- :class:`SlcanLink`: python-can's ``slcan`` interface on a pseudo-terminal served by a
-  Lawicel adapter (:mod:`tests.hil.lawicel`); ``down``/``up`` unplug and replug the
-  adapter; filters are python-can's (the adapter passes everything).
+  ``socketcan`` buses (the bus side is hw_sim's ``PythonCanSink``); ``down``/``up``
+  run ``ip link set vcan0 down|up``; filters are kernel filters (``CAN_RAW_FILTER``).
+- :class:`SlcanLink`: python-can's ``slcan`` interface on a pseudo-terminal served by
+  hw_sim's Lawicel adapter (``hw_sim.transports.slcan``); ``down``/``up`` unplug and
+  replug the adapter; filters are python-can's (the adapter passes everything).
+
+The bus side is hw_sim's own sinks in both cases, so the suite drives exactly what
+``natnav sim`` and the demo put on the wire.
 """
 
 from __future__ import annotations
@@ -22,12 +25,16 @@ from typing import Protocol
 import can
 from can.interfaces.socketcan import SocketcanBus
 
+from hw_sim.transports.can_bus import PythonCanSink
+from hw_sim.transports.slcan import SlcanAdapter
 from services.hil.native import VCAN_NAME, vcan_present
-from tests.hil.lawicel import LawicelAdapter
 
 #: Receive queue of a gateway-side SocketCAN socket, bytes: bursts queue in the kernel
 #: while the (slow, in the guest) Python loop catches up, as a gateway would configure.
 RCVBUF_BYTES = 8 * 1024 * 1024
+#: How long hw_sim's slcan adapter waits for the reader to drain the pty before it drops
+#: a frame, seconds (long: a loaded CI machine can stall the reader for a while).
+SLCAN_WRITE_TIMEOUT_S = 2.0
 #: ``SO_RCVBUFFORCE`` (linux/asm-generic/socket.h); not exported by Python's socket module.
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
@@ -92,20 +99,10 @@ class SocketcanLink:
             )
         self.channel = channel
         _ip_link(channel, "up")
-        # The sender never reads: a filter that matches no standard id keeps its queue empty.
-        self._tx = can.Bus(
-            interface="socketcan",
-            channel=channel,
-            can_filters=[{"can_id": 0x1FFFFFFF, "can_mask": 0x1FFFFFFF, "extended": True}],
-        )
+        self._tx = PythonCanSink("socketcan", channel)
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-        try:
-            self._tx.send(msg, timeout=1.0)
-        except (OSError, can.CanError):
-            return False
-        return True
+        return self._tx.send(arbitration_id, data)
 
     def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
         bus = SocketcanBus(channel=self.channel, can_filters=can_filters)
@@ -122,41 +119,56 @@ class SocketcanLink:
         _ip_link(self.channel, "up")
 
     def close(self) -> None:
-        self._tx.shutdown()
+        self._tx.close()
         _ip_link(self.channel, "up")
 
 
 class SlcanLink:
-    """python-can ``slcan`` on a pty, the bus side being a simulated Lawicel adapter."""
+    """python-can ``slcan`` on a pty; the bus side is hw_sim's simulated Lawicel adapter.
+
+    The gateway side opens a stable symlink (like ``/dev/serial/by-id/...``) to the
+    adapter's pty; ``down`` unplugs the adapter (the pty goes away, the reader gets an
+    I/O error) and ``up`` plugs a new one in behind the same symlink.
+    """
 
     name = "slcan"
 
     def __init__(self, folder: Path) -> None:
-        self.adapter = LawicelAdapter(folder / "ttyCAN0")
+        self.path = folder / "ttyCAN0"
+        self._adapter: SlcanAdapter | None = None
+        self.up()
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
-        return self.adapter.inject(arbitration_id, data)
+        return self._adapter is not None and self._adapter.send(arbitration_id, data)
 
     def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
         return can.Bus(
             interface="slcan",
-            channel=str(self.adapter.path),
+            channel=str(self.path),
             bitrate=1_000_000,
             sleep_after_open=0.0,
             can_filters=can_filters,
         )
 
     def ready(self) -> bool:
-        return self.adapter.channel_open
+        return self._adapter is not None and self._adapter.is_open
 
     def down(self) -> None:
-        self.adapter.unplug()
+        if self._adapter is not None:
+            self._adapter.close()
+            self._adapter = None
+        self.path.unlink(missing_ok=True)
 
     def up(self) -> None:
-        self.adapter.replug()
+        self.down()
+        self._adapter = SlcanAdapter(write_timeout_s=SLCAN_WRITE_TIMEOUT_S)
+        tmp = self.path.with_name(self.path.name + ".new")
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(self._adapter.channel)
+        tmp.replace(self.path)
 
     def close(self) -> None:
-        self.adapter.close()
+        self.down()
 
 
 def open_link(name: str, folder: Path) -> CanLink:
