@@ -170,11 +170,17 @@ def polylines(draw: st.DrawFn) -> World:
     return World(walls)
 
 
-@settings(max_examples=60, deadline=None)
+#: Scale-space causality is a property of the curve, not of its ends: the default
+#: accepts extrema from 1 sigma of a segment end (more landmarks on the short real
+#: segments), where end effects can come and go between scales; at 2 sigma they cannot.
+P_CAUSAL = P.with_(end_margin_sigma=2.0)
+
+
+@settings(max_examples=80, deadline=None)
 @given(polylines())
 def test_number_of_extrema_never_grows_with_sigma(world: World) -> None:
     a = lms_angles(0.5)
-    res = extract(raycast(world, (0.0, 0.0, 0.0), a), a, P, want_scale_space=True)
+    res = extract(raycast(world, (0.0, 0.0, 0.0), a), a, P_CAUSAL, want_scale_space=True)
     assert res.scale_space is not None
     for ss in res.scale_space:
         counts = [len(s) for s in ss.s_at_scale]

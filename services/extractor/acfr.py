@@ -36,7 +36,7 @@ class AcfrRun:
 
 def ranges_from_cm(range_cm: npt.NDArray[np.integer]) -> FloatArray:
     """Metres with NaN for codes (>= 8000 cm) and for the masked beams 0-6."""
-    r = range_cm.astype(np.float64) / 100.0
+    r: FloatArray = range_cm.astype(np.float64) / 100.0
     r[range_cm >= CODE_MIN_CM] = np.nan
     r[..., :MASKED_BEAMS] = np.nan
     return r

@@ -125,8 +125,9 @@ def _css_points(
         return []
     x1, y1, x2, y2 = css.derivatives(rs, params)
     kabs = np.abs(css.curvature(x1, y1, x2, y2))
-    ext = css.extrema_mask(kabs, rs, params)
-    strong = kabs * css.sigma_arc(rs, params) >= params.min_kappa_sigma
+    sig_arc = css.sigma_arc(rs, params)
+    ext = css.extrema_mask(kabs, rs, params, sig_arc)
+    strong = kabs * sig_arc >= params.min_kappa_sigma
     tracks = css.track(ext, kabs, strong, rs.sseg, params, rs.sigma_samples)
     if spaces is not None:
         spaces += _scale_space(segs, rs, ext, kabs, params)
@@ -142,48 +143,37 @@ def _localise(
     tracks: list[css.Track],
     params: CssParams,
 ) -> list[DominantPoint]:
+    """Dominant points from the tracks' samples at sigma_min: sub-sample |kappa| peak
+    (parabola through three samples), read on the raw polyline, corner refinement,
+    covariance."""
     pos = np.array([t.pos for t in tracks], dtype=np.intp)
-    ident = np.array([t.scale_idx for t in tracks], dtype=np.intp)
+    ident = [t.scale_idx for t in tracks]
     k = rs.sseg[pos]
-    local = rs.local[pos]
-    # sub-sample position of the |kappa| maximum at sigma_min (parabola through 3)
-    a0 = kabs[pos - 1, 0]
-    a1 = kabs[pos, 0]
-    a2 = kabs[pos + 1, 0]
+    a0, a1, a2 = kabs[pos - 1, 0], kabs[pos, 0], kabs[pos + 1, 0]
     den = a0 - 2.0 * a1 + a2
     with np.errstate(divide="ignore", invalid="ignore"):
-        delta = np.where(den < 0.0, 0.5 * (a0 - a2) / den, 0.0)
-    delta = np.clip(np.nan_to_num(delta), -0.5, 0.5)
-    u = rs.u0_m[k] + (local + delta) * rs.step_m[k]
+        delta = np.minimum(np.maximum(0.5 * (a0 - a2) / den, -0.5), 0.5)
+    delta[~(den < 0.0)] = 0.0
+    u = rs.u0_m[k] + (rs.local[pos] + delta) * rs.step_m[k]
     seg_id = rs.seg[k]
     start = segs.starts[seg_id]
-    end = segs.ends[seg_id]
     q = rs.cum_m[start] + u
     px = np.interp(q, rs.cum_m, segs.x_m)
     py = np.interp(q, rs.cum_m, segs.y_m)
     if params.refine_corners:
-        px, py = refine_corners(segs.x_m, segs.y_m, rs.cum_m, start, end, q, px, py, params)
-    sig = np.asarray(params.sigmas())
-    sig_min_arc = sig[0] if params.sigma_unit == "arc_m" else sig[0] * rs.length_m[k]
+        px, py = refine_corners(segs.x_m, segs.y_m, rs.cum_m, start, segs.ends[seg_id], q, px, py, params)
+    sig = params.sigmas()
+    length = rs.length_m[k]
+    sig_min_arc = sig[0] if params.sigma_unit == "arc_m" else sig[0] * length
     cov = covariance_xy(px, py, params.loc_std_per_sigma * np.broadcast_to(sig_min_arc, px.shape), params)
-    s_norm = u / rs.length_m[k]
-    out = []
-    for i in range(pos.size):
-        out.append(
-            DominantPoint(
-                x_m=float(px[i]),
-                y_m=float(py[i]),
-                range_m=float(math.hypot(px[i], py[i])),
-                bearing_rad=float(math.atan2(py[i], px[i])),
-                cov_xy=cov[i],
-                sigma_identified=float(sig[ident[i]]),
-                kappa_abs=float(a1[i]),
-                segment_id=int(seg_id[i]),
-                kind="corner",
-                s=float(s_norm[i]),
-            )
-        )
-    return out
+    rng = np.hypot(px, py)
+    brg = np.arctan2(py, px)
+    s_norm = (u / length).tolist()
+    xs, ys, rl, bl, kl, sl = px.tolist(), py.tolist(), rng.tolist(), brg.tolist(), a1.tolist(), seg_id.tolist()
+    return [
+        DominantPoint(xs[i], ys[i], rl[i], bl[i], cov[i], sig[ident[i]], kl[i], sl[i], "corner", s_norm[i])
+        for i in range(pos.size)
+    ]
 
 
 def _scale_space(

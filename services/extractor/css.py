@@ -11,6 +11,7 @@ sigma_min, taking the higher-curvature candidate (A5).
 
 from __future__ import annotations
 
+from bisect import bisect_left
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -183,26 +184,32 @@ def curvature(x1: FloatArray, y1: FloatArray, x2: FloatArray, y2: FloatArray) ->
 
 
 def sigma_arc(rs: Resampled, params: CssParams) -> FloatArray:
-    """Scale of every (sample, scale) in metres of arc length, shape (T, S)."""
+    """Scale in metres of arc length: (1, S) in "arc_m" mode, (T, S) in "normalised"."""
     sig = np.asarray(params.sigmas())
     if params.sigma_unit == "arc_m":
-        return np.broadcast_to(sig[None, :], (int(rs.n.sum()), sig.size))
-    return np.repeat(rs.length_m, rs.n)[:, None] * sig[None, :]
+        return sig[None, :]
+    out: FloatArray = rs.length_m[rs.sseg][:, None] * sig[None, :]
+    return out
 
 
-def extrema_mask(kabs: FloatArray, rs: Resampled, params: CssParams) -> npt.NDArray[np.bool_]:
+def extrema_mask(kabs: FloatArray, rs: Resampled, params: CssParams, sig_arc: FloatArray) -> npt.NDArray[np.bool_]:
     """|kappa| extrema of every scale, (T, S) bool.
 
     The paper's rule: |k_i| > |k_{i-1}|, |k_{i+1}|, |k_{i-2}|, |k_{i+2}|; also
     sigma_arc |k_i| >= extremum_floor (a numerical floor for flat curvature) and at
     least max(2, end_margin_sigma * sigma) samples from either end of the segment.
+    ``sig_arc`` is :func:`sigma_arc`.
     """
     t, s = kabs.shape
-    c = kabs[2:-2]
     m = np.zeros((t, s), dtype=bool)
-    if t >= 5:
-        m[2:-2] = (c > kabs[1:-3]) & (c > kabs[3:-1]) & (c > kabs[:-4]) & (c > kabs[4:])
-    m &= kabs * sigma_arc(rs, params) >= params.extremum_floor
+    if t < 5:
+        return m
+    c = kabs[2:-2]
+    inner = (c > kabs[1:-3]) & (c > kabs[3:-1])
+    inner &= c > kabs[:-4]
+    inner &= c > kabs[4:]
+    m[2:-2] = inner
+    m &= kabs * sig_arc >= params.extremum_floor
     margin = np.maximum(2, np.ceil(params.end_margin_sigma * np.asarray(rs.sigma_samples)))
     edge = np.minimum(rs.local, rs.n[rs.sseg] - 1 - rs.local)
     m &= edge[:, None] >= margin[None, :]
@@ -222,8 +229,9 @@ def track(
     Tracks start at the top scale from the ``strong`` extrema; in "above_tr" mode also
     every strong extremum at a scale >= sigma_tr that no track from above reached.
     Going one scale finer, a track moves to the extremum within
-    ``track_gate_sigma * sigma`` (samples, coarser scale) of highest |kappa|, or stays.
-    Tracks that end on the same sample are merged (keeping the coarsest identification).
+    ``track_gate_sigma * sigma`` (samples, coarser scale) of highest |kappa| (first
+    one on ties), or stays. Tracks that end on the same sample are merged (keeping the
+    coarsest identification). The extrema are few, so this runs on Python lists.
     """
     n_s = ext.shape[1]
     sig = params.sigmas()
@@ -231,29 +239,40 @@ def track(
         j_tr = next(j for j in range(n_s) if sig[j] >= params.sigma_tr * (1 - 1e-9))
     else:
         j_tr = n_s - 1
-    top = n_s - 1
-    pos = np.flatnonzero(ext[:, top] & strong[:, top])
-    ident = np.full(pos.shape, top, dtype=np.intp)
-    for j in range(top - 1, -1, -1):
-        e = np.flatnonzero(ext[:, j])
-        claimed = np.zeros(e.shape, dtype=bool)
-        if pos.size and e.size:
-            gate = max(2.0, params.track_gate_sigma * sigma_samples[j + 1])
-            d = np.abs(pos[:, None] - e[None, :])
-            ok = (d <= gate) & (sample_seg[pos][:, None] == sample_seg[e][None, :])
-            score = np.where(ok, kabs[e, j][None, :], -1.0)
-            best = np.argmax(score, axis=1)
-            has = ok[np.arange(pos.size), best]
-            pos = np.where(has, e[best], pos)
-            claimed[best[has]] = True
-        if j >= j_tr and e.size:
-            new = e[~claimed & strong[e, j]]
-            if new.size:
-                pos = np.concatenate((pos, new))
-                ident = np.concatenate((ident, np.full(new.shape, j, dtype=np.intp)))
-    if pos.size == 0:
+    ej, ei = np.nonzero(ext.T)  # by scale, then position
+    if ei.size == 0:
         return []
-    order = np.lexsort((-ident, pos))
-    pos, ident = pos[order], ident[order]
-    first = np.concatenate(([True], pos[1:] != pos[:-1]))
-    return [Track(int(p), int(i)) for p, i in zip(pos[first], ident[first], strict=True)]
+    bounds = np.searchsorted(ej, np.arange(n_s + 1)).tolist()
+    pos_all = ei.tolist()
+    k_all = kabs[ei, ej].tolist()
+    st_all = strong[ei, ej].tolist()
+    seg_all = sample_seg[ei].tolist()
+    top = n_s - 1
+    lo, hi = bounds[top], bounds[top + 1]
+    tracks: list[list[int]] = [[pos_all[i], top, seg_all[i]] for i in range(lo, hi) if st_all[i]]
+    for j in range(top - 1, -1, -1):
+        lo, hi = bounds[j], bounds[j + 1]
+        if lo == hi:
+            continue
+        e = pos_all[lo:hi]
+        gate = max(2.0, params.track_gate_sigma * sigma_samples[j + 1])
+        claimed: set[int] = set()
+        for tr in tracks:
+            p = tr[0]
+            i = lo + bisect_left(e, p - gate)
+            best = -1
+            best_k = -1.0
+            while i < hi and pos_all[i] <= p + gate:
+                if seg_all[i] == tr[2] and k_all[i] > best_k:
+                    best, best_k = i, k_all[i]
+                i += 1
+            if best >= 0:
+                tr[0] = pos_all[best]
+                claimed.add(best)
+        if j >= j_tr:
+            tracks += [[pos_all[i], j, seg_all[i]] for i in range(lo, hi) if st_all[i] and i not in claimed]
+    best_ident: dict[int, int] = {}
+    for p, ident, _ in tracks:
+        if best_ident.get(p, -1) < ident:
+            best_ident[p] = ident
+    return [Track(p, i) for p, i in sorted(best_ident.items())]

@@ -39,11 +39,11 @@ class CssParams:
     #: samples per segment in "normalised" mode (s = 0, 1/(N-1), ..., 1).
     resample_n: int = 64
     #: kernel half-width in sigmas (truncation of the Gaussian).
-    kernel_half_width_sigma: float = 3.0
+    kernel_half_width_sigma: float = 4.0
     #: extrema closer than this many sigmas (of their scale) to a segment end are ignored.
-    end_margin_sigma: float = 2.0
+    end_margin_sigma: float = 1.0
     #: an identified extremum needs sigma_arc * |kappa| >= this (dimensionless).
-    min_kappa_sigma: float = 0.30
+    min_kappa_sigma: float = 0.40
     #: an extremum of the scale-space map needs sigma_arc * |kappa| >= this.
     extremum_floor: float = 1e-3
     #: tracking gate between adjacent scales, in sigmas of the coarser scale.

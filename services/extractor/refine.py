@@ -24,29 +24,6 @@ IntArray = npt.NDArray[np.intp]
 MIN_CORNER_ANGLE_RAD = math.radians(25.0)
 
 
-def _side_fit(
-    x: FloatArray, y: FloatArray, idx: IntArray, w: npt.NDArray[np.bool_]
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """TLS line per row of ``idx`` (P, K) using points where ``w``.
-
-    Returns (mx, my, dx, dy, count): a point on the line, its unit direction, points used.
-    """
-    wf = w.astype(np.float64)
-    cnt = wf.sum(axis=1)
-    den = np.maximum(cnt, 1.0)
-    px = x[idx] * wf
-    py = y[idx] * wf
-    mx = px.sum(axis=1) / den
-    my = py.sum(axis=1) / den
-    ex = (x[idx] - mx[:, None]) * wf
-    ey = (y[idx] - my[:, None]) * wf
-    sxx = (ex * ex).sum(axis=1)
-    syy = (ey * ey).sum(axis=1)
-    sxy = (ex * ey).sum(axis=1)
-    th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    return mx, my, np.cos(th), np.sin(th), cnt
-
-
 def refine_corners(
     x_m: FloatArray,
     y_m: FloatArray,
@@ -61,39 +38,55 @@ def refine_corners(
     """Corner positions (P,) by two-line intersection; falls back to (px, py).
 
     ``q_m`` is each point's global chord parameter (see ``css.chord_parameter``),
-    ``seg_start``/``seg_end`` the raw index range of its segment.
+    ``seg_start``/``seg_end`` the raw index range of its segment. Side A uses the raw
+    points before the nearest raw point c, side B those after it: at least the two
+    nearest, then up to ``corner_fit_max_points`` within ``corner_fit_arc_m`` of c.
+    Lines are total-least-squares fits from prefix sums (O(1) per side). The
+    intersection is kept if the lines meet at >= MIN_CORNER_ANGLE_RAD and it lies
+    within the chords next to c (plus 5 cm).
     """
     if q_m.size == 0:
         return px, py
-    j = np.searchsorted(cum_m, q_m)
-    j = np.clip(j, seg_start, seg_end - 1)
-    jl = np.clip(j - 1, seg_start, seg_end - 1)
+    m = x_m.size
+    j = np.minimum(np.maximum(np.searchsorted(cum_m, q_m), seg_start), seg_end - 1)
+    jl = np.maximum(j - 1, seg_start)
     c = np.where(np.abs(cum_m[jl] - q_m) < np.abs(cum_m[j] - q_m), jl, j)
     kmax = params.corner_fit_max_points
-    o = np.arange(1, kmax + 1)
-    ia = c[:, None] - o[None, :]
-    ib = c[:, None] + o[None, :]
-    wa = ia >= seg_start[:, None]
-    wb = ib < seg_end[:, None]
-    ia = np.clip(ia, 0, x_m.size - 1)
-    ib = np.clip(ib, 0, x_m.size - 1)
-    near = (o <= 2)[None, :]  # the two nearest raw points of a side are always used
-    wa &= near | (np.abs(cum_m[ia] - cum_m[c][:, None]) <= params.corner_fit_arc_m)
-    wb &= near | (np.abs(cum_m[ib] - cum_m[c][:, None]) <= params.corner_fit_arc_m)
-    ax, ay, adx, ady, na = _side_fit(x_m, y_m, ia, wa)
-    bx, by, bdx, bdy, nb = _side_fit(x_m, y_m, ib, wb)
+    cc = cum_m[c]
+    a_lo = np.searchsorted(cum_m, cc - params.corner_fit_arc_m, side="left")
+    b_hi = np.searchsorted(cum_m, cc + params.corner_fit_arc_m, side="right")
+    a_lo = np.maximum(np.maximum(np.minimum(a_lo, c - 2), c - kmax), seg_start)
+    b_hi = np.minimum(np.minimum(np.maximum(b_hi, c + 3), c + kmax + 1), seg_end)
+    lo = np.concatenate((a_lo, c + 1))
+    hi = np.concatenate((c, b_hi))
+    # prefix sums of the raw points, relative to a reference to keep precision
+    x0, y0 = x_m[c].mean(), y_m[c].mean()
+    dx, dy = x_m - x0, y_m - y0
+    pre = np.zeros((5, m + 1))
+    np.cumsum(np.vstack((dx, dy, dx * dx, dy * dy, dx * dy)), axis=1, out=pre[:, 1:])
+    sums = pre[:, hi] - pre[:, lo]  # (5, 2P)
+    cnt = (hi - lo).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mx, my = sums[0] / cnt, sums[1] / cnt
+        sxx = sums[2] / cnt - mx * mx
+        syy = sums[3] / cnt - my * my
+        sxy = sums[4] / cnt - mx * my
+    th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    ux, uy = np.cos(th), np.sin(th)
+    n_p = q_m.size
+    ax, ay, adx, ady = mx[:n_p], my[:n_p], ux[:n_p], uy[:n_p]
+    bx, by, bdx, bdy = mx[n_p:], my[n_p:], ux[n_p:], uy[n_p:]
     cross = adx * bdy - ady * bdx
     with np.errstate(divide="ignore", invalid="ignore"):
         t = ((bx - ax) * bdy - (by - ay) * bdx) / cross
-        cx = ax + t * adx
-        cy = ay + t * ady
-    # the true corner lies within the chords around the nearest raw point
-    cl = np.clip(c - 1, seg_start, seg_end - 1)
-    cr = np.clip(c + 1, seg_start, seg_end - 1)
-    reach = np.maximum(cum_m[c] - cum_m[cl], cum_m[cr] - cum_m[c]) + 0.05
+        cx = ax + t * adx + x0
+        cy = ay + t * ady + y0
+    cl = np.maximum(c - 1, seg_start)
+    cr = np.minimum(c + 1, seg_end - 1)
+    reach = np.maximum(cc - cum_m[cl], cum_m[cr] - cc) + 0.05
     dist = np.hypot(cx - x_m[c], cy - y_m[c])
-    ok = (na >= 2) & (nb >= 2) & (np.abs(cross) >= math.sin(MIN_CORNER_ANGLE_RAD))
-    ok &= np.isfinite(cx) & np.isfinite(cy) & (dist <= reach)
+    ok = (cnt[:n_p] >= 2) & (cnt[n_p:] >= 2) & (np.abs(cross) >= math.sin(MIN_CORNER_ANGLE_RAD))
+    ok &= dist <= reach  # False for NaN
     return np.where(ok, cx, px), np.where(ok, cy, py)
 
 
