@@ -44,7 +44,8 @@ def ranges_from_cm(range_cm: npt.NDArray[np.integer]) -> FloatArray:
 
 def bearings(n_beams: int = 361) -> FloatArray:
     """Beam j at j*pi/360 - pi/2 in the laser frame (x forward, y left)."""
-    return np.arange(n_beams) * (math.pi / 360.0) - math.pi / 2.0
+    out: FloatArray = np.arange(n_beams, dtype=np.float64) * (math.pi / 360.0) - math.pi / 2.0
+    return out
 
 
 def load_run(data_dir: Path, run: int) -> AcfrRun:
