@@ -96,9 +96,47 @@ def test_stale_steering_marks_odometry_invalid() -> None:
     ingest = CanIngest(PROFILE, hysteresis=Hysteresis(1, 1), steer_max_age_ns=50_000_000)
     packer = CanPacker()
     ingest.feed(*packer.encode_steering(2022), None, 0)
-    ok = ingest.feed(*packer.encode_wheel_encoder(1, 1), None, 40_000_000).messages[0]
-    late = ingest.feed(*packer.encode_wheel_encoder(2, 1), None, 60_000_000).messages[0]
+    # Steering frames stop: each encoder frame waits for its steering, then goes out
+    # with the latest one when the next encoder frame comes (or on flush).
+    assert ingest.feed(*packer.encode_wheel_encoder(1, 1), None, 40_000_000).messages == []
+    (ok,) = ingest.feed(*packer.encode_wheel_encoder(2, 1), None, 60_000_000).messages
+    (late,) = ingest.flush().messages
+    assert (ok.header.stamp_ns, late.header.stamp_ns) == (40_000_000, 60_000_000)
     assert ok.header.valid and not late.header.valid
+    assert ingest.flush().messages == []
+
+
+def test_encoder_first_order_pairs_with_the_same_sample() -> None:
+    """hw_sim (like the ute's logger) sends encoder then steering for each sample."""
+    speed, steer = _truth(200)
+    frames = list(_stream(CanPacker(), speed, steer))
+    swapped = []
+    for k in range(0, len(frames), 2):  # (steering, encoder) -> (encoder, steering)
+        st_f, enc_f = frames[k], frames[k + 1]
+        swapped += [(*enc_f[:2], enc_f[2], st_f[3]), (*st_f[:2], st_f[2], st_f[3] + 50_000)]
+    ingest = CanIngest(PROFILE)
+    odom, drops = _feed_all(ingest, swapped)
+    assert drops == {} and len(odom) == len(speed)
+    got_s = np.array([o.steer_rad for o in odom])
+    steer_q = PROFILE.steer_gain * PROFILE.steer_rad_per_count / 2
+    assert np.max(np.abs(got_s - steer)) <= steer_q + 1e-12  # not the previous sample's
+    assert [o.header.stamp_ns for o in odom] == [f[3] for f in swapped[::2]]
+
+
+def test_lost_steering_frame_uses_the_previous_one() -> None:
+    ingest = CanIngest(PROFILE, hysteresis=Hysteresis(1, 1))
+    packer = CanPacker()
+    out = []
+    for k in range(4):
+        t = k * PERIOD_NS
+        out += ingest.feed(*packer.encode_wheel_encoder(k, 1), None, t).messages
+        if k != 2:
+            out += ingest.feed(*packer.encode_steering(2000 + k), None, t + 1000).messages
+        else:
+            packer.pack("SteeringLvdt", {"steer_raw_counts": 0})  # lost on the bus
+    assert [o.steer_raw_counts for o in out] == [2000, 2001, 2001, 2003]
+    assert [o.header.stamp_ns for o in out] == [k * PERIOD_NS for k in range(4)]
+    assert ingest.lost_frames == 1 and ingest.drops["stale_counter"] == 0
 
 
 @pytest.mark.parametrize(
@@ -120,13 +158,11 @@ def test_bad_frames_are_counted_and_dropped(reason: str, corrupt) -> None:
     ]
     ingest = CanIngest(PROFILE)
     odom, drops = _feed_all(ingest, frames)
-    # A dropped encoder frame also breaks the counter sequence for the next good one
-    # except when the bad frame never reached the parser's counter check.
-    counter_drops = drops.pop("stale_counter", 0)
-    assert drops == {reason: len(bad)}
-    assert ingest.drops[reason] == len(bad)
-    assert counter_drops == len(bad)  # the frame after each lost one is a skip
-    assert len(odom) == len(speed) - 2 * len(bad)
+    # The frame after each dropped one shows a counter gap: it is used, and the gap is
+    # reported as one lost frame.
+    assert drops == {reason: len(bad), "lost_frames": len(bad)}
+    assert ingest.drops[reason] == len(bad) and ingest.lost_frames == len(bad)
+    assert len(odom) == len(speed) - len(bad)
     assert all(math.isfinite(o.wheel_speed_mps) for o in odom)
 
 
@@ -135,6 +171,7 @@ def test_repeated_counter_is_a_stale_counter_drop() -> None:
     packer = CanPacker()
     ingest.feed(*packer.encode_steering(2022), None, 0)
     ingest.feed(*packer.encode_wheel_encoder(1, 1), None, 1)
+    ingest.feed(*packer.encode_steering(2022), None, 2)
     r_good = ingest.feed(*packer.pack("WheelEncoder", {"encoder_ticks": 2, "speed_raw_counts": 1},
                                       counter=1), None, 2)
     r_repeat = ingest.feed(
@@ -201,7 +238,7 @@ def test_random_frames_never_raise(frames) -> None:
     # Interleave good frames so that odometry is also produced from mixed streams.
     for k, (arb_id, data, hw, rx) in enumerate(frames):
         r = ingest.feed(arb_id, data, hw, rx)
-        assert sum(r.drops.values()) + len(r.messages) <= 1
+        assert sum(r.drops.values()) + len(r.messages) <= 2  # a waiting sample + this one
         if k % 3 == 0:
             ingest.feed(*packer.encode_steering(k % 4096), hw, rx)
             for o in ingest.feed(*packer.encode_wheel_encoder(k, k), hw, rx).messages:

@@ -46,6 +46,7 @@ DEFAULTS: dict[str, Any] = {
         "valid_after": 3,
         "invalid_after": 2,
         "steer_max_age_s": 0.25,
+        "pair_window_s": 0.01,
         "silence_s": 1.0,
     },
     "laser": {
@@ -96,6 +97,8 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     for key in ("reconnect.initial_s", "reconnect.max_s", "can.steer_max_age_s"):
         if not float(cfg[key]) > 0:
             raise GatewayConfigError(f"gateway.{key}: must be > 0, got {cfg[key]}")
+    if not float(cfg["can.pair_window_s"]) >= 0:
+        raise GatewayConfigError(f"gateway.can.pair_window_s: must be >= 0, got {cfg['can.pair_window_s']}")
 
 
 def hw_timestamps_for(interface: str, mode: str) -> bool:
@@ -153,6 +156,7 @@ class Gateway:
                 dbc_path=Path(dbc) if dbc else None,
                 hysteresis=Hysteresis(int(cfg["can.valid_after"]), int(cfg["can.invalid_after"])),
                 steer_max_age_ns=int(float(cfg["can.steer_max_age_s"]) * 1e9),
+                pair_window_ns=int(float(cfg["can.pair_window_s"]) * 1e9),
                 source=source,
             )
             interface = str(cfg["can.interface"])
