@@ -228,3 +228,35 @@ def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
     for bad in ("nope", "map_query"):
         r = subprocess.run([*NATNAV, "echo", bad], cwd=REPO_ROOT, capture_output=True, timeout=30)
         assert r.returncode == 2 and bad.encode() in r.stderr
+
+
+def test_children_die_with_a_killed_launcher(endpoint: str) -> None:
+    launch = subprocess.Popen(
+        [*NATNAV, "launch", "test", "--connect", endpoint, "--for-seconds", "60",
+         "--status-period", "0"],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    pids: list[int] = []
+    try:
+        assert launch.stdout is not None
+        for line in launch.stdout:
+            if line.startswith("launch: started "):
+                pids.append(int(line.split("(pid ")[1].split(")")[0]))
+            if len(pids) == 3:
+                break
+        assert len(pids) == 3
+        launch.kill()
+        launch.wait(timeout=10)
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+        launch.communicate()
+
+    def gone(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rsplit(")", 1)[-1].split()[0] == "Z"
+        except FileNotFoundError:
+            return True
+
+    assert wait_for(lambda: all(gone(p) for p in pids), 10.0), "children outlived the launcher"

@@ -19,6 +19,8 @@ Ctrl-C kills at once.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import os
 import signal
 import socket
@@ -48,6 +50,16 @@ KILL_AFTER_S = 2.0
 ROUTER_READY_TIMEOUT_S = 10.0
 #: Main-loop poll period, s.
 POLL_S = 0.05
+
+
+#: prctl option: signal the child when its parent thread dies (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the launcher dies (Linux only)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def describe_exit(returncode: int) -> str:
@@ -111,8 +123,9 @@ class ServiceProcess:
     """One supervised service: its argv, environment, process and restart state."""
 
     def __init__(self, spec: ServiceSpec, argv: list[str], env: dict[str, str],
-                 log: IO[bytes] | None) -> None:
+                 log: IO[bytes] | None, die_with_parent: bool = False) -> None:
         self.spec = spec
+        self.die_with_parent = die_with_parent
         self.argv = argv
         self.env = env
         self.log = log
@@ -141,6 +154,7 @@ class ServiceProcess:
         self.popen = subprocess.Popen(
             self.argv, env=self.env, stdin=subprocess.DEVNULL, stdout=out,
             stderr=subprocess.STDOUT if out is not None else None, process_group=0,
+            preexec_fn=_die_with_parent if self.die_with_parent else None,
         )
         self.state = "running"
         self.started_at = now
@@ -175,6 +189,10 @@ class Launcher:
         out: stream for status and event lines (default ``sys.stderr``).
         extra_env: extra environment for every child.
         python: Python interpreter used for natnav subcommands.
+        die_with_parent: children get SIGTERM if the launcher dies without stopping
+            them (Linux ``PR_SET_PDEATHSIG``). Note it fires when the *thread* that
+            started them exits, so only use it when that thread lives as long as the
+            launcher (the CLI does).
     """
 
     def __init__(
@@ -187,8 +205,10 @@ class Launcher:
         out: IO[str] | None = None,
         extra_env: Mapping[str, str] | None = None,
         python: str = sys.executable,
+        die_with_parent: bool = False,
     ) -> None:
         self.profile = profile
+        self.die_with_parent = die_with_parent
         self.endpoint = endpoint or profile.endpoint
         self.vehicle_id = vehicle_id or profile.vehicle_id
         self.log_dir = Path(log_dir) if log_dir is not None else None
@@ -257,7 +277,8 @@ class Launcher:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             log = open(self.log_dir / f"{spec.name}.log", "ab")  # noqa: SIM115 - closed in stop()
             self._logs.append(log)
-        return ServiceProcess(spec, self.argv_for(spec), self.env_for(spec), log)
+        return ServiceProcess(spec, self.argv_for(spec), self.env_for(spec), log,
+                              die_with_parent=self.die_with_parent)
 
     # ---------------------------------------------------------------- lifecycle
     def __enter__(self) -> Launcher:
@@ -519,7 +540,7 @@ def cli(argv: list[str]) -> int:
         sys.stderr.write(f"natnav launch: {exc}\n")
         return 2
     launcher = Launcher(profile, endpoint=args.endpoint, vehicle_id=args.vehicle_id,
-                        log_dir=args.log_dir)
+                        log_dir=args.log_dir, die_with_parent=True)
     try:
         return launcher.run(args.duration_s, status_period_s=args.status_period_s)
     except RuntimeError as exc:
