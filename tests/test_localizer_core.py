@@ -91,11 +91,27 @@ def test_updates_correct_a_bad_pose_and_report_nis() -> None:
     assert e.status == "tracking"
 
 
+def test_implausible_odometry_is_rejected_and_counted() -> None:
+    loc = make(reorder_window_s=0.0, initial_pose=(0.0, 0.0, 0.0))
+    loc.handle(0, "odometry", odo(0, v=2.0))
+    flags = []
+    for t, v in ((25, float("nan")), (50, 40.0), (75, 9.0), (100, 2.1)):
+        flags.append(loc.handle(0, "odometry", odo(t, v=v))[-1].flags)
+    assert "odometry_nonfinite" in flags[0]
+    assert "odometry_out_of_range" in flags[1]
+    assert "odometry_spike" in flags[2]  # 2 -> 9 m/s in 75 ms
+    assert flags[3] == ()
+    assert loc.stats.odometry_rejected == 3 and loc.stats.resets == 0
+    e = loc.handle(0, "odometry", odo(125, v=2.1))[-1]
+    assert e.pose[0] == pytest.approx(0.125 * 2.0 + 0.0, abs=0.01)  # 2 m/s held throughout
+
+
 def test_divergence_guard_resets_and_flags() -> None:
     loc = make(reorder_window_s=0.0, initial_pose=(1.0, 2.0, 0.5))
     loc.handle(0, "odometry", odo(0, v=1.0))
-    loc.handle(0, "odometry", odo(25, v=float("nan")))
-    e = loc.handle(0, "odometry", odo(50, v=1.0))[-1]  # NaN speed was held for this step
+    loc.handle(0, "odometry", odo(25, v=1.0))
+    loc.filter.P[0, 0] = float("nan")  # numerical blow-up inside the filter
+    e = loc.handle(0, "odometry", odo(50, v=1.0))[-1]
     assert "diverged_reset" in e.flags
     assert loc.stats.resets == 1
     assert np.all(np.isfinite(e.pose)) and np.all(np.isfinite(e.cov))

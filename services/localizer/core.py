@@ -127,6 +127,9 @@ class LocalizerConfig:
         odometry_gap_s: an odometry interval longer than this is flagged.
         odometry_timeout_s: no odometry for this long means dead reckoning is stale.
         max_predict_s: a prediction step longer than this is clamped (and flagged).
+        max_speed_mps / max_steer_rad: odometry beyond these is rejected (held).
+        max_accel_mps2, speed_jump_tolerance_mps: a speed change larger than
+            ``max_accel * dt + tolerance`` since the last accepted sample is a spike.
         moving_speed_mps: the no-match timers run only while faster than this (a
             standing vehicle does not drift).
         tracking_timeout_s: no match for this long (moving) -> dead_reckoning.
@@ -148,6 +151,10 @@ class LocalizerConfig:
     odometry_gap_s: float = 0.1
     odometry_timeout_s: float = 0.5
     max_predict_s: float = 1.0
+    max_speed_mps: float = 20.0
+    max_steer_rad: float = 0.8
+    max_accel_mps2: float = 15.0
+    speed_jump_tolerance_mps: float = 0.5
     moving_speed_mps: float = 0.2
     tracking_timeout_s: float = 2.0
     lost_after_s: float = 15.0
@@ -173,6 +180,7 @@ class LocalizerStats:
     odometry_gaps: int = 0
     odometry_timeouts: int = 0
     clamped_predictions: int = 0
+    odometry_rejected: int = 0
     resets: int = 0
     set_poses: int = 0
 
@@ -224,6 +232,7 @@ class Localizer:
         self._last_odom_ns: int | None = None
         self._last_odom_arrival_ns: int | None = None
         self._u: tuple[float, float] = (0.0, 0.0)  # axle speed, steer held (ZOH)
+        self._last_accepted_odom: tuple[int, float] | None = None  # (stamp, speed)
         self._last_match_ns: int | None = None
         self._unmatched_motion_s = 0.0  # time moving since the last match
         self._start_ns: int | None = None
@@ -314,6 +323,12 @@ class Localizer:
                     self.stats.odometry_gaps += 1
                     flags.append("odometry_gap")
             self._last_odom_ns = stamp
+            bad = self._implausible(stamp, payload)
+            if bad:
+                self.stats.odometry_rejected += 1
+                flags.append(bad)
+                flags += self._guard()
+                return [self._estimate(stamp, "odometry", None, tuple(flags))]
             g = self.config.geometry
             v = (
                 g.axle_speed_mps(payload.speed_mps, payload.steer_rad)
@@ -329,6 +344,27 @@ class Localizer:
         corr = self._correct(stamp, payload)
         flags += self._guard()
         return [self._estimate(stamp, "update", corr, tuple(flags))]
+
+    def _implausible(self, stamp: int, odo: OdometryInput) -> str:
+        """Name of the check an odometry sample fails ("" when plausible).
+
+        Non-finite values, speeds or steering beyond the vehicle's limits, and speed
+        jumps beyond ``max_accel_mps2`` since the last accepted sample are rejected
+        (the previous controls are held).
+        """
+        c = self.config
+        v, g = odo.speed_mps, odo.steer_rad
+        if not (math.isfinite(v) and math.isfinite(g)):
+            return "odometry_nonfinite"
+        if abs(v) > c.max_speed_mps or abs(g) > c.max_steer_rad:
+            return "odometry_out_of_range"
+        if self._last_accepted_odom is not None:
+            t_prev, v_prev = self._last_accepted_odom
+            dt_s = max((stamp - t_prev) / NS_PER_S, 1e-3)
+            if abs(v - v_prev) > c.max_accel_mps2 * dt_s + c.speed_jump_tolerance_mps:
+                return "odometry_spike"
+        self._last_accepted_odom = (stamp, v)
+        return ""
 
     def _advance(self, stamp: int) -> list[str]:
         """Predict from the filter time to ``stamp`` with the held controls."""
