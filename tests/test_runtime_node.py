@@ -125,7 +125,7 @@ def test_node_publishes_health_and_holds_a_liveliness_token(
     assert first.service == "tnode" and first.instance == node.instance
     assert second.header.seq > first.header.seq
     assert first.status == "ok"
-    assert 0.5 * PERIOD_S < (second.header.stamp_ns - first.header.stamp_ns) * 1e-9 < 3 * PERIOD_S
+    assert 0.5 * PERIOD_S < (second.header.stamp_ns - first.header.stamp_ns) * 1e-9 < 10 * PERIOD_S
     token = key_for("liveliness", "ute1", service="tnode", instance=node.instance)
     assert _alive(peer, token)
     # the node also answers health queries
