@@ -75,6 +75,22 @@ def test_rectangle_nearest_face_and_backface_culling_agree() -> None:
     assert np.isinf(r1[~inside]).all()
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), heading=st.floats(-math.pi, math.pi))
+def test_windowed_scan_equals_every_ray_against_every_segment(seed: int, heading: float) -> None:
+    rng = np.random.default_rng(seed)
+    p1 = rng.uniform(-20, 20, (40, 2))
+    p2 = p1 + rng.uniform(-8, 8, (40, 2))
+    segs = np.hstack([p1, p2])
+    ang = heading + np.radians(np.linspace(-90, 90, 361))  # a laser scan: windowed path
+    fast, hit_fast = cast_rays(np.zeros(2), ang, segs, NO_CIRCLES, 50.0)
+    slow, hit_slow = zip(*(cast_rays(np.zeros(2), np.array([a]), segs, NO_CIRCLES, 50.0)
+                           for a in ang), strict=True)  # one ray at a time: dense path
+    np.testing.assert_allclose(fast, np.concatenate(slow), rtol=1e-12)
+    same = np.concatenate(hit_slow) == hit_fast
+    assert same.mean() > 0.99  # ties at shared endpoints may pick either segment
+
+
 def test_max_range_and_nearest_of_several() -> None:
     segs = np.array([[5.0, -1, 5.0, 1], [3.0, -1, 3.0, 1], [60.0, -9, 60.0, 9]])
     circles = np.array([[4.0, 0.0, 0.5]])
