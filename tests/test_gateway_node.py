@@ -243,6 +243,7 @@ def test_gateway_process_robustness_and_reconnection(
         can_port.close()
         laser_port.close()
     assert code == 0, err
+    assert "can link down" in err and "can link up again (reconnect 1)" in err, err
 
 
 def test_gateway_process_udp_laser(

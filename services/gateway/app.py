@@ -8,6 +8,7 @@ under a Zenoh :class:`~services.runtime.node.Node` (``node.py``) and in tests.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -30,6 +31,8 @@ from services.gateway.links import (
     UdpLink,
 )
 from services.runtime.health import ERROR_HOLD_PERIODS, HealthState
+
+log = logging.getLogger("natnav.gateway")
 
 #: Config keys of the gateway and their defaults (see deploy/gateway.example.toml).
 DEFAULTS: dict[str, Any] = {
@@ -149,6 +152,7 @@ class Gateway:
         self._laser_lock = threading.Lock()
         self._last_outage_ns = 0
         self._errors_seen: dict[str, tuple[int, int]] = {}
+        self._up_seen: dict[str, bool] = {}
 
         if cfg["can.enabled"]:
             self.can = CanIngest(
@@ -333,10 +337,30 @@ class Gateway:
         return []
 
     def _report_link_errors(self) -> None:
-        """Record each new link failure or callback error as the health's last error."""
+        """Record each new link failure or callback error as the health's last error, and
+        log each link going down or coming up."""
         for link in self.links:
             st = link.status
             seen = (st.failures, st.callback_errors)
             if seen != self._errors_seen.get(st.name, (0, 0)) and st.last_error:
                 self.health.error(f"{st.name}: {st.last_error}")
             self._errors_seen[st.name] = seen
+            was_up = self._up_seen.get(st.name)
+            if was_up is not None and was_up != st.up:
+                if st.up:
+                    log.info("%s link up again (reconnect %d)", st.name, st.reconnects)
+                else:
+                    log.warning("%s link down: %s (retrying with backoff)", st.name, st.last_error)
+            elif was_up is None and st.up:
+                log.info("%s link up: %s", st.name, self._describe(link))
+            self._up_seen[st.name] = st.up
+
+    @staticmethod
+    def _describe(link: Link) -> str:
+        if isinstance(link, CanLink):
+            return f"{link.interface} {link.channel}"
+        if isinstance(link, SerialLink):
+            return f"serial {link.port} @ {link.baud} baud"
+        if isinstance(link, UdpLink):
+            return f"udp {link.host}:{link.port}"
+        return link.status.name
