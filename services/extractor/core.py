@@ -120,7 +120,7 @@ def _css_points(
     params: CssParams,
     spaces: list[SegmentScaleSpace] | None,
 ) -> list[DominantPoint]:
-    rs = css.resample(segs.x_m, segs.y_m, segs.starts, segs.ends, curve, params)
+    rs = css.resample(segs.x_m, segs.y_m, segs.step_m, segs.starts, segs.ends, curve, params)
     if rs.n.size == 0:
         return []
     x1, y1, x2, y2 = css.derivatives(rs, params)

@@ -64,12 +64,13 @@ class Track:
     scale_idx: int
 
 
-def chord_parameter(x_m: FloatArray, y_m: FloatArray, starts: IntArray) -> FloatArray:
+def chord_parameter(step_m: FloatArray, starts: IntArray) -> FloatArray:
     """A2: cumulative chord length over all raw points (M,), segments joined by a fixed gap.
 
-    Within a segment, ``cum[i] - cum[start]`` is the paper's D_p s_i (metres).
+    ``step_m`` (M-1,) are the distances between consecutive points. Within a segment,
+    ``cum[i] - cum[start]`` is the paper's D_p s_i (metres).
     """
-    d = np.hypot(np.diff(x_m), np.diff(y_m))
+    d = step_m.copy()
     if starts.size > 1:
         d[starts[1:] - 1] = _SEG_GAP
     return np.concatenate(([0.0], np.cumsum(d)))
@@ -78,13 +79,14 @@ def chord_parameter(x_m: FloatArray, y_m: FloatArray, starts: IntArray) -> Float
 def resample(
     x_m: FloatArray,
     y_m: FloatArray,
+    step_m: FloatArray,
     starts: IntArray,
     ends: IntArray,
     chosen: IntArray,
     params: CssParams,
 ) -> Resampled:
     """Resample the chosen segments at equal arc length (linear on the raw polyline)."""
-    cum = chord_parameter(x_m, y_m, starts)
+    cum = chord_parameter(step_m, starts)
     c0 = cum[starts[chosen]]
     length = cum[ends[chosen] - 1] - c0
     sig = params.sigmas()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Literal
 
 from services.extractor.errors import ExtractorError
@@ -102,14 +103,19 @@ class CssParams:
 
     def sigmas(self) -> tuple[float, ...]:
         """The scales, fine to coarse, geometrically spaced (unit: ``sigma_unit``)."""
-        if self.n_scales == 1:
-            return (self.sigma_min,)
-        ratio = (self.sigma_max / self.sigma_min) ** (1.0 / (self.n_scales - 1))
-        return tuple(self.sigma_min * ratio**j for j in range(self.n_scales))
+        return _sigmas(self.sigma_min, self.sigma_max, self.n_scales)
 
     def with_(self, **changes: object) -> CssParams:
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)  # type: ignore[arg-type]
+
+
+@lru_cache(maxsize=64)
+def _sigmas(sigma_min: float, sigma_max: float, n_scales: int) -> tuple[float, ...]:
+    if n_scales == 1:
+        return (sigma_min,)
+    ratio = (sigma_max / sigma_min) ** (1.0 / (n_scales - 1))
+    return tuple(sigma_min * ratio**j for j in range(n_scales))
 
 
 #: Parameters with the paper's normalised path length as the unit of sigma.

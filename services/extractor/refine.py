@@ -60,7 +60,7 @@ def refine_corners(
     lo = np.concatenate((a_lo, c + 1))
     hi = np.concatenate((c, b_hi))
     # prefix sums of the raw points, relative to a reference to keep precision
-    x0, y0 = x_m[c].mean(), y_m[c].mean()
+    x0, y0 = float(x_m[c[0]]), float(y_m[c[0]])
     dx, dy = x_m - x0, y_m - y0
     pre = np.zeros((5, m + 1))
     np.cumsum(np.vstack((dx, dy, dx * dx, dy * dy, dx * dy)), axis=1, out=pre[:, 1:])

@@ -29,6 +29,8 @@ class Segments:
     beam: IntArray
     starts: IntArray
     ends: IntArray
+    #: (M-1,) distance between consecutive valid points (m)
+    step_m: FloatArray
     #: per segment: True if no closer surface borders it (both neighbour beams invalid
     #: or farther than the segment's nearest point).
     isolated: npt.NDArray[np.bool_]
@@ -77,16 +79,18 @@ def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams
     m = beam.size
     if m == 0:
         empty = np.zeros(0, dtype=np.intp)
-        return Segments(x, y, r, b, beam, empty, empty, np.zeros(0, dtype=bool))
+        return Segments(x, y, r, b, beam, empty, empty, np.zeros(0), np.zeros(0, dtype=bool))
     gap = np.diff(beam) - 1
-    step = np.hypot(np.diff(x), np.diff(y))
+    dx = x[1:] - x[:-1]
+    dy = y[1:] - y[:-1]
+    step = np.sqrt(dx * dx + dy * dy)
     thresh = params.seg_abs_m + params.seg_rel * np.minimum(r[1:], r[:-1])
     brk = (gap > params.max_gap_beams) | (step > thresh)
     cut = np.flatnonzero(brk) + 1
     starts = np.concatenate(([0], cut)).astype(np.intp)
     ends = np.concatenate((cut, [m])).astype(np.intp)
     isolated = _isolation(ranges_m, ok, beam, r, starts, ends)
-    return Segments(x, y, r, b, beam, starts, ends, isolated)
+    return Segments(x, y, r, b, beam, starts, ends, step, isolated)
 
 
 def _isolation(
@@ -103,15 +107,9 @@ def _isolation(
     right = beam[ends - 1] + 1
     has_l = left >= 0
     has_r = right < n
-    lc = np.clip(left, 0, n - 1)
-    rc = np.clip(right, 0, n - 1)
+    lc = np.maximum(left, 0)
+    rc = np.minimum(right, n - 1)
     free_l = has_l & (~ok[lc] | (ranges_m[lc] > seg_min))
     free_r = has_r & (~ok[rc] | (ranges_m[rc] > seg_min))
     with np.errstate(invalid="ignore"):
         return np.asarray(free_l & free_r, dtype=bool)
-
-
-def require_1d(name: str, arr: FloatArray, size: int) -> None:
-    """Raise :class:`ExtractorError` unless ``arr`` has shape (size,)."""
-    if arr.shape != (size,):
-        raise ExtractorError(f"{name} must have shape ({size},), got {arr.shape}")

@@ -30,9 +30,9 @@ def rectangle(cx: float, cy: float, length_m: float, width_m: float, yaw_rad: fl
     return np.hstack([pts, np.roll(pts, -1, axis=0)])
 
 
-def car_park(n_cars: int = 6, seed: int = 0) -> World:
-    """A typical scene: a row of parked cars (4.5 x 1.8 m) either side of a lane, a
-    back wall and two poles, in the frame of a laser at the origin looking along +x."""
+def car_park(n_cars: int = 6, seed: int = 0, back_wall: bool = False) -> World:
+    """A typical scene: parked cars (4.5 x 1.8 m) either side of a lane and two poles
+    (optionally a 24 m back wall at 18 m), for a laser at the origin looking along +x."""
     rng = np.random.default_rng(seed)
     walls = []
     for i in range(n_cars):
@@ -40,8 +40,9 @@ def car_park(n_cars: int = 6, seed: int = 0) -> World:
         x = 4.0 + 2.6 * (i // 2) * 1.0 + rng.uniform(-0.2, 0.2)
         y = side * (4.5 + rng.uniform(-0.3, 0.3))
         walls.append(rectangle(x, y, 1.8, 4.5, rng.uniform(-0.15, 0.15)))
-    walls.append(np.array([[18.0, -12.0, 18.0, 12.0]]))
-    circles = np.array([[9.0, 1.8, 0.08], [13.0, -2.2, 0.08]])
+    if back_wall:
+        walls.append(np.array([[18.0, -12.0, 18.0, 12.0]]))
+    circles = np.array([[9.5, 1.2, 0.08], [13.0, -2.2, 0.08]])
     return World(np.vstack(walls), circles)
 
 
