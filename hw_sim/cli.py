@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-rate", type=float, default=None, choices=LMS_SCAN_RATES_HZ,
                    help="override the LMS scan rate, Hz")
     p.add_argument("--offline", action="store_true", help="write the whole run to -o and exit")
+    p.add_argument("--check", action="store_true",
+                   help="check the scenario (clearance, corners in view) and exit")
     p.add_argument("-o", "--output", default=None, help="NPZ file for --offline")
     p.add_argument("--can", default="slcan",
                    help="slcan | socketcan[:IFACE] | virtual[:CHANNEL] | none (default slcan)")
@@ -86,6 +88,19 @@ def _load_run(args: argparse.Namespace) -> Run:
     return simulate(_scenario(args))
 
 
+def _check(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from hw_sim.checks import min_clearance_m, visible_corners
+
+    sc = _scenario(args)
+    vis = visible_corners(sc, simulate(sc))
+    clearance = min_clearance_m(sc, np.arange(0.0, sc.duration_s, 0.25))
+    _say(f"check {sc.name}: clearance {clearance:.2f} m, car corners in view (30 m) min "
+         f"{vis.min()} median {np.median(vis):.0f} over {len(vis)} scans")
+    return 0 if clearance > 0.0 and vis.min() > 0 else 1
+
+
 def _say(text: str) -> None:
     print(f"hw_sim: {text}", flush=True)
 
@@ -95,6 +110,8 @@ def cli(argv: Sequence[str]) -> int:
     args = _parser().parse_args(list(argv))
     try:
         clock = ClockMode.parse(args.clock)
+        if args.check:
+            return _check(args)
         run = _load_run(args)
         if args.offline:
             if not args.output:

@@ -19,7 +19,7 @@ import numpy as np
 
 from hw_sim.errors import ScenarioError
 from hw_sim.vehicle import DriveProfile
-from hw_sim.world import Mover, World, car_row, rectangle_corners
+from hw_sim.world import Mover, World, car_row
 
 #: Folder of the shipped scenarios.
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -415,45 +415,3 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError("<toml>", f"not valid TOML: {e}", str(p)) from e
     return scenario_from_dict(doc, str(p))
-
-
-def min_clearance_m(scenario: Scenario, t_s: np.ndarray, body_length_m: float = 4.9,
-                    body_width_m: float = 1.9, rear_overhang_m: float = 0.9) -> float:
-    """Smallest distance from the vehicle body's corners to a parked car or pole, m.
-
-    A scenario check (no collision along the drive); negative means overlap. The body
-    is a rectangle from ``rear_overhang_m`` behind the rear axle, ``body_length_m`` long.
-    """
-    from hw_sim.vehicle import VehicleGeometry, integrate
-
-    tr = integrate(scenario.drive, VehicleGeometry(), scenario.start_laser_pose)
-    rear = tr.rear_at(t_s)
-    best = math.inf
-    cars = scenario.world.car_corners()
-    centres = cars.mean(axis=1)
-    discs = np.vstack([scenario.world.poles, scenario.world.trees]).reshape(-1, 3)
-    near_m = body_length_m + 6.0  # objects farther than this cannot be the closest
-    for x, y, phi in rear:
-        cx = x + (0.5 * body_length_m - rear_overhang_m) * math.cos(phi)
-        cy = y + (0.5 * body_length_m - rear_overhang_m) * math.sin(phi)
-        body = rectangle_corners(cx, cy, phi, body_length_m, body_width_m)
-        for k in np.flatnonzero(np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < near_m):
-            best = min(best, _poly_distance(body, cars[k]))
-        for px, py, r in discs[np.hypot(discs[:, 0] - cx, discs[:, 1] - cy) < near_m]:
-            best = min(best, _point_poly_distance(np.array([px, py]), body) - r)
-    return best
-
-
-def _point_poly_distance(p: np.ndarray, poly: np.ndarray) -> float:
-    a = poly
-    b = np.roll(poly, -1, axis=0)
-    e = b - a
-    u = np.clip(np.einsum("ij,ij->i", p - a, e) / np.einsum("ij,ij->i", e, e), 0, 1)
-    d = np.hypot(*(a + u[:, None] * e - p).T).min()
-    # inside test (convex CCW polygon): all cross products positive
-    inside = np.all(e[:, 0] * (p[1] - a[:, 1]) - e[:, 1] * (p[0] - a[:, 0]) > 0)
-    return -float(d) if inside else float(d)
-
-
-def _poly_distance(p: np.ndarray, q: np.ndarray) -> float:
-    return min(min(_point_poly_distance(v, q) for v in p), min(_point_poly_distance(v, p) for v in q))

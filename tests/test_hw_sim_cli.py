@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 import serial
 
 from hw_sim.cli import cli
@@ -29,13 +30,21 @@ def test_offline_writes_a_loadable_run(tmp_path: Path) -> None:
     assert run.scan_pose.shape == (151, 3) and len(run.corners_xy) > 100
 
 
-def test_bad_inputs_exit_2_naming_the_problem(tmp_path: Path, capsys: object) -> None:
+def test_check_reports_clearance_and_corners(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli(["--check", "--scenario", "paper_trial", "--duration", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "clearance" in out and "corners in view" in out
+
+
+def test_bad_inputs_exit_2_naming_the_problem(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     bad = tmp_path / "bad.toml"
     text = (REPO_ROOT / "hw_sim/scenarios/paper_trial.toml").read_text(encoding="utf-8")
     bad.write_text(text.replace("rate_hz = 5.0\nmax_range_m", "rate_hz = 12.0\nmax_range_m"),
                    encoding="utf-8")
     assert cli(["--offline", "-o", str(tmp_path / "x.npz"), "--scenario", str(bad)]) == 2
-    err = capsys.readouterr().err  # type: ignore[attr-defined]
+    err = capsys.readouterr().err
     assert "laser.rate_hz" in err
     assert cli(["--clock", "slow", "--offline", "-o", "x.npz"]) == 2
     assert cli(["--offline"]) == 2

@@ -11,15 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hw_sim.checks import min_clearance_m, visible_corners
 from hw_sim.errors import ScenarioError
 from hw_sim.raycast import cast_rays
-from hw_sim.scenario import (
-    LaserSpec,
-    SteeringSpec,
-    load_scenario,
-    min_clearance_m,
-    scenario_from_dict,
-)
+from hw_sim.scenario import LaserSpec, SteeringSpec, load_scenario, scenario_from_dict
 from hw_sim.sensors import laser_scan, steer_from_counts, steering_counts, words_to_ranges
 from hw_sim.sim import Run, simulate
 from hw_sim.vehicle import DriveProfile, VehicleGeometry, integrate
@@ -192,17 +187,8 @@ def test_shipped_scenarios_are_collision_free_and_rich_in_corners() -> None:
     for name in ("paper_trial", "figure_eight"):
         sc = load_scenario(name)
         assert min_clearance_m(sc, np.arange(0.0, sc.duration_s, 0.5)) > 0.8, name
-        run = simulate(sc)
-        geo = sc.world.static_geometry
-        for k in range(0, len(run.scan_t_s), 5):
-            x, y, phi = run.scan_pose[k]
-            d = run.corners_xy - [x, y]
-            r = np.hypot(d[:, 0], d[:, 1])
-            b = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - phi)))
-            idx = np.flatnonzero((r < 30.0) & (np.abs(b) < np.pi / 2))
-            rr, _ = cast_rays(np.array([x, y]), b[idx] + phi, geo.segments, geo.circles, 50.0)
-            visible = int((rr >= r[idx] - 0.05).sum())
-            assert visible >= 8, (name, run.scan_t_s[k], visible)
+        vis = visible_corners(sc, simulate(sc))
+        assert vis.min() >= 8, (name, int(vis.argmin()), int(vis.min()))
 
 
 def test_paper_trial_matches_the_paper() -> None:

@@ -1,0 +1,74 @@
+"""Scenario sanity checks: no collision along the drive, enough landmarks in view.
+
+Pure geometry on a scenario and its simulated run; used by the tests and handy when
+writing a new scenario (``natnav sim --check --scenario FILE`` prints both figures).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hw_sim.raycast import cast_rays
+from hw_sim.scenario import Scenario
+from hw_sim.sim import Run, trajectory
+from hw_sim.world import rectangle_corners
+
+#: Body of the ute for the clearance check: length, width, rear overhang behind the rear axle, m.
+BODY_LENGTH_M = 4.9
+BODY_WIDTH_M = 1.9
+REAR_OVERHANG_M = 0.9
+
+
+def _point_poly_distance(p: np.ndarray, poly: np.ndarray) -> float:
+    """Distance from point ``p`` (2,) to convex CCW polygon (K, 2); negative inside."""
+    a = poly
+    e = np.roll(poly, -1, axis=0) - a
+    u = np.clip(np.einsum("ij,ij->i", p - a, e) / np.einsum("ij,ij->i", e, e), 0, 1)
+    d = float(np.hypot(*(a + u[:, None] * e - p).T).min())
+    inside = bool(np.all(e[:, 0] * (p[1] - a[:, 1]) - e[:, 1] * (p[0] - a[:, 0]) > 0))
+    return -d if inside else d
+
+
+def _poly_distance(p: np.ndarray, q: np.ndarray) -> float:
+    """Corner-based distance between two convex polygons (negative when they overlap)."""
+    return min(min(_point_poly_distance(v, q) for v in p), min(_point_poly_distance(v, p) for v in q))
+
+
+def min_clearance_m(scenario: Scenario, t_s: np.ndarray) -> float:
+    """Smallest distance from the vehicle body to a parked car, pole or tree at times ``t_s``, m.
+
+    Negative means the drive goes through an object (a broken scenario).
+    """
+    rear = trajectory(scenario).rear_at(t_s)
+    cars = scenario.world.car_corners()
+    centres = cars.mean(axis=1) if len(cars) else np.zeros((0, 2))
+    discs = np.vstack([scenario.world.poles, scenario.world.trees]).reshape(-1, 3)
+    near_m = BODY_LENGTH_M + 6.0  # objects farther than this cannot be the closest
+    best = math.inf
+    for x, y, phi in rear:
+        off = 0.5 * BODY_LENGTH_M - REAR_OVERHANG_M
+        cx, cy = x + off * math.cos(phi), y + off * math.sin(phi)
+        body = rectangle_corners(cx, cy, phi, BODY_LENGTH_M, BODY_WIDTH_M)
+        for k in np.flatnonzero(np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < near_m):
+            best = min(best, _poly_distance(body, cars[k]))
+        for px, py, r in discs[np.hypot(discs[:, 0] - cx, discs[:, 1] - cy) < near_m]:
+            best = min(best, _point_poly_distance(np.array([px, py]), body) - r)
+    return best
+
+
+def visible_corners(scenario: Scenario, run: Run, max_range_m: float = 30.0) -> np.ndarray:
+    """(K,) number of parked-car corners in line of sight of each scan, within
+    ``max_range_m`` and the laser's 180 degree field of view (static world only)."""
+    geo = scenario.world.static_geometry
+    out = np.zeros(len(run.scan_t_s), dtype=np.int64)
+    for k, (x, y, phi) in enumerate(run.scan_pose):
+        d = run.corners_xy - [x, y]
+        r = np.hypot(d[:, 0], d[:, 1])
+        b = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - phi)))
+        idx = np.flatnonzero((r < max_range_m) & (np.abs(b) <= np.pi / 2))
+        if len(idx):
+            rr, _ = cast_rays(np.array([x, y]), b[idx] + phi, geo.segments, geo.circles, 50.0)
+            out[k] = int((rr >= r[idx] - 0.05).sum())
+    return out
