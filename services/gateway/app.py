@@ -153,6 +153,7 @@ class Gateway:
         self._last_outage_ns = 0
         self._errors_seen: dict[str, tuple[int, int]] = {}
         self._up_seen: dict[str, bool] = {}
+        self._silent_seen: dict[str, bool] = {}
 
         if cfg["can.enabled"]:
             self.can = CanIngest(
@@ -332,7 +333,14 @@ class Gateway:
         self.health.metric(f"{name}_silent_s", silent if silent != float("inf") else float("nan"))
         if not st.up:
             return [f"{name} link down: {st.last_error}"]
-        if silence_s > 0 and silent > silence_s:
+        quiet = silence_s > 0 and silent > silence_s
+        if quiet != self._silent_seen.get(name, False):
+            if quiet:
+                log.warning("%s link open but silent for %.1f s", name, silent)
+            else:
+                log.info("%s data flowing again", name)
+            self._silent_seen[name] = quiet
+        if quiet:
             return [f"{name}: no data for {silent:.1f} s"]
         return []
 
