@@ -18,6 +18,7 @@ from services.recorder.metrics import (
     Truth,
     align,
     format_table,
+    innovations,
     nees_band,
     summarize,
     wrap_rad,
@@ -108,6 +109,36 @@ def test_landmarks_to_world_uses_the_pose_at_the_scan() -> None:
     assert w[0] == pytest.approx([0.5, 3.0])  # 0.5 m to the left = west
 
 
+def test_innovations_from_the_prior_pose_match_the_map() -> None:
+    map_xy = np.array([[10.0, 0.0], [0.0, 20.0], [-15.0, -15.0]])
+    t_scan = 5_000_000_000
+    prior = np.array([1.0, 2.0, 0.3])
+    # The track: the prior (a prediction) just before and an updated pose AT the scan
+    # stamp that must not be used; zero pose covariance so S = R.
+    tr = Track(np.array([t_scan - 25_000_000, t_scan, t_scan], np.int64),
+               np.array([prior, prior, prior + [5.0, 5.0, 0.5]]), np.zeros((3, 3, 3)),
+               np.array(["tracking"] * 3, dtype=object), np.array([False, False, True]),
+               np.full(3, np.nan), np.zeros(3, np.int64))
+    d = map_xy - prior[:2]
+    rng = np.hypot(d[:, 0], d[:, 1])
+    brg = wrap_rad(np.arctan2(d[:, 1], d[:, 0]) - prior[2])
+    obs_r = np.append(rng + np.array([0.10, -0.05, 0.0]), 7.0)  # + a point matching nothing
+    obs_b = np.append(brg + np.array([0.0, 0.01, -0.02]), 0.0)
+    s_m = 0.2
+    cov = np.tile(np.eye(2) * s_m**2, (4, 1, 1))
+    inn = innovations(tr, np.array([t_scan]), [(obs_r, obs_b, cov)], map_xy)
+    assert len(inn) == 3  # the stray point is gated out
+    assert inn.innov[:, 0] == pytest.approx([0.10, -0.05, 0.0], abs=1e-9)
+    assert inn.innov[:, 1] == pytest.approx([0.0, 0.01, -0.02], abs=1e-9)
+    # Isotropic R: range std s, bearing std s / r.
+    assert inn.std[:, 0] == pytest.approx([s_m] * 3)
+    assert inn.std[:, 1] == pytest.approx(s_m / obs_r[:3])
+    m = summarize(tr, align(tr, _truth(np.zeros(0), np.zeros((0, 2)), np.zeros(0))), inn)
+    assert m.values["innovations"] == 3 and m.values["innov_within_2sigma_range"] == 1.0
+    # No map: nothing to match.
+    assert len(innovations(tr, np.array([t_scan]), [(obs_r, obs_b, cov)], np.zeros((0, 2)))) == 0
+
+
 def _recording(path: Path, n: int = 80) -> None:
     w = RecordingWriter(path)
     cov = np.diag([0.04, 0.04, 0.001])
@@ -135,8 +166,9 @@ def test_report_cli_writes_table_and_figures(tmp_path: Path, capsys: pytest.Capt
     printed = capsys.readouterr().out
     assert "| rms_pos_m |" in printed
     names = {p.name for p in out.iterdir()}
-    assert names == {"metrics.md", "metrics.json", "path.png", "errors.png", "innovations.png"}
-    for png in ("path.png", "errors.png", "innovations.png"):
+    assert names == {"metrics.md", "metrics.json", "path.png", "heading.png", "errors.png",
+                     "innovations.png"}
+    for png in ("path.png", "heading.png", "errors.png", "innovations.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert (out / png).stat().st_size > 10_000
     values = json.loads((out / "metrics.json").read_text())

@@ -4,10 +4,14 @@
   landmarks observed along the way (world frame, x east / y north, m).
 - :func:`errors_figure`: x, y and heading errors against time with the filter's
   +-2 sigma bounds.
-- :func:`innovations_figure`: NIS of each update against its chi-square 95 % bound
-  (2 degrees of freedom per matched landmark), and landmarks matched per update.
+- :func:`heading_figure`: estimated heading and ground truth against time (the
+  paper's Fig. 9(b)).
+- :func:`innovations_figure`: range and bearing innovations of the matched
+  landmarks with their 1 and 2 sigma bounds (the paper's Fig. 10(b)), the NIS of
+  each update against its chi-square 95 % bound (2 degrees of freedom per matched
+  landmark), and landmarks matched per update.
 
-Each returns a ``Figure``; :func:`write_figures` saves all three as PNG files.
+Each returns a ``Figure``; :func:`write_figures` saves them as PNG files.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from scipy.stats import chi2  # noqa: E402
 
-from services.recorder.metrics import Errors, Track, Truth  # noqa: E402
+from services.recorder.metrics import Errors, Innovations, Track, Truth  # noqa: E402
 
 #: Probability of the NIS bound drawn.
 NIS_BOUND_P = 0.95
@@ -94,28 +98,63 @@ def errors_figure(errors: Errors, title: str = "Errors with 2-sigma bounds") -> 
     return fig
 
 
-def innovations_figure(track: Track, title: str = "Innovations (NIS)") -> Figure:
-    """NIS of each update with its chi-square bound, and landmarks matched per update."""
-    fig, (ax, bx) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+def heading_figure(track: Track, truth: Truth, title: str = "Heading") -> Figure:
+    """Estimated heading (line) and ground-truth heading (dots), deg, against time."""
+    fig, ax = plt.subplots(figsize=(9, 4))
+    t0 = _t0(track.stamp_ns, truth.stamp_ns)
+    if len(track):
+        ax.plot((track.stamp_ns - t0) / 1e9, np.degrees(np.unwrap(track.pose[:, 2])), "-",
+                lw=1.2, c="tab:blue", label="estimate")
+    ok = np.isfinite(truth.phi_rad) if len(truth) else np.zeros(0, bool)
+    if ok.any():
+        ax.plot((truth.stamp_ns[ok] - t0) / 1e9, np.degrees(np.unwrap(truth.phi_rad[ok])), ".",
+                ms=3, c="tab:green", label="ground truth")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("heading [deg]")
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def innovations_figure(track: Track, innov: Innovations | None = None,
+                       title: str = "Innovations") -> Figure:
+    """Range / bearing innovations with 1 and 2 sigma bounds; NIS; landmarks matched."""
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    t0 = _t0(track.stamp_ns, innov.stamp_ns if innov is not None else np.zeros(0))
+    if innov is not None and len(innov):
+        ti = (innov.stamp_ns.astype(np.float64) - t0) / 1e9
+        order = np.argsort(ti, kind="stable")
+        for k, (ax, scale, label) in enumerate(zip(
+                axes[:2], (1.0, 180.0 / np.pi), ("range innovation [m]", "bearing innovation [deg]"),
+                strict=True)):
+            s = innov.std[order, k] * scale
+            ax.plot(ti[order], innov.innov[order, k] * scale, ".", ms=3, c="k", label="innovation")
+            for m, style in ((1, ":"), (2, "--")):
+                ax.plot(ti[order], m * s, style, lw=0.8, c="tab:red", label=f"+-{m} sigma")
+                ax.plot(ti[order], -m * s, style, lw=0.8, c="tab:red")
+            ax.set_ylabel(label)
     upd = track.updated & np.isfinite(track.nis) & (track.matched > 0) if len(track) else \
         np.zeros(0, bool)
-    t = (track.stamp_ns.astype(np.float64) - _t0(track.stamp_ns)) / 1e9
+    t = (track.stamp_ns.astype(np.float64) - t0) / 1e9
+    ax, bx = axes[2], axes[3]
     if upd.any():
         dof = 2 * track.matched[upd]
-        bound = chi2.ppf(NIS_BOUND_P, dof)
         ax.plot(t[upd], track.nis[upd], ".", ms=3, c="k", label="NIS")
-        ax.plot(t[upd], bound, "-", lw=0.8, c="tab:red",
+        ax.plot(t[upd], chi2.ppf(NIS_BOUND_P, dof), "-", lw=0.8, c="tab:red",
                 label=f"chi2 {NIS_BOUND_P:.0%} bound (2 dof / landmark)")
         ax.set_yscale("log")
         bx.plot(t[upd], track.matched[upd], ".", ms=3, c="tab:blue")
     ax.set_ylabel("NIS")
-    ax.grid(True, alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="upper right", fontsize=8)
     bx.set_ylabel("landmarks matched")
     bx.set_xlabel("time [s]")
-    bx.grid(True, alpha=0.3)
-    ax.set_title(title)
+    for a in axes:
+        a.grid(True, alpha=0.3)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title)
     fig.tight_layout()
     return fig
 
@@ -127,14 +166,16 @@ def write_figures(
     errors: Errors,
     map_xy_m: np.ndarray | None = None,
     observed_xy_m: np.ndarray | None = None,
+    innov: Innovations | None = None,
     dpi: int = 120,
 ) -> list[Path]:
-    """Save ``path.png``, ``errors.png`` and ``innovations.png`` in ``out_dir``."""
+    """Save ``path.png``, ``heading.png``, ``errors.png`` and ``innovations.png``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     figs = {
         "path.png": path_figure(track, truth, map_xy_m, observed_xy_m),
+        "heading.png": heading_figure(track, truth),
         "errors.png": errors_figure(errors),
-        "innovations.png": innovations_figure(track),
+        "innovations.png": innovations_figure(track, innov),
     }
     paths = []
     for name, fig in figs.items():

@@ -126,6 +126,101 @@ def align(track: Track, truth: Truth) -> Errors:
     return Errors(truth.stamp_ns[inside], err, sigma, nees_pos, nees_pose)
 
 
+@dataclass(frozen=True)
+class Innovations:
+    """Range and bearing innovations of the landmarks matched to the map, J samples.
+
+    Attributes:
+        stamp_ns: (J,) scan stamps. innov: (J, 2) observed minus predicted range (m)
+        and bearing (rad, wrapped). std: (J, 2) sqrt of the diagonal of the innovation
+        covariance S = H P H^T + H_m P_m H_m^T + R.
+    """
+
+    stamp_ns: np.ndarray
+    innov: np.ndarray
+    std: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.stamp_ns)
+
+
+def _prior_index(track: Track, t_ns: int) -> int:
+    """Index of the last pose at or before ``t_ns`` that is not the result of an update
+    at ``t_ns`` itself (the prior of that scan's update); -1 if none."""
+    i = int(np.searchsorted(track.stamp_ns, t_ns, side="right")) - 1
+    while i >= 0 and track.stamp_ns[i] == t_ns and track.updated[i]:
+        i -= 1
+    return i
+
+
+def innovations(
+    track: Track,
+    scan_stamp_ns: np.ndarray,
+    scan_obs: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    map_xy_m: np.ndarray,
+    map_cov: np.ndarray | None = None,
+    gate_probability: float = 0.99,
+) -> Innovations:
+    """Innovations of each scan's landmarks against the map, from the prior pose.
+
+    Recomputes what the localizer's update saw (the wire carries only its NIS): for
+    each scan, the estimate just before it (see :func:`_prior_index`) predicts the
+    range and bearing of every map landmark (the paper's Eq. 3, laser point pose);
+    each observation is matched to the landmark of smallest Mahalanobis distance if
+    that distance passes the chi-square (2 dof) ``gate_probability`` gate.
+
+    Args:
+        track: the estimate.
+        scan_stamp_ns: (S,) stamp of each scan.
+        scan_obs: per scan, ``(range_m (M,), bearing_rad (M,), cov_xy (M, 2, 2))`` in
+            the laser frame.
+        map_xy_m: (L, 2) map landmarks, world frame, m. map_cov: (L, 2, 2) or None (0).
+        gate_probability: association gate.
+    """
+    gate = float(chi2.ppf(gate_probability, 2))
+    stamps: list[int] = []
+    nus: list[np.ndarray] = []
+    stds: list[np.ndarray] = []
+    if len(track) == 0 or len(map_xy_m) == 0:
+        z = np.zeros((0, 2))
+        return Innovations(np.zeros(0, np.int64), z, z.copy())
+    pm_cov = np.zeros((len(map_xy_m), 2, 2)) if map_cov is None else np.asarray(map_cov, float)
+    for t, (rng, brg, cov_xy) in zip(scan_stamp_ns, scan_obs, strict=True):
+        i = _prior_index(track, int(t))
+        if i < 0 or len(rng) == 0:
+            continue
+        x, y, phi = track.pose[i]
+        P = track.cov[i]
+        dx = map_xy_m[:, 0] - x
+        dy = map_xy_m[:, 1] - y
+        q = dx * dx + dy * dy
+        r_hat = np.sqrt(q)
+        b_hat = wrap_rad(np.arctan2(dy, dx) - phi)
+        # H wrt (x, y, phi) and wrt the landmark (xm, ym), per map landmark: (L, 2, 3), (L, 2, 2).
+        H = np.zeros((len(q), 2, 3))
+        H[:, 0, 0], H[:, 0, 1] = -dx / r_hat, -dy / r_hat
+        H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+        Hm = -H[:, :, :2]
+        base = H @ P @ H.transpose(0, 2, 1) + Hm @ pm_cov @ Hm.transpose(0, 2, 1)
+        for r, b, c in zip(rng, brg, cov_xy, strict=True):
+            r, b = float(r), float(b)
+            lx, ly = r * math.cos(b), r * math.sin(b)
+            J = np.array([[lx / r, ly / r], [-ly / (r * r), lx / (r * r)]])
+            R = J @ np.asarray(c, float) @ J.T
+            S = base + R
+            nu = np.stack([r - r_hat, wrap_rad(b - b_hat)], axis=1)
+            d2 = np.einsum("li,lij,lj->l", nu, np.linalg.inv(S), nu)
+            k = int(np.argmin(d2))
+            if d2[k] <= gate:
+                stamps.append(int(t))
+                nus.append(nu[k])
+                stds.append(np.sqrt(np.diag(S[k])))
+    if not stamps:
+        z = np.zeros((0, 2))
+        return Innovations(np.zeros(0, np.int64), z, z.copy())
+    return Innovations(np.array(stamps, np.int64), np.array(nus), np.array(stds))
+
+
 def _share(mask: np.ndarray) -> float:
     return float(mask.mean()) if mask.size else float("nan")
 
@@ -152,12 +247,13 @@ class Metrics:
     units: dict[str, str] = field(default_factory=dict)
 
 
-def summarize(track: Track, errors: Errors) -> Metrics:
+def summarize(track: Track, errors: Errors, innov: Innovations | None = None) -> Metrics:
     """The metrics table of a track and its errors.
 
     Rows: position error (RMS, 95th percentile, max), heading error RMS, share within
     2 sigma per axis, mean NEES (position, pose) with their 95 % bands, mean NIS per
-    degree of freedom, time per status, updates and matched landmarks.
+    degree of freedom, time per status, updates and matched landmarks; with
+    ``innov``, the share of range and bearing innovations within 2 sigma.
     """
     v: dict[str, float] = {}
     u: dict[str, str] = {}
@@ -199,6 +295,12 @@ def summarize(track: Track, errors: Errors) -> Metrics:
     else:
         put("duration_s", 0.0, "s")
     put("poses", len(track))
+    if innov is not None:
+        put("innovations", len(innov))
+        put("innov_within_2sigma_range",
+            _share(np.abs(innov.innov[:, 0]) <= 2.0 * innov.std[:, 0]), "share")
+        put("innov_within_2sigma_bearing",
+            _share(np.abs(innov.innov[:, 1]) <= 2.0 * innov.std[:, 1]), "share")
     return Metrics(v, u)
 
 

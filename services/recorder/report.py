@@ -4,7 +4,7 @@ Reads the raw channels of a recording (finished or cut short), decodes the poses
 ground truth, landmarks and map, scores the poses against the truth with
 :mod:`services.recorder.metrics` and draws :mod:`services.recorder.figures`. Writes
 ``DIR/metrics.md`` (Markdown table), ``DIR/metrics.json`` and ``DIR/path.png``,
-``DIR/errors.png``, ``DIR/innovations.png``; prints the table.
+``DIR/heading.png``, ``DIR/errors.png``, ``DIR/innovations.png``; prints the table.
 
 :func:`extract` (recording -> arrays) is pure apart from decoding, and is what the
 demo calls on its own recording.
@@ -26,7 +26,15 @@ from protocol import messages as pm
 from protocol.errors import DecodeError
 from services.recorder import channels as ch
 from services.recorder.mcapio import RecordedMessage, read_recording
-from services.recorder.metrics import Metrics, Track, Truth, align, format_table, summarize
+from services.recorder.metrics import (
+    Metrics,
+    Track,
+    Truth,
+    align,
+    format_table,
+    innovations,
+    summarize,
+)
 
 
 @dataclass(frozen=True)
@@ -35,16 +43,22 @@ class RunData:
 
     Attributes:
         track: the localizer's poses. truth: the ground truth.
-        map_xy_m: (L, 2) landmarks of the last map update (empty if none).
+        map_xy_m: (L, 2) landmarks of the last map update (empty if none); map_cov:
+            (L, 2, 2) their covariances.
         observed_xy_m: (O, 2) landmark observations in the world frame, placed with
             the estimate interpolated at each scan's stamp.
+        scan_stamp_ns: (S,) stamps of the landmark messages; scan_obs: per message,
+            (range_m, bearing_rad, cov_xy) in the laser frame.
         undecodable: raw messages that did not decode.
     """
 
     track: Track
     truth: Truth
     map_xy_m: np.ndarray
+    map_cov: np.ndarray
     observed_xy_m: np.ndarray
+    scan_stamp_ns: np.ndarray
+    scan_obs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     undecodable: int
 
 
@@ -125,7 +139,14 @@ def extract(messages: Iterable[RecordedMessage]) -> RunData:
     track = _track(poses)
     map_xy = (np.stack([last_map.x_m, last_map.y_m], axis=1) if last_map is not None
               else np.zeros((0, 2)))
-    return RunData(track, _truth(fixes), map_xy, landmarks_to_world(track, scans), bad)
+    map_cov = last_map.cov_xy if last_map is not None else np.zeros((0, 2, 2))
+    scans.sort(key=lambda lm: lm.header.stamp_ns)
+    return RunData(
+        track, _truth(fixes), map_xy, map_cov, landmarks_to_world(track, scans),
+        np.array([lm.header.stamp_ns for lm in scans], dtype=np.int64),
+        [(lm.range_m.astype(float), lm.bearing_rad.astype(float), lm.cov_xy.astype(float))
+         for lm in scans],
+        bad)
 
 
 def write_report(recording: Path, out_dir: Path) -> tuple[Metrics, list[Path]]:
@@ -135,7 +156,9 @@ def write_report(recording: Path, out_dir: Path) -> tuple[Metrics, list[Path]]:
     rec = read_recording(recording)
     data = extract(rec.messages)
     errors = align(data.track, data.truth)
-    metrics = summarize(data.track, errors)
+    innov = innovations(data.track, data.scan_stamp_ns, data.scan_obs, data.map_xy_m,
+                        data.map_cov)
+    metrics = summarize(data.track, errors, innov)
     out_dir.mkdir(parents=True, exist_ok=True)
     table = format_table(metrics)
     header = (f"# natnav report: {recording.name}\n\n"
@@ -145,7 +168,7 @@ def write_report(recording: Path, out_dir: Path) -> tuple[Metrics, list[Path]]:
     (out_dir / "metrics.json").write_text(json.dumps(
         {k: (v if math.isfinite(v) else None) for k, v in metrics.values.items()}, indent=2))
     figs = write_figures(out_dir, data.track, data.truth, errors, data.map_xy_m,
-                         data.observed_xy_m)
+                         data.observed_xy_m, innov)
     return metrics, [out_dir / "metrics.md", out_dir / "metrics.json", *figs]
 
 
