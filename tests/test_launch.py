@@ -260,3 +260,16 @@ def test_children_die_with_a_killed_launcher(endpoint: str) -> None:
             return True
 
     assert wait_for(lambda: all(gone(p) for p in pids), 10.0), "children outlived the launcher"
+
+
+def test_cli_show_health_prints_every_service_alive(endpoint: str) -> None:
+    r = subprocess.run(
+        [*NATNAV, "launch", "test", "--connect", endpoint, "--for-seconds", "0.5",
+         "--show-health", "--status-period", "0"],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=90,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = {line.split()[0]: line.split() for line in r.stdout.splitlines()[1:] if line.strip()}
+    assert set(rows) == {"router", "hb_a", "hb_b"}, r.stdout
+    assert all(row[2] == "yes" and row[3] == "ok" for row in rows.values()), r.stdout
+    assert "every service is alive" in r.stderr

@@ -48,6 +48,8 @@ from services.runtime.shutdown import shutdown_signals, signal_name
 KILL_AFTER_S = 2.0
 #: Longest wait for the launched router to accept connections, s.
 ROUTER_READY_TIMEOUT_S = 10.0
+#: ``run(show_health=True)``: longest wait for every service to be alive, s.
+ALIVE_TIMEOUT_S = 30.0
 #: Main-loop poll period, s.
 POLL_S = 0.05
 
@@ -374,10 +376,12 @@ class Launcher:
             parts.append(f"{s.name} {s.state}{extra}")
         return f"up {time.monotonic() - self._t0:.0f} s | " + " | ".join(parts)
 
-    def wait_alive(self, names: Sequence[str] | None = None, timeout_s: float = 20.0) -> bool:
+    def wait_alive(self, names: Sequence[str] | None = None, timeout_s: float = 20.0,
+                   cancel: threading.Event | None = None) -> bool:
         """Supervise (``poll``) until every service in ``names`` (default: all) holds a
         liveliness token on the hub endpoint, or ``timeout_s`` passes. Needs a router
-        profile (it connects to the hub in client mode). Returns True when all are alive.
+        profile (it connects to the hub in client mode). Returns True when all are alive;
+        False on timeout or when ``cancel`` is set.
         """
         from services.runtime.session import open_session
         from services.runtime.status import collect
@@ -385,13 +389,22 @@ class Launcher:
         wanted = set(names if names is not None else (p.name for p in self.processes))
         deadline = time.monotonic() + timeout_s
         with open_session("client", connect=[self.endpoint]) as session:
-            while time.monotonic() < deadline:
+            while time.monotonic() < deadline and not (cancel is not None and cancel.is_set()):
                 self.poll()
                 alive = {v.service for v in collect(session, self.vehicle_id, 0.2) if v.alive}
                 if wanted <= alive:
                     return True
                 time.sleep(0.1)
         return False
+
+    def health_table(self, wait_s: float = 0.5) -> str:
+        """The ``natnav status`` table of this stack (connects to the hub as a client)."""
+        from services.runtime.session import open_session
+        from services.runtime.status import collect, format_table
+
+        with open_session("client", connect=[self.endpoint]) as session:
+            views = collect(session, self.vehicle_id, wait_s)
+        return format_table(views)
 
     def running(self) -> bool:
         """True while some service is running or waiting to restart."""
@@ -452,15 +465,28 @@ class Launcher:
                 p.last_exit = describe_exit(rc)
                 p.state = "stopped"
 
-    def run(self, duration_s: float | None = None, status_period_s: float = 10.0) -> int:
+    def run(self, duration_s: float | None = None, status_period_s: float = 10.0,
+            show_health: bool = False) -> int:
         """Start, supervise until SIGINT/SIGTERM or ``duration_s``, stop. Returns the exit code.
 
-        Exit code 0, or 1 when a service ended ``failed``.
+        ``show_health``: once every service is alive, print the status table (liveliness
+        and health of each service) on stdout. Exit code 0, or 1 when a service ended
+        ``failed`` (or, with ``show_health``, did not come up within ALIVE_TIMEOUT_S).
         """
         stop = threading.Event()
+        not_up = False
         with shutdown_signals(lambda s: stop.set(), on_second=self.hurry):
             self.start()
             self.say(self.status_line())
+            if show_health:
+                if self.wait_alive(timeout_s=ALIVE_TIMEOUT_S, cancel=stop):
+                    self.say("every service is alive")
+                elif not stop.is_set():
+                    not_up = True
+                    self.say(f"not every service came up within {ALIVE_TIMEOUT_S:.0f} s")
+                if not stop.is_set():
+                    sys.stdout.write(self.health_table() + "\n")
+                    sys.stdout.flush()
             deadline = None if duration_s is None else time.monotonic() + duration_s
             next_status = time.monotonic() + status_period_s
             while not stop.wait(POLL_S):
@@ -480,7 +506,7 @@ class Launcher:
         failed = [p.name for p in self.processes if p.state == "failed"]
         self.say("stopped: " + ", ".join(f"{n} {describe_exit(c) if c is not None else 'never ran'}"
                                         for n, c in codes.items()))
-        return 1 if failed else 0
+        return 1 if failed or not_up else 0
 
 
 def _toml_value(value: Any) -> str:
@@ -531,6 +557,9 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--for-seconds", "--duration", dest="duration_s", type=float,
                         metavar="S", help="stop everything after S seconds")
     parser.add_argument("--log-dir", metavar="DIR", help="write each service's output to DIR/<name>.log")
+    parser.add_argument("--show-health", action="store_true",
+                        help="once every service is alive, print their liveliness and health "
+                             "(the natnav status table) on stdout")
     parser.add_argument("--status-period", dest="status_period_s", type=float, default=10.0,
                         metavar="S", help="print a status line every S seconds (0: only on events)")
     args = parser.parse_args(argv)
@@ -542,7 +571,8 @@ def cli(argv: list[str]) -> int:
     launcher = Launcher(profile, endpoint=args.endpoint, vehicle_id=args.vehicle_id,
                         log_dir=args.log_dir, die_with_parent=True)
     try:
-        return launcher.run(args.duration_s, status_period_s=args.status_period_s)
+        return launcher.run(args.duration_s, status_period_s=args.status_period_s,
+                            show_health=args.show_health)
     except RuntimeError as exc:
         sys.stderr.write(f"natnav launch: {exc}\n")
         launcher.stop()
