@@ -212,14 +212,18 @@ def test_unauthorised_query_is_refused(net: Net) -> None:
     service.declare_queryable(key_for("map_query", VID), reply("map"))
     time.sleep(SETTLE_S)
 
-    def ask(session: zenoh.Session, name: str) -> list[bytes]:
-        replies = session.get(key_for(name, VID), payload=b"q", timeout=2.0)
+    def ask(session: zenoh.Session, name: str, timeout_s: float = 2.0) -> list[bytes]:
+        replies = session.get(key_for(name, VID), payload=b"q", timeout=timeout_s)
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 
+    # Control first: reading the map is allowed for this client, so the queryables are
+    # known to the router and a refusal below is the access control's.
+    deadline = time.monotonic() + ARRIVE_S
+    while not (got := ask(operator, "map_query", 0.5)) and time.monotonic() < deadline:
+        pass
+    assert got == [b"map"]
     # Commanding the localizer from off the vehicle is refused: no reply.
     assert ask(operator, "set_pose") == []
-    # Reading the map is allowed for the same client (so the refusal is the ACL's).
-    assert ask(operator, "map_query") == [b"map"]
     # An on-vehicle client gets its set_pose answered.
     remote = net.tls_client("natnav-vehicle")
     assert ask(remote, "set_pose") == [b"pose set"]
@@ -230,10 +234,21 @@ def test_read_only_client_cannot_serve_a_queryable(net: Net) -> None:
     operator = net.tls_client("natnav-operator")
     operator.declare_queryable(key_for("map_query", VID),
                                lambda q: q.reply(q.key_expr, b"fake map"))
+    # Control: a queryable declared by an on-vehicle certificate at the same time works.
+    remote = net.tls_client("natnav-vehicle")
+    remote.declare_queryable(key_for("set_pose", VID), lambda q: q.reply(q.key_expr, b"ok"))
     service = net.loopback_service()
     time.sleep(SETTLE_S)
-    replies = service.get(key_for("map_query", VID), timeout=1.0)
-    assert [r.ok.payload.to_bytes() for r in replies if r.ok is not None] == []
+
+    def ask(name: str) -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in service.get(key_for(name, VID), timeout=1.0)
+                if r.ok is not None]
+
+    deadline = time.monotonic() + ARRIVE_S
+    while not (got := ask("set_pose")) and time.monotonic() < deadline:
+        pass
+    assert got == [b"ok"]
+    assert ask("map_query") == []
 
 
 def test_certs_cli_writes_bundle(tmp_path: Path) -> None:
