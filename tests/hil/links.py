@@ -1,8 +1,8 @@
 """The transports of the HIL contract suite, behind one small interface.
 
 A :class:`CanLink` is one CAN bus as the tests see it: a *bus side* that puts frames on
-the wire (``send``), a way to open a python-can bus on the *gateway side*
-(``open_bus``), and the cable (``down``/``up``).
+the wire (``send``), the python-can interface and channel the gateway opens on the
+other side (``gateway_side``), and the cable (``down``/``up``).
 
 - :class:`SocketcanLink`: real SocketCAN on ``vcan0``; both sides are python-can
   ``socketcan`` buses (the bus side is hw_sim's ``PythonCanSink``); ``down``/``up``
@@ -17,26 +17,17 @@ The bus side is hw_sim's own sinks in both cases, so the suite drives exactly wh
 
 from __future__ import annotations
 
-import socket
 import subprocess
 from pathlib import Path
 from typing import Protocol
-
-import can
-from can.interfaces.socketcan import SocketcanBus
 
 from hw_sim.transports.can_bus import PythonCanSink
 from hw_sim.transports.slcan import SlcanAdapter
 from services.hil.native import VCAN_NAME, vcan_present
 
-#: Receive queue of a gateway-side SocketCAN socket, bytes: bursts queue in the kernel
-#: while the (slow, in the guest) Python loop catches up, as a gateway would configure.
-RCVBUF_BYTES = 8 * 1024 * 1024
 #: How long hw_sim's slcan adapter waits for the reader to drain the pty before it drops
 #: a frame, seconds (long: a loaded CI machine can stall the reader for a while).
 SLCAN_WRITE_TIMEOUT_S = 2.0
-#: ``SO_RCVBUFFORCE`` (linux/asm-generic/socket.h); not exported by Python's socket module.
-SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
 class CanLink(Protocol):
@@ -48,8 +39,8 @@ class CanLink(Protocol):
         """Put one frame on the bus; return False when the link refused it (down)."""
         ...
 
-    def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
-        """Open a new gateway-side python-can bus with these filters (caller closes it)."""
+    def gateway_side(self) -> tuple[str, str]:
+        """The python-can ``(interface, channel)`` the gateway opens for this link."""
         ...
 
     def ready(self) -> bool:
@@ -67,19 +58,6 @@ class CanLink(Protocol):
     def close(self) -> None:
         """Free the link's resources and leave it up."""
         ...
-
-
-def set_receive_buffer(sock: socket.socket, size_bytes: int) -> int:
-    """Enlarge a socket's receive queue (``candump -r``); return the size the kernel took.
-
-    As root ``SO_RCVBUFFORCE`` passes ``net.core.rmem_max``; otherwise ``SO_RCVBUF`` is
-    capped by it. A CAN frame costs about 1 KiB of queue (skb overhead included).
-    """
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size_bytes)
-    except PermissionError:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size_bytes)
-    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
 def _ip_link(name: str, state: str) -> None:
@@ -104,10 +82,8 @@ class SocketcanLink:
     def send(self, arbitration_id: int, data: bytes) -> bool:
         return self._tx.send(arbitration_id, data)
 
-    def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
-        bus = SocketcanBus(channel=self.channel, can_filters=can_filters)
-        set_receive_buffer(bus.socket, RCVBUF_BYTES)
-        return bus
+    def gateway_side(self) -> tuple[str, str]:
+        return "socketcan", self.channel
 
     def ready(self) -> bool:
         return Path(f"/sys/class/net/{self.channel}/operstate").read_text().strip() != "down"
@@ -141,14 +117,8 @@ class SlcanLink:
     def send(self, arbitration_id: int, data: bytes) -> bool:
         return self._adapter is not None and self._adapter.send(arbitration_id, data)
 
-    def open_bus(self, can_filters: list[can.typechecking.CanFilter] | None) -> can.BusABC:
-        return can.Bus(
-            interface="slcan",
-            channel=str(self.path),
-            bitrate=1_000_000,
-            sleep_after_open=0.0,
-            can_filters=can_filters,
-        )
+    def gateway_side(self) -> tuple[str, str]:
+        return "slcan", str(self.path)
 
     def ready(self) -> bool:
         return self._adapter is not None and self._adapter.is_open

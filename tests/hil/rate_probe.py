@@ -6,9 +6,9 @@ guest), or run it directly::
     .venv/bin/python -m tests.hil.rate_probe --transport slcan
 
 For each rate of a doubling sweep it sends ``rate * duration`` frames on the schedule
-of :func:`tests.hil.frames.send_paced` through the same link and receive loop as the
-contract suite. A rate is *sustained* when every frame is decoded, in order, none is
-rejected, the sender kept the schedule (achieved >= 95 % of the rate) and the receiver
+of :func:`tests.hil.frames.send_paced` through the same link and the same in-process gateway as
+the contract suite. A rate is *sustained* when every frame is decoded and every
+odometry message pairs the right encoder and steering frames, none is rejected, the sender kept the schedule (achieved >= 95 % of the rate) and the receiver
 drained its backlog within ``max(0.5 s, 10 % of the duration)`` of the last send, so
 the receive queue is not quietly absorbing a rate the loop cannot keep up with. The
 sweep stops at the first rate that is not sustained.
@@ -24,10 +24,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from protocol.can import CanParser
 from tests.hil.frames import FrameSource, send_paced
 from tests.hil.links import open_link
-from tests.hil.receiver import Receiver
+from tests.hil.receiver import GatewayReceiver
 
 #: Rates tried, frames/s (stops at the first failure).
 DEFAULT_RATES_HZ = (
@@ -55,18 +54,21 @@ def probe_rate(transport: str, rate_hz: float, duration_s: float, folder: Path) 
     """Send at ``rate_hz`` for ``duration_s`` on a fresh link; return what happened."""
     link = open_link(transport, folder)
     try:
-        with Receiver(link.open_bus, CanParser()) as rx:
+        with GatewayReceiver(*link.gateway_side()) as rx:
             if not rx.wait_connected(30.0) or not rx.wait_for(lambda _c: link.ready(), 30.0):
                 raise RuntimeError(f"{transport}: receiver never connected")
             frames = FrameSource().take(round(rate_hz * duration_s))
-            result = send_paced(link, [(f.arbitration_id, f.data) for f in frames], rate_hz)
+            result = send_paced(
+                link, [(f.arbitration_id, f.data) for f in frames], rate_hz, group=2
+            )
             sent_done = time.perf_counter()
             drain_s = max(0.5, 0.1 * duration_s)
             rx.wait_for(lambda c: c.decoded + c.rejected >= result.sent, drain_s + 30.0)
             lag_s = time.perf_counter() - sent_done
             counts = rx.counts
-            in_order = [(p.name, p.values) for p in counts.frames] == [
-                (f.name, f.values) for f in frames
+            in_order = [(o.encoder_ticks, o.steer_raw_counts) for o in counts.odometry] == [
+                (e.values["encoder_ticks"], s.values["steer_raw_counts"])
+                for e, s in zip(frames[0::2], frames[1::2], strict=True)
             ]
     finally:
         link.close()

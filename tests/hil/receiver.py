@@ -1,11 +1,11 @@
-"""The suite's gateway-side receive loop: filtered, parsed, counted, reconnecting.
+"""The gateway side of the HIL suite: the real natnav gateway, in-process, without Zenoh.
 
-:class:`Receiver` is the minimum a gateway must do with a CAN link, and what the
-contract tests hold every transport to: open a bus with kernel-style filters on the
-vehicle's ids, parse each frame with :class:`protocol.can.CanParser`, count good frames
-and every kind of rejection, and, when the interface goes away (``OSError`` or
-``can.CanError`` from python-can), close the bus, count an outage and reopen with
-backoff until it works again, without a restart.
+:class:`GatewayReceiver` runs :class:`services.gateway.app.Gateway` (its python-can
+``CanLink`` with kernel-style filters, reconnecting with backoff, and its ``CanIngest``
+with the DBC parser and the vehicle profile) on the link's gateway-side channel, with
+the laser disabled. It collects the odometry the gateway publishes and exposes the
+gateway's own counters as :class:`ReceiverCounts`, the numbers the contract tests
+hold every transport to.
 """
 
 from __future__ import annotations
@@ -15,179 +15,136 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import can
+from protocol.messages import Odometry
+from services.gateway.app import DEFAULTS, Gateway
+from services.runtime.config import flatten
+from services.runtime.health import HealthState
 
-from protocol.can import CanParser, ParsedFrame
-from protocol.errors import ChecksumError, CounterError, DlcError, UnknownFrameError
-
-#: recv() timeout of one loop turn, seconds (bounds the stop latency).
-RECV_TIMEOUT_S = 0.05
-#: Reconnect backoff: first wait, growth factor and cap, seconds.
-BACKOFF_FIRST_S = 0.02
-BACKOFF_FACTOR = 2.0
-BACKOFF_MAX_S = 0.5
+#: Reconnect backoff of the gateway under test: first wait and cap, seconds.
+RECONNECT_INITIAL_S = 0.02
+RECONNECT_MAX_S = 0.5
 
 
-@dataclass
+@dataclass(frozen=True)
 class ReceiverCounts:
-    """What the receive loop saw. Rejections by kind; ``unexpected_id`` counts frames
-    that got past the filters although their id is not the vehicle's."""
+    """A snapshot of what the gateway saw.
+
+    Attributes:
+        decoded: frames that passed every check (``CanIngest.frames_ok``).
+        checksum, counter, dlc: frames dropped for a bad checksum, a stale (repeated)
+            counter, a wrong DLC.
+        unexpected_id: frames that reached the gateway although their id is not the
+            vehicle's (the filters should make this 0).
+        lost: frames the gateway inferred lost on the bus from counter gaps.
+        failures: link failures (open or read errors) so far.
+        reconnects: times the link was reopened after a failure.
+        odometry: the odometry messages published so far.
+    """
 
     decoded: int = 0
     checksum: int = 0
     counter: int = 0
     dlc: int = 0
     unexpected_id: int = 0
-    outages: int = 0
+    lost: int = 0
+    failures: int = 0
     reconnects: int = 0
-    open_failures: int = 0
-    frames: list[ParsedFrame] = field(default_factory=list)
+    odometry: tuple[Odometry, ...] = field(default_factory=tuple)
 
     @property
     def rejected(self) -> int:
-        """Frames received and dropped by the parser (checksum, counter, DLC)."""
+        """Frames received and dropped by the checks (checksum, counter, DLC)."""
         return self.checksum + self.counter + self.dlc
 
 
-class Receiver:
-    """A background receive loop on a link's gateway side.
+def gateway_config(interface: str, channel: str) -> dict[str, object]:
+    """The gateway config for a HIL link: CAN only, fast reconnects, 1 Mbit/s."""
+    cfg = flatten(DEFAULTS)
+    cfg.update(
+        {
+            "can.interface": interface,
+            "can.channel": channel,
+            "can.bitrate": 1_000_000,
+            "can.sleep_after_open_s": 0.0,
+            "laser.enabled": False,
+            "reconnect.initial_s": RECONNECT_INITIAL_S,
+            "reconnect.max_s": RECONNECT_MAX_S,
+            "health_period_s": 0.2,
+        }
+    )
+    return cfg
+
+
+class GatewayReceiver:
+    """The real gateway's CAN path on one channel, started and stopped as a context.
 
     Args:
-        open_bus: opens a new python-can bus with the given filters (called again
-            after each outage).
-        parser: the frame parser (its ids become the filters).
+        interface: python-can interface (``socketcan``, ``slcan``).
+        channel: ``vcan0``, or the slcan adapter's tty path.
     """
 
-    def __init__(
-        self,
-        open_bus: Callable[[list[can.typechecking.CanFilter] | None], can.BusABC],
-        parser: CanParser,
-    ) -> None:
-        self._open_bus = open_bus
-        self._parser = parser
-        self._ids = parser.frame_ids()
-        self._filters: list[can.typechecking.CanFilter] = [
-            {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._ids)
-        ]
-        self.counts = ReceiverCounts()
+    def __init__(self, interface: str, channel: str) -> None:
+        self._odometry: list[Odometry] = []
         self._lock = threading.Lock()
-        self._connected = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="hil-receiver", daemon=True)
-        self.error: BaseException | None = None
+        self.health = HealthState("gateway", "hil", time.monotonic_ns())
+        self.gateway = Gateway(
+            gateway_config(interface, channel),
+            publish_odometry=self._publish,
+            publish_scan=lambda _scan: None,
+            health=self.health,
+        )
+        assert self.gateway.can is not None and self.gateway.can_link is not None
+        self._ingest = self.gateway.can
+        self._link = self.gateway.can_link
 
-    def __enter__(self) -> Receiver:
-        self._thread.start()
+    def _publish(self, msg: Odometry) -> None:
+        with self._lock:
+            self._odometry.append(msg)
+
+    def __enter__(self) -> GatewayReceiver:
+        self.gateway.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        """Stop the loop and close the bus."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=10.0)
+        self.gateway.stop()
 
     @property
     def connected(self) -> bool:
-        """True while a bus is open and its last receive did not fail."""
-        return self._connected.is_set()
+        """True while the gateway's CAN link is open."""
+        return self._link.status.up
 
-    def wait_connected(self, timeout_s: float) -> bool:
-        """Block until a bus is open; False on timeout."""
-        return self._connected.wait(timeout_s)
+    @property
+    def counts(self) -> ReceiverCounts:
+        """The gateway's counters now."""
+        drops = self._ingest.drops
+        st = self._link.status
+        with self._lock:
+            odometry = tuple(self._odometry)
+        return ReceiverCounts(
+            decoded=self._ingest.frames_ok,
+            checksum=drops.get("bad_checksum", 0),
+            counter=drops.get("stale_counter", 0),
+            dlc=drops.get("bad_dlc", 0),
+            unexpected_id=drops.get("unknown_id", 0) + drops.get("bad_frame", 0),
+            lost=self._ingest.lost_frames,
+            failures=st.failures,
+            reconnects=st.reconnects,
+            odometry=odometry,
+        )
+
+    def health_status(self) -> str:
+        """The gateway's health status now (``ok`` or ``degraded``)."""
+        return self.gateway.update_health()
 
     def wait_for(self, predicate: Callable[[ReceiverCounts], bool], timeout_s: float) -> bool:
         """Poll until ``predicate(counts)`` holds; False on timeout."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            with self._lock:
-                if predicate(self.counts):
-                    return True
-            if self.error is not None:
-                return False
+            if predicate(self.counts):
+                return True
             time.sleep(0.01)
-        with self._lock:
-            return predicate(self.counts)
+        return predicate(self.counts)
 
-    def _handle(self, msg: can.Message) -> None:
-        if msg.arbitration_id not in self._ids:
-            with self._lock:
-                self.counts.unexpected_id += 1
-            return
-        try:
-            frame = self._parser.parse(msg.arbitration_id, bytes(msg.data))
-        except ChecksumError:
-            kind = "checksum"
-        except CounterError:
-            kind = "counter"
-        except DlcError:
-            kind = "dlc"
-        except UnknownFrameError:
-            kind = "unexpected_id"
-        else:
-            with self._lock:
-                self.counts.decoded += 1
-                self.counts.frames.append(frame)
-            return
-        with self._lock:
-            setattr(self.counts, kind, getattr(self.counts, kind) + 1)
-
-    def _run(self) -> None:
-        bus: can.BusABC | None = None
-        backoff_s = BACKOFF_FIRST_S
-        in_outage = False
-        try:
-            while not self._stop.is_set():
-                if bus is None:
-                    try:
-                        bus = self._open_bus(self._filters)
-                    except (OSError, can.CanError):
-                        with self._lock:
-                            self.counts.open_failures += 1
-                        self._stop.wait(backoff_s)
-                        backoff_s = min(backoff_s * BACKOFF_FACTOR, BACKOFF_MAX_S)
-                        continue
-                try:
-                    msg = bus.recv(timeout=RECV_TIMEOUT_S)
-                except (OSError, can.CanError):
-                    # One outage per loss of a working bus, however many retries it takes.
-                    if self._connected.is_set():
-                        self._connected.clear()
-                        in_outage = True
-                        with self._lock:
-                            self.counts.outages += 1
-                    _shutdown(bus)
-                    bus = None
-                    self._stop.wait(backoff_s)
-                    backoff_s = min(backoff_s * BACKOFF_FACTOR, BACKOFF_MAX_S)
-                    continue
-                if not self._connected.is_set():
-                    # The bus survived a receive: it works (again).
-                    backoff_s = BACKOFF_FIRST_S
-                    if in_outage:
-                        in_outage = False
-                        with self._lock:
-                            self.counts.reconnects += 1
-                    self._connected.set()
-                if msg is not None:
-                    self._handle(msg)
-        except BaseException as e:  # surfaced to the test through wait_for / error
-            self.error = e
-            raise
-        finally:
-            self._connected.clear()
-            if bus is not None:
-                _shutdown(bus)
-
-
-def _shutdown(bus: can.BusABC) -> None:
-    try:
-        bus.shutdown()
-    except (OSError, can.CanError):
-        # The interface is already gone. python-can's slcan bus raises while telling the
-        # dead adapter "C" and then skips closing its serial port: close it here.
-        port = getattr(bus, "serialPortOrig", None)
-        if port is not None:
-            port.close()
+    def wait_connected(self, timeout_s: float) -> bool:
+        """Block until the CAN link is open; False on timeout."""
+        return self.wait_for(lambda _c: self.connected, timeout_s)

@@ -1,9 +1,11 @@
 """The HIL contract: one suite, every CAN transport (real SocketCAN vcan0, slcan on a pty).
 
-Frames are packed with :mod:`protocol.can` on the bus side, received through python-can
-on the gateway side by :class:`tests.hil.receiver.Receiver` and parsed with the DBC.
-Counts are taken at both ends and written to the ledger. Rates and lengths come from
-:mod:`tests.hil.profile` (scaled for the QEMU guest); the assertions do not change.
+hw_sim's sinks put frames packed with :mod:`protocol.can` on the bus; the real natnav
+gateway (:mod:`services.gateway`, in-process, see :mod:`tests.hil.receiver`) reads
+them through python-can with kernel-style filters, checks them with the DBC and
+publishes odometry. Counts are taken at both ends and written to the ledger. Rates and
+lengths come from :mod:`tests.hil.profile` (scaled for the QEMU guest); the assertions
+do not change.
 """
 
 from __future__ import annotations
@@ -12,12 +14,11 @@ from collections.abc import Iterator
 
 import pytest
 
-from protocol.can import CanParser
 from tests.hil.frames import Frame, FrameSource, send_paced
 from tests.hil.ledger import Ledger, LedgerEntry
 from tests.hil.links import CanLink
 from tests.hil.profile import Profile
-from tests.hil.receiver import Receiver
+from tests.hil.receiver import GatewayReceiver, ReceiverCounts
 
 pytestmark = pytest.mark.hil
 
@@ -26,52 +27,63 @@ CONNECT_TIMEOUT_S = 30.0
 
 
 @pytest.fixture
-def receiver(link: CanLink) -> Iterator[Receiver]:
-    """A running receive loop on the link's gateway side, connected and ready."""
-    with Receiver(link.open_bus, CanParser()) as rx:
-        assert rx.wait_connected(CONNECT_TIMEOUT_S), "receiver never connected"
-        assert _wait_ready(link, rx), "link never became ready"
-        yield rx
-    assert rx.error is None, f"receive loop died: {rx.error!r}"
-
-
-def _wait_ready(link: CanLink, rx: Receiver) -> bool:
-    return rx.wait_for(lambda _counts: link.ready(), CONNECT_TIMEOUT_S)
+def gateway(link: CanLink) -> Iterator[GatewayReceiver]:
+    """The gateway running on the link's far side, connected and ready."""
+    with GatewayReceiver(*link.gateway_side()) as gw:
+        assert gw.wait_connected(CONNECT_TIMEOUT_S), "gateway never opened the link"
+        assert gw.wait_for(lambda _c: link.ready(), CONNECT_TIMEOUT_S), "link never ready"
+        yield gw
 
 
 def _wire(frames: list[Frame]) -> list[tuple[int, bytes]]:
     return [(f.arbitration_id, f.data) for f in frames]
 
 
-def _decoded_values(rx: Receiver) -> list[tuple[str, dict[str, int]]]:
-    return [(p.name, p.values) for p in rx.counts.frames]
-
-
-def _truth(frames: list[Frame]) -> list[tuple[str, dict[str, int]]]:
-    return [(f.name, f.values) for f in frames]
+def assert_odometry_matches_truth(
+    counts: ReceiverCounts, frames: list[Frame], *, clean: bool = True
+) -> None:
+    """One odometry per encoder frame, in order: raw counts equal to what was sent,
+    speed and steering equal to hw_sim's truth within one quantum of the raw counts.
+    On a ``clean`` stream (no bad frames) odometry is valid from the third sample on
+    (the parser's hysteresis: 3 good frames)."""
+    profile = FrameSource(max_pairs=1).profile
+    speed_quantum_mps = profile.speed_mps_per_count
+    steer_quantum_rad = abs(profile.steer_gain * profile.steer_rad_per_count)
+    encoders = [f for f in frames if f.name == "WheelEncoder"]
+    steering = {f.pair: f for f in frames if f.name == "SteeringLvdt"}
+    assert len(counts.odometry) == len(encoders)
+    for odo, enc in zip(counts.odometry, encoders, strict=True):
+        steer = steering[enc.pair]
+        assert odo.encoder_ticks == enc.values["encoder_ticks"]
+        assert odo.speed_raw_counts == enc.values["speed_raw_counts"]
+        assert odo.steer_raw_counts == steer.values["steer_raw_counts"]
+        assert abs(odo.wheel_speed_mps - enc.speed_mps) < speed_quantum_mps
+        assert abs(odo.steer_rad - steer.steer_rad) <= 0.5 * steer_quantum_rad + 1e-12
+        if clean:
+            assert odo.header.valid or enc.pair < 3
 
 
 def test_nominal_rate_zero_loss(
-    transport: str, link: CanLink, receiver: Receiver, profile: Profile, ledger: Ledger
+    transport: str, link: CanLink, gateway: GatewayReceiver, profile: Profile, ledger: Ledger
 ) -> None:
-    """At the vehicle's rate every frame sent is decoded, in order, with its values."""
+    """At the vehicle's rate every frame sent is decoded, and odometry equals the truth."""
     frames = FrameSource().take(profile.nominal_frames)
-    result = send_paced(link, _wire(frames), profile.nominal_rate_hz)
-    receiver.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
+    result = send_paced(link, _wire(frames), profile.nominal_rate_hz, group=2)
+    gateway.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
+    counts = gateway.counts
     ledger.record(
-        LedgerEntry(
-            "nominal", transport, result.sent, receiver.counts.decoded, rate_hz=result.rate_hz
-        )
+        LedgerEntry("nominal", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
     )
     assert result.refused == 0
     assert result.sent == len(frames)
-    assert receiver.counts.decoded == result.sent
-    assert receiver.counts.rejected == 0
-    assert _decoded_values(receiver) == _truth(frames)
+    assert counts.decoded == result.sent
+    assert (counts.rejected, counts.lost, counts.unexpected_id) == (0, 0, 0)
+    assert_odometry_matches_truth(counts, frames)
+    assert gateway.health_status() == "ok"
 
 
 def test_bad_frames_counted_and_dropped(
-    transport: str, link: CanLink, receiver: Receiver, profile: Profile, ledger: Ledger
+    transport: str, link: CanLink, gateway: GatewayReceiver, profile: Profile, ledger: Ledger
 ) -> None:
     """Bad checksum, stale counter and wrong DLC are each counted and never decoded."""
     good = FrameSource().take(60)
@@ -83,33 +95,26 @@ def test_bad_frames_counted_and_dropped(
             # The corrupted copy comes first, so the good frame's counter still follows.
             bad = bytearray(f.data)
             bad[7] ^= 0x5A
-            wire.append((f.arbitration_id, bytes(bad)))
-            wire.append((f.arbitration_id, f.data))
+            wire += [(f.arbitration_id, bytes(bad)), (f.arbitration_id, f.data)]
         elif kind == "dlc":
-            wire.append((f.arbitration_id, f.data[:7]))
-            wire.append((f.arbitration_id, f.data))
+            wire += [(f.arbitration_id, f.data[:7]), (f.arbitration_id, f.data)]
         elif kind == "counter":
-            # A repeated frame: same counter as the one before it, i.e. stale.
-            wire.append((f.arbitration_id, f.data))
-            wire.append((f.arbitration_id, f.data))
+            # The same frame twice: the second carries a stale (repeated) counter.
+            wire += [(f.arbitration_id, f.data), (f.arbitration_id, f.data)]
         else:
             wire.append((f.arbitration_id, f.data))
             continue
         injected[kind] += 1
     result = send_paced(link, wire, profile.nominal_rate_hz * 4)
     n_bad = sum(injected.values())
-    receiver.wait_for(lambda c: c.decoded + c.rejected >= result.sent, profile.settle_timeout_s)
-    counts = receiver.counts
+    gateway.wait_for(lambda c: c.decoded + c.rejected >= result.sent, profile.settle_timeout_s)
+    counts = gateway.counts
     ledger.record(
         LedgerEntry(
-            "bad_frames",
-            transport,
-            len(good),
-            counts.decoded,
-            bad_frames_sent=n_bad,
-            bad_frames_rejected=counts.rejected,
+            "bad_frames", transport, len(good), counts.decoded,
+            bad_frames_sent=n_bad, bad_frames_rejected=counts.rejected,
         )
-    )
+    )  # fmt: skip
     assert result.sent == len(wire)
     assert (counts.checksum, counts.counter, counts.dlc) == (
         injected["checksum"],
@@ -117,13 +122,20 @@ def test_bad_frames_counted_and_dropped(
         injected["dlc"],
     )
     assert counts.decoded == len(good)
-    assert _decoded_values(receiver) == _truth(good)
+    assert counts.lost == 0
+    assert_odometry_matches_truth(counts, good, clean=False)
+    drops = gateway.health.drops()
+    assert (drops["bad_checksum"], drops["stale_counter"], drops["bad_dlc"]) == (
+        injected["checksum"],
+        injected["counter"],
+        injected["dlc"],
+    )
 
 
 def test_unknown_ids_ignored_by_filters(
-    transport: str, link: CanLink, receiver: Receiver, profile: Profile, ledger: Ledger
+    transport: str, link: CanLink, gateway: GatewayReceiver, profile: Profile, ledger: Ledger
 ) -> None:
-    """Frames with ids outside the DBC never reach the gateway side's parser."""
+    """Frames with ids outside the DBC never reach the gateway's parser."""
     good = FrameSource().take(40)
     foreign_ids = (0x000, 0x111, 0x121, 0x210, 0x7FF)
     wire: list[tuple[int, bytes]] = []
@@ -131,69 +143,72 @@ def test_unknown_ids_ignored_by_filters(
         wire.append((foreign_ids[k % len(foreign_ids)], bytes(range(8))))
         wire.append((f.arbitration_id, f.data))
     result = send_paced(link, wire, profile.nominal_rate_hz * 4)
-    receiver.wait_for(lambda c: c.decoded >= len(good), profile.settle_timeout_s)
-    counts = receiver.counts
+    gateway.wait_for(lambda c: c.decoded >= len(good), profile.settle_timeout_s)
+    counts = gateway.counts
     ledger.record(
         LedgerEntry(
-            "unknown_ids",
-            transport,
-            len(good),
-            counts.decoded,
-            bad_frames_sent=len(good),
-            bad_frames_rejected=len(good) - counts.unexpected_id,
+            "unknown_ids", transport, len(good), counts.decoded,
+            bad_frames_sent=len(good), bad_frames_rejected=len(good) - counts.unexpected_id,
         )
-    )
+    )  # fmt: skip
     assert result.sent == len(wire)
     assert counts.unexpected_id == 0
+    assert gateway.gateway.can is not None and gateway.gateway.can.frames_in == len(good)
     assert counts.rejected == 0
     assert counts.decoded == len(good)
-    assert _decoded_values(receiver) == _truth(good)
+    assert_odometry_matches_truth(counts, good)
 
 
 def test_link_down_then_up_recovers(
-    transport: str, link: CanLink, receiver: Receiver, profile: Profile, ledger: Ledger
+    transport: str, link: CanLink, gateway: GatewayReceiver, profile: Profile, ledger: Ledger
 ) -> None:
-    """Down mid-run: the outage is seen, sends are refused; up: the same loop recovers
-    without a restart and decodes every frame sent afterwards."""
+    """Down mid-run: health reports the outage and sends are refused; up: the same
+    gateway recovers without a restart and decodes every frame sent afterwards."""
     source = FrameSource()
     before = source.take(40)
-    first = send_paced(link, _wire(before), profile.nominal_rate_hz)
-    assert receiver.wait_for(lambda c: c.decoded >= first.sent, profile.settle_timeout_s)
+    first = send_paced(link, _wire(before), profile.nominal_rate_hz, group=2)
+    assert gateway.wait_for(lambda c: c.decoded >= first.sent, profile.settle_timeout_s)
+    assert gateway.health_status() == "ok"
 
     link.down()
-    assert receiver.wait_for(lambda c: c.outages >= 1, CONNECT_TIMEOUT_S), "outage not seen"
-    assert not receiver.connected
+    assert gateway.wait_for(lambda c: c.failures >= 1, CONNECT_TIMEOUT_S), "outage not seen"
+    assert gateway.health_status() == "degraded"
+    assert not gateway.connected
     # The last frame again: refused while down (and stale, so it would be counted if not).
     assert not link.send(before[-1].arbitration_id, before[-1].data)
 
     link.up()
-    assert receiver.wait_for(lambda c: c.reconnects >= 1, CONNECT_TIMEOUT_S), "no reconnect"
-    assert _wait_ready(link, receiver), "link not ready after up"
+    assert gateway.wait_for(lambda c: c.reconnects >= 1, CONNECT_TIMEOUT_S), "no reconnect"
+    assert gateway.wait_connected(CONNECT_TIMEOUT_S)
+    assert gateway.wait_for(lambda _c: link.ready(), CONNECT_TIMEOUT_S), "not ready after up"
     after = source.take(40)
-    second = send_paced(link, _wire(after), profile.nominal_rate_hz)
-    receiver.wait_for(lambda c: c.decoded >= first.sent + second.sent, profile.settle_timeout_s)
-    counts = receiver.counts
+    second = send_paced(link, _wire(after), profile.nominal_rate_hz, group=2)
+    gateway.wait_for(lambda c: c.decoded >= first.sent + second.sent, profile.settle_timeout_s)
+    counts = gateway.counts
     ledger.record(LedgerEntry("link_down_up", transport, first.sent + second.sent, counts.decoded))
     assert (first.sent, second.sent) == (len(before), len(after))
-    assert counts.outages == 1
-    assert counts.reconnects == 1
     assert counts.rejected == 0
+    assert counts.lost == 0
     assert counts.decoded == first.sent + second.sent
-    assert _decoded_values(receiver) == _truth(before + after)
+    assert_odometry_matches_truth(counts, before + after)
+    # Health reported the outage and clears once frames flow again (after its hold).
+    assert gateway.wait_for(lambda _c: gateway.health_status() == "ok", CONNECT_TIMEOUT_S)
+    assert gateway.health.counts()["can_reconnects"] >= 1
+    assert gateway.connected
 
 
 def test_burst_zero_loss(
-    transport: str, link: CanLink, receiver: Receiver, profile: Profile, ledger: Ledger
+    transport: str, link: CanLink, gateway: GatewayReceiver, profile: Profile, ledger: Ledger
 ) -> None:
-    """A burst at the profile's burst rate: every frame decoded, in order."""
+    """A burst at the profile's burst rate: every frame decoded, odometry equals truth."""
     frames = FrameSource().take(profile.burst_frames)
-    result = send_paced(link, _wire(frames), profile.burst_rate_hz)
-    receiver.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
-    counts = receiver.counts
+    result = send_paced(link, _wire(frames), profile.burst_rate_hz, group=2)
+    gateway.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
+    counts = gateway.counts
     ledger.record(
         LedgerEntry("burst", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
     )
     assert result.sent == len(frames)
     assert counts.decoded == result.sent
-    assert counts.rejected == 0
-    assert _decoded_values(receiver) == _truth(frames)
+    assert (counts.rejected, counts.lost) == (0, 0)
+    assert_odometry_matches_truth(counts, frames)
