@@ -1,0 +1,14 @@
+"""``natnav demo``: the paper's trial, live: hw_sim and the natnav services as separate
+processes over Zenoh, scored against ground truth, with the paper's figures.
+
+Modules: :mod:`~services.demo.cli` (the command), :mod:`~services.demo.run` (the
+phases), :mod:`~services.demo.stack` (the processes), :mod:`~services.demo.collect`
+(the demo's Zenoh client), :mod:`~services.demo.mapping` (map of the mapping run),
+:mod:`~services.demo.metrics` (the table), :mod:`~services.demo.figures` (PNGs).
+"""
+
+from __future__ import annotations
+
+from services.demo.cli import cli
+
+__all__ = ["cli"]

@@ -1,0 +1,115 @@
+"""``natnav demo``: argument parsing and output of the demo (see :mod:`services.demo.run`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from services.demo.run import Demo, DemoInterrupted, DemoOptions
+
+EPILOG = """\
+examples:
+  natnav demo                                   the paper's trial, real time (about 2.5 min)
+  natnav demo --clock scaled:2 --json           twice as fast, one JSON object on stdout
+  natnav demo --scenario figure_eight           any hw_sim scenario file or shipped name
+  natnav demo --map out/demo/map.sqlite         skip the mapping run, localise in this map
+  natnav demo --dataset data/acfr-carpark-2001 --map-run 1 --run 2    the real ACFR logs
+
+While it runs, watch it from another terminal through its router (printed at start):
+  natnav echo pose --connect tcp/127.0.0.1:PORT
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="natnav demo", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run hw_sim (the paper's trial) and the natnav stack (gateway, extractor, "
+                    "map service, localizer) as separate processes over Zenoh on the real wire "
+                    "protocols: a mapping run with ground truth, the map, a localization run "
+                    "scored against ground truth, and the paper's figures.",
+        epilog=EPILOG)
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--scenario", metavar="FILE",
+                     help="hw_sim scenario file or shipped name (default: paper_trial)")
+    src.add_argument("--dataset", metavar="DIR",
+                     help="replay the ACFR logs of DIR (layout of data/acfr-carpark-2001/)")
+    p.add_argument("--map-run", type=int, default=1, metavar="N",
+                   help="with --dataset: run the map is built from (default 1)")
+    p.add_argument("--run", type=int, default=2, metavar="N",
+                   help="with --dataset: run to localise (default 2)")
+    p.add_argument("--map", dest="map_path", type=Path, metavar="FILE",
+                   help="use this SQLite map and skip the mapping run")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
+                   help="output folder: figures, map, result.json, logs/ (default out/demo)")
+    p.add_argument("--clock", default="realtime", metavar="CLOCK",
+                   help="hw_sim clock: realtime (default) or scaled:N")
+    p.add_argument("--duration", dest="duration_s", type=float, metavar="S",
+                   help="cut each run to its first S seconds")
+    p.add_argument("--seed", type=int, metavar="N",
+                   help="noise seed of the mapping run (localization: N + 1; default the "
+                        "scenario's)")
+    p.add_argument("--can", default="auto", choices=("auto", "slcan", "socketcan"),
+                   help="CAN transport: socketcan on vcan0 when it exists (auto), else slcan on "
+                        "a pseudo-terminal")
+    p.add_argument("--port", type=int, metavar="PORT",
+                   help="TCP port of the demo's router on 127.0.0.1 (default: a free one)")
+    p.add_argument("--vehicle-id", default="ute1", metavar="ID")
+    p.add_argument("--localizer-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for the localizer (TOML value); repeatable")
+    p.add_argument("--no-figures", dest="figures", action="store_false",
+                   help="skip the PNG figures")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object on stdout (progress stays on stderr)")
+    return p
+
+
+def _sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--localizer-set expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = text.strip()
+    return out
+
+
+def cli(argv: list[str]) -> int:
+    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, 130 Ctrl-C)."""
+    args = _parser().parse_args(argv)
+    if args.clock != "realtime" and not args.clock.startswith("scaled:"):
+        print("natnav demo: --clock must be realtime or scaled:N", file=sys.stderr)
+        return 2
+    try:
+        opts = DemoOptions(
+            scenario=args.scenario, dataset=args.dataset, map_run=args.map_run, run=args.run,
+            out=args.out, clock=args.clock, can=args.can, port=args.port,
+            map_path=args.map_path, duration_s=args.duration_s, vehicle_id=args.vehicle_id,
+            figures=args.figures, seed=args.seed, localizer_set=_sets(args.localizer_set))
+    except ValueError as exc:
+        print(f"natnav demo: {exc}", file=sys.stderr)
+        return 2
+    demo = Demo(opts)
+    try:
+        result = demo.run()
+    except DemoInterrupted:
+        print("natnav demo: interrupted; every process stopped", file=sys.stderr)
+        return 130
+    except (RuntimeError, OSError, ValueError) as exc:
+        print(f"natnav demo: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        out = {k: v for k, v in result.items() if k != "table"}
+        print(json.dumps(out, default=str))
+    else:
+        print(result["table"])
+        for f in result.get("figures", []):
+            print(f"figure: {f}")
+        print(f"result: {Path(opts.out) / 'result.json'}")
+    return 0

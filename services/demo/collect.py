@@ -1,0 +1,213 @@
+"""The demo's own Zenoh client: it records what the stack publishes during a run.
+
+Subscribes (through the hub router) to pose, ground truth, landmarks, scans, health
+and the liveliness tokens of every process. Callbacks run on Zenoh's threads and only
+append under a lock; :meth:`Collector.snapshot` copies the arrays out. The receive
+time of each pose (``time.time_ns()``, the host clock the gateway stamps scans with)
+gives the end-to-end latency ``rx - Pose.input_rx_stamp_ns``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from protocol.errors import ProtocolError
+from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Pose, decode
+from protocol.streams import key_for
+from services.recorder.metrics import Track, Truth
+
+#: Keep one scan out of this many for Fig. 4 (the middle one of those kept is drawn).
+SCAN_KEEP_EVERY = 10
+
+
+@dataclass
+class RunData:
+    """What one run produced (a copy; safe to use while the collector goes on).
+
+    Attributes:
+        track: the localizer's poses. truth: ground truth of the laser point.
+        latency_ns: (U,) receive time minus gateway receive time of the scan, for the
+            poses published right after an update, ns.
+        landmarks: landmark messages in arrival order.
+        scans: a few scans of the run (for Fig. 4).
+        statuses: (time_s since the run began, status) each time the pose status changed.
+    """
+
+    track: Track
+    truth: Truth
+    latency_ns: np.ndarray
+    landmarks: list[Landmarks]
+    scans: list[LaserScan]
+    statuses: list[tuple[float, str]] = field(default_factory=list)
+
+
+class Collector:
+    """Records the streams of vehicle ``vehicle_id`` on ``session``; use as a context manager."""
+
+    def __init__(self, session: zenoh.Session, vehicle_id: str) -> None:
+        self._lock = threading.Lock()
+        self._t0_ns = time.time_ns()
+        self.bad = 0
+        #: service name -> every instance id seen alive (cumulative over runs).
+        self.instances: dict[str, set[str]] = defaultdict(set)
+        #: liveliness keys alive now.
+        self.alive: set[str] = set()
+        #: service -> latest health.
+        self.health: dict[str, Health] = {}
+        self._reset()
+        self._subs = [
+            session.declare_subscriber(key_for("pose", vehicle_id), self._on_pose),
+            session.declare_subscriber(key_for("ground_truth", vehicle_id), self._on_truth),
+            session.declare_subscriber(key_for("landmarks", vehicle_id), self._on_landmarks),
+            session.declare_subscriber(key_for("scan", vehicle_id), self._on_scan),
+            session.declare_subscriber(key_for("health", vehicle_id), self._on_health),
+            session.liveliness().declare_subscriber(key_for("liveliness", vehicle_id),
+                                                    self._on_token, history=True),
+        ]
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> Collector:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare the subscribers."""
+        for s in self._subs:
+            with contextlib.suppress(Exception):  # the session may already be closing
+                s.undeclare()
+        self._subs = []
+
+    def _reset(self) -> None:
+        self._poses: list[Pose] = []
+        self._pose_rx: list[int] = []
+        self._truth: list[GroundTruth] = []
+        self._landmarks: list[Landmarks] = []
+        self._scans: list[LaserScan] = []
+        self._scan_count = 0
+        self._statuses: list[tuple[float, str]] = []
+
+    def begin(self) -> None:
+        """Start a new run: forget the streams recorded so far (not the instances)."""
+        with self._lock:
+            self._reset()
+            self._t0_ns = time.time_ns()
+
+    # ------------------------------------------------------------------ callbacks
+    def _decode(self, sample: zenoh.Sample, cls: type) -> object | None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return None
+        try:
+            return decode(sample.payload.to_bytes(), cls)
+        except ProtocolError:
+            with self._lock:
+                self.bad += 1
+            return None
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        rx = time.time_ns()
+        msg = self._decode(sample, Pose)
+        if isinstance(msg, Pose):
+            with self._lock:
+                if not self._poses or self._poses[-1].status != msg.status:
+                    self._statuses.append(((rx - self._t0_ns) / 1e9, msg.status))
+                self._poses.append(msg)
+                self._pose_rx.append(rx)
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, GroundTruth)
+        if isinstance(msg, GroundTruth):
+            with self._lock:
+                self._truth.append(msg)
+
+    def _on_landmarks(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Landmarks)
+        if isinstance(msg, Landmarks):
+            with self._lock:
+                self._landmarks.append(msg)
+
+    def _on_scan(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._scan_count += 1
+            keep = self._scan_count % SCAN_KEEP_EVERY == 0
+        if keep:
+            msg = self._decode(sample, LaserScan)
+            if isinstance(msg, LaserScan):
+                with self._lock:
+                    self._scans.append(msg)
+
+    def _on_health(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Health)
+        if isinstance(msg, Health):
+            with self._lock:
+                self.health[msg.service] = msg
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(key)
+                if len(parts) >= 5:
+                    self.instances[parts[-2]].add(parts[-1])
+            else:
+                self.alive.discard(key)
+
+    # ------------------------------------------------------------------ reading
+    def alive_services(self) -> set[str]:
+        """Names of the services holding a liveliness token now."""
+        with self._lock:
+            return {k.split("/")[-2] for k in self.alive if len(k.split("/")) >= 5}
+
+    def counts(self) -> dict[str, int]:
+        """Messages recorded so far in this run, per stream."""
+        with self._lock:
+            return {"pose": len(self._poses), "ground_truth": len(self._truth),
+                    "landmarks": len(self._landmarks), "scan": self._scan_count}
+
+    def last_pose(self) -> Pose | None:
+        """The latest pose of this run."""
+        with self._lock:
+            return self._poses[-1] if self._poses else None
+
+    def snapshot(self) -> RunData:
+        """A copy of this run's data as arrays."""
+        with self._lock:
+            poses = list(self._poses)
+            rx = np.array(self._pose_rx, dtype=np.int64)
+            truth = sorted(self._truth, key=lambda m: m.header.stamp_ns)
+            landmarks = list(self._landmarks)
+            scans = list(self._scans)
+            statuses = list(self._statuses)
+        order = np.argsort([p.header.stamp_ns for p in poses], kind="stable")
+        poses = [poses[i] for i in order]
+        rx = rx[order] if len(rx) else rx
+        k = len(poses)
+        track = Track(
+            stamp_ns=np.array([p.header.stamp_ns for p in poses], dtype=np.int64),
+            pose=np.array([[p.x_m, p.y_m, p.phi_rad] for p in poses], dtype=float).reshape(k, 3),
+            cov=np.array([p.cov for p in poses], dtype=float).reshape(k, 3, 3),
+            status=np.array([p.status for p in poses], dtype="<U16"),
+            updated=np.array([p.updated for p in poses], dtype=bool),
+            nis=np.array([p.nis for p in poses], dtype=float),
+            matched=np.array([p.matched for p in poses], dtype=np.int64),
+        )
+        inp = np.array([p.input_rx_stamp_ns for p in poses], dtype=np.int64)
+        upd = track.updated & (inp > 0)
+        latency = (rx[upd] - inp[upd]) if k else np.zeros(0, np.int64)
+        g = len(truth)
+        tr = Truth(
+            stamp_ns=np.array([m.header.stamp_ns for m in truth], dtype=np.int64),
+            xy_m=np.array([[m.x_m, m.y_m] for m in truth], dtype=float).reshape(g, 2),
+            phi_rad=np.array([m.phi_rad for m in truth], dtype=float),
+            sigma_m=np.array([m.sigma_m for m in truth], dtype=float),
+        )
+        return RunData(track, tr, latency, landmarks, scans, statuses)

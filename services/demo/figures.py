@@ -1,0 +1,131 @@
+"""The paper's figures of a demo run, as PNG files in the output folder.
+
+- ``fig08_09_path.png``: estimated path against ground truth, with the map's landmarks
+  and the observations of the run put in the world (Figs. 8-9);
+- ``fig10a_errors.png``: x, y and heading errors with their 2-sigma bounds (Fig. 10a);
+- ``fig09b_heading.png``: estimated heading against ground truth;
+- ``fig10b_innovations.png``: range and bearing innovations with their 1 and 2 sigma
+  bounds (Fig. 10b), the NIS of each update with its chi-square bound, and the
+  landmarks matched. The Pose stream carries only the NIS of each update, so the
+  innovations are recomputed against the map from the pose just before each scan
+  (:func:`services.recorder.metrics.innovations`);
+- ``fig04_scale_space.png``: the scale-space map of one scan (Fig. 4).
+
+Figs. 8-10 are drawn by :mod:`services.recorder.figures` (shared with ``natnav
+report``); Fig. 4 by the extractor's plot code when it is there, else by a small
+fallback here.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from protocol.messages import Landmarks  # noqa: E402
+from services.recorder import figures as rfig  # noqa: E402
+from services.recorder.metrics import Errors, Track, Truth, innovations  # noqa: E402
+
+#: Figure resolution, dots per inch.
+DPI = 120
+
+
+def write_paper_figures(
+    out_dir: Path,
+    track: Track,
+    truth: Truth,
+    errors: Errors,
+    map_xy_m: np.ndarray,
+    map_cov: np.ndarray,
+    landmarks: list[Landmarks],
+    observed_xy_m: np.ndarray | None,
+    scan: tuple[np.ndarray, np.ndarray] | None,
+    title: str,
+) -> list[Path]:
+    """Write the figures; returns their paths.
+
+    Args:
+        track, truth, errors: the localization run and its aligned errors.
+        map_xy_m: (L, 2) map landmarks, world frame, m; map_cov: (L, 2, 2), m^2.
+        landmarks: the landmark messages of the run (for the innovations).
+        observed_xy_m: (O, 2) observations of the run in the world, m (optional).
+        scan: ``(ranges_m (N,), bearings_rad (N,))`` of one scan for Fig. 4, or None.
+        title: run description for the figure titles.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    innov = innovations(
+        track, np.array([m.header.stamp_ns for m in landmarks], dtype=np.int64),
+        [(np.asarray(m.range_m, float), np.asarray(m.bearing_rad, float),
+          np.asarray(m.cov_xy, float)) for m in landmarks],
+        map_xy_m, map_cov)
+    figs = {
+        "fig08_09_path.png": rfig.path_figure(track, truth, map_xy_m, observed_xy_m,
+                                              title=f"Figs. 8-9: path and landmarks ({title})"),
+        "fig09b_heading.png": rfig.heading_figure(track, truth, title=f"Heading ({title})"),
+        "fig10a_errors.png": rfig.errors_figure(errors, title=f"Fig. 10a: errors with 2-sigma "
+                                                              f"bounds ({title})"),
+        "fig10b_innovations.png": rfig.innovations_figure(
+            track, innov, title=f"Fig. 10b: innovations with bounds ({title})"),
+    }
+    paths = []
+    for name, fig in figs.items():
+        p = out_dir / name
+        fig.savefig(p, dpi=DPI)
+        plt.close(fig)
+        paths.append(p)
+    if scan is not None:
+        paths.append(scale_space_figure(out_dir / "fig04_scale_space.png", *scan))
+    return paths
+
+
+def scale_space_figure(path: Path, ranges_m: np.ndarray, bearings_rad: np.ndarray) -> Path:
+    """Fig. 4: the scale-space map of one scan (extractor's plot code, else a fallback)."""
+    plot = _extractor_plot()
+    if plot is not None:
+        plot(ranges_m, bearings_rad, path)
+        if path.is_file():
+            return path
+    from services.extractor.core import extract
+
+    res = extract(ranges_m, bearings_rad, want_scale_space=True)
+    spaces = res.scale_space or []
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5))
+    ok = np.isfinite(ranges_m)
+    ax0.plot(ranges_m[ok] * np.cos(bearings_rad[ok]), ranges_m[ok] * np.sin(bearings_rad[ok]),
+             ".", color="0.5", ms=2, label="scan")
+    for p in res.points:
+        ax0.plot(p.x_m, p.y_m, "r^" if p.kind == "corner" else "bs", ms=5)
+    ax0.set_aspect("equal", adjustable="datalim")
+    ax0.set_xlabel("x forward (m)")
+    ax0.set_ylabel("y left (m)")
+    ax0.set_title("scan (laser frame) and dominant points")
+    if spaces:
+        seg = max(spaces, key=lambda s: len(s.x_m))
+        for sig, s in zip(seg.sigmas, seg.s_at_scale, strict=True):
+            ax1.plot(s, np.full(len(s), sig), "k.", ms=2)
+        ax1.set_title(f"scale-space map of segment {seg.segment_id} ({seg.length_m:.1f} m)")
+    ax1.set_xlabel("s (normalised path length)")
+    ax1.set_ylabel("sigma")
+    fig.suptitle("Fig. 4: curvature scale space of one scan")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _extractor_plot() -> Callable[[np.ndarray, np.ndarray, Path], Any] | None:
+    """The extractor's ``scale_space_png(ranges_m, bearings_rad, path)``, if it exists."""
+    try:
+        mod = importlib.import_module("services.extractor.plot")
+    except ImportError:
+        return None
+    fn = getattr(mod, "scale_space_png", None)
+    return fn if callable(fn) else None

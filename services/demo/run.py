@@ -1,0 +1,460 @@
+"""``natnav demo``: the paper's trial, live, with every piece in its own process.
+
+1. **Mapping run**: hw_sim drives the scenario with ground truth on; the gateway,
+   extractor (separate processes) turn CAN frames and LMS telegrams into landmarks;
+   the demo pairs each landmark message with the ground truth at its stamp and builds
+   the map (``services.mapper.build``) into an SQLite file.
+2. **Localization run**: hw_sim drives the scenario again with another noise seed;
+   the map service serves the map, the localizer tracks the vehicle from the
+   scenario's start pose; ground truth is only recorded, for scoring.
+3. Progress every few seconds, then the table (``services.demo.metrics``).
+4. The paper's figures in the output folder (``services.demo.figures``).
+
+With ``--dataset DIR`` the ACFR logs are replayed through hw_sim's dataset source
+instead (map from ``--map-run``, localise ``--run``, scored against RTK GPS).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import IO, Any, cast
+
+import numpy as np
+
+from protocol.streams import DEFAULT_VEHICLE_ID
+from services.demo import stack
+from services.demo.collect import Collector, RunData
+from services.demo.figures import write_paper_figures
+from services.demo.mapping import build_and_store, observed_world_xy, posed_scans
+from services.demo.metrics import Score, format_table, score
+from services.mapper.store import MapStore
+from services.recorder.metrics import Truth
+from services.runtime.launch import Launcher
+from services.runtime.profile import ServiceSpec
+from services.runtime.session import open_session
+from services.runtime.shutdown import shutdown_signals
+
+#: Period of the progress lines, s.
+PROGRESS_PERIOD_S = 3.0
+#: Longest wait for the services of a run to hold their liveliness tokens, s.
+ALIVE_TIMEOUT_S = 45.0
+#: Pause after the services are alive, so that their subscriptions are in place, s.
+SETTLE_S = 1.0
+#: After hw_sim ends, keep recording this long for the last poses, s.
+TAIL_S = 1.0
+#: Added to the scenario seed for the localization run (another noise draw).
+LOCALIZATION_SEED_OFFSET = 1
+
+
+class DemoInterrupted(Exception):
+    """Ctrl-C / SIGTERM during the demo."""
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """Options of ``natnav demo`` (see ``natnav demo --help``)."""
+
+    scenario: str | None = None
+    dataset: str | None = None
+    map_run: int = 1
+    run: int = 2
+    out: Path = Path("out/demo")
+    clock: str = "realtime"
+    can: str = "auto"
+    port: int | None = None
+    map_path: Path | None = None
+    duration_s: float | None = None
+    vehicle_id: str = DEFAULT_VEHICLE_ID
+    figures: bool = True
+    seed: int | None = None
+    localizer_set: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class PhaseResult:
+    """One run of the demo: its data and the pids of its processes."""
+
+    name: str
+    data: RunData
+    pids: dict[str, list[int]]
+    restarts: dict[str, int]
+    sim_summary: dict[str, Any]
+
+
+class Demo:
+    """Runs the phases; every process under a :class:`Launcher`. Use :meth:`run`."""
+
+    def __init__(self, opts: DemoOptions, log: IO[str] = sys.stderr) -> None:
+        self.opts = opts
+        self.log = log
+        self.out = Path(opts.out)
+        self.logs = self.out / "logs"
+        self.stop = threading.Event()
+        self.t0 = time.monotonic()
+        self.port = opts.port or stack.free_tcp_port()
+        self.endpoint = stack.endpoint_of(self.port)
+        self.can = stack.can_transport(opts.can)
+        self._launchers: list[Launcher] = []
+        self._pids: dict[str, set[int]] = {}
+        self._launcher_out = cast(IO[str], _Prefixed(log, self._elapsed))
+
+    # ------------------------------------------------------------------ output
+    def _elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    def say(self, text: str) -> None:
+        """One progress line on the log stream."""
+        self.log.write(f"[{self._elapsed():6.1f} s] {text}\n")
+        self.log.flush()
+
+    # ------------------------------------------------------------------ main
+    def run(self) -> dict[str, Any]:
+        """Run the whole demo; returns the JSON result. Raises DemoInterrupted on Ctrl-C."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.logs.mkdir(parents=True, exist_ok=True)
+        with shutdown_signals(lambda s: self.stop.set(), on_second=self._hurry):
+            try:
+                return self._run()
+            finally:
+                self._stop_all()
+
+    def _hurry(self, signum: int) -> None:
+        for la in self._launchers:
+            la.hurry(signum)
+
+    def _stop_all(self) -> None:
+        for la in reversed(self._launchers):
+            la.stop()
+        self._launchers.clear()
+
+    def _run(self) -> dict[str, Any]:
+        o = self.opts
+        self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over a serial "
+                 f"pty, clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
+        router = stack.router_launcher(self.endpoint, o.vehicle_id, self.logs, self._launcher_out)
+        self._launchers.append(router)
+        router.start()
+        self._poll([router])
+        result: dict[str, Any] = {"router": self.endpoint, "can_transport": self.can,
+                                  "clock": o.clock, "demo_pid": os.getpid()}
+        with open_session("client", connect=[self.endpoint]) as session, \
+                Collector(session, o.vehicle_id) as col:
+            phases: list[PhaseResult] = []
+            map_path = o.map_path
+            if map_path is None:
+                mapping = self._phase("mapping", col, self._sim_options(mapping=True), None,
+                                      self._start_pose(mapping=True))
+                phases.append(mapping)
+                map_path = self.out / "map.sqlite"
+                scans = posed_scans(mapping.data.landmarks, mapping.data.truth)
+                lms = build_and_store(scans, map_path, {
+                    "source": "natnav demo mapping run", "scenario": o.scenario or o.dataset or
+                    "paper_trial", "scans": len(scans)})
+                self.say(f"map: {len(lms)} landmarks from {len(scans)} scans at ground-truth "
+                         f"poses -> {map_path}")
+                result["map"] = {"path": str(map_path), "landmarks": len(lms), "scans": len(scans)}
+                if len(lms) == 0:
+                    raise RuntimeError("the mapping run produced no landmark; see the logs in "
+                                       f"{self.logs}")
+            loc = self._phase("localization", col, self._sim_options(mapping=False), map_path,
+                              self._start_pose(mapping=False))
+            phases.append(loc)
+            instances = {k: sorted(v) for k, v in col.instances.items()}
+        with MapStore(map_path, readonly=True) as store:
+            the_map = store.all()
+        truth = self._scoring_truth(loc.data.truth)
+        sc, errors = score(loc.data.track, truth, latency_ns=loc.data.latency_ns,
+                           scans=len(loc.data.landmarks))
+        result.update(sc.to_json())
+        result["phases"] = {p.name: {"pids": p.pids, "restarts": p.restarts,
+                                     "poses": len(p.data.track), "truth": len(p.data.truth),
+                                     "landmark_msgs": len(p.data.landmarks),
+                                     "statuses": p.data.statuses, "sim": p.sim_summary}
+                            for p in phases}
+        result["instances"] = instances
+        result["targets"] = targets_met(sc)
+        if o.figures:
+            scan = None
+            if loc.data.scans:
+                s = loc.data.scans[len(loc.data.scans) // 2]
+                scan = (np.asarray(s.ranges_m, dtype=float), s.angles_rad())
+            obs = observed_world_xy(posed_scans(loc.data.landmarks, truth))
+            paths = write_paper_figures(self.out, loc.data.track, truth, errors, the_map.xy_m,
+                                        the_map.cov_m2, loc.data.landmarks, obs, scan,
+                                        title=o.dataset and f"ACFR run {o.run}" or
+                                        (o.scenario or "paper_trial"))
+            result["figures"] = [str(p) for p in paths]
+        table = format_table(sc, title=f"natnav demo: localization run "
+                                       f"({o.dataset and f'ACFR run {o.run}' or o.scenario or 'paper_trial'})")
+        result["table"] = table
+        (self.out / "result.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+        return result
+
+    # ------------------------------------------------------------------ pieces
+    def _sim_options(self, *, mapping: bool) -> stack.SimOptions:
+        o = self.opts
+        if o.dataset is not None:
+            return stack.SimOptions(dataset=o.dataset, run=o.map_run if mapping else o.run,
+                                    clock=o.clock, can=self.can, duration_s=o.duration_s)
+        seed = o.seed
+        if not mapping:
+            base = seed if seed is not None else _scenario_seed(o.scenario)
+            seed = base + LOCALIZATION_SEED_OFFSET
+        return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
+                                duration_s=o.duration_s)
+
+    def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
+        o = self.opts
+        if o.dataset is not None:
+            return _dataset_start_pose(Path(o.dataset), o.map_run if mapping else o.run)
+        from hw_sim.scenario import load_scenario
+
+        x, y, phi = load_scenario(o.scenario).start_laser_pose
+        return (float(x), float(y), float(phi))
+
+    def _scoring_truth(self, truth: Truth) -> Truth:
+        """The truth to score against: for RTK GPS (no heading) the slip-corrected track
+        heading of the dataset (services.evaluation) is filled in."""
+        if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
+            return truth
+        return _dataset_truth_heading(Path(self.opts.dataset), self.opts.run, truth)
+
+    def _phase(self, name: str, col: Collector, sim_opts: stack.SimOptions,
+               map_path: Path | None, start_pose: tuple[float, float, float]) -> PhaseResult:
+        """One run: services up (gateway last), hw_sim drives, record, stop everything."""
+        o = self.opts
+        what = "with ground truth for the map" if map_path is None else \
+            "ground truth recorded for scoring only"
+        self.say(f"phase {name}: {_describe_source(sim_opts)}, {what}")
+        col.begin()
+        sim_name = f"sim-{name}"
+        sim_log = self.logs / f"{sim_name}.log"
+        if sim_log.exists():
+            sim_log.unlink()
+        extra = _localizer_extra(o)
+        core_specs = [s for s in stack.stack_services(stack.StackOptions(
+            stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose, extra=extra))
+            if s.name != "gateway"]
+        core = self._launcher(core_specs, "core")
+        core.start()
+        self._wait_alive(col, [s.name for s in core_specs], [core])
+        if self.can == "slcan":
+            # hw_sim serves the ptys, so it starts first and waits for the gateway to
+            # open the CAN channel before it drives.
+            sim = self._sim(sim_opts, sim_name)
+            sim.start()
+            devices = stack.wait_sim_ready(sim, sim_log)
+            gateway = self._launcher(self._gateway_specs(devices), "gateway")
+            gateway.start()
+            self._wait_alive(col, ["gateway"], [core, gateway, sim])
+        else:
+            # socketcan: hw_sim drives at once, so the gateway goes first (laser on UDP).
+            udp = stack.free_udp_port()
+            devices = stack.SimDevices("socketcan", "vcan0", "udp", laser_udp_port=udp)
+            gateway = self._launcher(self._gateway_specs(devices), "gateway")
+            gateway.start()
+            self._wait_alive(col, ["gateway"], [core, gateway])
+            sim = self._sim(replace(sim_opts, can="socketcan:vcan0", laser=f"udp:{udp}"), sim_name)
+            sim.start()
+        launchers = [core, gateway, sim]
+        self.say(f"phase {name}: services alive ({', '.join(sorted(col.alive_services()))}); "
+                 f"hw_sim drives")
+        self._supervise(name, col, launchers, sim)
+        t_end = time.monotonic() + TAIL_S
+        while time.monotonic() < t_end:
+            self._check_stop()
+            self._poll(launchers)
+            time.sleep(0.05)
+        pids = {p.name: sorted(self._pids.get(p.name, set())) for la in launchers
+                for p in la.processes}
+        restarts = {p.name: p.restarts for la in launchers for p in la.processes}
+        data = col.snapshot()
+        for la in launchers:
+            la.stop()
+            self._launchers.remove(la)
+        summary = _sim_summary(sim_log)
+        self.say(f"phase {name}: done; {len(data.track)} poses, {len(data.truth)} truth samples, "
+                 f"{len(data.landmarks)} landmark messages")
+        return PhaseResult(name, data, pids, restarts, summary)
+
+    def _gateway_specs(self, devices: stack.SimDevices) -> list[ServiceSpec]:
+        return [s for s in stack.stack_services(stack.StackOptions(devices))
+                if s.name == "gateway"]
+
+    def _launcher(self, specs: list[ServiceSpec], label: str) -> Launcher:
+        la = stack.services_launcher(specs, label, self.endpoint, self.opts.vehicle_id,
+                                     self.logs, self._launcher_out)
+        self._launchers.append(la)
+        return la
+
+    def _sim(self, sim_opts: stack.SimOptions, sim_name: str) -> Launcher:
+        la = stack.sim_launcher(sim_opts, self.endpoint, self.opts.vehicle_id, self.logs,
+                                self._launcher_out, sim_name)
+        self._launchers.append(la)
+        return la
+
+    def _wait_alive(self, col: Collector, names: list[str], launchers: list[Launcher]) -> None:
+        """Supervise until every service of ``names`` holds a liveliness token."""
+        deadline = time.monotonic() + ALIVE_TIMEOUT_S
+        while time.monotonic() < deadline:
+            self._check_stop()
+            self._poll(launchers)
+            for la in launchers:
+                failed = [p.name for p in la.processes if p.state == "failed"]
+                if failed:
+                    raise RuntimeError(f"{', '.join(failed)} failed at start; see {self.logs}/")
+            if set(names) <= col.alive_services():
+                time.sleep(SETTLE_S)
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f"services {names} not alive after {ALIVE_TIMEOUT_S:.0f} s; "
+                           f"see {self.logs}/")
+
+    def _poll(self, launchers: list[Launcher]) -> None:
+        """Poll the launchers (reap, restart) and note the pid of every process."""
+        for la in launchers:
+            la.poll()
+            for p in la.processes:
+                if p.popen is not None:
+                    self._pids.setdefault(p.name, set()).add(p.popen.pid)
+
+    def _check_stop(self) -> None:
+        if self.stop.is_set():
+            raise DemoInterrupted()
+
+    def _supervise(self, name: str, col: Collector, launchers: list[Launcher],
+                   sim: Launcher) -> None:
+        """Poll the launchers (restarts) and print progress until hw_sim has ended."""
+        next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        while True:
+            self._check_stop()
+            self._poll(launchers)
+            if not sim.running():
+                return
+            now = time.monotonic()
+            if now >= next_progress:
+                next_progress = now + PROGRESS_PERIOD_S
+                self.say(progress_line(name, col))
+            time.sleep(0.05)
+
+
+def _localizer_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:
+    return {"localizer": dict(o.localizer_set)} if o.localizer_set else {}
+
+
+def progress_line(name: str, col: Collector) -> str:
+    """``phase, sim time, pose error so far, matched landmarks`` of the run so far."""
+    data = col.snapshot()
+    t_sim = (float(data.truth.stamp_ns[-1] - data.truth.stamp_ns[0]) / 1e9
+             if len(data.truth) > 1 else 0.0)
+    parts = [f"{name:<12} sim {t_sim:5.1f} s", f"{len(data.landmarks)} scans"]
+    if len(data.track):
+        sc, _ = score(data.track, data.truth, latency_ns=data.latency_ns,
+                      scans=len(data.landmarks))
+        last = data.track.status[-1]
+        if math.isfinite(sc.rms_pos_m):
+            parts.append(f"pos err rms {sc.rms_pos_m * 100:4.1f} cm peak {sc.peak_pos_m * 100:4.1f}"
+                         f" cm, heading peak {sc.peak_heading_deg:4.2f} deg")
+        parts.append(f"matched {sc.matched_per_scan:4.2f}/scan")
+        parts.append(f"status {last}")
+    return " | ".join(parts)
+
+
+def targets_met(s: Score) -> dict[str, bool]:
+    """The issue's targets on the default scenario, each True when reached."""
+    def ok(v: float, fn: Callable[[float], bool]) -> bool:
+        return bool(math.isfinite(v) and fn(v))
+    return {
+        "peak_pos_le_15cm": ok(s.peak_pos_m, lambda v: v <= 0.15),
+        "rms_pos_le_7cm": ok(s.rms_pos_m, lambda v: v <= 0.07),
+        "peak_heading_le_1deg": ok(s.peak_heading_deg, lambda v: v <= 1.0),
+        "within_2sigma_ge_95pct": ok(s.within_2sigma, lambda v: v >= 0.95),
+    }
+
+
+def _scenario_seed(scenario: str | None) -> int:
+    from hw_sim.scenario import load_scenario
+
+    return int(load_scenario(scenario).seed)
+
+
+def _describe_source(s: stack.SimOptions) -> str:
+    if s.dataset is not None:
+        return f"ACFR run {s.run} from {s.dataset}"
+    return f"scenario {s.scenario or 'paper_trial'}" + (f" seed {s.seed}" if s.seed is not None else "")
+
+
+def _sim_summary(log_path: Path) -> dict[str, Any]:
+    text = log_path.read_text(errors="replace") if log_path.is_file() else ""
+    for line in reversed(text.splitlines()):
+        if line.startswith("hw_sim: done "):
+            try:
+                out: dict[str, Any] = json.loads(line[len("hw_sim: done "):])
+                return out
+            except json.JSONDecodeError:
+                break
+    return {}
+
+
+def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
+    """Start pose of a logged run from its RTK GPS (as in the paper)."""
+    from services.evaluation.acfr import load_run
+    from services.evaluation.groundtruth import reference_poses
+    from services.localizer.model import ACFR_UTE
+
+    r = load_run(folder, run)
+    t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
+    p = reference_poses(r, ACFR_UTE, np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def _dataset_truth_heading(folder: Path, run: int, truth: Truth) -> Truth:
+    """Fill the truth heading from the dataset's slip-corrected GPS track heading.
+
+    The truth messages are the run's GPS fixes in order, re-stamped by hw_sim with a
+    constant offset; the offset is found from the first fix.
+    """
+    from services.evaluation.acfr import load_run
+    from services.evaluation.groundtruth import track_heading
+    from services.localizer.model import ACFR_UTE
+
+    r = load_run(folder, run)
+    t_h, hdg, valid = track_heading(r, ACFR_UTE)
+    if len(truth) == 0 or len(t_h) == 0:
+        return truth
+    # match the received fixes to the logged ones by position
+    k = int(np.argmin(np.hypot(*(r.gps.xy_m - truth.xy_m[0]).T)))
+    offset = int(truth.stamp_ns[0]) - int(r.gps.stamp_ns[k])
+    src_t = t_h + offset
+    phi = np.full(len(truth), np.nan)
+    idx = np.searchsorted(src_t, truth.stamp_ns)
+    for i, j in enumerate(idx):
+        for c in (j - 1, j):
+            if 0 <= c < len(src_t) and abs(int(src_t[c]) - int(truth.stamp_ns[i])) < 5_000_000 \
+                    and valid[c]:
+                phi[i] = hdg[c]
+    return replace(truth, phi_rad=phi)
+
+
+class _Prefixed:
+    """A text stream wrapper giving the launchers' lines the demo's time prefix."""
+
+    def __init__(self, out: IO[str], elapsed: Callable[[], float]) -> None:
+        self._out = out
+        self._elapsed = elapsed
+
+    def write(self, text: str) -> int:
+        for line in text.splitlines():
+            self._out.write(f"[{self._elapsed():6.1f} s]   {line}\n")
+        return len(text)
+
+    def flush(self) -> None:
+        self._out.flush()
