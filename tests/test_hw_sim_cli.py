@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -17,7 +18,9 @@ from hw_sim.cli import cli
 from hw_sim.sim import Run
 from protocol.can import CanParser
 from protocol.lms import LmsStreamParser
+from protocol.messages import GroundTruth, decode
 from protocol.paths import REPO_ROOT
+from protocol.streams import key_for
 
 
 def test_offline_writes_a_loadable_run(tmp_path: Path) -> None:
@@ -50,9 +53,34 @@ def test_bad_inputs_exit_2_naming_the_problem(
     assert cli(["--offline"]) == 2
 
 
-def test_live_process_serves_slcan_and_serial_ptys() -> None:
+def test_live_process_serves_slcan_serial_and_zenoh(free_port: Callable[[], int]) -> None:
+    from services.runtime.session import open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fixes: list[GroundTruth] = []
+    with open_session(listen=[endpoint]) as session:
+        sub = session.declare_subscriber(
+            key_for("ground_truth", "simcli"),
+            lambda s: fixes.append(decode(bytes(s.payload), GroundTruth)))
+        try:
+            out, frames, scans, parser = _run_live(endpoint)
+        finally:
+            sub.undeclare()
+    # 1.5 s at 40 Hz, two frames per sample; laser and GPS at 5 Hz (loose: startup, latency)
+    assert 80 <= frames <= 140, frames
+    assert 5 <= scans <= 10, scans
+    assert parser.stats.errors_by_kind() == dict.fromkeys(parser.stats.errors_by_kind(), 0)
+    done = json.loads(out.split("hw_sim: done ", 1)[1].splitlines()[0])
+    assert done["stopped"] is True and done["can_frames"] >= frames
+    assert 5 <= len(fixes) <= done["fixes"]
+    assert [f.header.seq for f in fixes] == list(range(fixes[0].header.seq, fixes[0].header.seq + len(fixes)))
+    assert abs(fixes[0].x_m - (-2.2)) < 1.0 and fixes[0].header.source == "hw_sim"
+
+
+def _run_live(endpoint: str) -> tuple[str, int, int, CanParser]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hw_sim.cli", "--can", "slcan", "--laser", "pty", "--truth", "none",
+        [sys.executable, "-m", "hw_sim.cli", "--can", "slcan", "--laser", "pty",
+         "--truth", "zenoh", "--vehicle-id", "simcli", "--connect", endpoint,
          "--clock", "realtime", "--duration", "20", "--wait-client", "10"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT,
     )
@@ -83,15 +111,10 @@ def test_live_process_serves_slcan_and_serial_ptys() -> None:
             bus.shutdown()
             port.close()
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=10)
+        out, err = proc.communicate(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0
-    # 1.5 s at 40 Hz, two frames per sample; laser at 5 Hz (loose: startup and read latency)
-    assert 80 <= frames <= 140, frames
-    assert 5 <= scans <= 10, scans
-    assert parser.stats.errors_by_kind() == dict.fromkeys(parser.stats.errors_by_kind(), 0)
-    done = json.loads(out.split("hw_sim: done ", 1)[1].splitlines()[0])
-    assert done["stopped"] is True and done["can_frames"] >= frames
+    assert proc.returncode == 0, err
+    return out, frames, scans, parser
