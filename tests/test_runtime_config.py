@@ -127,6 +127,8 @@ def test_helpers() -> None:
     assert parse_value("\"quoted\"", "", "k", "x") == "quoted"
     assert parse_value("0.25", 1.0, "k", "x") == 0.25
     assert parse_value("tcp/a:1", [], "k", "x") == ["tcp/a:1"]
+    assert parse_value("123", "", "k", "x") == "123"  # a string key takes the text
+    assert parse_value("true", "", "k", "x") == "true"
     assert resolve_zenoh_config("client").name == "client.json5"
     assert resolve_zenoh_config("deploy/zenoh/peer.json5").is_file()
     with pytest.raises(ConfigError, match="no file"):

@@ -17,8 +17,9 @@ calls :func:`load_config`. Layers, lowest first:
    ``--listen ENDPOINT`` (repeatable), ``--name NAME``.
 
 Values from the environment and ``--set`` are parsed as TOML values (``3``, ``0.5``,
-``true``, ``"x"``, ``[1, 2]``); a value that is not valid TOML is taken as a plain
-string where the key is a string, and split on commas where it is a list. Every value
+``true``, ``"x"``, ``[1, 2]``); for a string key the text is taken as written unless it
+is a quoted TOML string; for a list key a value that is not valid TOML is split on
+commas. Every value
 must match the type of its default (an int is accepted for a float); a default of
 ``None`` accepts any value. An unknown key, a bad type or a bad value raises
 :class:`ConfigError` naming the key and the layer it came from.
@@ -189,6 +190,8 @@ def parse_value(text: str, default: Any, key: str, origin: str) -> Any:
             raise ConfigError(
                 f"{key}: cannot parse {text!r} from {origin} as {type(default).__name__}"
             ) from None
+    if isinstance(default, str) and not isinstance(value, str):
+        value = text  # e.g. --set name=123 for a string key: take the text as written
     if isinstance(default, list) and isinstance(value, str):
         value = [value]
     return check_type(value, default, key, origin)
