@@ -198,3 +198,28 @@ def test_bus_off_error_frame_reopens_the_bus() -> None:
         assert len(sink) == 0
     finally:
         link.stop()
+
+
+def test_slcan_garbage_never_kills_the_link(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "slcan0")
+    sink = _Sink()
+    link = CanLink(interface="slcan", channel=str(port.path), bitrate=500000,
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), hw_timestamps=False,
+                   bus_kwargs={"sleep_after_open": 0.0})
+    rng = np.random.default_rng(11)
+    try:
+        link.start()
+        assert wait_until(lambda: link.status.up)
+        junk = rng.integers(0, 256, 4000).astype(np.uint8)
+        junk[::40] = ord("\r")
+        junk[1::40] = ord("t")  # many lines that start like a frame
+        junk[5::80] = ord("T")
+        port.write(junk.tobytes() + b"\r")
+        i, d = CanPacker().encode_steering(2022)
+        port.write(slcan_line(i, d))
+        assert wait_until(lambda: any(getattr(f, "data", None) == d for f in sink.items))
+        assert link.status.up and link.status.reconnects == 0
+        assert link.bad_lines > 10
+    finally:
+        link.stop()
+        port.close()

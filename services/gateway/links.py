@@ -257,12 +257,19 @@ class CanLink(Link):
     def _read(self) -> None:
         try:
             msg = self._bus.recv(timeout=POLL_S)
-        except (ValueError, IndexError, UnicodeDecodeError) as e:
+        except (ValueError, IndexError) as e:
             # slcan parses each text line itself: a garbled line is a bad frame, not a
             # dead link (the adapter's buffer is already past it).
-            self.bad_lines += 1
-            self.status.last_error = f"bad line: {e}"
+            self._bad_line(e)
             return
+        except Exception as e:
+            # python-can wraps errors inside a read as CanOperationError; one caused by
+            # undecodable bytes (noise, wrong baud) is a bad line, the rest a dead link.
+            cause = e.__cause__
+            if isinstance(cause, ValueError | IndexError) and self._clear_line_buffer():
+                self._bad_line(cause)
+                return
+            raise
         rx_ns = time.time_ns()
         if msg is None:
             return
@@ -282,6 +289,19 @@ class CanLink(Link):
             is_remote_frame=bool(msg.is_remote_frame),
         )
         self._deliver(lambda: self.on_frame(frame))
+
+    def _bad_line(self, e: BaseException) -> None:
+        self.bad_lines += 1
+        self.status.last_error = f"bad line: {type(e).__name__}: {e}"
+
+    def _clear_line_buffer(self) -> bool:
+        """Drop the partial text line an slcan bus holds (python-can keeps the bytes of
+        a line it failed to decode and would fail on them again). False if unknown."""
+        buf = getattr(self._bus, "_buffer", None)
+        if isinstance(buf, bytearray):
+            buf.clear()
+            return True
+        return False
 
     def _close(self) -> None:
         bus, self._bus = self._bus, None
