@@ -195,7 +195,8 @@ def test_gateway_process_robustness_and_reconnection(
         can_port.write(slcan_line(i, d[:7] + bytes([d[7] ^ 0xFF]))  # bad checksum
                        + slcan_line(i, d[:5])                       # wrong DLC
                        + slcan_line(0x321, d)                       # not ours: filtered
-                       + b"tQQQ8zz\r")                              # garbled slcan line
+                       + b"tQQQ8zz\r"                               # garbled slcan line
+                       + bytes(range(128, 256)) + b"\r")            # line noise
         rng = np.random.default_rng(3)
         garbage = rng.integers(0, 256, 3000).astype(np.uint8)
         garbage[::97] = 0x02
@@ -212,6 +213,8 @@ def test_gateway_process_robustness_and_reconnection(
                     and h.counts.get("laser_garbage_bytes", 0) >= 1000)
         assert wait_until(drops_seen, 10), bus.last_health()
         assert wait_until(lambda: bus.n("scans") >= scans_before + 2, 10)
+        h = bus.last_health()
+        assert h is not None and h.counts.get("can_reconnects", 0) == 0  # noise is not an outage
         assert proc.poll() is None  # nothing crashed
 
         # --- the CAN device disappears: health reports the outage ...
