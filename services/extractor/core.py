@@ -48,23 +48,21 @@ def extract(
     if nseg == 0:
         return ExtractionResult([], 0, [] if want_scale_space else None)
     npts = segs.ends - segs.starts
-    small = _small_mask(segs, params)
-    curve = np.flatnonzero((npts >= params.min_curve_points) & ~small)
+    if params.small_objects:
+        ext = _extent(segs)
+        small = (ext <= params.small_extent_m) & (npts >= params.small_min_points)
+        curve = np.flatnonzero((npts >= params.min_curve_points) & ~small)
+    else:
+        curve = np.flatnonzero(npts >= params.min_curve_points)
     points: list[DominantPoint] = []
     spaces: list[SegmentScaleSpace] | None = [] if want_scale_space else None
     if curve.size:
         points += _css_points(segs, curve, params, spaces)
     if params.small_objects:
-        points += _small_points(segs, small & segs.isolated, params)
+        pole = np.flatnonzero(small & segs.isolated)
+        if pole.size:
+            points += _small_points(segs, pole, ext[pole], params)
     return ExtractionResult(points, nseg, spaces)
-
-
-def _small_mask(segs: Segments, params: CssParams) -> npt.NDArray[np.bool_]:
-    if not params.small_objects:
-        return np.zeros(segs.starts.shape, dtype=bool)
-    ext = _extent(segs)
-    npts = segs.ends - segs.starts
-    return np.asarray((ext <= params.small_extent_m) & (npts >= params.small_min_points))
 
 
 def _extent(segs: Segments) -> FloatArray:
@@ -72,46 +70,31 @@ def _extent(segs: Segments) -> FloatArray:
     st = segs.starts
     dx = np.maximum.reduceat(segs.x_m, st) - np.minimum.reduceat(segs.x_m, st)
     dy = np.maximum.reduceat(segs.y_m, st) - np.minimum.reduceat(segs.y_m, st)
-    return np.asarray(np.hypot(dx, dy))
+    return np.asarray(np.sqrt(dx * dx + dy * dy))
 
 
-def _small_points(segs: Segments, which: npt.NDArray[np.bool_], params: CssParams) -> list[DominantPoint]:
-    """Point landmarks at the centre of small isolated segments (poles, trunks).
+def _small_points(segs: Segments, idx: IntArray, ext: FloatArray, params: CssParams) -> list[DominantPoint]:
+    """Point landmarks at the centre of small isolated segments ``idx`` (poles, trunks)
+    of bounding-box diagonal ``ext`` (m).
 
     The centre is the centroid moved away from the sensor by pi/4 of the visible
     radius (the centroid of the visible half of a circle of radius R, sampled evenly
     across its apparent width, lies pi R / 4 in front of the centre).
     """
-    idx = np.flatnonzero(which)
-    if idx.size == 0:
-        return []
     st = segs.starts
-    cnt = (segs.ends - st).astype(np.float64)
-    mx = np.add.reduceat(segs.x_m, st)[idx] / cnt[idx]
-    my = np.add.reduceat(segs.y_m, st)[idx] / cnt[idx]
-    ext = _extent(segs)[idx]
-    rr = np.hypot(mx, my)
-    push = 0.25 * math.pi * 0.5 * ext
-    cx = mx + push * mx / rr
-    cy = my + push * my / rr
+    cnt = (segs.ends[idx] - st[idx]).astype(np.float64)
+    mx = np.add.reduceat(segs.x_m, st)[idx] / cnt
+    my = np.add.reduceat(segs.y_m, st)[idx] / cnt
+    rr = np.sqrt(mx * mx + my * my)
+    push = (0.125 * math.pi) * ext / rr
+    cx = mx + push * mx
+    cy = my + push * my
     cov = covariance_xy(cx, cy, 0.25 * ext, params)
-    out = []
-    for i in range(idx.size):
-        out.append(
-            DominantPoint(
-                x_m=float(cx[i]),
-                y_m=float(cy[i]),
-                range_m=float(math.hypot(cx[i], cy[i])),
-                bearing_rad=float(math.atan2(cy[i], cx[i])),
-                cov_xy=cov[i],
-                sigma_identified=math.nan,
-                kappa_abs=0.0,
-                segment_id=int(idx[i]),
-                kind="point",
-                s=0.5,
-            )
-        )
-    return out
+    xs, ys, sid = cx.tolist(), cy.tolist(), idx.tolist()
+    return [
+        DominantPoint(x, y, math.hypot(x, y), math.atan2(y, x), cov[i], math.nan, 0.0, sid[i], "point", 0.5)
+        for i, (x, y) in enumerate(zip(xs, ys, strict=True))
+    ]
 
 
 def _css_points(
@@ -149,7 +132,8 @@ def _localise(
     pos = np.array([t.pos for t in tracks], dtype=np.intp)
     ident = [t.scale_idx for t in tracks]
     k = rs.sseg[pos]
-    a0, a1, a2 = kabs[pos - 1, 0], kabs[pos, 0], kabs[pos + 1, 0]
+    k0 = kabs[:, 0]
+    a0, a1, a2 = k0[pos - 1], k0[pos], k0[pos + 1]
     den = a0 - 2.0 * a1 + a2
     with np.errstate(divide="ignore", invalid="ignore"):
         delta = np.minimum(np.maximum(0.5 * (a0 - a2) / den, -0.5), 0.5)

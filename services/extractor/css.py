@@ -17,7 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided
 
 from services.extractor.kernels import derivative_bank
 from services.extractor.params import CssParams
@@ -169,7 +169,9 @@ def derivatives(rs: Resampled, params: CssParams) -> tuple[FloatArray, FloatArra
     # window of sample i of segment k starts at padded index (off[k] + 2 p k) + local
     wstart = rs.off[rs.sseg] + 2 * p * rs.sseg + rs.local
     flat = xy.ravel()
-    win = sliding_window_view(flat, 2 * p + 1)[np.concatenate((wstart, wstart + xy.shape[1]))]
+    nwin = flat.size - 2 * p
+    view = as_strided(flat, shape=(nwin, 2 * p + 1), strides=(flat.strides[0], flat.strides[0]), writeable=False)
+    win = view[np.concatenate((wstart, wstart + xy.shape[1]))]
     out = win @ bank  # (2T, 2S): rows x of all samples, then y
     return out[:total, :s], out[total:, :s], out[:total, s:], out[total:, s:]
 

@@ -53,40 +53,40 @@ def refine_corners(
     c = np.where(np.abs(cum_m[jl] - q_m) < np.abs(cum_m[j] - q_m), jl, j)
     kmax = params.corner_fit_max_points
     cc = cum_m[c]
-    a_lo = np.searchsorted(cum_m, cc - params.corner_fit_arc_m, side="left")
-    b_hi = np.searchsorted(cum_m, cc + params.corner_fit_arc_m, side="right")
-    a_lo = np.maximum(np.maximum(np.minimum(a_lo, c - 2), c - kmax), seg_start)
-    b_hi = np.minimum(np.minimum(np.maximum(b_hi, c + 3), c + kmax + 1), seg_end)
+    arc = params.corner_fit_arc_m
+    bounds = np.searchsorted(cum_m, np.concatenate((cc - arc, cc + arc)), side="left")
+    n_p = q_m.size
+    a_lo = np.maximum(np.maximum(np.minimum(bounds[:n_p], c - 2), c - kmax), seg_start)
+    # side="left" at cc + arc: the first index beyond is where cum > cc + arc, up to ties
+    b_hi = np.minimum(np.minimum(np.maximum(bounds[n_p:], c + 3), c + kmax + 1), seg_end)
     lo = np.concatenate((a_lo, c + 1))
     hi = np.concatenate((c, b_hi))
-    # prefix sums of the raw points, relative to a reference to keep precision
+    # prefix sums (M+1, 5) of the raw points, relative to a reference for precision
     x0, y0 = float(x_m[c[0]]), float(y_m[c[0]])
     dx, dy = x_m - x0, y_m - y0
-    pre = np.zeros((5, m + 1))
-    np.cumsum(np.vstack((dx, dy, dx * dx, dy * dy, dx * dy)), axis=1, out=pre[:, 1:])
-    sums = pre[:, hi] - pre[:, lo]  # (5, 2P)
-    cnt = (hi - lo).astype(np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mx, my = sums[0] / cnt, sums[1] / cnt
-        sxx = sums[2] / cnt - mx * mx
-        syy = sums[3] / cnt - my * my
-        sxy = sums[4] / cnt - mx * my
+    pre = np.zeros((m + 1, 5))
+    np.cumsum(np.column_stack((dx, dy, dx * dx, dy * dy, dx * dy)), axis=0, out=pre[1:])
+    sums = pre[hi] - pre[lo]  # (2P, 5)
+    cnt = hi - lo
+    inv = 1.0 / np.maximum(cnt, 1)
+    mx, my = sums[:, 0] * inv, sums[:, 1] * inv
+    sxx = sums[:, 2] * inv - mx * mx
+    syy = sums[:, 3] * inv - my * my
+    sxy = sums[:, 4] * inv - mx * my
     th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
     ux, uy = np.cos(th), np.sin(th)
-    n_p = q_m.size
     ax, ay, adx, ady = mx[:n_p], my[:n_p], ux[:n_p], uy[:n_p]
     bx, by, bdx, bdy = mx[n_p:], my[n_p:], ux[n_p:], uy[n_p:]
     cross = adx * bdy - ady * bdx
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = ((bx - ax) * bdy - (by - ay) * bdx) / cross
-        cx = ax + t * adx + x0
-        cy = ay + t * ady + y0
+    ok = (cnt[:n_p] >= 2) & (cnt[n_p:] >= 2) & (np.abs(cross) >= math.sin(MIN_CORNER_ANGLE_RAD))
+    t = ((bx - ax) * bdy - (by - ay) * bdx) / np.where(ok, cross, 1.0)
+    cx = ax + t * adx + x0
+    cy = ay + t * ady + y0
     cl = np.maximum(c - 1, seg_start)
     cr = np.minimum(c + 1, seg_end - 1)
     reach = np.maximum(cc - cum_m[cl], cum_m[cr] - cc) + 0.05
-    dist = np.hypot(cx - x_m[c], cy - y_m[c])
-    ok = (cnt[:n_p] >= 2) & (cnt[n_p:] >= 2) & (np.abs(cross) >= math.sin(MIN_CORNER_ANGLE_RAD))
-    ok &= dist <= reach  # False for NaN
+    ex, ey = cx - x_m[c], cy - y_m[c]
+    ok &= ex * ex + ey * ey <= reach * reach
     return np.where(ok, cx, px), np.where(ok, cy, py)
 
 
@@ -95,9 +95,9 @@ def covariance_xy(
 ) -> FloatArray:
     """Covariance (P, 2, 2) in m^2: range/bearing noise through the polar Jacobian
     plus an isotropic localisation term ``extra_std_m**2``."""
-    r = np.hypot(x_m, y_m)
-    b = np.arctan2(y_m, x_m)
-    cb, sb = np.cos(b), np.sin(b)
+    r = np.sqrt(x_m * x_m + y_m * y_m)
+    inv = 1.0 / np.maximum(r, 1e-12)
+    cb, sb = x_m * inv, y_m * inv
     sr2 = params.range_noise_m**2
     sb2 = (r * params.bearing_noise_rad) ** 2
     cov = np.empty((x_m.size, 2, 2))
