@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="hw_sim clock: realtime (default) or scaled:N")
     p.add_argument("--duration", dest="duration_s", type=float, metavar="S",
                    help="cut each run to its first S seconds")
+    p.add_argument("--laser-rate", dest="laser_rate_hz", type=float, choices=(5.0, 37.5, 75.0),
+                   metavar="HZ", help="LMS scan rate of the localization run: 5, 37.5 or 75 Hz "
+                                      "(the map is built at the scenario's rate)")
     p.add_argument("--seed", type=int, metavar="N",
                    help="noise seed of the mapping run (localization: N + 1; default the "
                         "scenario's)")
@@ -91,7 +94,7 @@ def cli(argv: list[str]) -> int:
             scenario=args.scenario, dataset=args.dataset, map_run=args.map_run, run=args.run,
             out=args.out, clock=args.clock, can=args.can, port=args.port,
             map_path=args.map_path, duration_s=args.duration_s, vehicle_id=args.vehicle_id,
-            figures=args.figures, seed=args.seed, localizer_set=_sets(args.localizer_set))
+            figures=args.figures, seed=args.seed, laser_rate_hz=args.laser_rate_hz, localizer_set=_sets(args.localizer_set))
     except ValueError as exc:
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 2

@@ -75,6 +75,7 @@ class DemoOptions:
     vehicle_id: str = DEFAULT_VEHICLE_ID
     figures: bool = True
     seed: int | None = None
+    laser_rate_hz: float | None = None
     localizer_set: dict[str, Any] = field(default_factory=dict)
 
 
@@ -87,6 +88,7 @@ class PhaseResult:
     pids: dict[str, list[int]]
     restarts: dict[str, int]
     sim_summary: dict[str, Any]
+    cpu_pct: dict[str, float] = field(default_factory=dict)
 
 
 class Demo:
@@ -174,7 +176,7 @@ class Demo:
         sc, errors = score(loc.data.track, truth, latency_ns=loc.data.latency_ns,
                            scans=len(loc.data.landmarks))
         result.update(sc.to_json())
-        result["phases"] = {p.name: {"pids": p.pids, "restarts": p.restarts,
+        result["phases"] = {p.name: {"pids": p.pids, "restarts": p.restarts, "cpu_pct": p.cpu_pct,
                                      "poses": len(p.data.track), "truth": len(p.data.truth),
                                      "landmark_msgs": len(p.data.landmarks),
                                      "statuses": p.data.statuses, "sim": p.sim_summary}
@@ -204,12 +206,13 @@ class Demo:
         if o.dataset is not None:
             return stack.SimOptions(dataset=o.dataset, run=o.map_run if mapping else o.run,
                                     clock=o.clock, can=self.can, duration_s=o.duration_s)
+        rate = None if mapping else o.laser_rate_hz
         seed = o.seed
         if not mapping:
             base = seed if seed is not None else _scenario_seed(o.scenario)
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
-                                duration_s=o.duration_s)
+                                duration_s=o.duration_s, laser_rate_hz=rate)
 
     def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
         o = self.opts
@@ -267,7 +270,7 @@ class Demo:
         launchers = [core, gateway, sim]
         self.say(f"phase {name}: services alive ({', '.join(sorted(col.alive_services()))}); "
                  f"hw_sim drives")
-        self._supervise(name, col, launchers, sim)
+        cpu = self._supervise(name, col, [*launchers, self._launchers[0]], sim)
         t_end = time.monotonic() + TAIL_S
         while time.monotonic() < t_end:
             self._check_stop()
@@ -283,7 +286,7 @@ class Demo:
         summary = _sim_summary(sim_log)
         self.say(f"phase {name}: done; {len(data.track)} poses, {len(data.truth)} truth samples, "
                  f"{len(data.landmarks)} landmark messages")
-        return PhaseResult(name, data, pids, restarts, summary)
+        return PhaseResult(name, data, pids, restarts, summary, cpu)
 
     def _gateway_specs(self, devices: stack.SimDevices) -> list[ServiceSpec]:
         return [s for s in stack.stack_services(stack.StackOptions(devices))
@@ -331,19 +334,47 @@ class Demo:
             raise DemoInterrupted()
 
     def _supervise(self, name: str, col: Collector, launchers: list[Launcher],
-                   sim: Launcher) -> None:
-        """Poll the launchers (restarts) and print progress until hw_sim has ended."""
+                   sim: Launcher) -> dict[str, float]:
+        """Poll the launchers (restarts) and print progress until hw_sim has ended.
+
+        Returns the CPU use of each process over the run, % of one core (processes
+        that restarted meanwhile are left out).
+        """
         next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        cpu0 = _cpu_sample(launchers)
         while True:
             self._check_stop()
             self._poll(launchers)
             if not sim.running():
-                return
+                return _cpu_pct(cpu0, _cpu_sample(launchers))
             now = time.monotonic()
             if now >= next_progress:
                 next_progress = now + PROGRESS_PERIOD_S
                 self.say(progress_line(name, col))
             time.sleep(0.05)
+
+
+def _cpu_sample(launchers: list[Launcher]) -> dict[str, tuple[int, float, float]]:
+    """name -> (pid, CPU seconds, monotonic time) of every running process."""
+    out = {}
+    for la in launchers:
+        for p in la.processes:
+            pid = p.pid
+            if pid is not None:
+                c = stack.cpu_seconds(pid)
+                if c is not None:
+                    out[p.name] = (pid, c, time.monotonic())
+    return out
+
+
+def _cpu_pct(a: dict[str, tuple[int, float, float]],
+             b: dict[str, tuple[int, float, float]]) -> dict[str, float]:
+    """CPU % of one core between two samples, for processes in both with the same pid."""
+    out = {}
+    for name, (pid, c0, t0) in a.items():
+        if name in b and b[name][0] == pid and b[name][2] > t0:
+            out[name] = round(100.0 * (b[name][1] - c0) / (b[name][2] - t0), 1)
+    return out
 
 
 def _localizer_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:

@@ -17,6 +17,7 @@ SIGKILL stop). They all talk over Zenoh through one router on a free loopback po
 from __future__ import annotations
 
 import json
+import os
 import socket
 import time
 from collections.abc import Sequence
@@ -40,6 +41,18 @@ def free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` so far, s (``/proc/<pid>/stat``); None
+    when the process is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()
+    # fields[0] is field 3 (state): utime and stime are fields 14 and 15
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def free_udp_port() -> int:
@@ -89,6 +102,7 @@ class SimOptions:
         seed: noise seed override (None: the scenario's).
         duration_s: cut the run to this many seconds (None: whole run).
         clock: ``realtime`` or ``scaled:N``.
+        laser_rate_hz: LMS scan rate override (5, 37.5 or 75 Hz), None: the scenario's.
         can: ``slcan`` or ``socketcan``.
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         truth: publish ground truth over Zenoh.
@@ -100,6 +114,7 @@ class SimOptions:
     seed: int | None = None
     duration_s: float | None = None
     clock: str = "realtime"
+    laser_rate_hz: float | None = None
     can: str = "slcan"
     laser: str = "pty"
     truth: bool = True
@@ -118,6 +133,8 @@ class SimOptions:
             a += ["--seed", str(self.seed)]
         if self.duration_s is not None:
             a += ["--duration", repr(float(self.duration_s))]
+        if self.laser_rate_hz is not None:
+            a += ["--laser-rate", f"{self.laser_rate_hz:g}"]
         return a
 
 
