@@ -126,6 +126,8 @@ class _Vehicle:
         self.words[200] = 8191  # a no-return code
         self.can_on = threading.Event()
         self.can_on.set()
+        self.laser_on = threading.Event()
+        self.laser_on.set()
         self.extra_laser: list[bytes] = []
         self.lock = threading.Lock()
         self._stop = threading.Event()
@@ -153,10 +155,12 @@ class _Vehicle:
                     pass
             if self.k % 8 == 0:
                 with self.lock:
+                    if not self.laser_on.is_set():
+                        continue
                     extra, self.extra_laser = self.extra_laser, []
-                for blob in [*extra, encode_measured_values(self.words)]:
-                    with contextlib.suppress(OSError):
-                        self.laser_write(blob)
+                    for blob in [*extra, encode_measured_values(self.words)]:
+                        with contextlib.suppress(OSError):
+                            self.laser_write(blob)
 
 
 def test_gateway_process_robustness_and_reconnection(
@@ -238,6 +242,28 @@ def test_gateway_process_robustness_and_reconnection(
             h = bus.last_health()
             return h is not None and h.status == "ok" and h.counts.get("can_reconnects") == 1
         assert wait_until(recovered, 10), bus.last_health()
+
+        # --- the laser port dies in the middle of a telegram: counted as truncated
+        with vehicle.lock:
+            vehicle.laser_on.clear()
+            laser_port.write(tel[:400])
+        time.sleep(0.3)  # let the gateway read the partial telegram
+        laser_port.vanish()
+
+        def truncated_seen() -> bool:
+            h = bus.last_health()
+            return (h is not None and h.drops.get("truncated", 0) == 1
+                    and h.metrics.get("laser_up") == 0.0)
+        assert wait_until(truncated_seen, 10), bus.last_health()
+        n_scans = bus.n("scans")
+        laser_port.reappear()
+        vehicle.laser_on.set()
+        assert wait_until(lambda: bus.n("scans") >= n_scans + 2, 10)
+
+        def laser_back() -> bool:
+            h = bus.last_health()
+            return h is not None and h.counts.get("laser_reconnects") == 1 and h.status == "ok"
+        assert wait_until(laser_back, 10), bus.last_health()
         assert proc.poll() is None
     finally:
         vehicle.stop()
