@@ -207,3 +207,22 @@ def test_encoder_wheel_speed_is_converted() -> None:
 def test_unknown_kind_raises() -> None:
     with pytest.raises(ValueError):
         make().handle(0, "gps", odo(0))  # type: ignore[arg-type]
+
+
+def test_low_match_ratio_marks_lost() -> None:
+    """A filter that matches only 1 of 4 observations for 10 s is lost (match_ratio)."""
+    loc = make(reorder_window_s=0.0, lost_after_s=100.0)
+    loc.handle(0, "odometry", odo(0, v=0.0))
+    good = scan_from(np.zeros(3), 0, LMS[:1])
+    junk = scan_from(np.zeros(3), 0, np.array([[5.0, -9.0], [25.0, 12.0], [7.0, 9.0]]))
+    reasons = []
+    for k in range(1, 80):
+        t = 200 * k * MS
+        loc.handle(0, "odometry", odo(200 * k - 10, v=0.0))
+        e = loc.handle(0, "landmarks", LandmarksInput(
+            t, np.concatenate([good.range_m, junk.range_m]),
+            np.concatenate([good.bearing_rad, junk.bearing_rad])))[-1]
+        assert e.matched == 1 and e.rejected == 3
+        reasons.append(e.status_reason)
+    assert reasons[3] == "matching"  # fewer than 20 observations in the window yet
+    assert reasons[-1] == "match_ratio" and e.status == "lost"

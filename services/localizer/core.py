@@ -9,7 +9,8 @@ Status, decided from evidence:
   is inside its bound;
 - ``dead_reckoning``: no match for ``tracking_timeout_s`` of motion (or odometry
   timed out);
-- ``lost``: no match for ``lost_after_s`` of motion, or the position std exceeds
+- ``lost``: no match for ``lost_after_s`` of motion, or fewer than
+  ``lost_match_ratio`` of the observations matched over ``match_window_s``, or the position std exceeds
   ``lost_pos_std_m``, or the windowed mean NIS is above its chi-square bound, or the
   filter was reset by the divergence guard and has not matched since.
 """
@@ -138,6 +139,10 @@ class LocalizerConfig:
         nis_window_s: window of the NIS consistency check.
         nis_window_min: minimum updates in the window before it is judged.
         nis_bound_probability: two-sided chi-square probability of the windowed mean.
+        match_window_s: window of the matched-observation ratio check.
+        match_window_min_obs: minimum observations in that window before it is judged.
+        lost_match_ratio: fewer matched / observed than this in the window -> lost (a
+            diverged filter stops matching what it sees); 0 disables the check.
         initial_pose: (3,) start pose; initial_cov: (3, 3) its covariance.
         reset_cov: covariance after a divergence reset.
     """
@@ -162,6 +167,9 @@ class LocalizerConfig:
     nis_window_s: float = 5.0
     nis_window_min: int = 10
     nis_bound_probability: float = 0.999
+    match_window_s: float = 10.0
+    match_window_min_obs: int = 20
+    lost_match_ratio: float = 0.4
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_cov: tuple[float, float, float] = (0.1**2, 0.1**2, math.radians(2.0) ** 2)
     reset_cov: tuple[float, float, float] = (5.0**2, 5.0**2, math.radians(30.0) ** 2)
@@ -239,6 +247,8 @@ class Localizer:
         self._diverged = False
         self._nis_window: deque[tuple[int, float]] = deque()
         self._nis_sum = 0.0
+        self._match_window: deque[tuple[int, int, int]] = deque()  # (stamp, matched, obs)
+        self._match_sums = [0, 0]
         self._last_good = (x0.copy(), P0.copy())
         self.status: Status = "dead_reckoning"
         self.status_reason = "start"
@@ -409,6 +419,14 @@ class Localizer:
             self._last_match_ns = stamp
             self._unmatched_motion_s = 0.0
             self._diverged = False
+        self._match_window.append((stamp, corr.matched, corr.matched + corr.rejected))
+        self._match_sums[0] += corr.matched
+        self._match_sums[1] += corr.matched + corr.rejected
+        m_horizon = stamp - int(self.config.match_window_s * NS_PER_S)
+        while self._match_window and self._match_window[0][0] < m_horizon:
+            _, m_old, n_old = self._match_window.popleft()
+            self._match_sums[0] -= m_old
+            self._match_sums[1] -= n_old
         for q in corr.nis:
             self._nis_window.append((stamp, q))
             self._nis_sum += q
@@ -453,6 +471,10 @@ class Localizer:
             mean = self._nis_sum / n
             if mean > self.windowed_nis_bounds(n)[1]:
                 return "lost", "nis_window"
+        m, n_obs = self._match_sums
+        if (c.lost_match_ratio > 0.0 and n_obs >= c.match_window_min_obs
+                and m < c.lost_match_ratio * n_obs):
+            return "lost", "match_ratio"
         if self._last_match_ns is None:
             return "dead_reckoning", "no_match_yet"
         if no_match_s >= c.tracking_timeout_s:
