@@ -197,3 +197,26 @@ def test_localizer_sets_parse_toml_values() -> None:
         "a": 1, "b": 0.5, "c": "x", "d": [1, 2], "e": "plain"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         _sets(["novalue"])
+
+
+def test_scale_space_figure_of_a_synthetic_scan(tmp_path: Path) -> None:
+    from services.demo.figures import scale_space_figure
+
+    # an L-shaped corner 8 m ahead (a parked car's corner)
+    bearings = np.radians(np.arange(0, 361) * 0.5 - 90.0)
+    ranges = np.full(361, np.nan)
+    for j, b in enumerate(bearings):
+        c, s = math.cos(b), math.sin(b)
+        hits = []
+        if c > 1e-9:
+            t = 8.0 / c
+            if -3.0 <= t * s <= 0.0:
+                hits.append(t)
+        if s < -1e-9:
+            t = -3.0 / s
+            if 3.0 <= t * c <= 8.0:
+                hits.append(t)
+        if hits:
+            ranges[j] = min(hits)
+    out = scale_space_figure(tmp_path / "fig04_scale_space.png", ranges, bearings)
+    assert out.is_file() and out.stat().st_size > 5000

@@ -86,32 +86,39 @@ def write_paper_figures(
 
 
 def scale_space_figure(path: Path, ranges_m: np.ndarray, bearings_rad: np.ndarray) -> Path:
-    """Fig. 4: the scale-space map of one scan (extractor's plot code, else a fallback)."""
-    plot = _extractor_plot()
-    if plot is not None:
-        plot(ranges_m, bearings_rad, path)
-        if path.is_file():
-            return path
-    from services.extractor.core import extract
+    """Fig. 4: the scale-space map of one scan, written to ``path``.
 
-    res = extract(ranges_m, bearings_rad, want_scale_space=True)
-    spaces = res.scale_space or []
+    Drawn by the extractor's plot code (:func:`services.extractor.plot.draw`, which also
+    writes the scan overview and the dominant points of the segment next to it, as
+    ``fig04_*``), else by a small fallback here.
+    """
+    from services.extractor.core import DEFAULT_PARAMS, extract
+
+    res = extract(ranges_m, bearings_rad, DEFAULT_PARAMS, want_scale_space=True)
+    draw = _extractor_draw()
+    if draw is not None:
+        written = [Path(p) for p in draw(res, DEFAULT_PARAMS, path.parent, "fig04")]
+        spaces = [p for p in written if p.name.endswith("_scalespace.png")]
+        if spaces:
+            spaces[0].replace(path)
+            return path
+    spaces_ = res.scale_space or []
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5))
     ok = np.isfinite(ranges_m)
     ax0.plot(ranges_m[ok] * np.cos(bearings_rad[ok]), ranges_m[ok] * np.sin(bearings_rad[ok]),
              ".", color="0.5", ms=2, label="scan")
-    for p in res.points:
-        ax0.plot(p.x_m, p.y_m, "r^" if p.kind == "corner" else "bs", ms=5)
+    for q in res.points:
+        ax0.plot(q.x_m, q.y_m, "r^" if q.kind == "corner" else "bs", ms=5)
     ax0.set_aspect("equal", adjustable="datalim")
     ax0.set_xlabel("x forward (m)")
     ax0.set_ylabel("y left (m)")
     ax0.set_title("scan (laser frame) and dominant points")
-    if spaces:
-        seg = max(spaces, key=lambda s: len(s.x_m))
-        for sig, s in zip(seg.sigmas, seg.s_at_scale, strict=True):
-            ax1.plot(s, np.full(len(s), sig), "k.", ms=2)
+    if spaces_:
+        seg = max(spaces_, key=lambda sp: len(sp.x_m))
+        for sig, sv in zip(seg.sigmas, seg.s_at_scale, strict=True):
+            ax1.plot(sv, np.full(len(sv), sig), "k.", ms=2)
         ax1.set_title(f"scale-space map of segment {seg.segment_id} ({seg.length_m:.1f} m)")
-    ax1.set_xlabel("s (normalised path length)")
+    ax1.set_xlabel("s (path length)")
     ax1.set_ylabel("sigma")
     fig.suptitle("Fig. 4: curvature scale space of one scan")
     fig.tight_layout()
@@ -121,11 +128,11 @@ def scale_space_figure(path: Path, ranges_m: np.ndarray, bearings_rad: np.ndarra
     return path
 
 
-def _extractor_plot() -> Callable[[np.ndarray, np.ndarray, Path], Any] | None:
-    """The extractor's ``scale_space_png(ranges_m, bearings_rad, path)``, if it exists."""
+def _extractor_draw() -> Callable[..., list[Any]] | None:
+    """The extractor's ``draw(result, params, out_dir, stem)``, if it exists."""
     try:
         mod = importlib.import_module("services.extractor.plot")
     except ImportError:
         return None
-    fn = getattr(mod, "scale_space_png", None)
+    fn = getattr(mod, "draw", None)
     return fn if callable(fn) else None
