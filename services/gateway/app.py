@@ -350,8 +350,13 @@ class Gateway:
         for link in self.links:
             st = link.status
             seen = (st.failures, st.callback_errors)
-            if seen != self._errors_seen.get(st.name, (0, 0)) and st.last_error:
+            before = self._errors_seen.get(st.name, (0, 0))
+            if seen != before and st.last_error:
                 self.health.error(f"{st.name}: {st.last_error}")
+                if st.failures != before[0] and not st.up \
+                        and not self._up_seen.get(st.name, False):
+                    log.warning("%s: cannot open %s (attempt %d): %s", st.name,
+                                self._describe(link), st.failures, st.last_error)
             self._errors_seen[st.name] = seen
             was_up = self._up_seen.get(st.name)
             if was_up is not None and was_up != st.up:
