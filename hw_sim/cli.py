@@ -64,9 +64,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
-    sc = load_scenario(args.scenario)
-    if args.seed is not None:
-        sc = dataclasses.replace(sc, seed=args.seed)
+    sc = load_scenario(args.scenario, seed=args.seed)
     if args.duration is not None:
         if not 0 < args.duration <= sc.drive.duration_s:
             raise HwSimError(f"--duration must be in (0, {sc.drive.duration_s}]")

@@ -315,8 +315,11 @@ def _world(t: _Table, rng: np.random.Generator) -> World:
     )
 
 
-def scenario_from_dict(doc: dict[str, Any], path: str = "") -> Scenario:
+def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = None) -> Scenario:
     """Build a :class:`Scenario` from a parsed TOML document.
+
+    ``seed`` overrides ``scenario.seed`` for everything, the parking jitter of the world
+    included (``dataclasses.replace(scenario, seed=...)`` changes the sensor noise only).
 
     Raises:
         ScenarioError: naming the first bad, missing or unknown key.
@@ -325,7 +328,8 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "") -> Scenario:
     sc = root.table("scenario", required=True)
     name = sc.string("name")
     description = sc.string("description", "")
-    seed = sc.integer("seed", lo=0)
+    file_seed = sc.integer("seed", lo=0)
+    seed = file_seed if seed is None else seed
     duration_s = sc.number("duration_s", lo=0.0, lo_open=True)
     sc.done()
 
@@ -392,8 +396,10 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "") -> Scenario:
                     laser, encoder, steering, gps, path)
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
+def load_scenario(path: str | Path | None = None, seed: int | None = None) -> Scenario:
     """Load a scenario file; ``None`` or a bare name loads a shipped scenario.
+
+    ``seed`` overrides the file's seed (world jitter and sensor noise alike).
 
     ``"paper_trial"`` and ``"figure_eight"`` name files in :data:`SCENARIOS_DIR`.
 
@@ -414,4 +420,4 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError("<toml>", f"not valid TOML: {e}", str(p)) from e
-    return scenario_from_dict(doc, str(p))
+    return scenario_from_dict(doc, str(p), seed)

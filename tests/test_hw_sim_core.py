@@ -216,6 +216,10 @@ def test_run_is_deterministic_for_a_seed_and_changes_with_it(tmp_path: Path) -> 
     c = simulate(dataclasses.replace(short, seed=short.seed + 1))
     assert not np.array_equal(a.range_words, c.range_words)
     np.testing.assert_array_equal(a.corners_xy, c.corners_xy)  # world built at load time
+    reseeded = load_scenario("paper_trial", seed=7)
+    assert reseeded.seed == 7
+    assert not np.array_equal(reseeded.world.cars, sc.world.cars)  # jitter follows the seed
+    np.testing.assert_array_equal(reseeded.world.cars, load_scenario("paper_trial", seed=7).world.cars)
     path = tmp_path / "run.npz"
     a.save(path)
     back = Run.load(path)
