@@ -9,6 +9,8 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -16,6 +18,7 @@ from websockets.sync.client import connect
 
 from protocol.messages import encode
 from protocol.streams import key_for
+from services.runtime.certs import write_bundle
 from services.runtime.session import open_session
 from tests.test_record_helpers import (
     decode_protobuf,
@@ -26,6 +29,7 @@ from tests.test_record_helpers import (
     wait_line,
     yaw_of,
 )
+from tests.test_security import SECURE, Net
 
 VID = "ute1"
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
@@ -119,3 +123,66 @@ def test_websocket_client_subscribes_and_decodes_a_pose(free_port: Callable[[], 
     expected = pose(seq)
     assert decoded.pose.position.y == pytest.approx(expected.y_m)
     assert yaw_of(decoded.pose.orientation) == pytest.approx(expected.phi_rad)
+
+
+def test_view_off_vehicle_through_the_secure_router_sees_only_what_it_may(
+    tmp_path: Path, free_port: Callable[[], int]
+) -> None:
+    """natnav view as an operator: poses come through TLS, scans are not given to it."""
+    certs = tmp_path / "certs"
+    write_bundle(certs)
+    with ExitStack() as stack:
+        net = Net(certs, free_port(), free_port(), stack)
+        vehicle = net.loopback_service()
+        text = (SECURE / "operator.json5").read_text()
+        text = text.replace("/etc/natnav/certs", str(certs))
+        text = text.replace("tls/localhost:7448", f"tls/127.0.0.1:{net.tls_port}")
+        cfg = tmp_path / "operator.json5"
+        cfg.write_text(text)
+        proc = natnav(["view", "--port", "0", "--zenoh-config", str(cfg)])
+        stop_feed = threading.Event()
+
+        def feed() -> None:
+            i = 0
+            while not stop_feed.wait(0.05):
+                vehicle.put(key_for("pose", VID), encode(pose(i)))
+                vehicle.put(key_for("scan", VID), encode(scan(i)))
+                i += 1
+
+        thread = threading.Thread(target=feed, daemon=True)
+        thread.start()
+        try:
+            line = wait_line(proc, "WebSocket server on")
+            m = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+            assert m, line
+            channels: dict[str, dict[str, Any]] = {}
+
+            def note(o: dict[str, Any]) -> bool:
+                if o.get("op") == "advertise":
+                    channels.update({c["topic"]: c for c in o["channels"]})
+                return "/pose" in channels and "/scan" in channels
+
+            frames: dict[int, int] = {1: 0, 2: 0}
+            with connect(f"ws://127.0.0.1:{m.group(1)}", subprotocols=SUBPROTOCOLS,  # type: ignore[arg-type]
+                         open_timeout=10) as ws:
+                _recv_json_until(ws, note, 20)
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": 1, "channelId": channels["/pose"]["id"]},
+                    {"id": 2, "channelId": channels["/scan"]["id"]}]}))
+                # Scans flow on the vehicle at the pose rate: 2 s shows whether any come.
+                end = time.monotonic() + 2.0
+                while time.monotonic() < end:
+                    try:
+                        frame = ws.recv(timeout=0.2)
+                    except TimeoutError:
+                        continue
+                    if isinstance(frame, bytes) and frame[0] == OP_MESSAGE_DATA:
+                        sub_id = struct.unpack_from("<I", frame, 1)[0]
+                        frames[sub_id] += 1
+        finally:
+            stop_feed.set()
+            thread.join(5.0)
+            rc, _, err = stop(proc)
+    assert rc == 0, err
+    assert frames[1] > 5  # poses come through TLS and the ACL
+    assert frames[2] == 0  # the ACL gives an off-vehicle client no sensor data

@@ -101,6 +101,10 @@ _HEALTH_JSONSCHEMA = {
 }
 
 
+#: Topics whose names do not depend on the data (``/health/<service>`` does).
+STATIC_TOPICS: tuple[str, ...] = (*_PROTOBUF_TOPICS, "/odometry")
+
+
 @dataclass(frozen=True)
 class FoxgloveSchema:
     """An MCAP / Foxglove WebSocket schema: ``name``, ``encoding``, ``data``, plus the

@@ -3,8 +3,8 @@
 Open the Foxglove (or Lichtblick) app, "Open connection", Foxglove WebSocket,
 ``ws://<host>:8765``. Every recorded registry stream of the vehicle is subscribed and
 shown on the Foxglove topics of :mod:`services.recorder.foxglove_map` (``/scan``,
-``/pose``, ``/pose/uncertainty``, ``/tf``, ``/landmarks``, ``/map``, ...). A channel is
-advertised when its first message arrives.
+``/pose``, ``/pose/uncertainty``, ``/tf``, ``/landmarks``, ``/map``, ...), all
+advertised from the start (``/health/<service>`` when the service first reports).
 
 Binds 127.0.0.1 by default: to view a vehicle from another machine, run
 ``natnav view`` on the operator's machine with the secure client config
@@ -26,7 +26,7 @@ import foxglove
 from protocol import messages as pm
 from protocol.errors import DecodeError
 from services.recorder.channels import subscription_keys
-from services.recorder.foxglove_map import schema_for, to_foxglove
+from services.recorder.foxglove_map import STATIC_TOPICS, schema_for, to_foxglove
 from services.runtime.config import ConfigError, parse_args
 from services.runtime.node import Node
 from services.runtime.shutdown import shutdown_signals
@@ -43,6 +43,8 @@ DEFAULTS = {
 class Bridge:
     """Zenoh samples -> Foxglove channels of one foxglove ``Context``.
 
+    The fixed topics are advertised from the start (so a client that connects early
+    can subscribe at once); ``/health/<service>`` when a service first reports.
     Thread-safe: Zenoh calls :meth:`on_payload` from its threads.
     """
 
@@ -52,6 +54,8 @@ class Bridge:
         self._lock = threading.Lock()
         self.forwarded = 0
         self.undecodable = 0
+        for topic in STATIC_TOPICS:
+            self._channel(topic)
 
     def _channel(self, topic: str) -> foxglove.Channel:
         with self._lock:
