@@ -40,7 +40,10 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--dataset", default=None, help="folder in the ACFR car-park layout")
     src.add_argument("--run", type=int, default=1, help="run number in --dataset (default 1)")
     src.add_argument("--run-file", default=None, help="a run saved with --offline (NPZ)")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario seed")
+    p.add_argument("--seed", type=int, default=None,
+                   help="sensor-noise seed (the world stays as the file builds it)")
+    p.add_argument("--world-seed", type=int, default=None,
+                   help="rebuild the world (parking jitter) and all noise from this seed")
     p.add_argument("--duration", type=float, default=None, help="override the duration, s")
     p.add_argument("--laser-rate", type=float, default=None, choices=LMS_SCAN_RATES_HZ,
                    help="override the LMS scan rate, Hz")
@@ -64,7 +67,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
-    sc = load_scenario(args.scenario, seed=args.seed)
+    sc = load_scenario(args.scenario, seed=args.world_seed)
+    if args.seed is not None:  # noise only: the world (and so the map) stays the file's
+        sc = dataclasses.replace(sc, seed=args.seed)
     if args.duration is not None:
         if not 0 < args.duration <= sc.drive.duration_s:
             raise HwSimError(f"--duration must be in (0, {sc.drive.duration_s}]")

@@ -33,6 +33,17 @@ def test_offline_writes_a_loadable_run(tmp_path: Path) -> None:
     assert run.scan_pose.shape == (151, 3) and len(run.corners_xy) > 100
 
 
+def test_seed_changes_noise_and_world_seed_the_world(tmp_path: Path) -> None:
+    runs = {}
+    for name, extra in (("a", []), ("noise", ["--seed", "99"]), ("world", ["--world-seed", "99"])):
+        out = tmp_path / f"{name}.npz"
+        assert cli(["--offline", "-o", str(out), "--duration", "2", *extra]) == 0
+        runs[name] = Run.load(out)
+    assert (runs["noise"].corners_xy == runs["a"].corners_xy).all()
+    assert not (runs["noise"].range_words == runs["a"].range_words).all()
+    assert not (runs["world"].corners_xy == runs["a"].corners_xy).all()
+
+
 def test_check_reports_clearance_and_corners(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli(["--check", "--scenario", "paper_trial", "--duration", "10"]) == 0
     out = capsys.readouterr().out
