@@ -63,3 +63,12 @@ def test_map_cli_build_info_query(tmp_path: Path, capsys: pytest.CaptureFixture[
     q = json.loads(capsys.readouterr().out)
     assert q["version"] == 1 and len(q["ids"]) > 0
     assert map_cli(["info", str(tmp_path / "missing.sqlite")]) == 2
+
+
+@pytest.mark.slow
+def test_a_diverging_filter_is_reported_lost(capsys: pytest.CaptureFixture[str]) -> None:
+    """Mis-tuned (steering std 1 deg: overconfident at full lock) the filter diverges on
+    run 2; the evidence (match ratio) must say so rather than claim tracking."""
+    r = run_eval(capsys, "--steer-std-deg", "1")
+    assert float(r["rms_pos_m"]) > 1.0  # type: ignore[arg-type]
+    assert float(r["lost_s"]) > 100.0  # type: ignore[arg-type]

@@ -40,6 +40,10 @@ DEFAULT_BEARING_STD_DEG = 0.7
 DEFAULT_GATE_PROBABILITY = 0.99
 DEFAULT_CLUSTER_RADIUS_M = 0.4
 DEFAULT_MIN_SIGHTINGS = 3
+#: Lost below this matched/observed ratio over 10 s. It depends on the extractor: on run
+#: 2 a healthy filter matches >= 75 % of CSS points (a diverged one ~30 %), but only
+#: >= 20 % of the simple extractor's (diverged ~7 %).
+DEFAULT_LOST_MATCH_RATIO = {"css": 0.4, "simple": 0.1}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -67,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--bearing-std-deg", type=float, default=DEFAULT_BEARING_STD_DEG)
     a.add_argument("--cluster-radius", type=float, default=DEFAULT_CLUSTER_RADIUS_M, help="m")
     a.add_argument("--min-sightings", type=int, default=DEFAULT_MIN_SIGHTINGS)
+    a.add_argument("--lost-match-ratio", type=float, default=None,
+                   help="lost below this windowed matched/observed ratio (default: 0.4 for"
+                   " css, 0.1 for simple; 0 disables)")
     a.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return ap
 
@@ -113,6 +120,8 @@ def cli(argv: list[str]) -> int:
                                    math.radians(args.steer_std_deg)),
         observation_noise=ObservationNoise(args.range_std, math.radians(args.bearing_std_deg)),
         gate_probability=args.gate_probability,
+        lost_match_ratio=(DEFAULT_LOST_MATCH_RATIO[feature_name] if args.lost_match_ratio is None
+                          else args.lost_match_ratio),
     )
     factory: Callable[[np.ndarray, np.ndarray], FilterBackend] | None = None
     if args.slam:
