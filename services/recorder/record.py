@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+import zenoh
+
 from services.recorder.channels import subscription_keys
 from services.recorder.mcapio import DEFAULT_CHUNK_BYTES, FLUSH_PERIOD_S, RecordingWriter
 from services.runtime.config import ConfigError, parse_args
@@ -72,9 +74,9 @@ def cli(argv: list[str]) -> int:
     inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=config.get_int("queue_max"))
 
     with Node(SERVICE, config) as node:
-        def on_sample(sample: object) -> None:
-            key = str(sample.key_expr)  # type: ignore[attr-defined]
-            data = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            data = sample.payload.to_bytes()
             try:
                 inbox.put_nowait((key, data, time.time_ns()))
                 node.health.message_in("recorded")

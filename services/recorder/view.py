@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import foxglove
+import zenoh
 
 from protocol import messages as pm
 from protocol.errors import DecodeError
@@ -119,7 +120,7 @@ def cli(argv: list[str]) -> int:
                                    message_backlog_size=config.get_int("backlog"), **tls)
     try:
         with Node(SERVICE, config) as node:
-            def on_sample(sample: Any) -> None:
+            def on_sample(sample: zenoh.Sample) -> None:
                 node.health.message_in("bridged")
                 bridge.on_payload(sample.payload.to_bytes(), time.time_ns())
 
