@@ -24,7 +24,7 @@ from hw_sim.transports.factory import open_can_sink, open_laser_sink
 from hw_sim.transports.laser_link import PtyLaserSink, UdpLaserSink
 from hw_sim.transports.lawicel import LawicelDevice, decode_frame, encode_frame
 from hw_sim.transports.slcan import SlcanAdapter
-from protocol.lms import LmsStreamParser, decode_datagram
+from protocol.lms import LmsStreamParser, decode_datagram, encode_measured_values
 from protocol.messages import GroundTruth, decode
 
 
@@ -169,6 +169,30 @@ def test_serial_pty_laser_round_trip(short_run: Run) -> None:
     assert stats.scans == sink.stats.sent == len(telegrams) == 26
     assert parser.stats.garbage_bytes == 0 and parser.stats.crc_errors == 0
     np.testing.assert_array_equal(np.stack(telegrams), short_run.range_words)
+
+
+def test_pty_without_a_reader_drops_without_stalling_then_recovers(short_run: Run) -> None:
+    sink = PtyLaserSink(write_timeout_s=0.3)
+    telegram = encode_measured_values(short_run.range_words[0])
+    try:
+        t0 = time.monotonic()
+        for _ in range(400):  # far more than a pty buffer holds
+            sink.send(telegram)
+        elapsed = time.monotonic() - t0
+        assert sink.stats.dropped > 0 and sink.stats.sent + sink.stats.dropped == 400
+        assert elapsed < 3.0  # one 0.3 s wait, not one per dropped telegram
+        port = serial.Serial(sink.path, timeout=0.2)
+        try:
+            while port.read(65536):
+                pass  # drain what the pty held
+            parser = LmsStreamParser()
+            assert sink.send(telegram)
+            got = parser.feed(port.read(4096))
+            assert len(got) == 1 and np.array_equal(got[0].words, short_run.range_words[0])
+        finally:
+            port.close()
+    finally:
+        sink.close()
 
 
 # --------------------------------------------------------------------------- ground truth

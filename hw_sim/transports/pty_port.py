@@ -3,7 +3,9 @@
 The slave path (``/dev/pts/N``) is what a client opens with pyserial (or python-can's
 ``slcan`` interface). The slave is put in raw mode and kept open by hw_sim, so a
 client may open and close it many times. Writes wait up to ``write_timeout_s`` for
-room in the pty buffer, then drop (a real UART does not block either).
+room in the pty buffer, then drop (a real UART does not block either). After a
+timed-out write the port counts as stalled (no reader): later writes do not wait at
+all until one goes through again, so a missing client never slows the other streams.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ class PtyPort:
         self.write_timeout_s = write_timeout_s
         self._lock = threading.Lock()
         self._closed = False
+        #: True after a write timed out, until a write completes again.
+        self.stalled = False
 
     def fileno(self) -> int:
         """The master fd (readable when the client wrote something)."""
@@ -39,8 +43,8 @@ class PtyPort:
     def write(self, data: bytes) -> bool:
         """Write all of ``data`` to the client; False when it timed out (partial or none)."""
         view = memoryview(data)
-        deadline = time.monotonic() + self.write_timeout_s
         with self._lock:
+            deadline = time.monotonic() + (0.0 if self.stalled else self.write_timeout_s)
             while view:
                 if self._closed:
                     return False
@@ -56,8 +60,10 @@ class PtyPort:
                     raise
                 left = deadline - time.monotonic()
                 if left <= 0:
+                    self.stalled = True
                     return False
                 select.select([], [self._master], [], min(left, 0.05))
+            self.stalled = False
         return True
 
     def read(self, timeout_s: float) -> bytes:
