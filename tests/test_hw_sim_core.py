@@ -18,7 +18,7 @@ from hw_sim.scenario import LaserSpec, SteeringSpec, load_scenario, scenario_fro
 from hw_sim.sensors import laser_scan, steer_from_counts, steering_counts, words_to_ranges
 from hw_sim.sim import Run, simulate
 from hw_sim.vehicle import DriveProfile, VehicleGeometry, integrate
-from hw_sim.world import World, polygon_edges, rectangle_corners
+from hw_sim.world import Mover, World, polygon_edges, rectangle_corners
 from protocol.can import CanParser
 from protocol.vehicle import load_profile
 
@@ -169,6 +169,33 @@ def test_laser_words_quantise_to_cm_and_flag_reflectors() -> None:
     assert inten[ok & (np.abs(ranges - 9.9) > 0.2)].max() == 0
     # beams parallel to the wall (bearing +-90 deg) see nothing within 50 m
     assert np.isnan(ranges[0]) and np.isnan(ranges[-1])
+
+
+def test_movers_appear_only_while_on_their_path() -> None:
+    person = Mover("person", np.array([[10.0, -5.0], [10.0, 5.0]]), speed_mps=1.0, start_s=2.0)
+    car = Mover("car", np.array([[20.0, 10.0], [20.0, -10.0]]), speed_mps=5.0, loop=True)
+    world = World(movers=(person, car))
+    assert person.pose_at(1.0) is None and person.pose_at(12.5) is None
+    assert person.pose_at(7.0) == pytest.approx((10.0, 0.0, math.pi / 2))
+    assert car.pose_at(4.0 + 2.0) == pytest.approx((20.0, 0.0, -math.pi / 2))  # second lap
+    spec = LaserSpec(range_noise_m=0.0, dropout_prob=0.0)
+    rng = np.random.default_rng(0)
+    ranges, _ = words_to_ranges(laser_scan(world.geometry_at(7.0), np.zeros(3), spec, rng)[0])
+    assert ranges[180] == pytest.approx(9.7, abs=0.006)  # person's disc, radius 0.3
+    ranges, _ = words_to_ranges(laser_scan(world.geometry_at(1.0), np.zeros(3), spec, rng)[0])
+    assert np.isnan(ranges[180]) or ranges[180] > 18.0  # only the passing car, if in view
+
+
+def test_mixed_pixels_blend_the_two_surfaces_at_an_edge() -> None:
+    world = World(lines=np.array([[5.0, 0.0, 5.0, 10.0], [15.0, -20.0, 15.0, 20.0]]))
+    spec = LaserSpec(range_noise_m=0.0, dropout_prob=0.0, mixed_pixel_prob=1.0)
+    words, true_r = laser_scan(world.static_geometry, np.zeros(3), spec, np.random.default_rng(5))
+    ranges, _ = words_to_ranges(words)
+    changed = np.flatnonzero(np.abs(ranges - true_r) > 0.01)
+    assert len(changed) == 1  # the far beam next to the near wall's end at bearing 0
+    k = changed[0]
+    lo, hi = sorted((true_r[k - 1], true_r[k + 1]))
+    assert 5.0 <= ranges[k] <= 15.1 and lo - 0.01 <= ranges[k] <= hi + 0.01
 
 
 def test_dropouts_follow_their_probability() -> None:
