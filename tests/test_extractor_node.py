@@ -18,7 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.messages import LANDMARK_CORNER, Header, Landmarks, LaserScan, Odometry, decode, encode
+from protocol.messages import (
+    LANDMARK_CORNER,
+    Header,
+    Landmarks,
+    LaserScan,
+    Odometry,
+    decode,
+    encode,
+)
 from protocol.streams import key_for
 from services.extractor.node import attach, cli, defaults, params_from_config
 from services.extractor.service import ExtractorService
