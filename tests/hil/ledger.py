@@ -21,7 +21,9 @@ LEDGER_ENV = "NATNAV_HIL_FRAMES"
 
 @dataclass
 class LedgerEntry:
-    """Counts of one test on one transport; ``rate_hz`` is the achieved send rate."""
+    """Counts of one test on one transport; ``rate_hz`` is the achieved send rate and
+    ``steer_one_sample_old`` the odometry messages paired with the previous sample's
+    steering (the gateway's pairing window was exceeded)."""
 
     test: str
     transport: str
@@ -30,6 +32,7 @@ class LedgerEntry:
     bad_frames_sent: int = 0
     bad_frames_rejected: int = 0
     rate_hz: float | None = None
+    steer_one_sample_old: int = 0
 
 
 @dataclass
@@ -54,6 +57,7 @@ class Ledger:
             "frames_decoded": sum(e.frames_decoded for e in entries),
             "bad_frames_sent": sum(e.bad_frames_sent for e in entries),
             "bad_frames_rejected": sum(e.bad_frames_rejected for e in entries),
+            "steer_one_sample_old": sum(e.steer_one_sample_old for e in entries),
             "entries": [asdict(e) for e in entries],
         }
 

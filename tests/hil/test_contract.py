@@ -41,26 +41,39 @@ def _wire(frames: list[Frame]) -> list[tuple[int, bytes]]:
 
 def assert_odometry_matches_truth(
     counts: ReceiverCounts, frames: list[Frame], *, clean: bool = True
-) -> None:
-    """One odometry per encoder frame, in order: raw counts equal to what was sent,
-    speed and steering equal to hw_sim's truth within one quantum of the raw counts.
-    On a ``clean`` stream (no bad frames) odometry is valid from the third sample on
-    (the parser's hysteresis: 3 good frames)."""
+) -> int:
+    """Check the gateway's odometry against what hw_sim sent; return the number of
+    messages that used the previous sample's steering.
+
+    One odometry per encoder frame, in order, with the encoder's raw counts and a speed
+    equal to hw_sim's truth within one raw count. The steering is the gateway's
+    documented pairing: the same sample's frame, or, when that one came later than
+    the pairing window, the previous sample's (one sample, 25 ms, old); either way its
+    raw count is the one sent and the angle equals that sample's truth within half a
+    count. On a ``clean`` stream (no bad frames) odometry is valid from the third
+    sample on (the parser's hysteresis: 3 good frames).
+    """
     profile = FrameSource(max_pairs=1).profile
     speed_quantum_mps = profile.speed_mps_per_count
     steer_quantum_rad = abs(profile.steer_gain * profile.steer_rad_per_count)
     encoders = [f for f in frames if f.name == "WheelEncoder"]
     steering = {f.pair: f for f in frames if f.name == "SteeringLvdt"}
     assert len(counts.odometry) == len(encoders)
+    one_old = 0
     for odo, enc in zip(counts.odometry, encoders, strict=True):
-        steer = steering[enc.pair]
         assert odo.encoder_ticks == enc.values["encoder_ticks"]
         assert odo.speed_raw_counts == enc.values["speed_raw_counts"]
-        assert odo.steer_raw_counts == steer.values["steer_raw_counts"]
         assert abs(odo.wheel_speed_mps - enc.speed_mps) < speed_quantum_mps
+        same, previous = steering[enc.pair], steering.get(enc.pair - 1)
+        steer = same
+        if odo.steer_raw_counts != same.values["steer_raw_counts"] and previous is not None:
+            steer = previous
+            one_old += 1
+        assert odo.steer_raw_counts == steer.values["steer_raw_counts"], enc.pair
         assert abs(odo.steer_rad - steer.steer_rad) <= 0.5 * steer_quantum_rad + 1e-12
         if clean:
             assert odo.header.valid or enc.pair < 3
+    return one_old
 
 
 def test_nominal_rate_zero_loss(
@@ -71,14 +84,13 @@ def test_nominal_rate_zero_loss(
     result = send_paced(link, _wire(frames), profile.nominal_rate_hz, group=2)
     gateway.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
     counts = gateway.counts
-    ledger.record(
-        LedgerEntry("nominal", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
-    )
+    entry = LedgerEntry("nominal", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
+    ledger.record(entry)
     assert result.refused == 0
     assert result.sent == len(frames)
     assert counts.decoded == result.sent
     assert (counts.rejected, counts.lost, counts.unexpected_id) == (0, 0, 0)
-    assert_odometry_matches_truth(counts, frames)
+    entry.steer_one_sample_old = assert_odometry_matches_truth(counts, frames)
     assert gateway.health_status() == "ok"
 
 
@@ -205,10 +217,9 @@ def test_burst_zero_loss(
     result = send_paced(link, _wire(frames), profile.burst_rate_hz, group=2)
     gateway.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
     counts = gateway.counts
-    ledger.record(
-        LedgerEntry("burst", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
-    )
+    entry = LedgerEntry("burst", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
+    ledger.record(entry)
     assert result.sent == len(frames)
     assert counts.decoded == result.sent
     assert (counts.rejected, counts.lost) == (0, 0)
-    assert_odometry_matches_truth(counts, frames)
+    entry.steer_one_sample_old = assert_odometry_matches_truth(counts, frames)
