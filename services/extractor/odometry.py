@@ -5,7 +5,7 @@ Eq. 2): with the encoder wheel speed ve (rear left, H from the centreline), the
 rear-axle speed is vc = ve / (1 - tan(g) H / L); in the vehicle frame the laser point
 moves forward at vc (1 - b tan(g) / L) and left at vc a tan(g) / L, and phi' = vc tan(g) / L.
 Samples are integrated with the previous sample's speed and steer held (zero-order
-hold). Time is an argument (ns stamps); nothing reads the clock.
+hold), translating along the midpoint heading (second order). Time is an argument (ns stamps); nothing reads the clock.
 """
 
 from __future__ import annotations
@@ -65,10 +65,11 @@ class OdometryIntegrator:
             vc = ve / (1.0 - tg * g.encoder_offset_m / g.wheelbase_m)
             fwd = vc * (1.0 - g.laser_b_m * tg / g.wheelbase_m)
             left = vc * g.laser_a_m * tg / g.wheelbase_m
-            c, s = math.cos(phi), math.sin(phi)
+            dphi = vc * tg / g.wheelbase_m * dt
+            c, s = math.cos(phi + 0.5 * dphi), math.sin(phi + 0.5 * dphi)  # midpoint heading
             x += (c * fwd - s * left) * dt
             y += (s * fwd + c * left) * dt
-            phi += vc * tg / g.wheelbase_m * dt
+            phi += dphi
         else:
             self.gaps += 1
         self._t.append(stamp_ns)
