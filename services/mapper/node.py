@@ -1,0 +1,125 @@
+"""``natnav mapper``: the map service, a Zenoh queryable over a landmark map file.
+
+Answers ``map_query`` (stream registry) with a ``map_reply``: the landmarks within a
+disc (centre, radius) or the whole map, with the map version. Publishes the whole map
+on ``map_update`` at start and whenever the file's version changes (e.g. after
+``natnav map build`` wrote to it).
+
+Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
+- ``map_path`` (str, required): SQLite map file (``natnav map build -o``).
+- ``watch_period_s`` (float, 1.0): how often the map version is checked, s.
+- ``publish_on_start`` (bool, true): publish the whole map once at start.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.messages import Header, MapQuery, MapReply
+from services.mapper.store import Landmarks, MapStore
+from services.runtime.config import Config, ConfigError, load_config
+from services.runtime.node import Node
+from services.runtime.shutdown import shutdown_signals
+
+SERVICE = "mapper"
+
+
+def defaults() -> dict[str, Any]:
+    """Config defaults of the map service."""
+    return {"map_path": "", "watch_period_s": 1.0, "publish_on_start": True}
+
+
+def to_reply(lms: Landmarks, version: int, stamp_ns: int = 0) -> MapReply:
+    """Landmarks as a wire ``MapReply``."""
+    return MapReply(
+        header=Header(stamp_ns=stamp_ns, seq=0, source=SERVICE),
+        map_version=int(version),
+        ids=lms.ids.astype(np.int64),
+        x_m=lms.xy_m[:, 0].astype(np.float64),
+        y_m=lms.xy_m[:, 1].astype(np.float64),
+        cov_xy=lms.cov_m2.astype(np.float64),
+        kind=np.clip(lms.kind, 0, 255).astype(np.uint8),
+        sightings=np.clip(lms.sightings, 0, 2**31 - 1).astype(np.int32),
+    )
+
+
+class MapService:
+    """The service's behaviour over an open store (thread-safe)."""
+
+    def __init__(self, store: MapStore) -> None:
+        self.store = store
+        self._lock = threading.Lock()
+        self.published_version = -1
+
+    def answer(self, q: MapQuery) -> MapReply:
+        """Reply to a region or whole-map query."""
+        with self._lock:
+            version = self.store.version
+            lms = self.store.all() if q.whole else self.store.query_radius(
+                q.centre_x_m, q.centre_y_m, q.radius_m)
+        return to_reply(lms, version, q.header.stamp_ns)
+
+    def whole_if_new(self) -> MapReply | None:
+        """The whole map when its version differs from the last published one."""
+        with self._lock:
+            version = self.store.version
+            if version == self.published_version:
+                return None
+            self.published_version = version
+            return to_reply(self.store.all(), version)
+
+
+def attach(node: Node, service: MapService) -> None:
+    """Wire the service into a started node (the queryable)."""
+
+    def handler(q: MapQuery) -> MapReply:
+        reply = service.answer(q)
+        node.health.count("queries")
+        node.health.metric("last_reply_landmarks", float(len(reply)))
+        return reply
+
+    node.queryable("map_query", handler, MapQuery)
+
+
+def main(config: Config) -> int:
+    """Run the map service until SIGINT/SIGTERM; 0 on a clean stop, 2 for a bad config."""
+    path = config.get_str("map_path")
+    if not path or not Path(path).exists():
+        sys.stderr.write(f"natnav mapper: map_path {path!r} does not exist\n")
+        return 2
+    with MapStore(path, readonly=True) as store, Node(SERVICE, config) as node:
+        service = MapService(store)
+        attach(node, service)
+        pub = node.publisher("map_update")
+        if not config.get_bool("publish_on_start"):
+            service.published_version = store.version
+        period = config.get_float("watch_period_s")
+        with shutdown_signals(node.stop):
+            while True:
+                reply = service.whole_if_new()
+                if reply is not None:
+                    pub.put(reply)
+                    node.health.count("map_updates")
+                    node.health.metric("map_version", float(reply.map_version))
+                    node.health.metric("map_landmarks", float(len(reply)))
+                if node.wait(period):
+                    break
+    return 0
+
+
+def cli(argv: list[str]) -> int:
+    """Entry point of ``natnav mapper``: ``natnav mapper --set map_path=MAP.sqlite``."""
+    args = list(argv)
+    if args and not args[0].startswith("-"):  # natnav mapper MAP.sqlite
+        args = ["--set", f'map_path="{args[0]}"', *args[1:]]
+    try:
+        config = load_config(SERVICE, defaults(), args)
+    except ConfigError as e:
+        sys.stderr.write(f"natnav mapper: {e}\n")
+        return 2
+    return main(config)

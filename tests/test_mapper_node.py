@@ -1,0 +1,134 @@
+"""The map service on loopback Zenoh: region and whole-map queries, version updates.
+
+In-process (a Node with the service attached) and as a ``natnav mapper`` subprocess
+stopped with SIGINT.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from protocol.messages import Header, MapQuery, MapReply, decode, encode
+from protocol.streams import key_for
+from services.mapper.node import MapService, attach, defaults
+from services.mapper.store import Landmarks, MapStore
+from services.runtime.config import load_config
+from services.runtime.node import Node
+from services.runtime.session import open_session
+
+REPO = Path(__file__).resolve().parent.parent
+XY = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 30.0]])
+
+
+def make_map(path: Path) -> None:
+    with MapStore(path) as store:
+        store.upsert(Landmarks.make(XY, sightings=np.array([3, 4, 5])))
+
+
+def ask(session, vid: str, q: MapQuery) -> MapReply:  # type: ignore[no-untyped-def]
+    replies = list(session.get(key_for("map_query", vid), payload=encode(q), timeout=5.0))
+    assert replies and replies[0].ok is not None
+    return decode(replies[0].ok.payload.to_bytes(), MapReply)
+
+
+def query(x: float, y: float, r: float, whole: bool = False) -> MapQuery:
+    return MapQuery(header=Header(stamp_ns=1, seq=0, source="test"), centre_x_m=x, centre_y_m=y,
+                    radius_m=r, whole=whole)
+
+
+def test_in_process_region_and_whole_queries(tmp_path: Path, free_port: Callable[[], int]) -> None:
+    path = tmp_path / "map.sqlite"
+    make_map(path)
+    port = free_port()
+    vid = "maptest"
+    cfg = load_config("mapper", defaults(), ["--listen", f"tcp/127.0.0.1:{port}",
+                                             "--vehicle-id", vid], environ={})
+    with MapStore(path, readonly=True) as store, Node("mapper", cfg) as node:
+        service = MapService(store)
+        attach(node, service)
+        with open_session(connect=[f"tcp/127.0.0.1:{port}"]) as session:
+            time.sleep(0.3)
+            r = ask(session, vid, query(0.0, 0.0, 12.0))
+            assert sorted(r.ids.tolist()) == [1, 2] and r.map_version == 1
+            np.testing.assert_allclose(np.column_stack([r.x_m, r.y_m])[np.argsort(r.ids)], XY[:2])
+            assert sorted(r.sightings.tolist()) == [3, 4]
+            w = ask(session, vid, query(0.0, 0.0, 0.0, whole=True))
+            assert len(w) == 3
+            assert len(ask(session, vid, query(500.0, 0.0, 10.0))) == 0
+            # a writer changes the file: the service sees the new version
+            assert service.whole_if_new() is not None  # first publication
+            assert service.whole_if_new() is None
+            with MapStore(path) as rw:
+                rw.upsert(Landmarks.make(np.array([[5.0, 5.0]]), ids=np.array([9])))
+            upd = service.whole_if_new()
+            assert upd is not None and upd.map_version == 2 and len(upd) == 4
+            assert ask(session, vid, query(5.0, 5.0, 1.0)).ids.tolist() == [9]
+        assert node.health.counts()["queries"] == 4
+
+
+def test_subprocess_publishes_updates_and_stops_on_sigint(
+        tmp_path: Path, free_port: Callable[[], int]) -> None:
+    path = tmp_path / "map.sqlite"
+    make_map(path)
+    port = free_port()
+    vid = "mapsub"
+    got: list[MapReply] = []
+    lock = threading.Lock()
+
+    def on_update(sample) -> None:  # type: ignore[no-untyped-def]
+        with lock:
+            got.append(decode(sample.payload.to_bytes(), MapReply))
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
+    env["PYTHONPATH"] = str(REPO)
+    with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
+        sub = session.declare_subscriber(key_for("map_update", vid), on_update)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "mapper", str(path),
+             "--connect", f"tcp/127.0.0.1:{port}", "--vehicle-id", vid,
+             "--set", "watch_period_s=0.2"],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            deadline = time.monotonic() + 20.0
+            reply = None
+            while time.monotonic() < deadline:  # the service republishes only on change:
+                try:  # query until it answers, then expect the version-2 publication
+                    reply = ask(session, vid, query(0.0, 0.0, 100.0, whole=True))
+                    break
+                except AssertionError:
+                    time.sleep(0.2)
+            assert reply is not None and len(reply) == 3
+            with MapStore(path) as rw:
+                rw.upsert(Landmarks.make(np.array([[7.0, 7.0]]), ids=np.array([11])))
+            while time.monotonic() < deadline:
+                with lock:
+                    if any(m.map_version == 2 for m in got):
+                        break
+                time.sleep(0.05)
+            with lock:
+                v2 = [m for m in got if m.map_version == 2]
+            assert v2 and len(v2[0]) == 4
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                rc = proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                raise
+            sub.undeclare()
+    assert rc == 0, proc.stderr.read().decode() if proc.stderr else ""
+
+
+def test_missing_map_is_a_config_error(tmp_path: Path) -> None:
+    from services.mapper.node import cli
+    assert cli([str(tmp_path / "nope.sqlite")]) == 2
