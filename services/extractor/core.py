@@ -135,9 +135,9 @@ def _localise(
     k0 = kabs[:, 0]
     a0, a1, a2 = k0[pos - 1], k0[pos], k0[pos + 1]
     den = a0 - 2.0 * a1 + a2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        delta = np.minimum(np.maximum(0.5 * (a0 - a2) / den, -0.5), 0.5)
-    delta[~(den < 0.0)] = 0.0
+    peak = den < 0.0
+    delta = np.minimum(np.maximum(0.5 * (a0 - a2) / np.where(peak, den, -1.0), -0.5), 0.5)
+    delta *= peak
     u = rs.u0_m[k] + (rs.local[pos] + delta) * rs.step_m[k]
     seg_id = rs.seg[k]
     start = segs.starts[seg_id]
@@ -148,14 +148,17 @@ def _localise(
         px, py = refine_corners(segs.x_m, segs.y_m, rs.cum_m, start, segs.ends[seg_id], q, px, py, params)
     sig = params.sigmas()
     length = rs.length_m[k]
-    sig_min_arc = sig[0] if params.sigma_unit == "arc_m" else sig[0] * length
-    cov = covariance_xy(px, py, params.loc_std_per_sigma * np.broadcast_to(sig_min_arc, px.shape), params)
-    rng = np.hypot(px, py)
-    brg = np.arctan2(py, px)
+    if params.sigma_unit == "arc_m":
+        cov = covariance_xy(px, py, params.loc_std_per_sigma * sig[0], params)
+    else:
+        cov = covariance_xy(px, py, params.loc_std_per_sigma * sig[0] * length, params)
     s_norm = (u / length).tolist()
-    xs, ys, rl, bl, kl, sl = px.tolist(), py.tolist(), rng.tolist(), brg.tolist(), a1.tolist(), seg_id.tolist()
+    xs, ys, kl, sl = px.tolist(), py.tolist(), a1.tolist(), seg_id.tolist()
     return [
-        DominantPoint(xs[i], ys[i], rl[i], bl[i], cov[i], sig[ident[i]], kl[i], sl[i], "corner", s_norm[i])
+        DominantPoint(
+            xs[i], ys[i], math.hypot(xs[i], ys[i]), math.atan2(ys[i], xs[i]), cov[i],
+            sig[ident[i]], kl[i], sl[i], "corner", s_norm[i],
+        )
         for i in range(pos.size)
     ]
 

@@ -91,7 +91,7 @@ def refine_corners(
 
 
 def covariance_xy(
-    x_m: FloatArray, y_m: FloatArray, extra_std_m: FloatArray, params: CssParams
+    x_m: FloatArray, y_m: FloatArray, extra_std_m: FloatArray | float, params: CssParams
 ) -> FloatArray:
     """Covariance (P, 2, 2) in m^2: range/bearing noise through the polar Jacobian
     plus an isotropic localisation term ``extra_std_m**2``."""
@@ -101,7 +101,7 @@ def covariance_xy(
     sr2 = params.range_noise_m**2
     sb2 = (r * params.bearing_noise_rad) ** 2
     cov = np.empty((x_m.size, 2, 2))
-    e2 = extra_std_m**2
+    e2 = np.square(extra_std_m)
     cov[:, 0, 0] = cb * cb * sr2 + sb * sb * sb2 + e2
     cov[:, 1, 1] = sb * sb * sr2 + cb * cb * sb2 + e2
     cov[:, 0, 1] = cov[:, 1, 0] = cb * sb * (sr2 - sb2)
