@@ -9,8 +9,10 @@ What runs (all on loopback, ports picked free):
   mapper`` (each skipped, and said so, when its module is missing), plus ``natnav
   record`` (to a temporary MCAP file) and ``natnav view`` (Foxglove bridge, port 0).
 - This script is the sensor source: synthetic LMS scans of a car park
-  (services.extractor.synth) at ``--scan-hz`` (37.5), odometry at 40 Hz and ground
-  truth at 5 Hz, each stamped with the wall clock at publication (``rx_stamp_ns``).
+  (services.extractor.synth) at ``--scan-hz`` (37.5) while driving 6 m back and forth
+  along its lane, odometry at 40 Hz and ground truth at 5 Hz, each stamped with the
+  wall clock at publication (``rx_stamp_ns``). The map service gets a map of the
+  world's car corners and poles.
 
 Every ``--sample-s`` seconds (60) it samples, per process, the resident memory
 (VmRSS) and CPU share, and, per stream, the rate and latency seen by a subscriber in
@@ -131,8 +133,40 @@ class Observer:
             return out, dict(self.health)
 
 
+#: The simulated drive: back and forth along the lane, x = A (1 - cos(2 pi t / T)).
+DRIVE_AMPLITUDE_M = 3.0
+DRIVE_PERIOD_S = 12.0
+
+
+def pose_at(t_s: float) -> tuple[float, float, float]:
+    """Laser pose (x_m, y_m, phi_rad) of the simulated drive at ``t_s``."""
+    return (DRIVE_AMPLITUDE_M * (1.0 - math.cos(2 * math.pi * t_s / DRIVE_PERIOD_S)), 0.0, 0.0)
+
+
+def speed_at(t_s: float) -> float:
+    """Signed speed of the drive at ``t_s``, m/s (negative = reversing); steer is 0."""
+    w = 2 * math.pi / DRIVE_PERIOD_S
+    return DRIVE_AMPLITUDE_M * w * math.sin(w * t_s)
+
+
+def soak_world():  # type: ignore[no-untyped-def]
+    """The car park the source scans (services.extractor.synth)."""
+    return car_park(8, seed=1)
+
+
+def write_map(path: Path) -> int:
+    """A map file of the soak world: every car corner and pole centre; returns the count."""
+    from services.mapper.store import Landmarks, MapStore
+
+    world = soak_world()
+    xy = np.vstack([world.walls[:, :2], world.circles[:, :2]])
+    with MapStore(path) as store:
+        store.upsert(Landmarks.make(xy))
+    return len(xy)
+
+
 class Source:
-    """Publishes synthetic scans, odometry and ground truth at their rates."""
+    """Publishes synthetic scans, odometry and ground truth of the drive at their rates."""
 
     def __init__(self, session: object, scan_hz: float) -> None:
         self.session = session
@@ -140,16 +174,14 @@ class Source:
         self.sent = {"scan": 0, "odometry": 0, "ground_truth": 0}
         self.late = 0
         self._stop = threading.Event()
-        world = car_park(8, seed=1)
+        world = soak_world()
         angles = lms_angles()
         self.angle_min = float(angles[0])
         self.angle_inc = float(angles[1] - angles[0])
         rng = np.random.default_rng(0)
-        # The vehicle drives 0 -> 6 m and back along x at about 1 m/s: precomputed scans.
-        n = int(round(12.0 * scan_hz))
-        self.poses = [(3.0 - 3.0 * math.cos(2 * math.pi * i / n), 0.0, 0.0) for i in range(n)]
-        self.ranges = [raycast(world, p, angles, range_noise_m=0.01, rng=rng).astype(np.float32)
-                       for p in self.poses]
+        n = int(round(DRIVE_PERIOD_S * scan_hz))  # one period of scans, precomputed
+        self.ranges = [raycast(world, pose_at(i / scan_hz), angles, range_noise_m=0.01,
+                               rng=rng).astype(np.float32) for i in range(n)]
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def start(self) -> None:
@@ -169,31 +201,30 @@ class Source:
             now = time.monotonic()
             stamp = time.time_ns()
             if now >= next_scan:
-                j = i_scan % len(self.ranges)
-                r = self.ranges[j]
+                r = self.ranges[i_scan % len(self.ranges)]
                 s.put(k_scan, pm.encode(pm.LaserScan(  # type: ignore[attr-defined]
                     pm.Header(stamp, i_scan & 0xFFFFFFFF, "soak"), self.angle_min, self.angle_inc,
                     80.0, r, np.zeros(len(r), np.uint8), scan_rate_hz=self.scan_hz,
                     rx_stamp_ns=stamp)))
                 i_scan += 1
                 self.sent["scan"] += 1
-                next_scan += 1.0 / self.scan_hz
+                next_scan = t0 + i_scan / self.scan_hz
                 if now - next_scan > 1.0 / self.scan_hz:
                     self.late += 1
             if now >= next_odo:
                 n = self.sent["odometry"]
                 s.put(k_odo, pm.encode(pm.Odometry(  # type: ignore[attr-defined]
-                    pm.Header(stamp, n & 0xFFFFFFFF, "soak"), 1.0, 0.0, n & 0xFFFF,
-                    rx_stamp_ns=stamp)))
+                    pm.Header(stamp, n & 0xFFFFFFFF, "soak"), speed_at(now - t0), 0.0,
+                    n & 0xFFFF, rx_stamp_ns=stamp)))
                 self.sent["odometry"] += 1
-                next_odo += 1.0 / 40.0
+                next_odo = t0 + self.sent["odometry"] / 40.0
             if now >= next_gt:
                 n = self.sent["ground_truth"]
-                x, y, phi = self.poses[i_scan % len(self.poses)]
+                x, y, phi = pose_at(now - t0)
                 s.put(k_gt, pm.encode(pm.GroundTruth(  # type: ignore[attr-defined]
                     pm.Header(stamp, n & 0xFFFFFFFF, "soak"), x, y, phi, 0.02)))
                 self.sent["ground_truth"] += 1
-                next_gt += 1.0 / 5.0
+                next_gt = t0 + self.sent["ground_truth"] / 5.0
             wake = min(next_scan, next_odo, next_gt) - time.monotonic()
             if wake > 0:
                 self._stop.wait(wake)
@@ -226,15 +257,20 @@ def main() -> int:
     time.sleep(1.5)
     common = ["--connect", hub, "--zenoh-config", "client"]
     skipped = []
+    n_map = write_map(tmp / "soak-map.sqlite") if importlib.util.find_spec(
+        "services.mapper.store") else 0
+    extra = {"mapper": ["--set", f"map_path={tmp / 'soak-map.sqlite'}"],
+             "localizer": ["--set", "initial_pose=[0.0, 0.0, 0.0]"]}
     for name, module in STACK.items():
         if importlib.util.find_spec(module) is None:
             skipped.append(name)
             continue
-        procs[name] = natnav([name, *common], tmp / f"{name}.log")
+        procs[name] = natnav([name, *common, *extra.get(name, [])], tmp / f"{name}.log")
     procs["recorder"] = natnav(["record", "-o", str(tmp / "soak.mcap"), *common],
                                tmp / "recorder.log")
     procs["view"] = natnav(["view", "--port", "0", *common], tmp / "view.log")
-    print(f"soak: {ns.minutes:g} min at {ns.scan_hz:g} Hz scans, hub {hub}, logs in {tmp}")
+    print(f"soak: {ns.minutes:g} min at {ns.scan_hz:g} Hz scans, hub {hub}, logs in {tmp}, "
+          f"map of {n_map} landmarks")
     if skipped:
         print(f"soak: not in this build (skipped): {', '.join(skipped)}")
 
@@ -251,6 +287,7 @@ def main() -> int:
     last_t = time.monotonic()
     end = time.monotonic() + ns.minutes * 60.0
     stopping = threading.Event()
+    last_drops: dict[str, int] = {}
     signal.signal(signal.SIGINT, lambda *_: stopping.set())
     try:
         while not stopping.is_set() and time.monotonic() < end:
@@ -275,6 +312,9 @@ def main() -> int:
             rec = health.get("recorder")
             row["recorder_queue"] = rec.metrics.get("queue_len", float("nan")) if rec else float("nan")
             row["drops"] = sum(sum(h.drops.values()) for h in health.values())
+            last_drops.clear()
+            last_drops.update({f"{h.service}:{r}": n for h in health.values()
+                               for r, n in h.drops.items() if n})
             rows.append(row)
             print(f"  sample {len(rows)} at {row['t_min']:.2f} min: scan {row['hz:scan']:.1f} Hz, "
                   f"rss recorder {row.get('rss:recorder', float('nan')):.1f} MiB")
@@ -329,6 +369,19 @@ def main() -> int:
             print(f"  {s:14s} p95 latency {a:.1f} -> {b:.1f} ms")
     print(f"\nsource: sent {source.sent}, late scans {source.late}; "
           f"skipped: {', '.join(skipped) or 'none'}")
+    print(f"drops (cumulative, by service:reason): {last_drops or 'none'}")
+    mcap_path = tmp / "soak.mcap"
+    if mcap_path.is_file():
+        from services.recorder.mcapio import read_recording
+        from services.recorder.metrics import align, summarize
+        from services.recorder.report import extract
+
+        data = extract(read_recording(mcap_path).messages)
+        v = summarize(data.track, align(data.track, data.truth)).values
+        print(f"localization over the soak (from its recording): {int(v['poses'])} poses, "
+              f"rms position error {v['rms_pos_m']:.3f} m, max {v['max_pos_m']:.3f} m, "
+              f"within 2 sigma x/y {v['within_2sigma_x']:.2f}/{v['within_2sigma_y']:.2f}, "
+              f"tracking {v.get('tracking_s', 0.0):.0f} s, lost {v.get('lost_s', 0.0):.0f} s")
     if not ns.keep:
         for p in tmp.iterdir():
             if p.suffix == ".mcap":
