@@ -17,6 +17,7 @@ SIGKILL stop). They all talk over Zenoh through one router on a free loopback po
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import time
@@ -211,7 +212,7 @@ class StackOptions:
         devices: hw_sim's devices (the gateway opens them).
         map_path: SQLite map for the map service (None: mapping run, no localizer).
         initial_pose: ``(x_m, y_m, phi_rad)`` of the laser point at the start.
-        initial_std: ``(x_m, y_m, phi_rad)`` 1-sigma of the initial pose.
+        initial_std: ``(x_m, y_m, phi_deg)`` 1-sigma of the initial pose.
         health_period_s: health publication period of every service, s.
         extra: service name -> extra ``key = value`` overrides.
     """
@@ -219,7 +220,7 @@ class StackOptions:
     devices: SimDevices
     map_path: Path | None = None
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    initial_std: tuple[float, float, float] = (0.1, 0.1, 0.035)
+    initial_std: tuple[float, float, float] = (0.1, 0.1, 2.0)
     health_period_s: float = 0.5
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -248,10 +249,10 @@ def stack_services(opts: StackOptions) -> list[ServiceSpec]:
         specs.append(_service("mapper", ["mapper"], {
             **common, "map_path": str(opts.map_path), **opts.extra.get("mapper", {})}))
         x, y, phi = opts.initial_pose
-        sx, sy, sphi = opts.initial_std
+        sx, sy, sphi_deg = opts.initial_std
         specs.append(_service("localizer", ["localizer"], {
-            **common, "initial_pose": [float(x), float(y), float(phi)],
-            "initial_std": [float(sx), float(sy), float(sphi)],
+            **common, "initial_pose": [float(x), float(y), math.degrees(phi)],  # m, m, deg
+            "initial_std": [float(sx), float(sy), float(sphi_deg)],
             **opts.extra.get("localizer", {})}))
     return specs
 
