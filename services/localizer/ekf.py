@@ -184,14 +184,24 @@ def update(
         x: (n,) state; P: (n, n); y: (m,) innovation; H: (m, n); R: (m, m).
         angle_index: index of the heading in ``x`` (wrapped after the update).
     """
-    S = H @ P @ H.T + R
     PHt = P @ H.T
-    K = np.linalg.solve(S, PHt.T).T
+    S = H @ PHt + R
+    S_inv = inv2(S) if S.shape == (2, 2) else np.linalg.inv(S)
+    K = PHt @ S_inv
     x_new = x + K @ y
     x_new[angle_index] = wrap_angle(float(x_new[angle_index]))
     IKH = np.eye(x.shape[0]) - K @ H
     P_new = IKH @ P @ IKH.T + K @ R @ K.T
-    return UpdateResult(x_new, 0.5 * (P_new + P_new.T), float(y @ np.linalg.solve(S, y)))
+    return UpdateResult(x_new, 0.5 * (P_new + P_new.T), float(y @ S_inv @ y))
+
+
+def inv2(S: np.ndarray) -> np.ndarray:
+    """Inverse of a (2, 2) matrix in closed form (raises LinAlgError when singular)."""
+    a, b, c, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 0]), float(S[1, 1])
+    det = a * d - b * c
+    if det == 0.0 or not math.isfinite(det):
+        raise np.linalg.LinAlgError("singular 2x2 matrix")
+    return np.array([[d, -b], [-c, a]]) / det
 
 
 def position_update(x: np.ndarray, P: np.ndarray, xy_m: np.ndarray, R: np.ndarray) -> UpdateResult:

@@ -138,12 +138,10 @@ class MapFilter:
             if cov is not None:
                 Hl = -H[:, :2]
                 R_eff = R_eff + Hl @ cov[n] @ Hl.T
-            S = H @ self.P @ H.T + R_eff
-            q_now = float(y @ np.linalg.solve(S, y))
-            if q_now > params.gate:  # moved out of the gate after earlier updates
+            res = update(self.x, self.P, y, H, R_eff)
+            if res.nis > params.gate:  # moved out of the gate after earlier updates
                 out.unmatched += 1
                 continue
-            res = update(self.x, self.P, y, H, R_eff)
             self.x, self.P = res.x, res.P
             out.nis.append(res.nis)
             out.matched += 1
