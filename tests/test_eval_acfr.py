@@ -63,6 +63,12 @@ def test_map_cli_build_info_query(tmp_path: Path, capsys: pytest.CaptureFixture[
     q = json.loads(capsys.readouterr().out)
     assert q["version"] == 1 and len(q["ids"]) > 0
     assert map_cli(["info", str(tmp_path / "missing.sqlite")]) == 2
+    # the evaluation can localise on the stored map instead of building its own
+    assert eval_cli(["acfr", "--data", str(DATA_DIR), "--map", str(out_map), "--run", "2",
+                     "--json", "--quiet"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["map_landmarks"] == info["landmarks"] and float(r["rms_pos_m"]) <= 0.15
+    assert eval_cli(["acfr", "--map", str(tmp_path / "missing.sqlite"), "--quiet"]) == 2
 
 
 @pytest.mark.slow

@@ -29,7 +29,7 @@ from services.localizer.filters import FilterBackend
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
-from services.mapper.store import Landmarks
+from services.mapper.store import Landmarks, MapStore
 
 #: Tuned on run 2 against a run-1 map (docs/localizer.md lists the sweep).
 DEFAULT_SPEED_STD_MPS = 0.05
@@ -58,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--slam", action="store_true",
                    help="EKF-SLAM: start from the map of --map-runs (none with --map-runs 0)"
                    " and add landmarks")
+    a.add_argument("--map", type=Path, default=None,
+                   help="use this map file (natnav map build -o) instead of building one")
     a.add_argument("--json", action="store_true", help="print one JSON object")
     a.add_argument("--features", choices=["auto", "css", "simple"], default="auto",
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
@@ -103,15 +105,24 @@ def cli(argv: list[str]) -> int:
     feature_fn, feature_name = _feature_fn(args.features)
     progress(f"features: {feature_name}")
     geom = ACFR_UTE
-    map_runs = [r for r in args.map_runs if r > 0]
+    map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
         run = load_run(args.data, n)
         runs.append((run, extract_run(run, feature_fn, progress)))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
                         cov_of_mean=False)
-    lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
-    progress(f"map: {len(lms)} landmarks from runs {map_runs}")
+    if args.map is not None:
+        if not args.map.exists():
+            print(f"natnav eval: no such map {args.map}", file=sys.stderr)
+            return 2
+        with MapStore(args.map, readonly=True) as store:
+            lms = store.all()
+        map_runs = []
+        progress(f"map: {len(lms)} landmarks from {args.map}")
+    else:
+        lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
+        progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
     feats = extract_run(target, feature_fn, progress)
     cfg = LocalizerConfig(
