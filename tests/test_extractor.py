@@ -163,9 +163,14 @@ def test_pole_becomes_a_point_landmark_at_its_centre() -> None:
 
 @st.composite
 def polylines(draw: st.DrawFn) -> World:
+    """Random open polylines in front of the laser: 3-6 vertices at x 4-15 m, each
+    vertex 1-4 m further left than the previous one (so corners are >= 1 m apart and no
+    wall is seen edge-on)."""
     nv = draw(st.integers(3, 6))
     xs = [draw(st.floats(4.0, 15.0)) for _ in range(nv)]
-    ys = sorted(draw(st.floats(-8.0, 8.0)) for _ in range(nv))
+    ys = [-8.0]
+    for _ in range(nv - 1):
+        ys.append(ys[-1] + draw(st.floats(1.0, 4.0)))
     walls = np.array([[xs[i], ys[i], xs[i + 1], ys[i + 1]] for i in range(nv - 1)])
     return World(walls)
 
@@ -176,7 +181,7 @@ def polylines(draw: st.DrawFn) -> World:
 P_CAUSAL = P.with_(end_margin_sigma=2.0)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(polylines())
 def test_number_of_extrema_never_grows_with_sigma(world: World) -> None:
     a = lms_angles(0.5)

@@ -15,7 +15,7 @@ import numpy.typing as npt
 from services.extractor import css
 from services.extractor.params import CssParams
 from services.extractor.refine import covariance_xy, refine_corners
-from services.extractor.segment import Segments, check_scan, segment_scan
+from services.extractor.segment import Segments, check_scan, isolated, segment_scan
 from services.extractor.types import (
     DominantPoint,
     ExtractionResult,
@@ -59,9 +59,11 @@ def extract(
     if curve.size:
         points += _css_points(segs, curve, params, spaces)
     if params.small_objects:
-        pole = np.flatnonzero(small & segs.isolated)
-        if pole.size:
-            points += _small_points(segs, pole, ext[pole], params)
+        cand = np.flatnonzero(small)
+        if cand.size:
+            pole = cand[isolated(r, params, segs, cand)]
+            if pole.size:
+                points += _small_points(segs, pole, ext[pole], params)
     return ExtractionResult(points, nseg, spaces)
 
 

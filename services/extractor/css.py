@@ -102,8 +102,9 @@ def resample(
         u0 = np.zeros(chosen.shape)
         sigma_samples = tuple(s * (params.resample_n - 1) for s in sig)
     keep = (n >= MIN_SAMPLES) & (length > 0)
-    chosen, n = chosen[keep], n[keep]
-    step, u0, length, c0 = step[keep], u0[keep], length[keep], c0[keep]
+    if not keep.all():
+        chosen, n = chosen[keep], n[keep]
+        step, u0, length, c0 = step[keep], u0[keep], length[keep], c0[keep]
     cs = np.cumsum(n)
     off = (cs - n).astype(np.intp)
     total = int(cs[-1]) if cs.size else 0

@@ -31,9 +31,6 @@ class Segments:
     ends: IntArray
     #: (M-1,) distance between consecutive valid points (m)
     step_m: FloatArray
-    #: per segment: True if no closer surface borders it (both neighbour beams invalid
-    #: or farther than the segment's nearest point).
-    isolated: npt.NDArray[np.bool_]
 
 
 def check_scan(ranges_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -56,10 +53,10 @@ def check_scan(ranges_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> tuple[Floa
 
 
 def valid_mask(ranges_m: FloatArray, params: CssParams) -> npt.NDArray[np.bool_]:
-    """True for usable beams: finite, > 0, >= min_range_m and < max_range_m."""
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(ranges_m) & (ranges_m > 0.0)
-        ok &= (ranges_m >= params.min_range_m) & (ranges_m < params.max_range_m)
+    """True for usable beams: > 0, >= min_range_m and < max_range_m (NaN and inf fail)."""
+    ok = (ranges_m >= params.min_range_m) & (ranges_m < params.max_range_m)
+    if params.min_range_m <= 0.0:
+        ok &= ranges_m > 0.0
     return ok
 
 
@@ -79,7 +76,7 @@ def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams
     m = beam.size
     if m == 0:
         empty = np.zeros(0, dtype=np.intp)
-        return Segments(x, y, r, b, beam, empty, empty, np.zeros(0), np.zeros(0, dtype=bool))
+        return Segments(x, y, r, b, beam, empty, empty, np.zeros(0))
     gap = np.diff(beam) - 1
     dx = x[1:] - x[:-1]
     dy = y[1:] - y[:-1]
@@ -89,27 +86,21 @@ def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams
     cut = np.flatnonzero(brk) + 1
     starts = np.concatenate(([0], cut)).astype(np.intp)
     ends = np.concatenate((cut, [m])).astype(np.intp)
-    isolated = _isolation(ranges_m, ok, beam, r, starts, ends)
-    return Segments(x, y, r, b, beam, starts, ends, step, isolated)
+    return Segments(x, y, r, b, beam, starts, ends, step)
 
 
-def _isolation(
-    ranges_m: FloatArray,
-    ok: npt.NDArray[np.bool_],
-    beam: IntArray,
-    r: FloatArray,
-    starts: IntArray,
-    ends: IntArray,
-) -> npt.NDArray[np.bool_]:
+def isolated(ranges_m: FloatArray, params: CssParams, segs: Segments, idx: IntArray) -> npt.NDArray[np.bool_]:
+    """For segments ``idx``: True if no closer surface borders them (both neighbour
+    beams invalid or farther than the segment's nearest point; a segment at the edge of
+    the scan is not isolated)."""
     n = ranges_m.size
-    seg_min = np.minimum.reduceat(r, starts)
-    left = beam[starts] - 1
-    right = beam[ends - 1] + 1
-    has_l = left >= 0
-    has_r = right < n
-    lc = np.maximum(left, 0)
-    rc = np.minimum(right, n - 1)
-    free_l = has_l & (~ok[lc] | (ranges_m[lc] > seg_min))
-    free_r = has_r & (~ok[rc] | (ranges_m[rc] > seg_min))
-    with np.errstate(invalid="ignore"):
-        return np.asarray(free_l & free_r, dtype=bool)
+    seg_min = np.minimum.reduceat(segs.range_m, segs.starts)[idx]
+    left = segs.beam[segs.starts[idx]] - 1
+    right = segs.beam[segs.ends[idx] - 1] + 1
+    rl = ranges_m[np.maximum(left, 0)]
+    rr = ranges_m[np.minimum(right, n - 1)]
+    ok = valid_mask(np.concatenate((rl, rr)), params)
+    m = idx.size
+    free_l = (left >= 0) & (~ok[:m] | (rl > seg_min))
+    free_r = (right < n) & (~ok[m:] | (rr > seg_min))
+    return np.asarray(free_l & free_r)
