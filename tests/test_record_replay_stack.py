@@ -1,8 +1,8 @@
 """Replay through the real services: a recorded run, replayed, gives the same outputs.
 
 Live: synthetic LMS scans of a car park (10 Hz) and odometry (40 Hz) go through the
-hub router to ``natnav extractor`` (and the localizer after it); ``natnav record``
-records everything. Replay: fresh services, ``natnav replay --streams
+hub router to ``natnav extractor`` and ``natnav localizer`` (with ``natnav mapper``
+serving a map of the car park); ``natnav record`` records everything. Replay: fresh services, ``natnav replay --streams
 odometry,scan`` of the live recording, a second recording. The landmarks (and poses)
 of both runs must be the same, message for message, within floating-point noise,
 with none lost.
@@ -17,11 +17,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
-from protocol.messages import Header, Landmarks, LaserScan, Odometry, decode, encode
+from protocol.messages import Header, Landmarks, LaserScan, Odometry, Pose, decode, encode
 from protocol.streams import key_for
 from services.extractor.synth import car_park, lms_angles, raycast
+from services.mapper.store import Landmarks as MapLandmarks
+from services.mapper.store import MapStore
 from services.recorder import channels as ch
 from services.recorder.mcapio import read_recording
 from services.runtime.session import open_session
@@ -83,21 +86,47 @@ def _landmarks(path: Path) -> list[Landmarks]:
             if m.metadata[ch.META_STREAM] == "landmarks"]
 
 
-def test_replayed_run_gives_the_same_landmarks(tmp_path: Path,
-                                               free_port: Callable[[], int]) -> None:
+def _poses(path: Path) -> list[Pose]:
+    return [decode(m.data, Pose) for m in read_recording(path).raw()
+            if m.metadata[ch.META_STREAM] == "pose"]
+
+
+def _write_map(path: Path) -> None:
+    """The world's car corners and pole centres as the map service's map."""
+    world = car_park(8, seed=2)
+    with MapStore(path) as store:
+        store.upsert(MapLandmarks.make(np.vstack([world.walls[:, :2], world.circles[:, :2]])))
+
+
+def test_replayed_run_gives_the_same_landmarks_and_poses(
+    tmp_path: Path, free_port: Callable[[], int]
+) -> None:
     hub = f"tcp/127.0.0.1:{free_port()}"
     common = ["--connect", hub, "--zenoh-config", "client"]
     live = tmp_path / "live.mcap"
     again = tmp_path / "replayed.mcap"
-    services = [["extractor", *common]]
+    map_path = tmp_path / "map.sqlite"
+    _write_map(map_path)
+    services = [
+        ["extractor", *common],
+        ["mapper", *common, "--set", f"map_path={map_path}"],
+        # A wide reorder window: on a loaded machine a landmark message may come late,
+        # and a late input would be dropped in one run and not the other.
+        ["localizer", *common, "--set", "reorder_window_s=0.5",
+         "--set", "initial_pose=[0.0, 0.0, 0.0]"],
+    ]
+
+    def wait_stack() -> None:
+        for name in ("extractor", "mapper", "localizer", "recorder"):
+            _wait_alive(session, name)
+        time.sleep(1.5)  # the localizer has asked for and cached its map region
     with _running([["router", "--listen", hub]]):
         session = open_session("client", connect=[hub])
         try:
             # Live run.
             with _running([*services, ["record", "-o", str(live), *common]]) as procs:
                 wait_line(procs[-1], "recording")
-                _wait_alive(session, "extractor")
-                _wait_alive(session, "recorder")
+                wait_stack()
                 inputs = _live_inputs(time.time_ns())
                 start = time.monotonic()
                 pubs = {k: session.declare_publisher(
@@ -106,17 +135,17 @@ def test_replayed_run_gives_the_same_landmarks(tmp_path: Path,
                 for t, key, data in inputs:
                     time.sleep(max(0.0, start + t - time.monotonic()))
                     pubs[key].put(data)
-                time.sleep(1.0)  # the last landmarks reach the recorder
+                time.sleep(1.5)  # the last landmarks and poses reach the recorder
                 for p in pubs.values():
                     p.undeclare()
             # Replay into fresh services.
             with _running([*services, ["record", "-o", str(again), *common]]) as procs:
                 wait_line(procs[-1], "recording")
-                _wait_alive(session, "extractor")
+                wait_stack()
                 rc, out, err = run_to_end(natnav(
                     ["replay", str(live), "--streams", "odometry,scan", *common]))
                 assert rc == 0, err
-                time.sleep(1.0)
+                time.sleep(1.5)
         finally:
             session.close()
 
@@ -132,6 +161,22 @@ def test_replayed_run_gives_the_same_landmarks(tmp_path: Path,
         for name in ("x_m", "y_m", "range_m", "bearing_rad", "sigma", "kappa"):
             assert np.allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-5), name
         assert np.array_equal(a.kind, b.kind) and np.array_equal(a.segment_id, b.segment_id)
+    # The localizer tracked on the live run, and gives the same poses on the replay.
+    live_p, again_p = _poses(live), _poses(again)
+    assert len(live_p) >= int(DURATION_S * ODO_HZ)  # a pose per odometry sample at least
+    assert sum(p.updated for p in live_p) > n_scans // 2  # landmark updates happened
+    t0_ns = min(decode(m.data, Odometry).header.stamp_ns for m in read_recording(live).raw()
+                if m.metadata[ch.META_STREAM] == "odometry")
+    truth_x = np.array([SPEED_MPS * (p.header.stamp_ns - t0_ns) / 1e9 for p in live_p])
+    assert truth_x[-1] > 1.0  # the vehicle went somewhere
+    assert np.abs(np.array([p.x_m for p in live_p]) - truth_x).max() < 0.3
+    assert np.abs([p.y_m for p in live_p]).max() < 0.3
+    assert [(p.header.stamp_ns, p.updated) for p in again_p] == \
+        [(p.header.stamp_ns, p.updated) for p in live_p]
+    for a, b in zip(live_p, again_p, strict=True):
+        assert [a.x_m, a.y_m, a.phi_rad] == pytest.approx([b.x_m, b.y_m, b.phi_rad], abs=1e-9)
+        assert np.allclose(a.cov, b.cov, rtol=1e-9, atol=1e-12)
+        assert (a.status, a.matched, a.rejected) == (b.status, b.matched, b.rejected)
     # The replayed recording holds the replayed inputs, every one of them.
     live_in = [(m.topic, m.data) for m in read_recording(live).raw()
                if m.metadata[ch.META_STREAM] in ("odometry", "scan")]
