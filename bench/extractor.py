@@ -6,7 +6,8 @@ reference implementation, and the real-data repeatability.
 Keys of the JSON object (``--json``):
 - ``scans_per_s``: ``extract`` on a typical synthetic 361-beam, 0.5 deg car-park scan
   (six parked 4.5 x 1.8 m cars and two poles, 1 cm range noise), one process, one
-  BLAS thread, best of R batches. Floor 2000, aim 5000.
+  BLAS thread, best of R batches, by CPU time (``scans_per_s_wall``: by wall time).
+  Floor 2000, aim 5000.
 - ``scans_per_s_real``: the same over all 975 scans of ACFR run 1.
 - ``oracle_speedup``: time of ``tests/css_oracle.py`` over time of the core, same scans,
   same parameters (corner refinement off, as the oracle has none).
@@ -45,13 +46,18 @@ from services.extractor.evaluate import run_repeatability  # noqa: E402
 from services.extractor.synth import car_park, lms_angles, raycast  # noqa: E402
 
 
-def _best_rate(fn: Callable[[], int], repeats: int) -> float:
-    """Items per second of ``fn`` (which returns how many items it did), best batch."""
+def _best_rate(fn: Callable[[], int], repeats: int, clock: Callable[[], float] = time.process_time) -> float:
+    """Items per second of ``fn`` (which returns how many items it did), best batch.
+
+    The default clock is this process's CPU time: the machine is shared, and wall time
+    would also count the time other processes hold the cores."""
     best = 0.0
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         n = fn()
-        best = max(best, n / (time.perf_counter() - t0))
+        dt = clock() - t0
+        if dt > 0:
+            best = max(best, n / dt)
     return best
 
 
@@ -101,6 +107,7 @@ def measure(repeats: int) -> dict[str, Any]:
     return {
         "scans_per_s": round(_best_rate(synth_batch, repeats), 1),
         "scans_per_s_real": round(_best_rate(real_batch, repeats), 1),
+        "scans_per_s_wall": round(_best_rate(synth_batch, repeats, time.perf_counter), 1),
         "oracle_speedup": round(t_oracle / t_core, 2),
         "repeatability": round(rep.value, 4),
         "repeatability_corners": round(rep_c.value, 4),
@@ -115,9 +122,9 @@ def measure(repeats: int) -> dict[str, Any]:
 
 
 def _timed(fn: Callable[[], object]) -> float:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     fn()
-    return time.perf_counter() - t0
+    return time.process_time() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
