@@ -17,6 +17,11 @@ Keys are ECDSA P-256 in PKCS#8, which rustls (Zenoh's TLS) accepts. The pure par
 :func:`make_ca` / :func:`make_leaf`, takes the validity start as an argument; only
 :func:`cli` reads the clock and writes files. ``docs/security.md`` gives the
 equivalent openssl commands.
+
+:func:`security_warnings` (pure) and :func:`config_warnings` (reads a Zenoh JSON5
+file) say what is insecure about a router config, for ``natnav router`` to print at
+start: plain tcp reachable from the network, TLS without client certificates, no
+access control.
 """
 
 from __future__ import annotations
@@ -155,6 +160,84 @@ def make_leaf(
     if sans:
         builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
     return Issued(builder.sign(ca.key, hashes.SHA256()), key)
+
+
+_LOOPBACK_HOSTS = ("localhost", "::1")
+
+
+def _is_loopback(host: str) -> bool:
+    if host in _LOOPBACK_HOSTS:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _split_endpoint(endpoint: str) -> tuple[str, str]:
+    """(protocol, host) of a Zenoh endpoint such as ``tls/0.0.0.0:7448#iface=eth0``."""
+    proto, _, rest = endpoint.partition("/")
+    addr = rest.split("#", 1)[0].split("?", 1)[0]
+    if addr.startswith("["):
+        host = addr[1:addr.find("]")]
+    else:
+        host = addr.rsplit(":", 1)[0] if ":" in addr else addr
+    return proto, host
+
+
+def security_warnings(
+    listen_endpoints: Sequence[str], *, access_control: bool, mtls: bool
+) -> list[str]:
+    """What a router listening on ``listen_endpoints`` lets in that it should not.
+
+    Empty when every off-host endpoint is TLS (or QUIC) with client certificates and
+    access control is on; loopback-only listeners raise no warning.
+    """
+    out: list[str] = []
+    exposed = False
+    for ep in listen_endpoints:
+        proto, host = _split_endpoint(ep)
+        if proto in ("unixsock-stream", "vsock") or _is_loopback(host):
+            continue
+        exposed = True
+        if proto not in ("tls", "quic"):
+            out.append(f"{ep}: plain {proto} reachable from the network, no encryption, "
+                       "no authentication")
+        elif not mtls:
+            out.append(f"{ep}: TLS without client certificates (enable_mtls is off): "
+                       "anyone may connect")
+    if exposed and not access_control:
+        out.append("access_control is off: a client may publish sensor data and poses, "
+                   "and command set_pose")
+    return out
+
+
+def _endpoint_list(value: object) -> list[str]:
+    if isinstance(value, list):
+        return [str(v) for v in value]
+    if isinstance(value, dict):  # per-mode form {router: [...], peer: [...]}
+        return [str(v) for v in value.get("router", [])]
+    return []
+
+
+def config_warnings(path: str | Path, listen: Sequence[str] = ()) -> list[str]:
+    """:func:`security_warnings` of a Zenoh JSON5 router config (``listen`` overrides
+    its endpoints, as ``natnav router --listen`` does)."""
+    import json
+
+    import zenoh
+
+    cfg = zenoh.Config.from_file(str(path))
+
+    def get(key: str) -> object:
+        try:
+            return json.loads(cfg.get_json(key))
+        except Exception:  # noqa: BLE001 - a key absent from the file reads as unset
+            return None
+
+    endpoints = list(listen) or _endpoint_list(get("listen/endpoints"))
+    return security_warnings(endpoints, access_control=bool(get("access_control/enabled")),
+                             mtls=bool(get("transport/link/tls/enable_mtls")))
 
 
 def _write(path: Path, data: bytes, *, private: bool) -> None:
