@@ -226,3 +226,34 @@ def test_low_match_ratio_marks_lost() -> None:
         reasons.append(e.status_reason)
     assert reasons[3] == "matching"  # fewer than 20 observations in the window yet
     assert reasons[-1] == "match_ratio" and e.status == "lost"
+
+
+def _late_run(late_tolerance_s: float) -> tuple[Localizer, list[PoseEstimate], np.ndarray]:
+    """Drive east at 3 m/s; each scan is delivered 150 ms after its stamp."""
+    lms = np.array([[x, y] for x in range(5, 60, 6) for y in (-6.0, 6.0)], dtype=float)
+    cfg = LocalizerConfig(reorder_window_s=0.0, late_tolerance_s=late_tolerance_s,
+                          initial_pose=(0.0, 0.0, 0.0))
+    loc = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    updates: list[PoseEstimate] = []
+    pending: list[tuple[int, LandmarksInput]] = []
+    for k in range(0, 400):  # 10 s at 40 Hz
+        t = k * 25 * MS
+        loc.handle(t, "odometry", odo(k * 25, v=3.0))
+        if k % 8 == 3:  # scan stamped now, seen at x = 3 t
+            truth = np.array([3.0 * t / 1e9, 0.0, 0.0])
+            pending.append((t + 150 * MS, scan_from(truth, k * 25, lms)))
+        while pending and pending[0][0] <= t:
+            updates += loc.handle(t, "landmarks", pending.pop(0)[1])
+    return loc, updates, lms
+
+
+def test_late_scans_are_compensated_by_odometry() -> None:
+    loc, updates, _ = _late_run(0.3)
+    assert loc.stats.late_compensated == len(updates) > 40 and loc.stats.dropped_late == 0
+    assert all("late_scan_compensated" in e.flags for e in updates)
+    last = updates[-1]
+    assert all(e.matched >= 4 for e in updates)
+    # the update refers to "now" (150 ms after the scan): truth x = 3 * t
+    assert abs(last.pose[0] - 3.0 * last.stamp_ns / 1e9) < 0.02 and abs(last.pose[1]) < 0.02
+    loc0, updates0, _ = _late_run(0.0)
+    assert updates0 == [] and loc0.stats.dropped_late > 40

@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 from scipy.stats import chi2
 
-from services.localizer.ekf import gate_threshold
+from services.localizer.ekf import gate_threshold, motion_jacobians, wrap_angle, wrap_angles
 from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.model import (
@@ -125,6 +125,10 @@ class LocalizerConfig:
         gate_probability: chi-square (2 dof) probability of the association gate.
         max_range_m: observations beyond this range are ignored.
         reorder_window_s: inputs are held this long to be sorted by stamp.
+        late_tolerance_s: a landmarks input up to this much older than what was
+            processed is not dropped: its points are moved into the current laser frame
+            with the odometry motion since its stamp (flag ``late_scan_compensated``);
+            0 drops every late input.
         odometry_gap_s: an odometry interval longer than this is flagged.
         odometry_timeout_s: no odometry for this long means dead reckoning is stale.
         max_predict_s: a prediction step longer than this is clamped (and flagged).
@@ -153,6 +157,7 @@ class LocalizerConfig:
     gate_probability: float = 0.99
     max_range_m: float = 30.0
     reorder_window_s: float = 0.05
+    late_tolerance_s: float = 0.3
     odometry_gap_s: float = 0.1
     odometry_timeout_s: float = 0.5
     max_predict_s: float = 1.0
@@ -185,6 +190,7 @@ class LocalizerStats:
     rejected: int = 0
     ambiguous: int = 0
     dropped_late: int = 0
+    late_compensated: int = 0
     odometry_gaps: int = 0
     odometry_timeouts: int = 0
     clamped_predictions: int = 0
@@ -240,6 +246,8 @@ class Localizer:
         self._last_odom_ns: int | None = None
         self._last_odom_arrival_ns: int | None = None
         self._u: tuple[float, float] = (0.0, 0.0)  # axle speed, steer held (ZOH)
+        self._dr = x0.copy()  # odometry-only track, for late scans
+        self._dr_track: deque[tuple[int, np.ndarray]] = deque()
         self._last_accepted_odom: tuple[int, float] | None = None  # (stamp, speed)
         self._last_match_ns: int | None = None
         self._unmatched_motion_s = 0.0  # time moving since the last match
@@ -276,6 +284,9 @@ class Localizer:
         if kind not in ("odometry", "landmarks", "set_pose"):
             raise ValueError(f"unknown input kind {kind!r}")
         if self._processed_ns is not None and stamp < self._processed_ns:
+            if kind == "landmarks" and self._can_compensate(stamp):
+                assert isinstance(payload, LandmarksInput)
+                return self._late_landmarks(payload)
             self.stats.dropped_late += 1
             return []
         if kind == "odometry":
@@ -395,7 +406,48 @@ class Localizer:
             self._unmatched_motion_s += dt_s
         Q = self.config.process_noise.q(v, dt_s)
         self.filter.predict(v, steer, dt_s, self.config.geometry, Q)
+        self._dr = motion_jacobians(self._dr, v, steer, dt_s, self.config.geometry)[0]
+        self._dr_track.append((stamp, self._dr.copy()))
+        horizon = stamp - int((self.config.late_tolerance_s + 0.5) * NS_PER_S)
+        while len(self._dr_track) > 2 and self._dr_track[1][0] < horizon:
+            self._dr_track.popleft()
         return flags
+
+    def _can_compensate(self, stamp: int) -> bool:
+        """True when a late scan at ``stamp`` is inside the odometry track we keep."""
+        tol = int(self.config.late_tolerance_s * NS_PER_S)
+        return (tol > 0 and self._processed_ns is not None and len(self._dr_track) >= 2
+                and stamp >= self._processed_ns - tol and stamp >= self._dr_track[0][0])
+
+    def _dr_at(self, stamp: int) -> np.ndarray:
+        """Dead-reckoned pose (odometry only) at ``stamp``, interpolated in the track."""
+        track = self._dr_track
+        for (t0, p0), (t1, p1) in zip(track, list(track)[1:], strict=False):
+            if t0 <= stamp <= t1:
+                w = 0.0 if t1 == t0 else (stamp - t0) / (t1 - t0)
+                dphi = wrap_angle(float(p1[2] - p0[2]))
+                return np.array([p0[0] + w * (p1[0] - p0[0]), p0[1] + w * (p1[1] - p0[1]),
+                                 wrap_angle(float(p0[2] + w * dphi))])
+        return track[-1][1].copy()
+
+    def _late_landmarks(self, obs: LandmarksInput) -> list[PoseEstimate]:
+        """A scan older than what was processed: move its points into the laser frame
+        of now by the odometry motion since its stamp, then update as usual."""
+        now = int(self._processed_ns) if self._processed_ns is not None else obs.stamp_ns
+        then_pose = self._dr_at(obs.stamp_ns)
+        now_pose = self._dr_track[-1][1] if self._dr_track[-1][0] == now else self._dr_at(now)
+        r = np.asarray(obs.range_m, dtype=float).reshape(-1)
+        b = np.asarray(obs.bearing_rad, dtype=float).reshape(-1)
+        a = then_pose[2] + b
+        wx = then_pose[0] + r * np.cos(a)
+        wy = then_pose[1] + r * np.sin(a)
+        dx, dy = wx - now_pose[0], wy - now_pose[1]
+        moved = LandmarksInput(now, np.hypot(dx, dy),
+                               wrap_angles(np.arctan2(dy, dx) - now_pose[2]), obs.cov_rb)
+        self.stats.late_compensated += 1
+        corr = self._correct(now, moved)
+        flags = ["late_scan_compensated", *self._guard()]
+        return [self._estimate(now, "update", corr, tuple(flags))]
 
     def _correct(self, stamp: int, obs: LandmarksInput) -> Correction:
         if self._provider is not None:
