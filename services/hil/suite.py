@@ -213,7 +213,12 @@ def probe_rates(
         boot_s = guest.boot_s
     else:
         subprocess.run(
-            argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, timeout=timeout_s, check=False
+            argv,
+            cwd=REPO_ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            timeout=timeout_s,
+            check=False,
         )
     try:
         out: dict[str, Any] = json.loads((results_dir / RATES_FILE).read_text())

@@ -124,10 +124,12 @@ class SlcanLink:
         return self._adapter is not None and self._adapter.is_open
 
     def down(self) -> None:
+        # The symlink goes first: once the adapter's pty is closed its /dev/pts number
+        # may be reused at once by another process, which the gateway must never open.
+        self.path.unlink(missing_ok=True)
         if self._adapter is not None:
             self._adapter.close()
             self._adapter = None
-        self.path.unlink(missing_ok=True)
 
     def up(self) -> None:
         self.down()

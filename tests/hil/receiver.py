@@ -23,6 +23,9 @@ from services.runtime.health import HealthState
 #: Reconnect backoff of the gateway under test: first wait and cap, seconds.
 RECONNECT_INITIAL_S = 0.02
 RECONNECT_MAX_S = 0.5
+#: Silence after which the gateway's health turns degraded, seconds: longer than any
+#: pause between a test's last frame and its health check on a loaded machine.
+SILENCE_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,7 @@ class ReceiverCounts:
 
 
 def gateway_config(interface: str, channel: str) -> dict[str, object]:
-    """The gateway config for a HIL link: CAN only, fast reconnects, 1 Mbit/s."""
+    """The gateway config for a HIL link: CAN only, fast reconnects, 1 Mbit/s, 5 s silence."""
     cfg = flatten(DEFAULTS)
     cfg.update(
         {
@@ -70,6 +73,7 @@ def gateway_config(interface: str, channel: str) -> dict[str, object]:
             "reconnect.initial_s": RECONNECT_INITIAL_S,
             "reconnect.max_s": RECONNECT_MAX_S,
             "health_period_s": 0.2,
+            "can.silence_s": SILENCE_S,
         }
     )
     return cfg
