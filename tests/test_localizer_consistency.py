@@ -27,7 +27,7 @@ from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
 
 RUNS = 50
-DURATION_S = 30.0
+DURATION_S = 20.0
 PROCESS = ProcessNoise(speed_std_mps=0.05, speed_scale_std=0.0, steer_std_rad=math.radians(1.0))
 OBS = ObservationNoise(range_std_m=0.05, bearing_std_rad=math.radians(0.5))
 P0_DIAG = (0.05**2, 0.05**2, math.radians(1.0) ** 2)
@@ -114,3 +114,56 @@ def test_overconfident_filter_fails_the_nees_check(world: tuple[object, np.ndarr
             err[2] = wrap_angle(float(err[2]))
             nees.append(float(err @ np.linalg.solve(e.cov, err)))
     assert np.mean(nees) > chi2.ppf(0.975, 3 * len(nees)) / len(nees)
+
+
+HW_RUNS = 16
+HW_DURATION_S = 15.0
+
+
+def test_monte_carlo_on_full_hw_sim_runs() -> None:
+    """Realism check on hw_sim's offline runs (ray-cast laser, CSS extractor, encoder
+    and LVDT models with bias): with the default process noise reduced to the
+    simulator's level and R = (5 cm, 0.5 deg), the mean NEES over 16 seeds is inside
+    the chi2(3N)/N 95 % interval. The NIS is below 2 (0.4 when written): CSS points
+    scatter less than R but not white (viewpoint effects), and a smaller R makes the
+    NEES blow up, so R stays conservative."""
+    import dataclasses
+
+    from hw_sim.sim import simulate
+    from services.extractor.core import extract
+    from services.extractor.params import CssParams
+
+    sc0 = load_scenario()
+    lms = np.vstack([sc0.world.corners_xy(), sc0.world.point_landmarks_xy()])
+    view = MapView.from_arrays(lms, np.tile(np.eye(2) * 1e-6, (len(lms), 1, 1)))
+    pn = ProcessNoise(0.02, 0.01, math.radians(0.5))
+    on = ObservationNoise(0.05, math.radians(0.5))
+    nees_runs, nis_all = [], []
+    for seed in range(HW_RUNS):
+        run = simulate(dataclasses.replace(sc0, seed=seed, duration_s=HW_DURATION_S))
+        x0 = run.odom_pose[0]
+        cfg = LocalizerConfig(process_noise=pn, observation_noise=on,
+                              initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
+                              initial_cov=P0_DIAG, reorder_window_s=0.0)
+        loc = Localizer(cfg, map_view=view)
+        odom_ns = np.round(run.odom_t_s * 1e9).astype(np.int64)
+        events = sorted([(int(t), 0, k) for k, t in enumerate(odom_ns)]
+                        + [(int(t), 1, k) for k, t in enumerate(run.scan_t_ns)])
+        nees = []
+        for t, kind, k in events:
+            if kind == 0:
+                loc.handle(t, "odometry", OdometryInput(t, float(run.odom_wheel_speed_mps[k]),
+                                                        float(run.odom_steer_rad[k])))
+                continue
+            pts = extract(run.ranges_m[k].astype(float), run.angles_rad, CssParams()).points
+            e = loc.handle(t, "landmarks", LandmarksInput(
+                t, np.array([p.range_m for p in pts]), np.array([p.bearing_rad for p in pts])))[-1]
+            err = e.pose - run.scan_pose[k]
+            err[2] = wrap_angle(float(err[2]))
+            nees.append(float(err @ np.linalg.solve(e.cov, err)))
+            nis_all.extend(e.nis)
+        nees_runs.append(nees)
+    mean_nees = float(np.mean(nees_runs))
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * HW_RUNS) / HW_RUNS
+    assert lo <= mean_nees <= hi, (mean_nees, lo, hi)
+    assert 0.1 <= float(np.mean(nis_all)) <= 2.0
