@@ -220,3 +220,25 @@ def test_scale_space_figure_of_a_synthetic_scan(tmp_path: Path) -> None:
             ranges[j] = min(hits)
     out = scale_space_figure(tmp_path / "fig04_scale_space.png", ranges, bearings)
     assert out.is_file() and out.stat().st_size > 5000
+
+
+@pytest.mark.parametrize("name", ["simulation", "dataset", "vehicle"])
+def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
+    import importlib
+
+    from services.gateway.app import DEFAULTS as GATEWAY_DEFAULTS
+    from services.runtime.config import COMMON_DEFAULTS, flatten
+    from services.runtime.profile import load_profile
+
+    known = {"gateway": set(flatten(GATEWAY_DEFAULTS))}
+    for svc in ("extractor", "localizer", "mapper"):
+        known[svc] = set(importlib.import_module(f"services.{svc}.node").defaults())
+    profile = load_profile(name)
+    assert profile.router and profile.zenoh_config == "client"
+    names = {s.name for s in profile.services}
+    assert {"gateway", "extractor", "mapper", "localizer"} <= names
+    for spec in profile.services:
+        if spec.name in known:
+            assert spec.natnav and spec.argv[0] == spec.name
+            unknown = set(spec.overrides) - known[spec.name] - set(COMMON_DEFAULTS)
+            assert not unknown, (spec.name, unknown)

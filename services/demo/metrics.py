@@ -11,7 +11,10 @@ worst-axis 2-sigma share, landmarks matched per scan and the end-to-end latency
 - ``nees_mean``: mean 3-dof NEES ``e^T P^-1 e`` (3 when consistent; the 2-dof position
   NEES where the truth has no heading, e.g. RTK GPS);
 - ``matched_per_scan``: landmarks matched summed over updates / scans given to the
-  localizer.
+  localizer;
+- ``nis_mean_per_dof``: the localizer node publishes in ``Pose.nis`` the MEAN of the
+  per-landmark NIS of a scan's sequential updates (2 dof each), so this is
+  ``mean(Pose.nis) / 2`` over the updates (1 when consistent).
 """
 
 from __future__ import annotations
@@ -77,6 +80,13 @@ def latency_percentiles_ms(latency_ns: np.ndarray) -> dict[str, float]:
             "max": float(lat.max()), "n": int(lat.size)}
 
 
+def _nis_per_dof(track: Track) -> float:
+    if not len(track):
+        return math.nan
+    upd = track.updated & np.isfinite(track.nis) & (track.matched > 0)
+    return float(np.mean(track.nis[upd]) / 2.0) if upd.any() else math.nan
+
+
 def score(track: Track, truth: Truth, *, latency_ns: np.ndarray, scans: int) -> tuple[Score, Errors]:
     """Score a localization run.
 
@@ -109,7 +119,7 @@ def score(track: Track, truth: Truth, *, latency_ns: np.ndarray, scans: int) -> 
         within_2sigma_axes=axes,
         nees_mean=m["mean_nees_pose"] if has_pose_nees else m["mean_nees_pos"],
         nees_dof=3 if has_pose_nees else 2,
-        nis_mean_per_dof=m["mean_nis_per_dof"],
+        nis_mean_per_dof=_nis_per_dof(track),
         matched_per_scan=matched_total / scans if scans > 0 else math.nan,
         latency_ms=latency_percentiles_ms(latency_ns),
         truth_samples=len(errors),

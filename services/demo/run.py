@@ -238,6 +238,7 @@ class Demo:
             "ground truth recorded for scoring only"
         self.say(f"phase {name}: {_describe_source(sim_opts)}, {what}")
         col.begin()
+        self._pids = {k: v for k, v in self._pids.items() if k == "router"}
         sim_name = f"sim-{name}"
         sim_log = self.logs / f"{sim_name}.log"
         if sim_log.exists():
