@@ -270,3 +270,51 @@ def test_invalid_params_raise() -> None:
         CssParams(sigma_min=0.5, sigma_max=0.1)
     with pytest.raises(ExtractorError):
         CssParams(persist_k=4, persist_n=3)
+
+
+def test_refine_one_matches_the_vectorised_refinement() -> None:
+    """The per-point Python path (few points) and the vectorised path agree."""
+    from services.extractor import css
+    from services.extractor.refine import SMALL_BATCH, refine_corners, refine_one
+    from services.extractor.segment import segment_scan
+
+    rng = np.random.default_rng(5)
+    a = lms_angles(0.5)
+    checked = 0
+    for seed in range(6):
+        r = raycast(car_park(seed=seed), (0.0, 0.0, 0.0), a, range_noise_m=0.01, rng=rng)
+        segs = segment_scan(r, a, P)
+        cum = css.chord_parameter(segs.step_m, segs.starts)
+        long_ = np.flatnonzero(segs.ends - segs.starts >= 7)
+        k = np.repeat(long_, 3)
+        st, en = segs.starts[k], segs.ends[k]
+        q = cum[st] + rng.uniform(0.0, 1.0, k.size) * (cum[en - 1] - cum[st])
+        px, py = np.interp(q, cum, segs.x_m), np.interp(q, cum, segs.y_m)
+        assert k.size > SMALL_BATCH
+        vx, vy = refine_corners(segs.x_m, segs.y_m, cum, st, en, q, px, py, P)
+        for i in range(k.size):
+            ox, oy = refine_one(segs.x_m, segs.y_m, cum, int(st[i]), int(en[i]), float(q[i]), float(px[i]), float(py[i]), P)
+            assert ox == pytest.approx(vx[i], abs=1e-9) and oy == pytest.approx(vy[i], abs=1e-9)
+            checked += (ox, oy) != (px[i], py[i])
+    assert checked >= 5  # some points were actually moved by the line fits
+
+
+def test_per_point_and_vectorised_localisation_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    import services.extractor.core as core
+    import services.extractor.refine as refine
+
+    rng = np.random.default_rng(8)
+    a = lms_angles(0.5)
+    scans = [raycast(car_park(seed=s), (0.0, 0.0, 0.0), a, range_noise_m=0.01, rng=rng) for s in range(6)]
+    base = [extract(r, a, P).points for r in scans]
+    monkeypatch.setattr(core, "SMALL_BATCH", 0)
+    monkeypatch.setattr(refine, "SMALL_BATCH", 0)
+    vec = [extract(r, a, P).points for r in scans]
+    n = 0
+    for pa, pb in zip(base, vec, strict=True):
+        assert len(pa) == len(pb)
+        for qa, qb in zip(pa, pb, strict=True):
+            assert (qa.x_m, qa.y_m, qa.s, qa.kappa_abs) == pytest.approx((qb.x_m, qb.y_m, qb.s, qb.kappa_abs), abs=1e-9)
+            assert np.allclose(qa.cov_xy, qb.cov_xy, atol=1e-12)
+            n += qa.kind == "corner"
+    assert n >= 10

@@ -14,7 +14,13 @@ import numpy.typing as npt
 
 from services.extractor import css
 from services.extractor.params import CssParams
-from services.extractor.refine import covariance_xy, refine_corners
+from services.extractor.refine import (
+    SMALL_BATCH,
+    covariance_one,
+    covariance_xy,
+    refine_corners,
+    refine_one,
+)
 from services.extractor.segment import Segments, check_scan, isolated, segment_scan
 from services.extractor.types import (
     DominantPoint,
@@ -130,7 +136,10 @@ def _localise(
 ) -> list[DominantPoint]:
     """Dominant points from the tracks' samples at sigma_min: sub-sample |kappa| peak
     (parabola through three samples), read on the raw polyline, corner refinement,
-    covariance."""
+    covariance. A few points are done one by one in Python (cheaper than numpy's
+    per-call overhead), many at once with numpy; both give the same points."""
+    if len(tracks) <= SMALL_BATCH:
+        return [_localise_one(segs, rs, kabs, t, params) for t in tracks]
     pos = np.array([t.pos for t in tracks], dtype=np.intp)
     ident = [t.scale_idx for t in tracks]
     k = rs.sseg[pos]
@@ -163,6 +172,35 @@ def _localise(
         )
         for i in range(pos.size)
     ]
+
+
+def _localise_one(segs: Segments, rs: css.Resampled, kabs: FloatArray, tr: css.Track, params: CssParams) -> DominantPoint:
+    """:func:`_localise` for one track, in plain Python."""
+    pos = tr.pos
+    k = int(rs.sseg[pos])
+    a0, a1, a2 = float(kabs[pos - 1, 0]), float(kabs[pos, 0]), float(kabs[pos + 1, 0])
+    den = a0 - 2.0 * a1 + a2
+    delta = min(max(0.5 * (a0 - a2) / den, -0.5), 0.5) if den < 0.0 else 0.0
+    length = float(rs.length_m[k])
+    u = float(rs.u0_m[k]) + (int(rs.local[pos]) + delta) * float(rs.step_m[k])
+    seg_id = int(rs.seg[k])
+    start, end = int(segs.starts[seg_id]), int(segs.ends[seg_id])
+    cum = rs.cum_m
+    q = float(cum[start]) + u
+    j = min(max(int(np.searchsorted(cum, q, side="right")), start + 1), end - 1)
+    c0, c1 = float(cum[j - 1]), float(cum[j])
+    w = (q - c0) / (c1 - c0) if c1 > c0 else 0.0
+    px = float(segs.x_m[j - 1]) + w * (float(segs.x_m[j]) - float(segs.x_m[j - 1]))
+    py = float(segs.y_m[j - 1]) + w * (float(segs.y_m[j]) - float(segs.y_m[j - 1]))
+    if params.refine_corners:
+        px, py = refine_one(segs.x_m, segs.y_m, cum, start, end, q, px, py, params)
+    sig = params.sigmas()
+    loc = params.loc_std_per_sigma * sig[0] * (1.0 if params.sigma_unit == "arc_m" else length)
+    rng = math.hypot(px, py)
+    brg = math.atan2(py, px)
+    return DominantPoint(
+        px, py, rng, brg, covariance_one(rng, brg, loc, params), sig[tr.scale_idx], a1, seg_id, "corner", u / length
+    )
 
 
 def _scale_space(

@@ -24,6 +24,61 @@ IntArray = npt.NDArray[np.intp]
 MIN_CORNER_ANGLE_RAD = math.radians(25.0)
 
 
+#: up to this many points, :func:`refine_one` per point is cheaper than the vectorised path.
+SMALL_BATCH = 4
+
+
+def _tls(xs: list[float], ys: list[float], x0: float, y0: float) -> tuple[float, float, float, float]:
+    """Total-least-squares line through points (relative to x0, y0): mean and unit direction."""
+    n = len(xs)
+    dx = [x - x0 for x in xs]
+    dy = [y - y0 for y in ys]
+    mx, my = sum(dx) / n, sum(dy) / n
+    sxx = sum(v * v for v in dx) / n - mx * mx
+    syy = sum(v * v for v in dy) / n - my * my
+    sxy = sum(a * b for a, b in zip(dx, dy, strict=True)) / n - mx * my
+    th = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return mx, my, math.cos(th), math.sin(th)
+
+
+def refine_one(
+    x_m: FloatArray,
+    y_m: FloatArray,
+    cum_m: FloatArray,
+    seg_start: int,
+    seg_end: int,
+    q_m: float,
+    px: float,
+    py: float,
+    params: CssParams,
+) -> tuple[float, float]:
+    """:func:`refine_corners` for one point, in plain Python (same rules, same result)."""
+    j = min(max(int(np.searchsorted(cum_m, q_m)), seg_start), seg_end - 1)
+    jl = max(j - 1, seg_start)
+    c = jl if abs(float(cum_m[jl]) - q_m) < abs(float(cum_m[j]) - q_m) else j
+    kmax = params.corner_fit_max_points
+    cc = float(cum_m[c])
+    arc = params.corner_fit_arc_m
+    lo_b, hi_b = np.searchsorted(cum_m, (cc - arc, cc + arc), side="left").tolist()
+    a_lo = max(min(lo_b, c - 2), c - kmax, seg_start)
+    b_hi = min(max(hi_b, c + 3), c + kmax + 1, seg_end)
+    if c - a_lo < 2 or b_hi - (c + 1) < 2:
+        return px, py
+    x0, y0 = float(x_m[c]), float(y_m[c])
+    ax, ay, adx, ady = _tls(x_m[a_lo:c].tolist(), y_m[a_lo:c].tolist(), x0, y0)
+    bx, by, bdx, bdy = _tls(x_m[c + 1 : b_hi].tolist(), y_m[c + 1 : b_hi].tolist(), x0, y0)
+    cross = adx * bdy - ady * bdx
+    if abs(cross) < math.sin(MIN_CORNER_ANGLE_RAD):
+        return px, py
+    t = ((bx - ax) * bdy - (by - ay) * bdx) / cross
+    ex, ey = ax + t * adx, ay + t * ady  # relative to the nearest raw point
+    cl, cr = max(c - 1, seg_start), min(c + 1, seg_end - 1)
+    reach = max(cc - float(cum_m[cl]), float(cum_m[cr]) - cc) + 0.05
+    if ex * ex + ey * ey > reach * reach:
+        return px, py
+    return ex + x0, ey + y0
+
+
 def refine_corners(
     x_m: FloatArray,
     y_m: FloatArray,
@@ -47,6 +102,12 @@ def refine_corners(
     """
     if q_m.size == 0:
         return px, py
+    if q_m.size <= SMALL_BATCH:
+        xy = [
+            refine_one(x_m, y_m, cum_m, int(a), int(b), float(q), float(u), float(v), params)
+            for a, b, q, u, v in zip(seg_start, seg_end, q_m, px, py, strict=True)
+        ]
+        return np.array([p[0] for p in xy]), np.array([p[1] for p in xy])
     m = x_m.size
     j = np.minimum(np.maximum(np.searchsorted(cum_m, q_m), seg_start), seg_end - 1)
     jl = np.maximum(j - 1, seg_start)
@@ -106,3 +167,13 @@ def covariance_xy(
     cov[:, 1, 1] = sb * sb * sr2 + cb * cb * sb2 + e2
     cov[:, 0, 1] = cov[:, 1, 0] = cb * sb * (sr2 - sb2)
     return cov
+
+
+def covariance_one(range_m: float, bearing_rad: float, extra_std_m: float, params: CssParams) -> FloatArray:
+    """:func:`covariance_xy` for one point given in polar form (2, 2)."""
+    cb, sb = math.cos(bearing_rad), math.sin(bearing_rad)
+    sr2 = params.range_noise_m**2
+    sb2 = (range_m * params.bearing_noise_rad) ** 2
+    e2 = extra_std_m * extra_std_m
+    off = cb * sb * (sr2 - sb2)
+    return np.array([[cb * cb * sr2 + sb * sb * sb2 + e2, off], [off, sb * sb * sr2 + cb * cb * sb2 + e2]])
