@@ -21,7 +21,7 @@ from services.extractor.refine import (
     refine_corners,
     refine_one,
 )
-from services.extractor.segment import Segments, check_scan, isolated, segment_scan
+from services.extractor.segment import Segments, check_scan, segment_scan
 from services.extractor.types import (
     DominantPoint,
     ExtractionResult,
@@ -67,9 +67,7 @@ def extract(
     if params.small_objects:
         cand = np.flatnonzero(small)
         if cand.size:
-            pole = cand[isolated(r, params, segs, cand)]
-            if pole.size:
-                points += _small_points(segs, pole, ext[pole], params)
+            points += _small_points(r, segs, cand.tolist(), ext[cand].tolist(), params)
     return ExtractionResult(points, nseg, spaces)
 
 
@@ -81,28 +79,44 @@ def _extent(segs: Segments) -> FloatArray:
     return np.asarray(np.sqrt(dx * dx + dy * dy))
 
 
-def _small_points(segs: Segments, idx: IntArray, ext: FloatArray, params: CssParams) -> list[DominantPoint]:
-    """Point landmarks at the centre of small isolated segments ``idx`` (poles, trunks)
-    of bounding-box diagonal ``ext`` (m).
+def _small_points(
+    ranges_m: FloatArray, segs: Segments, idx: list[int], ext: list[float], params: CssParams
+) -> list[DominantPoint]:
+    """Point landmarks at the centre of the small segments ``idx`` (bounding-box
+    diagonals ``ext``, m) that are isolated: both neighbour beams invalid or farther than
+    the segment's nearest point (not at the edge of the scan). Poles, trunks.
 
     The centre is the centroid moved away from the sensor by pi/4 of the visible
     radius (the centroid of the visible half of a circle of radius R, sampled evenly
-    across its apparent width, lies pi R / 4 in front of the centre).
+    across its apparent width, lies pi R / 4 in front of the centre). A few segments
+    per scan: plain Python.
     """
-    st = segs.starts
-    cnt = (segs.ends[idx] - st[idx]).astype(np.float64)
-    mx = np.add.reduceat(segs.x_m, st)[idx] / cnt
-    my = np.add.reduceat(segs.y_m, st)[idx] / cnt
-    rr = np.sqrt(mx * mx + my * my)
-    push = (0.125 * math.pi) * ext / rr
-    cx = mx + push * mx
-    cy = my + push * my
-    cov = covariance_xy(cx, cy, 0.25 * ext, params)
-    xs, ys, sid = cx.tolist(), cy.tolist(), idx.tolist()
-    return [
-        DominantPoint(x, y, math.hypot(x, y), math.atan2(y, x), cov[i], math.nan, 0.0, sid[i], "point", 0.5)
-        for i, (x, y) in enumerate(zip(xs, ys, strict=True))
-    ]
+    out = []
+    n = ranges_m.size
+    lo_ok, hi_ok = params.min_range_m, params.max_range_m
+    for sid, e in zip(idx, ext, strict=True):
+        st, en = int(segs.starts[sid]), int(segs.ends[sid])
+        near = float(segs.range_m[st:en].min())
+        free = True
+        for beam in (int(segs.beam[st]) - 1, int(segs.beam[en - 1]) + 1):
+            if not 0 <= beam < n:
+                free = False
+                break
+            rb = float(ranges_m[beam])
+            if lo_ok <= rb < hi_ok and rb > 0.0 and rb <= near:
+                free = False
+                break
+        if not free:
+            continue
+        xs, ys = segs.x_m[st:en].tolist(), segs.y_m[st:en].tolist()
+        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+        rr = math.hypot(mx, my)
+        push = 1.0 + (0.125 * math.pi) * e / rr
+        cx, cy = mx * push, my * push
+        rng, brg = math.hypot(cx, cy), math.atan2(cy, cx)
+        cov = covariance_one(rng, brg, 0.25 * e, params)
+        out.append(DominantPoint(cx, cy, rng, brg, cov, math.nan, 0.0, sid, "point", 0.5))
+    return out
 
 
 def _css_points(

@@ -87,20 +87,3 @@ def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams
     starts = np.concatenate(([0], cut)).astype(np.intp)
     ends = np.concatenate((cut, [m])).astype(np.intp)
     return Segments(x, y, r, b, beam, starts, ends, step)
-
-
-def isolated(ranges_m: FloatArray, params: CssParams, segs: Segments, idx: IntArray) -> npt.NDArray[np.bool_]:
-    """For segments ``idx``: True if no closer surface borders them (both neighbour
-    beams invalid or farther than the segment's nearest point; a segment at the edge of
-    the scan is not isolated)."""
-    n = ranges_m.size
-    seg_min = np.minimum.reduceat(segs.range_m, segs.starts)[idx]
-    left = segs.beam[segs.starts[idx]] - 1
-    right = segs.beam[segs.ends[idx] - 1] + 1
-    rl = ranges_m[np.maximum(left, 0)]
-    rr = ranges_m[np.minimum(right, n - 1)]
-    ok = valid_mask(np.concatenate((rl, rr)), params)
-    m = idx.size
-    free_l = (left >= 0) & (~ok[:m] | (rl > seg_min))
-    free_r = (right < n) & (~ok[m:] | (rr > seg_min))
-    return np.asarray(free_l & free_r)
