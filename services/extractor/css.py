@@ -116,7 +116,7 @@ def resample(
     return Resampled(xs, ys, chosen, n, off, step, u0, length, cum, sigma_samples, sseg, local)
 
 
-@lru_cache(maxsize=1024)
+@lru_cache(maxsize=512)
 def _pad_pattern(n: int, p: int) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
     """Local pattern of the point-reflected extension of a segment of n samples by p.
 
