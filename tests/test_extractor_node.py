@@ -156,3 +156,26 @@ def test_cli_help_and_bad_config() -> None:
     assert cli(["--help"]) == 0
     assert cli(["--set", "sigma_min=-1.0"]) == 2
     assert cli(["--set", "no_such_key=1"]) == 2
+
+
+def test_service_counts_drops_and_encodes_scale_space() -> None:
+    from protocol.messages import ScaleSpace
+    from services.extractor.params import CssParams
+
+    svc = ExtractorService(CssParams(persist_k=1))
+    lms, ss = svc.on_scan(scan_msg(0, 1_000_000_000), want_scale_space=True)
+    assert lms is not None and ss is not None
+    assert svc.counters.drops == {"no_odometry": 1}
+    assert len(lms) == 1 and lms.kind[0] == LANDMARK_CORNER and lms.header.seq == 0
+    back = decode(encode(ss), ScaleSpace)
+    assert back.scan_seq == 0 and back.s.size == back.sigma.size > 0
+    assert np.all((back.s >= 0) & (back.s <= 1))
+    decode(encode(lms), Landmarks)
+    assert svc.on_scan(scan_msg(1, 900_000_000)) == (None, None)  # older than the last
+    assert svc.counters.drops["scan_out_of_order"] == 1
+    for i in range(10):
+        svc.on_odometry(odo_msg(i, 1_000_000_000 + i * 25_000_000))
+    svc.on_odometry(odo_msg(99, 1_000_000_000))  # out of order
+    assert svc.counters.drops["odometry_out_of_order"] == 1
+    lms2, _ = svc.on_scan(scan_msg(2, 1_200_000_000))
+    assert lms2 is not None and lms2.header.stamp_ns == 1_200_000_000 and svc.counters.scans_in == 3
