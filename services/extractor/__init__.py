@@ -8,6 +8,7 @@ Public API: :func:`extract`, :class:`CssParams`, :class:`PersistenceTracker`,
 from services.extractor.core import extract
 from services.extractor.errors import ExtractorError
 from services.extractor.params import NORMALISED_DEFAULTS, CssParams
+from services.extractor.persistence import PersistenceTracker
 from services.extractor.types import DominantPoint, ExtractionResult, Landmark, SegmentScaleSpace
 
 __all__ = [
@@ -17,6 +18,7 @@ __all__ = [
     "ExtractionResult",
     "ExtractorError",
     "Landmark",
+    "PersistenceTracker",
     "SegmentScaleSpace",
     "extract",
 ]
