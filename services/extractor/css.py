@@ -249,8 +249,9 @@ def track(
         return []
     bounds = np.searchsorted(ej, np.arange(n_s + 1)).tolist()
     pos_all = ei.tolist()
-    k_all = kabs[ei, ej].tolist()
-    st_all = strong[ei, ej].tolist()
+    flat = ei * n_s + ej  # C-order index into the (T, S) arrays: 1-D takes are fast
+    k_all = kabs.ravel().take(flat).tolist()
+    st_all = strong.ravel().take(flat).tolist()
     seg_all = sample_seg[ei].tolist()
     top = n_s - 1
     lo, hi = bounds[top], bounds[top + 1]

@@ -25,7 +25,7 @@ MIN_CORNER_ANGLE_RAD = math.radians(25.0)
 
 
 #: up to this many points, :func:`refine_one` per point is cheaper than the vectorised path.
-SMALL_BATCH = 4
+SMALL_BATCH = 5
 
 
 def _tls(xs: list[float], ys: list[float], x0: float, y0: float) -> tuple[float, float, float, float]:
