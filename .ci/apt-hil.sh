@@ -39,4 +39,8 @@ if [ -z "$(find /var/lib/apt/lists -maxdepth 1 -name '*Packages*' -mtime -1 2>/d
     $SUDO apt-get update -qq
 fi
 # shellcheck disable=SC2086
-$SUDO apt-get install -y -qq --no-install-recommends $missing
+if ! $SUDO apt-get install -y -qq --no-install-recommends $missing; then
+    # A fresh-looking index can still miss a package: refresh it once and retry.
+    $SUDO apt-get update -qq
+    $SUDO apt-get install -y -qq --no-install-recommends $missing
+fi

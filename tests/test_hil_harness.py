@@ -10,11 +10,13 @@ stage-2 script, the report parsing) are checked here too, without booting.
 
 from __future__ import annotations
 
+import json
 import subprocess
 from pathlib import Path
 
 import pytest
 
+from services.hil.cli import cli
 from services.hil.harness import GuestSpec, qemu_command, stage2_script
 from services.hil.initramfs import (
     CpioEntry,
@@ -24,7 +26,8 @@ from services.hil.initramfs import (
     load_order,
     newc_archive,
 )
-from services.hil.suite import SuiteCounts, parse_junit, run_guest, summarise
+from services.hil.native import vcan_present, vcan_up
+from services.hil.suite import SuiteCounts, parse_junit, summarise
 
 #: Tests the socketcan half of tests/hil has (one per contract test).
 CONTRACT_TESTS = 5
@@ -118,22 +121,54 @@ def test_parse_junit_and_summary() -> None:
     assert report.as_json()["failed"] == 0
 
 
+def test_vcan_detection_reads_sysfs(tmp_path: Path) -> None:
+    (tmp_path / "vcan0").mkdir()
+    (tmp_path / "vcan0" / "type").write_text("280\n")
+    (tmp_path / "vcan0" / "flags").write_text("0x1\n")
+    (tmp_path / "eth0").mkdir()
+    (tmp_path / "eth0" / "type").write_text("1\n")
+    assert vcan_present("vcan0", tmp_path) and vcan_up("vcan0", tmp_path)
+    assert not vcan_present("eth0", tmp_path)
+    assert not vcan_present("vcan1", tmp_path)
+    (tmp_path / "vcan0" / "flags").write_text("0x0\n")
+    assert not vcan_up("vcan0", tmp_path)
+
+
 @pytest.mark.slow
 @pytest.mark.hil
 @pytest.mark.timeout(GUEST_TIMEOUT_S + 120)
-def test_hil_suite_passes_on_real_vcan_in_the_guest(tmp_path: Path) -> None:
-    report = run_guest(tmp_path, timeout_s=GUEST_TIMEOUT_S)
+def test_natnav_hil_runs_the_suite_on_real_vcan_in_the_guest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``natnav hil --json --where guest``: one guest boot, the whole socketcan suite."""
+    status = cli(
+        [
+            "--json",
+            "--where",
+            "guest",
+            "--results",
+            str(tmp_path),
+            "--timeout-s",
+            str(GUEST_TIMEOUT_S),
+        ]
+    )
+    out = json.loads(capsys.readouterr().out)
     console = (tmp_path / "console.log").read_text(errors="replace")
     tail = "\n".join(console.splitlines()[-60:])
-    assert not report.timed_out, f"guest hit the {GUEST_TIMEOUT_S} s timeout:\n{tail}"
-    assert report.exit_status == 0, f"guest pytest exit {report.exit_status}:\n{tail}"
-    assert report.in_guest
-    assert report.transport == "socketcan"
-    assert report.transports == ("socketcan",)
-    assert report.tests == SuiteCounts(passed=CONTRACT_TESTS), tail
-    assert report.frames_sent > 0
-    assert report.frames_decoded == report.frames_sent
-    assert report.bad_frames_rejected == report.bad_frames_sent > 0
-    assert report.ok
+    assert not out["timed_out"], f"guest hit the {GUEST_TIMEOUT_S} s timeout:\n{tail}"
+    assert out["exit_status"] == 0, f"guest pytest exit {out['exit_status']}:\n{tail}"
+    assert status == 0
+    assert out["in_guest"] is True
+    assert out["transport"] == "socketcan"
+    assert out["transports"] == ["socketcan"]
+    assert (out["passed"], out["failed"], out["skipped"]) == (CONTRACT_TESTS, 0, 0), tail
+    assert out["frames_sent"] > 0
+    assert out["frames_decoded"] == out["frames_sent"]
+    assert out["bad_frames_rejected"] == out["bad_frames_sent"] > 0
+    assert out["ok"] is True
+    ledger = json.loads((tmp_path / "frames.json").read_text())
+    assert {e["test"] for e in ledger["entries"]} == {
+        "nominal", "bad_frames", "unknown_ids", "link_down_up", "burst",
+    }  # fmt: skip
     links = (tmp_path / "links.txt").read_text().split()
     assert sorted(links) == ["lo", "vcan0"], f"guest network interfaces: {links}"

@@ -187,7 +187,8 @@ def qemu_command(
     """Return the QEMU argv: software CPU, serial console on stdio, no network.
 
     The host root is shared read-only (tag ``host0``), ``results_dir`` writable
-    (tag ``results``), both as 9p with inode remapping across host mounts.
+    (tag ``results``, ``security_model=none``: files belong to the user running QEMU,
+    who need not be root), both as 9p with inode remapping across host mounts.
     ``-cpu max`` matters: with the default CPU model numpy dies of an illegal
     instruction.
     """
@@ -213,7 +214,7 @@ def qemu_command(
         "-append", append,
         "-fsdev", "local,id=r,path=/,security_model=passthrough,multidevs=remap,readonly=on",
         "-device", f"virtio-9p-pci,fsdev=r,mount_tag={ROOT_TAG}",
-        "-fsdev", f"local,id=w,path={results_dir},security_model=passthrough,multidevs=remap",
+        "-fsdev", f"local,id=w,path={results_dir},security_model=none,multidevs=remap",
         "-device", f"virtio-9p-pci,fsdev=w,mount_tag={RESULTS_TAG}",
         "-nic", "none",
     ]  # fmt: skip
