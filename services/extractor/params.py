@@ -36,7 +36,7 @@ class CssParams:
     #: present at some scale >= sigma_tr starts a track (the paper's Section 2.2).
     identify: IdentifyMode = "above_tr"
     #: resampling step along the arc (m) in "arc_m" mode.
-    resample_step_m: float = 0.0625
+    resample_step_m: float = 0.075
     #: samples per segment in "normalised" mode (s = 0, 1/(N-1), ..., 1).
     resample_n: int = 64
     #: kernel half-width in sigmas (truncation of the Gaussian).
