@@ -30,7 +30,7 @@ def test_run2_on_run1_map_meets_the_floor(capsys: pytest.CaptureFixture[str]) ->
     r = run_eval(capsys)
     for k in KEYS:
         assert k in r
-    # reached when written: RMS 0.082 m, p95 0.13 m, max 0.18 m, heading RMS 1.7 deg, never lost
+    # reached when written: RMS 0.064 m, p95 0.11 m, max 0.17 m, heading RMS 1.6 deg, never lost
     assert float(r["rms_pos_m"]) <= 0.15  # type: ignore[arg-type]
     assert float(r["max_pos_m"]) <= 0.40  # type: ignore[arg-type]
     assert float(r["rms_heading_deg"]) <= 3.0  # type: ignore[arg-type]
@@ -42,7 +42,7 @@ def test_run2_on_run1_map_meets_the_floor(capsys: pytest.CaptureFixture[str]) ->
 @pytest.mark.slow
 def test_slam_without_a_map_stays_bounded(capsys: pytest.CaptureFixture[str]) -> None:
     r = run_eval(capsys, "--slam", "--map-runs", "0")
-    # reached when written: RMS 0.24 m, max 0.85 m, never lost (open-loop odometry: ~8 m)
+    # reached when written: RMS 0.17 m, max 0.58 m, never lost (open-loop odometry: ~8 m)
     assert r["map_landmarks"] == 0 and int(r["slam_landmarks"]) > 10  # type: ignore[call-overload]
     assert float(r["rms_pos_m"]) <= 0.6  # type: ignore[arg-type]
     assert float(r["lost_s"]) <= 5.0  # type: ignore[arg-type]

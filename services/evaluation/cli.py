@@ -38,7 +38,7 @@ DEFAULT_STEER_STD_DEG = 5.0
 DEFAULT_RANGE_STD_M = 0.07
 DEFAULT_BEARING_STD_DEG = 0.7
 DEFAULT_GATE_PROBABILITY = 0.99
-DEFAULT_CLUSTER_RADIUS_M = 0.4
+DEFAULT_CLUSTER_RADIUS_M = 0.6
 DEFAULT_MIN_SIGHTINGS = 3
 #: Lost below this matched/observed ratio over 10 s. It depends on the extractor: on run
 #: 2 a healthy filter matches >= 75 % of CSS points (a diverged one ~30 %), but only

@@ -146,7 +146,8 @@ class LocalizerConfig:
         match_window_s: window of the matched-observation ratio check.
         match_window_min_obs: minimum observations in that window before it is judged.
         lost_match_ratio: fewer matched / observed than this in the window -> lost (a
-            diverged filter stops matching what it sees); 0 disables the check.
+            diverged filter stops matching what it sees; ambiguous observations are
+            not counted); 0 disables the check.
         initial_pose: (3,) start pose; initial_cov: (3, 3) its covariance.
         reset_cov: covariance after a divergence reset.
     """
@@ -471,9 +472,11 @@ class Localizer:
             self._last_match_ns = stamp
             self._unmatched_motion_s = 0.0
             self._diverged = False
-        self._match_window.append((stamp, corr.matched, corr.matched + corr.rejected))
+        # ambiguous observations are not evidence either way (close map landmarks)
+        judged = corr.matched + corr.rejected - corr.ambiguous
+        self._match_window.append((stamp, corr.matched, judged))
         self._match_sums[0] += corr.matched
-        self._match_sums[1] += corr.matched + corr.rejected
+        self._match_sums[1] += judged
         m_horizon = stamp - int(self.config.match_window_s * NS_PER_S)
         while self._match_window and self._match_window[0][0] < m_horizon:
             _, m_old, n_old = self._match_window.popleft()

@@ -29,7 +29,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--runs", type=int, nargs="+", default=[1], help="run numbers")
     b.add_argument("-o", "--output", type=Path, required=True, help="SQLite file to write")
     b.add_argument("--features", choices=["auto", "css", "simple"], default="auto")
-    b.add_argument("--cluster-radius", type=float, default=0.4, help="m")
+    b.add_argument("--cluster-radius", type=float, default=0.6, help="m")
     b.add_argument("--min-sightings", type=int, default=3)
     b.add_argument("--replace", action="store_true", help="clear an existing map first")
     i = sub.add_parser("info", help="print landmark count, bounds, version and metadata")
