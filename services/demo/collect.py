@@ -4,7 +4,10 @@ Subscribes (through the hub router) to pose, ground truth, landmarks, scans, hea
 and the liveliness tokens of every process. Callbacks run on Zenoh's threads and only
 append under a lock; :meth:`Collector.snapshot` copies the arrays out. The receive
 time of each pose (``time.time_ns()``, the host clock the gateway stamps scans with)
-gives the end-to-end latency ``rx - Pose.input_rx_stamp_ns``.
+gives the end-to-end latency: receipt of an update pose minus the gateway's receive
+time of its scan (``Landmarks.scan_rx_stamp_ns`` of the landmark message with the
+pose's stamp; ``Pose.input_rx_stamp_ns`` names the input that released the pose from
+the localizer's reorder window, which may be a later odometry message).
 """
 
 from __future__ import annotations
@@ -33,11 +36,16 @@ class RunData:
 
     Attributes:
         track: the localizer's poses. truth: ground truth of the laser point.
-        latency_ns: (U,) receive time minus gateway receive time of the scan, for the
-            poses published right after an update, ns.
+        latency_ns: (U,) receive time of each pose published right after an update
+            minus the gateway's receive time of its scan (the landmark message with the
+            pose's stamp), ns.
         landmarks: landmark messages in arrival order.
         scans: a few scans of the run (for Fig. 4).
         statuses: (time_s since the run began, status) each time the pose status changed.
+        truth_seq: (N,) header sequence numbers of the truth messages (hw_sim numbers
+            its fixes from 0).
+        landmarks_latency_ns: (L,) receive time of each landmark message minus the
+            gateway's receive time of its scan, ns (the extractor's share of the latency).
     """
 
     track: Track
@@ -46,6 +54,8 @@ class RunData:
     landmarks: list[Landmarks]
     scans: list[LaserScan]
     statuses: list[tuple[float, str]] = field(default_factory=list)
+    truth_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    landmarks_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 class Collector:
@@ -91,6 +101,7 @@ class Collector:
         self._pose_rx: list[int] = []
         self._truth: list[GroundTruth] = []
         self._landmarks: list[Landmarks] = []
+        self._landmarks_rx: list[int] = []
         self._scans: list[LaserScan] = []
         self._scan_count = 0
         self._statuses: list[tuple[float, str]] = []
@@ -129,10 +140,12 @@ class Collector:
                 self._truth.append(msg)
 
     def _on_landmarks(self, sample: zenoh.Sample) -> None:
+        rx = time.time_ns()
         msg = self._decode(sample, Landmarks)
         if isinstance(msg, Landmarks):
             with self._lock:
                 self._landmarks.append(msg)
+                self._landmarks_rx.append(rx)
 
     def _on_scan(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -185,6 +198,7 @@ class Collector:
             rx = np.array(self._pose_rx, dtype=np.int64)
             truth = sorted(self._truth, key=lambda m: m.header.stamp_ns)
             landmarks = list(self._landmarks)
+            lm_rx = np.array(self._landmarks_rx, dtype=np.int64)
             scans = list(self._scans)
             statuses = list(self._statuses)
         order = np.argsort([p.header.stamp_ns for p in poses], kind="stable")
@@ -200,7 +214,15 @@ class Collector:
             nis=np.array([p.nis for p in poses], dtype=float),
             matched=np.array([p.matched for p in poses], dtype=np.int64),
         )
-        inp = np.array([p.input_rx_stamp_ns for p in poses], dtype=np.int64)
+        # An update pose has the stamp of its scan: its latency is counted from the
+        # gateway's receipt of that scan (Landmarks.scan_rx_stamp_ns), whatever input
+        # released it from the localizer's reorder window.
+        scan_rx = {m.header.stamp_ns: m.scan_rx_stamp_ns for m in landmarks
+                   if m.scan_rx_stamp_ns > 0}
+        # (A late scan is compensated to the newest odometry stamp by the localizer and
+        # released by its own message: then input_rx_stamp_ns is the scan's.)
+        inp = np.array([scan_rx.get(int(t), p.input_rx_stamp_ns or -1)
+                        for t, p in zip(track.stamp_ns, poses, strict=True)], dtype=np.int64)
         upd = track.updated & (inp > 0)
         latency = (rx[upd] - inp[upd]) if k else np.zeros(0, np.int64)
         g = len(truth)
@@ -210,4 +232,7 @@ class Collector:
             phi_rad=np.array([m.phi_rad for m in truth], dtype=float),
             sigma_m=np.array([m.sigma_m for m in truth], dtype=float),
         )
-        return RunData(track, tr, latency, landmarks, scans, statuses)
+        seq = np.array([m.header.seq for m in truth], dtype=np.int64)
+        lm_in = np.array([m.scan_rx_stamp_ns for m in landmarks], dtype=np.int64)
+        lm_lat = np.where(lm_in > 0, lm_rx - lm_in, -1) if len(landmarks) else lm_rx
+        return RunData(track, tr, latency, landmarks, scans, statuses, seq, lm_lat)

@@ -34,7 +34,7 @@ from services.demo import stack
 from services.demo.collect import Collector, RunData
 from services.demo.figures import write_paper_figures
 from services.demo.mapping import build_and_store, observed_world_xy, posed_scans
-from services.demo.metrics import Score, format_table, score
+from services.demo.metrics import Score, format_table, latency_percentiles_ms, score
 from services.mapper.store import MapStore
 from services.recorder.metrics import Truth
 from services.runtime.launch import Launcher
@@ -156,7 +156,8 @@ class Demo:
                                       self._start_pose(mapping=True))
                 phases.append(mapping)
                 map_path = self.out / "map.sqlite"
-                scans = posed_scans(mapping.data.landmarks, mapping.data.truth)
+                scans = posed_scans(mapping.data.landmarks,
+                                    self._truth_with_heading(mapping.data, mapping=True))
                 lms = build_and_store(scans, map_path, {
                     "source": "natnav demo mapping run", "scenario": o.scenario or o.dataset or
                     "paper_trial", "scans": len(scans)})
@@ -172,10 +173,21 @@ class Demo:
             instances = {k: sorted(v) for k, v in col.instances.items()}
         with MapStore(map_path, readonly=True) as store:
             the_map = store.all()
-        truth = self._scoring_truth(loc.data.truth)
+        dgps = self._truth_with_heading(loc.data, mapping=False)
+        truth = self._exact_truth(loc.data) if o.dataset is None else dgps
         sc, errors = score(loc.data.track, truth, latency_ns=loc.data.latency_ns,
                            scans=len(loc.data.landmarks))
         result.update(sc.to_json())
+        result["latency_landmarks_ms"] = latency_percentiles_ms(loc.data.landmarks_latency_ns)
+        result["truth"] = "simulator (noise-free)" if o.dataset is None else "RTK GPS"
+        if o.dataset is None:
+            # the same run against the DGPS stream hw_sim published (1-2 cm noise)
+            sd, _ = score(loc.data.track, dgps, latency_ns=loc.data.latency_ns,
+                          scans=len(loc.data.landmarks))
+            j = sd.to_json()
+            result["vs_dgps"] = {k: j[k] for k in ("peak_pos_m", "rms_pos_m", "peak_heading_deg",
+                                                   "within_2sigma", "within_2sigma_axes",
+                                                   "nees_mean")}
         result["phases"] = {p.name: {"pids": p.pids, "restarts": p.restarts, "cpu_pct": p.cpu_pct,
                                      "poses": len(p.data.track), "truth": len(p.data.truth),
                                      "landmark_msgs": len(p.data.landmarks),
@@ -223,12 +235,35 @@ class Demo:
         x, y, phi = load_scenario(o.scenario).start_laser_pose
         return (float(x), float(y), float(phi))
 
-    def _scoring_truth(self, truth: Truth) -> Truth:
-        """The truth to score against: for RTK GPS (no heading) the slip-corrected track
-        heading of the dataset (services.evaluation) is filled in."""
+    def _exact_truth(self, data: RunData) -> Truth:
+        """The simulator's noise-free pose of the laser point at each ground-truth message.
+
+        hw_sim numbers its fixes from 0 (``header.seq``) at ``k / gps.rate_hz`` of
+        simulated time on the deterministic trajectory of the scenario, so the true
+        pose behind message k is that trajectory's laser pose at that time.
+        """
+        from hw_sim.scenario import load_scenario
+        from hw_sim.sim import trajectory
+
+        sc = load_scenario(self.opts.scenario)
+        if self.opts.duration_s is not None:
+            sc = replace(sc, duration_s=self.opts.duration_s)
+        t_s = np.round(data.truth_seq * (1e9 / sc.gps.rate_hz)) / 1e9
+        if len(t_s) == 0:
+            return data.truth
+        pose = trajectory(sc).laser_at(t_s)
+        return Truth(data.truth.stamp_ns, pose[:, :2].copy(),
+                     np.arctan2(np.sin(pose[:, 2]), np.cos(pose[:, 2])),
+                     np.zeros(len(t_s)))
+
+    def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
+        """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
+        heading of the laser point filled in (services.evaluation.groundtruth)."""
+        truth = data.truth
         if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
             return truth
-        return _dataset_truth_heading(Path(self.opts.dataset), self.opts.run, truth)
+        run = self.opts.map_run if mapping else self.opts.run
+        return _dataset_truth_heading(Path(self.opts.dataset), run, truth, data.truth_seq)
 
     def _phase(self, name: str, col: Collector, sim_opts: stack.SimOptions,
                map_path: Path | None, start_pose: tuple[float, float, float]) -> PhaseResult:
@@ -387,7 +422,9 @@ def progress_line(name: str, col: Collector) -> str:
     data = col.snapshot()
     t_sim = (float(data.truth.stamp_ns[-1] - data.truth.stamp_ns[0]) / 1e9
              if len(data.truth) > 1 else 0.0)
-    parts = [f"{name:<12} sim {t_sim:5.1f} s", f"{len(data.landmarks)} scans"]
+    n_lm = sum(len(m) for m in data.landmarks)
+    parts = [f"{name:<12} sim {t_sim:5.1f} s", f"{len(data.landmarks)} scans, "
+             f"{n_lm / max(len(data.landmarks), 1):4.1f} landmarks/scan"]
     if len(data.track):
         sc, _ = score(data.track, data.truth, latency_ns=data.latency_ns,
                       scans=len(data.landmarks))
@@ -448,31 +485,25 @@ def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def _dataset_truth_heading(folder: Path, run: int, truth: Truth) -> Truth:
+def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray) -> Truth:
     """Fill the truth heading from the dataset's slip-corrected GPS track heading.
 
-    The truth messages are the run's GPS fixes in order, re-stamped by hw_sim with a
-    constant offset; the offset is found from the first fix.
+    The truth messages are the run's GPS fixes, numbered from 0 by hw_sim (``seq``):
+    message k carries fix k, whose heading is the track heading at that fix (NaN where
+    the vehicle is too slow for a track heading).
     """
     from services.evaluation.acfr import load_run
     from services.evaluation.groundtruth import track_heading
     from services.localizer.model import ACFR_UTE
 
     r = load_run(folder, run)
-    t_h, hdg, valid = track_heading(r, ACFR_UTE)
-    if len(truth) == 0 or len(t_h) == 0:
-        return truth
-    # match the received fixes to the logged ones by position
-    k = int(np.argmin(np.hypot(*(r.gps.xy_m - truth.xy_m[0]).T)))
-    offset = int(truth.stamp_ns[0]) - int(r.gps.stamp_ns[k])
-    src_t = t_h + offset
+    _, hdg, valid = track_heading(r, ACFR_UTE)
     phi = np.full(len(truth), np.nan)
-    idx = np.searchsorted(src_t, truth.stamp_ns)
-    for i, j in enumerate(idx):
-        for c in (j - 1, j):
-            if 0 <= c < len(src_t) and abs(int(src_t[c]) - int(truth.stamp_ns[i])) < 5_000_000 \
-                    and valid[c]:
-                phi[i] = hdg[c]
+    k = np.asarray(seq, dtype=np.int64)
+    ok = (k >= 0) & (k < len(hdg))
+    good = np.zeros(len(truth), dtype=bool)
+    good[ok] = valid[k[ok]]
+    phi[good] = hdg[k[good]]
     return replace(truth, phi_rad=phi)
 
 
