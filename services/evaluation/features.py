@@ -25,6 +25,10 @@ CORNER_TOL_M = 0.10
 CORNER_MIN_TURN_RAD = math.radians(45.0)
 #: Minimum points of a segment to yield features.
 MIN_SEGMENT_POINTS = 4
+#: Feature kinds (the first two are the wire's LANDMARK_CORNER / LANDMARK_POINT).
+KIND_CORNER = 0
+KIND_POINT = 1
+KIND_SEGMENT_END = 2
 #: Missing beams bridged inside a segment.
 MAX_GAP_BEAMS = 2
 
@@ -32,7 +36,8 @@ MAX_GAP_BEAMS = 2
 @dataclass(frozen=True)
 class ScanFeatures:
     """Features of one scan: range_m (M,), bearing_rad (M,), kind (M,) small ints
-    (0 corner, 1 segment end, 2 reflector, 3 CSS dominant point)."""
+    with the wire's codes: 0 corner (``LANDMARK_CORNER``), 1 point / pole centre
+    (``LANDMARK_POINT``; the simple extractor's reflectors), 2 occluding segment end."""
 
     range_m: np.ndarray
     bearing_rad: np.ndarray
@@ -86,7 +91,7 @@ def simple_features(range_m: np.ndarray, bearing_rad: np.ndarray,
                 k += 1
             rr.append(float(np.mean(range_m[j : k + 1])) + 0.05)  # to the pole's centre
             bb.append(float(np.mean(bearing_rad[j : k + 1])))
-            kk.append(2)
+            kk.append(KIND_POINT)
             j = k + 1
         else:
             j += 1
@@ -109,7 +114,7 @@ def simple_features(range_m: np.ndarray, bearing_rad: np.ndarray,
                 if 0 <= nb < n and not (range_m[nb] <= range_m[end] + SEGMENT_JUMP_M):
                     rr.append(float(range_m[end]))
                     bb.append(float(bearing_rad[end]))
-                    kk.append(1)
+                    kk.append(KIND_SEGMENT_END)
             keep = _dp(pts, CORNER_TOL_M)
             for a, c, d in zip(keep[:-2], keep[1:-1], keep[2:], strict=True):
                 v1 = pts[c] - pts[a]
@@ -118,7 +123,7 @@ def simple_features(range_m: np.ndarray, bearing_rad: np.ndarray,
                 if turn >= CORNER_MIN_TURN_RAD and c - a >= 2 and d - c >= 2:
                     rr.append(float(r[c]))
                     bb.append(float(b[c]))
-                    kk.append(0)
+                    kk.append(KIND_CORNER)
     return ScanFeatures(np.array(rr), np.array(bb), np.array(kk, dtype=np.int64))
 
 
@@ -135,7 +140,8 @@ def css_feature_fn(params: CssParams | None = None) -> FeatureFn:
         return ScanFeatures(
             np.array([q.range_m for q in pts], dtype=float),
             np.array([q.bearing_rad for q in pts], dtype=float),
-            np.full(len(pts), 3, dtype=np.int64),
+            np.array([KIND_POINT if q.kind == "point" else KIND_CORNER for q in pts],
+                     dtype=np.int64),
         )
 
     return fn
