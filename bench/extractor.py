@@ -16,6 +16,9 @@ Keys of the JSON object (``--json``):
   parameters; ``repeatability_corners`` the same for corners only; ``*_normalised``
   with sigma in the paper's normalised path length.
 - ``peak_kib_per_scan``: peak Python allocation while extracting one scan (tracemalloc).
+
+``--sweep`` prints instead the table of docs/extractor.md comparing sigma in metres of
+arc length with the paper's normalised path length on run 1 (and the defaults on run 2).
 """
 
 from __future__ import annotations
@@ -127,11 +130,34 @@ def _timed(fn: Callable[[], object]) -> float:
     return time.process_time() - t0
 
 
+def sweep() -> None:
+    """Repeatability of both sigma units over end margin x min sigma|kappa| (run 1)."""
+    print("| unit | end margin | min sigma|kappa| | corner repeatability | re-observable | observations | all landmarks |")
+    print("|---|---|---|---|---|---|---|")
+    run = load_run(DATA_DIR, 1)
+    for em in (1.0, 2.0):
+        for k in (0.3, 0.4):
+            for name, p in (("arc_m", CssParams()), ("normalised", NORMALISED_DEFAULTS)):
+                q = p.with_(end_margin_sigma=em, min_kappa_sigma=k)
+                rc = run_repeatability(run, q, kinds=("corner",))
+                ra = run_repeatability(run, q)
+                print(f"| {name} | {em} | {k} | {rc.value:.3f} | {rc.n_reobservable} | {rc.n_observations} | {ra.value:.3f} |")
+    run2 = load_run(DATA_DIR, 2)
+    for name, p in (("arc_m", CssParams()), ("normalised", NORMALISED_DEFAULTS)):
+        rc = run_repeatability(run2, p, kinds=("corner",))
+        ra = run_repeatability(run2, p)
+        print(f"run 2 {name}: corners {rc.value:.3f} ({rc.n_reobservable} re-observable), all {ra.value:.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--repeats", type=int, default=5, help="timed batches (best is kept)")
+    ap.add_argument("--sweep", action="store_true", help="print the sigma-unit comparison table")
     args = ap.parse_args(argv)
+    if args.sweep:
+        sweep()
+        return 0
     res = measure(max(1, args.repeats))
     if args.json:
         print(json.dumps(res))
