@@ -129,10 +129,7 @@ def _css_points(
     if rs.n.size == 0:
         return []
     x1, y1, x2, y2 = css.derivatives(rs, params)
-    kabs = np.abs(css.curvature(x1, y1, x2, y2))
-    sig_arc = css.sigma_arc(rs, params)
-    ext = css.extrema_mask(kabs, rs, params, sig_arc)
-    strong = kabs * sig_arc >= params.min_kappa_sigma
+    kabs, ext, strong = css.kappa_extrema(x1, y1, x2, y2, rs, params)
     tracks = css.track(ext, kabs, strong, rs.sseg, params, rs.sigma_samples)
     if spaces is not None:
         spaces += _scale_space(segs, rs, ext, kabs, params)

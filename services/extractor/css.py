@@ -188,6 +188,48 @@ def curvature(x1: FloatArray, y1: FloatArray, x2: FloatArray, y2: FloatArray) ->
     return k
 
 
+@lru_cache(maxsize=64)
+def _margins(sigma_samples: tuple[float, ...], end_margin_sigma: float) -> npt.NDArray[np.float64]:
+    """(S,) end margin of every scale in samples (at least 2, for the 2-neighbour rule)."""
+    out = np.maximum(2.0, np.ceil(end_margin_sigma * np.asarray(sigma_samples)))
+    out.setflags(write=False)
+    return out
+
+
+def kappa_extrema(
+    x1: FloatArray, y1: FloatArray, x2: FloatArray, y2: FloatArray, rs: Resampled, params: CssParams
+) -> tuple[FloatArray, npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """A4 and the extremum rule in one pass: (|kappa| (T, S) in 1/m, extrema, strong).
+
+    Same definitions as :func:`curvature`, :func:`extrema_mask` and ``strong`` =
+    sigma_arc |kappa| >= min_kappa_sigma, with fewer temporaries.
+    """
+    speed2 = x1 * x1 + y1 * y1
+    speed2 *= np.sqrt(speed2)
+    cross = x1 * y2
+    cross -= y1 * x2
+    np.abs(cross, out=cross)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kabs: FloatArray = np.divide(cross, speed2, out=cross)
+    if not np.isfinite(kabs).all():
+        kabs = np.where(np.isfinite(kabs), kabs, 0.0)
+    ks = kabs * sigma_arc(rs, params)
+    strong = ks >= params.min_kappa_sigma
+    t, s = kabs.shape
+    m = np.zeros((t, s), dtype=bool)
+    if t >= 5:
+        c = kabs[2:-2]
+        inner = m[2:-2]
+        np.greater(c, kabs[1:-3], out=inner)
+        inner &= c > kabs[3:-1]
+        inner &= c > kabs[:-4]
+        inner &= c > kabs[4:]
+        m &= ks >= params.extremum_floor
+        edge = np.minimum(rs.local, rs.n[rs.sseg] - 1 - rs.local)
+        m &= edge[:, None] >= _margins(rs.sigma_samples, params.end_margin_sigma)[None, :]
+    return kabs, m, strong
+
+
 def sigma_arc(rs: Resampled, params: CssParams) -> FloatArray:
     """Scale in metres of arc length: (1, S) in "arc_m" mode, (T, S) in "normalised"."""
     sig = np.asarray(params.sigmas())
