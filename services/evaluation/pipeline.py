@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -88,8 +88,6 @@ def localize_run(
     geom = config.geometry
     t_ute = run.ute.stamp_ns
     x0 = reference_poses(run, geom, t_ute[:1])[0]
-    from dataclasses import replace  # noqa: PLC0415
-
     cfg = replace(config, initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
                   reorder_window_s=0.0)
     backend = None

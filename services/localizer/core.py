@@ -22,8 +22,6 @@ import heapq
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from scipy.stats import chi2
@@ -31,174 +29,23 @@ from scipy.stats import chi2
 from services.localizer.ekf import gate_threshold, motion_jacobians, wrap_angle, wrap_angles
 from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
 from services.localizer.mapview import MapIndex, MapView
-from services.localizer.model import (
-    ACFR_UTE,
-    ObservationNoise,
-    ProcessNoise,
-    VehicleGeometry,
+from services.localizer.types import (
+    InputKind,
+    LandmarksInput,
+    LocalizerConfig,
+    LocalizerStats,
+    OdometryInput,
+    PoseEstimate,
+    SetPoseInput,
+    Status,
 )
 
+__all__ = [
+    "InputKind", "LandmarksInput", "Localizer", "LocalizerConfig", "LocalizerStats",
+    "MapProvider", "OdometryInput", "PoseEstimate", "SetPoseInput", "Status",
+]
+
 NS_PER_S = 1_000_000_000
-Status = Literal["tracking", "dead_reckoning", "lost"]
-InputKind = Literal["odometry", "landmarks", "set_pose"]
-
-
-@dataclass(frozen=True)
-class OdometryInput:
-    """Wheel odometry sample.
-
-    Attributes:
-        stamp_ns: sample time.
-        speed_mps: speed of the encoder wheel (``is_encoder_wheel``) or of the
-            rear-axle centre.
-        steer_rad: steering angle, positive left.
-        is_encoder_wheel: convert with ``vc = ve / (1 - tan(g) H / L)`` when True.
-    """
-
-    stamp_ns: int
-    speed_mps: float
-    steer_rad: float
-    is_encoder_wheel: bool = True
-
-
-@dataclass(frozen=True)
-class LandmarksInput:
-    """Landmark observations of one scan in the laser frame.
-
-    Attributes:
-        stamp_ns: scan time.
-        range_m: (M,) ranges; bearing_rad: (M,) bearings (CCW from laser x).
-        cov_rb: (M, 2, 2) range/bearing covariances, or None for the configured R.
-    """
-
-    stamp_ns: int
-    range_m: np.ndarray
-    bearing_rad: np.ndarray
-    cov_rb: np.ndarray | None = None
-
-
-@dataclass(frozen=True)
-class SetPoseInput:
-    """Re-initialise the pose: (3,) ``pose`` and (3, 3) ``cov`` at ``stamp_ns``."""
-
-    stamp_ns: int
-    pose: np.ndarray
-    cov: np.ndarray
-
-
-@dataclass(frozen=True)
-class PoseEstimate:
-    """One output of the localizer.
-
-    Attributes:
-        stamp_ns: time the pose refers to.
-        pose: (3,) laser-point pose ``[x_m, y_m, phi_rad]``; cov: (3, 3).
-        status: tracking / dead_reckoning / lost.
-        status_reason: the evidence behind the status (e.g. ``no_match``,
-            ``nis_window``, ``position_std``, ``diverged_reset``).
-        source: ``odometry`` (after a prediction) or ``update`` (after a scan).
-        nis: NIS of each update of this scan (empty for odometry outputs).
-        matched: landmarks used in this scan; rejected: observations not used.
-        flags: event names of this step (e.g. ``odometry_gap``, ``diverged_reset``).
-    """
-
-    stamp_ns: int
-    pose: np.ndarray
-    cov: np.ndarray
-    status: Status
-    status_reason: str
-    source: str
-    nis: tuple[float, ...] = ()
-    matched: int = 0
-    rejected: int = 0
-    flags: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class LocalizerConfig:
-    """Localizer parameters (units in the names; thresholds as probabilities/seconds).
-
-    Attributes:
-        geometry: vehicle geometry (L, H, a, b).
-        process_noise: control noise of the prediction.
-        observation_noise: range/bearing noise used when a scan carries no covariance.
-        gate_probability: chi-square (2 dof) probability of the association gate.
-        max_range_m: observations beyond this range are ignored.
-        reorder_window_s: inputs are held this long to be sorted by stamp.
-        late_tolerance_s: a landmarks input up to this much older than what was
-            processed is not dropped: its points are moved into the current laser frame
-            with the odometry motion since its stamp (flag ``late_scan_compensated``);
-            0 drops every late input.
-        odometry_gap_s: an odometry interval longer than this is flagged.
-        odometry_timeout_s: no odometry for this long means dead reckoning is stale.
-        max_predict_s: a prediction step longer than this is clamped (and flagged).
-        max_speed_mps / max_steer_rad: odometry beyond these is rejected (held).
-        max_accel_mps2, speed_jump_tolerance_mps: a speed change larger than
-            ``max_accel * dt + tolerance`` since the last accepted sample is a spike.
-        moving_speed_mps: the no-match timers run only while faster than this (a
-            standing vehicle does not drift).
-        tracking_timeout_s: no match for this long (moving) -> dead_reckoning.
-        lost_after_s: no match for this long (moving) -> lost.
-        lost_pos_std_m: position std (sqrt of the larger eigenvalue) above this -> lost.
-        nis_window_s: window of the NIS consistency check.
-        nis_window_min: minimum updates in the window before it is judged.
-        nis_bound_probability: two-sided chi-square probability of the windowed mean.
-        match_window_s: window of the matched-observation ratio check.
-        match_window_min_obs: minimum observations in that window before it is judged.
-        lost_match_ratio: fewer matched / observed than this in the window -> lost (a
-            diverged filter stops matching what it sees; ambiguous observations are
-            not counted); 0 disables the check.
-        initial_pose: (3,) start pose; initial_cov: (3, 3) its covariance.
-        reset_cov: covariance after a divergence reset.
-    """
-
-    geometry: VehicleGeometry = ACFR_UTE
-    process_noise: ProcessNoise = field(default_factory=ProcessNoise)
-    observation_noise: ObservationNoise = field(default_factory=ObservationNoise)
-    gate_probability: float = 0.99
-    max_range_m: float = 30.0
-    reorder_window_s: float = 0.05
-    late_tolerance_s: float = 0.3
-    odometry_gap_s: float = 0.1
-    odometry_timeout_s: float = 0.5
-    max_predict_s: float = 1.0
-    max_speed_mps: float = 20.0
-    max_steer_rad: float = 0.8
-    max_accel_mps2: float = 15.0
-    speed_jump_tolerance_mps: float = 0.5
-    moving_speed_mps: float = 0.2
-    tracking_timeout_s: float = 2.0
-    lost_after_s: float = 15.0
-    lost_pos_std_m: float = 2.0
-    nis_window_s: float = 5.0
-    nis_window_min: int = 10
-    nis_bound_probability: float = 0.999
-    match_window_s: float = 10.0
-    match_window_min_obs: int = 20
-    lost_match_ratio: float = 0.4
-    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    initial_cov: tuple[float, float, float] = (0.1**2, 0.1**2, math.radians(2.0) ** 2)
-    reset_cov: tuple[float, float, float] = (5.0**2, 5.0**2, math.radians(30.0) ** 2)
-
-
-@dataclass
-class LocalizerStats:
-    """Counters published with the health of the localizer."""
-
-    odometry: int = 0
-    scans: int = 0
-    matched: int = 0
-    rejected: int = 0
-    ambiguous: int = 0
-    dropped_late: int = 0
-    late_compensated: int = 0
-    odometry_gaps: int = 0
-    odometry_timeouts: int = 0
-    clamped_predictions: int = 0
-    odometry_rejected: int = 0
-    resets: int = 0
-    set_poses: int = 0
-
 
 MapProvider = Callable[[np.ndarray], MapView]
 
