@@ -11,7 +11,9 @@ stage-2 script, the report parsing) are checked here too, without booting.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -27,10 +29,23 @@ from services.hil.initramfs import (
     newc_archive,
 )
 from services.hil.native import vcan_present, vcan_up
-from services.hil.suite import SuiteCounts, parse_junit, summarise
+from services.hil.suite import REPO_ROOT, SuiteCounts, parse_junit, summarise
 
-#: Tests the socketcan half of tests/hil has (one per contract test).
+#: Tests of the contract suite (tests/hil/test_contract.py), one per transport.
 CONTRACT_TESTS = 5
+
+
+def _suite_size(transport: str) -> int:
+    """Number of tests ``tests/hil`` collects for ``transport`` (collection only)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
+         "tests/hil"],
+        cwd=REPO_ROOT, env={**os.environ, "NATNAV_HIL_TRANSPORT": transport},
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    return sum(1 for line in out.splitlines() if line.startswith("tests/hil/"))
+
+
 #: Hard limit of the guest run; a healthy run takes about a minute.
 GUEST_TIMEOUT_S = 600.0
 
@@ -161,7 +176,9 @@ def test_natnav_hil_runs_the_suite_on_real_vcan_in_the_guest(
     assert out["in_guest"] is True
     assert out["transport"] == "socketcan"
     assert out["transports"] == ["socketcan"]
-    assert (out["passed"], out["failed"], out["skipped"]) == (CONTRACT_TESTS, 0, 0), tail
+    expected = _suite_size("socketcan")
+    assert expected >= CONTRACT_TESTS
+    assert (out["passed"], out["failed"], out["skipped"]) == (expected, 0, 0), tail
     assert out["frames_sent"] > 0
     assert out["frames_decoded"] == out["frames_sent"]
     assert out["bad_frames_rejected"] == out["bad_frames_sent"] > 0
