@@ -73,11 +73,11 @@ def run_once(seed: int, sc: object, lms: np.ndarray) -> tuple[list[float], list[
 def test_monte_carlo_nees_and_nis(world: tuple[object, np.ndarray]) -> None:
     sc, lms = world
     all_nees = []
-    all_nis = []
+    all_nis: list[float] = []
     for seed in range(RUNS):
         nees, nis = run_once(seed, sc, lms)
         all_nees.append(nees)
-        all_nis.append(np.mean(nis))
+        all_nis.extend(nis)
     A = np.array(all_nees)  # (runs, scans)
     # per scan, the mean NEES over the runs must be in the 95 % interval of chi2(3 N)/N
     lo, hi = chi2.ppf([0.025, 0.975], 3 * RUNS) / RUNS
@@ -85,9 +85,11 @@ def test_monte_carlo_nees_and_nis(world: tuple[object, np.ndarray]) -> None:
     inside = float(np.mean((per_scan >= lo) & (per_scan <= hi)))
     assert inside >= 0.90, f"only {inside:.2%} of scans consistent (mean NEES {per_scan.mean():.2f})"
     assert lo <= per_scan.mean() <= hi
-    # the run-averaged NIS (2 dof) likewise, with the interval of its many samples
-    nis_mean = float(np.mean(all_nis))
-    assert 2.0 * 0.9 <= nis_mean <= 2.0 * 1.1, nis_mean
+    # NIS (2 dof): the innovations of a consistent filter are white, so the mean of all
+    # K of them lies in the 95 % interval of chi2(2 K) / K (about +-0.6 % for K ~ 6e4)
+    k = len(all_nis)
+    nis_lo, nis_hi = chi2.ppf([0.025, 0.975], 2 * k) / k
+    assert nis_lo <= float(np.mean(all_nis)) <= nis_hi, (np.mean(all_nis), nis_lo, nis_hi, k)
 
 
 def test_overconfident_filter_fails_the_nees_check(world: tuple[object, np.ndarray]) -> None:
