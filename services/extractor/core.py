@@ -198,7 +198,7 @@ def _localise_one(segs: Segments, rs: css.Resampled, kabs: FloatArray, tr: css.T
     start, end = int(segs.starts[seg_id]), int(segs.ends[seg_id])
     cum = rs.cum_m
     q = float(cum[start]) + u
-    j = min(max(int(np.searchsorted(cum, q, side="right")), start + 1), end - 1)
+    j = min(max(int(cum.searchsorted(q, side="right")), start + 1), end - 1)
     c0, c1 = float(cum[j - 1]), float(cum[j])
     w = (q - c0) / (c1 - c0) if c1 > c0 else 0.0
     px = float(segs.x_m[j - 1]) + w * (float(segs.x_m[j]) - float(segs.x_m[j - 1]))

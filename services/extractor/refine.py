@@ -30,14 +30,17 @@ SMALL_BATCH = 5
 
 def _tls(xs: list[float], ys: list[float], x0: float, y0: float) -> tuple[float, float, float, float]:
     """Total-least-squares line through points (relative to x0, y0): mean and unit direction."""
+    sx = sy = sxx = syy = sxy = 0.0
+    for x, y in zip(xs, ys, strict=True):
+        dx, dy = x - x0, y - y0
+        sx += dx
+        sy += dy
+        sxx += dx * dx
+        syy += dy * dy
+        sxy += dx * dy
     n = len(xs)
-    dx = [x - x0 for x in xs]
-    dy = [y - y0 for y in ys]
-    mx, my = sum(dx) / n, sum(dy) / n
-    sxx = sum(v * v for v in dx) / n - mx * mx
-    syy = sum(v * v for v in dy) / n - my * my
-    sxy = sum(a * b for a, b in zip(dx, dy, strict=True)) / n - mx * my
-    th = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    mx, my = sx / n, sy / n
+    th = 0.5 * math.atan2(2.0 * (sxy / n - mx * my), (sxx / n - mx * mx) - (syy / n - my * my))
     return mx, my, math.cos(th), math.sin(th)
 
 
@@ -53,13 +56,13 @@ def refine_one(
     params: CssParams,
 ) -> tuple[float, float]:
     """:func:`refine_corners` for one point, in plain Python (same rules, same result)."""
-    j = min(max(int(np.searchsorted(cum_m, q_m)), seg_start), seg_end - 1)
+    j = min(max(int(cum_m.searchsorted(q_m)), seg_start), seg_end - 1)
     jl = max(j - 1, seg_start)
     c = jl if abs(float(cum_m[jl]) - q_m) < abs(float(cum_m[j]) - q_m) else j
     kmax = params.corner_fit_max_points
     cc = float(cum_m[c])
     arc = params.corner_fit_arc_m
-    lo_b, hi_b = np.searchsorted(cum_m, (cc - arc, cc + arc), side="left").tolist()
+    lo_b, hi_b = cum_m.searchsorted((cc - arc, cc + arc)).tolist()
     a_lo = max(min(lo_b, c - 2), c - kmax, seg_start)
     b_hi = min(max(hi_b, c + 3), c + kmax + 1, seg_end)
     if c - a_lo < 2 or b_hi - (c + 1) < 2:
