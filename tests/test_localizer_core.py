@@ -257,3 +257,13 @@ def test_late_scans_are_compensated_by_odometry() -> None:
     assert abs(last.pose[0] - 3.0 * last.stamp_ns / 1e9) < 0.02 and abs(last.pose[1]) < 0.02
     loc0, updates0, _ = _late_run(0.0)
     assert updates0 == [] and loc0.stats.dropped_late > 40
+
+
+def test_set_pose_now_applies_at_once_even_when_late() -> None:
+    loc = make(reorder_window_s=0.5)
+    for t in range(0, 2000, 25):
+        loc.handle(0, "odometry", odo(t, v=1.0))
+    out = loc.set_pose_now(SetPoseInput(100 * MS, np.array([7.0, 8.0, 0.0]), np.eye(3) * 0.01))
+    assert out[-1].source == "set_pose" and out[-1].stamp_ns == 1975 * MS  # after the held ones
+    np.testing.assert_allclose(out[-1].pose, [7.0, 8.0, 0.0])
+    assert loc.stats.dropped_late == 0 and loc.stats.set_poses == 1

@@ -157,6 +157,16 @@ class Localizer:
             out.extend(self._process(item[0], item[2], item[3]))
         return out
 
+    def set_pose_now(self, request: SetPoseInput) -> list[PoseEstimate]:
+        """Apply a set-pose request at once: the held inputs are processed first, then
+        the pose is reset (at the request's stamp, or the last processed one if later)."""
+        out = self.flush()
+        stamp = request.stamp_ns
+        if self._processed_ns is not None:
+            stamp = max(stamp, self._processed_ns)
+        out.extend(self._process(stamp, "set_pose", request))
+        return out
+
     def check_timeouts(self, t_ns: int) -> list[str]:
         """Flags due at caller time ``t_ns`` with no input (e.g. ``odometry_timeout``)."""
         flags: list[str] = []

@@ -188,12 +188,7 @@ class LocalizerApp:
         inp = SetPoseInput(msg.header.stamp_ns, np.array([msg.x_m, msg.y_m, msg.phi_rad]),
                            np.asarray(msg.cov, dtype=float))
         with self._lock:
-            out = self.localizer.handle(now_ns, "set_pose", inp)
-            if not out:  # older than what was processed: apply at once
-                self.localizer.flush()
-                self.localizer.filter.reset(inp.pose, inp.cov)
-                self._pose = inp.pose.copy()
-            return self._out(out, 0)
+            return self._out(self.localizer.set_pose_now(inp), 0)
 
     def map_due(self) -> tuple[float, float, float] | None:
         """The region query to make now, if any."""
