@@ -316,3 +316,28 @@ def test_recorder_stopped_with_sigint_finishes_the_file(
     assert len(seqs) > 20 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     streams = {m.metadata[ch.META_STREAM] for m in rec.raw()}
     assert streams == {"pose", "scan"}  # health of the recorder itself is not asked for
+
+
+def test_recorder_splits_into_finished_files(tmp_path: Path, free_port: Callable[[], int]) -> None:
+    port = free_port()
+    out = tmp_path / "long.mcap"
+    with Publisher(port):
+        proc = natnav(["record", "-o", str(out), "--connect", f"tcp/127.0.0.1:{port}",
+                       "--streams", "pose", "--set", "split_minutes=0.02"])  # 1.2 s parts
+        try:
+            wait_line(proc, "recording")
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and not (tmp_path / "long-002.mcap").exists():
+                time.sleep(0.1)
+        finally:
+            rc, stdout, stderr = stop(proc)
+    assert rc == 0, stderr
+    parts = [out, *sorted(tmp_path.glob("long-*.mcap"))]
+    assert len(parts) >= 3
+    assert "long-001.mcap" in stdout
+    seqs: list[int] = []
+    for i, p in enumerate(parts):
+        rec = read_recording(p)
+        assert rec.finished and rec.metadata["part"] == str(i)
+        seqs += _pose_seqs(p)
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost between parts

@@ -253,15 +253,17 @@ def _map(m: MapReply) -> list[FoxgloveOut]:
     return [FoxgloveOut("/map", msg.encode())]
 
 
-def _json(obj: dict[str, Any]) -> bytes:
-    def clean(v: Any) -> Any:
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        return v
+def _clean(v: Any) -> Any:
+    """NaN / inf -> None (JSON has neither), recursively through dicts."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    return v
 
-    return json.dumps(clean(obj), separators=(",", ":")).encode()
+
+def _json(obj: dict[str, Any]) -> bytes:
+    return json.dumps(_clean(obj), separators=(",", ":")).encode()
 
 
 def _odometry(m: Odometry) -> list[FoxgloveOut]:

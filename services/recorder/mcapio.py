@@ -1,10 +1,12 @@
 """Crash-safe MCAP writing and lenient reading of natnav recordings.
 
-Writing (:class:`RecordingWriter`): chunked MCAP (zstd) with small chunks
-(:data:`DEFAULT_CHUNK_BYTES`); the caller calls :meth:`RecordingWriter.flush` at
-least every second, which closes the open chunk and flushes the file. A recorder
-killed with SIGKILL therefore leaves a file whose every complete record is readable:
-all messages but those of the last, unflushed, second.
+Writing (:class:`RecordingWriter`): chunked MCAP (zstd), chunks of at most
+:data:`DEFAULT_CHUNK_BYTES`; the caller calls :meth:`RecordingWriter.flush` at least
+every second, which closes the open chunk and flushes the file. A recorder killed
+with SIGKILL therefore leaves a file whose every complete record is readable: all
+messages but those of the last, unflushed, second. (The writer keeps one index
+entry per chunk for the summary, about 0.5 KiB each: at one chunk a second that is
+2 MiB an hour; ``natnav record --set split_minutes=N`` bounds it.)
 
 Reading (:func:`read_recording`): walks the records sequentially and stops at the
 first incomplete or damaged one (no footer / summary needed), so a cut file reads up
@@ -30,8 +32,9 @@ from protocol.errors import DecodeError
 from services.recorder import channels as ch
 from services.recorder.foxglove_map import schema_for, to_foxglove
 
-#: Target uncompressed size of one chunk, bytes. Small: a crash loses at most one.
-DEFAULT_CHUNK_BYTES = 64 * 1024
+#: Largest uncompressed chunk, bytes. The periodic flush closes chunks sooner (so a
+#: crash loses at most one flush period); larger chunks mean fewer index entries.
+DEFAULT_CHUNK_BYTES = 1024 * 1024
 #: The caller should flush at least this often, s.
 FLUSH_PERIOD_S = 1.0
 MCAP_MAGIC = b"\x89MCAP0\r\n"

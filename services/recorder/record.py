@@ -7,7 +7,9 @@ Zenoh key, and its Foxglove-schema views (``/scan``, ``/pose``, ...). Samples ar
 queued by the Zenoh callbacks and written by the main thread, which flushes a
 chunk at least every ``flush_period_s``: a recorder killed with SIGKILL leaves a
 file readable up to its last flushed chunk. SIGINT / SIGTERM finish the file
-(summary and footer) and exit 0.
+(summary and footer) and exit 0. With ``split_minutes`` > 0 the recording goes on
+in ``<stem>-001.mcap``, ``<stem>-002.mcap``, ... (each a finished MCAP file), which
+bounds the writer's in-memory index on long runs.
 
 Options: ``-o FILE`` (required), ``--streams a,b`` (registry names), ``--duration S``,
 ``--no-foxglove``, plus the config keys below (``--set key=value``) and the common
@@ -37,6 +39,7 @@ DEFAULTS = {
     "flush_period_s": FLUSH_PERIOD_S,  # float: close a chunk and flush at least this often, s
     "queue_max": 20_000,  # int: samples waiting to be written; beyond, new samples are dropped
     "compression": "zstd",  # str: chunk compression, zstd | lz4 | none
+    "split_minutes": 0.0,  # float: start a new file (run-001.mcap, ...) this often, min; 0 = never
 }
 #: Longest wait for a queued sample before checking the flush clock and stop flag, s.
 POLL_S = 0.05
@@ -83,23 +86,44 @@ def cli(argv: list[str]) -> int:
             except queue.Full:
                 node.health.drop("queue_full")
 
-        writer = RecordingWriter(
-            ns.output,
-            chunk_size_bytes=config.get_int("chunk_kib") * 1024,
-            compression=config.get_str("compression"),
-            foxglove=not ns.no_foxglove,
-            metadata={"vehicle_id": config.vehicle_id, "keys": ",".join(keys),
-                      "pid": str(os.getpid()), "start_time_ns": str(time.time_ns())},
-        )
+        split_s = 60.0 * config.get_float("split_minutes")
+        parts: list[Path] = []
+        totals = {"raw": 0, "foxglove": 0, "undecodable": 0}
+        by_stream: dict[str, int] = {}
+
+        def open_part() -> RecordingWriter:
+            i = len(parts)
+            path = ns.output if i == 0 else ns.output.with_name(
+                f"{ns.output.stem}-{i:03d}{ns.output.suffix}")
+            parts.append(path)
+            w = RecordingWriter(
+                path,
+                chunk_size_bytes=config.get_int("chunk_kib") * 1024,
+                compression=config.get_str("compression"),
+                foxglove=not ns.no_foxglove,
+                metadata={"vehicle_id": config.vehicle_id, "keys": ",".join(keys),
+                          "pid": str(os.getpid()), "part": str(i),
+                          "start_time_ns": str(time.time_ns())},
+            )
+            w.flush()  # header, metadata: a file readable from its first second
+            return w
+
+        def close_part(w: RecordingWriter) -> None:
+            w.close()
+            for k in totals:
+                totals[k] += getattr(w.stats, k)
+            for k, n in w.stats.by_stream.items():
+                by_stream[k] = by_stream.get(k, 0) + n
+
+        writer = open_part()
         try:
             for key in keys:
                 node.session.declare_subscriber(key, on_sample)
-            writer.flush()  # header, metadata: a file readable from the first second
             sys.stdout.write(f"natnav record: recording {len(keys)} key expressions to "
                              f"{ns.output}\n")
             sys.stdout.flush()
             deadline = None if ns.duration is None else time.monotonic() + ns.duration
-            last_flush = time.monotonic()
+            last_flush = part_start = time.monotonic()
             with shutdown_signals(node.stop):
                 while not node.stopping:
                     now = time.monotonic()
@@ -110,9 +134,14 @@ def cli(argv: list[str]) -> int:
                         writer.write(key, data, t_ns)
                     except queue.Empty:
                         pass
-                    if time.monotonic() - last_flush >= flush_period_s:
+                    now = time.monotonic()
+                    if split_s > 0 and now - part_start >= split_s:
+                        close_part(writer)
+                        writer = open_part()
+                        part_start = last_flush = now
+                    elif now - last_flush >= flush_period_s:
                         writer.flush()
-                        last_flush = time.monotonic()
+                        last_flush = now
                         node.health.metric("queue_len", inbox.qsize())
         finally:
             while True:
@@ -121,10 +150,11 @@ def cli(argv: list[str]) -> int:
                 except queue.Empty:
                     break
                 writer.write(key, data, t_ns)
-            writer.close()
-        st = writer.stats
+            close_part(writer)
+        streams = ", ".join(f"{k} {v}" for k, v in sorted(by_stream.items()))
         sys.stdout.write(
-            f"natnav record: {st.raw} raw messages ({', '.join(f'{k} {v}' for k, v in sorted(st.by_stream.items()))}), "
-            f"{st.foxglove} Foxglove messages, {st.undecodable} undecodable, "
-            f"{node.health.drops().get('queue_full', 0)} dropped; wrote {ns.output}\n")
+            f"natnav record: {totals['raw']} raw messages ({streams}), "
+            f"{totals['foxglove']} Foxglove messages, {totals['undecodable']} undecodable, "
+            f"{node.health.drops().get('queue_full', 0)} dropped; wrote "
+            f"{', '.join(str(p) for p in parts)}\n")
     return 0
