@@ -15,7 +15,8 @@ docs/localizer.md for their meaning):
   ``use_landmark_cov`` (false: the scan's cov_xy instead of the range/bearing stds).
 - gate and status: ``gate_probability`` (0.99), ``max_range_m`` (30),
   ``reorder_window_s`` (0.05), ``tracking_timeout_s`` (2), ``lost_after_s`` (15),
-  ``lost_match_ratio`` (0.4), ``odometry_timeout_s`` (0.5).
+  ``lost_match_ratio`` (0.4), ``lost_pos_std_m`` (2.0; raise it for SLAM without a
+  map, where the absolute uncertainty grows by design), ``odometry_timeout_s`` (0.5).
 - start: ``initial_pose`` ([x_m, y_m, phi_deg], [0, 0, 0]), ``initial_std``
   ([m, m, deg], [0.1, 0.1, 2]).
 - ``slam`` (false): EKF-SLAM backend (adds landmarks where the map has none).
@@ -71,6 +72,7 @@ def defaults() -> dict[str, Any]:
         "tracking_timeout_s": 2.0,
         "lost_after_s": 15.0,
         "lost_match_ratio": 0.4,
+        "lost_pos_std_m": 2.0,
         "odometry_timeout_s": 0.5,
         "initial_pose": [0.0, 0.0, 0.0],
         "initial_std": [0.1, 0.1, 2.0],
@@ -104,6 +106,7 @@ def localizer_config(config: Config) -> LocalizerConfig:
         tracking_timeout_s=config.get_float("tracking_timeout_s"),
         lost_after_s=config.get_float("lost_after_s"),
         lost_match_ratio=config.get_float("lost_match_ratio"),
+        lost_pos_std_m=config.get_float("lost_pos_std_m"),
         odometry_timeout_s=config.get_float("odometry_timeout_s"),
         initial_pose=(pose[0], pose[1], math.radians(pose[2])),
         initial_cov=(std[0] ** 2, std[1] ** 2, math.radians(std[2]) ** 2),
