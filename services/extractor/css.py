@@ -17,7 +17,6 @@ from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
-from numpy.lib.stride_tricks import as_strided
 
 from services.extractor.kernels import derivative_bank
 from services.extractor.params import CssParams
@@ -27,6 +26,7 @@ IntArray = npt.NDArray[np.intp]
 
 #: chord length put between segments in the global parameter array (any positive value).
 _SEG_GAP = 1.0
+_ZERO = np.zeros(1)
 #: fewest resampled samples a segment needs for the 2-neighbour extremum rule.
 MIN_SAMPLES = 5
 
@@ -73,7 +73,7 @@ def chord_parameter(step_m: FloatArray, starts: IntArray) -> FloatArray:
     d = step_m.copy()
     if starts.size > 1:
         d[starts[1:] - 1] = _SEG_GAP
-    return np.concatenate(([0.0], np.cumsum(d)))
+    return np.concatenate((_ZERO, d.cumsum()))
 
 
 def resample(
@@ -105,10 +105,10 @@ def resample(
     if not keep.all():
         chosen, n = chosen[keep], n[keep]
         step, u0, length, c0 = step[keep], u0[keep], length[keep], c0[keep]
-    cs = np.cumsum(n)
+    cs = n.cumsum()
     off = (cs - n).astype(np.intp)
     total = int(cs[-1]) if cs.size else 0
-    sseg = np.repeat(np.arange(n.size), n)
+    sseg = np.arange(n.size).repeat(n)
     local = np.arange(total) - off[sseg]
     q = (c0 + u0)[sseg] + local * step[sseg]
     xs = np.interp(q, cum, x_m)
@@ -143,8 +143,8 @@ def padded_xy(rs: Resampled, p: int) -> FloatArray:
     after another."""
     pats = [_pad_pattern(int(ni), p) for ni in rs.n]
     npad = rs.n + 2 * p
-    first = np.repeat(rs.off, npad)
-    last = first + np.repeat(rs.n - 1, npad)
+    first = rs.off.repeat(npad)
+    last = first + (rs.n - 1).repeat(npad)
     src = np.concatenate([pt[0] for pt in pats]) + first
     sign = np.concatenate([pt[1] for pt in pats])
     c_last = np.concatenate([pt[2] for pt in pats])
@@ -171,7 +171,8 @@ def derivatives(rs: Resampled, params: CssParams) -> tuple[FloatArray, FloatArra
     wstart = rs.off[rs.sseg] + 2 * p * rs.sseg + rs.local
     flat = xy.ravel()
     nwin = flat.size - 2 * p
-    view = as_strided(flat, shape=(nwin, 2 * p + 1), strides=(flat.strides[0], flat.strides[0]), writeable=False)
+    step = flat.strides[0]
+    view = np.ndarray((nwin, 2 * p + 1), dtype=flat.dtype, buffer=flat, strides=(step, step))
     win = view[np.concatenate((wstart, wstart + xy.shape[1]))]
     out = win @ bank  # (2T, 2S): rows x of all samples, then y
     return out[:total, :s], out[total:, :s], out[:total, s:], out[total:, s:]
@@ -286,10 +287,10 @@ def track(
         j_tr = next(j for j in range(n_s) if sig[j] >= params.sigma_tr * (1 - 1e-9))
     else:
         j_tr = n_s - 1
-    ej, ei = np.nonzero(ext.T)  # by scale, then position
+    ej, ei = ext.T.nonzero()  # by scale, then position
     if ei.size == 0:
         return []
-    bounds = np.searchsorted(ej, np.arange(n_s + 1)).tolist()
+    bounds = ej.searchsorted(np.arange(n_s + 1)).tolist()
     pos_all = ei.tolist()
     flat = ei * n_s + ej  # C-order index into the (T, S) arrays: 1-D takes are fast
     k_all = kabs.ravel().take(flat).tolist()

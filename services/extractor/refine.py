@@ -112,13 +112,13 @@ def refine_corners(
         ]
         return np.array([p[0] for p in xy]), np.array([p[1] for p in xy])
     m = x_m.size
-    j = np.minimum(np.maximum(np.searchsorted(cum_m, q_m), seg_start), seg_end - 1)
+    j = np.minimum(np.maximum(cum_m.searchsorted(q_m), seg_start), seg_end - 1)
     jl = np.maximum(j - 1, seg_start)
     c = np.where(np.abs(cum_m[jl] - q_m) < np.abs(cum_m[j] - q_m), jl, j)
     kmax = params.corner_fit_max_points
     cc = cum_m[c]
     arc = params.corner_fit_arc_m
-    bounds = np.searchsorted(cum_m, np.concatenate((cc - arc, cc + arc)), side="left")
+    bounds = cum_m.searchsorted(np.concatenate((cc - arc, cc + arc)))
     n_p = q_m.size
     a_lo = np.maximum(np.maximum(np.minimum(bounds[:n_p], c - 2), c - kmax), seg_start)
     # side="left" at cc + arc: the first index beyond is where cum > cc + arc, up to ties

@@ -68,7 +68,7 @@ def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams
     points is at most ``seg_abs_m + seg_rel * min(r_{j-1}, r_j)``.
     """
     ok = valid_mask(ranges_m, params)
-    beam = np.flatnonzero(ok)
+    beam = ok.nonzero()[0]
     r = ranges_m[beam]
     b = angles_rad[beam]
     x = r * np.cos(b)
@@ -83,7 +83,7 @@ def segment_scan(ranges_m: FloatArray, angles_rad: FloatArray, params: CssParams
     step = np.sqrt(dx * dx + dy * dy)
     thresh = params.seg_abs_m + params.seg_rel * np.minimum(r[1:], r[:-1])
     brk = (gap > params.max_gap_beams) | (step > thresh)
-    cut = np.flatnonzero(brk) + 1
+    cut = brk.nonzero()[0] + 1
     starts = np.concatenate(([0], cut)).astype(np.intp)
     ends = np.concatenate((cut, [m])).astype(np.intp)
     return Segments(x, y, r, b, beam, starts, ends, step)
