@@ -219,12 +219,10 @@ def kappa_extrema(
     t, s = kabs.shape
     m = np.zeros((t, s), dtype=bool)
     if t >= 5:
-        c = kabs[2:-2]
-        inner = m[2:-2]
-        np.greater(c, kabs[1:-3], out=inner)
-        inner &= c > kabs[3:-1]
-        inner &= c > kabs[:-4]
-        inner &= c > kabs[4:]
+        nb = np.maximum(kabs[1:-3], kabs[3:-1])
+        np.maximum(nb, kabs[:-4], out=nb)
+        np.maximum(nb, kabs[4:], out=nb)
+        np.greater(kabs[2:-2], nb, out=m[2:-2])
         m &= ks >= params.extremum_floor
         edge = np.minimum(rs.local, rs.n[rs.sseg] - 1 - rs.local)
         m &= edge[:, None] >= _margins(rs.sigma_samples, params.end_margin_sigma)[None, :]
