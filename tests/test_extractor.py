@@ -318,3 +318,24 @@ def test_per_point_and_vectorised_localisation_agree(monkeypatch: pytest.MonkeyP
             assert np.allclose(qa.cov_xy, qb.cov_xy, atol=1e-12)
             n += qa.kind == "corner"
     assert n >= 10
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.floats(allow_nan=True, allow_infinity=True),
+            st.floats(0.0, 40.0),
+            st.floats(5.0, 5.3),  # runs of similar ranges make curve segments
+        ),
+        max_size=400,
+    )
+)
+def test_arbitrary_ranges_never_crash(ranges: list[float]) -> None:
+    r = np.array(ranges, dtype=np.float64)
+    a = np.linspace(-math.pi / 2, math.pi / 2, r.size) if r.size else np.zeros(0)
+    res = extract(r, a, P, want_scale_space=True)
+    for q in res.points:
+        assert math.isfinite(q.x_m) and math.isfinite(q.y_m) and math.isfinite(q.kappa_abs)
+        assert P.min_range_m * 0.5 <= q.range_m < P.max_range_m + 1.0
+        assert np.all(np.isfinite(q.cov_xy))
