@@ -117,9 +117,8 @@ def stage2_script(spec: GuestSpec, vcan_name: str = VCAN_NAME) -> str:
 
     It mounts proc, sysfs, devpts and tmpfs on ``/run``, ``/tmp`` and ``/dev/shm``,
     loads ``vcan`` and ``can-raw``, brings ``lo`` up, applies ``spec.sysctls``, creates
-    ``vcan_name``, runs the
-    command with its output on the console and in ``command.log``, writes the exit
-    status to ``status`` and powers off with sysrq.
+    ``vcan_name``, runs the command with its output on the console and in
+    ``command.log``, writes the exit status to ``status`` and powers off with sysrq.
     """
     results = shlex.quote(str(spec.results_dir))
     env = {
@@ -257,6 +256,9 @@ def run_in_guest(
     results_dir = spec.results_dir.resolve()
     if results_dir == Path("/"):
         raise ValueError("results_dir must not be the root")
+    if any(c.isspace() or c == "," for c in str(results_dir)):
+        # The path travels on the kernel command line and in QEMU's -fsdev option.
+        raise ValueError(f"results_dir {results_dir} must not contain spaces or commas")
     results_dir.mkdir(parents=True, exist_ok=True)
     (results_dir / STATUS_FILE).unlink(missing_ok=True)
     kernel = kernel or find_guest_kernel()
