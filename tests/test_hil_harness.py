@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from services.hil.cli import cli
-from services.hil.harness import GuestSpec, qemu_command, stage2_script
+from services.hil.harness import GuestSpec, qemu_command, run_in_guest, stage2_script
 from services.hil.initramfs import (
     CpioEntry,
     GuestKernel,
@@ -111,6 +111,12 @@ def test_guest_scripts_and_command_keep_the_guest_offline(tmp_path: Path) -> Non
     assert "export A='b c'" in script
     assert "sysrq-trigger" in script
     assert "insmod /lib/modules/$m.ko" in init_script(["virtio", "9p"])
+
+
+def test_results_path_must_fit_the_kernel_command_line(tmp_path: Path) -> None:
+    spec = GuestSpec(argv=["true"], cwd=tmp_path, results_dir=tmp_path / "a b")
+    with pytest.raises(ValueError, match="spaces"):
+        run_in_guest(spec, tmp_path / "cache")
 
 
 def test_parse_junit_and_summary() -> None:
