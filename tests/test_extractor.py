@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from services.extractor import NORMALISED_DEFAULTS, CssParams, ExtractorError, extract
@@ -165,13 +165,18 @@ def test_pole_becomes_a_point_landmark_at_its_centre() -> None:
 def polylines(draw: st.DrawFn) -> World:
     """Random open polylines in front of the laser: 3-6 vertices at x 4-15 m, each
     vertex 1-4 m further left than the previous one (so corners are >= 1 m apart and no
-    wall is seen edge-on)."""
+    wall is seen edge-on), turning by >= 10 deg at every vertex."""
     nv = draw(st.integers(3, 6))
     xs = [draw(st.floats(4.0, 15.0)) for _ in range(nv)]
     ys = [-8.0]
     for _ in range(nv - 1):
         ys.append(ys[-1] + draw(st.floats(1.0, 4.0)))
     walls = np.array([[xs[i], ys[i], xs[i + 1], ys[i + 1]] for i in range(nv - 1)])
+    # every vertex turns by at least 10 deg: a nearly straight joint has sigma |kappa| at
+    # the numerical floor and may cross it between scales
+    heading = np.arctan2(walls[:, 3] - walls[:, 1], walls[:, 2] - walls[:, 0])
+    turn = np.abs(np.angle(np.exp(1j * np.diff(heading))))
+    assume(bool(np.all(turn >= math.radians(10.0))))
     return World(walls)
 
 
