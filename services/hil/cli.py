@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import time
@@ -59,7 +60,7 @@ def _default_results() -> Path:
     old = sorted(p for p in runs.iterdir() if p.is_dir())
     for stale in old[: max(0, len(old) - KEEP_RUNS + 1)]:
         shutil.rmtree(stale, ignore_errors=True)
-    return runs / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return runs / f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}"
 
 
 def _print_human(report: SuiteReport) -> None:
@@ -77,7 +78,7 @@ def _print_human(report: SuiteReport) -> None:
         f"bad frames: {report.bad_frames_sent} injected, {report.bad_frames_rejected} dropped"
     )
     for transport, rate in sorted(report.burst_rate_hz.items()):
-        print(f"  burst on {transport}: {rate:.0f} frames/s with zero loss")
+        print(f"  burst on {transport}: sent at {rate:.0f} frames/s")
     boot = f", boot {report.boot_s:.1f} s" if report.boot_s is not None else ""
     print(f"  wall {report.wall_s:.1f} s{boot}; results in {report.results_dir}")
     if report.timed_out:
