@@ -273,3 +273,23 @@ def test_killing_the_extractor_mid_run(demo_run: DemoRun, free_port: Callable[[]
     # localization continued through the outage: the whole run stays well bounded
     assert result["peak_pos_m"] < 0.5
     assert result["status_s"]["dead_reckoning"] > 0.3
+
+
+def test_ctrl_c_stops_every_child(demo_run: DemoRun, free_port: Callable[[], int],
+                                  tmp_path: Path) -> None:
+    demo = DemoProcess(["--map", str(demo_run.out / "map.sqlite"), "--duration", str(DURATION_S),
+                        "--port", str(free_port()), "--out", str(tmp_path), "--no-figures"])
+    try:
+        demo.wait_line(r"phase localization: services alive", DEMO_TIMEOUT_S)
+        demo.proc.send_signal(signal.SIGINT)
+        demo.proc.communicate(timeout=60)
+    finally:
+        demo.kill()
+    assert demo.proc.returncode == 130, demo.log_tail()
+    started = [int(m.group(1)) for line in demo.lines
+               for m in [re.search(r"launch: started \S+ \(pid (\d+)\)", line)] if m]
+    assert len(started) >= 6  # router, extractor, mapper, localizer, sim, gateway
+    for pid in started:
+        assert not Path(f"/proc/{pid}").exists() or \
+            Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z", pid
+    assert "interrupted; every process stopped" in demo.log_tail()

@@ -14,7 +14,7 @@ from services.demo.run import Demo, DemoInterrupted, DemoOptions
 EPILOG = """\
 examples:
   natnav demo                                   the paper's trial, real time (about 2.5 min)
-  natnav demo --clock scaled:2 --json           twice as fast, one JSON object on stdout
+  natnav demo --duration 15 --json              first 15 s of the trial, one JSON object
   natnav demo --scenario figure_eight           any hw_sim scenario file or shipped name
   natnav demo --map out/demo/map.sqlite         skip the mapping run, localise in this map
   natnav demo --dataset data/acfr-carpark-2001 --map-run 1 --run 2    the real ACFR logs
@@ -46,7 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
                    help="output folder: figures, map, result.json, logs/ (default out/demo)")
     p.add_argument("--clock", default="realtime", metavar="CLOCK",
-                   help="hw_sim clock: realtime (default) or scaled:N")
+                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim paces N times "
+                        "faster, but the services stamp with the host clock, so the "
+                        "localization does not follow: shorten with --duration instead)")
     p.add_argument("--duration", dest="duration_s", type=float, metavar="S",
                    help="cut each run to its first S seconds")
     p.add_argument("--laser-rate", dest="laser_rate_hz", type=float, choices=(5.0, 37.5, 75.0),
@@ -105,6 +107,9 @@ def cli(argv: list[str]) -> int:
         print("natnav demo: interrupted; every process stopped", file=sys.stderr)
         return 130
     except (RuntimeError, OSError, ValueError) as exc:
+        if demo.stop.is_set():
+            print("natnav demo: interrupted; every process stopped", file=sys.stderr)
+            return 130
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 1
     if args.json:

@@ -141,6 +141,10 @@ class Demo:
         o = self.opts
         self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over a serial "
                  f"pty, clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
+        if o.clock != "realtime":
+            self.say(f"warning: clock {o.clock}: hw_sim paces faster than real time, but the "
+                     "services stamp with the host clock and the CAN speeds are of simulated "
+                     "time, so the localization will not follow; use --duration to shorten")
         router = stack.router_launcher(self.endpoint, o.vehicle_id, self.logs, self._launcher_out)
         self._launchers.append(router)
         router.start()
@@ -290,7 +294,7 @@ class Demo:
             # open the CAN channel before it drives.
             sim = self._sim(sim_opts, sim_name)
             sim.start()
-            devices = stack.wait_sim_ready(sim, sim_log)
+            devices = stack.wait_sim_ready(sim, sim_log, stop=self.stop)
             gateway = self._launcher(self._gateway_specs(devices), "gateway")
             gateway.start()
             self._wait_alive(col, ["gateway"], [core, gateway, sim])

@@ -20,6 +20,7 @@ import json
 import math
 import os
 import socket
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -171,14 +172,18 @@ def sim_launcher(opts: SimOptions, endpoint: str, vehicle_id: str, log_dir: Path
 
 
 def wait_sim_ready(launcher: Launcher, log_path: Path,
-                   timeout_s: float = SIM_READY_TIMEOUT_S) -> SimDevices:
+                   timeout_s: float = SIM_READY_TIMEOUT_S,
+                   stop: threading.Event | None = None) -> SimDevices:
     """Wait for hw_sim's ``hw_sim: ready {json}`` line in its log and parse it.
 
     Raises:
-        RuntimeError: hw_sim exited or did not get ready in time (with its log tail).
+        RuntimeError: hw_sim exited, did not get ready in time (with its log tail), or
+            ``stop`` was set.
     """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if stop is not None and stop.is_set():
+            raise RuntimeError("stopped while waiting for hw_sim")
         launcher.poll()
         text = log_path.read_text(errors="replace") if log_path.is_file() else ""
         for line in text.splitlines():
