@@ -242,3 +242,29 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
             assert spec.natnav and spec.argv[0] == spec.name
             unknown = set(spec.overrides) - known[spec.name] - set(COMMON_DEFAULTS)
             assert not unknown, (spec.name, unknown)
+
+
+def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
+    from protocol.paths import DATA_DIR
+    from services.demo.collect import RunData
+    from services.demo.run import _dataset_reference, _dataset_truth_heading
+    from services.evaluation.acfr import load_run
+    from services.evaluation.groundtruth import reference_poses
+    from services.localizer.model import ACFR_UTE
+
+    run = load_run(DATA_DIR, 1)
+    offset = 1_700_000_000 * NS + 123_456_789  # host clock = log clock + offset
+    g = len(run.gps.stamp_ns)
+    truth = Truth(run.gps.stamp_ns + offset, run.gps.xy_m.copy(), np.full(g, np.nan),
+                  run.gps.sigma_m.copy())
+    world = np.array([[0.0, 0.0]])
+    scans = [_lm_msg(int(t) + offset, np.zeros(3), world) for t in run.laser.stamp_ns[100:110]]
+    data = RunData(Track(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                         np.zeros(0, "<U16"), np.zeros(0, bool), np.zeros(0), np.zeros(0, np.int64)),
+                   truth, np.zeros(0, np.int64), scans, [], truth_seq=np.arange(g))
+    ref = _dataset_reference(DATA_DIR, 1, data)
+    want = reference_poses(run, ACFR_UTE, run.laser.stamp_ns[100:110])
+    assert np.array_equal(ref.stamp_ns, run.laser.stamp_ns[100:110] + offset)
+    assert np.allclose(np.column_stack([ref.xy_m, ref.phi_rad]), want, atol=1e-9)
+    filled = _dataset_truth_heading(DATA_DIR, 1, truth, np.arange(g))
+    assert np.isfinite(filled.phi_rad).sum() > 0.3 * g  # headings where the ute moves

@@ -35,6 +35,7 @@ from services.demo.collect import Collector, RunData
 from services.demo.figures import write_paper_figures
 from services.demo.mapping import build_and_store, observed_world_xy, posed_scans
 from services.demo.metrics import Score, format_table, latency_percentiles_ms, score
+from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
 from services.recorder.metrics import Truth
 from services.runtime.launch import Launcher
@@ -160,9 +161,8 @@ class Demo:
                                       self._start_pose(mapping=True))
                 phases.append(mapping)
                 map_path = self.out / "map.sqlite"
-                scans = posed_scans(mapping.data.landmarks,
-                                    self._truth_with_heading(mapping.data, mapping=True))
-                lms = build_and_store(scans, map_path, {
+                scans = posed_scans(mapping.data.landmarks, self._mapping_poses(mapping.data))
+                lms = build_and_store(scans, map_path, params=self._build_params(), meta={
                     "source": "natnav demo mapping run", "scenario": o.scenario or o.dataset or
                     "paper_trial", "scans": len(scans)})
                 self.say(f"map: {len(lms)} landmarks from {len(scans)} scans at ground-truth "
@@ -238,6 +238,29 @@ class Demo:
 
         x, y, phi = load_scenario(o.scenario).start_laser_pose
         return (float(x), float(y), float(phi))
+
+    def _build_params(self) -> BuildParams:
+        """Map building parameters: the mapper's defaults; for the real data those of
+        ``natnav eval acfr`` (wider clusters, covariance of single sightings)."""
+        if self.opts.dataset is None:
+            return BuildParams()
+        from services.evaluation import cli as ecli
+
+        return BuildParams(cluster_radius_m=ecli.DEFAULT_CLUSTER_RADIUS_M,
+                           min_sightings=ecli.DEFAULT_MIN_SIGHTINGS, cov_of_mean=False)
+
+    def _mapping_poses(self, data: RunData) -> Truth:
+        """Poses of the laser point behind the mapping run's landmarks.
+
+        Simulation: the DGPS ground truth stream (position and heading). Real data: the
+        RTK fixes carry no heading, and a heading from the fixes' track is noisy at
+        5 Hz (about a degree, 35 cm at 20 m), so, as the paper's DGPS/LVDT/encoder
+        fusion, the logged GPS and odometry are fused and smoothed
+        (:func:`services.evaluation.groundtruth.reference_poses`) at each scan's stamp.
+        """
+        if self.opts.dataset is None:
+            return data.truth
+        return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data)
 
     def _exact_truth(self, data: RunData) -> Truth:
         """The simulator's noise-free pose of the laser point at each ground-truth message.
@@ -487,6 +510,25 @@ def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
     p = reference_poses(r, ACFR_UTE, np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
+    """GPS + odometry reference poses of a logged run at the stamps of its landmark
+    messages (host clock), as a Truth. The host-to-log clock offset comes from the
+    truth messages: message k (``header.seq``) is fix k of the log."""
+    from services.evaluation.acfr import load_run
+    from services.evaluation.groundtruth import reference_poses
+    from services.localizer.model import ACFR_UTE
+
+    r = load_run(folder, run)
+    k = np.asarray(data.truth_seq, dtype=np.int64)
+    ok = (k >= 0) & (k < len(r.gps.stamp_ns))
+    if not ok.any() or not data.landmarks:
+        return data.truth
+    offset = int(np.median(data.truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
+    stamps = np.array(sorted({m.header.stamp_ns for m in data.landmarks}), dtype=np.int64)
+    pose = reference_poses(r, ACFR_UTE, stamps - offset)
+    return Truth(stamps, pose[:, :2].copy(), pose[:, 2].copy(), np.zeros(len(stamps)))
 
 
 def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray) -> Truth:
