@@ -21,7 +21,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -32,6 +32,9 @@ import numpy as np  # noqa: E402
 from protocol.messages import Landmarks  # noqa: E402
 from services.recorder import figures as rfig  # noqa: E402
 from services.recorder.metrics import Errors, Track, Truth, innovations  # noqa: E402
+
+if TYPE_CHECKING:
+    from hw_sim.world import World
 
 #: Figure resolution, dots per inch.
 DPI = 120
@@ -48,6 +51,7 @@ def write_paper_figures(
     observed_xy_m: np.ndarray | None,
     scan: tuple[np.ndarray, np.ndarray] | None,
     title: str,
+    world: World | None = None,
 ) -> list[Path]:
     """Write the figures; returns their paths.
 
@@ -58,6 +62,8 @@ def write_paper_figures(
         observed_xy_m: (O, 2) observations of the run in the world, m (optional).
         scan: ``(ranges_m (N,), bearings_rad (N,))`` of one scan for Fig. 4, or None.
         title: run description for the figure titles.
+        world: the simulated world (parked cars, poles, trees, walls) drawn under the
+            path, as the paper's Fig. 8; None for real data.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     innov = innovations(
@@ -65,9 +71,12 @@ def write_paper_figures(
         [(np.asarray(m.range_m, float), np.asarray(m.bearing_rad, float),
           np.asarray(m.cov_xy, float)) for m in landmarks],
         map_xy_m, map_cov)
+    path_fig = rfig.path_figure(track, truth, map_xy_m, observed_xy_m,
+                                title=f"Figs. 8-9: path and landmarks ({title})")
+    if world is not None:
+        _draw_world(path_fig.axes[0], world)
     figs = {
-        "fig08_09_path.png": rfig.path_figure(track, truth, map_xy_m, observed_xy_m,
-                                              title=f"Figs. 8-9: path and landmarks ({title})"),
+        "fig08_09_path.png": path_fig,
         "fig09b_heading.png": rfig.heading_figure(track, truth, title=f"Heading ({title})"),
         "fig10a_errors.png": rfig.errors_figure(errors, title=f"Fig. 10a: errors with 2-sigma "
                                                               f"bounds ({title})"),
@@ -83,6 +92,17 @@ def write_paper_figures(
     if scan is not None:
         paths.append(scale_space_figure(out_dir / "fig04_scale_space.png", *scan))
     return paths
+
+
+def _draw_world(ax: Any, world: World) -> None:
+    """Outlines of the world's static objects on ``ax`` (light grey, under the data)."""
+    for corners in world.car_corners():
+        c = np.vstack([corners, corners[:1]])
+        ax.plot(c[:, 0], c[:, 1], "-", color="0.75", lw=0.7, zorder=0)
+    for x1, y1, x2, y2 in world.lines:
+        ax.plot([x1, x2], [y1, y2], "-", color="0.6", lw=1.0, zorder=0)
+    for x, y, r in np.vstack([world.poles, world.trees]).reshape(-1, 3):
+        ax.add_patch(plt.Circle((x, y), max(r, 0.15), color="0.6", fill=False, zorder=0))
 
 
 def scale_space_figure(path: Path, ranges_m: np.ndarray, bearings_rad: np.ndarray) -> Path:

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any, cast
+from typing import IO, TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from services.runtime.launch import Launcher
 from services.runtime.profile import ServiceSpec
 from services.runtime.session import open_session
 from services.runtime.shutdown import shutdown_signals
+
+if TYPE_CHECKING:
+    from hw_sim.world import World
 
 #: Period of the progress lines, s.
 PROGRESS_PERIOD_S = 3.0
@@ -207,6 +210,7 @@ class Demo:
             obs = observed_world_xy(posed_scans(loc.data.landmarks, truth))
             paths = write_paper_figures(self.out, loc.data.track, truth, errors, the_map.xy_m,
                                         the_map.cov_m2, loc.data.landmarks, obs, scan,
+                                        world=self._world(),
                                         title=o.dataset and f"ACFR run {o.run}" or
                                         (o.scenario or "paper_trial"))
             result["figures"] = [str(p) for p in paths]
@@ -238,6 +242,14 @@ class Demo:
 
         x, y, phi = load_scenario(o.scenario).start_laser_pose
         return (float(x), float(y), float(phi))
+
+    def _world(self) -> World | None:
+        """The scenario's world (for the path figure); None for real data."""
+        if self.opts.dataset is not None:
+            return None
+        from hw_sim.scenario import load_scenario
+
+        return load_scenario(self.opts.scenario).world
 
     def _build_params(self) -> BuildParams:
         """Map building parameters: the mapper's defaults; for the real data those of
