@@ -143,8 +143,9 @@ class Demo:
 
     def _run(self) -> dict[str, Any]:
         o = self.opts
-        self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over a serial "
-                 f"pty, clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
+        laser = "a serial pty" if self.can == "slcan" else "UDP"
+        self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over {laser}, "
+                 f"clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
         if o.clock != "realtime":
             self.say(f"warning: clock {o.clock}: hw_sim paces faster than real time, but the "
                      "services stamp with the host clock and the CAN speeds are of simulated "
@@ -216,6 +217,15 @@ class Demo:
             result["figures"] = [str(p) for p in paths]
         table = format_table(sc, title=f"natnav demo: localization run "
                                        f"({o.dataset and f'ACFR run {o.run}' or o.scenario or 'paper_trial'})")
+        table += f"\nscored against the {result['truth']} truth"
+        if "vs_dgps" in result:
+            v = result["vs_dgps"]
+            table += (f"; against the DGPS stream: peak {_cm(v['peak_pos_m'])}, "
+                      f"RMS {_cm(v['rms_pos_m'])}, within 2 sigma {_pct(v['within_2sigma'])}, "
+                      f"NEES {_num(v['nees_mean'])}")
+        lat = result["latency_landmarks_ms"]
+        table += (f"\nlatency scan -> landmarks (gateway + extractor): p50 {_num(lat['p50'])} ms, "
+                  f"p99 {_num(lat['p99'])} ms")
         result["table"] = table
         (self.out / "result.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
         return result
@@ -252,14 +262,12 @@ class Demo:
         return load_scenario(self.opts.scenario).world
 
     def _build_params(self) -> BuildParams:
-        """Map building parameters: the mapper's defaults; for the real data those of
-        ``natnav eval acfr`` (wider clusters, covariance of single sightings)."""
-        if self.opts.dataset is None:
-            return BuildParams()
-        from services.evaluation import cli as ecli
+        """Map building parameters: the mapper's defaults (``services.mapper.build``).
 
-        return BuildParams(cluster_radius_m=ecli.DEFAULT_CLUSTER_RADIUS_M,
-                           min_sightings=ecli.DEFAULT_MIN_SIGHTINGS, cov_of_mean=False)
+        (``natnav eval acfr``'s wider clusters with the spread of single sightings as
+        covariance localise well in-process, but the live run on the real data lost
+        track with them; see docs/demo.md.)"""
+        return BuildParams()
 
     def _mapping_poses(self, data: RunData) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
@@ -359,6 +367,7 @@ class Demo:
             la.stop()
             self._launchers.remove(la)
         summary = _sim_summary(sim_log)
+        save_run_data(self.out / f"{name}_data.npz", data)
         self.say(f"phase {name}: done; {len(data.track)} poses, {len(data.truth)} truth samples, "
                  f"{len(data.landmarks)} landmark messages")
         return PhaseResult(name, data, pids, restarts, summary, cpu)
@@ -429,6 +438,27 @@ class Demo:
             time.sleep(0.05)
 
 
+def save_run_data(path: Path, data: RunData) -> None:
+    """Write the streams of a run to an NPZ file (poses, truth, landmark observations),
+    for offline analysis (e.g. re-building the map with other parameters)."""
+    lms = data.landmarks
+    counts = np.array([len(m) for m in lms], dtype=np.int64)
+    def cat(name: str, shape: tuple[int, ...]) -> np.ndarray:
+        parts = [np.asarray(getattr(m, name), dtype=np.float64) for m in lms]
+        return np.concatenate(parts) if parts else np.zeros((0, *shape))
+    t = data.track
+    np.savez_compressed(
+        path, pose_stamp_ns=t.stamp_ns, pose=t.pose, pose_cov=t.cov, pose_status=t.status,
+        pose_updated=t.updated, pose_nis=t.nis, pose_matched=t.matched,
+        truth_stamp_ns=data.truth.stamp_ns, truth_xy_m=data.truth.xy_m,
+        truth_phi_rad=data.truth.phi_rad, truth_seq=data.truth_seq,
+        lm_stamp_ns=np.array([m.header.stamp_ns for m in lms], dtype=np.int64),
+        lm_scan_rx_ns=np.array([m.scan_rx_stamp_ns for m in lms], dtype=np.int64),
+        lm_count=counts, lm_range_m=cat("range_m", ()), lm_bearing_rad=cat("bearing_rad", ()),
+        lm_kind=cat("kind", ()), lm_cov_xy=cat("cov_xy", (2, 2)),
+        latency_ns=data.latency_ns)
+
+
 def _cpu_sample(launchers: list[Launcher]) -> dict[str, tuple[int, float, float]]:
     """name -> (pid, CPU seconds, monotonic time) of every running process."""
     out = {}
@@ -474,6 +504,18 @@ def progress_line(name: str, col: Collector) -> str:
         parts.append(f"matched {sc.matched_per_scan:4.2f}/scan")
         parts.append(f"status {last}")
     return " | ".join(parts)
+
+
+def _num(v: Any) -> str:
+    return f"{v:.2f}" if isinstance(v, float) and math.isfinite(v) else "n/a"
+
+
+def _cm(v: Any) -> str:
+    return f"{v * 100:.1f} cm" if isinstance(v, float) and math.isfinite(v) else "n/a"
+
+
+def _pct(v: Any) -> str:
+    return f"{v * 100:.1f} %" if isinstance(v, float) and math.isfinite(v) else "n/a"
 
 
 def targets_met(s: Score) -> dict[str, bool]:
