@@ -67,6 +67,7 @@ def probe_rate(transport: str, rate_hz: float, duration_s: float, folder: Path) 
             drain_s = max(0.5, 0.1 * duration_s)
             rx.wait_for(lambda c: c.decoded + c.rejected >= result.sent, drain_s + 30.0)
             lag_s = time.perf_counter() - sent_done
+            rx.flush()
             counts = rx.counts
             encoders, steering = frames[0::2], frames[1::2]
             in_order = [o.encoder_ticks for o in counts.odometry] == [

@@ -136,6 +136,17 @@ class GatewayReceiver:
             odometry=odometry,
         )
 
+    def flush(self) -> None:
+        """Publish an encoder sample the gateway still holds for its steering frame.
+
+        The gateway pairs each encoder frame with the steering frame of its sample; when
+        that one arrived later than the pairing window, the encoder sample waits for the
+        next frame. At the end of a stream the test calls this (as the gateway does at
+        shutdown) once every frame has been received.
+        """
+        for msg in self._ingest.flush().messages:
+            self._publish(msg)
+
     def health_status(self) -> str:
         """The gateway's health status now (``ok`` or ``degraded``)."""
         return self.gateway.update_health()

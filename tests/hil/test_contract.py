@@ -83,6 +83,7 @@ def test_nominal_rate_zero_loss(
     frames = FrameSource().take(profile.nominal_frames)
     result = send_paced(link, _wire(frames), profile.nominal_rate_hz, group=2)
     gateway.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
+    gateway.flush()
     counts = gateway.counts
     entry = LedgerEntry("nominal", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
     ledger.record(entry)
@@ -120,6 +121,7 @@ def test_bad_frames_counted_and_dropped(
     result = send_paced(link, wire, profile.nominal_rate_hz * 4)
     n_bad = sum(injected.values())
     gateway.wait_for(lambda c: c.decoded + c.rejected >= result.sent, profile.settle_timeout_s)
+    gateway.flush()
     counts = gateway.counts
     ledger.record(
         LedgerEntry(
@@ -156,6 +158,7 @@ def test_unknown_ids_ignored_by_filters(
         wire.append((f.arbitration_id, f.data))
     result = send_paced(link, wire, profile.nominal_rate_hz * 4)
     gateway.wait_for(lambda c: c.decoded >= len(good), profile.settle_timeout_s)
+    gateway.flush()
     counts = gateway.counts
     ledger.record(
         LedgerEntry(
@@ -196,6 +199,7 @@ def test_link_down_then_up_recovers(
     after = source.take(40)
     second = send_paced(link, _wire(after), profile.nominal_rate_hz, group=2)
     gateway.wait_for(lambda c: c.decoded >= first.sent + second.sent, profile.settle_timeout_s)
+    gateway.flush()
     counts = gateway.counts
     ledger.record(LedgerEntry("link_down_up", transport, first.sent + second.sent, counts.decoded))
     assert (first.sent, second.sent) == (len(before), len(after))
@@ -216,6 +220,7 @@ def test_burst_zero_loss(
     frames = FrameSource().take(profile.burst_frames)
     result = send_paced(link, _wire(frames), profile.burst_rate_hz, group=2)
     gateway.wait_for(lambda c: c.decoded >= result.sent, profile.settle_timeout_s)
+    gateway.flush()
     counts = gateway.counts
     entry = LedgerEntry("burst", transport, result.sent, counts.decoded, rate_hz=result.rate_hz)
     ledger.record(entry)
