@@ -33,8 +33,10 @@ from tests.test_record_helpers import natnav, run_to_end, stop, wait_line
 VID = "ute1"
 SCAN_HZ = 10.0
 ODO_HZ = 40.0
-DURATION_S = 3.0
+DURATION_S = 5.0
 SPEED_MPS = 2.0
+#: The localizer's reorder window in this test, s (see below).
+WINDOW_S = 2.0
 
 
 def _live_inputs(t0_ns: int) -> list[tuple[float, str, bytes]]:
@@ -87,8 +89,11 @@ def _landmarks(path: Path) -> list[Landmarks]:
 
 
 def _poses(path: Path) -> list[Pose]:
-    return [decode(m.data, Pose) for m in read_recording(path).raw()
-            if m.metadata[ch.META_STREAM] == "pose"]
+    """Poses by (stamp, updated): the localizer publishes from two callback threads, so
+    two poses released at once may reach the recorder in either order."""
+    poses = [decode(m.data, Pose) for m in read_recording(path).raw()
+             if m.metadata[ch.META_STREAM] == "pose"]
+    return sorted(poses, key=lambda p: (p.header.stamp_ns, p.updated))
 
 
 def _write_map(path: Path) -> None:
@@ -110,9 +115,11 @@ def test_replayed_run_gives_the_same_landmarks_and_poses(
     services = [
         ["extractor", *common],
         ["mapper", *common, "--set", f"map_path={map_path}"],
-        # A wide reorder window: on a loaded machine a landmark message may come late,
-        # and a late input would be dropped in one run and not the other.
-        ["localizer", *common, "--set", "reorder_window_s=0.5",
+        # A wide reorder window: on a loaded machine a landmark message may come late
+        # (the extractor's first scan, a busy core), and a late input takes another path
+        # (compensated or dropped) in one run and not in the other. Poses then come
+        # out 2 s behind the inputs: the last 2 s of the run are not compared.
+        ["localizer", *common, "--set", f"reorder_window_s={WINDOW_S}",
          "--set", "initial_pose=[0.0, 0.0, 0.0]"],
     ]
 
@@ -163,16 +170,20 @@ def test_replayed_run_gives_the_same_landmarks_and_poses(
         assert np.array_equal(a.kind, b.kind) and np.array_equal(a.segment_id, b.segment_id)
     # The localizer tracked on the live run, and gives the same poses on the replay.
     live_p, again_p = _poses(live), _poses(again)
-    assert len(live_p) >= int(DURATION_S * ODO_HZ)  # a pose per odometry sample at least
-    assert sum(p.updated for p in live_p) > n_scans // 2  # landmark updates happened
+    # A pose per odometry sample at least, but for the last WINDOW_S still held.
+    assert len(live_p) >= int((DURATION_S - WINDOW_S) * ODO_HZ) - 2
+    assert sum(p.updated for p in live_p) > (DURATION_S - WINDOW_S) * SCAN_HZ / 2  # updates
     t0_ns = min(decode(m.data, Odometry).header.stamp_ns for m in read_recording(live).raw()
                 if m.metadata[ch.META_STREAM] == "odometry")
     truth_x = np.array([SPEED_MPS * (p.header.stamp_ns - t0_ns) / 1e9 for p in live_p])
     assert truth_x[-1] > 1.0  # the vehicle went somewhere
     assert np.abs(np.array([p.x_m for p in live_p]) - truth_x).max() < 0.3
     assert np.abs([p.y_m for p in live_p]).max() < 0.3
-    assert [(p.header.stamp_ns, p.updated) for p in again_p] == \
-        [(p.header.stamp_ns, p.updated) for p in live_p]
+    live_keys = [(p.header.stamp_ns, p.updated) for p in live_p]
+    again_keys = [(p.header.stamp_ns, p.updated) for p in again_p]
+    assert again_keys == live_keys, (
+        f"only live: {sorted(set(live_keys) - set(again_keys))[:5]}, "
+        f"only replayed: {sorted(set(again_keys) - set(live_keys))[:5]}")
     for a, b in zip(live_p, again_p, strict=True):
         assert [a.x_m, a.y_m, a.phi_rad] == pytest.approx([b.x_m, b.y_m, b.phi_rad], abs=1e-9)
         assert np.allclose(a.cov, b.cov, rtol=1e-9, atol=1e-12)
