@@ -52,11 +52,13 @@ class Profile:
 
 #: Real SocketCAN on a host kernel with vcan: the issue's figures.
 NATIVE_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 3.0, FULL_LOAD_RATE_HZ, FULL_LOAD_DURATION_S, 30.0)
-#: Real SocketCAN inside the QEMU guest (software CPU): same nominal rate, shorter,
-#: and a burst scaled to what Python sustains there with zero loss.
-GUEST_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 2.0, 600.0, 2.0, 60.0)
-#: slcan over a pty on the host: python-can's slcan reads byte by byte, which caps it.
-HOST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 1000.0, 2.0, 30.0)
+#: Real SocketCAN inside the QEMU guest (software CPU): same nominal rate, shorter, and
+#: a burst at two thirds of the 600 frames/s the gateway sustains there with zero loss
+#: (``natnav hil --rates``), so a loaded CI machine still has margin.
+GUEST_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 2.0, 400.0, 3.0, 60.0)
+#: slcan over a pty on the host: python-can's slcan reads byte by byte, which caps it
+#: (2,400 frames/s sustained through the gateway, ``natnav hil --rates --transport slcan``).
+HOST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 2000.0, 2.0, 30.0)
 #: slcan over a pty inside the guest.
 GUEST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 100.0, 2.0, 60.0)
 

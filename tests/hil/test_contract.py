@@ -187,8 +187,11 @@ def test_link_down_then_up_recovers(
 
     link.down()
     assert gateway.wait_for(lambda c: c.failures >= 1, CONNECT_TIMEOUT_S), "outage not seen"
-    assert gateway.health_status() == "degraded"
-    assert not gateway.connected
+    # While the interface is down the gateway retries with backoff; a socketcan socket
+    # can even be reopened on a down interface and looks up until its next read fails,
+    # so health is sampled until it reports the outage.
+    assert gateway.wait_for(lambda _c: gateway.health_status() == "degraded", CONNECT_TIMEOUT_S)
+    assert gateway.wait_for(lambda _c: not gateway.connected, CONNECT_TIMEOUT_S)
     # The last frame again: refused while down (and stale, so it would be counted if not).
     assert not link.send(before[-1].arbitration_id, before[-1].data)
 
