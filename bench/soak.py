@@ -29,6 +29,7 @@ import argparse
 import importlib.util
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -246,7 +247,8 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--sample-s", type=float, default=60.0, help="sampling period, s")
     ap.add_argument("--scan-hz", type=float, default=37.5)
-    ap.add_argument("--keep", action="store_true", help="keep the temporary folder (logs, MCAP)")
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the temporary folder (logs, map, recording)")
     ns = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="natnav-soak-"))
@@ -382,11 +384,12 @@ def main() -> int:
               f"rms position error {v['rms_pos_m']:.3f} m, max {v['max_pos_m']:.3f} m, "
               f"within 2 sigma x/y {v['within_2sigma_x']:.2f}/{v['within_2sigma_y']:.2f}, "
               f"tracking {v.get('tracking_s', 0.0):.0f} s, lost {v.get('lost_s', 0.0):.0f} s")
-    if not ns.keep:
-        for p in tmp.iterdir():
-            if p.suffix == ".mcap":
-                print(f"recording: {p.stat().st_size / 1e6:.1f} MB")
-                p.unlink()
+    if mcap_path.is_file():
+        print(f"recording: {mcap_path.stat().st_size / 1e6:.1f} MB")
+    if ns.keep:
+        print(f"kept {tmp} (logs, map, recording)")
+    else:
+        shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 
