@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from services.runtime.certs import config_warnings
 from services.runtime.config import ConfigError, load_config
 from services.runtime.node import Node
 from services.runtime.session import SessionError, open_session
@@ -33,6 +34,8 @@ def main(
     with open_session(config_path, listen=listen or (), connect=connect or (), mode="router") as s:
         where = ", ".join(listen) if listen else f"the endpoints of {config_path}"
         sys.stderr.write(f"natnav router: listening on {where}\n")
+        for warning in config_warnings(config_path, listen or ()):
+            sys.stderr.write(f"natnav router: WARNING: {warning}\n")
         sys.stderr.flush()
         node = Node("router", config, session=s)
         node.start()
