@@ -24,7 +24,12 @@ import tempfile
 from pathlib import Path
 from typing import IO, Any
 
-from services.demo.run import Demo, DemoOptions
+# Run as a script, sys.path[0] is bench/, whose protocol.py would shadow the package.
+_REPO = Path(__file__).resolve().parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _REPO / "bench"]
+sys.path.insert(0, str(_REPO))
+
+from services.demo.run import Demo, DemoOptions  # noqa: E402
 
 #: Scan rates measured, Hz (the LMS200 modes).
 RATES_HZ = (5.0, 37.5, 75.0)
@@ -53,8 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, dict[str, Any]] = {}
         map_path: Path | None = None
         for rate in RATES_HZ:
+            # no progress lines: scoring them in the demo process would delay its own
+            # Zenoh callbacks (the receive stamps) while it holds the GIL
             opts = DemoOptions(out=out / f"rate_{rate:g}", duration_s=args.duration,
-                               figures=False, map_path=map_path,
+                               figures=False, map_path=map_path, progress_period_s=0.0,
                                laser_rate_hz=None if map_path is None else rate)
             res = _run(opts, log)
             if map_path is None:
@@ -62,10 +69,15 @@ def main(argv: list[str] | None = None) -> int:
             results[f"{rate:g}"] = res
     latency = {k: {q: r["latency_ms"].get(q) for q in ("p50", "p99", "max", "n")}
                for k, r in results.items()}
+    stages = {k: {"scan_p50": r["latency_scan_ms"]["p50"], "scan_p99": r["latency_scan_ms"]["p99"],
+                  "landmarks_p50": r["latency_landmarks_ms"]["p50"],
+                  "landmarks_p99": r["latency_landmarks_ms"]["p99"]}
+              for k, r in results.items()}
     cpu = results[f"{CPU_RATE_HZ:g}"]["phases"]["localization"]["cpu_pct"]
     p99_75 = latency[f"{RATES_HZ[-1]:g}"]["p99"]
     summary = {
         "latency_ms": latency,
+        "stages_ms": stages,
         "cpu_pct_at_37_5_hz": cpu,
         "scans_scored": {k: r["scans"] for k, r in results.items()},
         "rms_pos_m": {k: r["rms_pos_m"] for k, r in results.items()},
@@ -83,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         def f(x: Any) -> str:
             return f"{x:8.2f}" if isinstance(x, float) else f"{'n/a':>8}"
         print(f"{k + ' Hz':>10} {f(v['p50'])} {f(v['p99'])} {f(v['max'])} {v['n']:>6}")
+    print("stages (p50 / p99 ms): " + "; ".join(
+        f"{k} Hz: scan {v['scan_p50']:.2f} / {v['scan_p99']:.2f}, landmarks "
+        f"{v['landmarks_p50']:.2f} / {v['landmarks_p99']:.2f}" for k, v in stages.items()))
     print(f"CPU % of one core at {CPU_RATE_HZ:g} Hz: "
           + ", ".join(f"{n} {c:.1f}" for n, c in sorted(cpu.items())))
     print(f"target p99 <= {TARGET_P99_MS_AT_75HZ:g} ms at 75 Hz: "

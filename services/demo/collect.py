@@ -46,6 +46,8 @@ class RunData:
             its fixes from 0).
         landmarks_latency_ns: (L,) receive time of each landmark message minus the
             gateway's receive time of its scan, ns (the extractor's share of the latency).
+        scan_latency_ns: (S,) receive time of each scan minus the gateway's receive
+            time of its telegram, ns (the gateway's and the router's share).
     """
 
     track: Track
@@ -56,6 +58,7 @@ class RunData:
     statuses: list[tuple[float, str]] = field(default_factory=list)
     truth_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     landmarks_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    scan_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 class Collector:
@@ -104,6 +107,7 @@ class Collector:
         self._landmarks_rx: list[int] = []
         self._scans: list[LaserScan] = []
         self._scan_count = 0
+        self._scan_latency: list[int] = []
         self._statuses: list[tuple[float, str]] = []
 
     def begin(self) -> None:
@@ -148,13 +152,14 @@ class Collector:
                 self._landmarks_rx.append(rx)
 
     def _on_scan(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self._scan_count += 1
-            keep = self._scan_count % SCAN_KEEP_EVERY == 0
-        if keep:
-            msg = self._decode(sample, LaserScan)
-            if isinstance(msg, LaserScan):
-                with self._lock:
+        rx = time.time_ns()
+        msg = self._decode(sample, LaserScan)
+        if isinstance(msg, LaserScan):
+            with self._lock:
+                self._scan_count += 1
+                if msg.rx_stamp_ns > 0:
+                    self._scan_latency.append(rx - msg.rx_stamp_ns)
+                if self._scan_count % SCAN_KEEP_EVERY == 0:
                     self._scans.append(msg)
 
     def _on_health(self, sample: zenoh.Sample) -> None:
@@ -199,6 +204,7 @@ class Collector:
             truth = sorted(self._truth, key=lambda m: m.header.stamp_ns)
             landmarks = list(self._landmarks)
             lm_rx = np.array(self._landmarks_rx, dtype=np.int64)
+            scan_lat = np.array(self._scan_latency, dtype=np.int64)
             scans = list(self._scans)
             statuses = list(self._statuses)
         order = np.argsort([p.header.stamp_ns for p in poses], kind="stable")
@@ -235,4 +241,4 @@ class Collector:
         seq = np.array([m.header.seq for m in truth], dtype=np.int64)
         lm_in = np.array([m.scan_rx_stamp_ns for m in landmarks], dtype=np.int64)
         lm_lat = np.where(lm_in > 0, lm_rx - lm_in, -1) if len(landmarks) else lm_rx
-        return RunData(track, tr, latency, landmarks, scans, statuses, seq, lm_lat)
+        return RunData(track, tr, latency, landmarks, scans, statuses, seq, lm_lat, scan_lat)

@@ -81,6 +81,7 @@ class DemoOptions:
     seed: int | None = None
     laser_rate_hz: float | None = None
     localizer_set: dict[str, Any] = field(default_factory=dict)
+    progress_period_s: float = PROGRESS_PERIOD_S
 
 
 @dataclass
@@ -187,6 +188,7 @@ class Demo:
                            scans=len(loc.data.landmarks))
         result.update(sc.to_json())
         result["latency_landmarks_ms"] = latency_percentiles_ms(loc.data.landmarks_latency_ns)
+        result["latency_scan_ms"] = latency_percentiles_ms(loc.data.scan_latency_ns)
         result["truth"] = "simulator (noise-free)" if o.dataset is None else "RTK GPS"
         if o.dataset is None:
             # the same run against the DGPS stream hw_sim published (1-2 cm noise)
@@ -223,9 +225,10 @@ class Demo:
             table += (f"; against the DGPS stream: peak {_cm(v['peak_pos_m'])}, "
                       f"RMS {_cm(v['rms_pos_m'])}, within 2 sigma {_pct(v['within_2sigma'])}, "
                       f"NEES {_num(v['nees_mean'])}")
-        lat = result["latency_landmarks_ms"]
-        table += (f"\nlatency scan -> landmarks (gateway + extractor): p50 {_num(lat['p50'])} ms, "
-                  f"p99 {_num(lat['p99'])} ms")
+        for key, what in (("latency_scan_ms", "telegram -> scan (gateway)"),
+                          ("latency_landmarks_ms", "telegram -> landmarks (+ extractor)")):
+            lat = result[key]
+            table += f"\nlatency {what}: p50 {_num(lat['p50'])} ms, p99 {_num(lat['p99'])} ms"
         result["table"] = table
         (self.out / "result.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
         return result
@@ -424,7 +427,8 @@ class Demo:
         Returns the CPU use of each process over the run, % of one core (processes
         that restarted meanwhile are left out).
         """
-        next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        period = self.opts.progress_period_s
+        next_progress = time.monotonic() + period if period > 0 else math.inf
         cpu0 = _cpu_sample(launchers)
         while True:
             self._check_stop()
@@ -433,7 +437,7 @@ class Demo:
                 return _cpu_pct(cpu0, _cpu_sample(launchers))
             now = time.monotonic()
             if now >= next_progress:
-                next_progress = now + PROGRESS_PERIOD_S
+                next_progress = now + period
                 self.say(progress_line(name, col))
             time.sleep(0.05)
 
