@@ -121,6 +121,7 @@ def stage2_script(spec: GuestSpec, vcan_name: str = VCAN_NAME) -> str:
     ``command.log``, writes the exit status to ``status`` and powers off with sysrq.
     """
     results = shlex.quote(str(spec.results_dir))
+    cwd = shlex.quote(str(spec.cwd))
     env = {
         "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
         "HOME": "/run/home",
@@ -152,10 +153,16 @@ mount -t proc proc /proc || finish 120
 mount -t sysfs sysfs /sys || finish 121
 mount -t tmpfs -o mode=0755 tmpfs /run || finish 122
 mkdir -p /run/results && mount --bind "$R" /run/results || finish 133
+W={cwd}
+mkdir -p /run/cwd && mount --bind "$W" /run/cwd || finish 136
 mount -t tmpfs -o mode=1777 tmpfs /tmp || finish 123
-# A tmpfs over /tmp hides a results folder under it: bind the share back in place.
+# A tmpfs over /tmp hides a results folder or a checkout under it (CI may clone into
+# /tmp): bind both back in place.
 if [ ! -e "$R/stage2.sh" ]; then
     mkdir -p "$R" && mount --bind /run/results "$R" || finish 134
+fi
+if [ ! -e "$W" ]; then
+    mkdir -p "$W" && mount --bind /run/cwd "$W" || finish 137
 fi
 mkdir -p /dev/pts /dev/shm /run/home
 mount -t devpts -o newinstance,ptmxmode=0666 devpts /dev/pts || finish 124
@@ -169,7 +176,7 @@ ip link add dev {vcan_name} type vcan || finish 129
 ip link set up {vcan_name} || finish 130
 ls /sys/class/net > "$R/{LINKS_FILE}"
 {exports}
-cd {shlex.quote(str(spec.cwd))} || finish 131
+cd "$W" || finish 131
 {{ {command} 2>&1; echo $? > /run/command.rc; }} | tee "$R/command.log"
 finish "$(cat /run/command.rc 2>/dev/null || echo 132)"
 """
