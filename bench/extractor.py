@@ -43,9 +43,9 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
 from protocol.paths import DATA_DIR  # noqa: E402
+from services.evaluation.acfr import load_run  # noqa: E402
 from services.extractor import NORMALISED_DEFAULTS, CssParams, extract  # noqa: E402
-from services.extractor.acfr import load_run  # noqa: E402
-from services.extractor.evaluate import run_repeatability  # noqa: E402
+from services.extractor.evaluate import posed_scans, run_repeatability  # noqa: E402
 from services.extractor.synth import car_park, lms_angles, raycast  # noqa: E402
 
 
@@ -84,7 +84,7 @@ def measure(repeats: int) -> dict[str, Any]:
                 extract(r, a, p)
         return 10 * len(scans)
 
-    run = load_run(DATA_DIR, 1)
+    run = posed_scans(load_run(DATA_DIR, 1))
 
     def real_batch() -> int:
         for k in range(run.t_s.size):
@@ -134,7 +134,7 @@ def sweep() -> None:
     """Repeatability of both sigma units over end margin x min sigma|kappa| (run 1)."""
     print("| unit | end margin | min sigma|kappa| | corner repeatability | re-observable | observations | all landmarks |")
     print("|---|---|---|---|---|---|---|")
-    run = load_run(DATA_DIR, 1)
+    run = posed_scans(load_run(DATA_DIR, 1))
     for em in (1.0, 2.0):
         for k in (0.3, 0.4):
             for name, p in (("arc_m", CssParams()), ("normalised", NORMALISED_DEFAULTS)):
@@ -142,7 +142,7 @@ def sweep() -> None:
                 rc = run_repeatability(run, q, kinds=("corner",))
                 ra = run_repeatability(run, q)
                 print(f"| {name} | {em} | {k} | {rc.value:.3f} | {rc.n_reobservable} | {rc.n_observations} | {ra.value:.3f} |")
-    run2 = load_run(DATA_DIR, 2)
+    run2 = posed_scans(load_run(DATA_DIR, 2))
     for name, p in (("arc_m", CssParams()), ("normalised", NORMALISED_DEFAULTS)):
         rc = run_repeatability(run2, p, kinds=("corner",))
         ra = run_repeatability(run2, p)

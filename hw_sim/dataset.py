@@ -13,7 +13,6 @@ Truth fields a log does not have (true pose, true speed) are NaN.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -22,46 +21,38 @@ from hw_sim.sensors import steer_from_counts, words_to_ranges
 from hw_sim.sim import Run
 from protocol.can import CanPacker
 from protocol.vehicle import load_profile
+from services.evaluation.acfr import AcfrDataError, clock_zero_ms, read_csv, read_npz, run_files
 
 _UTE_COLUMNS = ("time_ms", "counts_raw", "steer_raw", "speed_raw")
 _GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m")
-
-
-def _csv(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise DatasetError(f"missing dataset file {path}")
-    data: Any = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
-    names = data.dtype.names or ()
-    missing = [c for c in columns if c not in names]
-    if missing:
-        raise DatasetError(f"{path}: missing column(s) {', '.join(missing)}")
-    return {c: np.atleast_1d(np.asarray(data[c], dtype=np.float64)) for c in columns}
+_SURVEY_COLUMNS = ("x_east_m_median", "y_north_m_median")
 
 
 def load_dataset(folder: str | Path, run: int, profile: str = "acfr_ute") -> Run:
-    """Read run ``run`` of a dataset folder into a :class:`Run`.
+    """Read run ``run`` of a dataset folder into a :class:`Run` (files read by
+    :mod:`services.evaluation.acfr`, the one reader of the layout).
 
     Raises:
         DatasetError: a file or a column is missing, or the laser file is malformed.
     """
     root = Path(folder)
-    ute = _csv(root / f"run{run}_ute.csv", _UTE_COLUMNS)
-    gps = _csv(root / f"run{run}_gps.csv", _GPS_COLUMNS)
-    laser_path = root / f"run{run}_laser.npz"
-    if not laser_path.is_file():
-        raise DatasetError(f"missing dataset file {laser_path}")
-    with np.load(laser_path) as z:
-        if "t_ms" not in z or "raw" not in z:
-            raise DatasetError(f"{laser_path}: needs arrays t_ms and raw")
-        scan_t_ms = z["t_ms"].astype(np.int64)
-        words = z["raw"].astype(np.uint16)
+    files = run_files(root, run)
+    try:
+        ute = read_csv(files.ute, _UTE_COLUMNS)
+        gps = read_csv(files.gps, _GPS_COLUMNS)
+        z = read_npz(files.laser, ("t_ms", "raw"))
+    except AcfrDataError as exc:
+        raise DatasetError(str(exc)) from exc
+    laser_path = files.laser
+    scan_t_ms = z["t_ms"].astype(np.int64)
+    words = z["raw"].astype(np.uint16)
     if words.ndim != 2 or len(words) != len(scan_t_ms):
         raise DatasetError(f"{laser_path}: raw must be (K, N) with K = len(t_ms)")
     prof = load_profile(profile)
 
     ute_t_ms = ute["time_ms"].astype(np.int64)
     gps_t_ms = gps["time_ms"].astype(np.int64)
-    t0 = int(min(ute_t_ms[0], scan_t_ms[0], gps_t_ms[0]))
+    t0 = clock_zero_ms(ute_t_ms, scan_t_ms, gps_t_ms)
     counts = ute["counts_raw"].astype(np.int64)
     speed_raw = ute["speed_raw"].astype(np.int64)
     steer_raw = ute["steer_raw"].astype(np.int64)
@@ -83,7 +74,10 @@ def load_dataset(folder: str | Path, run: int, profile: str = "acfr_ute") -> Run
     survey = root / "survey_points.csv"
     poles = np.zeros((0, 2))
     if survey.is_file():
-        s = _csv(survey, ("x_east_m_median", "y_north_m_median"))
+        try:
+            s = read_csv(survey, _SURVEY_COLUMNS)
+        except AcfrDataError as exc:
+            raise DatasetError(str(exc)) from exc
         poles = np.column_stack([s["x_east_m_median"], s["y_north_m_median"]])
     return Run(
         name=f"{root.name}/run{run}",

@@ -9,10 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.evaluation.acfr import bearings, load_run, ranges_from_cm
+from services.evaluation.groundtruth import laser_slip_rad
 from services.extractor import NORMALISED_DEFAULTS, CssParams, extract
-from services.extractor.acfr import AcfrRun, bearings, load_run, ranges_from_cm
-from services.extractor.evaluate import landmarks_in_world, run_repeatability
-from services.extractor.groundtruth import laser_slip_rad
+from services.extractor.evaluate import (
+    PosedScans,
+    landmarks_in_world,
+    posed_scans,
+    run_repeatability,
+)
 
 #: Floors, below what the defaults reach on run 1 (measured: all landmarks 0.76,
 #: corners 0.92 arc-length sigma; see docs/extractor.md).
@@ -28,8 +33,8 @@ def data_dir_module() -> Path:
 
 
 @pytest.fixture(scope="module")
-def run1_module(data_dir_module: Path) -> AcfrRun:
-    return load_run(data_dir_module, 1)
+def run1_module(data_dir_module: Path) -> PosedScans:
+    return posed_scans(load_run(data_dir_module, 1))
 
 
 def test_acfr_decoding_masks_codes_and_vehicle_beams() -> None:
@@ -54,7 +59,7 @@ def test_laser_slip_matches_the_kinematics() -> None:
         assert math.atan2(yd, xd) == pytest.approx(phi + float(laser_slip_rad(steer)), abs=1e-12)
 
 
-def test_poles_project_onto_the_survey(run1_module: AcfrRun, data_dir_module: Path) -> None:
+def test_poles_project_onto_the_survey(run1_module: PosedScans, data_dir_module: Path) -> None:
     """Point landmarks near a surveyed pole land close to it: checks pose and heading."""
     survey = np.genfromtxt(data_dir_module / "survey_points.csv", delimiter=",", names=True)
     sp = np.column_stack((survey["x_east_m_median"], survey["y_north_m_median"]))
@@ -66,7 +71,7 @@ def test_poles_project_onto_the_survey(run1_module: AcfrRun, data_dir_module: Pa
     assert np.median(near) < 0.25
 
 
-def test_repeatability_floor_default(run1_module: AcfrRun) -> None:
+def test_repeatability_floor_default(run1_module: PosedScans) -> None:
     rep = run_repeatability(run1_module, CssParams())
     assert rep.n_reobservable > 1000
     assert rep.value >= FLOOR_ALL, rep
@@ -75,13 +80,13 @@ def test_repeatability_floor_default(run1_module: AcfrRun) -> None:
     assert corners.value >= FLOOR_CORNERS, corners
 
 
-def test_normalised_sigma_runs_on_real_data(run1_module: AcfrRun) -> None:
+def test_normalised_sigma_runs_on_real_data(run1_module: PosedScans) -> None:
     rep = run_repeatability(run1_module, NORMALISED_DEFAULTS, kinds=("corner",))
     assert rep.n_reobservable >= 30
     assert 0.5 <= rep.value <= 1.0
 
 
-def test_every_real_scan_extracts_without_error(run1_module: AcfrRun) -> None:
+def test_every_real_scan_extracts_without_error(run1_module: PosedScans) -> None:
     n_corners = 0
     for k in range(run1_module.t_s.size):
         res = extract(run1_module.ranges_m[k], run1_module.angles_rad, CssParams())

@@ -1,22 +1,112 @@
-"""Reader of a folder in the layout of ``data/acfr-carpark-2001`` (see its README).
+"""The one reader of a folder in the layout of ``data/acfr-carpark-2001`` (see its README).
+
+Every consumer of the ACFR runs reads the files through here: :func:`load_run` (the
+logged engineering values, for ``natnav eval``, the map builder and the extractor's
+real-data evaluation) and :mod:`hw_sim.dataset` (the raw values, replayed as sensor
+traffic) both use :func:`read_csv`, :func:`read_npz` and :func:`clock_zero_ms`.
 
 All stamps become int nanoseconds on the run's logger clock, relative to the
-earliest stamp of the run (laser, ute and GPS share one clock).
+earliest stamp of the run (laser, ute and GPS share one clock). This module imports
+only numpy, so hw_sim can use it at import time.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
 
 #: Range codes >= this are not ranges (README: 8183..8191, 8191 = no return).
 RANGE_CODE_MIN_CM = 8000
 #: Beams 0..6 see the vehicle itself (README): masked.
 SELF_BEAMS = 7
 NS_PER_MS = 1_000_000
+
+#: Columns and arrays :func:`load_run` needs.
+UTE_COLUMNS = ("time_ms", "speed_mps", "steer_rad")
+GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m")
+LASER_ARRAYS = ("t_ms", "range_cm", "intensity", "angle_rad")
+
+
+class AcfrDataError(ValueError):
+    """A dataset folder is missing a file, a column or an array."""
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """Paths of one run's files: ``runN_ute.csv``, ``runN_laser.npz``, ``runN_gps.csv``."""
+
+    ute: Path
+    laser: Path
+    gps: Path
+
+
+def run_files(data_dir: str | Path, number: int) -> RunFiles:
+    """Paths of run ``number`` in ``data_dir`` (not checked for existence)."""
+    root = Path(data_dir)
+    return RunFiles(root / f"run{number}_ute.csv", root / f"run{number}_laser.npz",
+                    root / f"run{number}_gps.csv")
+
+
+def read_csv(path: Path, columns: Sequence[str]) -> dict[str, FloatArray]:
+    """Columns of a CSV file with a header row, each a float64 array (K,).
+
+    Raises:
+        AcfrDataError: the file or one of ``columns`` is missing.
+    """
+    if not path.is_file():
+        raise AcfrDataError(f"missing dataset file {path}")
+    data: Any = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
+    names = data.dtype.names or ()
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise AcfrDataError(f"{path}: missing column(s) {', '.join(missing)}")
+    return {c: np.atleast_1d(np.asarray(data[c], dtype=np.float64)) for c in columns}
+
+
+def read_npz(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Arrays ``names`` of an ``.npz`` file, as stored (dtype and shape unchanged).
+
+    Raises:
+        AcfrDataError: the file or one of the arrays is missing.
+    """
+    if not path.is_file():
+        raise AcfrDataError(f"missing dataset file {path}")
+    with np.load(path) as z:
+        if any(n not in z for n in names):
+            listed = " and ".join(names) if len(names) < 3 else ", ".join(names)
+            raise AcfrDataError(f"{path}: needs arrays {listed}")
+        return {n: np.asarray(z[n]) for n in names}
+
+
+def clock_zero_ms(*stamps_ms: np.ndarray) -> int:
+    """The run's time zero (ms): the earliest first stamp of the given logs (one clock)."""
+    return int(min(int(s[0]) for s in stamps_ms))
+
+
+def ranges_from_cm(range_cm: npt.NDArray[np.integer] | FloatArray) -> FloatArray:
+    """Ranges (..., N) in metres, NaN for codes (>= 8000 cm) and the masked beams 0-6."""
+    cm = np.asarray(range_cm, dtype=np.float64)
+    r: FloatArray = np.where(cm >= RANGE_CODE_MIN_CM, np.nan, cm / 100.0)
+    r[..., :SELF_BEAMS] = np.nan
+    return r
+
+
+def bearings(n_beams: int = 361) -> FloatArray:
+    """Beam j at j*pi/360 - pi/2 (rad) in the laser frame (x forward, y left), (n_beams,).
+
+    Computed from the beam index; :func:`load_run` uses the file's ``angle_rad`` instead
+    (the two differ in the last bits).
+    """
+    out: FloatArray = np.arange(n_beams, dtype=np.float64) * (math.pi / 360.0) - math.pi / 2.0
+    return out
 
 
 @dataclass(frozen=True)
@@ -60,33 +150,28 @@ class AcfrRun:
     gps: GpsLog
 
 
-def _csv(path: Path) -> np.ndarray:
-    return np.genfromtxt(path, delimiter=",", names=True)
-
-
 def load_run(data_dir: Path, number: int) -> AcfrRun:
-    """Load ``runN_ute.csv``, ``runN_laser.npz`` and ``runN_gps.csv`` from ``data_dir``."""
-    ute = _csv(data_dir / f"run{number}_ute.csv")
-    gps = _csv(data_dir / f"run{number}_gps.csv")
-    with np.load(data_dir / f"run{number}_laser.npz") as z:
-        t_laser = np.asarray(z["t_ms"], dtype=np.int64)
-        range_cm = np.asarray(z["range_cm"], dtype=float)
-        intensity = np.asarray(z["intensity"], dtype=np.uint8)
-        angle = np.asarray(z["angle_rad"], dtype=float)
+    """Load ``runN_ute.csv``, ``runN_laser.npz`` and ``runN_gps.csv`` from ``data_dir``.
+
+    Raises:
+        AcfrDataError: a file, a column or an array is missing.
+    """
+    files = run_files(data_dir, number)
+    ute = read_csv(files.ute, UTE_COLUMNS)
+    gps = read_csv(files.gps, GPS_COLUMNS)
+    z = read_npz(files.laser, LASER_ARRAYS)
+    t_laser = np.asarray(z["t_ms"], dtype=np.int64)
+    intensity = np.asarray(z["intensity"], dtype=np.uint8)
+    angle = np.asarray(z["angle_rad"], dtype=float)
     t_ute = ute["time_ms"].astype(np.int64)
     t_gps = gps["time_ms"].astype(np.int64)
-    t0 = int(min(t_ute[0], t_gps[0], t_laser[0]))
-    range_m = np.where(range_cm >= RANGE_CODE_MIN_CM, np.nan, range_cm / 100.0)
-    range_m[:, :SELF_BEAMS] = np.nan
+    t0 = clock_zero_ms(t_ute, t_gps, t_laser)
     sigma = np.hypot(gps["sigma_lat_m"], gps["sigma_lon_m"]) / math.sqrt(2.0)
     return AcfrRun(
         number=number,
-        ute=UteLog(
-            (t_ute - t0) * NS_PER_MS,
-            np.asarray(ute["speed_mps"], dtype=float),
-            np.asarray(ute["steer_rad"], dtype=float),
-        ),
-        laser=LaserLog((t_laser - t0) * NS_PER_MS, range_m, intensity, angle - math.pi / 2.0),
+        ute=UteLog((t_ute - t0) * NS_PER_MS, ute["speed_mps"], ute["steer_rad"]),
+        laser=LaserLog((t_laser - t0) * NS_PER_MS, ranges_from_cm(z["range_cm"]), intensity,
+                       angle - math.pi / 2.0),
         gps=GpsLog(
             (t_gps - t0) * NS_PER_MS,
             np.stack([gps["x_east_m"], gps["y_north_m"]], axis=1).astype(float),

@@ -1,9 +1,26 @@
-"""Reference poses from RTK GPS: the paper's "EKF fusing DGPS, LVDT and encoder".
+"""Ground truth of the laser pose from RTK GPS, for scoring on the ACFR runs.
 
-The GPS antenna is at the laser, so a fix observes the state's position directly.
-The heading reference for scoring is the GPS track angle corrected for the laser
-point's side-slip (data README): ``phi = track - atan2(a tan g / L, 1 - b tan g / L)``
-(minus pi while reversing: the encoder speed is signed).
+The GPS antenna is at the laser, so a fix observes the state's position directly and the
+GPS track is the track of the laser point. That point does not move along the vehicle
+heading phi: with the ute kinematics of the data README (laser a ahead of the rear axle,
+b left of the centreline, wheelbase L, steer gamma, rear-axle speed vc),
+
+    x' = vc cos phi - (vc/L) tan(gamma) (a sin phi + b cos phi)
+    y' = vc sin phi + (vc/L) tan(gamma) (a cos phi - b sin phi).
+
+Rotating by -phi gives the velocity in the vehicle frame: forward vc (1 - b tan(gamma)/L),
+left vc a tan(gamma)/L. So the laser point moves along phi + beta with the side-slip
+beta = atan2(a tan(gamma)/L, 1 - b tan(gamma)/L) (:func:`laser_slip_rad`) when driving
+forward, and phi = track - beta (minus pi while reversing).
+
+Two references are built from that, for two scorers:
+
+- :func:`reference_poses` (``natnav eval``, the map builder): the paper's "EKF fusing DGPS,
+  LVDT and encoder", with :func:`track_heading` (central differences, validity mask,
+  reversing from the signed wheel speed) for its initial heading;
+- :func:`scan_poses` (the extractor's repeatability, :mod:`services.extractor.evaluate`):
+  the GPS track interpolated to the scan times, with :func:`heading_from_track`
+  (Savitzky-Golay velocity, forward motion, interpolated across stops).
 """
 
 from __future__ import annotations
@@ -11,14 +28,27 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
+from scipy.signal import savgol_filter
 
 from services.evaluation.acfr import AcfrRun
 from services.localizer.ekf import motion_jacobians, position_update, wrap_angle, wrap_angles
-from services.localizer.model import ProcessNoise, VehicleGeometry
+from services.localizer.model import ACFR_UTE, ProcessNoise, VehicleGeometry
+
+FloatArray = npt.NDArray[np.float64]
 
 NS_PER_S = 1e9
 #: Floor of the GPS position std used in the reference filter (m).
 GPS_STD_FLOOR_M = 0.02
+#: Below this GPS speed :func:`heading_from_track` does not use the track direction (m/s).
+SMOOTH_MIN_SPEED_MPS = 0.3
+
+
+def laser_slip_rad(steer_rad: npt.ArrayLike, geom: VehicleGeometry = ACFR_UTE) -> FloatArray:
+    """Side-slip beta (rad), same shape as ``steer_rad``: angle from the vehicle heading to
+    the laser point's velocity, forward motion (:meth:`VehicleGeometry.slip_angle_rad`)."""
+    slip = np.vectorize(geom.slip_angle_rad, otypes=[np.float64])
+    return np.asarray(slip(np.asarray(steer_rad, dtype=np.float64)), dtype=np.float64)
 
 
 def track_heading(
@@ -40,7 +70,7 @@ def track_heading(
     v = (xy[2:] - xy[:-2]) / (t[2:] - t[:-2])[:, None]
     speed = np.hypot(v[:, 0], v[:, 1])
     steer = np.interp(t[1:-1], run.ute.stamp_ns / NS_PER_S, run.ute.steer_rad)
-    slip = np.array([geom.slip_angle_rad(float(g)) for g in steer])
+    slip = laser_slip_rad(steer, geom)
     wheel = np.interp(t[1:-1], run.ute.stamp_ns / NS_PER_S, run.ute.speed_mps)
     reverse = np.where(wheel < 0.0, math.pi, 0.0)  # the track points backwards
     heading[1:-1] = wrap_angles(np.arctan2(v[:, 1], v[:, 0]) - slip - reverse)
@@ -119,3 +149,54 @@ def reference_poses(
     is_q = ev_k[order] == 2
     out[ev_i[order][is_q]] = xs[is_q]
     return out
+
+
+def heading_from_track(
+    t_s: FloatArray, x_m: FloatArray, y_m: FloatArray, steer_rad: FloatArray,
+    *, window: int = 7, geom: VehicleGeometry = ACFR_UTE,
+) -> FloatArray:
+    """Vehicle heading phi (K,) (rad, unwrapped) at the GPS fixes ``t_s`` (K,) s, with
+    ``x_m``, ``y_m`` (K,) the fixes and ``steer_rad`` (K,) the steer at each fix.
+
+    Velocity by a Savitzky-Golay derivative (quadratic, ``window`` fixes; the fixes are
+    at a near-constant rate), direction corrected for the side-slip
+    :func:`laser_slip_rad` (forward motion). Where the speed is below
+    ``SMOOTH_MIN_SPEED_MPS`` the heading is interpolated from the moving fixes around.
+    """
+    dt = float(np.median(np.diff(t_s)))
+    vx = savgol_filter(x_m, window, 2, deriv=1, delta=dt)
+    vy = savgol_filter(y_m, window, 2, deriv=1, delta=dt)
+    speed = np.hypot(vx, vy)
+    phi = np.arctan2(vy, vx) - laser_slip_rad(steer_rad, geom)
+    moving = speed >= SMOOTH_MIN_SPEED_MPS
+    if not moving.any():
+        return np.zeros_like(t_s)
+    ph = np.unwrap(phi[moving])
+    return np.asarray(np.interp(t_s, t_s[moving], ph))
+
+
+def pose_at(t_query_s: FloatArray, t_s: FloatArray, x_m: FloatArray, y_m: FloatArray, phi_rad: FloatArray) -> FloatArray:
+    """Laser pose (Q, 3) = [x_m, y_m, phi_rad] at ``t_query_s`` (Q,) by linear interpolation
+    of the samples at ``t_s`` (K,)."""
+    return np.column_stack(
+        (np.interp(t_query_s, t_s, x_m), np.interp(t_query_s, t_s, y_m), np.interp(t_query_s, t_s, phi_rad))
+    )
+
+
+def scan_poses(run: AcfrRun, geom: VehicleGeometry = ACFR_UTE) -> tuple[FloatArray, FloatArray]:
+    """GPS laser pose at every scan by interpolating the track (no filter).
+
+    Times are seconds from the first GPS fix; the steer is interpolated to the fixes.
+
+    Returns:
+        ``(t_s (K,), pose (K, 3))``: scan times (s) and poses [x_east_m, y_north_m, phi_rad]
+        with phi from :func:`heading_from_track`.
+    """
+    t0_ns = int(run.gps.stamp_ns[0])
+    tg = (run.gps.stamp_ns - t0_ns) / NS_PER_S
+    tu = (run.ute.stamp_ns - t0_ns) / NS_PER_S
+    steer = np.interp(tg, tu, run.ute.steer_rad)
+    x, y = run.gps.xy_m[:, 0].copy(), run.gps.xy_m[:, 1].copy()
+    phi = heading_from_track(tg, x, y, steer, geom=geom)
+    ts = np.asarray((run.laser.stamp_ns - t0_ns) / NS_PER_S, dtype=np.float64)
+    return ts, pose_at(ts, tg, x, y, phi)

@@ -1,16 +1,18 @@
 """Extractor over a whole recorded run, scored by repeatability (pure: takes the run
-already loaded, see :mod:`services.extractor.acfr`)."""
+already loaded by :func:`services.evaluation.acfr.load_run`, see :func:`posed_scans`)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from services.extractor.acfr import AcfrRun
+from services.evaluation.acfr import AcfrRun, bearings
+from services.evaluation.groundtruth import scan_poses
 from services.extractor.core import extract
-from services.extractor.groundtruth import relative_motion
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
 from services.extractor.repeatability import Repeatability, repeatability, to_world
@@ -18,8 +20,38 @@ from services.extractor.repeatability import Repeatability, repeatability, to_wo
 FloatArray = npt.NDArray[np.float64]
 
 
+@dataclass(frozen=True, slots=True)
+class PosedScans:
+    """A run's scans with a ground-truth pose: ``ranges_m`` (K, 361) with NaN for invalid,
+    ``angles_rad`` (361,) in the laser frame, ``t_s`` (K,) scan times from the first GPS
+    fix, ``pose`` (K, 3) the GPS laser pose [x_east_m, y_north_m, phi_rad] at each scan,
+    ``intensity`` (K, 361)."""
+
+    ranges_m: FloatArray
+    angles_rad: FloatArray
+    t_s: FloatArray
+    pose: FloatArray
+    intensity: npt.NDArray[np.uint8]
+
+
+def posed_scans(run: AcfrRun) -> PosedScans:
+    """The scans of a loaded run, posed by :func:`services.evaluation.groundtruth.scan_poses`
+    (the GPS track interpolated to the scans); bearings from :func:`bearings`."""
+    t_s, pose = scan_poses(run)
+    ranges = run.laser.range_m
+    return PosedScans(ranges, bearings(ranges.shape[1]), t_s, pose, run.laser.intensity)
+
+
+def relative_motion(pose_prev: FloatArray, pose_now: FloatArray) -> tuple[float, float, float]:
+    """(dx_m, dy_m, dphi_rad): the current laser pose (3,) expressed in the previous laser
+    frame (pose_prev (3,), [x_m, y_m, phi_rad])."""
+    dx, dy = pose_now[0] - pose_prev[0], pose_now[1] - pose_prev[1]
+    c, s = math.cos(pose_prev[2]), math.sin(pose_prev[2])
+    return (c * dx + s * dy, -s * dx + c * dy, float(pose_now[2] - pose_prev[2]))
+
+
 def landmarks_in_world(
-    run: AcfrRun,
+    run: PosedScans,
     params: CssParams,
     *,
     kinds: Sequence[str] = ("corner", "point"),
@@ -44,7 +76,7 @@ def landmarks_in_world(
 
 
 def run_repeatability(
-    run: AcfrRun, params: CssParams, *, kinds: Sequence[str] = ("corner", "point"), persistent: bool = True
+    run: PosedScans, params: CssParams, *, kinds: Sequence[str] = ("corner", "point"), persistent: bool = True
 ) -> Repeatability:
     """Repeatability (re-observed within 0.30 m on a pass >= 20 s later) of a run."""
     lw = landmarks_in_world(run, params, kinds=kinds, persistent=persistent)

@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from services.extractor.acfr import load_run
+from services.evaluation.acfr import AcfrDataError, load_run
 from services.extractor.core import extract
+from services.extractor.evaluate import posed_scans
 from services.extractor.params import NORMALISED_DEFAULTS, CssParams
 from services.extractor.types import ExtractionResult, SegmentScaleSpace
 
@@ -43,8 +44,8 @@ def cli(argv: list[str]) -> int:
 
     data = args.data if args.data is not None else DATA_DIR
     try:
-        run = load_run(data, args.run)
-    except OSError as exc:
+        run = posed_scans(load_run(data, args.run))
+    except (OSError, AcfrDataError) as exc:
         sys.stderr.write(f"css-plot: cannot read run {args.run} in {data}: {exc}\n")
         return 2
     if not 0 <= args.scan < run.t_s.size:
