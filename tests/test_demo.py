@@ -268,3 +268,23 @@ def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
     assert np.allclose(np.column_stack([ref.xy_m, ref.phi_rad]), want, atol=1e-9)
     filled = _dataset_truth_heading(DATA_DIR, 1, truth, np.arange(g))
     assert np.isfinite(filled.phi_rad).sum() > 0.3 * g  # headings where the ute moves
+
+
+def test_systemd_units_one_per_service_with_restart_policies() -> None:
+    import configparser
+
+    units = Path(__file__).resolve().parent.parent / "deploy" / "systemd"
+    for name in ("router", "gateway", "extractor", "localizer", "mapper"):
+        cp = configparser.ConfigParser(strict=True, interpolation=None)
+        cp.optionxform = str  # type: ignore[assignment, method-assign]
+        cp.read(units / f"natnav-{name}.service")
+        svc = cp["Service"]
+        assert svc["ExecStart"].startswith(f"/opt/natnav/.venv/bin/natnav {name} ")
+        assert svc["Restart"] == ("always" if name == "router" else "on-failure")
+        assert float(svc["RestartSec"]) > 0 and svc["KillSignal"] == "SIGINT"
+        assert cp["Install"]["WantedBy"] == "natnav.target"
+        if name != "router":
+            assert "natnav-router.service" in cp["Unit"]["Requires"]
+    target = (units / "natnav.target").read_text()
+    assert all(f"natnav-{n}.service" in target
+               for n in ("router", "gateway", "extractor", "localizer", "mapper"))
