@@ -288,3 +288,14 @@ def test_systemd_units_one_per_service_with_restart_policies() -> None:
     target = (units / "natnav.target").read_text()
     assert all(f"natnav-{n}.service" in target
                for n in ("router", "gateway", "extractor", "localizer", "mapper"))
+
+
+def test_service_sets_parse_per_service() -> None:
+    from services.demo.cli import _service_sets
+
+    assert _service_sets(["extractor.persist_k=1", "localizer.gate_probability=0.95",
+                          "gateway.can.bitrate=250000"]) == {
+        "extractor": {"persist_k": 1}, "localizer": {"gate_probability": 0.95},
+        "gateway": {"can.bitrate": 250000}}
+    with pytest.raises(ValueError, match="SERVICE.KEY=VALUE"):
+        _service_sets(["router.x=1"])

@@ -11,6 +11,9 @@ from typing import Any
 
 from services.demo.run import Demo, DemoInterrupted, DemoOptions
 
+#: Services whose config ``--set`` may override.
+SERVICES = ("gateway", "extractor", "mapper", "localizer")
+
 EPILOG = """\
 examples:
   natnav demo                                   the paper's trial, real time (about 2.5 min)
@@ -63,6 +66,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, metavar="PORT",
                    help="TCP port of the demo's router on 127.0.0.1 (default: a free one)")
     p.add_argument("--vehicle-id", default="ute1", metavar="ID")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="SVC.KEY=VALUE",
+                   help="config override for one service (gateway, extractor, mapper, "
+                        "localizer; TOML value), e.g. extractor.persist_k=1; repeatable")
     p.add_argument("--localizer-set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override for the localizer (TOML value); repeatable")
     p.add_argument("--no-figures", dest="figures", action="store_false",
@@ -70,6 +76,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (progress stays on stderr)")
     return p
+
+
+def _service_sets(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``SVC.KEY=VALUE`` items -> service -> {key: value}."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        target, sep, value = item.partition("=")
+        svc, dot, key = target.strip().partition(".")
+        if not sep or not dot or svc not in SERVICES or not key:
+            raise ValueError(f"--set expects SERVICE.KEY=VALUE with SERVICE one of "
+                             f"{', '.join(SERVICES)}, got {item!r}")
+        out.setdefault(svc, {}).update(_sets([f"{key}={value}"]))
+    return out
 
 
 def _sets(items: list[str]) -> dict[str, Any]:
@@ -96,7 +115,8 @@ def cli(argv: list[str]) -> int:
             scenario=args.scenario, dataset=args.dataset, map_run=args.map_run, run=args.run,
             out=args.out, clock=args.clock, can=args.can, port=args.port,
             map_path=args.map_path, duration_s=args.duration_s, vehicle_id=args.vehicle_id,
-            figures=args.figures, seed=args.seed, laser_rate_hz=args.laser_rate_hz, localizer_set=_sets(args.localizer_set))
+            figures=args.figures, seed=args.seed, laser_rate_hz=args.laser_rate_hz,
+            service_sets=_service_sets(args.sets), localizer_set=_sets(args.localizer_set))
     except ValueError as exc:
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 2

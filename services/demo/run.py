@@ -81,6 +81,7 @@ class DemoOptions:
     seed: int | None = None
     laser_rate_hz: float | None = None
     localizer_set: dict[str, Any] = field(default_factory=dict)
+    service_sets: dict[str, dict[str, Any]] = field(default_factory=dict)
     progress_period_s: float = PROGRESS_PERIOD_S
 
 
@@ -328,7 +329,7 @@ class Demo:
         sim_log = self.logs / f"{sim_name}.log"
         if sim_log.exists():
             sim_log.unlink()
-        extra = _localizer_extra(o)
+        extra = _service_extra(o)
         core_specs = [s for s in stack.stack_services(stack.StackOptions(
             stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose, extra=extra))
             if s.name != "gateway"]
@@ -376,8 +377,8 @@ class Demo:
         return PhaseResult(name, data, pids, restarts, summary, cpu)
 
     def _gateway_specs(self, devices: stack.SimDevices) -> list[ServiceSpec]:
-        return [s for s in stack.stack_services(stack.StackOptions(devices))
-                if s.name == "gateway"]
+        return [s for s in stack.stack_services(stack.StackOptions(
+            devices, extra=_service_extra(self.opts))) if s.name == "gateway"]
 
     def _launcher(self, specs: list[ServiceSpec], label: str) -> Launcher:
         la = stack.services_launcher(specs, label, self.endpoint, self.opts.vehicle_id,
@@ -486,8 +487,12 @@ def _cpu_pct(a: dict[str, tuple[int, float, float]],
     return out
 
 
-def _localizer_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:
-    return {"localizer": dict(o.localizer_set)} if o.localizer_set else {}
+def _service_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:
+    """service -> config overrides: ``--set`` items, then ``--localizer-set``."""
+    out = {name: dict(v) for name, v in o.service_sets.items()}
+    if o.localizer_set:
+        out.setdefault("localizer", {}).update(o.localizer_set)
+    return out
 
 
 def progress_line(name: str, col: Collector) -> str:
