@@ -59,7 +59,8 @@ class DemoProcess:
         self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", *self.argv],
                                      cwd=REPO, env=env, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)
-        threading.Thread(target=self._read, daemon=True).start()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
 
     def _read(self) -> None:
         assert self.proc.stderr is not None
@@ -88,14 +89,22 @@ class DemoProcess:
         with self._cond:
             return "\n".join(self.lines[-n:])
 
+    def wait(self, timeout_s: float) -> int:
+        """Wait for the demo to exit (stderr is read by the thread, to its end)."""
+        rc = self.proc.wait(timeout=timeout_s)
+        self._reader.join(timeout=10)
+        return rc
+
     def finish(self) -> dict[str, Any]:
-        """Wait for the demo to end; its JSON result."""
+        """Wait for the demo to end; its JSON result (one line on stdout, small)."""
         try:
-            out, _ = self.proc.communicate(timeout=DEMO_TIMEOUT_S)
+            self.wait(DEMO_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             self.proc.send_signal(signal.SIGINT)
-            self.proc.communicate(timeout=30)
+            self.wait(30)
             pytest.fail("natnav demo timed out:\n" + self.log_tail())
+        assert self.proc.stdout is not None
+        out = self.proc.stdout.read()
         assert self.proc.returncode == 0, f"natnav demo exited {self.proc.returncode}:\n" \
             + self.log_tail()
         result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
@@ -105,10 +114,13 @@ class DemoProcess:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
-                self.proc.communicate(timeout=30)
+                self.wait(30)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
-                self.proc.communicate()
+                self.proc.wait()
+        for f in (self.proc.stdout, self.proc.stderr):
+            if f is not None and not f.closed:
+                f.close()
 
 
 @dataclass
@@ -282,7 +294,7 @@ def test_ctrl_c_stops_every_child(demo_run: DemoRun, free_port: Callable[[], int
     try:
         demo.wait_line(r"phase localization: services alive", DEMO_TIMEOUT_S)
         demo.proc.send_signal(signal.SIGINT)
-        demo.proc.communicate(timeout=60)
+        demo.wait(60)
     finally:
         demo.kill()
     assert demo.proc.returncode == 130, demo.log_tail()
@@ -293,3 +305,23 @@ def test_ctrl_c_stops_every_child(demo_run: DemoRun, free_port: Callable[[], int
         assert not Path(f"/proc/{pid}").exists() or \
             Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z", pid
     assert "interrupted; every process stopped" in demo.log_tail()
+
+
+def test_simulation_profile_launches_every_service(demo_run: DemoRun,
+                                                   free_port: Callable[[], int]) -> None:
+    """``natnav launch simulation``: router, map service, localizer, extractor and gateway
+    come up as processes holding liveliness tokens (hw_sim needs vcan0, which this
+    test does not require: without it the gateway keeps retrying the bus)."""
+    from services.runtime.launch import Launcher, apply_sets
+    from services.runtime.profile import load_profile
+
+    profile = apply_sets(load_profile("simulation"),
+                         [f'mapper.map_path="{demo_run.out / "map.sqlite"}"'])
+    launcher = Launcher(profile, endpoint=f"tcp/127.0.0.1:{free_port()}")
+    try:
+        launcher.start()
+        assert launcher.wait_alive(["router", *SERVICES], timeout_s=60.0)
+        pids = {p.name: p.pid for p in launcher.processes if p.name != "sim"}
+        assert None not in pids.values() and len(set(pids.values())) == len(pids)
+    finally:
+        launcher.stop(timeout_s=3.0)
