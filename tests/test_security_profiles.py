@@ -49,3 +49,15 @@ def test_insecure_profile_says_so_and_uses_the_insecure_router() -> None:
     assert config_warnings(REPO / config) != []
     assert [s.name for s in profile.services] == [
         "router", "gateway", "extractor", "mapper", "localizer"]
+
+
+def test_default_vehicle_profile_runs_the_secure_router_first() -> None:
+    profile = load_profile(REPO / "deploy" / "profiles" / "vehicle.toml")
+    assert not profile.router  # no plain hub router added by the launcher
+    assert profile.services[0].name == "router"
+    router = profile.service("router")
+    config = router.argv[router.argv.index("--config") + 1]
+    assert config == "deploy/zenoh/secure/router.json5"
+    assert config_warnings(REPO / config) == []
+    assert {s.name for s in profile.services} == {
+        "router", "gateway", "extractor", "mapper", "localizer"}
