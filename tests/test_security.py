@@ -39,6 +39,8 @@ def _config(path: Path, overrides: dict[str, Any]) -> zenoh.Config:
     cfg = zenoh.Config.from_file(str(path))
     for key, value in overrides.items():
         cfg.insert_json5(key, json.dumps(value))
+    # Whatever the file says, tests never scout (as open_session guarantees).
+    cfg.insert_json5("scouting/multicast/enabled", "false")
     return cfg
 
 
