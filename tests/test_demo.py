@@ -234,7 +234,10 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
     for svc in ("extractor", "localizer", "mapper"):
         known[svc] = set(importlib.import_module(f"services.{svc}.node").defaults())
     profile = load_profile(name)
-    assert profile.router and profile.zenoh_config == "client"
+    # Every stack has a router hub: added by the launcher, or (vehicle: the secure
+    # router) declared as the first service.
+    assert profile.router or profile.services[0].name == "router"
+    assert profile.zenoh_config == "client"
     names = {s.name for s in profile.services}
     assert {"gateway", "extractor", "mapper", "localizer"} <= names
     for spec in profile.services:
