@@ -191,7 +191,10 @@ def test_natnav_hil_runs_the_suite_on_real_vcan_in_the_guest(
     assert out["ok"] is True
     ledger = json.loads((tmp_path / "frames.json").read_text())
     assert {e["test"] for e in ledger["entries"]} == {
-        "nominal", "bad_frames", "unknown_ids", "link_down_up", "burst",
+        "nominal", "bad_frames", "unknown_ids", "link_down_up", "burst", "trial",
     }  # fmt: skip
+    trial = out["trial"]["socketcan"]
+    assert trial["peak_pos_m"] == out["trial_peak_pos_m"] < 0.25
+    assert trial["peak_heading_deg"] == out["trial_peak_heading_deg"] < 2.0
     links = (tmp_path / "links.txt").read_text().split()
     assert sorted(links) == ["lo", "vcan0"], f"guest network interfaces: {links}"

@@ -17,7 +17,7 @@ import sys
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,8 @@ class SuiteReport:
         boot_s: guest boot time to stage 2, seconds (None natively).
         results_dir: folder with the reports and, in the guest, the console log.
         burst_rate_hz: achieved send rate of the burst test per transport, frames/s.
+        trial: pose errors of the shortened trial per transport (``peak_pos_m``,
+            ``rms_pos_m``, ``peak_heading_deg``, ``rms_heading_deg``, ...).
     """
 
     transport: str
@@ -83,6 +85,7 @@ class SuiteReport:
     boot_s: float | None
     results_dir: Path
     burst_rate_hz: dict[str, float]
+    trial: dict[str, dict[str, float]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -115,8 +118,19 @@ class SuiteReport:
             "wall_s": round(self.wall_s, 2),
             "boot_s": None if self.boot_s is None else round(self.boot_s, 2),
             "burst_rate_hz": {k: round(v, 1) for k, v in self.burst_rate_hz.items()},
+            **_trial_keys(self.trial.get(self.transport, {})),
+            "trial": self.trial,
             "results_dir": str(self.results_dir),
         }
+
+
+#: Trial figures ``natnav hil --json`` prints at the top level (for the main transport).
+TRIAL_KEYS = ("peak_pos_m", "rms_pos_m", "peak_heading_deg", "rms_heading_deg")
+
+
+def _trial_keys(trial: dict[str, float]) -> dict[str, float | None]:
+    """``trial_peak_pos_m`` etc. of one transport's trial (None when it did not run)."""
+    return {f"trial_{k}": trial.get(k) for k in TRIAL_KEYS}
 
 
 def parse_junit(text: str) -> SuiteCounts:
@@ -169,6 +183,7 @@ def summarise(
         boot_s=boot_s,
         results_dir=results_dir,
         burst_rate_hz=bursts,
+        trial={str(k): dict(v) for k, v in (ledger.get("trial") or {}).items()},
     )
 
 

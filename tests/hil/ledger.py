@@ -23,7 +23,9 @@ LEDGER_ENV = "NATNAV_HIL_FRAMES"
 class LedgerEntry:
     """Counts of one test on one transport; ``rate_hz`` is the achieved send rate and
     ``steer_one_sample_old`` the odometry messages paired with the previous sample's
-    steering (the gateway's pairing window was exceeded)."""
+    steering (the gateway's pairing window was exceeded); ``trial`` the pose errors of
+    the shortened trial (``peak_pos_m``, ``rms_pos_m``, ``peak_heading_deg``,
+    ``rms_heading_deg``, ...; only on the ``trial`` entry)."""
 
     test: str
     transport: str
@@ -33,6 +35,7 @@ class LedgerEntry:
     bad_frames_rejected: int = 0
     rate_hz: float | None = None
     steer_one_sample_old: int = 0
+    trial: dict[str, float] | None = None
 
 
 @dataclass
@@ -48,7 +51,8 @@ class Ledger:
             self.entries.append(entry)
 
     def summary(self) -> dict[str, Any]:
-        """Return totals (``frames_sent``, ``frames_decoded``, ``transports``) and entries."""
+        """Return totals (``frames_sent``, ``frames_decoded``, ``transports``), the trial's
+        pose errors per transport (``trial``) and the entries."""
         with self._lock:
             entries = list(self.entries)
         return {
@@ -58,6 +62,7 @@ class Ledger:
             "bad_frames_sent": sum(e.bad_frames_sent for e in entries),
             "bad_frames_rejected": sum(e.bad_frames_rejected for e in entries),
             "steer_one_sample_old": sum(e.steer_one_sample_old for e in entries),
+            "trial": {e.transport: dict(e.trial) for e in entries if e.trial is not None},
             "entries": [asdict(e) for e in entries],
         }
 
