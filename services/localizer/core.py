@@ -24,7 +24,7 @@ from collections import deque
 from collections.abc import Callable
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi-square quantile; scipy.stats costs ~1 s to import
 
 from services.localizer.ekf import gate_threshold, motion_jacobians, wrap_angle, wrap_angles
 from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
@@ -53,8 +53,8 @@ MapProvider = Callable[[np.ndarray], MapView]
 @functools.lru_cache(maxsize=4096)
 def _nis_mean_bounds(n: int, probability: float) -> tuple[float, float]:
     """Two-sided ``probability`` bounds of the mean of ``n`` chi-square(2) values."""
-    lo = float(chi2.ppf((1.0 - probability) / 2.0, 2 * n)) / n
-    hi = float(chi2.ppf(1.0 - (1.0 - probability) / 2.0, 2 * n)) / n
+    lo = float(chdtri(2 * n, 1.0 - (1.0 - probability) / 2.0)) / n
+    hi = float(chdtri(2 * n, (1.0 - probability) / 2.0)) / n
     return lo, hi
 
 

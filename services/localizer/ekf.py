@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi-square quantile; scipy.stats costs ~1 s to import
 
 from services.localizer.model import OBS_DIM, PHI_RAD, STATE_DIM, VehicleGeometry
 
@@ -34,7 +34,7 @@ def gate_threshold(probability: float, dof: int = OBS_DIM) -> float:
     """Chi-square NIS gate for ``dof`` degrees of freedom at ``probability`` (0..1)."""
     if not 0.0 < probability < 1.0:
         raise ValueError(f"gate probability must be in (0, 1), got {probability}")
-    return float(chi2.ppf(probability, dof))
+    return float(chdtri(dof, 1.0 - probability))
 
 
 def motion_jacobians(
