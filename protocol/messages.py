@@ -478,7 +478,9 @@ class Pose(Message):
         status: one of :data:`POSE_STATUSES`.
         updated: True when published right after a landmark update, False after a
             prediction.
-        nis: normalised innovation squared of the last update, NaN if none.
+        nis: normalised innovation squared of the last update: the MEAN over its
+            ``matched`` landmarks of each one's 2-dof NIS (so 2 when consistent),
+            NaN if none.
         matched, rejected: landmarks matched / rejected in the last update.
         input_rx_stamp_ns: gateway receive time of the input behind this pose, ns.
     """

@@ -56,7 +56,7 @@ def test_constant_offset_gives_known_metrics() -> None:
     assert v["rms_heading_deg"] == pytest.approx(math.degrees(0.01))
     assert v["mean_nees_pos"] == pytest.approx(1.0 + 9.0)
     assert v["mean_nees_pose"] == pytest.approx(1.0 + 9.0 + 0.25)
-    assert v["mean_nis_per_dof"] == pytest.approx(1.0)  # NIS 4 over 2 landmarks x 2 dof
+    assert v["mean_nis_per_dof"] == pytest.approx(2.0)  # mean NIS 4 per 2-dof landmark
     assert v["tracking_s"] == pytest.approx(9.9) and v["lost_s"] == 0.0
     table = format_table(m)
     assert "| rms_pos_m | 0.3162 | m |" in table and "| poses | 100 |  |" in table

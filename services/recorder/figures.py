@@ -141,10 +141,11 @@ def innovations_figure(track: Track, innov: Innovations | None = None,
     t = (track.stamp_ns.astype(np.float64) - t0) / 1e9
     ax, bx = axes[2], axes[3]
     if upd.any():
-        dof = 2 * track.matched[upd]
-        ax.plot(t[upd], track.nis[upd], ".", ms=3, c="k", label="NIS")
-        ax.plot(t[upd], chi2.ppf(NIS_BOUND_P, dof), "-", lw=0.8, c="tab:red",
-                label=f"chi2 {NIS_BOUND_P:.0%} bound (2 dof / landmark)")
+        # Pose.nis is the mean of `matched` 2-dof NIS values: chi2(2m) / m.
+        m = track.matched[upd]
+        ax.plot(t[upd], track.nis[upd], ".", ms=3, c="k", label="NIS (mean per landmark)")
+        ax.plot(t[upd], chi2.ppf(NIS_BOUND_P, 2 * m) / m, "-", lw=0.8, c="tab:red",
+                label=f"chi2 {NIS_BOUND_P:.0%} bound of the mean (2 dof / landmark)")
         ax.set_yscale("log")
         bx.plot(t[upd], track.matched[upd], ".", ms=3, c="tab:blue")
     ax.set_ylabel("NIS")

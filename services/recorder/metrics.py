@@ -279,13 +279,14 @@ def summarize(track: Track, errors: Errors, innov: Innovations | None = None) ->
     put("nees_pos_band_hi", hi)
     n_pose = int(np.isfinite(errors.nees_pose).sum())
     put("mean_nees_pose", float(np.nanmean(errors.nees_pose)) if n_pose else float("nan"))
-    # NIS per degree of freedom: each matched landmark is a 2-D (range, bearing) measurement.
+    # NIS per degree of freedom: Pose.nis is the mean over the matched landmarks of each
+    # one's 2-dof (range, bearing) NIS, weighted here by the landmarks behind it.
     upd = track.updated & np.isfinite(track.nis) & (track.matched > 0) if len(track) else \
         np.zeros(0, bool)
-    dof = 2.0 * track.matched[upd]
+    matched = track.matched[upd].astype(np.float64)
     put("updates", int(upd.sum()))
-    put("mean_nis_per_dof", float(np.sum(track.nis[upd]) / np.sum(dof)) if upd.any()
-        else float("nan"))
+    put("mean_nis_per_dof", float(np.sum(track.nis[upd] * matched) / (2.0 * np.sum(matched)))
+        if upd.any() else float("nan"))
     put("matched_per_update", float(track.matched[upd].mean()) if upd.any() else float("nan"))
     if len(track) > 1:
         dt = np.diff(track.stamp_ns.astype(np.float64), append=float(track.stamp_ns[-1])) / 1e9
