@@ -25,6 +25,7 @@ from services.localizer.ekf import wrap_angle
 from services.localizer.mapview import MapView
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
+from tests.run_replay import replay_run
 
 RUNS = 50
 DURATION_S = 20.0
@@ -132,8 +133,6 @@ def test_monte_carlo_on_full_hw_sim_runs() -> None:
     import dataclasses
 
     from hw_sim.sim import simulate
-    from services.extractor.core import extract
-    from services.extractor.params import CssParams
 
     sc0 = load_scenario()
     lms = np.vstack([sc0.world.corners_xy(), sc0.world.point_landmarks_xy()])
@@ -148,18 +147,8 @@ def test_monte_carlo_on_full_hw_sim_runs() -> None:
                               initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
                               initial_cov=P0_DIAG, reorder_window_s=0.0)
         loc = Localizer(cfg, map_view=view)
-        odom_ns = np.round(run.odom_t_s * 1e9).astype(np.int64)
-        events = sorted([(int(t), 0, k) for k, t in enumerate(odom_ns)]
-                        + [(int(t), 1, k) for k, t in enumerate(run.scan_t_ns)])
         nees = []
-        for t, kind, k in events:
-            if kind == 0:
-                loc.handle(t, "odometry", OdometryInput(t, float(run.odom_wheel_speed_mps[k]),
-                                                        float(run.odom_steer_rad[k])))
-                continue
-            pts = extract(run.ranges_m[k].astype(float), run.angles_rad, CssParams()).points
-            e = loc.handle(t, "landmarks", LandmarksInput(
-                t, np.array([p.range_m for p in pts]), np.array([p.bearing_rad for p in pts])))[-1]
+        for k, e in replay_run(loc, run):
             err = e.pose - run.scan_pose[k]
             err[2] = wrap_angle(float(err[2]))
             nees.append(float(err @ np.linalg.solve(e.cov, err)))

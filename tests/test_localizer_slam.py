@@ -10,14 +10,13 @@ import pytest
 
 from hw_sim.scenario import SCENARIOS_DIR, load_scenario
 from hw_sim.sim import Run, simulate
-from services.extractor.core import extract
-from services.extractor.params import CssParams
-from services.localizer.core import LandmarksInput, Localizer, LocalizerConfig, OdometryInput
+from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.ekf import gate_threshold, observe, update
 from services.localizer.filters import MatchParams
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter, SlamParams
+from tests.run_replay import replay_run
 
 R2 = np.diag([0.05**2, math.radians(0.5) ** 2])
 
@@ -134,18 +133,8 @@ def run_localizer(run: Run, slam: bool) -> np.ndarray:
                           reorder_window_s=0.0)
     backend = SlamFilter(np.array(x0), np.diag(cfg.initial_cov)) if slam else None
     loc = Localizer(cfg, map_view=MapView.empty(), backend=backend)
-    odom_ns = np.round(run.odom_t_s * 1e9).astype(np.int64)
-    events = sorted([(int(t), 0, k) for k, t in enumerate(odom_ns)]
-                    + [(int(t), 1, k) for k, t in enumerate(run.scan_t_ns)])
     errs = []
-    for t, kind, k in events:
-        if kind == 0:
-            loc.handle(t, "odometry", OdometryInput(t, float(run.odom_wheel_speed_mps[k]),
-                                                    float(run.odom_steer_rad[k])))
-            continue
-        pts = extract(run.ranges_m[k].astype(float), run.angles_rad, CssParams()).points
-        e = loc.handle(t, "landmarks", LandmarksInput(
-            t, np.array([p.range_m for p in pts]), np.array([p.bearing_rad for p in pts])))[-1]
+    for k, e in replay_run(loc, run):
         errs.append(float(np.hypot(*(e.pose[:2] - run.scan_pose[k][:2]))))
     if slam:
         assert isinstance(loc.filter, SlamFilter)
