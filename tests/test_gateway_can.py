@@ -238,7 +238,10 @@ def test_random_frames_never_raise(frames) -> None:
     # Interleave good frames so that odometry is also produced from mixed streams.
     for k, (arb_id, data, hw, rx) in enumerate(frames):
         r = ingest.feed(arb_id, data, hw, rx)
-        assert sum(r.drops.values()) + len(r.messages) <= 2  # a waiting sample + this one
+        # At most one drop reason per frame (a counter skip counts every lost frame under
+        # one reason) and at most two odometry samples: a waiting one + this one.
+        assert len(r.drops) <= 1
+        assert len(r.messages) <= 2
         if k % 3 == 0:
             ingest.feed(*packer.encode_steering(k % 4096), hw, rx)
             for o in ingest.feed(*packer.encode_wheel_encoder(k, k), hw, rx).messages:
