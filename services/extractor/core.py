@@ -14,6 +14,7 @@ import numpy.typing as npt
 
 from services.extractor import css
 from services.extractor.params import CssParams
+from services.extractor.poles import circle_centre
 from services.extractor.refine import (
     SMALL_BATCH,
     covariance_one,
@@ -32,6 +33,7 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 DEFAULT_PARAMS = CssParams()
+_SQRT12 = math.sqrt(12.0)
 
 
 def extract(
@@ -67,7 +69,7 @@ def extract(
     if params.small_objects:
         cand = np.flatnonzero(small)
         if cand.size:
-            points += _small_points(r, segs, cand.tolist(), ext[cand].tolist(), params)
+            points += _small_points(r, a, segs, cand.tolist(), params)
     return ExtractionResult(points, nseg, spaces)
 
 
@@ -80,42 +82,47 @@ def _extent(segs: Segments) -> FloatArray:
 
 
 def _small_points(
-    ranges_m: FloatArray, segs: Segments, idx: list[int], ext: list[float], params: CssParams
+    ranges_m: FloatArray,
+    angles_rad: FloatArray,
+    segs: Segments,
+    idx: list[int],
+    params: CssParams,
 ) -> list[DominantPoint]:
-    """Point landmarks at the centre of the small segments ``idx`` (bounding-box
-    diagonals ``ext``, m) that are isolated: both neighbour beams invalid or farther than
-    the segment's nearest point (not at the edge of the scan). Poles, trunks.
-
-    The centre is the centroid moved away from the sensor by pi/4 of the visible
-    radius (the centroid of the visible half of a circle of radius R, sampled evenly
-    across its apparent width, lies pi R / 4 in front of the centre). A few segments
-    per scan: plain Python.
+    """Point landmarks at the centre of the small segments ``idx`` that are isolated:
+    both neighbour beams invalid or farther than the segment's nearest point (not at
+    the edge of the scan). Poles, trunks: the centre of the circle through the hits by
+    :func:`services.extractor.poles.circle_centre` (unbiased over the beam phase; see
+    its docstring). Covariance: the polar range/bearing noise plus an isotropic
+    (D Delta / sqrt(12))^2, the spread of a uniform error over one beam spacing Delta
+    at the centre range D. A few segments per scan: plain Python.
     """
     out = []
     n = ranges_m.size
     lo_ok, hi_ok = params.min_range_m, params.max_range_m
-    for sid, e in zip(idx, ext, strict=True):
+    for sid in idx:
         st, en = int(segs.starts[sid]), int(segs.ends[sid])
         near = float(segs.range_m[st:en].min())
-        free = True
-        for beam in (int(segs.beam[st]) - 1, int(segs.beam[en - 1]) + 1):
-            if not 0 <= beam < n:
-                free = False
-                break
+        b0, b1 = int(segs.beam[st]), int(segs.beam[en - 1])
+        free = b0 >= 1 and b1 + 1 < n
+        for beam in (b0 - 1, b1 + 1) if free else ():
             rb = float(ranges_m[beam])
             if lo_ok <= rb < hi_ok and rb > 0.0 and rb <= near:
                 free = False
                 break
         if not free:
             continue
-        xs, ys = segs.x_m[st:en].tolist(), segs.y_m[st:en].tolist()
-        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
-        rr = math.hypot(mx, my)
-        push = 1.0 + (0.125 * math.pi) * e / rr
-        cx, cy = mx * push, my * push
-        rng, brg = math.hypot(cx, cy), math.atan2(cy, cx)
-        cov = covariance_one(rng, brg, 0.25 * e, params)
-        out.append(DominantPoint(cx, cy, rng, brg, cov, math.nan, 0.0, sid, "point", 0.5))
+        th = angles_rad[b0 - 1 : b1 + 2].tolist()
+        if th[-1] < th[0]:
+            th.reverse()
+            rr, bb = segs.range_m[st:en][::-1].tolist(), segs.bearing_rad[st:en][::-1].tolist()
+        else:
+            rr, bb = segs.range_m[st:en].tolist(), segs.bearing_rad[st:en].tolist()
+        spacing = 0.5 * (th[1] - th[0] + th[-1] - th[-2])
+        rng, brg, _radius = circle_centre(rr, bb, spacing)
+        cov = covariance_one(rng, brg, rng * spacing / _SQRT12, params)
+        out.append(
+            DominantPoint(rng * math.cos(brg), rng * math.sin(brg), rng, brg, cov, math.nan, 0.0, sid, "point", 0.5)
+        )
     return out
 
 

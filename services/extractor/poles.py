@@ -1,0 +1,56 @@
+"""Centre of a pole or trunk (a circle of unknown radius) from the beams that hit it.
+
+The bias model (docs/extractor.md, "Poles and trunks"). A circle of radius R whose
+centre lies at range D, bearing psi from the laser subtends the half-angle alpha with
+sin(alpha) = R / D. A beam at bearing theta, phi = theta - psi, |phi| <= alpha, hits it
+at range
+
+    r(phi) = D cos(phi) - sqrt(R^2 - D^2 sin^2(phi)).
+
+The hit points are the FRONT of the circle, so their centroid lies in front of the
+centre: for n -> inf evenly spaced beams by pi R / 4, but a far pole shows 2-3 beams,
+and then the centroid is only sqrt(R^2 - y^2) in front (y the beams' lateral offset),
+and the bounding box of the points says little about R. Pushing the centroid back by a
+share of the bounding box (the old rule) put poles 4-9 cm short of their centre at
+10-30 m. Instead, with beams theta_1 < ... < theta_n on the circle and spacing Delta to
+the first missing beam on either side:
+
+- psi_hat = (theta_1 + theta_n) / 2. The circle's edges lie uniformly at random between
+  grid beams, so by symmetry the midpoint of the first and last hit is unbiased.
+- alpha_hat = (theta_n - theta_1 + Delta) / 2 = n Delta / 2 for even spacing: the number
+  of beams an interval of width 2 alpha catches has mean 2 alpha / Delta over the beam
+  phase, so alpha_hat is unbiased (to first order; each instance is within Delta / 2).
+- every hit i gives the centre range D from r_i and phi_i = theta_i - psi_hat by
+  eliminating R = D sin(alpha) from the circle equation:
+  D^2 cos^2(alpha) - 2 D r_i cos(phi_i) + r_i^2 = 0, so
+  D_i = r_i (cos(phi_i) + sqrt(cos^2(phi_i) - cos^2(alpha))) / cos^2(alpha)
+  (the far root; the square root is clipped at 0 when |phi_i| > alpha_hat).
+  D_hat is the mean of the D_i, R_hat = D_hat sin(alpha_hat).
+
+The estimate is unbiased over the beam phase to within a few millimetres for R 0.03-0.40
+m at 2-30 m (tests/test_extractor_known.py prints the table); a single scan is off by up
+to about D Delta / 2 laterally (the beam spacing), which no estimator from those beams
+can remove. Pure Python: a scan has a few poles.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def circle_centre(
+    ranges_m: list[float], bearings_rad: list[float], spacing_rad: float
+) -> tuple[float, float, float]:
+    """(range_m, bearing_rad, radius_m) of the centre of a circle hit by consecutive
+    beams at ``bearings_rad`` (increasing) with ``ranges_m`` (same length >= 1);
+    ``spacing_rad`` is the beam spacing at the circle's edges (> 0)."""
+    psi = 0.5 * (bearings_rad[0] + bearings_rad[-1])
+    alpha = 0.5 * (bearings_rad[-1] - bearings_rad[0] + spacing_rad)
+    ca = math.cos(alpha)
+    ca2 = ca * ca
+    total = 0.0
+    for r, th in zip(ranges_m, bearings_rad, strict=True):
+        cp = math.cos(th - psi)
+        total += r * (cp + math.sqrt(max(cp * cp - ca2, 0.0))) / ca2
+    d = total / len(ranges_m)
+    return d, psi, d * math.sin(alpha)
