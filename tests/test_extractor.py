@@ -197,28 +197,48 @@ def test_number_of_extrema_never_grows_with_sigma(world: World) -> None:
         assert all(counts[j + 1] <= counts[j] for j in range(len(counts) - 1)), counts
 
 
-@pytest.mark.parametrize("params", [P, NORMALISED_DEFAULTS, P.with_(identify="sigma_max")])
-def test_fast_core_matches_the_oracle(params: CssParams) -> None:
+#: (params, scans) compared with the oracle: it is slow (closed-form convolutions on a
+#: 1 cm grid), the normalised unit most (sigma spans whole segments).
+ORACLE_CASES = [(P, 12), (NORMALISED_DEFAULTS, 5), (P.with_(identify="sigma_max"), 6)]
+
+
+@pytest.mark.parametrize(("params", "n_scans"), ORACLE_CASES)
+def test_core_agrees_with_the_independent_oracle(params: CssParams, n_scans: int) -> None:
+    """The core (sampled kernels on a 7.5 cm resampling, sub-sample peaks) against
+    tests/css_oracle.py (the paper's text: exact convolutions of the scan polyline on a
+    1 cm grid), corner refinement off. Measured on these scans (car parks, 1 cm noise),
+    the three cases: 0-3 points of 42-51 without a partner within 5 cm either way;
+    position differences median 0.3-0.5 cm, p90 0.7-1.0 cm; |kappa| at sigma_min
+    median relative difference 2-4.4 % (the resampled polyline cuts a corner by up to
+    half a step); identification scales differ for <= 2 points. Bounds: 2x those."""
     params = params.with_(refine_corners=False)
     rng = np.random.default_rng(11)
     a = lms_angles(0.5)
-    compared = 0
-    for seed in range(12):
+    dpos, dkap = [], []
+    n_fast = n_ref = lonely = same_sigma = 0
+    for seed in range(n_scans):
         pose = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.3, 0.3))
         r = raycast(car_park(seed=seed), pose, a, range_noise_m=0.01, rng=rng)
         fast = [q for q in extract(r, a, params).points if q.kind == "corner"]
         ref = extract_oracle(r, a, params)
-        assert len(fast) == len(ref)
-        fs = sorted(fast, key=lambda q: (q.segment_id, q.s))
-        rs = sorted(ref, key=lambda q: (q["segment"], q["s"]))
-        for f, o in zip(fs, rs, strict=True):
-            assert f.segment_id == o["segment"]
-            assert f.s == pytest.approx(o["s"], abs=1e-9)
-            assert f.sigma_identified == pytest.approx(o["sigma"])
-            assert f.kappa_abs == pytest.approx(o["kappa"], rel=1e-9)
-            assert math.hypot(f.x_m - o["x_m"], f.y_m - o["y_m"]) < 1e-9
-        compared += len(fast)
-    assert compared >= 10
+        n_fast += len(fast)
+        n_ref += len(ref)
+        for f in fast:
+            d, o = min(((math.hypot(f.x_m - o["x_m"], f.y_m - o["y_m"]), o) for o in ref),
+                       key=lambda z: z[0], default=(math.inf, None))
+            if o is None or d > 0.05:
+                lonely += 1
+                continue
+            dpos.append(d)
+            dkap.append(abs(f.kappa_abs / o["kappa"] - 1.0))
+            same_sigma += f.sigma_identified == pytest.approx(o["sigma"])
+        lonely += sum(min((math.hypot(f.x_m - o["x_m"], f.y_m - o["y_m"]) for f in fast), default=math.inf) > 0.05
+                      for o in ref)
+    assert n_fast >= 3 * n_scans and n_ref >= 3 * n_scans
+    assert lonely <= max(2, round(0.12 * n_ref)), (lonely, n_fast, n_ref)
+    assert np.median(dpos) <= 0.010 and np.percentile(dpos, 90) <= 0.020, (np.median(dpos), np.percentile(dpos, 90))
+    assert np.median(dkap) <= 0.09, np.median(dkap)
+    assert same_sigma >= len(dpos) - 4, (same_sigma, len(dpos))
 
 
 # --- bad input -------------------------------------------------------------------

@@ -97,7 +97,7 @@ def corner_trials(turn_deg: float, convex: bool, noise_m: float, n: int, seed: i
     """Nearest-corner error (m; inf when none) of n scans at 3-27 m."""
     rng = np.random.default_rng(seed)
     world = corner_world(turn_deg, convex)
-    errs = []
+    errs: list[float] = []
     while len(errs) < n:
         pose = corner_pose(world, rng, rng.uniform(3.0, 27.0))
         if pose is None:
