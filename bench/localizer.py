@@ -31,10 +31,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from protocol.vehicle import default_geometry  # noqa: E402
 from services.localizer.ekf import gate_threshold, observe  # noqa: E402
 from services.localizer.filters import MapFilter, MatchParams  # noqa: E402
 from services.localizer.mapview import MapIndex, MapView  # noqa: E402
-from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise  # noqa: E402
+from services.localizer.model import ObservationNoise, ProcessNoise  # noqa: E402
 from services.localizer.slam import SlamFilter, SlamParams  # noqa: E402
 from services.mapper.store import Landmarks, MapStore  # noqa: E402
 
@@ -48,6 +49,7 @@ def bench_ekf_step(n: int = 3000) -> float:
     mp = MatchParams(gate=gate_threshold(0.99))
     f = MapFilter(np.zeros(3), np.diag([0.01, 0.01, 1e-4]))
     noise = ProcessNoise()
+    geom = default_geometry()
     z, _ = observe(np.zeros(3), lms[3])
     zz = z[None]
     RR = R[None]
@@ -55,7 +57,7 @@ def bench_ekf_step(n: int = 3000) -> float:
     for _ in range(n):
         f.reset(np.zeros(3), np.diag([0.01, 0.01, 1e-4]))
         t0 = time.perf_counter()
-        f.predict(2.0, 0.05, 0.025, ACFR_UTE, noise.q(2.0, 0.025))
+        f.predict(2.0, 0.05, 0.025, geom, noise.q(2.0, 0.025))
         f.correct(0, zz, RR, index, mp)
         times.append(time.perf_counter() - t0)
     return statistics.median(times) * 1e6

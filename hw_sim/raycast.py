@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from protocol.pose2d import wrap_angles
+
 #: Hits closer than this along a ray are ignored (the ray's own origin), m.
 MIN_HIT_M = 1e-6
 
@@ -73,8 +75,8 @@ def _segments_windowed(
     mid = float(ang[0]) + 0.5 * step * (n - 1)
     b1 = np.arctan2(s[:, 1] - o[1], s[:, 0] - o[0]) - mid
     b2 = np.arctan2(s[:, 3] - o[1], s[:, 2] - o[0]) - mid
-    b1 = (b1 + np.pi) % (2 * np.pi) - np.pi
-    b2 = (b2 + np.pi) % (2 * np.pi) - np.pi
+    b1 = wrap_angles(b1)
+    b2 = wrap_angles(b2)
     lo = np.minimum(b1, b2)
     hi = np.maximum(b1, b2)
     wraps = hi - lo > np.pi  # the segment passes behind: its interval is [hi, lo + 2 pi]

@@ -20,6 +20,7 @@ import numpy as np
 from hw_sim.errors import ScenarioError
 from hw_sim.vehicle import DriveProfile
 from hw_sim.world import Mover, World, car_row
+from protocol.vehicle import DEFAULT_PROFILE
 
 #: Folder of the shipped scenarios.
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -87,7 +88,8 @@ class Scenario:
         seed: RNG seed; a run is a pure function of the scenario (seed included).
         duration_s: simulated time, s.
         profile: vehicle profile name or path (``protocol.vehicle.load_profile``).
-        encoder_wheel: ``"rear_left"`` or ``"rear_right"``.
+        encoder_wheel: ``"rear_left"`` or ``"rear_right"``: moves the simulated encoder
+            off the wheel the profile names (``""``, the default: the profile's side).
         start_laser_pose: ``(x_m, y_m, phi_rad)`` of the laser at t = 0.
         drive: speed / steering time series.
         world: objects and movers.
@@ -334,8 +336,10 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
     sc.done()
 
     ve = root.table("vehicle", required=True)
-    profile = ve.string("profile", "acfr_ute")
-    wheel = ve.string("encoder_wheel", "rear_left", choices=ENCODER_WHEELS)
+    profile = ve.string("profile", DEFAULT_PROFILE)
+    wheel = ve.string("encoder_wheel", "")
+    if wheel and wheel not in ENCODER_WHEELS:
+        raise ve.error("encoder_wheel", f"must be one of {', '.join(ENCODER_WHEELS)}, got {wheel!r}")
     xy = ve.vec("start_laser_xy_m", 2)
     heading = math.radians(ve.number("start_heading_deg"))
     ve.done()

@@ -11,6 +11,7 @@ import numpy as np
 from hw_sim.raycast import cast_rays
 from hw_sim.scenario import EncoderSpec, GpsSpec, LaserSpec, SteeringSpec
 from hw_sim.world import Geometry
+from protocol.pose2d import wrap_angles
 from protocol.vehicle import VehicleProfile
 
 #: LMS range code for "no return" (cm mode, 13 range bits).
@@ -151,4 +152,4 @@ def gps_fixes(
     g = len(true_laser)
     xy = true_laser[:, :2] + rng.normal(0.0, spec.noise_m, (g, 2))
     phi = true_laser[:, 2] + (rng.normal(0.0, spec.heading_noise_rad, g) if spec.heading_noise_rad > 0 else 0.0)
-    return xy, np.arctan2(np.sin(phi), np.cos(phi))
+    return xy, wrap_angles(phi)

@@ -7,6 +7,7 @@ scenario (its seed included). The localizer and extractor tests use
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -22,9 +23,10 @@ from hw_sim.sensors import (
     steering_counts,
     words_to_ranges,
 )
-from hw_sim.vehicle import Trajectory, VehicleGeometry, integrate
+from hw_sim.vehicle import Trajectory, integrate
 from protocol.can import CanPacker
-from protocol.vehicle import VehicleProfile, load_profile
+from protocol.kinematics import wheel_speed_mps
+from protocol.vehicle import EncoderSide, VehicleGeometry, VehicleProfile, load_profile
 
 #: Sub-steps per CAN sample used to integrate the encoder wheel's travel.
 _TRAVEL_SUBSTEPS = 16
@@ -120,16 +122,14 @@ class Run:
         return cls(**kw)
 
 
-def vehicle_geometry(profile: VehicleProfile, encoder_wheel: str = "rear_left") -> VehicleGeometry:
-    """The simulator's geometry from a vehicle profile and the encoder wheel's name."""
-    side = 1.0 if encoder_wheel == "rear_left" else -1.0
-    return VehicleGeometry(
-        wheelbase_m=profile.wheelbase_m,
-        laser_a_m=profile.laser_a_m,
-        laser_b_m=profile.laser_b_m,
-        encoder_x_m=0.0,
-        encoder_y_m=side * profile.encoder_offset_m,
-    )
+def vehicle_geometry(profile: VehicleProfile, encoder_wheel: str = "") -> VehicleGeometry:
+    """The simulated vehicle's geometry: the profile's, with the encoder on
+    ``encoder_wheel`` (``"rear_left"`` / ``"rear_right"``) when a scenario names one
+    (a vehicle whose encoder is not where its profile says); ``""``: the profile's."""
+    if not encoder_wheel:
+        return profile.geometry
+    side: EncoderSide = "left" if encoder_wheel == "rear_left" else "right"
+    return dataclasses.replace(profile.geometry, encoder_side=side)
 
 
 def trajectory(scenario: Scenario, profile: VehicleProfile | None = None) -> Trajectory:
@@ -144,7 +144,7 @@ def _wheel_travel(tr: Trajectory, t0_s: np.ndarray, dt_s: float) -> np.ndarray:
     h = dt_s / _TRAVEL_SUBSTEPS
     tm = t0_s[:, None] + (np.arange(_TRAVEL_SUBSTEPS) + 0.5)[None, :] * h
     v, g = tr.drive.inputs_at(tm)
-    return (tr.geometry.wheel_speed_mps(v, g) * h).sum(axis=1)
+    return (wheel_speed_mps(v, g, tr.geometry) * h).sum(axis=1)
 
 
 def simulate(scenario: Scenario) -> Run:

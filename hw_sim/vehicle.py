@@ -1,8 +1,10 @@
-"""Vehicle kinematics: the paper's Eq. 1 at the rear axle, the laser at (a, b) (Eq. 2).
+"""The simulated vehicle's true trajectory from a drive profile (pure).
 
-Pure: the drive profile and the start pose go in, a dense trajectory comes out.
-Integration is exact for inputs constant over a step (arcs, not Euler), on a fine
-grid, and any query time is reached by one more exact arc from the grid point below.
+The kinematics (Eq. 1 at the rear axle, the laser at (a, b): Eq. 2) are
+:mod:`protocol.kinematics`, the geometry the vehicle profile's. The drive profile and
+the start pose go in, a dense trajectory comes out. Integration is exact for inputs
+constant over a step (arcs, not Euler), on a fine grid, and any query time is reached
+by one more exact arc from the grid point below.
 """
 
 from __future__ import annotations
@@ -11,54 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.kinematics import arc_increments, laser_from_rear, rear_arc_step, rear_from_laser
+from protocol.vehicle import VehicleGeometry
+
 #: Default integration step, s (1 kHz: inputs are piecewise linear, error ~1e-7 m).
 DEFAULT_STEP_S = 1e-3
-
-
-@dataclass(frozen=True)
-class VehicleGeometry:
-    """Geometry of the simulated vehicle (body frame at the rear-axle centre, x forward, y left).
-
-    Attributes:
-        wheelbase_m: L, rear to front axle, m.
-        laser_a_m: laser ahead of the rear axle, m.
-        laser_b_m: laser left of the centreline, m.
-        encoder_x_m: encoder wheel ahead of the rear axle, m (0 for a rear wheel).
-        encoder_y_m: encoder wheel left of the centreline, m (+H rear left, -H rear right).
-    """
-
-    wheelbase_m: float = 2.83
-    laser_a_m: float = 3.78
-    laser_b_m: float = 0.50
-    encoder_x_m: float = 0.0
-    encoder_y_m: float = 0.76
-
-    def wheel_speed_mps(self, vc_mps: np.ndarray, steer_rad: np.ndarray) -> np.ndarray:
-        """Speed of the encoder wheel from the rear-axle centre speed, m/s, shape of inputs.
-
-        For the rear-left wheel this is ``vc * (1 - tan(gamma) H / L)``.
-        """
-        vc = np.asarray(vc_mps, dtype=np.float64)
-        omega = vc * np.tan(steer_rad) / self.wheelbase_m
-        vx = vc - omega * self.encoder_y_m
-        vy = omega * self.encoder_x_m
-        return np.sign(vx) * np.hypot(vx, vy) if self.encoder_x_m else vx
-
-    def laser_from_rear(self, rear: np.ndarray) -> np.ndarray:
-        """(N, 3) laser pose ``[x, y, phi]`` from (N, 3) rear-axle pose."""
-        r = np.atleast_2d(rear)
-        c, s = np.cos(r[:, 2]), np.sin(r[:, 2])
-        x = r[:, 0] + self.laser_a_m * c - self.laser_b_m * s
-        y = r[:, 1] + self.laser_a_m * s + self.laser_b_m * c
-        return np.column_stack([x, y, r[:, 2]])
-
-    def rear_from_laser(self, laser: np.ndarray) -> np.ndarray:
-        """(N, 3) rear-axle pose from (N, 3) laser pose (inverse of :meth:`laser_from_rear`)."""
-        p = np.atleast_2d(laser)
-        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-        x = p[:, 0] - self.laser_a_m * c + self.laser_b_m * s
-        y = p[:, 1] - self.laser_a_m * s - self.laser_b_m * c
-        return np.column_stack([x, y, p[:, 2]])
 
 
 @dataclass(frozen=True)
@@ -86,26 +45,6 @@ class DriveProfile:
         return np.interp(t, self.t_s, self.speed_mps), np.interp(t, self.t_s, self.steer_rad)
 
 
-def arc_step(
-    pose: np.ndarray, v_mps: np.ndarray, steer_rad: np.ndarray, dt_s: np.ndarray, wheelbase_m: float
-) -> np.ndarray:
-    """Exact rear-axle motion over ``dt`` at constant speed and steering (Eq. 1 integrated).
-
-    Args:
-        pose: (N, 3) rear-axle ``[x, y, phi]``.
-        v_mps, steer_rad, dt_s: (N,) inputs and step lengths.
-
-    Returns:
-        (N, 3) pose after the step.
-    """
-    dphi = v_mps * np.tan(steer_rad) / wheelbase_m * dt_s
-    chord = v_mps * dt_s * np.sinc(dphi / (2.0 * np.pi))  # np.sinc(x) = sin(pi x)/(pi x)
-    mid = pose[:, 2] + 0.5 * dphi
-    return np.column_stack(
-        [pose[:, 0] + chord * np.cos(mid), pose[:, 1] + chord * np.sin(mid), pose[:, 2] + dphi]
-    )
-
-
 @dataclass(frozen=True)
 class Trajectory:
     """A dense rear-axle trajectory on a uniform grid.
@@ -128,11 +67,11 @@ class Trajectory:
         k = np.minimum(np.floor(t / self.step_s).astype(np.int64), len(self.rear) - 1)
         t0 = k * self.step_s
         v, g = self.drive.inputs_at(t0 + 0.5 * self.step_s)
-        return arc_step(self.rear[k], v, g, t - t0, self.geometry.wheelbase_m)
+        return rear_arc_step(self.rear[k], v, g, t - t0, self.geometry)
 
     def laser_at(self, t_s: np.ndarray) -> np.ndarray:
         """(N, 3) laser pose ``[x_m, y_m, phi_rad]`` at times ``t_s``."""
-        return self.geometry.laser_from_rear(self.rear_at(t_s))
+        return laser_from_rear(self.rear_at(t_s), self.geometry)
 
 
 def integrate(
@@ -151,10 +90,9 @@ def integrate(
     n = int(np.ceil(t_end / step_s)) + 1
     t_mid = (np.arange(n - 1) + 0.5) * step_s
     v, g = drive.inputs_at(t_mid)
-    dphi = v * np.tan(g) / geometry.wheelbase_m * step_s
-    start = geometry.rear_from_laser(np.array([start_laser_pose], dtype=np.float64))[0]
+    chord, dphi = arc_increments(v, g, step_s, geometry)
+    start = rear_from_laser(np.array([start_laser_pose], dtype=np.float64), geometry)[0]
     phi = start[2] + np.concatenate([[0.0], np.cumsum(dphi)])
-    chord = v * step_s * np.sinc(dphi / (2.0 * np.pi))
     mid = phi[:-1] + 0.5 * dphi
     x = start[0] + np.concatenate([[0.0], np.cumsum(chord * np.cos(mid))])
     y = start[1] + np.concatenate([[0.0], np.cumsum(chord * np.sin(mid))])

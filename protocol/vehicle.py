@@ -8,11 +8,13 @@ raises :class:`VehicleProfileError` naming it as ``section.key``.
 
 from __future__ import annotations
 
+import argparse
+import functools
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -20,10 +22,49 @@ from protocol.paths import PROTOCOL_DIR
 
 #: Folder of the shipped vehicle profiles.
 VEHICLES_DIR = PROTOCOL_DIR / "vehicles"
+#: The vehicle used where a command or core is given none (``--vehicle-profile``).
+DEFAULT_PROFILE = "acfr_ute"
+
+#: Which rear wheel carries the speed encoder.
+EncoderSide = Literal["left", "right"]
+ENCODER_SIDES: tuple[str, ...] = get_args(EncoderSide)
 
 
 class VehicleProfileError(ValueError):
     """A vehicle profile file is missing, unreadable, or has a bad key."""
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleGeometry:
+    """Rigid geometry of an Ackermann vehicle with an offset laser (the paper's Fig. 2).
+
+    The body frame has its origin at the rear-axle centre, x ahead along the
+    centreline, y to the left. The kinematics using it are :mod:`protocol.kinematics`;
+    the values come from a vehicle profile (``[geometry]`` of
+    ``protocol/vehicles/<name>.toml``, the same key names).
+
+    Attributes:
+        wheelbase_m: L, rear axle to front axle, > 0.
+        encoder_side: ``"left"`` or ``"right"``: the rear wheel carrying the encoder.
+        encoder_offset_m: H, lateral distance of that wheel from the centreline, >= 0.
+        laser_ahead_m: a, laser ahead of the rear axle (body x).
+        laser_left_m: b, laser left of the centreline (body y).
+    """
+
+    wheelbase_m: float
+    encoder_side: EncoderSide
+    encoder_offset_m: float
+    laser_ahead_m: float
+    laser_left_m: float
+
+    def __post_init__(self) -> None:
+        if self.encoder_side not in ENCODER_SIDES:
+            raise ValueError(f"encoder_side must be one of {ENCODER_SIDES}, got {self.encoder_side!r}")
+
+    @property
+    def encoder_left_m(self) -> float:
+        """Body y of the encoder wheel, m: ``+H`` on the left wheel, ``-H`` on the right."""
+        return self.encoder_offset_m if self.encoder_side == "left" else -self.encoder_offset_m
 
 
 @dataclass(frozen=True)
@@ -91,10 +132,7 @@ class VehicleProfile:
     Attributes:
         name: profile name.
         description: free text.
-        wheelbase_m: L, rear to front axle.
-        encoder_offset_m: H, lateral offset of the encoder wheel (rear left).
-        laser_a_m: a, laser ahead of the rear axle.
-        laser_b_m: b, laser left of the centreline.
+        geometry: wheelbase, encoder wheel and laser mount (``[geometry]``).
         speed_scale_mps_per_count: ACFR speed scale (before correction).
         speed_correction: ACFR correction factor; ``mps = raw * scale * (1 - corr)``.
         sample_period_s: period the raw speed count refers to.
@@ -109,10 +147,7 @@ class VehicleProfile:
 
     name: str
     description: str
-    wheelbase_m: float
-    encoder_offset_m: float
-    laser_a_m: float
-    laser_b_m: float
+    geometry: VehicleGeometry
     speed_scale_mps_per_count: float
     speed_correction: float
     sample_period_s: float
@@ -163,35 +198,20 @@ class VehicleProfile:
         raw = int(round(self.steer_raw_from_rad(steer_rad)))
         return min(max(raw, 0), self.steer_raw_max_counts)
 
-    def axle_speed_mps(self, wheel_speed_mps: float, steer_rad: float) -> float:
-        """Return the rear-axle-centre speed ``vc = ve / (1 - tan(steer) * H / L)``.
-
-        Args:
-            wheel_speed_mps: speed of the encoder wheel (rear left), m/s.
-            steer_rad: steering angle, rad, positive left.
-        """
-        return wheel_speed_mps / (
-            1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
-        )
-
-    def wheel_speed_from_axle_mps(self, axle_speed_mps: float, steer_rad: float) -> float:
-        """Return the encoder wheel speed for a rear-axle-centre speed (inverse)."""
-        return axle_speed_mps * (
-            1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
-        )
-
 
 # ---- loading -------------------------------------------------------------------------
 
 # Per section: key -> (kind, constraint). Kinds: "float", "int", "str", "ints".
-# Constraints: "pos" (> 0), "nonneg" (>= 0), "any".
+# Constraints: "pos" (> 0), "nonneg" (>= 0), "any"; for "str": "any" or "side" (one of
+# ENCODER_SIDES).
 _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "vehicle": {"name": ("str", "any"), "description": ("str", "any")},
     "geometry": {
         "wheelbase_m": ("float", "pos"),
+        "encoder_side": ("str", "side"),
         "encoder_offset_m": ("float", "nonneg"),
-        "laser_a_m": ("float", "any"),
-        "laser_b_m": ("float", "any"),
+        "laser_ahead_m": ("float", "any"),
+        "laser_left_m": ("float", "any"),
     },
     "wheel_encoder": {
         "speed_scale_mps_per_count": ("float", "pos"),
@@ -258,6 +278,9 @@ def _checked(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
             if kind == "str":
                 if not isinstance(v, str):
                     raise VehicleProfileError(f"{where}: expected a string, got {v!r}")
+                if constraint == "side" and v not in ENCODER_SIDES:
+                    raise VehicleProfileError(
+                        f"{where}: must be one of {', '.join(map(repr, ENCODER_SIDES))}, got {v!r}")
                 values[key] = v
             elif kind == "ints":
                 if not isinstance(v, list):
@@ -305,10 +328,13 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
     return VehicleProfile(
         name=s["vehicle"]["name"],
         description=s["vehicle"]["description"],
-        wheelbase_m=float(g["wheelbase_m"]),
-        encoder_offset_m=float(g["encoder_offset_m"]),
-        laser_a_m=float(g["laser_a_m"]),
-        laser_b_m=float(g["laser_b_m"]),
+        geometry=VehicleGeometry(
+            wheelbase_m=float(g["wheelbase_m"]),
+            encoder_side=g["encoder_side"],
+            encoder_offset_m=float(g["encoder_offset_m"]),
+            laser_ahead_m=float(g["laser_ahead_m"]),
+            laser_left_m=float(g["laser_left_m"]),
+        ),
         speed_scale_mps_per_count=float(w["speed_scale_mps_per_count"]),
         speed_correction=float(w["speed_correction"]),
         sample_period_s=float(w["sample_period_s"]),
@@ -351,3 +377,37 @@ def load_profile(name_or_path: str | Path) -> VehicleProfile:
         return profile_from_dict(doc)
     except VehicleProfileError as e:
         raise VehicleProfileError(f"{path}: {e}") from e
+
+
+@functools.cache
+def default_profile() -> VehicleProfile:
+    """The profile :data:`DEFAULT_PROFILE`, loaded once (for cores and commands given
+    no vehicle; a deployed service names its own with ``vehicle_profile``)."""
+    return load_profile(DEFAULT_PROFILE)
+
+
+def default_geometry() -> VehicleGeometry:
+    """Geometry of :func:`default_profile` (a ``default_factory`` for config classes)."""
+    return default_profile().geometry
+
+
+# ---- command lines --------------------------------------------------------------------
+
+
+def profile_arg(value: str) -> VehicleProfile:
+    """``argparse`` type of ``--vehicle-profile``: the loaded profile, or a usage error
+    naming the file and the bad key (exit status 2)."""
+    try:
+        return load_profile(value)
+    except VehicleProfileError as e:
+        raise argparse.ArgumentTypeError(str(e)) from e
+
+
+def add_vehicle_profile_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--vehicle-profile NAME|PATH`` (default :data:`DEFAULT_PROFILE`); the parsed
+    ``args.vehicle_profile`` is a :class:`VehicleProfile`."""
+    names = ", ".join(sorted(p.stem for p in VEHICLES_DIR.glob("*.toml")))
+    parser.add_argument(
+        "--vehicle-profile", type=profile_arg, default=DEFAULT_PROFILE, metavar="NAME|PATH",
+        help=f"vehicle profile: a shipped name ({names}) or a path to a profile TOML"
+        f" (default {DEFAULT_PROFILE})")

@@ -249,11 +249,11 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
 
 def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
     from protocol.paths import DATA_DIR
+    from protocol.vehicle import load_profile
     from services.demo.collect import RunData
     from services.demo.run import _dataset_reference, _dataset_truth_heading
     from services.evaluation.acfr import load_run
     from services.evaluation.groundtruth import reference_poses
-    from services.localizer.model import ACFR_UTE
 
     run = load_run(DATA_DIR, 1)
     offset = 1_700_000_000 * NS + 123_456_789  # host clock = log clock + offset
@@ -266,7 +266,7 @@ def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
                          np.zeros(0, "<U16"), np.zeros(0, bool), np.zeros(0), np.zeros(0, np.int64)),
                    truth, np.zeros(0, np.int64), scans, [], truth_seq=np.arange(g))
     ref = _dataset_reference(DATA_DIR, 1, data)
-    want = reference_poses(run, ACFR_UTE, run.laser.stamp_ns[100:110])
+    want = reference_poses(run, load_profile("acfr_ute").geometry, run.laser.stamp_ns[100:110])
     assert np.array_equal(ref.stamp_ns, run.laser.stamp_ns[100:110] + offset)
     assert np.allclose(np.column_stack([ref.xy_m, ref.phi_rad]), want, atol=1e-9)
     filled = _dataset_truth_heading(DATA_DIR, 1, truth, np.arange(g))

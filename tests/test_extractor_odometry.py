@@ -6,23 +6,27 @@ import math
 
 import pytest
 
-from services.extractor.odometry import ACFR_UTE, OdometryIntegrator, relative
+from protocol.pose2d import relative
+from protocol.vehicle import load_profile
+from services.extractor.odometry import OdometryIntegrator
+
+UTE = load_profile("acfr_ute").geometry
 
 
 def test_constant_steer_keeps_the_rear_axle_on_its_circle() -> None:
-    g = ACFR_UTE
+    g = UTE
     steer, ve = 0.3, 2.0
     odo = OdometryIntegrator(g)
     for i in range(400):  # 10 s at 40 Hz
         assert odo.add(i * 25_000_000, ve, steer)
     radius = g.wheelbase_m / math.tan(steer)
-    centre = (-g.laser_a_m, -g.laser_b_m + radius)  # axle starts at (-a, -b), heading 0
+    centre = (-g.laser_ahead_m, -g.laser_left_m + radius)  # axle starts at (-a, -b), heading 0
     for t_ns in range(0, 400 * 25_000_000, 500_000_000):
         pose = odo.pose_at(t_ns)
         assert pose is not None
         x, y, phi = pose
-        ax = x - (math.cos(phi) * g.laser_a_m - math.sin(phi) * g.laser_b_m)
-        ay = y - (math.sin(phi) * g.laser_a_m + math.cos(phi) * g.laser_b_m)
+        ax = x - (math.cos(phi) * g.laser_ahead_m - math.sin(phi) * g.laser_left_m)
+        ay = y - (math.sin(phi) * g.laser_ahead_m + math.cos(phi) * g.laser_left_m)
         assert math.hypot(ax - centre[0], ay - centre[1]) == pytest.approx(radius, abs=0.01)
     # heading rate from the rear-axle speed of the encoder wheel
     vc = ve / (1 - math.tan(steer) * g.encoder_offset_m / g.wheelbase_m)

@@ -17,10 +17,14 @@ from hw_sim.raycast import cast_rays
 from hw_sim.scenario import LaserSpec, SteeringSpec, load_scenario, scenario_from_dict
 from hw_sim.sensors import laser_scan, steer_from_counts, steering_counts, words_to_ranges
 from hw_sim.sim import Run, simulate
-from hw_sim.vehicle import DriveProfile, VehicleGeometry, integrate
+from hw_sim.vehicle import DriveProfile, integrate
 from hw_sim.world import Mover, World, polygon_edges, rectangle_corners
 from protocol.can import CanParser
+from protocol.kinematics import wheel_speed_mps
 from protocol.vehicle import load_profile
+
+UTE = load_profile("acfr_ute").geometry
+
 
 NONE = np.zeros((0, 4))
 NO_CIRCLES = np.zeros((0, 3))
@@ -101,7 +105,7 @@ def test_max_range_and_nearest_of_several() -> None:
 
 @pytest.mark.parametrize("steer_deg", [-12.0, 4.0, 20.0])
 def test_constant_steer_is_a_circle_of_radius_l_over_tan(steer_deg: float) -> None:
-    geo = VehicleGeometry()
+    geo = UTE
     g = math.radians(steer_deg)
     drive = DriveProfile(np.array([0.0, 30.0]), np.array([3.0, 3.0]), np.array([g, g]))
     tr = integrate(drive, geo, (0.0, 0.0, 0.3), step_s=0.01)
@@ -113,12 +117,12 @@ def test_constant_steer_is_a_circle_of_radius_l_over_tan(steer_deg: float) -> No
     np.testing.assert_allclose(np.hypot(*(rear[:, :2] - c).T), abs(radius), atol=1e-9)
     np.testing.assert_allclose(rear[:, 2], 0.3 + 3.0 * t / radius, atol=1e-9)
     laser = tr.laser_at(t)
-    laser_r = math.hypot(radius - geo.laser_b_m, geo.laser_a_m)
+    laser_r = math.hypot(radius - geo.laser_left_m, geo.laser_ahead_m)
     np.testing.assert_allclose(np.hypot(*(laser[:, :2] - c).T), laser_r, atol=1e-9)
 
 
 def test_laser_motion_matches_eq2_derivative() -> None:
-    geo = VehicleGeometry()
+    geo = UTE
     drive = DriveProfile(np.array([0.0, 10.0]), np.array([2.0, 4.0]), np.radians([-10.0, 5.0]))
     tr = integrate(drive, geo, (-2.2, -0.65, 1.5))
     t, h = 4.0, 1e-4
@@ -126,8 +130,8 @@ def test_laser_motion_matches_eq2_derivative() -> None:
     v, g = drive.inputs_at(np.array([t]))
     phi = p[1, 2]
     w = v[0] * math.tan(g[0]) / geo.wheelbase_m
-    xdot = v[0] * math.cos(phi) - w * (geo.laser_a_m * math.sin(phi) + geo.laser_b_m * math.cos(phi))
-    ydot = v[0] * math.sin(phi) + w * (geo.laser_a_m * math.cos(phi) - geo.laser_b_m * math.sin(phi))
+    xdot = v[0] * math.cos(phi) - w * (geo.laser_ahead_m * math.sin(phi) + geo.laser_left_m * math.cos(phi))
+    ydot = v[0] * math.sin(phi) + w * (geo.laser_ahead_m * math.cos(phi) - geo.laser_left_m * math.sin(phi))
     num = (p[2] - p[0]) / (2 * h)
     assert num[0] == pytest.approx(xdot, abs=1e-5)
     assert num[1] == pytest.approx(ydot, abs=1e-5)
@@ -136,11 +140,11 @@ def test_laser_motion_matches_eq2_derivative() -> None:
 
 
 def test_rear_left_wheel_speed() -> None:
-    geo = VehicleGeometry()
+    geo = UTE
     g = np.radians([-12.0, 0.0, 4.0])
-    ws = geo.wheel_speed_mps(np.full(3, 3.0), g)
+    ws = wheel_speed_mps(np.full(3, 3.0), g, geo)
     np.testing.assert_allclose(ws, 3.0 * (1 - np.tan(g) * 0.76 / 2.83))
-    right = dataclasses.replace(geo, encoder_y_m=-0.76).wheel_speed_mps(np.full(3, 3.0), g)
+    right = wheel_speed_mps(np.full(3, 3.0), g, dataclasses.replace(geo, encoder_side="right"))
     np.testing.assert_allclose(right, 3.0 * (1 + np.tan(g) * 0.76 / 2.83))
 
 
@@ -270,7 +274,7 @@ def test_odometry_counts_decode_through_the_dbc() -> None:
     assert ticks == (run.encoder_ticks & 0xFFFF).tolist()
     assert steer == run.steer_raw_counts.tolist()
     # encoder: ticks per metre of rear-left wheel travel, within noise and quantisation
-    wheel = VehicleGeometry().wheel_speed_mps(run.true_speed_mps, run.true_steer_rad)
+    wheel = wheel_speed_mps(run.true_speed_mps, run.true_steer_rad, UTE)
     travel_m = float(wheel.sum() / sc.encoder.rate_hz)
     assert run.speed_raw_counts.sum() / prof.ticks_per_m == pytest.approx(travel_m, rel=0.01)
     np.testing.assert_allclose(run.odom_wheel_speed_mps, wheel, atol=0.06)

@@ -14,6 +14,8 @@ import pytest
 from scipy.stats import chi2
 
 from hw_sim.scenario import load_scenario
+from protocol.pose2d import wrap_angle
+from protocol.vehicle import load_profile
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -21,11 +23,13 @@ from services.localizer.core import (
     OdometryInput,
     PoseEstimate,
 )
-from services.localizer.ekf import wrap_angle
 from services.localizer.mapview import MapView
-from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
 from tests.run_replay import replay_run
+
+UTE = load_profile("acfr_ute").geometry
+
 
 RUNS = 50
 DURATION_S = 20.0
@@ -46,7 +50,7 @@ def run_once(seed: int, sc: object, lms: np.ndarray) -> tuple[list[float], list[
     rng = np.random.default_rng(seed)
     x0_true = np.array(sc.start_laser_pose, dtype=float)  # type: ignore[attr-defined]
     trial: SyntheticTrial = make_trial(
-        rng, lms, sc.drive.inputs_at, DURATION_S, x0_true, ACFR_UTE, PROCESS, OBS,  # type: ignore[attr-defined]
+        rng, lms, sc.drive.inputs_at, DURATION_S, x0_true, UTE, PROCESS, OBS,  # type: ignore[attr-defined]
     )
     x0 = x0_true + rng.normal(0.0, np.sqrt(P0_DIAG))
     cfg = LocalizerConfig(process_noise=PROCESS, observation_noise=OBS, gate_probability=0.9999,
@@ -98,7 +102,7 @@ def test_overconfident_filter_fails_the_nees_check(world: tuple[object, np.ndarr
     sc, lms = world
     rng = np.random.default_rng(99)
     x0 = np.array(sc.start_laser_pose, dtype=float)  # type: ignore[attr-defined]
-    trial = make_trial(rng, lms, sc.drive.inputs_at, DURATION_S, x0, ACFR_UTE,  # type: ignore[attr-defined]
+    trial = make_trial(rng, lms, sc.drive.inputs_at, DURATION_S, x0, UTE,  # type: ignore[attr-defined]
                        ProcessNoise(0.5, 0.0, math.radians(10.0)), OBS)
     cfg = LocalizerConfig(process_noise=PROCESS, observation_noise=OBS, gate_probability=0.9999,
                           initial_pose=tuple(x0), initial_cov=P0_DIAG, reorder_window_s=0.0)

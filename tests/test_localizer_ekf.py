@@ -9,32 +9,36 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from protocol.kinematics import axle_speed_mps, motion_jacobians
+from protocol.pose2d import wrap_angle
+from protocol.vehicle import load_profile
 from services.localizer.association import associate, nis_matrix
 from services.localizer.ekf import (
     gate_threshold,
     innovation,
-    motion_jacobians,
     observe,
     position_update,
     predict,
     update,
-    wrap_angle,
 )
-from services.localizer.model import ACFR_UTE, ProcessNoise, VehicleGeometry
+from services.localizer.model import ProcessNoise
+
+UTE = load_profile("acfr_ute").geometry
+
 
 
 def test_axle_speed_from_rear_left_encoder() -> None:
-    g = ACFR_UTE
+    g = UTE
     steer = math.radians(20.0)
     # vc = ve / (1 - tan(g) H / L)
     expected = 2.0 / (1.0 - math.tan(steer) * 0.76 / 2.83)
-    assert g.axle_speed_mps(2.0, steer) == pytest.approx(expected)
-    assert g.axle_speed_mps(2.0, 0.0) == pytest.approx(2.0)
-    assert g.axle_speed_mps(2.0, steer) > 2.0  # the left wheel is on the inside of a left turn
+    assert axle_speed_mps(2.0, steer, g) == pytest.approx(expected)
+    assert axle_speed_mps(2.0, 0.0, g) == pytest.approx(2.0)
+    assert axle_speed_mps(2.0, steer, g) > 2.0  # the left wheel is on the inside of a left turn
 
 
 def test_predict_straight_line_by_hand() -> None:
-    x, P = predict(np.array([1.0, 2.0, 0.0]), np.zeros((3, 3)), 2.0, 0.0, 0.5, ACFR_UTE,
+    x, P = predict(np.array([1.0, 2.0, 0.0]), np.zeros((3, 3)), 2.0, 0.0, 0.5, UTE,
                    np.zeros((2, 2)))
     np.testing.assert_allclose(x, [2.0, 2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(P, np.zeros((3, 3)), atol=1e-15)
@@ -44,7 +48,7 @@ def test_predict_turning_by_hand() -> None:
     # tan(gamma) = 0.283, L = 2.83 -> phi' = v tan(g) / L = 0.2 rad/s at v = 2 m/s
     # heading 0: kx = a sin + b cos = b = 0.5, ky = a cos - b sin = a = 3.78
     steer = math.atan(0.283)
-    x, F, G = motion_jacobians(np.array([1.0, 2.0, 0.0]), 2.0, steer, 0.5, ACFR_UTE)
+    x, F, G = motion_jacobians(np.array([1.0, 2.0, 0.0]), 2.0, steer, 0.5, UTE)
     np.testing.assert_allclose(x, [1.0 + 0.5 * (2.0 - 0.2 * 0.5), 2.0 + 0.5 * 0.2 * 3.78, 0.1],
                                atol=1e-12)
     # F[0,2] = -T (V sin + w ky), F[1,2] = T (V cos - w kx)
@@ -58,7 +62,7 @@ def test_predict_turning_by_hand() -> None:
     ]
     np.testing.assert_allclose(G, G_hand, atol=1e-12)
     Q = np.diag([0.1**2, 0.02**2])
-    _, P = predict(np.array([1.0, 2.0, 0.0]), np.zeros((3, 3)), 2.0, steer, 0.5, ACFR_UTE, Q)
+    _, P = predict(np.array([1.0, 2.0, 0.0]), np.zeros((3, 3)), 2.0, steer, 0.5, UTE, Q)
     np.testing.assert_allclose(P, np.array(G_hand) @ Q @ np.array(G_hand).T, atol=1e-15)
 
 
@@ -69,7 +73,7 @@ def test_predict_turning_by_hand() -> None:
     steer=st.floats(-0.6, 0.6),
 )
 def test_motion_jacobians_match_finite_differences(phi: float, v: float, steer: float) -> None:
-    g = VehicleGeometry()
+    g = UTE
     x0 = np.array([3.0, -1.0, phi])
     dt = 0.05
     _, F, G = motion_jacobians(x0, v, steer, dt, g)
@@ -156,9 +160,9 @@ def test_process_noise_is_rate_invariant() -> None:
     P2 = np.zeros((3, 3))
     x1, x2 = x.copy(), x.copy()
     for _ in range(40):
-        x1, P1 = predict(x1, P1, 2.0, 0.1, 0.025, ACFR_UTE, n.q(2.0, 0.025))
+        x1, P1 = predict(x1, P1, 2.0, 0.1, 0.025, UTE, n.q(2.0, 0.025))
     for _ in range(80):
-        x2, P2 = predict(x2, P2, 2.0, 0.1, 0.0125, ACFR_UTE, n.q(2.0, 0.0125))
+        x2, P2 = predict(x2, P2, 2.0, 0.1, 0.0125, UTE, n.q(2.0, 0.0125))
     np.testing.assert_allclose(P1, P2, rtol=0.05, atol=1e-8)
 
 

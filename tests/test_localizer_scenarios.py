@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from hw_sim.scenario import load_scenario
+from protocol.vehicle import load_profile
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -22,8 +23,11 @@ from services.localizer.core import (
     OdometryInput,
 )
 from services.localizer.mapview import MapView
-from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
+
+UTE = load_profile("acfr_ute").geometry
+
 
 NS = 1_000_000_000
 PROCESS = ProcessNoise(speed_std_mps=0.05, speed_scale_std=0.02, steer_std_rad=math.radians(1.0))
@@ -62,7 +66,7 @@ def trial() -> SyntheticTrial:
     sc = load_scenario()
     lms = np.vstack([sc.world.corners_xy()[::3], sc.world.point_landmarks_xy()])
     return make_trial(np.random.default_rng(7), lms, sc.drive.inputs_at, DURATION_S,
-                      np.array(sc.start_laser_pose), ACFR_UTE, PROCESS, OBS)
+                      np.array(sc.start_laser_pose), UTE, PROCESS, OBS)
 
 
 Fault = Callable[[float, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray] | None]

@@ -10,13 +10,17 @@ import pytest
 
 from hw_sim.scenario import SCENARIOS_DIR, load_scenario
 from hw_sim.sim import Run, simulate
+from protocol.vehicle import load_profile
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.ekf import gate_threshold, observe, update
 from services.localizer.filters import MatchParams
 from services.localizer.mapview import MapIndex, MapView
-from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter, SlamParams
 from tests.run_replay import replay_run
+
+UTE = load_profile("acfr_ute").geometry
+
 
 R2 = np.diag([0.05**2, math.radians(0.5) ** 2])
 
@@ -46,7 +50,7 @@ def test_augmentation_covariance_by_hand() -> None:
 
 def test_partitioned_update_equals_dense_ekf() -> None:
     f, lms = seeded_filter(6)
-    f.predict(2.0, 0.1, 0.5, ACFR_UTE, np.diag([0.01, 1e-3]))
+    f.predict(2.0, 0.1, 0.5, UTE, np.diag([0.01, 1e-3]))
     x, P = f.x.copy(), f.P.copy()
     # two observations of state landmarks 1 and 4, made from a slightly different pose
     true_pose = f.x[:3] + np.array([0.05, -0.03, 0.01])
@@ -75,7 +79,7 @@ def test_partitioned_update_equals_dense_ekf() -> None:
 def test_prediction_touches_only_vehicle_rows() -> None:
     f, _ = seeded_filter(5)
     before = f.P[3:, 3:].copy()
-    f.predict(3.0, -0.2, 0.2, ACFR_UTE, np.diag([0.01, 1e-3]))
+    f.predict(3.0, -0.2, 0.2, UTE, np.diag([0.01, 1e-3]))
     np.testing.assert_array_equal(f.P[3:, 3:], before)
     np.testing.assert_allclose(f.P, f.P.T, atol=1e-14)
 

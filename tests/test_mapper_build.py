@@ -8,9 +8,10 @@ from scipy.spatial import cKDTree
 
 from hw_sim.scenario import load_scenario
 from hw_sim.sim import Run, simulate
+from protocol.pose2d import polar_to_world
 from services.extractor.core import extract
 from services.extractor.params import CssParams
-from services.mapper.build import BuildParams, PosedScan, build_map, cluster, to_world
+from services.mapper.build import BuildParams, PosedScan, build_map, cluster
 
 KIND = {"corner": 0, "point": 1}
 #: A map landmark this close to a true corner counts as recovering it (m).
@@ -34,7 +35,7 @@ def posed_scans(run: Run) -> list[PosedScan]:
 
 
 def test_to_world_by_hand() -> None:
-    w = to_world(np.array([1.0, 2.0, np.pi / 2]), np.array([2.0, 1.0]), np.array([0.0, np.pi / 2]))
+    w = polar_to_world(np.array([1.0, 2.0, np.pi / 2]), np.array([2.0, 1.0]), np.array([0.0, np.pi / 2]))
     np.testing.assert_allclose(w, [[1.0, 4.0], [0.0, 2.0]], atol=1e-12)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from protocol.kinematics import axle_speed_mps, wheel_speed_mps
 from protocol.paths import DATA_DIR, PROTOCOL_DIR
 from protocol.vehicle import (
     VehicleProfile,
@@ -30,7 +31,8 @@ def _ute_csv(run: int) -> np.ndarray:
 
 
 def test_geometry_constants(ute: VehicleProfile) -> None:
-    assert (ute.wheelbase_m, ute.encoder_offset_m, ute.laser_a_m, ute.laser_b_m) == (
+    g = ute.geometry
+    assert (g.wheelbase_m, g.encoder_offset_m, g.laser_ahead_m, g.laser_left_m) == (
         2.83, 0.76, 3.78, 0.50)
     assert ute.name == "acfr_ute"
     assert ute.speed_mps_per_count == pytest.approx(0.024970 * (1 - 0.21), rel=1e-12)
@@ -82,14 +84,15 @@ def test_speed_inverse(ute: VehicleProfile) -> None:
 
 
 def test_axle_speed(ute: VehicleProfile) -> None:
-    assert ute.axle_speed_mps(2.0, 0.0) == 2.0
+    g = ute.geometry
+    assert axle_speed_mps(2.0, 0.0, g) == 2.0
     steer = 0.3
     expected = 2.0 / (1 - math.tan(steer) * 0.76 / 2.83)
-    assert ute.axle_speed_mps(2.0, steer) == pytest.approx(expected)
+    assert axle_speed_mps(2.0, steer, g) == pytest.approx(expected)
     # turning left, the rear-left (inner) wheel is slower than the axle centre
-    assert ute.axle_speed_mps(2.0, steer) > 2.0
-    assert ute.axle_speed_mps(2.0, -steer) < 2.0
-    assert ute.wheel_speed_from_axle_mps(ute.axle_speed_mps(2.0, steer), steer) == (
+    assert axle_speed_mps(2.0, steer, g) > 2.0
+    assert axle_speed_mps(2.0, -steer, g) < 2.0
+    assert wheel_speed_mps(axle_speed_mps(2.0, steer, g), steer, g) == (
         pytest.approx(2.0))
 
 
@@ -161,8 +164,8 @@ def test_bad_files(tmp_path: Path) -> None:
     with pytest.raises(VehicleProfileError, match="not valid TOML"):
         load_profile(bad)
     missing = tmp_path / "missing.toml"
-    missing.write_text(PROFILE_FILE.read_text().replace("laser_a_m = 3.78\n", ""))
-    with pytest.raises(VehicleProfileError, match=r"missing.toml: geometry.laser_a_m: missing"):
+    missing.write_text(PROFILE_FILE.read_text().replace("laser_ahead_m = 3.78\n", ""))
+    with pytest.raises(VehicleProfileError, match=r"missing.toml: geometry.laser_ahead_m: missing"):
         load_profile(missing)
 
 

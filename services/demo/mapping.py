@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import Landmarks
-from services.mapper.build import BuildParams, PosedScan, build_map, to_world
+from protocol.pose2d import polar_to_world
+from services.mapper.build import BuildParams, PosedScan, build_map
 from services.mapper.store import Landmarks as MapLandmarks
 from services.mapper.store import MapStore
 from services.recorder.metrics import Truth
@@ -65,7 +66,7 @@ def posed_scans(landmarks: Sequence[Landmarks], truth: Truth) -> list[PosedScan]
 
 def observed_world_xy(scans: Sequence[PosedScan]) -> np.ndarray:
     """(O, 2) every observation of ``scans`` put in the world with its pose, m."""
-    pts = [to_world(s.pose, s.range_m, s.bearing_rad) for s in scans if len(s.range_m)]
+    pts = [polar_to_world(s.pose, s.range_m, s.bearing_rad) for s in scans if len(s.range_m)]
     return np.concatenate(pts) if pts else np.zeros((0, 2))
 
 

@@ -29,6 +29,7 @@ from typing import IO, TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from protocol.pose2d import wrap_angles
 from protocol.streams import DEFAULT_VEHICLE_ID
 from services.demo import stack
 from services.demo.collect import Collector, RunData
@@ -304,7 +305,7 @@ class Demo:
             return data.truth
         pose = trajectory(sc).laser_at(t_s)
         return Truth(data.truth.stamp_ns, pose[:, :2].copy(),
-                     np.arctan2(np.sin(pose[:, 2]), np.cos(pose[:, 2])),
+                     wrap_angles(pose[:, 2]),
                      np.zeros(len(t_s)))
 
     def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
@@ -565,13 +566,13 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
 
 def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
+    from protocol.vehicle import default_geometry
     from services.evaluation.acfr import load_run
     from services.evaluation.groundtruth import reference_poses
-    from services.localizer.model import ACFR_UTE
 
     r = load_run(folder, run)
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
-    p = reference_poses(r, ACFR_UTE, np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
+    p = reference_poses(r, default_geometry(), np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
@@ -579,9 +580,9 @@ def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""
+    from protocol.vehicle import default_geometry
     from services.evaluation.acfr import load_run
     from services.evaluation.groundtruth import reference_poses
-    from services.localizer.model import ACFR_UTE
 
     r = load_run(folder, run)
     k = np.asarray(data.truth_seq, dtype=np.int64)
@@ -590,7 +591,7 @@ def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
         return data.truth
     offset = int(np.median(data.truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
     stamps = np.array(sorted({m.header.stamp_ns for m in data.landmarks}), dtype=np.int64)
-    pose = reference_poses(r, ACFR_UTE, stamps - offset)
+    pose = reference_poses(r, default_geometry(), stamps - offset)
     return Truth(stamps, pose[:, :2].copy(), pose[:, 2].copy(), np.zeros(len(stamps)))
 
 
@@ -601,12 +602,12 @@ def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray
     message k carries fix k, whose heading is the track heading at that fix (NaN where
     the vehicle is too slow for a track heading).
     """
+    from protocol.vehicle import default_geometry
     from services.evaluation.acfr import load_run
     from services.evaluation.groundtruth import track_heading
-    from services.localizer.model import ACFR_UTE
 
     r = load_run(folder, run)
-    _, hdg, valid = track_heading(r, ACFR_UTE)
+    _, hdg, valid = track_heading(r, default_geometry())
     phi = np.full(len(truth), np.nan)
     k = np.asarray(seq, dtype=np.int64)
     ok = (k >= 0) & (k < len(hdg))

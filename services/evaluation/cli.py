@@ -21,12 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from protocol.paths import DATA_DIR
+from protocol.vehicle import add_vehicle_profile_argument
 from services.evaluation.acfr import load_run
 from services.evaluation.features import FeatureFn, css_feature_fn, simple_features
 from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
-from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
@@ -55,6 +56,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--map-runs", type=int, nargs="+", default=[1],
                    help="runs whose GPS-located features build the map")
     a.add_argument("--run", type=int, default=2, help="run to localise (without GPS)")
+    add_vehicle_profile_argument(a)
     a.add_argument("--slam", action="store_true",
                    help="EKF-SLAM: start from the map of --map-runs (none with --map-runs 0)"
                    " and add landmarks")
@@ -104,7 +106,7 @@ def cli(argv: list[str]) -> int:
         return 2
     feature_fn, feature_name = _feature_fn(args.features)
     progress(f"features: {feature_name}")
-    geom = ACFR_UTE
+    geom = args.vehicle_profile.geometry
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:

@@ -31,9 +31,12 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import savgol_filter
 
+from protocol.kinematics import axle_speed_mps, motion_jacobians, slip_angle_rad
+from protocol.pose2d import wrap_angle, wrap_angles
+from protocol.vehicle import VehicleGeometry, default_geometry
 from services.evaluation.acfr import AcfrRun
-from services.localizer.ekf import motion_jacobians, position_update, wrap_angle, wrap_angles
-from services.localizer.model import ACFR_UTE, ProcessNoise, VehicleGeometry
+from services.localizer.ekf import position_update
+from services.localizer.model import ProcessNoise
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -44,11 +47,12 @@ GPS_STD_FLOOR_M = 0.02
 SMOOTH_MIN_SPEED_MPS = 0.3
 
 
-def laser_slip_rad(steer_rad: npt.ArrayLike, geom: VehicleGeometry = ACFR_UTE) -> FloatArray:
+def laser_slip_rad(steer_rad: npt.ArrayLike, geom: VehicleGeometry | None = None) -> FloatArray:
     """Side-slip beta (rad), same shape as ``steer_rad``: angle from the vehicle heading to
-    the laser point's velocity, forward motion (:meth:`VehicleGeometry.slip_angle_rad`)."""
-    slip = np.vectorize(geom.slip_angle_rad, otypes=[np.float64])
-    return np.asarray(slip(np.asarray(steer_rad, dtype=np.float64)), dtype=np.float64)
+    the laser point's velocity, forward motion (:func:`protocol.kinematics.slip_angle_rad`;
+    ``geom`` default: :func:`protocol.vehicle.default_geometry`)."""
+    steer = np.asarray(steer_rad, dtype=np.float64)
+    return np.asarray(slip_angle_rad(steer, geom or default_geometry()), dtype=np.float64)
 
 
 def track_heading(
@@ -131,7 +135,7 @@ def reference_poses(
         kind, i = int(ev_k[j]), int(ev_i[j])
         if kind == 0:
             steer = float(run.ute.steer_rad[i])
-            u = (geom.axle_speed_mps(float(run.ute.speed_mps[i]), steer), steer)
+            u = (axle_speed_mps(float(run.ute.speed_mps[i]), steer, geom), steer)
         elif kind == 1:
             sd = max(float(run.gps.sigma_m[i]), GPS_STD_FLOOR_M)
             res = position_update(x, P, run.gps.xy_m[i], np.eye(2) * sd * sd)
@@ -153,7 +157,7 @@ def reference_poses(
 
 def heading_from_track(
     t_s: FloatArray, x_m: FloatArray, y_m: FloatArray, steer_rad: FloatArray,
-    *, window: int = 7, geom: VehicleGeometry = ACFR_UTE,
+    *, window: int = 7, geom: VehicleGeometry | None = None,
 ) -> FloatArray:
     """Vehicle heading phi (K,) (rad, unwrapped) at the GPS fixes ``t_s`` (K,) s, with
     ``x_m``, ``y_m`` (K,) the fixes and ``steer_rad`` (K,) the steer at each fix.
@@ -183,7 +187,7 @@ def pose_at(t_query_s: FloatArray, t_s: FloatArray, x_m: FloatArray, y_m: FloatA
     )
 
 
-def scan_poses(run: AcfrRun, geom: VehicleGeometry = ACFR_UTE) -> tuple[FloatArray, FloatArray]:
+def scan_poses(run: AcfrRun, geom: VehicleGeometry | None = None) -> tuple[FloatArray, FloatArray]:
     """GPS laser pose at every scan by interpolating the track (no filter).
 
     Times are seconds from the first GPS fix; the steer is interpolated to the fixes.

@@ -12,6 +12,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from protocol.pose2d import wrap_angles
+from protocol.vehicle import VehicleGeometry
 from services.evaluation.acfr import AcfrRun
 from services.evaluation.features import FeatureFn, ScanFeatures
 from services.evaluation.groundtruth import reference_poses, track_heading
@@ -22,10 +24,8 @@ from services.localizer.core import (
     OdometryInput,
     PoseEstimate,
 )
-from services.localizer.ekf import wrap_angles
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
-from services.localizer.model import VehicleGeometry
 from services.mapper.build import BuildParams, PosedScan, build_map
 from services.mapper.store import Landmarks
 

@@ -3,19 +3,19 @@ already loaded by :func:`services.evaluation.acfr.load_run`, see :func:`posed_sc
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from protocol.pose2d import relative, to_world
 from services.evaluation.acfr import AcfrRun, bearings
 from services.evaluation.groundtruth import scan_poses
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
-from services.extractor.repeatability import Repeatability, repeatability, to_world
+from services.extractor.repeatability import Repeatability, repeatability
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -42,14 +42,6 @@ def posed_scans(run: AcfrRun) -> PosedScans:
     return PosedScans(ranges, bearings(ranges.shape[1]), t_s, pose, run.laser.intensity)
 
 
-def relative_motion(pose_prev: FloatArray, pose_now: FloatArray) -> tuple[float, float, float]:
-    """(dx_m, dy_m, dphi_rad): the current laser pose (3,) expressed in the previous laser
-    frame (pose_prev (3,), [x_m, y_m, phi_rad])."""
-    dx, dy = pose_now[0] - pose_prev[0], pose_now[1] - pose_prev[1]
-    c, s = math.cos(pose_prev[2]), math.sin(pose_prev[2])
-    return (c * dx + s * dy, -s * dx + c * dy, float(pose_now[2] - pose_prev[2]))
-
-
 def landmarks_in_world(
     run: PosedScans,
     params: CssParams,
@@ -68,7 +60,7 @@ def landmarks_in_world(
     for k in range(run.t_s.size):
         pts = [q for q in extract(run.ranges_m[k], run.angles_rad, params).points if q.kind in kinds]
         if persistent:
-            motion = relative_motion(run.pose[k - 1], run.pose[k]) if k else (0.0, 0.0, 0.0)
+            motion = relative(run.pose[k - 1], run.pose[k]) if k else (0.0, 0.0, 0.0)
             pts = [lm.point for lm in tracker.update(pts, motion)]
         xy = np.array([[q.x_m, q.y_m] for q in pts], dtype=np.float64).reshape(-1, 2)
         out.append(to_world(run.pose[k], xy))

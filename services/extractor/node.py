@@ -22,9 +22,8 @@ from dataclasses import fields
 from typing import Any
 
 from protocol.messages import LaserScan, Odometry
-from protocol.vehicle import VehicleProfileError, load_profile
+from protocol.vehicle import DEFAULT_PROFILE, VehicleProfileError, load_profile
 from services.extractor.errors import ExtractorError
-from services.extractor.odometry import Geometry
 from services.extractor.params import CssParams
 from services.extractor.service import ExtractorService
 from services.runtime.config import Config, ConfigError, load_config
@@ -37,7 +36,7 @@ def defaults() -> dict[str, Any]:
     """Config defaults: the CssParams fields plus the node's own keys."""
     base = CssParams()
     out: dict[str, Any] = {f.name: getattr(base, f.name) for f in fields(CssParams)}
-    out["vehicle_profile"] = "acfr_ute"
+    out["vehicle_profile"] = DEFAULT_PROFILE
     out["publish_scale_space"] = False
     return out
 
@@ -50,12 +49,6 @@ def params_from_config(config: Mapping[str, Any]) -> CssParams:
             v = config[f.name]
             kw[f.name] = float(v) if isinstance(getattr(CssParams(), f.name), float) else v
     return CssParams(**kw)
-
-
-def geometry_from_profile(name: str) -> Geometry:
-    """Odometry geometry of a vehicle profile (``protocol/vehicles/<name>.toml``)."""
-    prof = load_profile(name)
-    return Geometry(prof.wheelbase_m, prof.encoder_offset_m, prof.laser_a_m, prof.laser_b_m)
 
 
 def attach(node: Node, service: ExtractorService, *, publish_scale_space: bool = False) -> None:
@@ -93,7 +86,7 @@ def attach(node: Node, service: ExtractorService, *, publish_scale_space: bool =
 def main(config: Config) -> int:
     """Run the extractor until SIGINT/SIGTERM; returns the exit code."""
     params = params_from_config(config)
-    geometry = geometry_from_profile(config.get_str("vehicle_profile"))
+    geometry = load_profile(config.get_str("vehicle_profile")).geometry
     with Node(SERVICE, config) as node:
         service = ExtractorService(params, geometry, source=config.node_name)
         attach(node, service, publish_scale_space=config.get_bool("publish_scale_space"))

@@ -1,11 +1,10 @@
 """Dead reckoning of the laser frame between scans from wheel odometry (pure).
 
-The laser point moves with the ute kinematics of the data README (and the paper's
-Eq. 2): with the encoder wheel speed ve (rear left, H from the centreline), the
-rear-axle speed is vc = ve / (1 - tan(g) H / L); in the vehicle frame the laser point
-moves forward at vc (1 - b tan(g) / L) and left at vc a tan(g) / L, and phi' = vc tan(g) / L.
-Samples are integrated with the previous sample's speed and steer held (zero-order
-hold), translating along the midpoint heading (second order). Time is an argument (ns stamps); nothing reads the clock.
+The laser point moves with the vehicle kinematics of :mod:`protocol.kinematics` (the
+paper's Eq. 2): the encoder wheel speed (either rear wheel) is turned into the
+rear-axle speed, and each interval between samples is one exact arc with the previous
+sample's speed and steer held (zero-order hold). Time is an argument (ns stamps);
+nothing reads the clock.
 """
 
 from __future__ import annotations
@@ -13,7 +12,9 @@ from __future__ import annotations
 import math
 from bisect import bisect_left
 from collections import deque
-from dataclasses import dataclass
+
+from protocol.kinematics import axle_speed_mps, laser_arc_step
+from protocol.vehicle import VehicleGeometry, default_geometry
 
 #: a gap between odometry samples longer than this is not integrated (s).
 MAX_GAP_S = 0.5
@@ -21,25 +22,12 @@ MAX_GAP_S = 0.5
 HISTORY = 400
 
 
-@dataclass(frozen=True, slots=True)
-class Geometry:
-    """Ackermann geometry: wheelbase L, encoder offset H, laser a ahead / b left (m)."""
-
-    wheelbase_m: float = 2.83
-    encoder_offset_m: float = 0.76
-    laser_a_m: float = 3.78
-    laser_b_m: float = 0.50
-
-
-#: The ACFR car-park ute (data README).
-ACFR_UTE = Geometry()
-
-
 class OdometryIntegrator:
     """Pose of the laser frame in an arbitrary odometry frame, from (stamp, speed, steer)."""
 
-    def __init__(self, geometry: Geometry = ACFR_UTE) -> None:
-        self._g = geometry
+    def __init__(self, geometry: VehicleGeometry | None = None) -> None:
+        """``geometry``: the vehicle's (default: :func:`protocol.vehicle.default_geometry`)."""
+        self._g = geometry or default_geometry()
         self._t: deque[int] = deque(maxlen=HISTORY)
         self._pose: deque[tuple[float, float, float]] = deque(maxlen=HISTORY)
         self._last: tuple[int, float, float] | None = None  # stamp_ns, ve, steer
@@ -60,16 +48,8 @@ class OdometryIntegrator:
         dt = (stamp_ns - t0) * 1e-9
         x, y, phi = self._pose[-1]
         if dt <= MAX_GAP_S:
-            g = self._g
-            tg = math.tan(steer)
-            vc = ve / (1.0 - tg * g.encoder_offset_m / g.wheelbase_m)
-            fwd = vc * (1.0 - g.laser_b_m * tg / g.wheelbase_m)
-            left = vc * g.laser_a_m * tg / g.wheelbase_m
-            dphi = vc * tg / g.wheelbase_m * dt
-            c, s = math.cos(phi + 0.5 * dphi), math.sin(phi + 0.5 * dphi)  # midpoint heading
-            x += (c * fwd - s * left) * dt
-            y += (s * fwd + c * left) * dt
-            phi += dphi
+            vc = axle_speed_mps(ve, steer, self._g)
+            x, y, phi = laser_arc_step((x, y, phi), vc, steer, dt, self._g)
         else:
             self.gaps += 1
         self._t.append(stamp_ns)
@@ -93,9 +73,3 @@ class OdometryIntegrator:
         p0, p1 = self._pose[i - 1], self._pose[i]
         return (p0[0] + w * (p1[0] - p0[0]), p0[1] + w * (p1[1] - p0[1]), p0[2] + w * (p1[2] - p0[2]))
 
-
-def relative(p_prev: tuple[float, float, float], p_now: tuple[float, float, float]) -> tuple[float, float, float]:
-    """(dx_m, dy_m, dphi_rad): pose ``p_now`` expressed in the frame of ``p_prev``."""
-    dx, dy = p_now[0] - p_prev[0], p_now[1] - p_prev[1]
-    c, s = math.cos(p_prev[2]), math.sin(p_prev[2])
-    return (c * dx + s * dy, -s * dx + c * dy, p_now[2] - p_prev[2])

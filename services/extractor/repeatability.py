@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from protocol.pose2d import to_local
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -28,14 +30,6 @@ class Repeatability:
     n_observations: int
     n_reobservable: int
     n_reobserved: int
-
-
-def to_world(pose: FloatArray, xy_laser: FloatArray) -> FloatArray:
-    """Points (K, 2) of the laser frame at ``pose`` = [x, y, phi] -> world (K, 2)."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.column_stack(
-        (pose[0] + c * xy_laser[:, 0] - s * xy_laser[:, 1], pose[1] + s * xy_laser[:, 0] + c * xy_laser[:, 1])
-    )
 
 
 def repeatability(
@@ -72,9 +66,8 @@ def repeatability(
             continue
         idx = np.flatnonzero(later)
         p = obs[idx]
-        c, s = math.cos(poses[k, 2]), math.sin(poses[k, 2])
-        dx, dy = p[:, 0] - poses[k, 0], p[:, 1] - poses[k, 1]
-        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        local = to_local(poses[k], p)
+        lx, ly = local[:, 0], local[:, 1]
         rng = np.hypot(lx, ly)
         beam = np.rint((np.arctan2(ly, lx) - a0) / da).astype(np.intp)
         inview = (beam >= 0) & (beam < n_beams) & (rng < max_range_m)

@@ -20,9 +20,11 @@ from protocol.messages import (
     Odometry,
     ScaleSpace,
 )
+from protocol.pose2d import relative
+from protocol.vehicle import VehicleGeometry
 from services.extractor.core import extract
 from services.extractor.errors import ExtractorError
-from services.extractor.odometry import ACFR_UTE, Geometry, OdometryIntegrator, relative
+from services.extractor.odometry import OdometryIntegrator
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
 from services.extractor.types import ExtractionResult, Landmark
@@ -45,7 +47,8 @@ class Counters:
 class ExtractorService:
     """CSS extraction + persistence for a stream of scans, with odometry motion."""
 
-    def __init__(self, params: CssParams, geometry: Geometry = ACFR_UTE, *, source: str = "extractor") -> None:
+    def __init__(self, params: CssParams, geometry: VehicleGeometry | None = None, *,
+                 source: str = "extractor") -> None:
         self.params = params
         self.counters = Counters()
         self._odo = OdometryIntegrator(geometry)

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.localizer.ekf import observe_many, wrap_angles
+from protocol.pose2d import wrap_angles
+from services.localizer.ekf import observe_many
 
 
 @dataclass

@@ -26,7 +26,9 @@ from collections.abc import Callable
 import numpy as np
 from scipy.special import chdtri  # chi-square quantile; scipy.stats costs ~1 s to import
 
-from services.localizer.ekf import gate_threshold, motion_jacobians, wrap_angle, wrap_angles
+from protocol.kinematics import axle_speed_mps, laser_euler_step
+from protocol.pose2d import polar_to_world, wrap_angle, wrap_angles
+from services.localizer.ekf import gate_threshold
 from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.types import (
@@ -208,9 +210,8 @@ class Localizer:
                 flags.append(bad)
                 flags += self._guard()
                 return [self._estimate(stamp, "odometry", None, tuple(flags))]
-            g = self.config.geometry
             v = (
-                g.axle_speed_mps(payload.speed_mps, payload.steer_rad)
+                axle_speed_mps(payload.speed_mps, payload.steer_rad, self.config.geometry)
                 if payload.is_encoder_wheel
                 else payload.speed_mps
             )
@@ -264,7 +265,7 @@ class Localizer:
             self._unmatched_motion_s += dt_s
         Q = self.config.process_noise.q(v, dt_s)
         self.filter.predict(v, steer, dt_s, self.config.geometry, Q)
-        self._dr = motion_jacobians(self._dr, v, steer, dt_s, self.config.geometry)[0]
+        self._dr = laser_euler_step(self._dr, v, steer, dt_s, self.config.geometry)
         self._dr_track.append((stamp, self._dr.copy()))
         horizon = stamp - int((self.config.late_tolerance_s + 0.5) * NS_PER_S)
         while len(self._dr_track) > 2 and self._dr_track[1][0] < horizon:
@@ -296,10 +297,8 @@ class Localizer:
         now_pose = self._dr_track[-1][1] if self._dr_track[-1][0] == now else self._dr_at(now)
         r = np.asarray(obs.range_m, dtype=float).reshape(-1)
         b = np.asarray(obs.bearing_rad, dtype=float).reshape(-1)
-        a = then_pose[2] + b
-        wx = then_pose[0] + r * np.cos(a)
-        wy = then_pose[1] + r * np.sin(a)
-        dx, dy = wx - now_pose[0], wy - now_pose[1]
+        w = polar_to_world(then_pose, r, b)
+        dx, dy = w[:, 0] - now_pose[0], w[:, 1] - now_pose[1]
         moved = LandmarksInput(now, np.hypot(dx, dy),
                                wrap_angles(np.arctan2(dy, dx) - now_pose[2]), obs.cov_rb)
         self.stats.late_compensated += 1

@@ -4,7 +4,8 @@ Notation: ``x`` state (3,) ``[x_m, y_m, phi_rad]`` of the laser point, ``P`` (3,
 ``F`` / ``G`` Jacobians of the motion with respect to the state / control noise,
 ``Q`` (2, 2) control covariance, ``z`` (2,) ``[range_m, bearing_rad]``, ``H`` (2, 3),
 ``R`` (2, 2), ``y`` innovation, ``S`` innovation covariance, ``K`` gain.
-Every angle difference is wrapped to [-pi, pi).
+Every angle difference is wrapped to [-pi, pi). The motion model (Eq. 2 and its
+Jacobians) is :func:`protocol.kinematics.motion_jacobians`.
 """
 
 from __future__ import annotations
@@ -15,19 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import chdtri  # chi-square quantile; scipy.stats costs ~1 s to import
 
-from services.localizer.model import OBS_DIM, PHI_RAD, STATE_DIM, VehicleGeometry
-
-TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(angle_rad: float) -> float:
-    """Wrap an angle to [-pi, pi)."""
-    return (angle_rad + math.pi) % TWO_PI - math.pi
-
-
-def wrap_angles(angle_rad: np.ndarray) -> np.ndarray:
-    """Wrap an array of angles to [-pi, pi) (any shape)."""
-    return np.asarray((np.asarray(angle_rad) + math.pi) % TWO_PI - math.pi, dtype=float)
+from protocol.kinematics import motion_jacobians
+from protocol.pose2d import wrap_angle, wrap_angles
+from protocol.vehicle import VehicleGeometry
+from services.localizer.model import OBS_DIM, PHI_RAD, STATE_DIM
 
 
 def gate_threshold(probability: float, dof: int = OBS_DIM) -> float:
@@ -35,53 +27,6 @@ def gate_threshold(probability: float, dof: int = OBS_DIM) -> float:
     if not 0.0 < probability < 1.0:
         raise ValueError(f"gate probability must be in (0, 1), got {probability}")
     return float(chdtri(dof, 1.0 - probability))
-
-
-def motion_jacobians(
-    x: np.ndarray, v_mps: float, steer_rad: float, dt_s: float, geom: VehicleGeometry
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. 2 / B.1: the predicted state and Jacobians for one Euler step.
-
-    Args:
-        x: (3,) laser-point pose ``[x_m, y_m, phi_rad]``.
-        v_mps: rear-axle centre speed (m/s).
-        steer_rad: steering angle, positive left.
-        dt_s: step (s).
-        geom: vehicle geometry (L, a, b).
-
-    Returns:
-        ``(x_pred (3,), F (3, 3), G (3, 2))`` with ``G`` the Jacobian with respect to
-        the control noise ``[dV, dgamma]``.
-    """
-    L = geom.wheelbase_m
-    a = geom.laser_ahead_m
-    b = geom.laser_left_m
-    phi = float(x[PHI_RAD])
-    c, s = math.cos(phi), math.sin(phi)
-    tg = math.tan(steer_rad)
-    sec2 = 1.0 + tg * tg
-    kx = a * s + b * c
-    ky = a * c - b * s
-    w = v_mps * tg / L
-    x_pred = np.array(
-        [
-            x[0] + dt_s * (v_mps * c - w * kx),
-            x[1] + dt_s * (v_mps * s + w * ky),
-            wrap_angle(phi + dt_s * w),
-        ]
-    )
-    F = np.eye(STATE_DIM)
-    # d kx / d phi = ky, d ky / d phi = -kx
-    F[0, 2] = -dt_s * (v_mps * s + w * ky)
-    F[1, 2] = dt_s * (v_mps * c - w * kx)
-    G = np.array(
-        [
-            [dt_s * (c - tg / L * kx), -dt_s * v_mps * sec2 / L * kx],
-            [dt_s * (s + tg / L * ky), dt_s * v_mps * sec2 / L * ky],
-            [dt_s * tg / L, dt_s * v_mps * sec2 / L],
-        ]
-    )
-    return x_pred, F, G
 
 
 def predict(
@@ -98,7 +43,7 @@ def predict(
     Args:
         x: (3,) state; P: (3, 3) covariance.
         v_axle_mps: rear-axle centre speed (use
-            :meth:`VehicleGeometry.axle_speed_mps` for an encoder wheel).
+            :func:`protocol.kinematics.axle_speed_mps` for an encoder wheel).
         steer_rad: steering angle (rad, positive left).
         dt_s: step length (s), >= 0.
         geom: vehicle geometry.

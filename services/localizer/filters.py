@@ -11,10 +11,11 @@ from typing import Protocol
 
 import numpy as np
 
+from protocol.vehicle import VehicleGeometry
 from services.localizer.association import associate, nis_matrix
 from services.localizer.ekf import innovation, observe, predict, update
 from services.localizer.mapview import MapIndex
-from services.localizer.model import STATE_DIM, VehicleGeometry
+from services.localizer.model import STATE_DIM
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,9 @@
-"""Vehicle geometry, state layout and noise parameters of the localizer.
+"""State layout and noise parameters of the localizer.
 
 The state is the pose of the LASER point in the world frame (x east, y north):
-``x = [x_m, y_m, phi_rad]`` with ``phi`` the vehicle heading, CCW from east.
+``x = [x_m, y_m, phi_rad]`` with ``phi`` the vehicle heading, CCW from east. The
+vehicle geometry is :class:`protocol.vehicle.VehicleGeometry` (from the vehicle
+profile) and its kinematics :mod:`protocol.kinematics`.
 """
 
 from __future__ import annotations
@@ -11,53 +13,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol import kinematics
+
 #: Named slices of the vehicle state vector (textbook layout, not magic indices).
-STATE_DIM = 3
+STATE_DIM = kinematics.STATE_DIM
 POS = slice(0, 2)
 X_M = 0
 Y_M = 1
 PHI_RAD = 2
 #: Dimension of one range/bearing observation.
 OBS_DIM = 2
-
-
-@dataclass(frozen=True)
-class VehicleGeometry:
-    """Kinematic geometry of an Ackermann vehicle with an offset laser.
-
-    Attributes:
-        wheelbase_m: L, rear axle to front axle.
-        encoder_offset_m: H, lateral offset of the encoder wheel from the centreline
-            (positive = left wheel).
-        laser_ahead_m: a, laser ahead of the rear axle.
-        laser_left_m: b, laser left of the centreline.
-    """
-
-    wheelbase_m: float = 2.83
-    encoder_offset_m: float = 0.76
-    laser_ahead_m: float = 3.78
-    laser_left_m: float = 0.50
-
-    def axle_speed_mps(self, encoder_speed_mps: float, steer_rad: float) -> float:
-        """Rear-axle centre speed from the encoder wheel speed.
-
-        ``vc = ve / (1 - tan(steer) H / L)`` (the ACFR ute's rear-left encoder).
-        """
-        denom = 1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
-        return encoder_speed_mps / denom
-
-    def slip_angle_rad(self, steer_rad: float) -> float:
-        """Angle between the laser point's velocity and the heading ``phi`` (rad).
-
-        From the laser-point kinematics: track = phi + atan2(a tan g / L, 1 - b tan g / L)
-        for forward motion. Used to turn a GPS track angle into a heading.
-        """
-        t = math.tan(steer_rad) / self.wheelbase_m
-        return math.atan2(self.laser_ahead_m * t, 1.0 - self.laser_left_m * t)
-
-
-#: The ACFR car-park ute (data/acfr-carpark-2001/README.md).
-ACFR_UTE = VehicleGeometry()
 
 
 @dataclass(frozen=True)

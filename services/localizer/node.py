@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
-from protocol.vehicle import VehicleProfileError, load_profile
+from protocol.vehicle import DEFAULT_PROFILE, VehicleProfileError, load_profile
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -46,7 +46,7 @@ from services.localizer.core import (
 )
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
-from services.localizer.model import ObservationNoise, ProcessNoise, VehicleGeometry
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.runtime.config import Config, ConfigError, load_config
 from services.runtime.node import Node
@@ -59,7 +59,7 @@ STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0}
 def defaults() -> dict[str, Any]:
     """Config defaults of the localizer service."""
     return {
-        "vehicle_profile": "acfr_ute",
+        "vehicle_profile": DEFAULT_PROFILE,
         "speed_std_mps": 0.05,
         "speed_scale_std": 0.05,
         "steer_std_deg": 5.0,
@@ -93,8 +93,7 @@ def localizer_config(config: Config) -> LocalizerConfig:
     if len(pose) != 3 or len(std) != 3:
         raise ValueError("initial_pose and initial_std take 3 numbers [m, m, deg]")
     return LocalizerConfig(
-        geometry=VehicleGeometry(prof.wheelbase_m, prof.encoder_offset_m, prof.laser_a_m,
-                                 prof.laser_b_m),
+        geometry=prof.geometry,
         process_noise=ProcessNoise(config.get_float("speed_std_mps"),
                                    config.get_float("speed_scale_std"),
                                    math.radians(config.get_float("steer_std_deg"))),

@@ -28,11 +28,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import blas
 
+from protocol.kinematics import motion_jacobians
+from protocol.pose2d import wrap_angle, wrap_angles
+from protocol.vehicle import VehicleGeometry
 from services.localizer.association import associate, nis_matrix
-from services.localizer.ekf import motion_jacobians, wrap_angle, wrap_angles
 from services.localizer.filters import Correction, MatchParams
 from services.localizer.mapview import MapIndex, MapView
-from services.localizer.model import PHI_RAD, STATE_DIM, VehicleGeometry
+from services.localizer.model import PHI_RAD, STATE_DIM
 
 NS_PER_S = 1_000_000_000
 

@@ -15,8 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.localizer.ekf import motion_jacobians, observe_many
-from services.localizer.model import ObservationNoise, ProcessNoise, VehicleGeometry
+from protocol.kinematics import laser_euler_step
+from protocol.vehicle import VehicleGeometry
+from services.localizer.ekf import observe_many
+from services.localizer.model import ObservationNoise, ProcessNoise
 
 DriveFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 NS_PER_S = 1_000_000_000
@@ -93,7 +95,7 @@ def make_trial(
     for j in order:
         t = float(ev[j])
         if t > t_prev:
-            x = motion_jacobians(x, u[0], u[1], t - t_prev, geom)[0]
+            x = laser_euler_step(x, u[0], u[1], t - t_prev, geom)
             t_prev = t
         if kind[j] == 0:
             truth_odom[io] = x

@@ -8,12 +8,8 @@ from typing import Literal
 
 import numpy as np
 
-from services.localizer.model import (
-    ACFR_UTE,
-    ObservationNoise,
-    ProcessNoise,
-    VehicleGeometry,
-)
+from protocol.vehicle import VehicleGeometry, default_geometry
+from services.localizer.model import ObservationNoise, ProcessNoise
 
 Status = Literal["tracking", "dead_reckoning", "lost"]
 InputKind = Literal["odometry", "landmarks", "set_pose"]
@@ -28,7 +24,8 @@ class OdometryInput:
         speed_mps: speed of the encoder wheel (``is_encoder_wheel``) or of the
             rear-axle centre.
         steer_rad: steering angle, positive left.
-        is_encoder_wheel: convert with ``vc = ve / (1 - tan(g) H / L)`` when True.
+        is_encoder_wheel: convert to the rear-axle speed with
+            :func:`protocol.kinematics.axle_speed_mps` (either side) when True.
     """
 
     stamp_ns: int
@@ -95,7 +92,8 @@ class LocalizerConfig:
     """Localizer parameters (units in the names; thresholds as probabilities/seconds).
 
     Attributes:
-        geometry: vehicle geometry (L, H, a, b).
+        geometry: vehicle geometry (L, encoder side and H, a, b); default: the
+            profile ``protocol.vehicle.DEFAULT_PROFILE`` (the node loads ``vehicle_profile``).
         process_noise: control noise of the prediction.
         observation_noise: range/bearing noise used when a scan carries no covariance.
         gate_probability: chi-square (2 dof) probability of the association gate.
@@ -128,7 +126,7 @@ class LocalizerConfig:
         reset_cov: covariance after a divergence reset.
     """
 
-    geometry: VehicleGeometry = ACFR_UTE
+    geometry: VehicleGeometry = field(default_factory=default_geometry)
     process_noise: ProcessNoise = field(default_factory=ProcessNoise)
     observation_noise: ObservationNoise = field(default_factory=ObservationNoise)
     gate_probability: float = 0.99

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from protocol.pose2d import polar_to_world
 from services.mapper.store import Landmarks
 
 
@@ -56,13 +57,6 @@ class PosedScan:
     range_m: np.ndarray
     bearing_rad: np.ndarray
     kind: np.ndarray
-
-
-def to_world(pose: np.ndarray, range_m: np.ndarray, bearing_rad: np.ndarray) -> np.ndarray:
-    """(M, 2) world positions of range/bearing observations from a laser pose (3,)."""
-    a = pose[2] + np.asarray(bearing_rad, dtype=float)
-    r = np.asarray(range_m, dtype=float)
-    return np.stack([pose[0] + r * np.cos(a), pose[1] + r * np.sin(a)], axis=1)
 
 
 def cluster(xy_m: np.ndarray, radius_m: float, refine_passes: int = 2) -> np.ndarray:
@@ -127,7 +121,7 @@ def build_map(scans: Iterable[PosedScan], params: BuildParams | None = None) -> 
         keep = np.isfinite(r) & (r <= p.max_range_m)
         if not keep.any():
             continue
-        pts.append(to_world(s.pose, r[keep], np.asarray(s.bearing_rad)[keep]))
+        pts.append(polar_to_world(s.pose, r[keep], np.asarray(s.bearing_rad)[keep]))
         stamps.append(np.full(int(keep.sum()), s.stamp_ns, dtype=np.int64))
         kinds.append(np.asarray(s.kind, dtype=np.int64)[keep])
     if not pts:

@@ -2,7 +2,7 @@
 
 Subcommands::
 
-    natnav map build --data DIR --runs 1 [2 ...] -o MAP.sqlite   # from GPS-located runs
+    natnav map build --data DIR --runs 1 [2 ...] -o MAP.sqlite [--vehicle-profile NAME]
     natnav map info MAP.sqlite
     natnav map query MAP.sqlite --x 0 --y 0 --radius 10 [--json]
 """
@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from protocol.paths import DATA_DIR
+from protocol.vehicle import add_vehicle_profile_argument
 from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
 
@@ -27,6 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("build", help="build a map from runs with RTK GPS (ACFR layout)")
     b.add_argument("--data", type=Path, default=DATA_DIR, help="dataset folder")
     b.add_argument("--runs", type=int, nargs="+", default=[1], help="run numbers")
+    add_vehicle_profile_argument(b)
     b.add_argument("-o", "--output", type=Path, required=True, help="SQLite file to write")
     b.add_argument("--features", choices=["auto", "css", "simple"], default="auto")
     b.add_argument("--cluster-radius", type=float, default=0.6, help="m")
@@ -47,7 +49,6 @@ def _build(args: argparse.Namespace) -> int:
     from services.evaluation.acfr import load_run  # noqa: PLC0415 - heavy, only here
     from services.evaluation.cli import _feature_fn  # noqa: PLC0415
     from services.evaluation.pipeline import extract_run, map_from_runs  # noqa: PLC0415
-    from services.localizer.model import ACFR_UTE  # noqa: PLC0415
 
     t0 = time.monotonic()
 
@@ -59,7 +60,7 @@ def _build(args: argparse.Namespace) -> int:
     for n in args.runs:
         run = load_run(args.data, n)
         runs.append((run, extract_run(run, fn, progress)))
-    lms = map_from_runs(runs, ACFR_UTE, BuildParams(cluster_radius_m=args.cluster_radius,
+    lms = map_from_runs(runs, args.vehicle_profile.geometry, BuildParams(cluster_radius_m=args.cluster_radius,
                                                     min_sightings=args.min_sightings,
                                                     cov_of_mean=False))
     with MapStore(args.output) as store:
@@ -68,6 +69,7 @@ def _build(args: argparse.Namespace) -> int:
         version = store.upsert(lms)
         store.set_meta("source", f"{args.data} runs {args.runs}")
         store.set_meta("features", name)
+        store.set_meta("vehicle_profile", args.vehicle_profile.name)
     print(f"{args.output}: {len(lms)} landmarks, version {version}")
     return 0
 

@@ -24,16 +24,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
+from protocol.pose2d import wrap_angles as wrap_rad  # the one home; old name kept
+
 #: Share of a Gaussian within +-2 sigma on one axis.
 TWO_SIGMA_SHARE = 0.9544997361036416
 #: Two-sided probability of the chi-square consistency bands.
 NEES_BAND_P = 0.95
-
-
-def wrap_rad(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi), rad, same shape."""
-    out: np.ndarray = (np.asarray(a, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi
-    return out
 
 
 @dataclass(frozen=True)
