@@ -248,12 +248,12 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
 
 
 def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
+    from datasets.acfr import load_run
     from protocol.paths import DATA_DIR
     from services.demo.collect import RunData
     from services.demo.run import _dataset_reference, _dataset_truth_heading
-    from services.evaluation.acfr import load_run
-    from services.evaluation.groundtruth import reference_poses
     from services.localizer.model import ACFR_UTE
+    from services.mapper.survey import reference_poses
 
     run = load_run(DATA_DIR, 1)
     offset = 1_700_000_000 * NS + 123_456_789  # host clock = log clock + offset

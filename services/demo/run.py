@@ -280,7 +280,7 @@ class Demo:
         RTK fixes carry no heading, and a heading from the fixes' track is noisy at
         5 Hz (about a degree, 35 cm at 20 m), so, as the paper's DGPS/LVDT/encoder
         fusion, the logged GPS and odometry are fused and smoothed
-        (:func:`services.evaluation.groundtruth.reference_poses`) at each scan's stamp.
+        (:func:`services.mapper.survey.reference_poses`) at each scan's stamp.
         """
         if self.opts.dataset is None:
             return data.truth
@@ -309,7 +309,7 @@ class Demo:
 
     def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
         """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
-        heading of the laser point filled in (services.evaluation.groundtruth)."""
+        heading of the laser point filled in (datasets.groundtruth)."""
         truth = data.truth
         if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
             return truth
@@ -565,9 +565,9 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
 
 def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
-    from services.evaluation.acfr import load_run
-    from services.evaluation.groundtruth import reference_poses
+    from datasets.acfr import load_run
     from services.localizer.model import ACFR_UTE
+    from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
@@ -579,9 +579,9 @@ def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""
-    from services.evaluation.acfr import load_run
-    from services.evaluation.groundtruth import reference_poses
+    from datasets.acfr import load_run
     from services.localizer.model import ACFR_UTE
+    from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
     k = np.asarray(data.truth_seq, dtype=np.int64)
@@ -601,8 +601,8 @@ def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray
     message k carries fix k, whose heading is the track heading at that fix (NaN where
     the vehicle is too slow for a track heading).
     """
-    from services.evaluation.acfr import load_run
-    from services.evaluation.groundtruth import track_heading
+    from datasets.acfr import load_run
+    from datasets.groundtruth import track_heading
     from services.localizer.model import ACFR_UTE
 
     r = load_run(folder, run)

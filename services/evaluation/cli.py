@@ -20,16 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
+from datasets.acfr import load_run
 from protocol.paths import DATA_DIR
-from services.evaluation.acfr import load_run
-from services.evaluation.features import FeatureFn, css_feature_fn, simple_features
-from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score
+from services.evaluation.pipeline import localize_run, score
+from services.extractor.features import FEATURE_CHOICES, extract_run, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
+from services.mapper.survey import map_from_runs
 
 #: Tuned on run 2 against a run-1 map (docs/localizer.md lists the sweep).
 DEFAULT_SPEED_STD_MPS = 0.05
@@ -61,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--map", type=Path, default=None,
                    help="use this map file (natnav map build -o) instead of building one")
     a.add_argument("--json", action="store_true", help="print one JSON object")
-    a.add_argument("--features", choices=["auto", "css", "simple"], default="auto",
+    a.add_argument("--features", choices=FEATURE_CHOICES, default="auto",
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
                    " css when available (default)")
     a.add_argument("--gate-probability", type=float, default=DEFAULT_GATE_PROBABILITY)
@@ -80,16 +81,6 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _feature_fn(choice: str) -> tuple[FeatureFn, str]:
-    if choice in ("auto", "css"):
-        try:
-            return css_feature_fn(), "css"
-        except ImportError:
-            if choice == "css":
-                raise
-    return simple_features, "simple"
-
-
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav eval``; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -102,14 +93,14 @@ def cli(argv: list[str]) -> int:
     if args.run in args.map_runs:
         print("natnav eval: --run must not be one of --map-runs", file=sys.stderr)
         return 2
-    feature_fn, feature_name = _feature_fn(args.features)
+    features, feature_name = feature_fn(args.features)
     progress(f"features: {feature_name}")
     geom = ACFR_UTE
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
         run = load_run(args.data, n)
-        runs.append((run, extract_run(run, feature_fn, progress)))
+        runs.append((run, extract_run(run, features, progress)))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
                         cov_of_mean=False)
     if args.map is not None:
@@ -124,7 +115,7 @@ def cli(argv: list[str]) -> int:
         lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
-    feats = extract_run(target, feature_fn, progress)
+    feats = extract_run(target, features, progress)
     cfg = LocalizerConfig(
         geometry=geom,
         process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,

@@ -1,7 +1,8 @@
-"""In-process evaluation: build a map from GPS runs, localise another run, score it.
+"""In-process evaluation: localise a run on a map, score it.
 
-The same cores as the services: :mod:`services.mapper.build` and
-:class:`services.localizer.core.Localizer` (with the SLAM backend for ``slam=True``).
+The same cores as the services: :class:`services.localizer.core.Localizer` (with the
+SLAM backend for ``slam=True``); the map and the initial pose come from
+:mod:`services.mapper.survey`, the features from :mod:`services.extractor.features`.
 """
 
 from __future__ import annotations
@@ -12,9 +13,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.evaluation.acfr import AcfrRun
-from services.evaluation.features import FeatureFn, ScanFeatures
-from services.evaluation.groundtruth import reference_poses, track_heading
+from datasets.acfr import AcfrRun
+from datasets.groundtruth import track_heading
+from services.extractor.features import ScanFeatures
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -26,39 +27,12 @@ from services.localizer.ekf import wrap_angles
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
 from services.localizer.model import VehicleGeometry
-from services.mapper.build import BuildParams, PosedScan, build_map
-from services.mapper.store import Landmarks
+from services.mapper.survey import reference_poses
 
 Progress = Callable[[str], None]
 NS_PER_S = 1e9
 #: Minimum GPS speed for the track heading to be a heading reference (m/s).
 HEADING_MIN_SPEED_MPS = 1.0
-
-
-def extract_run(run: AcfrRun, feature_fn: FeatureFn, progress: Progress | None = None
-                ) -> list[ScanFeatures]:
-    """Features of every scan of a run."""
-    out = []
-    n = len(run.laser.stamp_ns)
-    for k in range(n):
-        out.append(feature_fn(run.laser.range_m[k], run.laser.bearing_rad, run.laser.intensity[k]))
-        if progress and (k % 200 == 0 or k == n - 1):
-            progress(f"run {run.number}: extracted {k + 1}/{n} scans")
-    return out
-
-
-def map_from_runs(
-    runs: list[tuple[AcfrRun, list[ScanFeatures]]], geom: VehicleGeometry,
-    params: BuildParams | None = None,
-) -> Landmarks:
-    """Map from the features of runs located by their GPS (reference poses)."""
-    scans: list[PosedScan] = []
-    for run, feats in runs:
-        poses = reference_poses(run, geom, run.laser.stamp_ns)
-        for k, f in enumerate(feats):
-            scans.append(PosedScan(int(run.laser.stamp_ns[k]), poses[k], f.range_m,
-                                   f.bearing_rad, f.kind))
-    return build_map(scans, params)
 
 
 @dataclass

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from protocol.paths import DATA_DIR
+from services.extractor.features import FEATURE_CHOICES
 from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
 
@@ -28,7 +29,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--data", type=Path, default=DATA_DIR, help="dataset folder")
     b.add_argument("--runs", type=int, nargs="+", default=[1], help="run numbers")
     b.add_argument("-o", "--output", type=Path, required=True, help="SQLite file to write")
-    b.add_argument("--features", choices=["auto", "css", "simple"], default="auto")
+    b.add_argument("--features", choices=FEATURE_CHOICES, default="auto",
+                   help="feature extractor (auto: css)")
     b.add_argument("--cluster-radius", type=float, default=0.6, help="m")
     b.add_argument("--min-sightings", type=int, default=3)
     b.add_argument("--replace", action="store_true", help="clear an existing map first")
@@ -44,17 +46,17 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from services.evaluation.acfr import load_run  # noqa: PLC0415 - heavy, only here
-    from services.evaluation.cli import _feature_fn  # noqa: PLC0415
-    from services.evaluation.pipeline import extract_run, map_from_runs  # noqa: PLC0415
+    from datasets.acfr import load_run  # noqa: PLC0415 - heavy, only here
+    from services.extractor.features import extract_run, feature_fn  # noqa: PLC0415
     from services.localizer.model import ACFR_UTE  # noqa: PLC0415
+    from services.mapper.survey import map_from_runs  # noqa: PLC0415
 
     t0 = time.monotonic()
 
     def progress(msg: str) -> None:
         print(f"[{time.monotonic() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    fn, name = _feature_fn(args.features)
+    fn, name = feature_fn(args.features)
     runs = []
     for n in args.runs:
         run = load_run(args.data, n)

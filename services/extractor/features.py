@@ -1,8 +1,10 @@
-"""Landmark observations of a scan for the evaluation.
+"""Landmark observations of the scans of a logged run, for the offline tools.
 
 ``css`` uses the project's CSS extractor (:mod:`services.extractor.core`); ``simple``
 is a small geometric stand-in (reflector centroids, foreground segment ends and
-polyline corners) used when the extractor is not available and as a cross-check.
+polyline corners) used as a cross-check. :func:`feature_fn` picks one by name (the
+``--features`` option of ``natnav map build`` and ``natnav eval``) and
+:func:`extract_run` runs it over every scan of a run.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from datasets.acfr import AcfrRun
 
 if TYPE_CHECKING:
     from services.extractor.params import CssParams
@@ -45,6 +49,9 @@ class ScanFeatures:
 
 
 FeatureFn = Callable[[np.ndarray, np.ndarray, np.ndarray], ScanFeatures]
+#: Names :func:`feature_fn` accepts (``auto``: css when it imports, else simple).
+FEATURE_CHOICES = ("auto", "css", "simple")
+Progress = Callable[[str], None]
 
 
 def _dp(points: np.ndarray, tol: float) -> list[int]:
@@ -145,3 +152,35 @@ def css_feature_fn(params: CssParams | None = None) -> FeatureFn:
         )
 
     return fn
+
+
+def feature_fn(choice: str) -> tuple[FeatureFn, str]:
+    """The feature function named ``choice`` (one of :data:`FEATURE_CHOICES`) and the name
+    of the one picked (``auto`` is ``css``, or ``simple`` when the CSS extractor does not
+    import).
+
+    Raises:
+        ImportError: ``css`` asked for and the CSS extractor does not import.
+        ValueError: an unknown name.
+    """
+    if choice not in FEATURE_CHOICES:
+        raise ValueError(f"unknown feature extractor {choice!r} (one of {', '.join(FEATURE_CHOICES)})")
+    if choice in ("auto", "css"):
+        try:
+            return css_feature_fn(), "css"
+        except ImportError:
+            if choice == "css":
+                raise
+    return simple_features, "simple"
+
+
+def extract_run(run: AcfrRun, feature_fn: FeatureFn, progress: Progress | None = None
+                ) -> list[ScanFeatures]:
+    """Features of every scan of a run."""
+    out = []
+    n = len(run.laser.stamp_ns)
+    for k in range(n):
+        out.append(feature_fn(run.laser.range_m[k], run.laser.bearing_rad, run.laser.intensity[k]))
+        if progress and (k % 200 == 0 or k == n - 1):
+            progress(f"run {run.number}: extracted {k + 1}/{n} scans")
+    return out
