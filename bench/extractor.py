@@ -1,22 +1,30 @@
-"""CSS extractor benchmark: scans per second (synthetic and real), the speed-up over the
-reference implementation, and the real-data repeatability.
+"""CSS extractor benchmark: scans per second (synthetic and real) of the compiled kernel
+and of the numpy reference, the time of every stage, and the real-data repeatability.
 
-    python bench/extractor.py [--json] [--repeats R]
+    python bench/extractor.py [--json] [--repeats R] [--stages-only] [--sweep]
 
 Keys of the JSON object (``--json``):
-- ``scans_per_s``: ``extract`` on a typical synthetic 361-beam, 0.5 deg car-park scan
-  (six parked 4.5 x 1.8 m cars and two poles, 1 cm range noise), one process, one
-  BLAS thread, best of R batches, by CPU time (``scans_per_s_wall``: by wall time).
-  Floor 2000, aim 5000.
-- ``scans_per_s_real``: the same over all 975 scans of ACFR run 1.
-- ``oracle_speedup``: time of ``tests/css_oracle.py`` over time of the core, same scans,
-  same parameters (corner refinement off, as the oracle has none).
+- ``scans_per_s``: ``extract`` (default implementation: the compiled kernel when built)
+  on a typical synthetic 361-beam, 0.5 deg car-park scan (six parked 4.5 x 1.8 m cars
+  and two poles, 1 cm range noise), one process, one BLAS thread, best of R batches, by
+  CPU time (``scans_per_s_wall``: by wall time). Target 6000.
+- ``scans_per_s_real``: the same over all 975 scans of ACFR run 1. Target 10000.
+- ``scans_per_s_numpy``, ``scans_per_s_real_numpy``: the numpy reference path.
+- ``stages_us_real``, ``stages_us_synth``: microseconds per scan of every stage of the
+  compiled path (segment, resample, convolve, curvature, extrema, track, refine, poles:
+  inside the kernel, as differences of runs stopped after each stage; wrap: building the
+  points in Python; persistence: ``PersistenceTracker.update``); ``stages_us_real_numpy``
+  the same stages of the numpy path (each stage function timed over all scans).
+- ``oracle_speedup``: time of the independent ``tests/css_oracle.py`` (closed-form
+  convolutions on a 1 cm grid: slow by design) over the numpy core, 3 scans, corner
+  refinement off (the oracle has none).
 - ``repeatability``: share of run-1 landmarks (corners and poles, k-of-n persistent)
   re-observed within 0.30 m on a pass >= 20 s later (see docs/extractor.md), default
   parameters; ``repeatability_corners`` the same for corners only; ``*_normalised``
   with sigma in the paper's normalised path length.
 - ``peak_kib_per_scan``: peak Python allocation while extracting one scan (tracemalloc).
 
+``--stages-only`` prints only the stage tables (short: for ``valgrind --tool=callgrind``).
 ``--sweep`` prints instead the table of docs/extractor.md comparing sigma in metres of
 arc length with the paper's normalised path length on run 1 (and the defaults on run 2).
 """
@@ -44,8 +52,17 @@ sys.path.insert(0, str(_HERE.parent))
 
 from datasets.acfr import load_run  # noqa: E402
 from protocol.paths import DATA_DIR  # noqa: E402
-from services.extractor import NORMALISED_DEFAULTS, CssParams, extract  # noqa: E402
+from services.extractor import (  # noqa: E402
+    NORMALISED_DEFAULTS,
+    CssParams,
+    PersistenceTracker,
+    compiled,
+    core,
+    css,
+    extract,
+)
 from services.extractor.evaluate import posed_scans, run_repeatability  # noqa: E402
+from services.extractor.segment import check_scan, segment_scan  # noqa: E402
 from services.extractor.synth import car_park, lms_angles, raycast  # noqa: E402
 
 
@@ -74,29 +91,107 @@ def synthetic_scans(n: int = 20) -> tuple[list[np.ndarray], np.ndarray]:
     return scans, a
 
 
-def measure(repeats: int) -> dict[str, Any]:
+def _best_s(fn: Callable[[], object], repeats: int) -> float:
+    """Best CPU time (s) of ``repeats`` calls of ``fn``."""
+    return min(_timed(fn) for _ in range(max(1, repeats)))
+
+
+def stages_compiled(scans: list[np.ndarray], a: np.ndarray, p: CssParams, repeats: int) -> dict[str, float]:
+    """us per scan of every stage of the compiled path (see the module docstring)."""
+    chk = [check_scan(r, a) for r in scans]
+    n = len(chk)
+    out: dict[str, float] = {}
+    prev = 0.0
+    for k, name in enumerate(compiled.KERNEL_STAGES, start=1):
+        pk = compiled._pack(p, stop_after=0 if k == len(compiled.KERNEL_STAGES) else k)
+        t = _best_s(lambda pk=pk: [compiled.run_kernel(r, aa, pk) for r, aa in chk], repeats) / n * 1e6
+        out[name] = round(max(t - prev, 0.0), 2)
+        prev = max(prev, t)
+    full = _best_s(lambda: [extract(r, a, p) for r in scans], repeats) / n * 1e6
+    out["wrap"] = round(max(full - prev, 0.0), 2)
+    pts = [extract(r, a, p).points for r in scans]
+
+    def persist() -> None:
+        tracker = PersistenceTracker(p)
+        for q in pts:
+            tracker.update(q)
+
+    out["persistence"] = round(_best_s(persist, repeats) / n * 1e6, 2)
+    out["total"] = round(full + out["persistence"], 2)
+    return out
+
+
+def stages_numpy(scans: list[np.ndarray], a: np.ndarray, p: CssParams, repeats: int) -> dict[str, float]:
+    """us per scan of every stage of the numpy reference path, each stage function timed
+    over all scans (inputs from the previous stage)."""
+    n = len(scans)
+    out: dict[str, float] = {}
+
+    def timed(name: str, fn: Callable[[], list[Any]]) -> list[Any]:
+        res: list[list[Any]] = []
+        out[name] = round(_best_s(lambda: res.append(fn()), repeats) / n * 1e6, 2)
+        return res[-1]
+
+    chk = [check_scan(r, a) for r in scans]
+    segs = timed("segment", lambda: [segment_scan(r, aa, p) for r, aa in chk])
+    cls = [core.classify(sg, p) for sg in segs]
+    rss = timed("resample", lambda: [css.resample(sg.x_m, sg.y_m, sg.step_m, sg.starts, sg.ends, c, p)
+                                     if c.size else None for sg, (c, _) in zip(segs, cls, strict=True)])
+    rss = [rs if rs is not None and rs.n.size else None for rs in rss]
+    der = timed("convolve", lambda: [css.derivatives(rs, p) if rs is not None else None for rs in rss])
+    kap = timed("curvature", lambda: [np.abs(css.curvature(*d)) if d is not None else None for d in der])
+    ext = timed("extrema", lambda: [css.extrema_mask(k, rs, p, css.sigma_arc(rs, p)) if k is not None else None
+                                    for k, rs in zip(kap, rss, strict=True)])
+
+    def strong(k: np.ndarray, rs: css.Resampled) -> np.ndarray:
+        return np.asarray(k * css.sigma_arc(rs, p) >= p.min_kappa_sigma)
+
+    trk = timed("track", lambda: [css.track(e, k, strong(k, rs), rs.sseg, p, rs.sigma_samples) if e is not None else []
+                                  for e, k, rs in zip(ext, kap, rss, strict=True)])
+    timed("refine", lambda: [core._localise(sg, rs, k, t, p) if t else []
+                             for sg, rs, k, t in zip(segs, rss, kap, trk, strict=True)])
+    timed("poles", lambda: [core.small_points(r, aa, sg, sm.tolist(), p) if sm.size else []
+                            for (r, aa), sg, (_, sm) in zip(chk, segs, cls, strict=True)])
+    pts = [extract(r, a, p, impl="numpy").points for r in scans]
+
+    def persist() -> None:
+        tracker = PersistenceTracker(p)
+        for q in pts:
+            tracker.update(q)
+
+    out["persistence"] = round(_best_s(persist, repeats) / n * 1e6, 2)
+    out["total"] = round(_best_s(lambda: [extract(r, a, p, impl="numpy") for r in scans], repeats) / n * 1e6
+                         + out["persistence"], 2)
+    return out
+
+
+def measure(repeats: int, stages_only: bool = False) -> dict[str, Any]:
     p = CssParams()
     scans, a = synthetic_scans()
-
-    def synth_batch() -> int:
-        for _ in range(10):
-            for r in scans:
-                extract(r, a, p)
-        return 10 * len(scans)
-
     run = posed_scans(load_run(DATA_DIR, 1))
+    real = [run.ranges_m[k] for k in range(run.t_s.size)]
+    if stages_only:
+        return {
+            "stages_us_real": stages_compiled(real, run.angles_rad, p, repeats),
+            "stages_us_synth": stages_compiled(scans, a, p, repeats),
+            "stages_us_real_numpy": stages_numpy(real, run.angles_rad, p, repeats),
+        }
 
-    def real_batch() -> int:
-        for k in range(run.t_s.size):
-            extract(run.ranges_m[k], run.angles_rad, p)
-        return int(run.t_s.size)
+    def batch(impl: core.Impl, rs: list[np.ndarray], ang: np.ndarray, times: int) -> Callable[[], int]:
+        def run_batch() -> int:
+            for _ in range(times):
+                for r in rs:
+                    extract(r, ang, p, impl=impl)
+            return times * len(rs)
+
+        return run_batch
 
     sys.path.insert(0, str(_HERE.parent / "tests"))
     from css_oracle import extract_oracle
 
     p_no_refine = p.with_(refine_corners=False)
-    t_oracle = min(_timed(lambda: [extract_oracle(r, a, p_no_refine) for r in scans]) for _ in range(2))
-    t_core = min(_timed(lambda: [extract(r, a, p_no_refine) for r in scans]) for _ in range(repeats))
+    t_oracle = _timed(lambda: [extract_oracle(r, a, p_no_refine) for r in scans[:3]])
+    t_core = _best_s(lambda: [extract(r, a, p_no_refine, impl="numpy") for r in scans[:3]], repeats)
 
     tracemalloc.start()
     extract(scans[0], a, p)
@@ -108,9 +203,15 @@ def measure(repeats: int) -> dict[str, Any]:
     rep_n = run_repeatability(run, NORMALISED_DEFAULTS)
     rep_nc = run_repeatability(run, NORMALISED_DEFAULTS, kinds=("corner",))
     return {
-        "scans_per_s": round(_best_rate(synth_batch, repeats), 1),
-        "scans_per_s_real": round(_best_rate(real_batch, repeats), 1),
-        "scans_per_s_wall": round(_best_rate(synth_batch, repeats, time.perf_counter), 1),
+        "scans_per_s": round(_best_rate(batch("auto", scans, a, 10), repeats), 1),
+        "scans_per_s_real": round(_best_rate(batch("auto", real, run.angles_rad, 1), repeats), 1),
+        "scans_per_s_wall": round(_best_rate(batch("auto", scans, a, 10), repeats, time.perf_counter), 1),
+        "scans_per_s_numpy": round(_best_rate(batch("numpy", scans, a, 3), repeats), 1),
+        "scans_per_s_real_numpy": round(_best_rate(batch("numpy", real, run.angles_rad, 1), repeats), 1),
+        "compiled": compiled.available(),
+        "stages_us_real": stages_compiled(real, run.angles_rad, p, repeats),
+        "stages_us_synth": stages_compiled(scans, a, p, repeats),
+        "stages_us_real_numpy": stages_numpy(real, run.angles_rad, p, repeats),
         "oracle_speedup": round(t_oracle / t_core, 2),
         "repeatability": round(rep.value, 4),
         "repeatability_corners": round(rep_c.value, 4),
@@ -154,18 +255,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--repeats", type=int, default=5, help="timed batches (best is kept)")
     ap.add_argument("--sweep", action="store_true", help="print the sigma-unit comparison table")
+    ap.add_argument("--stages-only", action="store_true", help="only the stage tables (for callgrind)")
     args = ap.parse_args(argv)
     if args.sweep:
         sweep()
         return 0
-    res = measure(max(1, args.repeats))
+    res = measure(max(1, args.repeats), args.stages_only)
     if args.json:
         print(json.dumps(res))
         return 0
+    tables = {k: v for k, v in res.items() if isinstance(v, dict)}
     width = max(len(k) for k in res)
     print(f"{'metric':<{width}}  value")
     for k, v in res.items():
-        print(f"{k:<{width}}  {v}")
+        if k not in tables:
+            print(f"{k:<{width}}  {v}")
+    if tables:
+        names = list(next(iter(tables.values())))
+        print(f"\n{'stage (us per scan)':<20}" + "".join(f"{k:>22}" for k in tables))
+        for name in names:
+            print(f"{name:<20}" + "".join(f"{t.get(name, float('nan')):>22.2f}" for t in tables.values()))
     return 0
 
 

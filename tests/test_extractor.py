@@ -204,7 +204,7 @@ ORACLE_CASES = [(P, 12), (NORMALISED_DEFAULTS, 5), (P.with_(identify="sigma_max"
 
 @pytest.mark.parametrize(("params", "n_scans"), ORACLE_CASES)
 def test_core_agrees_with_the_independent_oracle(params: CssParams, n_scans: int) -> None:
-    """The core (sampled kernels on a 7.5 cm resampling, sub-sample peaks) against
+    """The core's numpy path (sampled kernels on a 7.5 cm resampling, sub-sample peaks) against
     tests/css_oracle.py (the paper's text: exact convolutions of the scan polyline on a
     1 cm grid), corner refinement off. Measured on these scans (car parks, 1 cm noise),
     the three cases: 0-3 points of 42-51 without a partner within 5 cm either way;
@@ -219,7 +219,7 @@ def test_core_agrees_with_the_independent_oracle(params: CssParams, n_scans: int
     for seed in range(n_scans):
         pose = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.3, 0.3))
         r = raycast(car_park(seed=seed), pose, a, range_noise_m=0.01, rng=rng)
-        fast = [q for q in extract(r, a, params).points if q.kind == "corner"]
+        fast = [q for q in extract(r, a, params, impl="numpy").points if q.kind == "corner"]
         ref = extract_oracle(r, a, params)
         n_fast += len(fast)
         n_ref += len(ref)
@@ -239,6 +239,58 @@ def test_core_agrees_with_the_independent_oracle(params: CssParams, n_scans: int
     assert np.median(dpos) <= 0.010 and np.percentile(dpos, 90) <= 0.020, (np.median(dpos), np.percentile(dpos, 90))
     assert np.median(dkap) <= 0.09, np.median(dkap)
     assert same_sigma >= len(dpos) - 4, (same_sigma, len(dpos))
+
+
+# --- compiled kernel against the numpy reference ---------------------------------------
+def test_compiled_kernel_is_built() -> None:
+    """``pip install`` (./run) builds services/extractor/_csskernel.c: the speed targets
+    of bench/extractor.py depend on it, so a missing build is a failure, not a skip."""
+    from services.extractor import compiled
+
+    assert compiled.available()
+
+
+def same_points(pa: list, pb: list) -> None:
+    assert len(pa) == len(pb)
+    for qa, qb in zip(pa, pb, strict=True):
+        assert (qa.kind, qa.segment_id) == (qb.kind, qb.segment_id)
+        assert (qa.x_m, qa.y_m, qa.range_m, qa.bearing_rad, qa.s) == pytest.approx(
+            (qb.x_m, qb.y_m, qb.range_m, qb.bearing_rad, qb.s), abs=1e-9)
+        assert qa.kappa_abs == pytest.approx(qb.kappa_abs, rel=1e-9, abs=1e-12)
+        assert qa.sigma_identified == pytest.approx(qb.sigma_identified, nan_ok=True)
+        assert np.allclose(qa.cov_xy, qb.cov_xy, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [P, NORMALISED_DEFAULTS, P.with_(identify="sigma_max"), P.with_(refine_corners=False),
+     P.with_(small_extent_m=1.0, max_gap_beams=2, min_kappa_sigma=0.2), P.with_(small_objects=False)],
+)
+def test_compiled_kernel_matches_the_numpy_reference(params: CssParams) -> None:
+    """Same points (1e-9 m; the kernel sums the convolution in another order) on noisy
+    car parks at 0.25/0.5/1 deg and on scans with gaps and one-point segments."""
+    rng = np.random.default_rng(21)
+    n = 0
+    for seed in range(10):
+        a = lms_angles((0.25, 0.5, 1.0)[seed % 3])
+        pose = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.3, 0.3))
+        r = raycast(car_park(seed=seed, back_wall=seed % 2 == 0), pose, a, range_noise_m=0.01, rng=rng)
+        r[rng.integers(0, r.size, 5)] = np.nan
+        pa = extract(r, a, params, impl="numpy").points
+        same_points(pa, extract(r, a, params, impl="compiled").points)
+        same_points(extract(r[::-1], a[::-1], params, impl="numpy").points,
+                    extract(r[::-1], a[::-1], params, impl="compiled").points)
+        n += len(pa)
+    assert n >= 25
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(0.0, 40.0),
+                          st.floats(5.0, 5.3)), max_size=400))
+def test_compiled_kernel_matches_on_arbitrary_ranges(ranges: list[float]) -> None:
+    r = np.array(ranges, dtype=np.float64)
+    a = np.linspace(-math.pi / 2, math.pi / 2, r.size) if r.size else np.zeros(0)
+    same_points(extract(r, a, P, impl="numpy").points, extract(r, a, P, impl="compiled").points)
 
 
 # --- bad input -------------------------------------------------------------------
@@ -331,10 +383,10 @@ def test_per_point_and_vectorised_localisation_agree(monkeypatch: pytest.MonkeyP
     rng = np.random.default_rng(8)
     a = lms_angles(0.5)
     scans = [raycast(car_park(seed=s), (0.0, 0.0, 0.0), a, range_noise_m=0.01, rng=rng) for s in range(6)]
-    base = [extract(r, a, P).points for r in scans]
+    base = [extract(r, a, P, impl="numpy").points for r in scans]
     monkeypatch.setattr(core, "SMALL_BATCH", 0)
     monkeypatch.setattr(refine, "SMALL_BATCH", 0)
-    vec = [extract(r, a, P).points for r in scans]
+    vec = [extract(r, a, P, impl="numpy").points for r in scans]
     n = 0
     for pa, pb in zip(base, vec, strict=True):
         assert len(pa) == len(pb)

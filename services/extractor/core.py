@@ -3,16 +3,22 @@
 ``extract(ranges_m, angles_rad, params)`` segments the scan (A1), runs the curvature
 scale space on every curve segment (A2-A5) and turns small isolated segments into
 point landmarks. Angles are in the LASER frame (x forward, y left, CCW from x).
+
+Two implementations give the same points: this module's numpy path (the reference,
+checked against tests/css_oracle.py) and the compiled kernel of
+:mod:`services.extractor.compiled` (one C call per scan, used when it is built).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
-from services.extractor import css
+from services.extractor import compiled, css
+from services.extractor.errors import ExtractorError
 from services.extractor.params import CssParams
 from services.extractor.poles import circle_centre
 from services.extractor.refine import (
@@ -22,7 +28,7 @@ from services.extractor.refine import (
     refine_corners,
     refine_one,
 )
-from services.extractor.segment import Segments, check_scan, segment_scan
+from services.extractor.segment import Segments, check_scan, check_shapes, segment_scan
 from services.extractor.types import (
     DominantPoint,
     ExtractionResult,
@@ -33,6 +39,9 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 DEFAULT_PARAMS = CssParams()
+#: "auto": the compiled kernel when built (and no scale-space map is asked for), else
+#: numpy; "numpy": the reference path; "compiled": the kernel or RuntimeError.
+Impl = Literal["auto", "numpy", "compiled"]
 _SQRT12 = math.sqrt(12.0)
 
 
@@ -42,6 +51,7 @@ def extract(
     params: CssParams = DEFAULT_PARAMS,
     *,
     want_scale_space: bool = False,
+    impl: Impl = "auto",
 ) -> ExtractionResult:
     """Dominant points of one scan.
 
@@ -49,28 +59,35 @@ def extract(
     angles_rad: (N,) bearing of each beam in the laser frame (finite).
     Returns an :class:`ExtractionResult` (empty when no beam is usable). Raises
     :class:`ExtractorError` for arrays of the wrong dimension or unequal sizes.
+    ``want_scale_space`` (the Fig. 4 map per segment) runs the numpy path.
     """
+    if impl != "numpy" and not want_scale_space and (impl == "compiled" or compiled.available()):
+        return compiled.extract_compiled(*check_shapes(ranges_m, angles_rad), params)
+    if impl == "compiled" and want_scale_space:
+        raise ExtractorError("the compiled kernel gives no scale-space map (use impl='numpy')")
     r, a = check_scan(ranges_m, angles_rad)
     segs = segment_scan(r, a, params)
     nseg = int(segs.starts.size)
     if nseg == 0:
         return ExtractionResult([], 0, [] if want_scale_space else None)
-    npts = segs.ends - segs.starts
-    if params.small_objects:
-        ext = _extent(segs)
-        small = (ext <= params.small_extent_m) & (npts >= params.small_min_points)
-        curve = np.flatnonzero((npts >= params.min_curve_points) & ~small)
-    else:
-        curve = np.flatnonzero(npts >= params.min_curve_points)
+    curve, small = classify(segs, params)
     points: list[DominantPoint] = []
     spaces: list[SegmentScaleSpace] | None = [] if want_scale_space else None
     if curve.size:
         points += _css_points(segs, curve, params, spaces)
-    if params.small_objects:
-        cand = np.flatnonzero(small)
-        if cand.size:
-            points += _small_points(r, a, segs, cand.tolist(), params)
+    if small.size:
+        points += small_points(r, a, segs, small.tolist(), params)
     return ExtractionResult(points, nseg, spaces)
+
+
+def classify(segs: Segments, params: CssParams) -> tuple[IntArray, IntArray]:
+    """Indices of the curve segments (>= min_curve_points, not small) and of the small
+    ones (bounding-box diagonal <= small_extent_m, >= small_min_points), both sorted."""
+    npts = segs.ends - segs.starts
+    if not params.small_objects:
+        return np.flatnonzero(npts >= params.min_curve_points), np.zeros(0, dtype=np.intp)
+    small = (_extent(segs) <= params.small_extent_m) & (npts >= params.small_min_points)
+    return np.flatnonzero((npts >= params.min_curve_points) & ~small), np.flatnonzero(small)
 
 
 def _extent(segs: Segments) -> FloatArray:
@@ -81,7 +98,7 @@ def _extent(segs: Segments) -> FloatArray:
     return np.asarray(np.sqrt(dx * dx + dy * dy))
 
 
-def _small_points(
+def small_points(
     ranges_m: FloatArray,
     angles_rad: FloatArray,
     segs: Segments,

@@ -34,41 +34,53 @@ def move_points(xy: FloatArray, motion: Motion) -> FloatArray:
     return np.column_stack((c * tx + s * ty, -s * tx + c * ty))
 
 
+#: one scan's points as the tracker keeps them: (x_m, y_m, is_point) in the current frame
+_Kept = list[tuple[float, float, bool]]
+
+
 class PersistenceTracker:
-    """k-of-n persistence filter over scans. Memory: at most n-1 past scans of points."""
+    """k-of-n persistence filter over scans. Memory: at most n-1 past scans of points.
+
+    A scan has a few to a few tens of points and the window n-1 past scans, so the
+    association is plain Python (numpy's per-call overhead would dominate)."""
 
     def __init__(self, params: CssParams) -> None:
         self._p = params
-        # past scans, newest last: (xy (K, 2) in the current frame, is_point (K,))
-        self._past: deque[tuple[FloatArray, npt.NDArray[np.bool_]]] = deque(maxlen=max(params.persist_n - 1, 0))
+        # past scans, newest last, in the current laser frame
+        self._past: deque[_Kept] = deque(maxlen=max(params.persist_n - 1, 0))
 
     def reset(self) -> None:
         """Forget all past scans (e.g. after a gap in the data)."""
         self._past.clear()
 
     def update(self, points: list[DominantPoint], motion: Motion = (0.0, 0.0, 0.0)) -> list[Landmark]:
-        """Add one scan; return its points seen in >= k of the last n scans.
+        """Add one scan; return its points seen in >= k of the last n scans (each past
+        scan counts once when it has a point of the same kind within assoc_gate_m).
 
         ``motion``: (dx_m, dy_m, dphi_rad) of the laser frame since the previous scan,
-        expressed in the previous laser frame (from odometry).
+        expressed in the previous laser frame (from odometry); see :func:`move_points`.
         """
-        if not all(math.isfinite(v) for v in motion):
+        dx, dy, dphi = motion
+        if not (math.isfinite(dx) and math.isfinite(dy) and math.isfinite(dphi)):
             self.reset()
-            motion = (0.0, 0.0, 0.0)
-        self._past = deque(
-            ((move_points(xy, motion), kind) for xy, kind in self._past), maxlen=self._past.maxlen
-        )
-        xy = np.array([[q.x_m, q.y_m] for q in points], dtype=np.float64).reshape(-1, 2)
-        is_pt = np.array([q.kind == "point" for q in points], dtype=bool)
-        count = np.ones(len(points), dtype=np.intp)
+            dx = dy = dphi = 0.0
+        c, s = math.cos(dphi), math.sin(dphi)
+        past = [[(c * (x - dx) + s * (y - dy), c * (y - dy) - s * (x - dx), k) for x, y, k in scan]
+                for scan in self._past]
+        cur = [(q.x_m, q.y_m, q.kind == "point") for q in points]
         gate2 = self._p.assoc_gate_m**2
-        for pxy, pkind in self._past:
-            if pxy.shape[0] == 0 or xy.shape[0] == 0:
-                continue
-            d2 = ((xy[:, None, :] - pxy[None, :, :]) ** 2).sum(axis=2)
-            d2 = np.where(is_pt[:, None] == pkind[None, :], d2, np.inf)
-            count += d2.min(axis=1) <= gate2
+        k_min = self._p.persist_k
+        out = []
+        for q, (x, y, kind) in zip(points, cur, strict=True):
+            count = 1
+            for scan in past:
+                for px, py, pk in scan:
+                    if pk == kind and (x - px) * (x - px) + (y - py) * (y - py) <= gate2:
+                        count += 1
+                        break
+            if count >= k_min:
+                out.append(Landmark(q, count))
+        self._past = deque(past, maxlen=self._past.maxlen)
         if self._past.maxlen:
-            self._past.append((xy, is_pt))
-        k = self._p.persist_k
-        return [Landmark(q, int(c)) for q, c in zip(points, count, strict=True) if c >= k]
+            self._past.append(cur)
+        return out

@@ -34,10 +34,18 @@ class Segments:
 
 
 def check_scan(ranges_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """Validate shapes: two 1-D arrays of equal length N. Returns float64 copies/views.
+    """Validate: two 1-D arrays of equal length N, finite angles. Returns float64
+    copies/views. Raises :class:`ExtractorError` on a wrong shape, a size mismatch or
+    a non-finite angle."""
+    r, a = check_shapes(ranges_m, angles_rad)
+    if not np.all(np.isfinite(a)):
+        raise ExtractorError("angles must be finite")
+    return r, a
 
-    Raises :class:`ExtractorError` on a wrong shape or size mismatch.
-    """
+
+def check_shapes(ranges_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """:func:`check_scan` without the finiteness of the angles (the compiled kernel
+    checks them itself)."""
     try:
         r = np.asarray(ranges_m, dtype=np.float64)
         a = np.asarray(angles_rad, dtype=np.float64)
@@ -47,8 +55,6 @@ def check_scan(ranges_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> tuple[Floa
         raise ExtractorError(f"ranges and angles must be 1-D, got shapes {r.shape}, {a.shape}")
     if r.shape != a.shape:
         raise ExtractorError(f"ranges ({r.size}) and angles ({a.size}) differ in size")
-    if not np.all(np.isfinite(a)):
-        raise ExtractorError("angles must be finite")
     return r, a
 
 
