@@ -26,7 +26,10 @@ Keys of the JSON object (``--json``):
 
 ``--stages-only`` prints only the stage tables (short: for ``valgrind --tool=callgrind``).
 ``--sweep`` prints instead the table of docs/extractor.md comparing sigma in metres of
-arc length with the paper's normalised path length on run 1 (and the defaults on run 2).
+arc length with the paper's normalised path length on run 1 (and the defaults on run 2);
+``--sweep-choices`` the sweep of min sigma|kappa|, the segment-break rule and the k-of-n
+persistence on runs 1-2 (repeatability and localization both ways, the live service's
+persistence).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: one process,
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
@@ -250,15 +254,119 @@ def sweep() -> None:
         print(f"run 2 {name}: corners {rc.value:.3f} ({rc.n_reobservable} re-observable), all {ra.value:.3f}")
 
 
+#: the settings of ``--sweep-choices``: (label, changes to the defaults)
+CHOICE_SWEEP: list[tuple[str, dict[str, Any]]] = [
+    ("defaults", {}),
+    *[(f"min_kappa_sigma {k}", {"min_kappa_sigma": k}) for k in (0.15, 0.20, 0.25, 0.30, 0.50)],
+    *[(f"seg_abs_m {a} seg_rel {r}", {"seg_abs_m": a, "seg_rel": r})
+      for a, r in ((0.15, 0.03), (0.50, 0.03), (0.30, 0.0), (0.30, 0.06))],
+    ("max_gap_beams 1", {"max_gap_beams": 1}),
+    *[(f"persist {k} of {n}", {"persist_k": k, "persist_n": n}) for k, n in ((1, 1), (2, 2), (3, 3), (3, 5))],
+]
+
+
+def live_features(run: Any, p: CssParams) -> list[Any]:
+    """The landmarks the extractor SERVICE publishes for every scan of a logged run (its
+    persistence, motion from its own odometry integration), as ScanFeatures."""
+    from protocol.messages import Header, LaserScan, Odometry
+    from services.extractor.features import KIND_CORNER, KIND_POINT, ScanFeatures
+    from services.extractor.service import ExtractorService
+
+    svc = ExtractorService(p)
+    ev = sorted([(int(t), 0, i) for i, t in enumerate(run.ute.stamp_ns)]
+                + [(int(t), 1, i) for i, t in enumerate(run.laser.stamp_ns)])
+    out: list[Any] = [None] * len(run.laser.stamp_ns)
+    for t, kind, i in ev:
+        if kind == 0:
+            svc.on_odometry(Odometry(Header(t, i, "bench"), float(run.ute.speed_mps[i]), float(run.ute.steer_rad[i])))
+            continue
+        scan = LaserScan(Header(t, i, "bench"), -math.pi / 2, math.pi / 360, 80.0,
+                         run.laser.range_m[i].astype(np.float32), run.laser.intensity[i].astype(np.uint8))
+        msg, _ = svc.on_scan(scan)
+        if msg is None:
+            out[i] = ScanFeatures(np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64))
+            continue
+        kinds = np.where(msg.kind == 1, KIND_POINT, KIND_CORNER).astype(np.int64)
+        out[i] = ScanFeatures(msg.range_m.astype(float), msg.bearing_rad.astype(float), kinds)
+    return out
+
+
+def localization(map_run: Any, map_feats: list[Any], target: Any, feats: list[Any]) -> dict[str, Any]:
+    """``natnav eval``'s pipeline with given features: map from one run, localise the other."""
+    from protocol.vehicle import default_geometry
+    from services.evaluation.cli import (
+        DEFAULT_BEARING_STD_DEG,
+        DEFAULT_CLUSTER_RADIUS_M,
+        DEFAULT_GATE_PROBABILITY,
+        DEFAULT_LOST_MATCH_RATIO,
+        DEFAULT_MIN_SIGHTINGS,
+        DEFAULT_RANGE_STD_M,
+        DEFAULT_SPEED_SCALE_STD,
+        DEFAULT_SPEED_STD_MPS,
+        DEFAULT_STEER_STD_DEG,
+    )
+    from services.evaluation.pipeline import localize_run, score
+    from services.localizer.core import LocalizerConfig
+    from services.localizer.model import ObservationNoise, ProcessNoise
+    from services.mapper.build import BuildParams
+    from services.mapper.survey import map_from_runs
+
+    geom = default_geometry()
+    build = BuildParams(cluster_radius_m=DEFAULT_CLUSTER_RADIUS_M, min_sightings=DEFAULT_MIN_SIGHTINGS,
+                        cov_of_mean=False)
+    lms = map_from_runs([(map_run, map_feats)], geom, build)
+    cfg = LocalizerConfig(
+        geometry=geom,
+        process_noise=ProcessNoise(DEFAULT_SPEED_STD_MPS, DEFAULT_SPEED_SCALE_STD, math.radians(DEFAULT_STEER_STD_DEG)),
+        observation_noise=ObservationNoise(DEFAULT_RANGE_STD_M, math.radians(DEFAULT_BEARING_STD_DEG)),
+        gate_probability=DEFAULT_GATE_PROBABILITY,
+        lost_match_ratio=DEFAULT_LOST_MATCH_RATIO["css"],
+    )
+    res = score(target, localize_run(target, lms.to_view(), feats, cfg), geom)
+    res["map_landmarks"] = len(lms)
+    return res
+
+
+def sweep_choices(labels: list[str] | None = None) -> None:
+    """The measured choices of docs/extractor.md: min sigma|kappa|, the segment-break rule
+    and k-of-n persistence, each on ACFR runs 1 and 2: repeatability (corners and all)
+    and localization both ways (map from one run, localise the other), with the live
+    service's persistence. Prints a markdown table; the worst of the two splits counts."""
+    runs = {n: load_run(DATA_DIR, n) for n in (1, 2)}
+    posed = {n: posed_scans(r) for n, r in runs.items()}
+    print("| setting | rep. all r1 / r2 | rep. corners r1 / r2 (re-obs.) | loc 2 on 1: RMS / max m | loc 1 on 2: RMS / max m | worst max m |")
+    print("|---|---|---|---|---|---|")
+    for label, changes in CHOICE_SWEEP:
+        if labels and label not in labels:
+            continue
+        p = CssParams().with_(**changes)
+        ra = {n: run_repeatability(posed[n], p) for n in runs}
+        rc = {n: run_repeatability(posed[n], p, kinds=("corner",)) for n in runs}
+        feats = {n: live_features(runs[n], p) for n in runs}
+        l21 = localization(runs[1], feats[1], runs[2], feats[2])
+        l12 = localization(runs[2], feats[2], runs[1], feats[1])
+        worst = max(float(l21["max_pos_m"]), float(l12["max_pos_m"]))
+        print(f"| {label} | {ra[1].value:.3f} / {ra[2].value:.3f} "
+              f"| {rc[1].value:.3f} / {rc[2].value:.3f} ({rc[1].n_reobservable}, {rc[2].n_reobservable}) "
+              f"| {l21['rms_pos_m']:.3f} / {l21['max_pos_m']:.3f} | {l12['rms_pos_m']:.3f} / {l12['max_pos_m']:.3f} "
+              f"| {worst:.3f} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--repeats", type=int, default=5, help="timed batches (best is kept)")
     ap.add_argument("--sweep", action="store_true", help="print the sigma-unit comparison table")
     ap.add_argument("--stages-only", action="store_true", help="only the stage tables (for callgrind)")
+    ap.add_argument("--sweep-choices", nargs="*", metavar="LABEL", default=None,
+                    help="print the sweep of min sigma|kappa|, segment breaks and persistence on runs 1-2 "
+                         "(optionally only the settings with these labels)")
     args = ap.parse_args(argv)
     if args.sweep:
         sweep()
+        return 0
+    if args.sweep_choices is not None:
+        sweep_choices(args.sweep_choices or None)
         return 0
     res = measure(max(1, args.repeats), args.stages_only)
     if args.json:

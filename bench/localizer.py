@@ -5,7 +5,13 @@
   landmarks, Joseph-form update), median per step.
 - ``slam_update_ms``: one EKF-SLAM update of one observation of a state landmark
   (partitioned H, in-place rank-2 BLAS update of P) with 10, 100 and 500 landmarks
-  in the state; median. ``slam_scan_ms`` the same for a scan with 5 matched ones.
+  in the state; median. ``slam_joint_update_ms`` the same joint update for 5 matched
+  observations (only ``_joint_update``, fixed innovation).
+- ``slam_scan_ms``: one whole scan through ``SlamFilter.correct`` with 10, 100 and 500
+  state landmarks: association of 7 observations (5 of state landmarks 5-25 m ahead,
+  2 of nothing known) against every state landmark in range, the joint update, and
+  landmark management (visibility bookkeeping, 2 new tentative landmarks per scan, the
+  tentative list expiring after 3 s of 5 Hz scans); median over 100 consecutive scans.
 - ``map_query_ms_1e6``: a 30 m radius query (R*Tree box, exact circle) on an SQLite
   map of 10^6 landmarks spread over 10 km x 10 km, median over random centres.
 
@@ -30,6 +36,11 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+# run as a script, bench/ is sys.path[0] and bench/protocol.py would shadow the package
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
 
 from protocol.vehicle import default_geometry  # noqa: E402
 from services.localizer.ekf import gate_threshold, observe  # noqa: E402
@@ -92,6 +103,34 @@ def bench_slam_update(n_lm: int, n_obs: int, reps: int) -> float:
     return statistics.median(times) * 1e3
 
 
+def bench_slam_scan(n_lm: int, reps: int = 100, n_seen: int = 5, n_new: int = 2) -> float:
+    """Median ms of ``SlamFilter.correct`` for one scan (see the module docstring)."""
+    rng = np.random.default_rng(3)
+    near = np.column_stack([rng.uniform(5.0, 25.0, n_seen), rng.uniform(-8.0, 8.0, n_seen)])
+    far = np.column_stack([rng.uniform(-200, 200, n_lm - n_seen), rng.uniform(-200, 200, n_lm - n_seen)])
+    params = SlamParams(max_landmarks=n_lm + 10)
+    f = SlamFilter(np.zeros(3), np.diag([0.01, 0.01, 1e-4]), params=params)
+    for lm in np.vstack([near, far]):
+        d = lm - f.x[:2]
+        f._augment(np.array([math.hypot(*d), math.atan2(d[1], d[0])]), R)
+    f._meta.hits[:] = [params.keep_sightings] * n_lm  # established: never pruned here
+    index = MapIndex(MapView.from_arrays(np.zeros((0, 2))))
+    mp = MatchParams(gate=gate_threshold(0.99))
+    RR = np.repeat(R[None], n_seen + n_new, axis=0)
+    times = []
+    for k in range(reps):
+        xv = f.x[:3]
+        lxy = f.x[3:].reshape(-1, 2)[:n_seen]
+        d = lxy - xv[:2]
+        seen = np.column_stack([np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0]) - xv[2]])
+        new = np.column_stack([rng.uniform(5.0, 15.0, n_new), rng.uniform(-1.0, 1.0, n_new)])
+        z = np.vstack([seen + rng.normal(0.0, [0.01, 0.001], seen.shape), new])
+        t0 = time.perf_counter()
+        f.correct(k * 200_000_000, z, RR, index, mp)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
 def bench_map_query(n: int = 1_000_000, side_m: float = 10_000.0, radius_m: float = 30.0,
                     queries: int = 300) -> tuple[float, float, float]:
     """(median query ms, mean landmarks returned, build s)."""
@@ -125,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, object] = {}
     out["ekf_step_us"] = round(bench_ekf_step(), 2)
     out["slam_update_ms"] = {str(n): round(bench_slam_update(n, 1, 200), 4) for n in (10, 100, 500)}
-    out["slam_scan_ms"] = {str(n): round(bench_slam_update(n, 5, 100), 4) for n in (10, 100, 500)}
+    out["slam_joint_update_ms"] = {str(n): round(bench_slam_update(n, 5, 100), 4) for n in (10, 100, 500)}
+    out["slam_scan_ms"] = {str(n): round(bench_slam_scan(n), 4) for n in (10, 100, 500)}
     n_map = 100_000 if args.quick else 1_000_000
     q_ms, q_n, build_s = bench_map_query(n_map, side_m=10_000.0 * math.sqrt(n_map / 1e6))
     out["map_query_ms_1e6" if not args.quick else "map_query_ms_1e5"] = round(q_ms, 4)

@@ -275,3 +275,25 @@ def test_pole_centre_is_unbiased(noise_m: float) -> None:
             assert rms <= 2.0 * (dist * DA / math.sqrt(12.0) + 0.01), (radius, dist, rms)
             checked += 1
     assert checked >= 20
+
+
+def test_tracking_takes_the_higher_curvature_of_two_candidates() -> None:
+    """A5's rule on a hand-made scale-space map: one strong extremum at the top scale
+    (sample 10), two candidates within the gate one scale finer (8 with |kappa| 3, 12
+    with |kappa| 5), each continued below. The track must follow 12, the higher (not
+    the first, not the nearer)."""
+    from services.extractor import css
+
+    p = P.with_(n_scales=3, sigma_min=0.1, sigma_tr=0.4, sigma_max=0.4, identify="sigma_max")
+    t, s = 30, 3
+    ext = np.zeros((t, s), dtype=bool)
+    kabs = np.zeros((t, s))
+    ext[10, 2], kabs[10, 2] = True, 4.0
+    ext[8, 1], kabs[8, 1] = True, 3.0
+    ext[12, 1], kabs[12, 1] = True, 5.0
+    ext[8, 0], kabs[8, 0] = True, 6.5
+    ext[12, 0], kabs[12, 0] = True, 6.0
+    strong = kabs * 0.4 >= p.min_kappa_sigma
+    sig_samples = tuple(x / p.resample_step_m for x in p.sigmas())
+    tracks = css.track(ext, kabs, strong, np.zeros(t, dtype=np.intp), p, sig_samples)
+    assert [(tr.pos, tr.scale_idx) for tr in tracks] == [(12, 2)]
