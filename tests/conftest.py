@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+from protocol.paths import DATA_DIR
 
 
 def _child_pids() -> set[int]:
@@ -91,4 +91,4 @@ def free_port() -> Callable[[], int]:
 @pytest.fixture
 def data_dir() -> Path:
     """The project's copy of the ACFR car-park runs."""
-    return REPO_ROOT / "data" / "acfr-carpark-2001"
+    return DATA_DIR

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from protocol.paths import INSTALL_ROOT
 from services.hil.cli import cli
 from services.hil.harness import GuestSpec, qemu_command, run_in_guest, stage2_script
 from services.hil.initramfs import (
@@ -29,7 +30,7 @@ from services.hil.initramfs import (
     newc_archive,
 )
 from services.hil.native import vcan_present, vcan_up
-from services.hil.suite import REPO_ROOT, SuiteCounts, parse_junit, summarise
+from services.hil.suite import SuiteCounts, parse_junit, summarise
 
 #: Tests of the contract suite (tests/hil/test_contract.py), one per transport.
 CONTRACT_TESTS = 5
@@ -40,7 +41,7 @@ def _suite_size(transport: str) -> int:
     out = subprocess.run(
         [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
          "tests/hil"],
-        cwd=REPO_ROOT, env={**os.environ, "NATNAV_HIL_TRANSPORT": transport},
+        cwd=INSTALL_ROOT, env={**os.environ, "NATNAV_HIL_TRANSPORT": transport},
         capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
     return sum(1 for line in out.splitlines() if line.startswith("tests/hil/"))

@@ -19,7 +19,7 @@ from hw_sim.sim import Run
 from protocol.can import CanParser
 from protocol.lms import LmsStreamParser
 from protocol.messages import GroundTruth, decode
-from protocol.paths import REPO_ROOT
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 
 
@@ -54,7 +54,7 @@ def test_bad_inputs_exit_2_naming_the_problem(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bad = tmp_path / "bad.toml"
-    text = (REPO_ROOT / "hw_sim/scenarios/paper_trial.toml").read_text(encoding="utf-8")
+    text = (INSTALL_ROOT / "hw_sim/scenarios/paper_trial.toml").read_text(encoding="utf-8")
     bad.write_text(text.replace("rate_hz = 5.0\nmax_range_m", "rate_hz = 12.0\nmax_range_m"),
                    encoding="utf-8")
     assert cli(["--offline", "-o", str(tmp_path / "x.npz"), "--scenario", str(bad)]) == 2
@@ -93,7 +93,7 @@ def _run_live(endpoint: str) -> tuple[str, int, int, CanParser]:
         [sys.executable, "-m", "hw_sim.cli", "--can", "slcan", "--laser", "pty",
          "--truth", "zenoh", "--vehicle-id", "simcli", "--connect", endpoint,
          "--clock", "realtime", "--duration", "20", "--wait-client", "10"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=INSTALL_ROOT,
     )
     try:
         assert proc.stdout is not None

@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from services.runtime.config import REPO_ROOT
+from protocol.paths import INSTALL_ROOT
 from services.runtime.launch import Launcher, apply_sets, describe_exit
 from services.runtime.profile import ProfileError, load_profile, parse_profile, resolve_profile
 from services.runtime.session import open_session
@@ -38,7 +38,7 @@ def wait_for(pred: Callable[[], bool], timeout_s: float, poll: Callable[[], obje
 
 
 def test_test_profile_parses() -> None:
-    assert resolve_profile("test") == REPO_ROOT / "deploy" / "profiles" / "test.toml"
+    assert resolve_profile("test") == INSTALL_ROOT / "deploy" / "profiles" / "test.toml"
     p = load_profile("test")
     assert p.router and p.zenoh_config == "client"
     assert [s.name for s in p.services] == ["hb_a", "hb_b"]
@@ -183,7 +183,7 @@ def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
     launch = subprocess.Popen(
         [*NATNAV, "launch", "test", "--connect", endpoint, "--for-seconds", "60",
          "--status-period", "0"],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        cwd=INSTALL_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
     try:
         status: dict[str, Any] = {}
@@ -191,7 +191,7 @@ def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
         while time.monotonic() < deadline:
             assert launch.poll() is None, launch.communicate()[0].decode()
             r = subprocess.run([*NATNAV, "status", "--connect", endpoint, "--json", "--wait", "0.5"],
-                               cwd=REPO_ROOT, capture_output=True, timeout=30)
+                               cwd=INSTALL_ROOT, capture_output=True, timeout=30)
             if r.returncode == 0:
                 status = json.loads(r.stdout)
                 names = {s["service"] for s in status["services"] if s["alive"]}
@@ -200,13 +200,13 @@ def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
             time.sleep(0.2)
         else:
             raise AssertionError(f"status never saw the stack: {status}")
-        text = subprocess.run([*NATNAV, "status", "--connect", endpoint], cwd=REPO_ROOT,
+        text = subprocess.run([*NATNAV, "status", "--connect", endpoint], cwd=INSTALL_ROOT,
                               capture_output=True, timeout=30, text=True)
         assert text.returncode == 0 and "hb_a" in text.stdout and "ALIVE" in text.stdout
         echo = subprocess.run(
             [*NATNAV, "echo", "health", "--connect", endpoint, "--json", "--count", "4",
              "--duration", "15"],
-            cwd=REPO_ROOT, capture_output=True, timeout=30, text=True,
+            cwd=INSTALL_ROOT, capture_output=True, timeout=30, text=True,
         )
         assert echo.returncode == 0, echo.stderr
         lines = [json.loads(line) for line in echo.stdout.splitlines()]
@@ -226,7 +226,7 @@ def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
     assert "stopped: router exited with code 0, hb_a exited with code 0, hb_b exited with code 0" in output
     # usage errors of echo: unknown stream, queryable stream
     for bad in ("nope", "map_query"):
-        r = subprocess.run([*NATNAV, "echo", bad], cwd=REPO_ROOT, capture_output=True, timeout=30)
+        r = subprocess.run([*NATNAV, "echo", bad], cwd=INSTALL_ROOT, capture_output=True, timeout=30)
         assert r.returncode == 2 and bad.encode() in r.stderr
 
 
@@ -234,7 +234,7 @@ def test_children_die_with_a_killed_launcher(endpoint: str) -> None:
     launch = subprocess.Popen(
         [*NATNAV, "launch", "test", "--connect", endpoint, "--for-seconds", "60",
          "--status-period", "0"],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=INSTALL_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     pids: list[int] = []
     try:
@@ -266,7 +266,7 @@ def test_cli_show_health_prints_every_service_alive(endpoint: str) -> None:
     r = subprocess.run(
         [*NATNAV, "launch", "test", "--connect", endpoint, "--for-seconds", "0.5",
          "--show-health", "--status-period", "0"],
-        cwd=REPO_ROOT, capture_output=True, text=True, timeout=90,
+        cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=90,
     )
     assert r.returncode == 0, r.stderr
     rows = {line.split()[0]: line.split() for line in r.stdout.splitlines()[1:] if line.strip()}

@@ -14,7 +14,8 @@ from collections.abc import Callable
 import numpy as np
 
 from protocol.messages import Header, Pose
-from services.runtime.config import REPO_ROOT, load_config
+from protocol.paths import INSTALL_ROOT
+from services.runtime.config import load_config
 from services.runtime.echo import Echo, KeyStats
 from services.runtime.launch import wait_tcp_ready
 from services.runtime.node import Node
@@ -29,7 +30,7 @@ def _pose(i: int) -> Pose:
 
 def test_echo_pose_through_the_router(free_port: Callable[[], int]) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([*NATNAV, "router", "--listen", ep], cwd=REPO_ROOT,
+    router = subprocess.Popen([*NATNAV, "router", "--listen", ep], cwd=INSTALL_ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     stop = threading.Event()
     try:
@@ -50,11 +51,11 @@ def test_echo_pose_through_the_router(free_port: Callable[[], int]) -> None:
                 echo = subprocess.run(
                     [*NATNAV, "echo", "pose", "--connect", ep, "--json", "--count", "10",
                      "--duration", "20"],
-                    cwd=REPO_ROOT, capture_output=True, text=True, timeout=40,
+                    cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=40,
                 )
                 table = subprocess.run(
                     [*NATNAV, "echo", "pose", "--connect", ep, "--count", "3", "--duration", "20"],
-                    cwd=REPO_ROOT, capture_output=True, text=True, timeout=40,
+                    cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=40,
                 )
             finally:
                 stop.set()

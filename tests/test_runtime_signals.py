@@ -11,8 +11,8 @@ from collections.abc import Callable
 import pytest
 import zenoh
 
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
-from services.runtime.config import REPO_ROOT
 from services.runtime.session import open_session
 
 #: A clean stop must take no longer than this, s.
@@ -31,7 +31,7 @@ def test_node_subprocess_exits_zero_on_stop_signal(
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "heartbeat", "--listen", ep,
          "--name", "sigtest", "--set", "health_period_s=0.2"],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        cwd=INSTALL_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
     try:
         with open_session(connect=[ep]) as peer:

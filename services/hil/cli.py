@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from protocol.paths import checkout_root
 from services.hil import native
 from services.hil.initramfs import HilSetupError
 from services.hil.suite import CACHE_DIR, SuiteReport, probe_rates, run_guest, run_native
@@ -121,6 +122,10 @@ def _rates(args: argparse.Namespace, results: Path, *, in_guest: bool) -> int:
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav hil``; returns the exit status."""
     args = _parser().parse_args(argv)
+    if checkout_root() is None:
+        print("natnav hil: runs the suite of a natnav checkout (tests/hil and its .venv); "
+              "this natnav is installed from a wheel", file=sys.stderr)
+        return 2
     results = args.results or _default_results()
     use_native = args.where == "native" or (args.where == "auto" and native.ensure_vcan())
     if args.rates:

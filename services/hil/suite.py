@@ -21,11 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.paths import INSTALL_ROOT
 from services.hil.harness import CONSOLE_FILE, DEFAULT_TIMEOUT_S, GuestSpec, run_in_guest
 
-#: Root of the checkout (holds ``tests/hil``); the guest sees it at the same path.
-REPO_ROOT = Path(__file__).resolve().parents[2]
-#: The suite, relative to :data:`REPO_ROOT`.
+#: The suite, relative to the checkout (:func:`protocol.paths.checkout_root`, which the
+#: guest sees at the same path): the runners run in :data:`protocol.paths.INSTALL_ROOT`.
 SUITE_PATH = "tests/hil"
 #: Report files the suite writes into the results folder.
 JUNIT_FILE = "junit.xml"
@@ -35,7 +35,7 @@ RATES_FILE = "rates.json"
 TRANSPORT_ENV = "NATNAV_HIL_TRANSPORT"
 FRAMES_ENV = "NATNAV_HIL_FRAMES"
 #: Default cache of the guest's initramfs (gitignored).
-CACHE_DIR = REPO_ROOT / ".hil"
+CACHE_DIR = INSTALL_ROOT / ".hil"
 
 
 @dataclass(frozen=True)
@@ -223,13 +223,13 @@ def probe_rates(
     start = time.monotonic()
     boot_s: float | None = None
     if in_guest:
-        spec = GuestSpec(argv=argv, cwd=REPO_ROOT, results_dir=results_dir, timeout_s=timeout_s)
+        spec = GuestSpec(argv=argv, cwd=INSTALL_ROOT, results_dir=results_dir, timeout_s=timeout_s)
         guest = run_in_guest(spec, cache_dir, on_line=on_line)
         boot_s = guest.boot_s
     else:
         subprocess.run(
             argv,
-            cwd=REPO_ROOT,
+            cwd=INSTALL_ROOT,
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             timeout=timeout_s,
@@ -283,7 +283,7 @@ def run_guest(
     transports = ("socketcan",)
     spec = GuestSpec(
         argv=suite_argv(python, results_dir, pytest_args),
-        cwd=REPO_ROOT,
+        cwd=INSTALL_ROOT,
         results_dir=results_dir,
         env=suite_env(transports, results_dir),
         timeout_s=timeout_s,
@@ -313,7 +313,7 @@ def run_native(
     with (results_dir / CONSOLE_FILE).open("wb") as log:
         proc = subprocess.Popen(
             suite_argv(python, results_dir, pytest_args),
-            cwd=REPO_ROOT,
+            cwd=INSTALL_ROOT,
             env=env,
             stdin=subprocess.DEVNULL,
             stdout=None if echo else log,
@@ -337,7 +337,6 @@ def run_native(
 
 __all__ = [
     "CACHE_DIR",
-    "REPO_ROOT",
     "SuiteReport",
     "SuiteCounts",
     "parse_junit",

@@ -222,12 +222,15 @@ def _endpoint_list(value: object) -> list[str]:
 
 def config_warnings(path: str | Path, listen: Sequence[str] = ()) -> list[str]:
     """:func:`security_warnings` of a Zenoh JSON5 router config (``listen`` overrides
-    its endpoints, as ``natnav router --listen`` does)."""
+    its endpoints, as ``natnav router --listen`` does). ``path`` is found as the session
+    finds it (:func:`services.runtime.config.resolve_zenoh_config`)."""
     import json
 
     import zenoh
 
-    cfg = zenoh.Config.from_file(str(path))
+    from services.runtime.config import resolve_zenoh_config
+
+    cfg = zenoh.Config.from_file(str(resolve_zenoh_config(path)))
 
     def get(key: str) -> object:
         try:

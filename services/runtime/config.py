@@ -34,12 +34,9 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from protocol.paths import INSTALL_ROOT, ZENOH_CONFIG_DIR
 from protocol.streams import DEFAULT_VEHICLE_ID
 
-#: Root of the repository / installed tree (parent of ``services/``).
-REPO_ROOT = Path(__file__).resolve().parent.parent.parent
-#: Folder of the Zenoh session configs.
-ZENOH_CONFIG_DIR = REPO_ROOT / "deploy" / "zenoh"
 #: Default Zenoh session config of a service.
 DEFAULT_ZENOH_CONFIG = "deploy/zenoh/peer.json5"
 
@@ -229,7 +226,8 @@ def check_type(value: Any, default: Any, key: str, origin: str) -> Any:
 
 
 def resolve_zenoh_config(value: str | Path) -> Path:
-    """Find a Zenoh JSON5 config: an existing path, a repo-relative path, or a name.
+    """Find a Zenoh JSON5 config: an existing path, a path relative to the installed tree
+    (:data:`protocol.paths.INSTALL_ROOT`: ``deploy/zenoh/peer.json5``), or a name.
 
     ``"client"`` resolves to ``deploy/zenoh/client.json5``.
 
@@ -239,7 +237,7 @@ def resolve_zenoh_config(value: str | Path) -> Path:
     p = Path(value).expanduser()
     candidates = [p]
     if not p.is_absolute():
-        candidates.append(REPO_ROOT / p)
+        candidates.append(INSTALL_ROOT / p)
         if p.suffix == "" and len(p.parts) == 1:
             candidates.append(ZENOH_CONFIG_DIR / f"{p}.json5")
     for c in candidates:

@@ -34,7 +34,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
-from services.runtime.config import REPO_ROOT, parse_value
+from protocol.paths import INSTALL_ROOT, checkout_root
+from services.runtime.config import parse_value
 from services.runtime.profile import (
     ROUTER_NAME,
     Profile,
@@ -237,7 +238,7 @@ class Launcher:
     def _fill(self, item: str, spec: ServiceSpec) -> str:
         for token, value in (("{python}", self.python), ("{endpoint}", self.endpoint),
                              ("{vehicle_id}", self.vehicle_id), ("{name}", spec.name),
-                             ("{repo}", str(REPO_ROOT))):
+                             ("{repo}", str(INSTALL_ROOT))):
             item = item.replace(token, value)
         return item
 
@@ -258,10 +259,10 @@ class Launcher:
             NATNAV_NAME=spec.name,
             PYTHONUNBUFFERED="1",
         )
-        root = str(REPO_ROOT)
+        checkout = checkout_root()  # a checkout runs without an install; a wheel is on sys.path
         paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
-        if root not in paths:
-            env["PYTHONPATH"] = os.pathsep.join([root, *paths])
+        if checkout is not None and str(checkout) not in paths:
+            env["PYTHONPATH"] = os.pathsep.join([str(checkout), *paths])
         if spec.name == ROUTER_NAME and self.profile.router:
             env.pop("NATNAV_CONNECT", None)
             env.pop("NATNAV_ZENOH_CONFIG", None)

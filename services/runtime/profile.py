@@ -25,7 +25,8 @@ Pure: :func:`parse_profile` turns a parsed TOML document into a :class:`Profile`
     env = { NATNAV_HEARTBEAT_EXIT_CODE = "3" }   # extra environment
 
 Placeholders in ``command`` / ``argv`` items: ``{python}`` (the launcher's Python),
-``{endpoint}``, ``{vehicle_id}``, ``{name}``, ``{repo}`` (repository root).
+``{endpoint}``, ``{vehicle_id}``, ``{name}``, ``{repo}`` (the installed tree,
+:data:`protocol.paths.INSTALL_ROOT`: the checkout, or site-packages from the wheel).
 """
 
 from __future__ import annotations
@@ -36,11 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.paths import PROFILE_DIR
 from protocol.streams import DEFAULT_VEHICLE_ID
-from services.runtime.config import REPO_ROOT
 
-#: Folder of the launch profiles.
-PROFILE_DIR = REPO_ROOT / "deploy" / "profiles"
 #: Restart policies.
 RESTART_POLICIES = ("always", "on-failure", "never")
 #: Default hub endpoint of a stack (the natnav default router port).
