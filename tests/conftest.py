@@ -1,17 +1,22 @@
-"""Shared fixtures: free loopback ports and a leak check for sessions and processes.
+"""Shared fixtures: free loopback ports, stopping service processes, and a leak check
+for sessions and processes.
 
 Every test runs under :func:`no_leaks`: a test that leaves a Zenoh session open (one
 opened through :func:`services.runtime.session.open_session`) or a child process alive
-fails.
+fails. A test that starts a service as a subprocess stops it with :func:`stop_process`.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Protocol
 
 import pytest
 
@@ -92,3 +97,68 @@ def free_port() -> Callable[[], int]:
 def data_dir() -> Path:
     """The project's copy of the ACFR car-park runs."""
     return DATA_DIR
+
+
+#: How long :func:`stop_process` waits for a process to exit after the signal, seconds:
+#: a service closes its Zenoh session within 2 s (tests/test_runtime_signals.py); the
+#: recorder finishes its MCAP file and the launcher stops its children first, on a
+#: machine shared by several test runs.
+STOP_TIMEOUT_S = 20.0
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """How a process ended under :func:`stop_process`.
+
+    Attributes:
+        returncode: its exit status (negative: the signal that killed it).
+        stdout, stderr: what it wrote, ``str`` or ``bytes`` as its pipes give; None when
+            the stream was not a pipe or not read (``read=False``).
+        took_s: from the signal to the exit, seconds.
+        killed: it was still running after the timeout and was killed.
+    """
+
+    returncode: int
+    stdout: Any
+    stderr: Any
+    took_s: float
+    killed: bool
+
+
+class StopProcess(Protocol):
+    """The type of the :func:`stop_process` fixture."""
+
+    def __call__(self, proc: subprocess.Popen[Any], timeout_s: float = STOP_TIMEOUT_S, *,
+                 signum: int = signal.SIGINT, read: bool = True) -> Stopped: ...
+
+
+def _stop(proc: subprocess.Popen[Any], timeout_s: float = STOP_TIMEOUT_S, *,
+          signum: int = signal.SIGINT, read: bool = True) -> Stopped:
+    t0 = time.monotonic()
+    if proc.poll() is None:
+        proc.send_signal(signum)
+
+    def finish(timeout: float | None) -> tuple[Any, Any]:
+        if read:
+            return proc.communicate(timeout=timeout)
+        proc.wait(timeout=timeout)
+        return None, None
+
+    killed = False
+    try:
+        out, err = finish(timeout_s)
+    except subprocess.TimeoutExpired:
+        killed = True
+        proc.kill()
+        out, err = finish(None)
+    return Stopped(proc.returncode, out, err, time.monotonic() - t0, killed)
+
+
+@pytest.fixture(scope="session")
+def stop_process() -> StopProcess:
+    """Stop a service subprocess as its user would: ``stop_process(proc)`` sends SIGINT
+    (or ``signum``), waits up to ``timeout_s`` for the exit, kills the process if it is
+    still running, and returns a :class:`Stopped` (exit status, output, time taken,
+    whether it had to be killed). ``read=False`` waits without reading the pipes (for a
+    process whose output another thread reads). Safe on a process that already exited."""
+    return _stop

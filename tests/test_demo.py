@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from protocol.messages import Header, Landmarks
+from protocol.paths import DEPLOY_DIR
 from services.demo import stack
 from services.demo.cli import _sets
 from services.demo.mapping import build_and_store, posed_scans, truth_at
@@ -276,7 +277,7 @@ def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
 def test_systemd_units_one_per_service_with_restart_policies() -> None:
     import configparser
 
-    units = Path(__file__).resolve().parent.parent / "deploy" / "systemd"
+    units = DEPLOY_DIR / "systemd"
     for name in ("router", "gateway", "extractor", "localizer", "mapper"):
         cp = configparser.ConfigParser(strict=True, interpolation=None)
         cp.optionxform = str  # type: ignore[assignment, method-assign]

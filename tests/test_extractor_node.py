@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +25,7 @@ from protocol.messages import (
     decode,
     encode,
 )
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.extractor.node import attach, cli, defaults, params_from_config
 from services.extractor.service import ExtractorService
@@ -34,8 +33,8 @@ from services.extractor.synth import World, lms_angles, raycast
 from services.runtime.config import load_config
 from services.runtime.node import Node
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 
-REPO = Path(__file__).resolve().parent.parent
 L_WORLD = World(np.array([[4.5, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.8]]))
 POSE = (-8.0, -6.0, math.atan2(6.0, 8.0))
 
@@ -125,31 +124,27 @@ def test_node_in_process_publishes_landmarks(free_port: Callable[[], int]) -> No
     assert counts.get("landmarks_out", 0) >= 1
 
 
-def test_node_subprocess_sigint(free_port: Callable[[], int]) -> None:
+def test_node_subprocess_sigint(free_port: Callable[[], int], stop_process: StopProcess) -> None:
     port = free_port()
     vid = "exsub"
     collector = Collector()
     env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
-    env["PYTHONPATH"] = str(REPO)
+    env["PYTHONPATH"] = str(INSTALL_ROOT)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
         sub = session.declare_subscriber(key_for("landmarks", vid), collector)
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "extractor", "--connect", f"tcp/127.0.0.1:{port}",
              "--vehicle-id", vid, "--set", "persist_k=1"],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         )
         try:
             got = drive(session, vid, collector, timeout_s=30.0)
         finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                out, err = proc.communicate(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, err = proc.communicate()
+            stopped = stop_process(proc)
             sub.undeclare()
-    assert any(len(m) and m.kind[0] == LANDMARK_CORNER for m in got), err.decode()[-2000:]
-    assert proc.returncode == 0, err.decode()[-2000:]
+    err = stopped.stderr.decode()[-2000:]
+    assert any(len(m) and m.kind[0] == LANDMARK_CORNER for m in got), err
+    assert stopped.returncode == 0, err
 
 
 def test_cli_help_and_bad_config() -> None:

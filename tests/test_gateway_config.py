@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import tomllib
-from pathlib import Path
 
 import pytest
 
+from protocol.paths import DEPLOY_DIR
 from services.gateway.app import DEFAULTS, GatewayConfigError, check_config, hw_timestamps_for
 from services.runtime.config import flatten, load_config
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "deploy" / "gateway.example.toml"
+EXAMPLE = DEPLOY_DIR / "gateway.example.toml"
 
 
 def test_example_file_names_every_key_with_its_default() -> None:

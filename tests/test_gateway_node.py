@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +25,13 @@ import pytest
 from protocol.can import CanPacker
 from protocol.lms import encode_measured_values
 from protocol.messages import Health, LaserScan, Odometry, decode
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from protocol.vehicle import load_profile
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 from tests.test_gateway_helpers import PtyPort, slcan_line, wait_until
 
-REPO = Path(__file__).resolve().parent.parent
 VID = "gwtest"
 PROFILE = load_profile("acfr_ute")
 
@@ -84,31 +84,9 @@ def _start_gateway(port: int, *sets: str) -> subprocess.Popen[bytes]:
             "--set", "reconnect.initial_s=0.05", "--set", "reconnect.max_s=0.3"]
     for s in sets:
         args += ["--set", s]
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE,
+    env = dict(os.environ, PYTHONPATH=str(INSTALL_ROOT))
+    return subprocess.Popen(args, cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
-
-
-@pytest.fixture
-def stop_gateway() -> Iterator[Callable[[subprocess.Popen[bytes]], tuple[int, str]]]:
-    procs: list[subprocess.Popen[bytes]] = []
-
-    def stop(proc: subprocess.Popen[bytes]) -> tuple[int, str]:
-        procs.append(proc)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            _, err = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, err = proc.communicate()
-        return proc.returncode, err.decode(errors="replace")
-
-    yield stop
-    for p in procs:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
 
 
 class _Vehicle:
@@ -164,7 +142,7 @@ class _Vehicle:
 
 
 def test_gateway_process_robustness_and_reconnection(
-    tmp_path: Path, zenoh_port: int, stop_gateway: Callable[..., tuple[int, str]]
+    tmp_path: Path, zenoh_port: int, stop_process: StopProcess
 ) -> None:
     can_port = PtyPort(tmp_path / "slcan0")
     laser_port = PtyPort(tmp_path / "lms0")
@@ -267,16 +245,17 @@ def test_gateway_process_robustness_and_reconnection(
         assert proc.poll() is None
     finally:
         vehicle.stop()
-        code, err = stop_gateway(proc)
+        stopped = stop_process(proc)
         bus.close()
         can_port.close()
         laser_port.close()
-    assert code == 0, err
+    err = stopped.stderr.decode(errors="replace")
+    assert stopped.returncode == 0, err
     assert "can link down" in err and "can link up again (reconnect 1)" in err, err
 
 
 def test_gateway_process_udp_laser(
-    free_port: Callable[[], int], stop_gateway: Callable[..., tuple[int, str]]
+    free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     zport, uport = free_port(), free_port()
     bus = _Bus(zport)
@@ -305,9 +284,9 @@ def test_gateway_process_udp_laser(
         assert "can_up" not in h.metrics and h.counts["laser_telegrams"] >= 3
     finally:
         tx.close()
-        code, err = stop_gateway(proc)
+        stopped = stop_process(proc)
         bus.close()
-    assert code == 0, err
+    assert stopped.returncode == 0, stopped.stderr.decode(errors="replace")
 
 
 def test_gateway_cli_rejects_bad_config() -> None:

@@ -20,7 +20,13 @@ import pytest
 
 from protocol.paths import INSTALL_ROOT
 from services.hil.cli import cli
-from services.hil.harness import GuestSpec, qemu_command, run_in_guest, stage2_script
+from services.hil.harness import (
+    GuestSpec,
+    guest_mounts,
+    qemu_command,
+    run_in_guest,
+    stage2_script,
+)
 from services.hil.initramfs import (
     CpioEntry,
     GuestKernel,
@@ -118,6 +124,85 @@ def test_results_path_must_fit_the_kernel_command_line(tmp_path: Path) -> None:
     spec = GuestSpec(argv=["true"], cwd=tmp_path, results_dir=tmp_path / "a b")
     with pytest.raises(ValueError, match="spaces"):
         run_in_guest(spec, tmp_path / "cache")
+
+
+#: (checkout, results folder) as a user or CI may lay them out: under /tmp and /run
+#: (which the guest covers with its own tmpfs), elsewhere (/mnt), nested either way.
+GUEST_LAYOUTS = [
+    ("/tmp/ci/clone", "/tmp/ci/clone/.hil/runs/1"),  # natnav hil from a CI clone in /tmp
+    ("/tmp/ci/clone", "/tmp/pytest/results"),
+    ("/tmp/ci/clone", "/mnt/results/1"),
+    ("/mnt/work/clone", "/tmp/pytest/results"),  # the test suite from a checkout elsewhere
+    ("/mnt/work/clone", "/mnt/work/clone/.hil/runs/1"),  # natnav hil from a checkout elsewhere
+    ("/run/user/1000/clone", "/run/user/1000/clone/.hil/runs/1"),
+    ("/tmp/out/clone", "/tmp/out"),  # the checkout inside the results folder
+]
+
+#: Runs :func:`guest_mounts` as stage 2 does, in a private mount namespace: first a tmpfs
+#: on /tmp, /run and /mnt stands for the host's folders (so nothing touches the real
+#: ones), then the fragment, then what the guest's command needs.
+_MOUNTS_CHECK = """
+set -u
+finish() {{ echo "finish $1"; exit "$1"; }}
+for d in /tmp /run /mnt; do mount -t tmpfs host "$d" || finish 90; done
+W={cwd}
+R={results}
+mkdir -p "$W" "$R" || finish 91
+echo checkout > "$W/marker" && echo host > /tmp/host-only || finish 92
+{mounts}
+[ "$(cat "$W/marker")" = checkout ] || finish 200
+echo result > "$R/written" || finish 201
+[ "$(cat "$S/results/written")" = result ] || finish 202
+touch /tmp/guest-file || finish 203
+[ ! -e /tmp/host-only ] || finish 204
+echo mounts-ok
+"""
+
+
+@pytest.mark.parametrize(("cwd", "results"), GUEST_LAYOUTS)
+def test_guest_mounts_keep_the_checkout_and_results_visible(cwd: str, results: str) -> None:
+    """The stage-2 mounts in a user + mount namespace: the checkout is visible at its path
+    (its files readable: the guest runs its .venv python), the results folder writable at
+    its path and the writes land in the host's folder, /tmp is the guest's own tmpfs."""
+    mounts = guest_mounts(Path(results), Path(cwd), stash="/mnt/.stash")
+    script = _MOUNTS_CHECK.format(cwd=cwd, results=results, mounts=mounts)
+    r = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c", script],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0 and r.stdout.strip().endswith("mounts-ok"), (
+        f"exit {r.returncode}: {r.stdout} {r.stderr}\n{mounts}")
+
+
+def test_guest_paths_must_be_absolute_and_not_a_tmpfs_folder(tmp_path: Path) -> None:
+    for cwd, results in ((Path("rel"), tmp_path), (Path("/tmp"), tmp_path),
+                         (tmp_path, Path("/run"))):  # a relative results folder is resolved
+        with pytest.raises(ValueError, match="must be an absolute path"):
+            run_in_guest(GuestSpec(argv=["true"], cwd=cwd, results_dir=results),
+                         tmp_path / "cache")
+
+
+@pytest.mark.slow
+@pytest.mark.hil
+@pytest.mark.timeout(GUEST_TIMEOUT_S + 120)
+def test_a_checkout_under_tmp_runs_its_python_in_the_guest(tmp_path: Path) -> None:
+    """A real guest boot from a checkout under /tmp with its results folder inside it (the
+    layout of ``natnav hil`` in a CI clone under /tmp, which once ended in ``python: not
+    found``): the guest runs the checkout's ``.venv/bin/python``, which reads a file of the
+    checkout and writes into the results folder."""
+    checkout = tmp_path / "clone"
+    (checkout / ".venv" / "bin").mkdir(parents=True)
+    (checkout / ".venv" / "bin" / "python").symlink_to(sys.executable)
+    (checkout / "marker").write_text("checkout\n")
+    results = checkout / ".hil" / "runs" / "1"
+    results.mkdir(parents=True)
+    assert checkout.is_relative_to("/tmp")
+    code = ("import pathlib, sys; m = pathlib.Path('marker').read_text(); "
+            f"pathlib.Path({str(results / 'seen')!r}).write_text(m); print(sys.executable)")
+    spec = GuestSpec(argv=[".venv/bin/python", "-c", code], cwd=checkout, results_dir=results,
+                     timeout_s=GUEST_TIMEOUT_S)
+    result = run_in_guest(spec, INSTALL_ROOT / ".hil")
+    tail = "\n".join(result.console_log.read_text(errors="replace").splitlines()[-30:])
+    assert result.exit_status == 0 and not result.timed_out, tail
+    assert (results / "seen").read_text() == "checkout\n"
 
 
 def test_parse_junit_and_summary() -> None:

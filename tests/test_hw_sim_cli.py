@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -21,6 +20,7 @@ from protocol.lms import LmsStreamParser
 from protocol.messages import GroundTruth, decode
 from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
+from tests.conftest import StopProcess
 
 
 def test_offline_writes_a_loadable_run(tmp_path: Path) -> None:
@@ -64,7 +64,9 @@ def test_bad_inputs_exit_2_naming_the_problem(
     assert cli(["--offline"]) == 2
 
 
-def test_live_process_serves_slcan_serial_and_zenoh(free_port: Callable[[], int]) -> None:
+def test_live_process_serves_slcan_serial_and_zenoh(
+    free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     from services.runtime.session import open_session
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -74,7 +76,7 @@ def test_live_process_serves_slcan_serial_and_zenoh(free_port: Callable[[], int]
             key_for("ground_truth", "simcli"),
             lambda s: fixes.append(decode(bytes(s.payload), GroundTruth)))
         try:
-            out, frames, scans, parser = _run_live(endpoint)
+            out, frames, scans, parser = _run_live(endpoint, stop_process)
         finally:
             sub.undeclare()
     # 1.5 s at 40 Hz, two frames per sample; laser and GPS at 5 Hz (loose: startup, latency)
@@ -88,7 +90,7 @@ def test_live_process_serves_slcan_serial_and_zenoh(free_port: Callable[[], int]
     assert abs(fixes[0].x_m - (-2.2)) < 1.0 and fixes[0].header.source == "hw_sim"
 
 
-def _run_live(endpoint: str) -> tuple[str, int, int, CanParser]:
+def _run_live(endpoint: str, stop_process: StopProcess) -> tuple[str, int, int, CanParser]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "hw_sim.cli", "--can", "slcan", "--laser", "pty",
          "--truth", "zenoh", "--vehicle-id", "simcli", "--connect", endpoint,
@@ -121,11 +123,7 @@ def _run_live(endpoint: str) -> tuple[str, int, int, CanParser]:
         finally:
             bus.shutdown()
             port.close()
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err
-    return out, frames, scans, parser
+        stopped = stop_process(proc)
+    assert stopped.returncode == 0 and not stopped.killed, stopped.stderr
+    return stopped.stdout, frames, scans, parser

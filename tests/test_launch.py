@@ -19,6 +19,7 @@ from services.runtime.launch import Launcher, apply_sets, describe_exit
 from services.runtime.profile import ProfileError, load_profile, parse_profile, resolve_profile
 from services.runtime.session import open_session
 from services.runtime.status import ServiceView, collect
+from tests.conftest import StopProcess
 
 NATNAV = [sys.executable, "-m", "services.cli"]
 
@@ -179,7 +180,7 @@ def test_exit_codes_backoff_and_policies(endpoint: str) -> None:
     assert lau.process("once").restarts == 0 and lau.process("script").restarts == 0
 
 
-def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
+def test_cli_launch_status_echo_and_ctrl_c(endpoint: str, stop_process: StopProcess) -> None:
     launch = subprocess.Popen(
         [*NATNAV, "launch", "test", "--connect", endpoint, "--for-seconds", "60",
          "--status-period", "0"],
@@ -213,16 +214,11 @@ def test_cli_launch_status_echo_and_ctrl_c(endpoint: str) -> None:
         assert len(lines) == 4 and all(x["kind"] == "health" for x in lines)
         assert {x["service"] for x in lines} <= {"router", "hb_a", "hb_b"}
         assert all(x["key"] == f"natnav/ute1/health/{x['service']}" for x in lines)
-        t0 = time.monotonic()
-        launch.send_signal(signal.SIGINT)
-        output = launch.communicate(timeout=20)[0].decode()
-        took = time.monotonic() - t0
     finally:
-        if launch.poll() is None:
-            launch.kill()
-            launch.communicate()
-    assert launch.returncode == 0, output
-    assert took < 10.0
+        stopped = stop_process(launch)
+    output = stopped.stdout.decode()
+    assert stopped.returncode == 0, output
+    assert stopped.took_s < 10.0
     assert "stopped: router exited with code 0, hb_a exited with code 0, hb_b exited with code 0" in output
     # usage errors of echo: unknown stream, queryable stream
     for bad in ("nope", "map_query"):

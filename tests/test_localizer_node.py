@@ -5,7 +5,6 @@ in, poses out; map region queries, version changes and set_pose. In-process and 
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ from protocol.messages import (
     decode,
     encode,
 )
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.localizer.ekf import observe_many
 from services.localizer.node import LocalizerApp, attach, defaults, localizer_config, refresh_map
@@ -36,8 +36,8 @@ from services.mapper.store import MapStore
 from services.runtime.config import load_config
 from services.runtime.node import Node
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 
-REPO = Path(__file__).resolve().parent.parent
 LMS = np.array([[10.0, 3.0], [12.0, -4.0], [20.0, 1.0], [15.0, 6.0], [200.0, 0.0]])
 
 
@@ -150,18 +150,20 @@ def test_in_process_with_map_service(tmp_path: Path, free_port: Callable[[], int
     assert counts["map_version_changes"] >= 1 and counts["set_pose"] == 1
 
 
-def test_subprocess_publishes_poses_and_stops_on_sigint(free_port: Callable[[], int]) -> None:
+def test_subprocess_publishes_poses_and_stops_on_sigint(
+    free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     port = free_port()
     vid = "locsub"
     poses = Poses()
     env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
-    env["PYTHONPATH"] = str(REPO)
+    env["PYTHONPATH"] = str(INSTALL_ROOT)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
         sub = session.declare_subscriber(key_for("pose", vid), poses)
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "localizer", "--connect",
              f"tcp/127.0.0.1:{port}", "--vehicle-id", vid, "--set", "initial_pose=[1.0, 2.0, 90.0]"],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         try:
             deadline = time.monotonic() + 20.0
             k = 0
@@ -174,15 +176,9 @@ def test_subprocess_publishes_poses_and_stops_on_sigint(free_port: Callable[[], 
             assert abs(p.x_m - 1.0) < 0.5 and p.y_m >= 2.0 and p.status in (
                 "dead_reckoning", "tracking", "lost")
         finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                rc = proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                raise
+            stopped = stop_process(proc)
             sub.undeclare()
-    assert rc == 0, proc.stderr.read().decode() if proc.stderr else ""
+    assert stopped.returncode == 0 and not stopped.killed, stopped.stderr.decode()
 
 
 def test_bad_config_exits_2() -> None:

@@ -7,7 +7,6 @@ stopped with SIGINT.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -18,14 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import Header, MapQuery, MapReply, decode, encode
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.mapper.node import MapService, attach, defaults
 from services.mapper.store import Landmarks, MapStore
 from services.runtime.config import load_config
 from services.runtime.node import Node
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 
-REPO = Path(__file__).resolve().parent.parent
 XY = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 30.0]])
 
 
@@ -76,7 +76,7 @@ def test_in_process_region_and_whole_queries(tmp_path: Path, free_port: Callable
 
 
 def test_subprocess_publishes_updates_and_stops_on_sigint(
-        tmp_path: Path, free_port: Callable[[], int]) -> None:
+        tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess) -> None:
     path = tmp_path / "map.sqlite"
     make_map(path)
     port = free_port()
@@ -89,14 +89,14 @@ def test_subprocess_publishes_updates_and_stops_on_sigint(
             got.append(decode(sample.payload.to_bytes(), MapReply))
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
-    env["PYTHONPATH"] = str(REPO)
+    env["PYTHONPATH"] = str(INSTALL_ROOT)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
         sub = session.declare_subscriber(key_for("map_update", vid), on_update)
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "mapper", str(path),
              "--connect", f"tcp/127.0.0.1:{port}", "--vehicle-id", vid,
              "--set", "watch_period_s=0.2"],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         try:
             deadline = time.monotonic() + 20.0
             reply = None
@@ -118,15 +118,9 @@ def test_subprocess_publishes_updates_and_stops_on_sigint(
                 v2 = [m for m in got if m.map_version == 2]
             assert v2 and len(v2[0]) == 4
         finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                rc = proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                raise
+            stopped = stop_process(proc)
             sub.undeclare()
-    assert rc == 0, proc.stderr.read().decode() if proc.stderr else ""
+    assert stopped.returncode == 0 and not stopped.killed, stopped.stderr.decode()
 
 
 def test_missing_map_is_a_config_error(tmp_path: Path) -> None:

@@ -21,6 +21,7 @@ from services.recorder import channels as ch
 from services.recorder.foxglove_map import ellipse_points, schema_for, to_foxglove
 from services.recorder.mcapio import RecordingWriter, complete_prefix, read_recording
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 from tests.test_record_helpers import (
     decode_protobuf,
     ground_truth,
@@ -31,7 +32,6 @@ from tests.test_record_helpers import (
     odometry,
     pose,
     scan,
-    stop,
     wait_line,
     yaw_of,
 )
@@ -270,7 +270,7 @@ def _pose_seqs(path: Path) -> list[int]:
 
 
 def test_recorder_killed_with_sigkill_leaves_a_readable_file(
-    tmp_path: Path, free_port: Callable[[], int]
+    tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     port = free_port()
     out = tmp_path / "killed.mcap"
@@ -285,7 +285,7 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_file(
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
         finally:
-            stop(proc)
+            stop_process(proc)
     assert proc.returncode == -signal.SIGKILL
     rec = read_recording(out)
     assert not rec.finished
@@ -296,7 +296,7 @@ def test_recorder_killed_with_sigkill_leaves_a_readable_file(
 
 
 def test_recorder_stopped_with_sigint_finishes_the_file(
-    tmp_path: Path, free_port: Callable[[], int]
+    tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     port = free_port()
     out = tmp_path / "run.mcap"
@@ -307,9 +307,9 @@ def test_recorder_stopped_with_sigint_finishes_the_file(
             wait_line(proc, "recording")
             time.sleep(1.5)
         finally:
-            rc, stdout, stderr = stop(proc)
-    assert rc == 0, stderr
-    assert "raw messages" in stdout
+            stopped = stop_process(proc)
+    assert stopped.returncode == 0, stopped.stderr
+    assert "raw messages" in stopped.stdout
     rec = read_recording(out)
     assert rec.finished and not rec.damaged
     seqs = _pose_seqs(out)
@@ -318,7 +318,9 @@ def test_recorder_stopped_with_sigint_finishes_the_file(
     assert streams == {"pose", "scan"}  # health of the recorder itself is not asked for
 
 
-def test_recorder_splits_into_finished_files(tmp_path: Path, free_port: Callable[[], int]) -> None:
+def test_recorder_splits_into_finished_files(
+    tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     port = free_port()
     out = tmp_path / "long.mcap"
     with Publisher(port):
@@ -330,11 +332,11 @@ def test_recorder_splits_into_finished_files(tmp_path: Path, free_port: Callable
             while time.monotonic() < deadline and not (tmp_path / "long-002.mcap").exists():
                 time.sleep(0.1)
         finally:
-            rc, stdout, stderr = stop(proc)
-    assert rc == 0, stderr
+            stopped = stop_process(proc)
+    assert stopped.returncode == 0, stopped.stderr
     parts = [out, *sorted(tmp_path.glob("long-*.mcap"))]
     assert len(parts) >= 3
-    assert "long-001.mcap" in stdout
+    assert "long-001.mcap" in stopped.stdout
     seqs: list[int] = []
     for i, p in enumerate(parts):
         rec = read_recording(p)

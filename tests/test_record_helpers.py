@@ -8,7 +8,6 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,8 +25,7 @@ from protocol.messages import (
     Odometry,
     Pose,
 )
-
-REPO = Path(__file__).resolve().parent.parent
+from protocol.paths import INSTALL_ROOT
 
 
 def decode_protobuf(schema_name: str, schema_data: bytes, data: bytes) -> Any:
@@ -92,8 +90,8 @@ def health(service: str = "extractor") -> Health:
 
 def natnav(args: list[str], **kwargs: Any) -> subprocess.Popen[str]:
     """Start ``natnav <args>`` as a subprocess of this test (stdout/stderr piped)."""
-    env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=REPO, env=env,
+    env = {**os.environ, "PYTHONPATH": str(INSTALL_ROOT), "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=INSTALL_ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 
 
@@ -114,20 +112,6 @@ def wait_line(proc: subprocess.Popen[str], needle: str, timeout_s: float = 30.0)
         if needle in line:
             return line
     raise AssertionError(f"no line with {needle!r} within {timeout_s} s: {seen}")
-
-
-def stop(proc: subprocess.Popen[str], timeout_s: float = 20.0) -> tuple[int, str, str]:
-    """SIGINT ``proc`` and wait; kill it if it does not exit. Returns (rc, stdout, stderr)."""
-    import signal
-
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        out, err = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-    return proc.returncode, out, err
 
 
 def run_to_end(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> tuple[int, str, str]:

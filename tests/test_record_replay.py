@@ -14,6 +14,7 @@ from protocol.streams import key_for
 from services.recorder.mcapio import RecordingWriter, read_recording
 from services.recorder.replay import plan
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 from tests.test_record_helpers import (
     health,
     natnav,
@@ -21,7 +22,6 @@ from tests.test_record_helpers import (
     pose,
     run_to_end,
     scan,
-    stop,
     wait_line,
 )
 
@@ -120,7 +120,9 @@ def test_replay_delivers_every_message_in_order_with_timing(
     assert span > 0.5 * recorded / 2
 
 
-def test_replay_start_and_streams_and_loop(tmp_path: Path, free_port: Callable[[], int]) -> None:
+def test_replay_start_and_streams_and_loop(
+    tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     path = tmp_path / "r.mcap"
     samples = _write(path, 100)
     port = free_port()
@@ -137,16 +139,16 @@ def test_replay_start_and_streams_and_loop(tmp_path: Path, free_port: Callable[[
             while time.monotonic() < deadline and len(sink.snapshot()) < 2 * len(expected) + 3:
                 time.sleep(0.05)
         finally:
-            rc, out, err = stop(proc)
+            stopped = stop_process(proc)
         got = sink.snapshot()
     finally:
         sink.close()
-    assert rc == 0, err
+    assert stopped.returncode == 0, stopped.stderr
     assert {k for k, _, _ in got} == {key_for("pose", VID)}
     data = [d for _, d, _ in got]
     assert data[: len(expected)] == expected  # first pass: from 0.5 s on
     assert data[len(expected): 2 * len(expected)] == expected  # second pass, same again
-    assert "pass(es)" in out
+    assert "pass(es)" in stopped.stdout
 
 
 def test_replay_rejects_missing_file_and_bad_rate(tmp_path: Path) -> None:

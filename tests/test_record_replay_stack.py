@@ -28,7 +28,8 @@ from services.mapper.store import MapStore
 from services.recorder import channels as ch
 from services.recorder.mcapio import read_recording
 from services.runtime.session import open_session
-from tests.test_record_helpers import natnav, run_to_end, stop, wait_line
+from tests.conftest import StopProcess
+from tests.test_record_helpers import natnav, run_to_end, wait_line
 
 VID = "ute1"
 SCAN_HZ = 10.0
@@ -74,13 +75,14 @@ def _wait_alive(session: zenoh.Session, service: str, timeout_s: float = 30.0) -
 
 
 @contextmanager
-def _running(args_list: list[list[str]]) -> Iterator[list[subprocess.Popen[str]]]:
+def _running(args_list: list[list[str]], stop_process: StopProcess
+             ) -> Iterator[list[subprocess.Popen[str]]]:
     procs = [natnav(a) for a in args_list]
     try:
         yield procs
     finally:
         for p in reversed(procs):
-            stop(p)
+            stop_process(p)
 
 
 def _landmarks(path: Path) -> list[Landmarks]:
@@ -104,7 +106,7 @@ def _write_map(path: Path) -> None:
 
 
 def test_replayed_run_gives_the_same_landmarks_and_poses(
-    tmp_path: Path, free_port: Callable[[], int]
+    tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     hub = f"tcp/127.0.0.1:{free_port()}"
     common = ["--connect", hub, "--zenoh-config", "client"]
@@ -127,11 +129,11 @@ def test_replayed_run_gives_the_same_landmarks_and_poses(
         for name in ("extractor", "mapper", "localizer", "recorder"):
             _wait_alive(session, name)
         time.sleep(1.5)  # the localizer has asked for and cached its map region
-    with _running([["router", "--listen", hub]]):
+    with _running([["router", "--listen", hub]], stop_process):
         session = open_session("client", connect=[hub])
         try:
             # Live run.
-            with _running([*services, ["record", "-o", str(live), *common]]) as procs:
+            with _running([*services, ["record", "-o", str(live), *common]], stop_process) as procs:
                 wait_line(procs[-1], "recording")
                 wait_stack()
                 inputs = _live_inputs(time.time_ns())
@@ -146,7 +148,7 @@ def test_replayed_run_gives_the_same_landmarks_and_poses(
                 for p in pubs.values():
                     p.undeclare()
             # Replay into fresh services.
-            with _running([*services, ["record", "-o", str(again), *common]]) as procs:
+            with _running([*services, ["record", "-o", str(again), *common]], stop_process) as procs:
                 wait_line(procs[-1], "recording")
                 wait_stack()
                 rc, out, err = run_to_end(natnav(

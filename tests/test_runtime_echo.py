@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -19,6 +18,7 @@ from services.runtime.config import load_config
 from services.runtime.echo import Echo, KeyStats
 from services.runtime.launch import wait_tcp_ready
 from services.runtime.node import Node
+from tests.conftest import StopProcess
 
 NATNAV = [sys.executable, "-m", "services.cli"]
 
@@ -28,7 +28,9 @@ def _pose(i: int) -> Pose:
                 cov=np.diag([0.01, 0.02, 0.001]), status="tracking", nis=float("nan"))
 
 
-def test_echo_pose_through_the_router(free_port: Callable[[], int]) -> None:
+def test_echo_pose_through_the_router(
+    free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen([*NATNAV, "router", "--listen", ep], cwd=INSTALL_ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -60,13 +62,9 @@ def test_echo_pose_through_the_router(free_port: Callable[[], int]) -> None:
             finally:
                 stop.set()
                 thread.join()
-        router.send_signal(signal.SIGINT)
-        router.wait(timeout=10)
     finally:
-        if router.poll() is None:
-            router.kill()
-        router.communicate()
-    assert router.returncode == 0
+        stopped = stop_process(router)
+    assert stopped.returncode == 0 and not stopped.killed
     assert echo.returncode == 0, echo.stderr
     lines = [json.loads(line) for line in echo.stdout.splitlines()]
     assert len(lines) == 10

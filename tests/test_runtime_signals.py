@@ -14,6 +14,7 @@ import zenoh
 from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.runtime.session import open_session
+from tests.conftest import Stopped, StopProcess
 
 #: A clean stop must take no longer than this, s.
 STOP_WITHIN_S = 3.0
@@ -25,7 +26,7 @@ def _alive(session: zenoh.Session, key: str) -> bool:
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_node_subprocess_exits_zero_on_stop_signal(
-    signum: signal.Signals, free_port: Callable[[], int]
+    signum: signal.Signals, free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
@@ -33,6 +34,7 @@ def test_node_subprocess_exits_zero_on_stop_signal(
          "--name", "sigtest", "--set", "health_period_s=0.2"],
         cwd=INSTALL_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
+    stopped: Stopped | None = None
     try:
         with open_session(connect=[ep]) as peer:
             token = key_for("liveliness", "ute1", service="sigtest")
@@ -41,18 +43,16 @@ def test_node_subprocess_exits_zero_on_stop_signal(
                 assert proc.poll() is None, proc.communicate()
                 assert time.monotonic() < deadline, "node never declared its token"
                 time.sleep(0.05)
-            t0 = time.monotonic()
-            proc.send_signal(signum)
-            rc = proc.wait(timeout=STOP_WITHIN_S + 2.0)
-            took = time.monotonic() - t0
+            stopped = stop_process(proc, STOP_WITHIN_S + 2.0, signum=signum)
             deadline = time.monotonic() + 3.0
             while _alive(peer, token) and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert not _alive(peer, token), "token outlived the process"
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        _, err = proc.communicate(timeout=5.0)
-    assert rc == 0, err.decode(errors="replace")
-    assert took < STOP_WITHIN_S, f"stop took {took:.2f} s"
-    assert b"Traceback" not in err, err.decode(errors="replace")
+        if stopped is None:  # the test failed before the stop
+            stop_process(proc)
+    assert stopped is not None
+    err = stopped.stderr.decode(errors="replace")
+    assert stopped.returncode == 0, err
+    assert stopped.took_s < STOP_WITHIN_S, f"stop took {stopped.took_s:.2f} s"
+    assert "Traceback" not in err, err

@@ -23,11 +23,11 @@ import pytest
 import zenoh
 
 from protocol.messages import Header, Pose, decode, encode
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.runtime.certs import write_bundle
 
-REPO = Path(__file__).resolve().parent.parent
-SECURE = REPO / "deploy" / "zenoh" / "secure"
+SECURE = INSTALL_ROOT / "deploy" / "zenoh" / "secure"
 VID = "ute1"
 #: Time allowed for declarations to propagate through the router, s.
 SETTLE_S = 0.5
@@ -257,7 +257,7 @@ def test_certs_cli_writes_bundle(tmp_path: Path) -> None:
     out = tmp_path / "c"
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "certs", "-o", str(out), "--client", "alice"],
-        cwd=REPO, capture_output=True, text=True, timeout=60,
+        cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=60,
     )
     assert proc.returncode == 0, proc.stderr
     assert {p.name for p in out.iterdir()} == {
@@ -266,6 +266,6 @@ def test_certs_cli_writes_bundle(tmp_path: Path) -> None:
     # A second run refuses to overwrite the CA.
     again = subprocess.run(
         [sys.executable, "-m", "services.cli", "certs", "-o", str(out)],
-        cwd=REPO, capture_output=True, text=True, timeout=60,
+        cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=60,
     )
     assert again.returncode == 1

@@ -12,9 +12,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from protocol.paths import INSTALL_ROOT
 from tests.test_security import Net
 
-DOC = Path(__file__).resolve().parent.parent / "docs" / "security.md"
+DOC = INSTALL_ROOT / "docs" / "security.md"
 
 
 def _openssl_block() -> str:

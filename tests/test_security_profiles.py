@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+from protocol.paths import INSTALL_ROOT
 from services.runtime.certs import config_warnings, security_warnings
 from services.runtime.profile import load_profile
 
-REPO = Path(__file__).resolve().parent.parent
-SECURE = REPO / "deploy" / "zenoh" / "secure"
+SECURE = INSTALL_ROOT / "deploy" / "zenoh" / "secure"
 
 
 def test_security_warnings_rules() -> None:
@@ -32,13 +30,13 @@ def test_deployed_router_configs() -> None:
     assert any("plain tcp" in w for w in insecure)
     assert any("access_control is off" in w for w in insecure)
     # The hub config is loopback-only: fine as it is, not once opened to the network.
-    hub = REPO / "deploy" / "zenoh" / "router.json5"
+    hub = INSTALL_ROOT / "deploy" / "zenoh" / "router.json5"
     assert config_warnings(hub) == []
     assert config_warnings(hub, ["tcp/0.0.0.0:7447"]) != []
 
 
 def test_insecure_profile_says_so_and_uses_the_insecure_router() -> None:
-    path = REPO / "deploy" / "profiles" / "vehicle-insecure.toml"
+    path = INSTALL_ROOT / "deploy" / "profiles" / "vehicle-insecure.toml"
     text = path.read_text()
     assert text.count("INSECURE") >= 3 and "NEVER ON A VEHICLE" in text
     profile = load_profile(path)
@@ -46,18 +44,18 @@ def test_insecure_profile_says_so_and_uses_the_insecure_router() -> None:
     assert not profile.router
     router = profile.service("router")
     config = router.argv[router.argv.index("--config") + 1]
-    assert config_warnings(REPO / config) != []
+    assert config_warnings(INSTALL_ROOT / config) != []
     assert [s.name for s in profile.services] == [
         "router", "gateway", "extractor", "mapper", "localizer"]
 
 
 def test_default_vehicle_profile_runs_the_secure_router_first() -> None:
-    profile = load_profile(REPO / "deploy" / "profiles" / "vehicle.toml")
+    profile = load_profile(INSTALL_ROOT / "deploy" / "profiles" / "vehicle.toml")
     assert not profile.router  # no plain hub router added by the launcher
     assert profile.services[0].name == "router"
     router = profile.service("router")
     config = router.argv[router.argv.index("--config") + 1]
     assert config == "deploy/zenoh/secure/router.json5"
-    assert config_warnings(REPO / config) == []
+    assert config_warnings(INSTALL_ROOT / config) == []
     assert {s.name for s in profile.services} == {
         "router", "gateway", "extractor", "mapper", "localizer"}

@@ -30,10 +30,11 @@ import pytest
 import zenoh
 
 from protocol.messages import Pose, decode
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.runtime.session import open_session
+from tests.conftest import Stopped, StopProcess
 
-REPO = Path(__file__).resolve().parent.parent
 #: Seconds of the paper's trial per run (north up the aisle and into the right turn).
 DURATION_S = 15.0
 #: Longest a demo subprocess may take, s.
@@ -45,19 +46,21 @@ pytestmark = pytest.mark.slow
 
 @dataclass
 class DemoProcess:
-    """A ``natnav demo`` subprocess with its stderr read line by line in a thread."""
+    """A ``natnav demo`` subprocess with its stderr read line by line in a thread, stopped
+    with the ``stop_process`` fixture."""
 
     argv: list[str]
+    stop_process: StopProcess
     proc: subprocess.Popen[str] = field(init=False)
     lines: list[str] = field(default_factory=list)
     port: int | None = None
     _cond: threading.Condition = field(default_factory=threading.Condition)
 
     def __post_init__(self) -> None:
-        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env = dict(os.environ, PYTHONPATH=str(INSTALL_ROOT))
         env.pop("NATNAV_CONFIG", None)
         self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", *self.argv],
-                                     cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                     cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -100,8 +103,7 @@ class DemoProcess:
         try:
             self.wait(DEMO_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            self.proc.send_signal(signal.SIGINT)
-            self.wait(30)
+            self.stop()
             pytest.fail("natnav demo timed out:\n" + self.log_tail())
         assert self.proc.stdout is not None
         out = self.proc.stdout.read()
@@ -110,14 +112,15 @@ class DemoProcess:
         result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
         return result
 
+    def stop(self, timeout_s: float = 30.0) -> Stopped:
+        """SIGINT the demo, wait for it (killed after ``timeout_s``); the thread reads
+        its stderr to the end."""
+        stopped = self.stop_process(self.proc, timeout_s, read=False)
+        self._reader.join(timeout=10)
+        return stopped
+
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        self.stop()
         for f in (self.proc.stdout, self.proc.stderr):
             if f is not None and not f.closed:
                 f.close()
@@ -133,19 +136,21 @@ class DemoRun:
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DemoRun]:
+def demo_run(tmp_path_factory: pytest.TempPathFactory, stop_process: StopProcess
+             ) -> Iterator[DemoRun]:
     """One whole demo (mapping + localization), with ``natnav echo pose`` from another
     process through the demo's router while the localization run drives."""
     out = tmp_path_factory.mktemp("demo")
-    demo = DemoProcess(["--duration", str(DURATION_S), "--out", str(out), "--json"])
+    demo = DemoProcess(["--duration", str(DURATION_S), "--out", str(out), "--json"],
+                       stop_process)
     try:
         demo.wait_line(r"phase localization: services alive", DEMO_TIMEOUT_S)
         assert demo.port is not None
-        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env = dict(os.environ, PYTHONPATH=str(INSTALL_ROOT))
         echo = subprocess.run(
             [sys.executable, "-m", "services.cli", "echo", "pose", "--connect",
              f"tcp/127.0.0.1:{demo.port}", "--count", "5", "--json", "--duration", "20"],
-            cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+            cwd=INSTALL_ROOT, env=env, capture_output=True, text=True, timeout=60)
         result = demo.finish()
     finally:
         demo.kill()
@@ -241,13 +246,13 @@ class _Watch:
 
 
 def test_killing_the_extractor_mid_run(demo_run: DemoRun, free_port: Callable[[], int],
-                                      tmp_path: Path) -> None:
+                                      tmp_path: Path, stop_process: StopProcess) -> None:
     port = free_port()
     # the same stretch of the trial as the map (a longer run would drive off the map);
     # dead reckoning after 0.5 s without a match (the restarted extractor may be quick)
     demo = DemoProcess(["--map", str(demo_run.out / "map.sqlite"), "--duration", str(DURATION_S),
                         "--port", str(port), "--out", str(tmp_path), "--json", "--no-figures",
-                        "--localizer-set", "tracking_timeout_s=0.5"])
+                        "--localizer-set", "tracking_timeout_s=0.5"], stop_process)
     session = None
     watch = None
     try:
@@ -288,13 +293,13 @@ def test_killing_the_extractor_mid_run(demo_run: DemoRun, free_port: Callable[[]
 
 
 def test_ctrl_c_stops_every_child(demo_run: DemoRun, free_port: Callable[[], int],
-                                  tmp_path: Path) -> None:
+                                  tmp_path: Path, stop_process: StopProcess) -> None:
     demo = DemoProcess(["--map", str(demo_run.out / "map.sqlite"), "--duration", str(DURATION_S),
-                        "--port", str(free_port()), "--out", str(tmp_path), "--no-figures"])
+                        "--port", str(free_port()), "--out", str(tmp_path), "--no-figures"],
+                       stop_process)
     try:
         demo.wait_line(r"phase localization: services alive", DEMO_TIMEOUT_S)
-        demo.proc.send_signal(signal.SIGINT)
-        demo.wait(60)
+        demo.stop(60)
     finally:
         demo.kill()
     assert demo.proc.returncode == 130, demo.log_tail()

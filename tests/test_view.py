@@ -20,12 +20,12 @@ from protocol.messages import encode
 from protocol.streams import key_for
 from services.runtime.certs import write_bundle
 from services.runtime.session import open_session
+from tests.conftest import StopProcess
 from tests.test_record_helpers import (
     decode_protobuf,
     natnav,
     pose,
     scan,
-    stop,
     wait_line,
     yaw_of,
 )
@@ -74,7 +74,9 @@ def _recv_json_until(ws: Any, want: Callable[[dict[str, Any]], bool], timeout_s:
     raise AssertionError("expected JSON message did not arrive")
 
 
-def test_websocket_client_subscribes_and_decodes_a_pose(free_port: Callable[[], int]) -> None:
+def test_websocket_client_subscribes_and_decodes_a_pose(
+    free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     zport = free_port()
     with Feed(zport) as feed:
         proc = natnav(["view", "--port", "0", "--connect", f"tcp/127.0.0.1:{zport}"])
@@ -112,10 +114,10 @@ def test_websocket_client_subscribes_and_decodes_a_pose(free_port: Callable[[], 
                                                   base64.b64decode(chan["schema"]), frame[13:])
                 assert decoded is not None, "no pose message data frame"
         finally:
-            rc, out, err = stop(proc)
+            stopped = stop_process(proc)
         sent = feed.sent
-    assert rc == 0, err
-    assert "forwarded" in out
+    assert stopped.returncode == 0, stopped.stderr
+    assert "forwarded" in stopped.stdout
     assert decoded.frame_id == "world"
     # It is one of the poses the feed published: recover its seq from x, then check y, yaw.
     seq = round((decoded.pose.position.x - 10.0) / 0.1)
@@ -126,7 +128,7 @@ def test_websocket_client_subscribes_and_decodes_a_pose(free_port: Callable[[], 
 
 
 def test_view_off_vehicle_through_the_secure_router_sees_only_what_it_may(
-    tmp_path: Path, free_port: Callable[[], int]
+    tmp_path: Path, free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     """natnav view as an operator: poses come through TLS, scans are not given to it."""
     certs = tmp_path / "certs"
@@ -182,7 +184,7 @@ def test_view_off_vehicle_through_the_secure_router_sees_only_what_it_may(
         finally:
             stop_feed.set()
             thread.join(5.0)
-            rc, _, err = stop(proc)
-    assert rc == 0, err
+            stopped = stop_process(proc)
+    assert stopped.returncode == 0, stopped.stderr
     assert frames[1] > 5  # poses come through TLS and the ACL
     assert frames[2] == 0  # the ACL gives an off-vehicle client no sensor data
