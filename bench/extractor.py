@@ -42,7 +42,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
-from datasets.acfr import load_run  # noqa: E402
+from navdata.acfr import load_run  # noqa: E402
 from protocol.paths import DATA_DIR  # noqa: E402
 from services.extractor import NORMALISED_DEFAULTS, CssParams, extract  # noqa: E402
 from services.extractor.evaluate import posed_scans, run_repeatability  # noqa: E402

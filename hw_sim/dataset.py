@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import AcfrDataError, clock_zero_ms, read_csv, read_npz, run_files
 from hw_sim.errors import DatasetError
 from hw_sim.sensors import steer_from_counts, words_to_ranges
 from hw_sim.sim import Run
+from navdata.acfr import AcfrDataError, clock_zero_ms, read_csv, read_npz, run_files
 from protocol.can import CanPacker
 from protocol.vehicle import load_profile
 
@@ -30,7 +30,7 @@ _SURVEY_COLUMNS = ("x_east_m_median", "y_north_m_median")
 
 def load_dataset(folder: str | Path, run: int, profile: str = "acfr_ute") -> Run:
     """Read run ``run`` of a dataset folder into a :class:`Run` (files read by
-    :mod:`datasets.acfr`, the one reader of the layout).
+    :mod:`navdata.acfr`, the one reader of the layout).
 
     Raises:
         DatasetError: a file or a column is missing, or the laser file is malformed.

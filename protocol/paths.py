@@ -3,7 +3,7 @@
 Every default path of a command points into the installed tree, next to the code: the
 Zenoh configs, launch profiles and systemd units (``deploy/``), the DBC and vehicle
 profiles (``protocol/``), the scenarios (``hw_sim/scenarios/``) and the ACFR runs
-(``datasets/acfr-carpark-2001``, the ``data/acfr-carpark-2001`` folder of the checkout).
+(``navdata/acfr-carpark-2001``, the ``data/acfr-carpark-2001`` folder of the checkout).
 The wheel ships all of them (``tests/test_packaging.py`` checks), so a default works the
 same from a checkout and from an installed wheel. Nothing here reads the environment or
 reaches outside the tree (never into ``../shared``).
@@ -27,7 +27,7 @@ ZENOH_CONFIG_DIR = DEPLOY_DIR / "zenoh"
 #: The launch profiles of ``natnav launch``.
 PROFILE_DIR = DEPLOY_DIR / "profiles"
 #: The ACFR car-park runs shipped with natnav (see its README for attribution).
-DATA_DIR = INSTALL_ROOT / "datasets" / "acfr-carpark-2001"
+DATA_DIR = INSTALL_ROOT / "navdata" / "acfr-carpark-2001"
 
 
 def checkout_root() -> Path | None:

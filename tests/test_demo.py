@@ -249,7 +249,7 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
 
 
 def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
-    from datasets.acfr import load_run
+    from navdata.acfr import load_run
     from protocol.paths import DATA_DIR
     from services.demo.collect import RunData
     from services.demo.run import _dataset_reference, _dataset_truth_heading

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.acfr import bearings, load_run, ranges_from_cm
-from datasets.groundtruth import laser_slip_rad
+from navdata.acfr import bearings, load_run, ranges_from_cm
+from navdata.groundtruth import laser_slip_rad
 from services.extractor import NORMALISED_DEFAULTS, CssParams, extract
 from services.extractor.evaluate import (
     PosedScans,

@@ -24,7 +24,7 @@ import pytest
 from protocol.paths import INSTALL_ROOT
 
 #: Top-level folders whose files all ship (code, ``py.typed`` and data files alike).
-SHIPPED_TREES = ("protocol", "datasets", "services", "hw_sim", "deploy")
+SHIPPED_TREES = ("protocol", "navdata", "services", "hw_sim", "deploy")
 #: A wheel build, an install and a Python start per command: generous on a loaded machine.
 BUILD_TIMEOUT_S = 300
 COMMAND_TIMEOUT_S = 120
@@ -48,7 +48,7 @@ def _expected_in_wheel(files: list[str]) -> set[str]:
         if rel.split("/", 1)[0] not in SHIPPED_TREES or "__pycache__" in rel:
             continue
         path = INSTALL_ROOT / rel
-        if path.is_dir():  # a symlinked folder (datasets/acfr-carpark-2001 -> data/...)
+        if path.is_dir():  # a symlinked folder (navdata/acfr-carpark-2001 -> data/...)
             want |= {f"{rel}/{p.relative_to(path).as_posix()}" for p in path.rglob("*")
                      if p.is_file()}
         else:
@@ -105,8 +105,8 @@ def test_the_wheel_holds_every_file_of_the_shipped_trees(installed: Installed) -
     for must in ("deploy/zenoh/peer.json5", "deploy/zenoh/secure/router.json5",
                  "deploy/profiles/vehicle.toml", "deploy/systemd/natnav.target",
                  "protocol/can/vehicle.dbc", "protocol/vehicles/acfr_ute.toml",
-                 "hw_sim/scenarios/paper_trial.toml", "datasets/acfr-carpark-2001/run1_laser.npz",
-                 "datasets/acfr-carpark-2001/README.md"):
+                 "hw_sim/scenarios/paper_trial.toml", "navdata/acfr-carpark-2001/run1_laser.npz",
+                 "navdata/acfr-carpark-2001/README.md"):
         assert must in want
     missing = sorted(want - names)
     assert not missing, f"not in the wheel: {missing}"

@@ -309,7 +309,7 @@ class Demo:
 
     def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
         """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
-        heading of the laser point filled in (datasets.groundtruth)."""
+        heading of the laser point filled in (navdata.groundtruth)."""
         truth = data.truth
         if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
             return truth
@@ -565,7 +565,7 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
 
 def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
-    from datasets.acfr import load_run
+    from navdata.acfr import load_run
     from services.localizer.model import ACFR_UTE
     from services.mapper.survey import reference_poses
 
@@ -579,7 +579,7 @@ def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""
-    from datasets.acfr import load_run
+    from navdata.acfr import load_run
     from services.localizer.model import ACFR_UTE
     from services.mapper.survey import reference_poses
 
@@ -601,8 +601,8 @@ def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray
     message k carries fix k, whose heading is the track heading at that fix (NaN where
     the vehicle is too slow for a track heading).
     """
-    from datasets.acfr import load_run
-    from datasets.groundtruth import track_heading
+    from navdata.acfr import load_run
+    from navdata.groundtruth import track_heading
     from services.localizer.model import ACFR_UTE
 
     r = load_run(folder, run)

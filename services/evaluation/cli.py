@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import load_run
+from navdata.acfr import load_run
 from protocol.paths import DATA_DIR
 from services.evaluation.pipeline import localize_run, score
 from services.extractor.features import FEATURE_CHOICES, extract_run, feature_fn

@@ -13,8 +13,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from datasets.acfr import AcfrRun
-from datasets.groundtruth import track_heading
+from navdata.acfr import AcfrRun
+from navdata.groundtruth import track_heading
 from services.extractor.features import ScanFeatures
 from services.localizer.core import (
     LandmarksInput,

@@ -1,5 +1,5 @@
 """Extractor over a whole recorded run, scored by repeatability (pure: takes the run
-already loaded by :func:`datasets.acfr.load_run`, see :func:`posed_scans`)."""
+already loaded by :func:`navdata.acfr.load_run`, see :func:`posed_scans`)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from datasets.acfr import AcfrRun, bearings
-from datasets.groundtruth import scan_poses
+from navdata.acfr import AcfrRun, bearings
+from navdata.groundtruth import scan_poses
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
@@ -35,7 +35,7 @@ class PosedScans:
 
 
 def posed_scans(run: AcfrRun) -> PosedScans:
-    """The scans of a loaded run, posed by :func:`datasets.groundtruth.scan_poses`
+    """The scans of a loaded run, posed by :func:`navdata.groundtruth.scan_poses`
     (the GPS track interpolated to the scans); bearings from :func:`bearings`."""
     t_s, pose = scan_poses(run)
     ranges = run.laser.range_m

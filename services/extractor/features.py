@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from datasets.acfr import AcfrRun
+from navdata.acfr import AcfrRun
 
 if TYPE_CHECKING:
     from services.extractor.params import CssParams

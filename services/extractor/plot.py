@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import AcfrDataError, load_run
+from navdata.acfr import AcfrDataError, load_run
 from services.extractor.core import extract
 from services.extractor.evaluate import posed_scans
 from services.extractor.params import NORMALISED_DEFAULTS, CssParams

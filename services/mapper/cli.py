@@ -46,7 +46,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from datasets.acfr import load_run  # noqa: PLC0415 - heavy, only here
+    from navdata.acfr import load_run  # noqa: PLC0415 - heavy, only here
     from services.extractor.features import extract_run, feature_fn  # noqa: PLC0415
     from services.localizer.model import ACFR_UTE  # noqa: PLC0415
     from services.mapper.survey import map_from_runs  # noqa: PLC0415

@@ -5,7 +5,7 @@ reference trajectory here is that ground truth (its "EKF fusing DGPS, LVDT and
 encoder"), for the map builder (:func:`map_from_runs`, ``natnav map build``) and for the
 scorers (``natnav eval``, the demo on real data), which also take their initial pose
 from it. The track-only parts of the ground truth (heading, side-slip) are in
-:mod:`datasets.groundtruth`.
+:mod:`navdata.groundtruth`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import math
 
 import numpy as np
 
-from datasets.acfr import AcfrRun
-from datasets.groundtruth import track_heading
+from navdata.acfr import AcfrRun
+from navdata.groundtruth import track_heading
 from services.extractor.features import ScanFeatures
 from services.localizer.ekf import motion_jacobians, position_update, wrap_angle
 from services.localizer.model import ProcessNoise, VehicleGeometry

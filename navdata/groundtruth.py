@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import savgol_filter
 
-from datasets.acfr import AcfrRun
+from navdata.acfr import AcfrRun
 
 # The vehicle geometry and the angle wrap move to the one kinematics module ([1/8] item 1);
 # until then they are read from the localizer (the one exception of the layer contract).
