@@ -39,6 +39,7 @@ from protocol.lms import (  # noqa: E402
     encode_measured_values,
 )
 from protocol.paths import DATA_DIR  # noqa: E402
+from protocol.vehicle import default_profile  # noqa: E402
 
 
 def best_us(fn: Callable[[], object], *, batch: int, repeat: int) -> float:
@@ -64,16 +65,16 @@ def bench_scan_roundtrip(words: np.ndarray, repeat: int) -> float | None:
         from protocol.messages import Header, LaserScan, decode, encode
     except ImportError:
         return None
-    range_cm = (words[100] & 0x1FFF).astype(np.float32)
-    ranges_m = np.where(range_cm >= 8000, np.nan, range_cm / 100.0).astype(np.float32)
+    laser = default_profile().laser  # the ACFR ute's LMS, as the logs
+    ranges_m, intensity = laser.ranges_from_words(words[100])
     msg = LaserScan(
         Header(stamp_ns=1_000_000_000, seq=1, source="bench"),
-        angle_min_rad=-np.pi / 2,
-        angle_increment_rad=np.pi / 360,
-        range_max_m=80.0,
+        angle_min_rad=laser.angle_min_rad,
+        angle_increment_rad=laser.angle_increment_rad,
+        range_max_m=laser.range_max_m,
         ranges_m=ranges_m,
-        intensity=(words[100] >> 13).astype(np.uint8),
-        scan_rate_hz=4.67,
+        intensity=intensity,
+        scan_rate_hz=laser.scan_rate_hz,
         rx_stamp_ns=1_000_000_500,
     )
     out = decode(encode(msg), LaserScan)

@@ -29,6 +29,7 @@ from hw_sim.scenario import LMS_SCAN_RATES_HZ, Scenario, load_scenario
 from hw_sim.sim import Run, simulate
 from hw_sim.transports.base import ByteSink, CanSink
 from hw_sim.transports.factory import open_can_sink, open_laser_sink
+from protocol.vehicle import DEFAULT_PROFILE, add_vehicle_profile_argument
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -42,6 +43,8 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--run-file", default=None, help="a run saved with --offline (NPZ)")
     p.add_argument("--seed", type=int, default=None,
                    help="sensor-noise seed (the world stays as the file builds it)")
+    add_vehicle_profile_argument(p, default=None,
+                                 default_text="the scenario's [vehicle] profile; acfr_ute for --dataset")
     p.add_argument("--world-seed", type=int, default=None,
                    help="rebuild the world (parking jitter) and all noise from this seed")
     p.add_argument("--duration", type=float, default=None, help="override the duration, s")
@@ -68,6 +71,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _scenario(args: argparse.Namespace) -> Scenario:
     sc = load_scenario(args.scenario, seed=args.world_seed)
+    if args.vehicle_profile is not None:
+        sc = dataclasses.replace(sc, profile=args.vehicle_profile)
     if args.seed is not None:  # noise only: the world (and so the map) stays the file's
         sc = dataclasses.replace(sc, seed=args.seed)
     if args.duration is not None:
@@ -85,7 +90,7 @@ def _load_run(args: argparse.Namespace) -> Run:
     if args.dataset is not None:
         from hw_sim.dataset import load_dataset
 
-        return load_dataset(args.dataset, args.run)
+        return load_dataset(args.dataset, args.run, args.vehicle_profile or DEFAULT_PROFILE)
     if args.run_file is not None:
         return Run.load(args.run_file)
     return simulate(_scenario(args))

@@ -21,14 +21,14 @@ from hw_sim.errors import DatasetError
 from hw_sim.sensors import steer_from_counts, words_to_ranges
 from hw_sim.sim import Run
 from protocol.can import CanPacker
-from protocol.vehicle import load_profile
+from protocol.vehicle import DEFAULT_PROFILE, load_profile
 
 _UTE_COLUMNS = ("time_ms", "counts_raw", "steer_raw", "speed_raw")
 _GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m")
 _SURVEY_COLUMNS = ("x_east_m_median", "y_north_m_median")
 
 
-def load_dataset(folder: str | Path, run: int, profile: str = "acfr_ute") -> Run:
+def load_dataset(folder: str | Path, run: int, profile: str = DEFAULT_PROFILE) -> Run:
     """Read run ``run`` of a dataset folder into a :class:`Run` (files read by
     :mod:`datasets.acfr`, the one reader of the layout).
 

@@ -130,19 +130,13 @@ def steering_counts(
     noisy = steer_rad + spec.bias_rad
     if spec.noise_rad > 0:
         noisy = noisy + rng.normal(0.0, spec.noise_rad, len(steer_rad))
-    raw = np.round(
-        (noisy - profile.steer_offset_rad) / (profile.steer_gain * profile.steer_rad_per_count)
-        + profile.steer_centre_counts
-    )
+    raw = np.round(profile.steer_raw_from_rad(np.asarray(noisy, dtype=np.float64)))
     return np.clip(raw, 0, profile.steer_raw_max_counts).astype(np.int64)
 
 
 def steer_from_counts(raw: np.ndarray, profile: VehicleProfile) -> np.ndarray:
     """(M,) float64 steering angle, rad, from raw counts (the profile's calibration)."""
-    return (
-        profile.steer_gain * (np.asarray(raw, dtype=np.float64) - profile.steer_centre_counts)
-        * profile.steer_rad_per_count + profile.steer_offset_rad
-    )
+    return profile.steer_rad(np.asarray(raw, dtype=np.float64))
 
 
 def gps_fixes(

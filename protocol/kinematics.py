@@ -22,15 +22,12 @@ their shapes. Geometry is always the last argument.
 from __future__ import annotations
 
 import math
-from typing import TypeVar, overload
+from typing import overload
 
 import numpy as np
 
 from protocol.pose2d import wrap_angle
-from protocol.vehicle import VehicleGeometry
-
-#: A float or an array of floats (conversions work on either, elementwise).
-Num = TypeVar("Num", float, np.ndarray)
+from protocol.vehicle import Num, VehicleGeometry
 
 STATE_DIM = 3
 

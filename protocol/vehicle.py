@@ -14,7 +14,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 
@@ -24,6 +24,9 @@ from protocol.paths import PROTOCOL_DIR
 VEHICLES_DIR = PROTOCOL_DIR / "vehicles"
 #: The vehicle used where a command or core is given none (``--vehicle-profile``).
 DEFAULT_PROFILE = "acfr_ute"
+
+#: A float or an array of floats (calibrations and kinematics work on either, elementwise).
+Num = TypeVar("Num", float, np.ndarray)
 
 #: Which rear wheel carries the speed encoder.
 EncoderSide = Literal["left", "right"]
@@ -140,6 +143,9 @@ class VehicleProfile:
         ticks_bits: width of the wrapping tick counter.
         steer_gain, steer_centre_counts, steer_rad_per_count, steer_offset_rad: steering
             calibration ``steer_rad = gain * (raw - centre) * rad_per_count + offset``.
+        steer_quadratic_per_rad, steer_cubic_per_rad2: optional non-linear terms
+            applied after the linear calibration ``g``: ``steer = g + q2 g**2 + q3 g**3``
+            (0 in a profile without them: linear).
         steer_raw_max_counts: largest raw steering value (12-bit A/D: 4095).
         steer_limit_rad: mechanical steering limit.
         laser: the scanning laser.
@@ -160,6 +166,8 @@ class VehicleProfile:
     steer_raw_max_counts: int
     steer_limit_rad: float
     laser: LaserConfig
+    steer_quadratic_per_rad: float = 0.0
+    steer_cubic_per_rad2: float = 0.0
 
     @property
     def speed_mps_per_count(self) -> float:
@@ -178,17 +186,19 @@ class VehicleProfile:
         """Return the wheel travel in metres for a tick difference."""
         return ticks / self.ticks_per_m
 
-    def steer_rad(self, steer_raw: float) -> float:
-        """Return the steering angle in rad (positive left) from raw LVDT counts."""
-        return (
-            self.steer_gain * (steer_raw - self.steer_centre_counts) * self.steer_rad_per_count
-            + self.steer_offset_rad
-        )
+    def steer_rad(self, steer_raw: Num) -> Num:
+        """Return the steering angle in rad (positive left) from raw LVDT counts (a float
+        or an array, elementwise)."""
+        g = (self.steer_gain * (steer_raw - self.steer_centre_counts) * self.steer_rad_per_count
+             + self.steer_offset_rad)
+        q2, q3 = self.steer_quadratic_per_rad, self.steer_cubic_per_rad2
+        return g if q2 == 0.0 and q3 == 0.0 else g + g * g * (q2 + q3 * g)
 
-    def steer_raw_from_rad(self, steer_rad: float) -> float:
-        """Return the exact (fractional) raw count for a steering angle: inverse of
-        :meth:`steer_rad`."""
-        return (steer_rad - self.steer_offset_rad) / (
+    def steer_raw_from_rad(self, steer_rad: Num) -> Num:
+        """Return the exact (fractional) raw count for a steering angle (a float or an
+        array): inverse of :meth:`steer_rad`."""
+        g = _invert_cubic(steer_rad, self.steer_quadratic_per_rad, self.steer_cubic_per_rad2)
+        return (g - self.steer_offset_rad) / (
             self.steer_gain * self.steer_rad_per_count
         ) + self.steer_centre_counts
 
@@ -199,11 +209,27 @@ class VehicleProfile:
         return min(max(raw, 0), self.steer_raw_max_counts)
 
 
+def _invert_cubic(y: Num, q2: float, q3: float) -> Num:
+    """``g`` with ``g + q2 g**2 + q3 g**3 = y`` (Newton from ``g = y``; the profile loader
+    checks the polynomial is increasing over the steering range)."""
+    if q2 == 0.0 and q3 == 0.0:
+        return y
+    g = y
+    for _ in range(_NEWTON_STEPS):
+        g = g - (g + g * g * (q2 + q3 * g) - y) / (1.0 + g * (2.0 * q2 + 3.0 * q3 * g))
+    return g
+
+
+#: Newton steps of :func:`_invert_cubic` (quadratic convergence from g = y: a few
+#: steps reach float precision for the small terms of a steering calibration).
+_NEWTON_STEPS = 8
+
+
 # ---- loading -------------------------------------------------------------------------
 
 # Per section: key -> (kind, constraint). Kinds: "float", "int", "str", "ints".
-# Constraints: "pos" (> 0), "nonneg" (>= 0), "any"; for "str": "any" or "side" (one of
-# ENCODER_SIDES).
+# Constraints: "pos" (> 0), "nonneg" (>= 0), "any", "optional" (any, 0 when absent); for
+# "str": "any" or "side" (one of ENCODER_SIDES).
 _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "vehicle": {"name": ("str", "any"), "description": ("str", "any")},
     "geometry": {
@@ -227,6 +253,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
         "offset_rad": ("float", "any"),
         "raw_max_counts": ("int", "pos"),
         "limit_rad": ("float", "pos"),
+        "quadratic_per_rad": ("float", "optional"),
+        "cubic_per_rad2": ("float", "optional"),
     },
     "laser": {
         "beams": ("int", "pos"),
@@ -273,6 +301,9 @@ def _checked(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
         for key, (kind, constraint) in keys.items():
             where = f"{section}.{key}"
             if key not in table:
+                if constraint == "optional":
+                    values[key] = 0.0
+                    continue
                 raise VehicleProfileError(f"{where}: missing key")
             v = table[key]
             if kind == "str":
@@ -307,6 +338,13 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
         raise VehicleProfileError("wheel_encoder.speed_correction: must be in [0, 1)")
     if g["encoder_offset_m"] >= g["wheelbase_m"]:
         raise VehicleProfileError("geometry.encoder_offset_m: must be < wheelbase_m")
+    q2, q3, lim = st["quadratic_per_rad"], st["cubic_per_rad2"], st["limit_rad"]
+    # d/dg (g + q2 g^2 + q3 g^3) > 0 over the steering range (invertible, no fold)
+    probe = [-lim, lim] + ([-q2 / (3.0 * q3)] if q3 > 0.0 and abs(q2 / (3.0 * q3)) < lim else [])
+    if not all(1.0 + 2.0 * q2 * g + 3.0 * q3 * g * g > 0.0 for g in probe):
+        raise VehicleProfileError(
+            "steering.quadratic_per_rad: with cubic_per_rad2 the steering calibration must be"
+            " increasing over +-limit_rad")
     if la["range_bits"] > 16:
         raise VehicleProfileError("laser.range_bits: must be <= 16")
     if la["range_code_min_cm"] > (1 << la["range_bits"]):
@@ -347,6 +385,8 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
         steer_raw_max_counts=int(st["raw_max_counts"]),
         steer_limit_rad=float(st["limit_rad"]),
         laser=laser,
+        steer_quadratic_per_rad=float(q2),
+        steer_cubic_per_rad2=float(q3),
     )
 
 
@@ -394,20 +434,24 @@ def default_geometry() -> VehicleGeometry:
 # ---- command lines --------------------------------------------------------------------
 
 
-def profile_arg(value: str) -> VehicleProfile:
-    """``argparse`` type of ``--vehicle-profile``: the loaded profile, or a usage error
-    naming the file and the bad key (exit status 2)."""
+def profile_arg(value: str) -> str:
+    """``argparse`` type of ``--vehicle-profile``: the name or path, checked by loading
+    it; a bad one is a usage error naming the file and the key (exit status 2)."""
     try:
-        return load_profile(value)
+        load_profile(value)
     except VehicleProfileError as e:
         raise argparse.ArgumentTypeError(str(e)) from e
+    return value
 
 
-def add_vehicle_profile_argument(parser: argparse.ArgumentParser) -> None:
-    """Add ``--vehicle-profile NAME|PATH`` (default :data:`DEFAULT_PROFILE`); the parsed
-    ``args.vehicle_profile`` is a :class:`VehicleProfile`."""
+def add_vehicle_profile_argument(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    default: str | None = DEFAULT_PROFILE, default_text: str = DEFAULT_PROFILE,
+) -> None:
+    """Add ``--vehicle-profile NAME|PATH``: ``args.vehicle_profile`` is the checked name
+    or path (``default`` when not given; ``default_text`` says what that is in --help)."""
     names = ", ".join(sorted(p.stem for p in VEHICLES_DIR.glob("*.toml")))
     parser.add_argument(
-        "--vehicle-profile", type=profile_arg, default=DEFAULT_PROFILE, metavar="NAME|PATH",
+        "--vehicle-profile", type=profile_arg, default=default, metavar="NAME|PATH",
         help=f"vehicle profile: a shipped name ({names}) or a path to a profile TOML"
-        f" (default {DEFAULT_PROFILE})")
+        f" (default: {default_text})")

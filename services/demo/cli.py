@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from protocol.vehicle import add_vehicle_profile_argument
 from services.demo.run import Demo, DemoInterrupted, DemoOptions
 
 #: Services whose config ``--set`` may override.
@@ -66,6 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, metavar="PORT",
                    help="TCP port of the demo's router on 127.0.0.1 (default: a free one)")
     p.add_argument("--vehicle-id", default="ute1", metavar="ID")
+    add_vehicle_profile_argument(p, default=None, default_text="the scenario's [vehicle] "
+                                 "profile; acfr_ute for --dataset")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SVC.KEY=VALUE",
                    help="config override for one service (gateway, extractor, mapper, "
                         "localizer; TOML value), e.g. extractor.persist_k=1; repeatable")
@@ -116,6 +119,7 @@ def cli(argv: list[str]) -> int:
             out=args.out, clock=args.clock, can=args.can, port=args.port,
             map_path=args.map_path, duration_s=args.duration_s, vehicle_id=args.vehicle_id,
             figures=args.figures, seed=args.seed, laser_rate_hz=args.laser_rate_hz,
+            vehicle_profile=args.vehicle_profile,
             service_sets=_service_sets(args.sets), localizer_set=_sets(args.localizer_set))
     except ValueError as exc:
         print(f"natnav demo: {exc}", file=sys.stderr)

@@ -31,6 +31,7 @@ import numpy as np
 
 from protocol.pose2d import wrap_angles
 from protocol.streams import DEFAULT_VEHICLE_ID
+from protocol.vehicle import DEFAULT_PROFILE, VehicleGeometry, load_profile
 from services.demo import stack
 from services.demo.collect import Collector, RunData
 from services.demo.figures import write_paper_figures
@@ -81,6 +82,7 @@ class DemoOptions:
     figures: bool = True
     seed: int | None = None
     laser_rate_hz: float | None = None
+    vehicle_profile: str | None = None
     localizer_set: dict[str, Any] = field(default_factory=dict)
     service_sets: dict[str, dict[str, Any]] = field(default_factory=dict)
     progress_period_s: float = PROGRESS_PERIOD_S
@@ -240,19 +242,37 @@ class Demo:
         o = self.opts
         if o.dataset is not None:
             return stack.SimOptions(dataset=o.dataset, run=o.map_run if mapping else o.run,
-                                    clock=o.clock, can=self.can, duration_s=o.duration_s)
+                                    clock=o.clock, can=self.can, duration_s=o.duration_s,
+                                    vehicle_profile=o.vehicle_profile)
         rate = None if mapping else o.laser_rate_hz
         seed = o.seed
         if not mapping:
             base = seed if seed is not None else _scenario_seed(o.scenario)
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
-                                duration_s=o.duration_s, laser_rate_hz=rate)
+                                duration_s=o.duration_s, laser_rate_hz=rate,
+                                vehicle_profile=o.vehicle_profile)
+
+    def _vehicle_profile(self) -> str:
+        """The vehicle of the run: ``--vehicle-profile``, else the scenario's (the
+        services and the simulator must agree), else the default (real data)."""
+        o = self.opts
+        if o.vehicle_profile is not None:
+            return o.vehicle_profile
+        if o.dataset is not None:
+            return DEFAULT_PROFILE
+        from hw_sim.scenario import load_scenario
+
+        return load_scenario(o.scenario).profile
+
+    def _geometry(self) -> VehicleGeometry:
+        return load_profile(self._vehicle_profile()).geometry
 
     def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
         o = self.opts
         if o.dataset is not None:
-            return _dataset_start_pose(Path(o.dataset), o.map_run if mapping else o.run)
+            return _dataset_start_pose(Path(o.dataset), o.map_run if mapping else o.run,
+                                       self._geometry())
         from hw_sim.scenario import load_scenario
 
         x, y, phi = load_scenario(o.scenario).start_laser_pose
@@ -285,7 +305,8 @@ class Demo:
         """
         if self.opts.dataset is None:
             return data.truth
-        return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data)
+        return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data,
+                                  self._geometry())
 
     def _exact_truth(self, data: RunData) -> Truth:
         """The simulator's noise-free pose of the laser point at each ground-truth message.
@@ -297,7 +318,7 @@ class Demo:
         from hw_sim.scenario import load_scenario
         from hw_sim.sim import trajectory
 
-        sc = load_scenario(self.opts.scenario)
+        sc = replace(load_scenario(self.opts.scenario), profile=self._vehicle_profile())
         if self.opts.duration_s is not None:
             sc = replace(sc, duration_s=self.opts.duration_s)
         t_s = np.round(data.truth_seq * (1e9 / sc.gps.rate_hz)) / 1e9
@@ -315,7 +336,8 @@ class Demo:
         if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
             return truth
         run = self.opts.map_run if mapping else self.opts.run
-        return _dataset_truth_heading(Path(self.opts.dataset), run, truth, data.truth_seq)
+        return _dataset_truth_heading(Path(self.opts.dataset), run, truth, data.truth_seq,
+                                      self._geometry())
 
     def _phase(self, name: str, col: Collector, sim_opts: stack.SimOptions,
                map_path: Path | None, start_pose: tuple[float, float, float]) -> PhaseResult:
@@ -330,7 +352,7 @@ class Demo:
         sim_log = self.logs / f"{sim_name}.log"
         if sim_log.exists():
             sim_log.unlink()
-        extra = _service_extra(o)
+        extra = _service_extra(o, self._vehicle_profile())
         core_specs = [s for s in stack.stack_services(stack.StackOptions(
             stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose, extra=extra))
             if s.name != "gateway"]
@@ -379,7 +401,8 @@ class Demo:
 
     def _gateway_specs(self, devices: stack.SimDevices) -> list[ServiceSpec]:
         return [s for s in stack.stack_services(stack.StackOptions(
-            devices, extra=_service_extra(self.opts))) if s.name == "gateway"]
+            devices, extra=_service_extra(self.opts, self._vehicle_profile())))
+            if s.name == "gateway"]
 
     def _launcher(self, specs: list[ServiceSpec], label: str) -> Launcher:
         la = stack.services_launcher(specs, label, self.endpoint, self.opts.vehicle_id,
@@ -488,9 +511,17 @@ def _cpu_pct(a: dict[str, tuple[int, float, float]],
     return out
 
 
-def _service_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:
-    """service -> config overrides: ``--set`` items, then ``--localizer-set``."""
-    out = {name: dict(v) for name, v in o.service_sets.items()}
+#: Services that read ``vehicle_profile`` (the demo gives them the run's vehicle).
+_VEHICLE_SERVICES = ("gateway", "extractor", "localizer")
+
+
+def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, Any]]:
+    """service -> config overrides: the run's ``vehicle_profile``, then ``--set`` items,
+    then ``--localizer-set``."""
+    out: dict[str, dict[str, Any]] = {name: {"vehicle_profile": vehicle_profile}
+                                      for name in _VEHICLE_SERVICES}
+    for name, v in o.service_sets.items():
+        out.setdefault(name, {}).update(v)
     if o.localizer_set:
         out.setdefault("localizer", {}).update(o.localizer_set)
     return out
@@ -564,24 +595,22 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
     return {}
 
 
-def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
+def _dataset_start_pose(folder: Path, run: int, geom: VehicleGeometry) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
     from datasets.acfr import load_run
-    from protocol.vehicle import default_geometry
     from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
-    p = reference_poses(r, default_geometry(), np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
+    p = reference_poses(r, geom, np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
+def _dataset_reference(folder: Path, run: int, data: RunData, geom: VehicleGeometry) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""
     from datasets.acfr import load_run
-    from protocol.vehicle import default_geometry
     from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
@@ -591,11 +620,12 @@ def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
         return data.truth
     offset = int(np.median(data.truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
     stamps = np.array(sorted({m.header.stamp_ns for m in data.landmarks}), dtype=np.int64)
-    pose = reference_poses(r, default_geometry(), stamps - offset)
+    pose = reference_poses(r, geom, stamps - offset)
     return Truth(stamps, pose[:, :2].copy(), pose[:, 2].copy(), np.zeros(len(stamps)))
 
 
-def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray) -> Truth:
+def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray,
+                           geom: VehicleGeometry) -> Truth:
     """Fill the truth heading from the dataset's slip-corrected GPS track heading.
 
     The truth messages are the run's GPS fixes, numbered from 0 by hw_sim (``seq``):
@@ -604,10 +634,9 @@ def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray
     """
     from datasets.acfr import load_run
     from datasets.groundtruth import track_heading
-    from protocol.vehicle import default_geometry
 
     r = load_run(folder, run)
-    _, hdg, valid = track_heading(r, default_geometry())
+    _, hdg, valid = track_heading(r, geom)
     phi = np.full(len(truth), np.nan)
     k = np.asarray(seq, dtype=np.int64)
     ok = (k >= 0) & (k < len(hdg))

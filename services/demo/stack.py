@@ -110,6 +110,7 @@ class SimOptions:
         can: ``slcan`` or ``socketcan``.
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         truth: publish ground truth over Zenoh.
+        vehicle_profile: vehicle profile name or path (None: the scenario's).
     """
 
     scenario: str | None = None
@@ -122,6 +123,7 @@ class SimOptions:
     can: str = "slcan"
     laser: str = "pty"
     truth: bool = True
+    vehicle_profile: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
@@ -133,6 +135,8 @@ class SimOptions:
             a += ["--dataset", self.dataset, "--run", str(self.run)]
         elif self.scenario is not None:
             a += ["--scenario", self.scenario]
+        if self.vehicle_profile is not None:
+            a += ["--vehicle-profile", self.vehicle_profile]
         if self.seed is not None:
             a += ["--seed", str(self.seed)]
         if self.duration_s is not None:

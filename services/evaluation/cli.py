@@ -22,7 +22,7 @@ import numpy as np
 
 from datasets.acfr import load_run
 from protocol.paths import DATA_DIR
-from protocol.vehicle import add_vehicle_profile_argument
+from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import localize_run, score
 from services.extractor.features import FEATURE_CHOICES, extract_run, feature_fn
 from services.localizer.core import LocalizerConfig
@@ -97,7 +97,7 @@ def cli(argv: list[str]) -> int:
         return 2
     features, feature_name = feature_fn(args.features)
     progress(f"features: {feature_name}")
-    geom = args.vehicle_profile.geometry
+    geom = load_profile(args.vehicle_profile).geometry
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:

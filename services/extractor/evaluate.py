@@ -12,6 +12,7 @@ import numpy.typing as npt
 from datasets.acfr import AcfrRun, bearings
 from datasets.groundtruth import scan_poses
 from protocol.pose2d import relative, to_world
+from protocol.vehicle import VehicleGeometry
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
@@ -34,10 +35,11 @@ class PosedScans:
     intensity: npt.NDArray[np.uint8]
 
 
-def posed_scans(run: AcfrRun) -> PosedScans:
+def posed_scans(run: AcfrRun, geom: VehicleGeometry | None = None) -> PosedScans:
     """The scans of a loaded run, posed by :func:`datasets.groundtruth.scan_poses`
-    (the GPS track interpolated to the scans); bearings from :func:`bearings`."""
-    t_s, pose = scan_poses(run)
+    (the GPS track interpolated to the scans, slip-corrected with the vehicle ``geom``,
+    default :func:`protocol.vehicle.default_geometry`); bearings from :func:`bearings`."""
+    t_s, pose = scan_poses(run, geom)
     ranges = run.laser.range_m
     return PosedScans(ranges, bearings(ranges.shape[1]), t_s, pose, run.laser.intensity)
 

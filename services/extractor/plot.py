@@ -2,6 +2,7 @@
 the dominant points of a segment, for any scan of an ACFR run (PNG, matplotlib Agg).
 
     natnav css-plot --data DIR --run 1 --scan K -o out/ [--segment ID] [--unit arc_m]
+                    [--vehicle-profile NAME|PATH]
 
 Writes ``scan<K>_overview.png`` (the whole scan, segments and dominant points) and, per
 chosen segment, ``scan<K>_seg<ID>_scalespace.png`` (extrema of |kappa| in the s-sigma
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.acfr import AcfrDataError, load_run
+from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.extractor.core import extract
 from services.extractor.evaluate import posed_scans
 from services.extractor.params import NORMALISED_DEFAULTS, CssParams
@@ -31,6 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--data", type=Path, default=None, help="data folder (default: the project's ACFR copy)")
     ap.add_argument("--run", type=int, default=1, help="run number (1 or 2)")
     ap.add_argument("--scan", type=int, required=True, help="scan index in the run (0-based)")
+    add_vehicle_profile_argument(ap)
     ap.add_argument("-o", "--out", type=Path, default=Path("out"), help="output folder")
     ap.add_argument("--segment", type=int, default=None, help="segment id to draw (default: see above)")
     ap.add_argument("--unit", choices=("arc_m", "normalised"), default="arc_m", help="unit of sigma")
@@ -44,7 +47,7 @@ def cli(argv: list[str]) -> int:
 
     data = args.data if args.data is not None else DATA_DIR
     try:
-        run = posed_scans(load_run(data, args.run))
+        run = posed_scans(load_run(data, args.run), load_profile(args.vehicle_profile).geometry)
     except (OSError, AcfrDataError) as exc:
         sys.stderr.write(f"css-plot: cannot read run {args.run} in {data}: {exc}\n")
         return 2

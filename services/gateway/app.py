@@ -17,7 +17,7 @@ from typing import Any
 
 from protocol.can import Hysteresis
 from protocol.messages import LaserScan, Odometry
-from protocol.vehicle import load_profile
+from protocol.vehicle import DEFAULT_PROFILE, load_profile
 from services.gateway.backoff import Backoff
 from services.gateway.can_ingest import CanIngest
 from services.gateway.ingest import IngestResult
@@ -36,7 +36,7 @@ log = logging.getLogger("natnav.gateway")
 
 #: Config keys of the gateway and their defaults (see deploy/gateway.example.toml).
 DEFAULTS: dict[str, Any] = {
-    "vehicle_profile": "acfr_ute",
+    "vehicle_profile": DEFAULT_PROFILE,
     "dbc": "",
     "can": {
         "enabled": True,

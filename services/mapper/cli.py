@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from protocol.paths import DATA_DIR
-from protocol.vehicle import add_vehicle_profile_argument
+from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.extractor.features import FEATURE_CHOICES
 from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
@@ -57,12 +57,13 @@ def _build(args: argparse.Namespace) -> int:
     def progress(msg: str) -> None:
         print(f"[{time.monotonic() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    profile = load_profile(args.vehicle_profile)
     fn, name = feature_fn(args.features)
     runs = []
     for n in args.runs:
         run = load_run(args.data, n)
         runs.append((run, extract_run(run, fn, progress)))
-    lms = map_from_runs(runs, args.vehicle_profile.geometry, BuildParams(cluster_radius_m=args.cluster_radius,
+    lms = map_from_runs(runs, profile.geometry, BuildParams(cluster_radius_m=args.cluster_radius,
                                                     min_sightings=args.min_sightings,
                                                     cov_of_mean=False))
     with MapStore(args.output) as store:
@@ -71,7 +72,7 @@ def _build(args: argparse.Namespace) -> int:
         version = store.upsert(lms)
         store.set_meta("source", f"{args.data} runs {args.runs}")
         store.set_meta("features", name)
-        store.set_meta("vehicle_profile", args.vehicle_profile.name)
+        store.set_meta("vehicle_profile", profile.name)
     print(f"{args.output}: {len(lms)} landmarks, version {version}")
     return 0
 

@@ -1,0 +1,125 @@
+"""--vehicle-profile on the commands that need a vehicle, and the optional steering terms."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hw_sim.cli import cli as sim_cli
+from hw_sim.sim import Run
+from protocol.kinematics import wheel_speed_mps
+from protocol.paths import PROTOCOL_DIR
+from protocol.vehicle import VehicleProfileError, load_profile, profile_from_dict
+from services.demo import stack
+from services.demo.run import DemoOptions, _service_extra
+from services.evaluation.cli import cli as eval_cli
+from services.mapper.cli import cli as map_cli
+
+PROFILE_FILE = PROTOCOL_DIR / "vehicles" / "acfr_ute.toml"
+
+
+def _right_encoder_profile(tmp_path: Path) -> Path:
+    """The ute with its encoder moved to the rear-right wheel (a second vehicle)."""
+    text = PROFILE_FILE.read_text().replace('encoder_side = "left"', 'encoder_side = "right"')
+    path = tmp_path / "ute_right.toml"
+    path.write_text(text.replace('name = "acfr_ute"', 'name = "ute_right"'))
+    return path
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        lambda a: map_cli(["build", "--runs", "1", "-o", "x.sqlite", *a]),
+        lambda a: eval_cli(["acfr", "--quiet", *a]),
+        lambda a: sim_cli(["--offline", "-o", "x.npz", *a]),
+    ],
+    ids=["map-build", "eval", "sim"],
+)
+def test_a_bad_vehicle_profile_is_one_usage_line(
+    command, tmp_path: Path, capsys: pytest.CaptureFixture[str]  # type: ignore[no-untyped-def]
+) -> None:
+    with pytest.raises(SystemExit) as e:
+        command(["--vehicle-profile", "no_such_vehicle"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--vehicle-profile" in err and "no_such_vehicle.toml" in err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PROFILE_FILE.read_text().replace('encoder_side = "left"', 'encoder_side = "up"'))
+    with pytest.raises(SystemExit):
+        command(["--vehicle-profile", str(bad)])
+    assert "geometry.encoder_side: must be one of" in capsys.readouterr().err
+
+
+def test_sim_simulates_the_vehicle_it_is_given(tmp_path: Path) -> None:
+    """The right-encoder vehicle's encoder reads the right wheel (faster in a left turn)."""
+    right = _right_encoder_profile(tmp_path)
+    runs = {}
+    for name, extra in (("left", []), ("right", ["--vehicle-profile", str(right)])):
+        out = tmp_path / f"{name}.npz"
+        assert sim_cli(["--offline", "-o", str(out), "--scenario", "figure_eight",
+                        "--duration", "20", *extra]) == 0
+        runs[name] = Run.load(out)
+    want = {}
+    for name, prof in (("left", load_profile("acfr_ute")), ("right", load_profile(right))):
+        run = runs[name]
+        want[name] = wheel_speed_mps(run.true_speed_mps, run.true_steer_rad, prof.geometry)
+        # same bound as tests/test_hw_sim_core.py (encoder noise and quantisation; measured
+        # 0.047 m/s on this run)
+        np.testing.assert_allclose(run.odom_wheel_speed_mps, want[name], atol=0.06)
+    # the two wheels differ by up to 0.34 m/s here; the runs share their noise, so the
+    # difference of the readings is the difference of the wheels (measured 0.035 m/s)
+    diff = runs["right"].odom_wheel_speed_mps - runs["left"].odom_wheel_speed_mps
+    assert np.abs(want["right"] - want["left"]).max() > 0.3
+    np.testing.assert_allclose(diff, want["right"] - want["left"], atol=0.07)
+
+
+def test_demo_gives_the_run_s_vehicle_to_every_service_and_the_sim() -> None:
+    extra = _service_extra(DemoOptions(service_sets={"extractor": {"persist_k": 1}}), "ute_right")
+    assert {k: v["vehicle_profile"] for k, v in extra.items() if "vehicle_profile" in v} == {
+        "gateway": "ute_right", "extractor": "ute_right", "localizer": "ute_right"}
+    assert extra["extractor"]["persist_k"] == 1
+    # a --set wins over the run's vehicle
+    mine = _service_extra(DemoOptions(service_sets={"localizer": {"vehicle_profile": "x"}}), "y")
+    assert mine["localizer"]["vehicle_profile"] == "x"
+    argv = stack.SimOptions(scenario="s", vehicle_profile="ute_right").argv("tcp/127.0.0.1:9")
+    assert argv[argv.index("--vehicle-profile") + 1] == "ute_right"
+    assert "--vehicle-profile" not in stack.SimOptions(scenario="s").argv("tcp/127.0.0.1:9")
+
+
+# ---------------------------------------------------------------- optional steering terms
+
+
+def _doc() -> dict:
+    return tomllib.loads(PROFILE_FILE.read_text())
+
+
+def test_steering_polynomial_is_optional_and_inverts() -> None:
+    assert load_profile("acfr_ute").steer_quadratic_per_rad == 0.0  # absent: linear
+    doc = _doc()
+    doc["steering"]["quadratic_per_rad"] = 0.12
+    doc["steering"]["cubic_per_rad2"] = -0.3
+    prof = profile_from_dict(doc)
+    lin = load_profile("acfr_ute")
+    raw = np.arange(400.0, 3700.0, 7.0)
+    g = lin.steer_rad(raw)
+    np.testing.assert_allclose(prof.steer_rad(raw), g + 0.12 * g**2 - 0.3 * g**3, rtol=1e-12)
+    np.testing.assert_allclose(prof.steer_raw_from_rad(prof.steer_rad(raw)), raw, atol=1e-9)
+    assert prof.steer_raw_from_rad(float(prof.steer_rad(2500.0))) == pytest.approx(2500.0)
+    assert isinstance(prof.steer_rad(2500.0), float)
+
+
+def test_a_folding_steering_polynomial_is_rejected() -> None:
+    doc = _doc()
+    # 1 + 3 q3 g^2 < 0 at the 0.63 rad limit
+    doc["steering"]["cubic_per_rad2"] = -1.0 / (3 * 0.5**2)
+    with pytest.raises(VehicleProfileError, match="steering.quadratic_per_rad"):
+        profile_from_dict(doc)
+    doc = _doc()
+    doc["steering"]["quadratic_per_rad"] = "x"
+    with pytest.raises(VehicleProfileError, match="steering.quadratic_per_rad: expected a"):
+        profile_from_dict(doc)
+    assert math.isfinite(profile_from_dict(_doc()).steer_rad(0.0))
