@@ -31,7 +31,7 @@ import numpy as np
 
 from protocol.pose2d import wrap_angles
 from protocol.streams import DEFAULT_VEHICLE_ID
-from protocol.vehicle import DEFAULT_PROFILE, VehicleGeometry, load_profile
+from protocol.vehicle import DEFAULT_PROFILE, VehicleGeometry, default_geometry, load_profile
 from services.demo import stack
 from services.demo.collect import Collector, RunData
 from services.demo.figures import write_paper_figures
@@ -595,18 +595,20 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
     return {}
 
 
-def _dataset_start_pose(folder: Path, run: int, geom: VehicleGeometry) -> tuple[float, float, float]:
+def _dataset_start_pose(folder: Path, run: int,
+                        geom: VehicleGeometry | None = None) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
     from datasets.acfr import load_run
     from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
-    p = reference_poses(r, geom, np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
+    p = reference_poses(r, geom or default_geometry(), np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def _dataset_reference(folder: Path, run: int, data: RunData, geom: VehicleGeometry) -> Truth:
+def _dataset_reference(folder: Path, run: int, data: RunData,
+                       geom: VehicleGeometry | None = None) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""
@@ -620,12 +622,12 @@ def _dataset_reference(folder: Path, run: int, data: RunData, geom: VehicleGeome
         return data.truth
     offset = int(np.median(data.truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
     stamps = np.array(sorted({m.header.stamp_ns for m in data.landmarks}), dtype=np.int64)
-    pose = reference_poses(r, geom, stamps - offset)
+    pose = reference_poses(r, geom or default_geometry(), stamps - offset)
     return Truth(stamps, pose[:, :2].copy(), pose[:, 2].copy(), np.zeros(len(stamps)))
 
 
 def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray,
-                           geom: VehicleGeometry) -> Truth:
+                           geom: VehicleGeometry | None = None) -> Truth:
     """Fill the truth heading from the dataset's slip-corrected GPS track heading.
 
     The truth messages are the run's GPS fixes, numbered from 0 by hw_sim (``seq``):
@@ -636,7 +638,7 @@ def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray
     from datasets.groundtruth import track_heading
 
     r = load_run(folder, run)
-    _, hdg, valid = track_heading(r, geom)
+    _, hdg, valid = track_heading(r, geom or default_geometry())
     phi = np.full(len(truth), np.nan)
     k = np.asarray(seq, dtype=np.int64)
     ok = (k >= 0) & (k < len(hdg))
