@@ -11,6 +11,7 @@ import numpy as np
 from hw_sim.raycast import cast_rays
 from hw_sim.scenario import EncoderSpec, GpsSpec, LaserSpec, SteeringSpec
 from hw_sim.world import Geometry
+from protocol.pose2d import wrap_angles
 from protocol.vehicle import VehicleProfile
 
 #: LMS range code for "no return" (cm mode, 13 range bits).
@@ -129,19 +130,13 @@ def steering_counts(
     noisy = steer_rad + spec.bias_rad
     if spec.noise_rad > 0:
         noisy = noisy + rng.normal(0.0, spec.noise_rad, len(steer_rad))
-    raw = np.round(
-        (noisy - profile.steer_offset_rad) / (profile.steer_gain * profile.steer_rad_per_count)
-        + profile.steer_centre_counts
-    )
+    raw = np.round(profile.steer_raw_from_rad(np.asarray(noisy, dtype=np.float64)))
     return np.clip(raw, 0, profile.steer_raw_max_counts).astype(np.int64)
 
 
 def steer_from_counts(raw: np.ndarray, profile: VehicleProfile) -> np.ndarray:
     """(M,) float64 steering angle, rad, from raw counts (the profile's calibration)."""
-    return (
-        profile.steer_gain * (np.asarray(raw, dtype=np.float64) - profile.steer_centre_counts)
-        * profile.steer_rad_per_count + profile.steer_offset_rad
-    )
+    return profile.steer_rad(np.asarray(raw, dtype=np.float64))
 
 
 def gps_fixes(
@@ -151,4 +146,4 @@ def gps_fixes(
     g = len(true_laser)
     xy = true_laser[:, :2] + rng.normal(0.0, spec.noise_m, (g, 2))
     phi = true_laser[:, 2] + (rng.normal(0.0, spec.heading_noise_rad, g) if spec.heading_noise_rad > 0 else 0.0)
-    return xy, np.arctan2(np.sin(phi), np.cos(phi))
+    return xy, wrap_angles(phi)

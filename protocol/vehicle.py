@@ -8,11 +8,13 @@ raises :class:`VehicleProfileError` naming it as ``section.key``.
 
 from __future__ import annotations
 
+import argparse
+import functools
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 
@@ -20,10 +22,52 @@ from protocol.paths import PROTOCOL_DIR
 
 #: Folder of the shipped vehicle profiles.
 VEHICLES_DIR = PROTOCOL_DIR / "vehicles"
+#: The vehicle used where a command or core is given none (``--vehicle-profile``).
+DEFAULT_PROFILE = "acfr_ute"
+
+#: A float or an array of floats (calibrations and kinematics work on either, elementwise).
+Num = TypeVar("Num", float, np.ndarray)
+
+#: Which rear wheel carries the speed encoder.
+EncoderSide = Literal["left", "right"]
+ENCODER_SIDES: tuple[str, ...] = get_args(EncoderSide)
 
 
 class VehicleProfileError(ValueError):
     """A vehicle profile file is missing, unreadable, or has a bad key."""
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleGeometry:
+    """Rigid geometry of an Ackermann vehicle with an offset laser (the paper's Fig. 2).
+
+    The body frame has its origin at the rear-axle centre, x ahead along the
+    centreline, y to the left. The kinematics using it are :mod:`protocol.kinematics`;
+    the values come from a vehicle profile (``[geometry]`` of
+    ``protocol/vehicles/<name>.toml``, the same key names).
+
+    Attributes:
+        wheelbase_m: L, rear axle to front axle, > 0.
+        encoder_side: ``"left"`` or ``"right"``: the rear wheel carrying the encoder.
+        encoder_offset_m: H, lateral distance of that wheel from the centreline, >= 0.
+        laser_ahead_m: a, laser ahead of the rear axle (body x).
+        laser_left_m: b, laser left of the centreline (body y).
+    """
+
+    wheelbase_m: float
+    encoder_side: EncoderSide
+    encoder_offset_m: float
+    laser_ahead_m: float
+    laser_left_m: float
+
+    def __post_init__(self) -> None:
+        if self.encoder_side not in ENCODER_SIDES:
+            raise ValueError(f"encoder_side must be one of {ENCODER_SIDES}, got {self.encoder_side!r}")
+
+    @property
+    def encoder_left_m(self) -> float:
+        """Body y of the encoder wheel, m: ``+H`` on the left wheel, ``-H`` on the right."""
+        return self.encoder_offset_m if self.encoder_side == "left" else -self.encoder_offset_m
 
 
 @dataclass(frozen=True)
@@ -91,10 +135,7 @@ class VehicleProfile:
     Attributes:
         name: profile name.
         description: free text.
-        wheelbase_m: L, rear to front axle.
-        encoder_offset_m: H, lateral offset of the encoder wheel (rear left).
-        laser_a_m: a, laser ahead of the rear axle.
-        laser_b_m: b, laser left of the centreline.
+        geometry: wheelbase, encoder wheel and laser mount (``[geometry]``).
         speed_scale_mps_per_count: ACFR speed scale (before correction).
         speed_correction: ACFR correction factor; ``mps = raw * scale * (1 - corr)``.
         sample_period_s: period the raw speed count refers to.
@@ -102,6 +143,9 @@ class VehicleProfile:
         ticks_bits: width of the wrapping tick counter.
         steer_gain, steer_centre_counts, steer_rad_per_count, steer_offset_rad: steering
             calibration ``steer_rad = gain * (raw - centre) * rad_per_count + offset``.
+        steer_quadratic_per_rad, steer_cubic_per_rad2: optional non-linear terms
+            applied after the linear calibration ``g``: ``steer = g + q2 g**2 + q3 g**3``
+            (0 in a profile without them: linear).
         steer_raw_max_counts: largest raw steering value (12-bit A/D: 4095).
         steer_limit_rad: mechanical steering limit.
         laser: the scanning laser.
@@ -109,10 +153,7 @@ class VehicleProfile:
 
     name: str
     description: str
-    wheelbase_m: float
-    encoder_offset_m: float
-    laser_a_m: float
-    laser_b_m: float
+    geometry: VehicleGeometry
     speed_scale_mps_per_count: float
     speed_correction: float
     sample_period_s: float
@@ -125,6 +166,8 @@ class VehicleProfile:
     steer_raw_max_counts: int
     steer_limit_rad: float
     laser: LaserConfig
+    steer_quadratic_per_rad: float = 0.0
+    steer_cubic_per_rad2: float = 0.0
 
     @property
     def speed_mps_per_count(self) -> float:
@@ -143,17 +186,19 @@ class VehicleProfile:
         """Return the wheel travel in metres for a tick difference."""
         return ticks / self.ticks_per_m
 
-    def steer_rad(self, steer_raw: float) -> float:
-        """Return the steering angle in rad (positive left) from raw LVDT counts."""
-        return (
-            self.steer_gain * (steer_raw - self.steer_centre_counts) * self.steer_rad_per_count
-            + self.steer_offset_rad
-        )
+    def steer_rad(self, steer_raw: Num) -> Num:
+        """Return the steering angle in rad (positive left) from raw LVDT counts (a float
+        or an array, elementwise)."""
+        g = (self.steer_gain * (steer_raw - self.steer_centre_counts) * self.steer_rad_per_count
+             + self.steer_offset_rad)
+        q2, q3 = self.steer_quadratic_per_rad, self.steer_cubic_per_rad2
+        return g if q2 == 0.0 and q3 == 0.0 else g + g * g * (q2 + q3 * g)
 
-    def steer_raw_from_rad(self, steer_rad: float) -> float:
-        """Return the exact (fractional) raw count for a steering angle: inverse of
-        :meth:`steer_rad`."""
-        return (steer_rad - self.steer_offset_rad) / (
+    def steer_raw_from_rad(self, steer_rad: Num) -> Num:
+        """Return the exact (fractional) raw count for a steering angle (a float or an
+        array): inverse of :meth:`steer_rad`."""
+        g = _invert_cubic(steer_rad, self.steer_quadratic_per_rad, self.steer_cubic_per_rad2)
+        return (g - self.steer_offset_rad) / (
             self.steer_gain * self.steer_rad_per_count
         ) + self.steer_centre_counts
 
@@ -163,35 +208,36 @@ class VehicleProfile:
         raw = int(round(self.steer_raw_from_rad(steer_rad)))
         return min(max(raw, 0), self.steer_raw_max_counts)
 
-    def axle_speed_mps(self, wheel_speed_mps: float, steer_rad: float) -> float:
-        """Return the rear-axle-centre speed ``vc = ve / (1 - tan(steer) * H / L)``.
 
-        Args:
-            wheel_speed_mps: speed of the encoder wheel (rear left), m/s.
-            steer_rad: steering angle, rad, positive left.
-        """
-        return wheel_speed_mps / (
-            1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
-        )
+def _invert_cubic(y: Num, q2: float, q3: float) -> Num:
+    """``g`` with ``g + q2 g**2 + q3 g**3 = y`` (Newton from ``g = y``; the profile loader
+    checks the polynomial is increasing over the steering range)."""
+    if q2 == 0.0 and q3 == 0.0:
+        return y
+    g = y
+    for _ in range(_NEWTON_STEPS):
+        g = g - (g + g * g * (q2 + q3 * g) - y) / (1.0 + g * (2.0 * q2 + 3.0 * q3 * g))
+    return g
 
-    def wheel_speed_from_axle_mps(self, axle_speed_mps: float, steer_rad: float) -> float:
-        """Return the encoder wheel speed for a rear-axle-centre speed (inverse)."""
-        return axle_speed_mps * (
-            1.0 - math.tan(steer_rad) * self.encoder_offset_m / self.wheelbase_m
-        )
+
+#: Newton steps of :func:`_invert_cubic` (quadratic convergence from g = y: a few
+#: steps reach float precision for the small terms of a steering calibration).
+_NEWTON_STEPS = 8
 
 
 # ---- loading -------------------------------------------------------------------------
 
 # Per section: key -> (kind, constraint). Kinds: "float", "int", "str", "ints".
-# Constraints: "pos" (> 0), "nonneg" (>= 0), "any".
+# Constraints: "pos" (> 0), "nonneg" (>= 0), "any", "optional" (any, 0 when absent); for
+# "str": "any" or "side" (one of ENCODER_SIDES).
 _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "vehicle": {"name": ("str", "any"), "description": ("str", "any")},
     "geometry": {
         "wheelbase_m": ("float", "pos"),
+        "encoder_side": ("str", "side"),
         "encoder_offset_m": ("float", "nonneg"),
-        "laser_a_m": ("float", "any"),
-        "laser_b_m": ("float", "any"),
+        "laser_ahead_m": ("float", "any"),
+        "laser_left_m": ("float", "any"),
     },
     "wheel_encoder": {
         "speed_scale_mps_per_count": ("float", "pos"),
@@ -207,6 +253,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
         "offset_rad": ("float", "any"),
         "raw_max_counts": ("int", "pos"),
         "limit_rad": ("float", "pos"),
+        "quadratic_per_rad": ("float", "optional"),
+        "cubic_per_rad2": ("float", "optional"),
     },
     "laser": {
         "beams": ("int", "pos"),
@@ -253,11 +301,17 @@ def _checked(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
         for key, (kind, constraint) in keys.items():
             where = f"{section}.{key}"
             if key not in table:
+                if constraint == "optional":
+                    values[key] = 0.0
+                    continue
                 raise VehicleProfileError(f"{where}: missing key")
             v = table[key]
             if kind == "str":
                 if not isinstance(v, str):
                     raise VehicleProfileError(f"{where}: expected a string, got {v!r}")
+                if constraint == "side" and v not in ENCODER_SIDES:
+                    raise VehicleProfileError(
+                        f"{where}: must be one of {', '.join(map(repr, ENCODER_SIDES))}, got {v!r}")
                 values[key] = v
             elif kind == "ints":
                 if not isinstance(v, list):
@@ -284,6 +338,13 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
         raise VehicleProfileError("wheel_encoder.speed_correction: must be in [0, 1)")
     if g["encoder_offset_m"] >= g["wheelbase_m"]:
         raise VehicleProfileError("geometry.encoder_offset_m: must be < wheelbase_m")
+    q2, q3, lim = st["quadratic_per_rad"], st["cubic_per_rad2"], st["limit_rad"]
+    # d/dg (g + q2 g^2 + q3 g^3) > 0 over the steering range (invertible, no fold)
+    probe = [-lim, lim] + ([-q2 / (3.0 * q3)] if q3 > 0.0 and abs(q2 / (3.0 * q3)) < lim else [])
+    if not all(1.0 + 2.0 * q2 * g + 3.0 * q3 * g * g > 0.0 for g in probe):
+        raise VehicleProfileError(
+            "steering.quadratic_per_rad: with cubic_per_rad2 the steering calibration must be"
+            " increasing over +-limit_rad")
     if la["range_bits"] > 16:
         raise VehicleProfileError("laser.range_bits: must be <= 16")
     if la["range_code_min_cm"] > (1 << la["range_bits"]):
@@ -305,10 +366,13 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
     return VehicleProfile(
         name=s["vehicle"]["name"],
         description=s["vehicle"]["description"],
-        wheelbase_m=float(g["wheelbase_m"]),
-        encoder_offset_m=float(g["encoder_offset_m"]),
-        laser_a_m=float(g["laser_a_m"]),
-        laser_b_m=float(g["laser_b_m"]),
+        geometry=VehicleGeometry(
+            wheelbase_m=float(g["wheelbase_m"]),
+            encoder_side=g["encoder_side"],
+            encoder_offset_m=float(g["encoder_offset_m"]),
+            laser_ahead_m=float(g["laser_ahead_m"]),
+            laser_left_m=float(g["laser_left_m"]),
+        ),
         speed_scale_mps_per_count=float(w["speed_scale_mps_per_count"]),
         speed_correction=float(w["speed_correction"]),
         sample_period_s=float(w["sample_period_s"]),
@@ -321,6 +385,8 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
         steer_raw_max_counts=int(st["raw_max_counts"]),
         steer_limit_rad=float(st["limit_rad"]),
         laser=laser,
+        steer_quadratic_per_rad=float(q2),
+        steer_cubic_per_rad2=float(q3),
     )
 
 
@@ -351,3 +417,41 @@ def load_profile(name_or_path: str | Path) -> VehicleProfile:
         return profile_from_dict(doc)
     except VehicleProfileError as e:
         raise VehicleProfileError(f"{path}: {e}") from e
+
+
+@functools.cache
+def default_profile() -> VehicleProfile:
+    """The profile :data:`DEFAULT_PROFILE`, loaded once (for cores and commands given
+    no vehicle; a deployed service names its own with ``vehicle_profile``)."""
+    return load_profile(DEFAULT_PROFILE)
+
+
+def default_geometry() -> VehicleGeometry:
+    """Geometry of :func:`default_profile` (a ``default_factory`` for config classes)."""
+    return default_profile().geometry
+
+
+# ---- command lines --------------------------------------------------------------------
+
+
+def profile_arg(value: str) -> str:
+    """``argparse`` type of ``--vehicle-profile``: the name or path, checked by loading
+    it; a bad one is a usage error naming the file and the key (exit status 2)."""
+    try:
+        load_profile(value)
+    except VehicleProfileError as e:
+        raise argparse.ArgumentTypeError(str(e)) from e
+    return value
+
+
+def add_vehicle_profile_argument(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    default: str | None = DEFAULT_PROFILE, default_text: str = DEFAULT_PROFILE,
+) -> None:
+    """Add ``--vehicle-profile NAME|PATH``: ``args.vehicle_profile`` is the checked name
+    or path (``default`` when not given; ``default_text`` says what that is in --help)."""
+    names = ", ".join(sorted(p.stem for p in VEHICLES_DIR.glob("*.toml")))
+    parser.add_argument(
+        "--vehicle-profile", type=profile_arg, default=default, metavar="NAME|PATH",
+        help=f"vehicle profile: a shipped name ({names}) or a path to a profile TOML"
+        f" (default: {default_text})")

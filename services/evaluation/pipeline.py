@@ -15,6 +15,8 @@ import numpy as np
 
 from navdata.acfr import AcfrRun
 from navdata.groundtruth import track_heading
+from protocol.pose2d import wrap_angles
+from protocol.vehicle import VehicleGeometry
 from services.extractor.features import ScanFeatures
 from services.localizer.core import (
     LandmarksInput,
@@ -23,10 +25,8 @@ from services.localizer.core import (
     OdometryInput,
     PoseEstimate,
 )
-from services.localizer.ekf import wrap_angles
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
-from services.localizer.model import VehicleGeometry
 from services.mapper.survey import reference_poses
 
 Progress = Callable[[str], None]

@@ -3,7 +3,6 @@ already loaded by :func:`navdata.acfr.load_run`, see :func:`posed_scans`)."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -12,10 +11,12 @@ import numpy.typing as npt
 
 from navdata.acfr import AcfrRun, bearings
 from navdata.groundtruth import scan_poses
+from protocol.pose2d import relative, to_world
+from protocol.vehicle import VehicleGeometry
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
-from services.extractor.repeatability import Repeatability, repeatability, to_world
+from services.extractor.repeatability import Repeatability, repeatability
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -34,20 +35,13 @@ class PosedScans:
     intensity: npt.NDArray[np.uint8]
 
 
-def posed_scans(run: AcfrRun) -> PosedScans:
+def posed_scans(run: AcfrRun, geom: VehicleGeometry | None = None) -> PosedScans:
     """The scans of a loaded run, posed by :func:`navdata.groundtruth.scan_poses`
-    (the GPS track interpolated to the scans); bearings from :func:`bearings`."""
-    t_s, pose = scan_poses(run)
+    (the GPS track interpolated to the scans, slip-corrected with the vehicle ``geom``,
+    default :func:`protocol.vehicle.default_geometry`); bearings from :func:`bearings`."""
+    t_s, pose = scan_poses(run, geom)
     ranges = run.laser.range_m
     return PosedScans(ranges, bearings(ranges.shape[1]), t_s, pose, run.laser.intensity)
-
-
-def relative_motion(pose_prev: FloatArray, pose_now: FloatArray) -> tuple[float, float, float]:
-    """(dx_m, dy_m, dphi_rad): the current laser pose (3,) expressed in the previous laser
-    frame (pose_prev (3,), [x_m, y_m, phi_rad])."""
-    dx, dy = pose_now[0] - pose_prev[0], pose_now[1] - pose_prev[1]
-    c, s = math.cos(pose_prev[2]), math.sin(pose_prev[2])
-    return (c * dx + s * dy, -s * dx + c * dy, float(pose_now[2] - pose_prev[2]))
 
 
 def landmarks_in_world(
@@ -68,7 +62,7 @@ def landmarks_in_world(
     for k in range(run.t_s.size):
         pts = [q for q in extract(run.ranges_m[k], run.angles_rad, params).points if q.kind in kinds]
         if persistent:
-            motion = relative_motion(run.pose[k - 1], run.pose[k]) if k else (0.0, 0.0, 0.0)
+            motion = relative(run.pose[k - 1], run.pose[k]) if k else (0.0, 0.0, 0.0)
             pts = [lm.point for lm in tracker.update(pts, motion)]
         xy = np.array([[q.x_m, q.y_m] for q in pts], dtype=np.float64).reshape(-1, 2)
         out.append(to_world(run.pose[k], xy))
