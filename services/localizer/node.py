@@ -258,6 +258,8 @@ def attach(node: Node, app: LocalizerApp) -> None:
     node.subscribe("landmarks", on_landmarks, Landmarks)
     node.subscribe("map_update", on_map_update, MapReply, min_rate_hz=0.0)
     node.queryable("set_pose", on_set_pose, SetPose)
+    # ROS 2 (config ros2 = true): RViz's /initialpose, checked, into the same handler.
+    node.subscribe_ros2_set_pose(on_set_pose)
 
 
 def refresh_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:

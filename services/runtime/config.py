@@ -9,7 +9,8 @@ calls :func:`load_config`. Layers, lowest first:
    Nested tables flatten to dotted keys (``[gateway.can] bitrate = 500000`` is the key
    ``can.bitrate`` of the service ``gateway``).
 3. **environment**: ``NATNAV_VEHICLE_ID``, ``NATNAV_ZENOH_CONFIG``, ``NATNAV_CONNECT``,
-   ``NATNAV_LISTEN``, ``NATNAV_NAME``, ``NATNAV_HEALTH_PERIOD_S`` for the common keys,
+   ``NATNAV_LISTEN``, ``NATNAV_NAME``, ``NATNAV_HEALTH_PERIOD_S``, ``NATNAV_ROS2``,
+   ``NATNAV_ROS2_DOMAIN_ID``, ``NATNAV_ROS2_NAMESPACE`` for the common keys,
    then ``NATNAV_<SERVICE>_<KEY>`` for any key (key upper-cased, ``.`` -> ``__``,
    ``-`` -> ``_``), which wins over the generic one.
 4. **command line**: ``--set key=value`` (repeatable), and the common flags
@@ -51,6 +52,9 @@ COMMON_DEFAULTS: dict[str, Any] = {
     "listen": [],  # list[str]: Zenoh endpoints to listen on
     "name": "",  # str: name in health / liveliness; "" = the service name
     "health_period_s": 1.0,  # float: health publication period, s
+    "ros2": False,  # bool: also present the node's streams as ROS 2 topics (docs/ros2.md)
+    "ros2_domain_id": 0,  # int: ROS_DOMAIN_ID of the ROS 2 side
+    "ros2_namespace": "/natnav",  # str: ROS 2 namespace of the node and its relative topics
 }
 
 #: Environment variables of the common keys.
@@ -61,6 +65,9 @@ COMMON_ENV: dict[str, str] = {
     "listen": "NATNAV_LISTEN",
     "name": "NATNAV_NAME",
     "health_period_s": "NATNAV_HEALTH_PERIOD_S",
+    "ros2": "NATNAV_ROS2",
+    "ros2_domain_id": "NATNAV_ROS2_DOMAIN_ID",
+    "ros2_namespace": "NATNAV_ROS2_NAMESPACE",
 }
 
 #: Environment variable naming the TOML config file (when ``--config`` is not given).

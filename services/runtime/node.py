@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import zenoh
 
@@ -36,6 +36,9 @@ from services.runtime.config import Config, load_config
 from services.runtime.health import HealthState
 from services.runtime.session import session_from_config
 from services.runtime.shutdown import shutdown_signals
+
+if TYPE_CHECKING:
+    from services.ros2.presentation import Presentation
 
 log = logging.getLogger("natnav.runtime")
 
@@ -109,6 +112,7 @@ class Publisher:
         sent = msg if keep_seq else self._stamper.stamp(msg)
         self._zpub.put(encode(sent))
         self._node.health.message_out(self.stream_name)
+        self._node.present(self.stream_name, sent)
         return sent
 
     def undeclare(self) -> None:
@@ -158,6 +162,8 @@ class Node:
         self._health_pub: zenoh.Publisher | None = None
         self._tracebacks = 0
         self._lock = threading.Lock()
+        #: The ROS 2 presentation (config ``ros2 = true``), after :meth:`start`.
+        self.ros2: Presentation | None = None
 
     # ---------------------------------------------------------------- lifecycle
     def __enter__(self) -> Node:
@@ -190,6 +196,10 @@ class Node:
             token_key = key_for("liveliness", self.vehicle_id, service=self.name,
                                 instance=self.instance)
             self._declared.append(s.liveliness().declare_token(token_key))
+            if self.config.get_bool("ros2"):
+                from services.ros2.presentation import from_config
+                self.ros2 = from_config(s, self.config, self.name)
+                self._declared.append(self.ros2)
             health_key = key_for("health", self.vehicle_id, service=self.name)
             self._health_pub = s.declare_publisher(health_key)
             self._declared.append(s.declare_queryable(health_key, self._on_health_query))
@@ -276,7 +286,31 @@ class Node:
         key = self.key(stream_name, **parts)
         pub = Publisher(self, stream_name, key, self.session.declare_publisher(key))
         self._publishers.append(pub)
+        if self.ros2 is not None:
+            self.ros2.declare_stream(stream_name)
         return pub
+
+    def present(self, stream_name: str, msg: Message) -> None:
+        """Put ``msg`` on its ROS 2 topics too, if the node presents ROS 2; a failure is
+        a drop ``ros2_<stream>`` (never an exception)."""
+        if self.ros2 is None or self._closed.is_set():
+            return
+        try:
+            self.ros2.publish(msg)
+        except Exception as exc:  # noqa: BLE001 - the natnav stream must go on
+            self.health.drop(f"ros2_{stream_name}", detail=f"{type(exc).__name__}: {exc}")
+
+    def subscribe_ros2_set_pose(self, handler: Callable[[Any], Any]) -> bool:
+        """Feed ROS 2 ``/initialpose`` requests, checked and converted to natnav
+        ``SetPose`` messages, to ``handler`` (on a Zenoh thread). False (nothing done)
+        when the node does not present ROS 2. Refused requests are drops
+        ``ros2_initialpose_refused`` with the reason as the last error."""
+        if self.ros2 is None:
+            return False
+        from services.ros2.presentation import subscribe_set_pose
+        subscribe_set_pose(self.ros2, self.health,
+                           lambda req: self._run_callback("initialpose", handler, req))
+        return True
 
     def subscribe(
         self,
@@ -423,6 +457,7 @@ class Node:
                else self.health.latest(now_ns, stamp_ns))
         if self._health_pub is not None and not self._closed.is_set():
             self._health_pub.put(encode(msg))
+            self.present("health", msg)
 
     def _health_loop(self) -> None:
         while not self._stop.wait(self.health_period_s):

@@ -1,0 +1,183 @@
+"""The ROS 2 presentation live on loopback Zenoh, seen by a subscriber written only from
+rmw_zenoh's documented format (docs/design.md of rmw_zenoh_cpp 0.2.10, Jazzy).
+
+The subscriber below does not import natnav's ROS 2 code: it finds the pose topic in
+the ROS 2 graph (``liveliness().get("@ros2_lv/<domain>/**")``, design.md "Graph
+Cache"), builds the data key ``<domain>/<name>/<type>/<hash>`` from the publisher's
+token ("Topic and Service name mapping"), reads the 33-byte attachment ("Publishers")
+and decodes the CDR payload with rosbags' standard Jazzy types. It then sets the pose
+the way RViz's "2D Pose Estimate" does, by publishing on ``/initialpose``.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import xxhash
+import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+from protocol.messages import Header, Odometry, Pose, decode, encode
+from protocol.streams import key_for
+from services.localizer.node import LocalizerApp, attach, defaults, localizer_config
+from services.runtime.config import load_config
+from services.runtime.node import Node
+from services.runtime.session import open_session
+
+ROS = get_typestore(Stores.ROS2_JAZZY)
+POSE_T = "geometry_msgs/msg/PoseWithCovarianceStamped"
+DOMAIN = 17
+VID = "rostest"
+
+
+def graph(session: zenoh.Session, domain: int) -> list[list[str]]:
+    """Every liveliness token of the domain, split into its chunks (design.md)."""
+    return [str(r.ok.key_expr).split("/") for r in
+            session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=2.0) if r.ok is not None]
+
+
+def demangle(chunk: str) -> str:
+    return chunk.replace("%", "/")
+
+
+class Samples:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: list[tuple[bytes, bytes | None]] = []
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        att = sample.attachment.to_bytes() if sample.attachment is not None else None
+        with self.lock:
+            self.items.append((sample.payload.to_bytes(), att))
+
+    def wait(self, n: int, timeout_s: float) -> list[tuple[bytes, bytes | None]]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                if len(self.items) >= n:
+                    return list(self.items)
+            time.sleep(0.02)
+        with self.lock:
+            return list(self.items)
+
+
+def wait_until(cond: Callable[[], Any], timeout_s: float) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (v := cond()):
+            return v
+        time.sleep(0.05)
+    return cond()
+
+
+def test_ros2_subscriber_discovers_and_decodes_the_pose(free_port: Callable[[], int]) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config("localizer", defaults(), [
+        "--connect", ep, "--vehicle-id", VID, "--set", "ros2=true",
+        "--set", f"ros2_domain_id={DOMAIN}", "--set", "reorder_window_s=0.0"], environ={})
+    app = LocalizerApp(localizer_config(cfg))
+    natnav_poses = Samples()
+    with open_session(listen=[ep]) as s:
+        with Node("localizer", cfg) as node:
+            _run(node, app, s, natnav_poses)
+        # 4. the tokens go away with the node
+        assert wait_until(lambda: not [t for t in graph(s, DOMAIN) if t[8] == "localizer"], 5.0)
+
+
+def _run(node: Node, app: LocalizerApp, s: zenoh.Session, natnav_poses: Samples) -> None:
+    attach(node, app)
+    s.declare_subscriber(key_for("pose", VID), natnav_poses)
+    # 1. the graph: the node and its publisher of /natnav/pose, found by liveliness
+    tokens = wait_until(lambda: [t for t in graph(s, DOMAIN) if t[5] == "MP"
+                                 and demangle(t[9]) == "/natnav/pose"], 10.0)
+    assert len(tokens) == 1, graph(s, DOMAIN)
+    tok = tokens[0]
+    assert tok[0] == "@ros2_lv" and tok[1] == str(DOMAIN) and len(tok) == 13
+    assert (demangle(tok[7]), tok[8]) == ("/natnav", "localizer")
+    assert tok[10] == "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"
+    assert tok[11] == ROS.hash_rihs01(POSE_T)
+    nodes = [t for t in graph(s, DOMAIN) if t[5] == "NN" and t[8] == "localizer"]
+    assert len(nodes) == 1 and nodes[0][2] == tok[2] and nodes[0][3] == nodes[0][4] == tok[3]
+    # the other topics of the node: /tf out, /initialpose in, /diagnostics
+    kinds = {(t[5], demangle(t[9])) for t in graph(s, DOMAIN) if len(t) == 13}
+    assert {("MP", "/tf"), ("MP", "/diagnostics"), ("MS", "/initialpose")} <= kinds
+    # 2. the data key from the token, and a subscriber on it
+    key = f"{tok[1]}/{demangle(tok[9]).strip('/')}/{tok[10]}/{tok[11]}"
+    ros_poses = Samples()
+    s.declare_subscriber(key, ros_poses)
+    time.sleep(0.3)
+    t0 = time.time_ns()
+    for k in range(20):
+        s.put(key_for("odometry", VID), encode(Odometry(
+            Header(t0 + k * 25_000_000, k, "test"), wheel_speed_mps=2.0, steer_rad=0.05)))
+        time.sleep(0.01)
+    got = ros_poses.wait(20, 10.0)
+    nat = natnav_poses.wait(20, 5.0)
+    assert len(got) >= 20 and len(nat) >= 20
+    gid = xxhash.xxh3_128_intdigest("/".join(tok).encode()).to_bytes(16, "little")
+    seqs = []
+    by_stamp = {(p := decode(b, Pose)).header.stamp_ns: p for b, _ in nat}
+    for payload, att in got:
+        assert att is not None and len(att) == 33
+        seq, ts, n = struct.unpack_from("<qqB", att)
+        assert n == 16 and att[17:] == gid and abs(ts - time.time_ns()) < 60e9
+        seqs.append(seq)
+        m = ROS.deserialize_cdr(payload, POSE_T)
+        assert m.header.frame_id == "map"
+        stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        p = by_stamp[stamp]  # the same pose as on the natnav key
+        q = m.pose.pose.orientation
+        assert (m.pose.pose.position.x, m.pose.pose.position.y) == (p.x_m, p.y_m)
+        assert math.isclose(math.atan2(2 * q.w * q.z, 1 - 2 * q.z * q.z), p.phi_rad,
+                            abs_tol=1e-12)
+        cov = np.asarray(m.pose.covariance).reshape(6, 6)[np.ix_([0, 1, 5], [0, 1, 5])]
+        np.testing.assert_array_equal(cov, p.cov)
+    assert seqs[0] == 1 and seqs == list(range(1, len(seqs) + 1))
+    # 3. RViz's "2D Pose Estimate": /initialpose, as an rmw_zenoh publisher puts it
+    ip_type = "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"
+    ip_key = f"{DOMAIN}/initialpose/{ip_type}/{ROS.hash_rihs01(POSE_T)}"
+    t = ROS.types
+    cov = np.zeros(36)
+    cov[0], cov[7], cov[35] = 0.25, 0.25, 0.0685
+
+    def initial_pose(frame: str, x: float) -> bytes:
+        msg = t[POSE_T](
+            header=t["std_msgs/msg/Header"](
+                stamp=t["builtin_interfaces/msg/Time"](sec=int(time.time()), nanosec=0),
+                frame_id=frame),
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=t["geometry_msgs/msg/Pose"](
+                    position=t["geometry_msgs/msg/Point"](x=x, y=-7.0, z=0.0),
+                    orientation=t["geometry_msgs/msg/Quaternion"](
+                        x=0.0, y=0.0, z=math.sin(0.25), w=math.cos(0.25))),
+                covariance=cov))
+        return bytes(ROS.serialize_cdr(msg, POSE_T))
+
+    rviz_att = struct.pack("<qqB16s", 1, time.time_ns(), 16, b"\x01" * 16)
+    s.put(ip_key, initial_pose("odom", 99.0), attachment=rviz_att)  # wrong frame: refused
+    s.put(ip_key, initial_pose("map", 12.5), attachment=rviz_att)
+    jumped = wait_until(lambda: [p for b, _ in natnav_poses.wait(0, 0)
+                                 if abs((p := decode(b, Pose)).x_m - 12.5) < 1e-9], 10.0)
+    assert jumped and jumped[0].y_m == -7.0 and abs(jumped[0].phi_rad - 0.5) < 1e-9
+    assert jumped[0].cov[2, 2] == 0.0685
+    assert not [b for b, _ in natnav_poses.wait(0, 0) if decode(b, Pose).x_m == 99.0]
+    assert node.health.counts()["set_pose"] == 1
+    assert node.health.drops()["ros2_initialpose_refused"] == 1
+    assert "frame 'odom'" in node.health.last_error
+
+
+def test_without_ros2_nothing_is_presented(free_port: Callable[[], int]) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config("localizer", defaults(), ["--listen", ep, "--vehicle-id", VID,
+                                                "--set", f"ros2_domain_id={DOMAIN}"],
+                      environ={})
+    with Node("localizer", cfg) as node, open_session(connect=[ep]) as s:
+        attach(node, LocalizerApp(localizer_config(cfg)))
+        time.sleep(0.5)
+        assert node.ros2 is None and graph(s, DOMAIN) == []
