@@ -16,6 +16,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -181,3 +182,49 @@ def test_without_ros2_nothing_is_presented(free_port: Callable[[], int]) -> None
         attach(node, LocalizerApp(localizer_config(cfg)))
         time.sleep(0.5)
         assert node.ros2 is None and graph(s, DOMAIN) == []
+
+
+def test_vehicle_and_simulation_profiles_present_ros2() -> None:
+    from services.runtime.launch import Launcher
+    from services.runtime.profile import load_profile
+
+    for name in ("vehicle", "simulation"):
+        prof = load_profile(name)
+        assert prof.ros2, name
+        launcher = Launcher(prof, endpoint="tcp/127.0.0.1:1")
+        assert all(launcher.process(s.name).env["NATNAV_ROS2"] == "true" for s in prof.services)
+    assert not load_profile("test").ros2
+    assert Launcher(load_profile("test")).process("hb_a").env.get("NATNAV_ROS2") != "true"
+
+
+def test_simulation_stack_shows_every_topic_in_the_ros2_graph(
+        tmp_path: Path, free_port: Callable[[], int]) -> None:
+    """``natnav launch simulation``: each service is a ROS 2 node holding the tokens of
+    its topics (the gateway without vcan0 retries its bus, its publishers are up)."""
+    from services.mapper.store import Landmarks as MapLandmarks
+    from services.mapper.store import MapStore
+    from services.runtime.launch import Launcher, apply_sets
+    from services.runtime.profile import load_profile
+
+    with MapStore(tmp_path / "map.sqlite") as store:
+        store.upsert(MapLandmarks.make(np.array([[1.0, 2.0], [3.0, 4.0]])))
+    profile = apply_sets(load_profile("simulation"),
+                         [f'mapper.map_path="{tmp_path / "map.sqlite"}"'])
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    launcher = Launcher(profile, endpoint=ep)
+    want = {("MP", "localizer", "/natnav/pose"), ("MP", "localizer", "/tf"),
+            ("MS", "localizer", "/initialpose"), ("MP", "gateway", "/natnav/scan"),
+            ("MP", "gateway", "/natnav/odometry"), ("MP", "extractor", "/natnav/landmarks")}
+    want |= {("MP", n, "/diagnostics") for n in ("gateway", "extractor", "localizer", "mapper")}
+    try:
+        launcher.start()
+        assert launcher.wait_alive(["router", "gateway", "extractor", "mapper", "localizer"],
+                                   timeout_s=60.0)
+        with open_session("client", connect=[ep]) as s:
+            def seen() -> set[tuple[str, str, str]]:
+                return {(t[5], t[8], demangle(t[9])) for t in graph(s, 0) if len(t) == 13}
+            assert wait_until(lambda: want <= seen(), 30.0), want - seen()
+            nodes = {t[8] for t in graph(s, 0) if t[5] == "NN"}
+            assert {"gateway", "extractor", "mapper", "localizer"} <= nodes
+    finally:
+        launcher.stop(timeout_s=3.0)

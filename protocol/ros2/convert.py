@@ -199,14 +199,15 @@ def twist(o: Odometry, model: TwistModel) -> Any:
                                    angular=msgtype(g + "Vector3")(x=0.0, y=0.0, z=wz)))
 
 
-def ellipse(cov_xy: np.ndarray, sigmas: float = ELLIPSE_SIGMA) -> tuple[float, float, float]:
+def ellipse(cov_xy: Any, sigmas: float = ELLIPSE_SIGMA) -> tuple[float, float, float]:
     """``(diameter_major_m, diameter_minor_m, angle_rad)`` of the ``sigmas`` ellipse of a
-    (2, 2) covariance (angle of the major axis from x)."""
-    c = np.asarray(cov_xy, dtype=float)
-    vals, vecs = np.linalg.eigh(0.5 * (c + c.T))
-    vals = np.maximum(vals, 0.0)
-    angle = math.atan2(vecs[1, 1], vecs[0, 1])
-    return (2.0 * sigmas * math.sqrt(vals[1]), 2.0 * sigmas * math.sqrt(vals[0]), angle)
+    (2, 2) covariance (angle of the major axis from x; closed-form eigenvalues)."""
+    (a, b1), (b2, c) = (float(v) for v in cov_xy[0]), (float(v) for v in cov_xy[1])
+    b = 0.5 * (b1 + b2)
+    mid, half = 0.5 * (a + c), math.hypot(0.5 * (a - c), b)
+    major, minor = max(mid + half, 0.0), max(mid - half, 0.0)
+    angle = 0.5 * math.atan2(2.0 * b, a - c)
+    return 2.0 * sigmas * math.sqrt(major), 2.0 * sigmas * math.sqrt(minor), angle
 
 
 def ellipse_covariance(d_major: float, d_minor: float, angle_rad: float,
@@ -256,10 +257,10 @@ def landmark_markers(lm: Landmarks) -> Any:
     origin = Pose_(position=Point(x=0.0, y=0.0, z=0.0), orientation=yaw_quaternion(0.0))
     out = [marker("natnav", 0, Marker.DELETEALL, origin, Vector3(x=0.0, y=0.0, z=0.0),
                   shared["clear"])]
-    xs, ys, kinds = lm.x_m.tolist(), lm.y_m.tolist(), lm.kind.tolist()
+    xs, ys, kinds, covs = lm.x_m.tolist(), lm.y_m.tolist(), lm.kind.tolist(), lm.cov_xy.tolist()
     for i in range(len(lm)):
         kind = kinds[i] if kinds[i] in MARKER_NS else 1
-        d1, d2, ang = ellipse(lm.cov_xy[i])
+        d1, d2, ang = ellipse(covs[i])
         out.append(marker(
             MARKER_NS[kind], i, Marker.ADD,
             Pose_(position=Point(x=xs[i], y=ys[i], z=0.0), orientation=yaw_quaternion(ang)),

@@ -28,8 +28,10 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from protocol import messages as pm
-from protocol.errors import DecodeError
+from protocol.errors import DecodeError, EncodeError
+from protocol.ros2.convert import TwistModel, present
 from services.recorder import channels as ch
+from services.recorder import ros2bag
 from services.recorder.foxglove_map import schema_for, to_foxglove
 
 #: Largest uncompressed chunk, bytes. The periodic flush closes chunks sooner (so a
@@ -47,6 +49,8 @@ class WriterStats:
 
     raw: int = 0
     foxglove: int = 0
+    ros2: int = 0
+    ros2_failed: int = 0
     undecodable: int = 0
     unknown_key: int = 0
     flushes: int = 0
@@ -62,6 +66,11 @@ class RecordingWriter:
         compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
         foxglove: also write the Foxglove-schema channels.
         metadata: string pairs stored as the ``natnav.recording`` metadata record.
+        ros2: write the rosbag2 layout instead (:mod:`services.recorder.ros2bag`): raw
+            samples as CDR ``RawSample`` channels plus the ROS 2 presentation topics;
+            excludes ``foxglove``.
+        ros2_namespace: namespace of the presentation's relative topic names.
+        twist_model: vehicle model for the odometry topic (None: no odometry topic).
     """
 
     def __init__(
@@ -72,7 +81,12 @@ class RecordingWriter:
         compression: str = "zstd",
         foxglove: bool = True,
         metadata: dict[str, str] | None = None,
+        ros2: bool = False,
+        ros2_namespace: str = "/natnav",
+        twist_model: TwistModel | None = None,
     ) -> None:
+        if ros2 and foxglove:
+            raise ValueError("the rosbag2 layout has no Foxglove channels (foxglove=False)")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
         if isinstance(out, Path):
@@ -82,7 +96,13 @@ class RecordingWriter:
             self._file, stream = None, out
         self._stream = stream
         self._writer = Writer(stream, chunk_size=chunk_size_bytes, compression=comp)
-        self._writer.start(profile="", library="natnav-recorder")
+        self._writer.start(profile=ros2bag.PROFILE if ros2 else "", library="natnav-recorder")
+        self._ros2 = ros2
+        self._ros2_namespace = ros2_namespace
+        self._twist_model = twist_model
+        self._bag = ros2bag.BagStats()
+        self._bag_file = out.name if isinstance(out, Path) else "recording.mcap"
+        self._ros_ids: dict[str, tuple[int, ros2bag.ChannelSpec]] = {}
         if metadata:
             self._writer.add_metadata(ch.RECORDING_METADATA, dict(metadata))
         self._foxglove = foxglove
@@ -99,6 +119,43 @@ class RecordingWriter:
             cid = self._writer.register_channel(key, ch.RAW_ENCODING, 0, ch.raw_metadata(match))
             self._raw_ids[key] = cid
         return cid
+
+    def _ros_channel(self, spec: ros2bag.ChannelSpec) -> int:
+        found = self._ros_ids.get(spec.topic)
+        if found is not None:
+            return found[0]
+        sid = self._schema_ids.get(spec.schema.name)
+        if sid is None:
+            sid = self._writer.register_schema(spec.schema.name, spec.schema.encoding,
+                                               spec.schema.data)
+            self._schema_ids[spec.schema.name] = sid
+        cid = self._writer.register_channel(spec.topic, ros2bag.cdr.MESSAGE_ENCODING, sid,
+                                            spec.metadata)
+        self._ros_ids[spec.topic] = (cid, spec)
+        return cid
+
+    def _add_ros(self, spec: ros2bag.ChannelSpec, log_time_ns: int, publish_ns: int,
+                 data: bytes) -> None:
+        self._add(self._ros_channel(spec), log_time_ns, publish_ns, data)
+        self._bag.add(spec, log_time_ns)
+
+    def _write_ros2(self, key: str, match: ch.KeyMatch, payload: bytes, msg: pm.Message | None,
+                    log_time_ns: int, publish_ns: int) -> None:
+        raw = ros2bag.raw_channel(key, ch.raw_metadata(match))
+        self._add_ros(raw, log_time_ns, publish_ns, ros2bag.raw_sample(key, payload))
+        if msg is None:
+            return
+        try:
+            out = [(ros2bag.presentation_channel(p.topic, self._ros2_namespace),
+                    ros2bag.cdr.serialize(p.message, p.topic.msgtype))
+                   for p in present(msg, vehicle_id=match.vehicle_id,
+                                    twist_model=self._twist_model)]
+        except EncodeError:
+            self.stats.ros2_failed += 1
+            return
+        for spec, data in out:
+            self._add_ros(spec, log_time_ns, publish_ns, data)
+            self.stats.ros2 += 1
 
     def _fox_channel(self, topic: str) -> int:
         cid = self._fox_ids.get(topic)
@@ -134,7 +191,10 @@ class RecordingWriter:
             msg = None
             self.stats.undecodable += 1
         publish_ns = msg.header.stamp_ns if msg is not None else log_time_ns
-        self._add(self._raw_channel(key, match), log_time_ns, publish_ns, bytes(payload))
+        if self._ros2:
+            self._write_ros2(key, match, bytes(payload), msg, log_time_ns, publish_ns)
+        else:
+            self._add(self._raw_channel(key, match), log_time_ns, publish_ns, bytes(payload))
         self.stats.raw += 1
         name = match.stream.name
         self.stats.by_stream[name] = self.stats.by_stream.get(name, 0) + 1
@@ -154,6 +214,9 @@ class RecordingWriter:
         if self._closed:
             return
         self._closed = True
+        if self._ros2:
+            self._writer.add_metadata("rosbag2", {
+                "serialized_metadata": ros2bag.bag_metadata(self._bag, self._bag_file)})
         self._writer.finish()
         self._stream.flush()
         if self._file is not None:
@@ -265,6 +328,16 @@ def read_recording(path: Path | str) -> Recording:
             if c is None:
                 return
             s = rec.schemas.get(c.schema_id)
+            if s is not None and s.name == ros2bag.cdr.RAW_SAMPLE:
+                try:  # a raw natnav sample of the rosbag2 layout: as a raw channel
+                    key, payload = ros2bag.raw_of(record.data)
+                except DecodeError:
+                    rec.damaged = True
+                    return
+                rec.messages.append(RecordedMessage(
+                    key, ch.RAW_ENCODING, "", dict(c.metadata), record.log_time,
+                    record.publish_time, record.sequence, payload))
+                return
             rec.messages.append(RecordedMessage(
                 c.topic, c.message_encoding, s.name if s else "", dict(c.metadata),
                 record.log_time, record.publish_time, record.sequence, bytes(record.data)))

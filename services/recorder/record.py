@@ -11,8 +11,13 @@ file readable up to its last flushed chunk. SIGINT / SIGTERM finish the file
 in ``<stem>-001.mcap``, ``<stem>-002.mcap``, ... (each a finished MCAP file), which
 bounds the writer's in-memory index on long runs.
 
+With ``--ros2`` the file is a rosbag2 (docs/ros2.md): the raw samples as CDR
+``natnav_msgs/msg/RawSample`` and natnav's ROS 2 topics (``/natnav/pose``, ``/tf``,
+...) instead of the Foxglove views; ``ros2 bag``, ``rosbags``, ``natnav report`` and
+``natnav replay`` all read it.
+
 Options: ``-o FILE`` (required), ``--streams a,b`` (registry names), ``--duration S``,
-``--no-foxglove``, plus the config keys below (``--set key=value``) and the common
+``--no-foxglove``, ``--ros2``, plus the config keys below (``--set key=value``) and the common
 runtime flags (``--connect``, ``--zenoh-config``, ``--vehicle-id``, ...).
 """
 
@@ -40,6 +45,7 @@ DEFAULTS = {
     "queue_max": 20_000,  # int: samples waiting to be written; beyond, new samples are dropped
     "compression": "zstd",  # str: chunk compression, zstd | lz4 | none
     "split_minutes": 0.0,  # float: start a new file (run-001.mcap, ...) this often, min; 0 = never
+    "vehicle_profile": "acfr_ute",  # str: vehicle model of the --ros2 odometry twist
 }
 #: Longest wait for a queued sample before checking the flush clock and stop flag, s.
 POLL_S = 0.05
@@ -54,6 +60,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--no-foxglove", action="store_true",
                    help="write only the raw natnav channels")
+    p.add_argument("--ros2", action="store_true",
+                   help="write a rosbag2 (ros2msg/cdr): raw samples as CDR plus the ROS 2 "
+                        "topics of docs/ros2.md, no Foxglove channels")
     return p
 
 
@@ -73,6 +82,14 @@ def cli(argv: list[str]) -> int:
     if config.get_str("compression") not in ("zstd", "lz4", "none"):
         sys.stderr.write("natnav record: compression must be zstd, lz4 or none\n")
         return 2
+    twist_model = None
+    if ns.ros2:
+        from services.ros2.presentation import twist_model_for
+        try:
+            twist_model = twist_model_for(config.get_str("vehicle_profile"))
+        except ValueError as exc:
+            sys.stderr.write(f"natnav record: {exc}\n")
+            return 2
     flush_period_s = config.get_float("flush_period_s")
     inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=config.get_int("queue_max"))
 
@@ -88,7 +105,7 @@ def cli(argv: list[str]) -> int:
 
         split_s = 60.0 * config.get_float("split_minutes")
         parts: list[Path] = []
-        totals = {"raw": 0, "foxglove": 0, "undecodable": 0}
+        totals = {"raw": 0, "foxglove": 0, "ros2": 0, "undecodable": 0}
         by_stream: dict[str, int] = {}
 
         def open_part() -> RecordingWriter:
@@ -100,7 +117,8 @@ def cli(argv: list[str]) -> int:
                 path,
                 chunk_size_bytes=config.get_int("chunk_kib") * 1024,
                 compression=config.get_str("compression"),
-                foxglove=not ns.no_foxglove,
+                foxglove=not (ns.no_foxglove or ns.ros2), ros2=ns.ros2,
+                ros2_namespace=config.get_str("ros2_namespace"), twist_model=twist_model,
                 metadata={"vehicle_id": config.vehicle_id, "keys": ",".join(keys),
                           "pid": str(os.getpid()), "part": str(i),
                           "start_time_ns": str(time.time_ns())},
@@ -154,7 +172,8 @@ def cli(argv: list[str]) -> int:
         streams = ", ".join(f"{k} {v}" for k, v in sorted(by_stream.items()))
         sys.stdout.write(
             f"natnav record: {totals['raw']} raw messages ({streams}), "
-            f"{totals['foxglove']} Foxglove messages, {totals['undecodable']} undecodable, "
+            f"{totals['foxglove']} Foxglove messages, {totals['ros2']} ROS 2 messages, "
+            f"{totals['undecodable']} undecodable, "
             f"{node.health.drops().get('queue_full', 0)} dropped; wrote "
             f"{', '.join(str(p) for p in parts)}\n")
     return 0

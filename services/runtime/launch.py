@@ -269,6 +269,8 @@ class Launcher:
             env["NATNAV_ZENOH_CONFIG"] = self.profile.zenoh_config
             if self.profile.router or self.endpoint:
                 env["NATNAV_CONNECT"] = self.endpoint
+        if self.profile.ros2:
+            env["NATNAV_ROS2"] = "true"  # docs/ros2.md
         env.update(self._extra_env)
         env.update(spec.env)
         return env

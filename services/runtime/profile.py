@@ -9,6 +9,7 @@ Pure: :func:`parse_profile` turns a parsed TOML document into a :class:`Profile`
     endpoint = "tcp/127.0.0.1:7447"      # hub endpoint: services connect here
     router = true                        # launch `natnav router --listen <endpoint>` first
     zenoh_config = "client"              # session config of the services
+    ros2 = false                         # every service presents ROS 2 (NATNAV_ROS2)
 
     [defaults]                           # per-service keys, for every service
     restart = "on-failure"               # "always" | "on-failure" | "never"
@@ -55,7 +56,7 @@ _SERVICE_DEFAULTS: dict[str, Any] = {
     "backoff_reset_s": 10.0,
     "stop_timeout_s": 3.0,
 }
-_PROFILE_KEYS = {"description", "vehicle_id", "endpoint", "router", "zenoh_config"}
+_PROFILE_KEYS = {"description", "vehicle_id", "endpoint", "router", "zenoh_config", "ros2"}
 _SERVICE_KEYS = {"name", "command", "argv", "set", "env", *_SERVICE_DEFAULTS}
 
 
@@ -103,6 +104,7 @@ class Profile:
     endpoint: str = DEFAULT_ENDPOINT
     router: bool = True
     zenoh_config: str = "client"
+    ros2: bool = False
     path: Path | None = None
 
     def service(self, name: str) -> ServiceSpec:
@@ -163,7 +165,7 @@ def parse_profile(doc: Mapping[str, Any], *, name: str, path: Path | None = None
     where = f"{name}.profile"
     kwargs: dict[str, Any] = {}
     for key, kind in (("description", str), ("vehicle_id", str), ("endpoint", str),
-                      ("router", bool), ("zenoh_config", str)):
+                      ("router", bool), ("zenoh_config", str), ("ros2", bool)):
         if key in head:
             kwargs[key] = _typed(head, key, kind, where)
 
