@@ -1,21 +1,21 @@
 """Extractor over a whole recorded run, scored by repeatability (pure: takes the run
-already loaded by :func:`services.evaluation.acfr.load_run`, see :func:`posed_scans`)."""
+already loaded by :func:`datasets.acfr.load_run`, see :func:`posed_scans`)."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from services.evaluation.acfr import AcfrRun, bearings
-from services.evaluation.groundtruth import scan_poses
+from datasets.acfr import AcfrRun, bearings
+from datasets.groundtruth import scan_poses
+from protocol.pose2d import relative, to_world
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
-from services.extractor.repeatability import Repeatability, repeatability, to_world
+from services.extractor.repeatability import Repeatability, repeatability
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -35,19 +35,11 @@ class PosedScans:
 
 
 def posed_scans(run: AcfrRun) -> PosedScans:
-    """The scans of a loaded run, posed by :func:`services.evaluation.groundtruth.scan_poses`
+    """The scans of a loaded run, posed by :func:`datasets.groundtruth.scan_poses`
     (the GPS track interpolated to the scans); bearings from :func:`bearings`."""
     t_s, pose = scan_poses(run)
     ranges = run.laser.range_m
     return PosedScans(ranges, bearings(ranges.shape[1]), t_s, pose, run.laser.intensity)
-
-
-def relative_motion(pose_prev: FloatArray, pose_now: FloatArray) -> tuple[float, float, float]:
-    """(dx_m, dy_m, dphi_rad): the current laser pose (3,) expressed in the previous laser
-    frame (pose_prev (3,), [x_m, y_m, phi_rad])."""
-    dx, dy = pose_now[0] - pose_prev[0], pose_now[1] - pose_prev[1]
-    c, s = math.cos(pose_prev[2]), math.sin(pose_prev[2])
-    return (c * dx + s * dy, -s * dx + c * dy, float(pose_now[2] - pose_prev[2]))
 
 
 def landmarks_in_world(
@@ -68,7 +60,7 @@ def landmarks_in_world(
     for k in range(run.t_s.size):
         pts = [q for q in extract(run.ranges_m[k], run.angles_rad, params).points if q.kind in kinds]
         if persistent:
-            motion = relative_motion(run.pose[k - 1], run.pose[k]) if k else (0.0, 0.0, 0.0)
+            motion = relative(run.pose[k - 1], run.pose[k]) if k else (0.0, 0.0, 0.0)
             pts = [lm.point for lm in tracker.update(pts, motion)]
         xy = np.array([[q.x_m, q.y_m] for q in pts], dtype=np.float64).reshape(-1, 2)
         out.append(to_world(run.pose[k], xy))
