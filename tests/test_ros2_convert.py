@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from protocol.kinematics import axle_speed_mps, slip_angle_rad
 from protocol.messages import (
     LANDMARK_CORNER,
     LANDMARK_POINT,
@@ -169,22 +170,28 @@ def test_health_round_trips_as_diagnostics() -> None:
 @pytest.mark.parametrize(("speed", "steer_deg"), [(0.0, 10.0), (3.0, 0.0), (5.5, 12.0),
                                                   (-1.0, -20.0)])
 def test_odometry_is_the_laser_points_twist(speed: float, steer_deg: float) -> None:
-    prof = load_profile("acfr_ute")
+    geom = load_profile("acfr_ute").geometry
     model = twist_model_for("acfr_ute")
     steer = math.radians(steer_deg)
     o = Odometry(Header(3 * NS, 1, "gateway"), wheel_speed_mps=speed, steer_rad=steer)
     m = one(o, tp.ODOMETRY, model=model)
     check_stamp(m.header, o.header, "base_link")  # type: ignore[attr-defined]
     t = m.twist  # type: ignore[attr-defined]
-    vc = prof.axle_speed_mps(speed, steer)
+    vc = axle_speed_mps(speed, steer, geom)
     wz = t.angular.z
-    # yaw rate of the Ackermann model, and the velocity of the point (a, b) of a rigid body
-    assert wz == pytest.approx(vc * math.tan(steer) / prof.wheelbase_m, abs=1e-12)
-    assert t.linear.x == pytest.approx(vc - wz * prof.laser_b_m, abs=1e-12)
-    assert t.linear.y == pytest.approx(wz * prof.laser_a_m, abs=1e-12)
+    # yaw rate of the Ackermann model (Eq. 1), and Eq. 2's laser-point velocity in body
+    # axes: vc (1 - b tan(g) / L) ahead, vc a tan(g) / L left
+    tan_l = math.tan(steer) / geom.wheelbase_m
+    assert wz == pytest.approx(vc * tan_l, abs=1e-12)
+    assert t.linear.x == pytest.approx(vc * (1 - geom.laser_left_m * tan_l), abs=1e-12)
+    assert t.linear.y == pytest.approx(vc * geom.laser_ahead_m * tan_l, abs=1e-12)
+    # its direction is the slip angle of protocol.kinematics
+    if speed > 0:
+        assert math.atan2(t.linear.y, t.linear.x) == pytest.approx(
+            slip_angle_rad(steer, geom), abs=1e-12)
     assert (t.linear.z, t.angular.x, t.angular.y) == (0.0, 0.0, 0.0)
     if speed != 0.0:  # the steering angle is recoverable while moving
-        assert math.atan2(wz * prof.wheelbase_m, vc) == pytest.approx(
+        assert math.atan2(wz * geom.wheelbase_m, vc) == pytest.approx(
             steer if speed > 0 else math.remainder(steer + math.pi, math.tau), abs=1e-9)
     assert cv.present(o, vehicle_id="ute1", twist_model=None) == []
 

@@ -10,7 +10,6 @@ the topic table: :mod:`protocol.ros2`.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -18,6 +17,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from protocol import kinematics
 from protocol.errors import DecodeError
 from protocol.messages import Message, SetPose
 from protocol.ros2 import cdr
@@ -195,14 +195,14 @@ class Presentation:
 def twist_model_for(profile_name: str) -> TwistModel:
     """The laser point's twist from wheel speed and steering, for vehicle profile
     ``profile_name`` (raises ``VehicleProfileError``): rear-axle speed ``vc`` and yaw
-    rate ``w`` from the vehicle model, then the rigid-body velocity of the point
-    (a ahead, b left of the rear axle centre): ``(vc - w b, w a)``."""
-    prof = load_profile(profile_name)
+    rate ``w`` from :mod:`protocol.kinematics`, then the rigid-body velocity of the
+    point (a ahead, b left of the rear-axle centre) in body axes: ``(vc - w b, w a)``."""
+    geom = load_profile(profile_name).geometry
 
     def model(wheel_speed_mps: float, steer_rad: float) -> tuple[float, float, float]:
-        vc = prof.axle_speed_mps(wheel_speed_mps, steer_rad)
-        w = vc * math.tan(steer_rad) / prof.wheelbase_m
-        return vc - w * prof.laser_b_m, w * prof.laser_a_m, w
+        vc = kinematics.axle_speed_mps(wheel_speed_mps, steer_rad, geom)
+        w = kinematics.yaw_rate_rps(vc, steer_rad, geom)
+        return vc - w * geom.laser_left_m, w * geom.laser_ahead_m, w
 
     return model
 
