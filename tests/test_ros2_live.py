@@ -228,3 +228,34 @@ def test_simulation_stack_shows_every_topic_in_the_ros2_graph(
             assert {"gateway", "extractor", "mapper", "localizer"} <= nodes
     finally:
         launcher.stop(timeout_s=3.0)
+
+
+def test_a_ros2_router_connected_to_natnavs_router_carries_the_topics(
+        free_port: Callable[[], int]) -> None:
+    """docs/ros2.md's remote setup: natnav services are clients of natnav's router; a ROS 2
+    machine's own router (rmw_zenohd: router mode, connects to natnav's) has the ROS 2
+    nodes as peers. A peer there finds the pose publisher in the graph and gets poses."""
+    natnav_ep, ros_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config("localizer", defaults(), [
+        "--connect", natnav_ep, "--zenoh-config", "client", "--vehicle-id", VID,
+        "--set", "ros2=true", "--set", f"ros2_domain_id={DOMAIN}"], environ={})
+    with open_session("router", listen=[natnav_ep], mode="router"), \
+            open_session("router", listen=[ros_ep], connect=[natnav_ep], mode="router"), \
+            open_session("peer", connect=[ros_ep]) as ros_peer, \
+            Node("localizer", cfg) as node:
+        attach(node, LocalizerApp(localizer_config(cfg)))
+        tok = wait_until(lambda: [t for t in graph(ros_peer, DOMAIN) if t[5] == "MP"
+                                  and demangle(t[9]) == "/natnav/pose"], 10.0)
+        assert tok, graph(ros_peer, DOMAIN)
+        got = Samples()
+        ros_peer.declare_subscriber(f"{DOMAIN}/natnav/pose/{tok[0][10]}/{tok[0][11]}", got)
+        time.sleep(0.5)
+        deadline = time.monotonic() + 10.0
+        k = 0
+        while not got.wait(1, 0.05) and time.monotonic() < deadline:
+            node.session.put(key_for("odometry", VID), encode(Odometry(
+                Header(time.time_ns(), k, "test"), wheel_speed_mps=1.0, steer_rad=0.0)))
+            k += 1
+        (payload, att), *_ = got.wait(1, 1.0)
+        assert att is not None and len(att) == 33
+        assert ROS.deserialize_cdr(payload, POSE_T).header.frame_id == "map"
