@@ -19,14 +19,15 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from protocol.messages import Header, Health, Landmarks, LaserScan, Odometry, Pose, encode
+from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.recorder.channels import match_key
 from services.recorder.mcapio import RecordingWriter, read_recording
 from services.recorder.report import extract
 from services.ros2.presentation import twist_model_for
+from tests.conftest import StopProcess
 from tests.test_stack import DEMO_TIMEOUT_S, DemoProcess
 
-REPO = Path(__file__).resolve().parent.parent
 NS = 1_000_000_000
 VID = "ute1"
 #: The ROS 2 topics of each natnav stream in a recording.
@@ -132,9 +133,11 @@ def _metadata(path: Path) -> list[tuple[str, dict[str, str]]]:
 
 
 @pytest.mark.slow
-def test_rosbags_reads_a_recording_made_during_a_short_demo(tmp_path: Path) -> None:
+def test_rosbags_reads_a_recording_made_during_a_short_demo(
+    tmp_path: Path, stop_process: StopProcess
+) -> None:
     demo = DemoProcess(["--duration", "8", "--out", str(tmp_path / "demo"), "--json",
-                        "--no-figures"])
+                        "--no-figures"], stop_process)
     rec_path = tmp_path / "live.mcap"
     try:
         demo.wait_line(r"phase localization: services alive", DEMO_TIMEOUT_S)
@@ -142,7 +145,7 @@ def test_rosbags_reads_a_recording_made_during_a_short_demo(tmp_path: Path) -> N
         proc = subprocess.run(
             [sys.executable, "-m", "services.cli", "record", "--ros2", "-o", str(rec_path),
              "--connect", f"tcp/127.0.0.1:{demo.port}", "--zenoh-config", "client",
-             "--duration", "8"], cwd=REPO, capture_output=True, text=True, timeout=120)
+             "--duration", "8"], cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=120)
         demo.finish()
     finally:
         demo.kill()
@@ -160,7 +163,7 @@ def test_rosbags_reads_a_recording_made_during_a_short_demo(tmp_path: Path) -> N
     # and natnav report keeps working on the same file
     out = tmp_path / "report"
     rep = subprocess.run([sys.executable, "-m", "services.cli", "report", str(rec_path), "-o",
-                          str(out)], cwd=REPO, capture_output=True, text=True, timeout=300)
+                          str(out)], cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=300)
     assert rep.returncode == 0, rep.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics and (out / "metrics.md").is_file()
