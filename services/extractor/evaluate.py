@@ -1,5 +1,5 @@
 """Extractor over a whole recorded run, scored by repeatability (pure: takes the run
-already loaded by :func:`datasets.acfr.load_run`, see :func:`posed_scans`)."""
+already loaded by :func:`navdata.acfr.load_run`, see :func:`posed_scans`)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from datasets.acfr import AcfrRun, bearings
-from datasets.groundtruth import scan_poses
+from navdata.acfr import AcfrRun, bearings
+from navdata.groundtruth import scan_poses
 from protocol.pose2d import relative, to_world
+from protocol.vehicle import VehicleGeometry
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 from services.extractor.persistence import PersistenceTracker
@@ -34,10 +35,11 @@ class PosedScans:
     intensity: npt.NDArray[np.uint8]
 
 
-def posed_scans(run: AcfrRun) -> PosedScans:
-    """The scans of a loaded run, posed by :func:`datasets.groundtruth.scan_poses`
-    (the GPS track interpolated to the scans); bearings from :func:`bearings`."""
-    t_s, pose = scan_poses(run)
+def posed_scans(run: AcfrRun, geom: VehicleGeometry | None = None) -> PosedScans:
+    """The scans of a loaded run, posed by :func:`navdata.groundtruth.scan_poses`
+    (the GPS track interpolated to the scans, slip-corrected with the vehicle ``geom``,
+    default :func:`protocol.vehicle.default_geometry`); bearings from :func:`bearings`."""
+    t_s, pose = scan_poses(run, geom)
     ranges = run.laser.range_m
     return PosedScans(ranges, bearings(ranges.shape[1]), t_s, pose, run.laser.intensity)
 
