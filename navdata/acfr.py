@@ -6,8 +6,10 @@ real-data evaluation) and :mod:`hw_sim.dataset` (the raw values, replayed as sen
 traffic) both use :func:`read_csv`, :func:`read_npz` and :func:`clock_zero_ms`.
 
 All stamps become int nanoseconds on the run's logger clock, relative to the
-earliest stamp of the run (laser, ute and GPS share one clock). This module imports
-only numpy, so hw_sim can use it at import time.
+earliest stamp of the run (laser, ute and GPS share one clock). The laser's layout
+(status codes, beams that see the vehicle, bearings) comes from the vehicle profile's
+``[laser]`` (:class:`protocol.vehicle.LaserConfig`; default the default profile, the
+ACFR ute), not from numbers here.
 """
 
 from __future__ import annotations
@@ -21,12 +23,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocol.vehicle import LaserConfig, default_profile
+
 FloatArray = npt.NDArray[np.float64]
 
-#: Range codes >= this are not ranges (README: 8183..8191, 8191 = no return).
-RANGE_CODE_MIN_CM = 8000
-#: Beams 0..6 see the vehicle itself (README): masked.
-SELF_BEAMS = 7
 NS_PER_MS = 1_000_000
 
 #: Columns and arrays :func:`load_run` needs.
@@ -91,21 +91,28 @@ def clock_zero_ms(*stamps_ms: np.ndarray) -> int:
     return int(min(int(s[0]) for s in stamps_ms))
 
 
-def ranges_from_cm(range_cm: npt.NDArray[np.integer] | FloatArray) -> FloatArray:
-    """Ranges (..., N) in metres, NaN for codes (>= 8000 cm) and the masked beams 0-6."""
+def ranges_from_cm(range_cm: npt.NDArray[np.integer] | FloatArray,
+                   laser: LaserConfig | None = None) -> FloatArray:
+    """Ranges (..., N) in metres, NaN for status codes (>= ``laser.range_code_min_cm``,
+    the ute's 8000 cm) and the beams that see the vehicle (``laser.masked_beams``, the
+    ute's 0-6). ``laser``: the vehicle profile's, default the default profile's."""
+    la = laser if laser is not None else default_profile().laser
     cm = np.asarray(range_cm, dtype=np.float64)
-    r: FloatArray = np.where(cm >= RANGE_CODE_MIN_CM, np.nan, cm / 100.0)
-    r[..., :SELF_BEAMS] = np.nan
+    r: FloatArray = np.where(cm >= la.range_code_min_cm, np.nan, cm / 100.0)
+    r[..., [b for b in la.masked_beams if b < r.shape[-1]]] = np.nan
     return r
 
 
-def bearings(n_beams: int = 361) -> FloatArray:
-    """Beam j at j*pi/360 - pi/2 (rad) in the laser frame (x forward, y left), (n_beams,).
+def bearings(n_beams: int | None = None, laser: LaserConfig | None = None) -> FloatArray:
+    """Beam j at ``angle_min_rad + j * angle_increment_rad`` in the laser frame (x forward,
+    y left), (n_beams,) (default ``laser.beams``); ``laser`` as :func:`ranges_from_cm`.
 
     Computed from the beam index; :func:`load_run` uses the file's ``angle_rad`` instead
     (the two differ in the last bits).
     """
-    out: FloatArray = np.arange(n_beams, dtype=np.float64) * (math.pi / 360.0) - math.pi / 2.0
+    la = laser if laser is not None else default_profile().laser
+    n = la.beams if n_beams is None else n_beams
+    out: FloatArray = la.angle_min_rad + np.arange(n, dtype=np.float64) * la.angle_increment_rad
     return out
 
 
@@ -150,8 +157,9 @@ class AcfrRun:
     gps: GpsLog
 
 
-def load_run(data_dir: Path, number: int) -> AcfrRun:
-    """Load ``runN_ute.csv``, ``runN_laser.npz`` and ``runN_gps.csv`` from ``data_dir``.
+def load_run(data_dir: Path, number: int, laser: LaserConfig | None = None) -> AcfrRun:
+    """Load ``runN_ute.csv``, ``runN_laser.npz`` and ``runN_gps.csv`` from ``data_dir``;
+    ranges decoded with ``laser`` (:func:`ranges_from_cm`).
 
     Raises:
         AcfrDataError: a file, a column or an array is missing.
@@ -170,7 +178,7 @@ def load_run(data_dir: Path, number: int) -> AcfrRun:
     return AcfrRun(
         number=number,
         ute=UteLog((t_ute - t0) * NS_PER_MS, ute["speed_mps"], ute["steer_rad"]),
-        laser=LaserLog((t_laser - t0) * NS_PER_MS, ranges_from_cm(z["range_cm"]), intensity,
+        laser=LaserLog((t_laser - t0) * NS_PER_MS, ranges_from_cm(z["range_cm"], laser), intensity,
                        angle - math.pi / 2.0),
         gps=GpsLog(
             (t_gps - t0) * NS_PER_MS,
