@@ -259,3 +259,27 @@ def test_a_ros2_router_connected_to_natnavs_router_carries_the_topics(
         (payload, att), *_ = got.wait(1, 1.0)
         assert att is not None and len(att) == 33
         assert ROS.deserialize_cdr(payload, POSE_T).header.frame_id == "map"
+
+
+def test_presentation_failures_never_stop_the_natnav_streams(free_port: Callable[[], int]) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    # a bad namespace: presentation off, one error, the node runs
+    bad = load_config("localizer", defaults(), ["--listen", ep, "--vehicle-id", VID, "--set",
+                                                "ros2=true", "--set", 'ros2_namespace="/9x"'],
+                      environ={})
+    with Node("localizer", bad) as node:
+        assert node.ros2 is None
+        assert "presentation off: ros2_namespace '/9x'" in node.health.last_error
+    # a message that does not fit its ROS 2 type (a stamp past 2038): a drop, natnav goes on
+    cfg = load_config("localizer", defaults(), ["--listen", ep, "--vehicle-id", VID, "--set",
+                                                "ros2=true", "--set", f"ros2_domain_id={DOMAIN}"],
+                      environ={})
+    got = Samples()
+    with Node("localizer", cfg) as node, open_session(connect=[ep]) as s:
+        s.declare_subscriber(key_for("pose", VID), got)
+        pub = node.publisher("pose")
+        time.sleep(0.5)
+        pub.put(Pose(Header(2**62, 0, ""), 1.0, 2.0, 0.0, np.eye(3)))
+        assert len(got.wait(1, 5.0)) == 1
+        assert node.health.drops()["ros2_pose"] == 1
+        assert "does not fit a ROS 2 Time" in node.health.last_error

@@ -26,6 +26,7 @@ from protocol.ros2.rmw_zenoh import (
     Attachment,
     EntityKind,
     Token,
+    check_name,
     decode_attachment,
     encode_attachment,
     fully_qualified_name,
@@ -96,7 +97,7 @@ class Presentation:
                  twist_model: TwistModel | None = None,
                  clock: Callable[[], int] = time.time_ns) -> None:
         if namespace.strip("/"):
-            fully_qualified_name(namespace)  # validates
+            check_name("/" + namespace.strip("/"), "ros2_namespace")
         if domain_id < 0:
             raise ValueError(f"ros2_domain_id must be >= 0, got {domain_id}")
         self._session = session

@@ -197,9 +197,7 @@ class Node:
                                 instance=self.instance)
             self._declared.append(s.liveliness().declare_token(token_key))
             if self.config.get_bool("ros2"):
-                from services.ros2.presentation import from_config
-                self.ros2 = from_config(s, self.config, self.name)
-                self._declared.append(self.ros2)
+                self._start_ros2(s)
             health_key = key_for("health", self.vehicle_id, service=self.name)
             self._health_pub = s.declare_publisher(health_key)
             self._declared.append(s.declare_queryable(health_key, self._on_health_query))
@@ -211,6 +209,18 @@ class Node:
         except BaseException:
             self.close()
             raise
+
+    def _start_ros2(self, s: zenoh.Session) -> None:
+        """The ROS 2 presentation; a bad ros2_* value leaves it off (one line, the last
+        error) and the natnav streams running."""
+        from services.ros2.presentation import from_config
+        try:
+            self.ros2 = from_config(s, self.config, self.name)
+        except ValueError as exc:
+            self.health.error(f"ros2 presentation off: {exc}")
+            log.error("%s: ros2 presentation off: %s", self.name, exc)
+            return
+        self._declared.append(self.ros2)
 
     def stop(self, signum: int | None = None) -> None:
         """Ask :meth:`spin` to return (thread-safe, callable from callbacks/signals)."""
