@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -14,10 +13,12 @@ from collections.abc import Callable
 import numpy as np
 
 from protocol.messages import Header, Pose
-from services.runtime.config import REPO_ROOT, load_config
+from protocol.paths import INSTALL_ROOT
+from services.runtime.config import load_config
 from services.runtime.echo import Echo, KeyStats
 from services.runtime.launch import wait_tcp_ready
 from services.runtime.node import Node
+from tests.conftest import StopProcess
 
 NATNAV = [sys.executable, "-m", "services.cli"]
 
@@ -27,9 +28,11 @@ def _pose(i: int) -> Pose:
                 cov=np.diag([0.01, 0.02, 0.001]), status="tracking", nis=float("nan"))
 
 
-def test_echo_pose_through_the_router(free_port: Callable[[], int]) -> None:
+def test_echo_pose_through_the_router(
+    free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([*NATNAV, "router", "--listen", ep], cwd=REPO_ROOT,
+    router = subprocess.Popen([*NATNAV, "router", "--listen", ep], cwd=INSTALL_ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     stop = threading.Event()
     try:
@@ -50,22 +53,18 @@ def test_echo_pose_through_the_router(free_port: Callable[[], int]) -> None:
                 echo = subprocess.run(
                     [*NATNAV, "echo", "pose", "--connect", ep, "--json", "--count", "10",
                      "--duration", "20"],
-                    cwd=REPO_ROOT, capture_output=True, text=True, timeout=40,
+                    cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=40,
                 )
                 table = subprocess.run(
                     [*NATNAV, "echo", "pose", "--connect", ep, "--count", "3", "--duration", "20"],
-                    cwd=REPO_ROOT, capture_output=True, text=True, timeout=40,
+                    cwd=INSTALL_ROOT, capture_output=True, text=True, timeout=40,
                 )
             finally:
                 stop.set()
                 thread.join()
-        router.send_signal(signal.SIGINT)
-        router.wait(timeout=10)
     finally:
-        if router.poll() is None:
-            router.kill()
-        router.communicate()
-    assert router.returncode == 0
+        stopped = stop_process(router)
+    assert stopped.returncode == 0 and not stopped.killed
     assert echo.returncode == 0, echo.stderr
     lines = [json.loads(line) for line in echo.stdout.splitlines()]
     assert len(lines) == 10

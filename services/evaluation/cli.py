@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import load_run
+from navdata.acfr import load_run
 from protocol.paths import DATA_DIR
 from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import localize_run, score

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import AcfrDataError, load_run
+from navdata.acfr import AcfrDataError, load_run
 from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.extractor.core import extract
 from services.extractor.evaluate import posed_scans
