@@ -374,12 +374,11 @@ def main() -> int:
     print(f"drops (cumulative, by service:reason): {last_drops or 'none'}")
     mcap_path = tmp / "soak.mcap"
     if mcap_path.is_file():
+        from services.evaluation.scoring import score
         from services.recorder.mcapio import read_recording
-        from services.recorder.metrics import align, summarize
         from services.recorder.report import extract
 
-        data = extract(read_recording(mcap_path).messages)
-        v = summarize(data.track, align(data.track, data.truth)).values
+        v = score(extract(read_recording(mcap_path).messages)).to_json("report")
         print(f"localization over the soak (from its recording): {int(v['poses'])} poses, "
               f"rms position error {v['rms_pos_m']:.3f} m, max {v['max_pos_m']:.3f} m, "
               f"within 2 sigma x/y {v['within_2sigma_x']:.2f}/{v['within_2sigma_y']:.2f}, "

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.messages import Header, Landmarks
+from protocol.messages import GroundTruth, Header, Landmarks
 from services.demo import stack
 from services.demo.cli import _sets
 from services.demo.mapping import build_and_store, posed_scans, truth_at
-from services.demo.metrics import format_table, latency_percentiles_ms, score
-from services.demo.run import _cpu_pct, targets_met
+from services.demo.run import _cpu_pct, format_table, targets_met
+from services.demo.run import demo_score as score
+from services.evaluation.scoring import Track, Truth, latency_percentiles_ms
 from services.mapper.store import MapStore
-from services.recorder.metrics import Track, Truth
 
 NS = 1_000_000_000
 
@@ -200,7 +200,7 @@ def test_localizer_sets_parse_toml_values() -> None:
 
 
 def test_scale_space_figure_of_a_synthetic_scan(tmp_path: Path) -> None:
-    from services.demo.figures import scale_space_figure
+    from services.evaluation.figures import scale_space_figure
 
     # an L-shaped corner 8 m ahead (a parked car's corner)
     bearings = np.radians(np.arange(0, 361) * 0.5 - 90.0)
@@ -249,11 +249,12 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
 
 def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
     from protocol.paths import DATA_DIR
-    from services.demo.collect import RunData
+    from services.demo.collect import LiveRun
     from services.demo.run import _dataset_reference, _dataset_truth_heading
     from services.evaluation.acfr import load_run
     from services.evaluation.groundtruth import reference_poses
     from services.localizer.model import ACFR_UTE
+    from services.recorder.report import Decoded
 
     run = load_run(DATA_DIR, 1)
     offset = 1_700_000_000 * NS + 123_456_789  # host clock = log clock + offset
@@ -262,9 +263,10 @@ def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
                   run.gps.sigma_m.copy())
     world = np.array([[0.0, 0.0]])
     scans = [_lm_msg(int(t) + offset, np.zeros(3), world) for t in run.laser.stamp_ns[100:110]]
-    data = RunData(Track(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)),
-                         np.zeros(0, "<U16"), np.zeros(0, bool), np.zeros(0), np.zeros(0, np.int64)),
-                   truth, np.zeros(0, np.int64), scans, [], truth_seq=np.arange(g))
+    fixes = [GroundTruth(Header(int(t), k, "gps"), float(x), float(y), math.nan, float(sg))
+             for k, (t, (x, y), sg) in enumerate(zip(truth.stamp_ns, truth.xy_m, truth.sigma_m,
+                                                    strict=True))]
+    data = LiveRun(Decoded([], np.zeros(0, np.int64), fixes, scans, None, 0))
     ref = _dataset_reference(DATA_DIR, 1, data)
     want = reference_poses(run, ACFR_UTE, run.laser.stamp_ns[100:110])
     assert np.array_equal(ref.stamp_ns, run.laser.stamp_ns[100:110] + offset)

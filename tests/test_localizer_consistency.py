@@ -14,6 +14,7 @@ import pytest
 from scipy.stats import chi2
 
 from hw_sim.scenario import load_scenario
+from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -25,7 +26,6 @@ from services.localizer.ekf import wrap_angle
 from services.localizer.mapview import MapView
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
-from tests.run_replay import replay_run
 
 RUNS = 50
 DURATION_S = 20.0
@@ -148,7 +148,9 @@ def test_monte_carlo_on_full_hw_sim_runs() -> None:
                               initial_cov=P0_DIAG, reorder_window_s=0.0)
         loc = Localizer(cfg, map_view=view)
         nees = []
-        for k, e in replay_run(loc, run):
+        inputs = RunInputs.from_sim(run)
+        for step in replay_steps(inputs, loc, extract_features(inputs, ExtractorChoice().make())):
+            k, e = step.index, step.estimates[-1]
             err = e.pose - run.scan_pose[k]
             err[2] = wrap_angle(float(err[2]))
             nees.append(float(err @ np.linalg.solve(e.cov, err)))

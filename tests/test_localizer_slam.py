@@ -10,13 +10,13 @@ import pytest
 
 from hw_sim.scenario import SCENARIOS_DIR, load_scenario
 from hw_sim.sim import Run, simulate
+from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.ekf import gate_threshold, observe, update
 from services.localizer.filters import MatchParams
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter, SlamParams
-from tests.run_replay import replay_run
 
 R2 = np.diag([0.05**2, math.radians(0.5) ** 2])
 
@@ -134,7 +134,9 @@ def run_localizer(run: Run, slam: bool) -> np.ndarray:
     backend = SlamFilter(np.array(x0), np.diag(cfg.initial_cov)) if slam else None
     loc = Localizer(cfg, map_view=MapView.empty(), backend=backend)
     errs = []
-    for k, e in replay_run(loc, run):
+    inputs = RunInputs.from_sim(run)
+    for step in replay_steps(inputs, loc, extract_features(inputs, ExtractorChoice().make())):
+        k, e = step.index, step.estimates[-1]
         errs.append(float(np.hypot(*(e.pose[:2] - run.scan_pose[k][:2]))))
     if slam:
         assert isinstance(loc.filter, SlamFilter)

@@ -11,19 +11,22 @@ import pytest
 
 from protocol.messages import GroundTruth, Header, Pose, encode
 from protocol.streams import key_for
-from services.recorder.mcapio import RecordingWriter, read_recording
-from services.recorder.metrics import (
+from services.evaluation.scoring import (
     TWO_SIGMA_SHARE,
+    Observations,
+    RunRecord,
     Track,
     Truth,
     align,
-    format_table,
     innovations,
     nees_band,
-    summarize,
-    wrap_rad,
+    observed_world_xy,
+    score,
 )
-from services.recorder.report import cli, extract, landmarks_to_world
+from services.evaluation.scoring import format_markdown as format_table
+from services.localizer.ekf import wrap_angles as wrap_rad
+from services.recorder.mcapio import RecordingWriter, read_recording
+from services.recorder.report import cli, extract
 from tests.test_record_helpers import landmarks, map_reply
 
 VID = "ute1"
@@ -41,14 +44,21 @@ def _truth(t_ns: np.ndarray, xy: np.ndarray, phi: np.ndarray) -> Truth:
     return Truth(t_ns.astype(np.int64), xy, phi, np.full(len(t_ns), 0.02))
 
 
+def summarize(track: Track, truth: Truth) -> dict[str, float]:
+    """The report's metrics.json values of a track against a truth."""
+    return score(RunRecord(track, truth)).to_json("report")
+
+
 def test_constant_offset_gives_known_metrics() -> None:
     t = np.arange(100) * 100_000_000
     xy = np.stack([np.cos(t / 1e9), np.sin(t / 1e9)], axis=1) * 20.0
     phi = np.zeros(100)
     est = np.column_stack([xy + np.array([0.1, -0.3]), phi + 0.01])
-    m = summarize(track := _track(t, est, (0.1, 0.1, 0.02)), e := align(track, _truth(t, xy, phi)))
+    track = _track(t, est, (0.1, 0.1, 0.02))
+    e = align(track, _truth(t, xy, phi))
+    s = score(RunRecord(track, _truth(t, xy, phi)))
     assert len(e) == 100
-    v = m.values
+    v = s.to_json("report")
     assert v["rms_pos_m"] == pytest.approx(math.hypot(0.1, 0.3))
     assert v["max_pos_m"] == pytest.approx(math.hypot(0.1, 0.3))
     assert v["within_2sigma_x"] == 1.0 and v["within_2sigma_y"] == 0.0
@@ -58,7 +68,7 @@ def test_constant_offset_gives_known_metrics() -> None:
     assert v["mean_nees_pose"] == pytest.approx(1.0 + 9.0 + 0.25)
     assert v["mean_nis_per_dof"] == pytest.approx(2.0)  # mean NIS 4 per 2-dof landmark
     assert v["tracking_s"] == pytest.approx(9.9) and v["lost_s"] == 0.0
-    table = format_table(m)
+    table = format_table(s)
     assert "| rms_pos_m | 0.3162 | m |" in table and "| poses | 100 |  |" in table
 
 
@@ -70,15 +80,14 @@ def test_consistent_gaussian_errors_score_as_consistent() -> None:
     truth_xy = np.zeros((n, 2))
     est = np.column_stack([rng.normal(0, sigma[0], n), rng.normal(0, sigma[1], n),
                            rng.normal(0, sigma[2], n)])
-    v = summarize(track := _track(t, est, sigma), align(track, _truth(t, truth_xy, np.zeros(n)))
-                  ).values
+    v = summarize(_track(t, est, sigma), _truth(t, truth_xy, np.zeros(n)))
     for axis in ("x", "y", "phi"):
         assert v[f"within_2sigma_{axis}"] == pytest.approx(TWO_SIGMA_SHARE, abs=0.015)
     assert v["nees_pos_band_lo"] < v["mean_nees_pos"] < v["nees_pos_band_hi"]
     assert v["mean_nees_pose"] == pytest.approx(3.0, abs=0.15)
     # An overconfident filter (sigma / 3) is caught.
-    bad = summarize(tr := _track(t, est, tuple(s / 3 for s in sigma)),  # type: ignore[arg-type]
-                    align(tr, _truth(t, truth_xy, np.zeros(n)))).values
+    bad = summarize(_track(t, est, tuple(s / 3 for s in sigma)),  # type: ignore[arg-type]
+                    _truth(t, truth_xy, np.zeros(n)))
     assert bad["within_2sigma_x"] < 0.6 and bad["mean_nees_pos"] > bad["nees_pos_band_hi"]
 
 
@@ -103,7 +112,7 @@ def test_landmarks_to_world_uses_the_pose_at_the_scan() -> None:
     t = lm.header.stamp_ns
     tr = _track(np.array([t - 10, t + 10]),
                 np.array([[1.0, 2.0, math.pi / 2], [1.0, 2.0, math.pi / 2]]), (1, 1, 1))
-    w = landmarks_to_world(tr, [lm])
+    w = observed_world_xy(tr, Observations.from_landmarks([lm]))
     assert w.shape == (3, 2)
     assert w[2] == pytest.approx([1.0, 5.0])  # 3 m ahead while facing north
     assert w[0] == pytest.approx([0.5, 3.0])  # 0.5 m to the left = west
@@ -126,17 +135,19 @@ def test_innovations_from_the_prior_pose_match_the_map() -> None:
     obs_b = np.append(brg + np.array([0.0, 0.01, -0.02]), 0.0)
     s_m = 0.2
     cov = np.tile(np.eye(2) * s_m**2, (4, 1, 1))
-    inn = innovations(tr, np.array([t_scan]), [(obs_r, obs_b, cov)], map_xy)
+    obs = Observations(np.array([t_scan]), [(obs_r, obs_b, cov)])
+    inn = innovations(tr, obs, map_xy)
     assert len(inn) == 3  # the stray point is gated out
     assert inn.innov[:, 0] == pytest.approx([0.10, -0.05, 0.0], abs=1e-9)
     assert inn.innov[:, 1] == pytest.approx([0.0, 0.01, -0.02], abs=1e-9)
     # Isotropic R: range std s, bearing std s / r.
     assert inn.std[:, 0] == pytest.approx([s_m] * 3)
     assert inn.std[:, 1] == pytest.approx(s_m / obs_r[:3])
-    m = summarize(tr, align(tr, _truth(np.zeros(0), np.zeros((0, 2)), np.zeros(0))), inn)
+    m = score(RunRecord(tr, _truth(np.zeros(0), np.zeros((0, 2)), np.zeros(0)),
+                        observations=obs, map_xy_m=map_xy))
     assert m.values["innovations"] == 3 and m.values["innov_within_2sigma_range"] == 1.0
     # No map: nothing to match.
-    assert len(innovations(tr, np.array([t_scan]), [(obs_r, obs_b, cov)], np.zeros((0, 2)))) == 0
+    assert len(innovations(tr, obs, np.zeros((0, 2)))) == 0
 
 
 def _recording(path: Path, n: int = 80) -> None:

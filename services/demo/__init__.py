@@ -3,8 +3,10 @@ processes over Zenoh, scored against ground truth, with the paper's figures.
 
 Modules: :mod:`~services.demo.cli` (the command), :mod:`~services.demo.run` (the
 phases), :mod:`~services.demo.stack` (the processes), :mod:`~services.demo.collect`
-(the demo's Zenoh client), :mod:`~services.demo.mapping` (map of the mapping run),
-:mod:`~services.demo.metrics` (the table), :mod:`~services.demo.figures` (PNGs).
+(the demo's Zenoh client), :mod:`~services.demo.mapping` (map of the mapping run).
+The run is recorded and reported as ``natnav report`` does
+(:mod:`services.recorder.report`, :mod:`services.evaluation.scoring`,
+:mod:`services.evaluation.figures`).
 """
 
 from __future__ import annotations

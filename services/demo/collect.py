@@ -2,7 +2,11 @@
 
 Subscribes (through the hub router) to pose, ground truth, landmarks, scans, health
 and the liveliness tokens of every process. Callbacks run on Zenoh's threads and only
-append under a lock; :meth:`Collector.snapshot` copies the arrays out. The receive
+append under a lock; :meth:`Collector.snapshot` copies the run out as ``natnav
+report`` reads a recording (:class:`services.recorder.report.Decoded`, then
+:func:`services.recorder.report.record_of`), and keeps the raw payloads of the
+recorded streams, which the demo writes as an MCAP recording (``natnav report`` reads
+it again). The receive
 time of each pose (``time.time_ns()``, the host clock the gateway stamps scans with)
 gives the end-to-end latency: receipt of an update pose minus the gateway's receive
 time of its scan (``Landmarks.scan_rx_stamp_ns`` of the landmark message with the
@@ -24,41 +28,82 @@ import zenoh
 from protocol.errors import ProtocolError
 from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Pose, decode
 from protocol.streams import key_for
-from services.recorder.metrics import Track, Truth
+from services.evaluation.scoring import RunRecord, Track, Truth
+from services.recorder.report import Decoded, record_of
 
 #: Keep one scan out of this many for Fig. 4 (the middle one of those kept is drawn).
 SCAN_KEEP_EVERY = 10
 
 
 @dataclass
-class RunData:
+class LiveRun:
     """What one run produced (a copy; safe to use while the collector goes on).
 
     Attributes:
-        track: the localizer's poses. truth: ground truth of the laser point.
-        latency_ns: (U,) receive time of each pose published right after an update
-            minus the gateway's receive time of its scan (the landmark message with the
-            pose's stamp), ns.
-        landmarks: landmark messages in arrival order.
+        decoded: the pose, truth and landmark messages, as ``natnav report`` decodes a
+            recording (the pose receive times are the recorder's log times).
+        raw: ``(key, payload, receive time ns)`` of every pose, truth and landmark
+            message, in arrival order: the run's recording.
         scans: a few scans of the run (for Fig. 4).
         statuses: (time_s since the run began, status) each time the pose status changed.
-        truth_seq: (N,) header sequence numbers of the truth messages (hw_sim numbers
-            its fixes from 0).
-        landmarks_latency_ns: (L,) receive time of each landmark message minus the
-            gateway's receive time of its scan, ns (the extractor's share of the latency).
         scan_latency_ns: (S,) receive time of each scan minus the gateway's receive
             time of its telegram, ns (the gateway's and the router's share).
+        landmarks_rx_ns: (L,) receive time of each landmark message, ns.
     """
 
-    track: Track
-    truth: Truth
-    latency_ns: np.ndarray
-    landmarks: list[Landmarks]
-    scans: list[LaserScan]
+    decoded: Decoded
+    raw: list[tuple[str, bytes, int]] = field(default_factory=list)
+    scans: list[LaserScan] = field(default_factory=list)
     statuses: list[tuple[float, str]] = field(default_factory=list)
-    truth_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    landmarks_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     scan_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    landmarks_rx_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def __post_init__(self) -> None:
+        self.record: RunRecord = record_of(self.decoded)
+
+    @property
+    def track(self) -> Track:
+        return self.record.track
+
+    @property
+    def truth(self) -> Truth:
+        return self.record.truth
+
+    @property
+    def landmarks(self) -> list[Landmarks]:
+        return self.decoded.landmarks
+
+    @property
+    def truth_seq(self) -> np.ndarray:
+        """(N,) header sequence numbers of the truth messages in stamp order (hw_sim
+        numbers its fixes from 0)."""
+        fixes = sorted(self.decoded.truth, key=lambda m: m.header.stamp_ns)
+        return np.array([m.header.seq for m in fixes], dtype=np.int64)
+
+    @property
+    def latency_ns(self) -> np.ndarray:
+        """(U,) receive time of each pose published right after an update minus the
+        gateway's receive time of its scan, ns.
+
+        An update pose has the stamp of its scan: its latency is counted from the
+        gateway's receipt of that scan (``Landmarks.scan_rx_stamp_ns``), whatever input
+        released it from the localizer's reorder window (a late scan is compensated to
+        the newest odometry stamp and released by its own message: then
+        ``input_rx_stamp_ns`` is the scan's)."""
+        d = self.decoded
+        scan_rx = {m.header.stamp_ns: m.scan_rx_stamp_ns for m in d.landmarks
+                   if m.scan_rx_stamp_ns > 0}
+        out = [int(rx) - scan_rx.get(p.header.stamp_ns, p.input_rx_stamp_ns or -1)
+               for p, rx in zip(d.poses, d.pose_log_ns, strict=True)
+               if p.updated and scan_rx.get(p.header.stamp_ns, p.input_rx_stamp_ns or -1) > 0]
+        return np.array(out, dtype=np.int64)
+
+    @property
+    def landmarks_latency_ns(self) -> np.ndarray:
+        """(L,) receive time of each landmark message minus the gateway's receive time
+        of its scan, ns (the extractor's share of the latency; -1 when unknown)."""
+        lm_in = np.array([m.scan_rx_stamp_ns for m in self.decoded.landmarks], dtype=np.int64)
+        return np.where(lm_in > 0, self.landmarks_rx_ns - lm_in, -1)
 
 
 class Collector:
@@ -100,6 +145,7 @@ class Collector:
         self._subs = []
 
     def _reset(self) -> None:
+        self._raw: list[tuple[str, bytes, int]] = []
         self._poses: list[Pose] = []
         self._pose_rx: list[int] = []
         self._truth: list[GroundTruth] = []
@@ -117,19 +163,26 @@ class Collector:
             self._t0_ns = time.time_ns()
 
     # ------------------------------------------------------------------ callbacks
-    def _decode(self, sample: zenoh.Sample, cls: type) -> object | None:
+    def _decode(self, sample: zenoh.Sample, cls: type, rx_ns: int = 0,
+                keep: bool = False) -> object | None:
+        """Decode a sample (counting bad ones); with ``keep``, record its payload."""
         if sample.kind != zenoh.SampleKind.PUT:
             return None
+        data = sample.payload.to_bytes()
         try:
-            return decode(sample.payload.to_bytes(), cls)
+            msg: object = decode(data, cls)
         except ProtocolError:
             with self._lock:
                 self.bad += 1
             return None
+        if keep:
+            with self._lock:
+                self._raw.append((str(sample.key_expr), data, rx_ns or time.time_ns()))
+        return msg
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         rx = time.time_ns()
-        msg = self._decode(sample, Pose)
+        msg = self._decode(sample, Pose, rx, keep=True)
         if isinstance(msg, Pose):
             with self._lock:
                 if not self._poses or self._poses[-1].status != msg.status:
@@ -138,14 +191,14 @@ class Collector:
                 self._pose_rx.append(rx)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        msg = self._decode(sample, GroundTruth)
+        msg = self._decode(sample, GroundTruth, keep=True)
         if isinstance(msg, GroundTruth):
             with self._lock:
                 self._truth.append(msg)
 
     def _on_landmarks(self, sample: zenoh.Sample) -> None:
         rx = time.time_ns()
-        msg = self._decode(sample, Landmarks)
+        msg = self._decode(sample, Landmarks, rx, keep=True)
         if isinstance(msg, Landmarks):
             with self._lock:
                 self._landmarks.append(msg)
@@ -196,49 +249,17 @@ class Collector:
         with self._lock:
             return self._poses[-1] if self._poses else None
 
-    def snapshot(self) -> RunData:
-        """A copy of this run's data as arrays."""
+    def snapshot(self) -> LiveRun:
+        """A copy of this run's data."""
         with self._lock:
             poses = list(self._poses)
             rx = np.array(self._pose_rx, dtype=np.int64)
-            truth = sorted(self._truth, key=lambda m: m.header.stamp_ns)
+            truth = list(self._truth)
             landmarks = list(self._landmarks)
             lm_rx = np.array(self._landmarks_rx, dtype=np.int64)
             scan_lat = np.array(self._scan_latency, dtype=np.int64)
             scans = list(self._scans)
             statuses = list(self._statuses)
-        order = np.argsort([p.header.stamp_ns for p in poses], kind="stable")
-        poses = [poses[i] for i in order]
-        rx = rx[order] if len(rx) else rx
-        k = len(poses)
-        track = Track(
-            stamp_ns=np.array([p.header.stamp_ns for p in poses], dtype=np.int64),
-            pose=np.array([[p.x_m, p.y_m, p.phi_rad] for p in poses], dtype=float).reshape(k, 3),
-            cov=np.array([p.cov for p in poses], dtype=float).reshape(k, 3, 3),
-            status=np.array([p.status for p in poses], dtype="<U16"),
-            updated=np.array([p.updated for p in poses], dtype=bool),
-            nis=np.array([p.nis for p in poses], dtype=float),
-            matched=np.array([p.matched for p in poses], dtype=np.int64),
-        )
-        # An update pose has the stamp of its scan: its latency is counted from the
-        # gateway's receipt of that scan (Landmarks.scan_rx_stamp_ns), whatever input
-        # released it from the localizer's reorder window.
-        scan_rx = {m.header.stamp_ns: m.scan_rx_stamp_ns for m in landmarks
-                   if m.scan_rx_stamp_ns > 0}
-        # (A late scan is compensated to the newest odometry stamp by the localizer and
-        # released by its own message: then input_rx_stamp_ns is the scan's.)
-        inp = np.array([scan_rx.get(int(t), p.input_rx_stamp_ns or -1)
-                        for t, p in zip(track.stamp_ns, poses, strict=True)], dtype=np.int64)
-        upd = track.updated & (inp > 0)
-        latency = (rx[upd] - inp[upd]) if k else np.zeros(0, np.int64)
-        g = len(truth)
-        tr = Truth(
-            stamp_ns=np.array([m.header.stamp_ns for m in truth], dtype=np.int64),
-            xy_m=np.array([[m.x_m, m.y_m] for m in truth], dtype=float).reshape(g, 2),
-            phi_rad=np.array([m.phi_rad for m in truth], dtype=float),
-            sigma_m=np.array([m.sigma_m for m in truth], dtype=float),
-        )
-        seq = np.array([m.header.seq for m in truth], dtype=np.int64)
-        lm_in = np.array([m.scan_rx_stamp_ns for m in landmarks], dtype=np.int64)
-        lm_lat = np.where(lm_in > 0, lm_rx - lm_in, -1) if len(landmarks) else lm_rx
-        return RunData(track, tr, latency, landmarks, scans, statuses, seq, lm_lat, scan_lat)
+            raw = list(self._raw)
+        decoded = Decoded(poses, rx, truth, landmarks, None, 0)
+        return LiveRun(decoded, raw, scans, statuses, scan_lat, lm_rx)

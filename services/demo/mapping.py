@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import Landmarks
-from services.mapper.build import BuildParams, PosedScan, build_map, to_world
+from services.evaluation.scoring import Truth
+from services.mapper.build import BuildParams, PosedScan, build_map
 from services.mapper.store import Landmarks as MapLandmarks
 from services.mapper.store import MapStore
-from services.recorder.metrics import Truth
 
 #: Scans farther than this from any truth sample in time are not used, s.
 MAX_TRUTH_GAP_S = 0.5
@@ -61,12 +61,6 @@ def posed_scans(landmarks: Sequence[Landmarks], truth: Truth) -> list[PosedScan]
                   np.asarray(m.bearing_rad, dtype=float), np.asarray(m.kind, dtype=np.int64))
         for i, m in enumerate(landmarks) if ok[i]
     ]
-
-
-def observed_world_xy(scans: Sequence[PosedScan]) -> np.ndarray:
-    """(O, 2) every observation of ``scans`` put in the world with its pose, m."""
-    pts = [to_world(s.pose, s.range_m, s.bearing_rad) for s in scans if len(s.range_m)]
-    return np.concatenate(pts) if pts else np.zeros((0, 2))
 
 
 def build_and_store(scans: Sequence[PosedScan], path: Path, meta: dict[str, object],

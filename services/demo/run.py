@@ -7,8 +7,12 @@
 2. **Localization run**: hw_sim drives the scenario again with another noise seed;
    the map service serves the map, the localizer tracks the vehicle from the
    scenario's start pose; ground truth is only recorded, for scoring.
-3. Progress every few seconds, then the table (``services.demo.metrics``).
-4. The paper's figures in the output folder (``services.demo.figures``).
+3. Progress every few seconds. The run is recorded as ``natnav record`` does
+   (``localization.mcap`` in the output folder, which ``natnav report`` reads), then
+   reported through the same path as ``natnav report``
+   (:func:`services.recorder.report.report`: the one scorer,
+   :mod:`services.evaluation.scoring`, and the one figure set,
+   :mod:`services.evaluation.figures`), scored against the simulator's exact truth.
 
 With ``--dataset DIR`` the ACFR logs are replayed through hw_sim's dataset source
 instead (map from ``--map-run``, localise ``--run``, scored against RTK GPS).
@@ -31,13 +35,22 @@ import numpy as np
 
 from protocol.streams import DEFAULT_VEHICLE_ID
 from services.demo import stack
-from services.demo.collect import Collector, RunData
-from services.demo.figures import write_paper_figures
-from services.demo.mapping import build_and_store, observed_world_xy, posed_scans
-from services.demo.metrics import Score, format_table, latency_percentiles_ms, score
+from services.demo.collect import Collector, LiveRun
+from services.demo.mapping import build_and_store, posed_scans
+from services.evaluation.scoring import (
+    Errors,
+    RunRecord,
+    ScoreView,
+    Track,
+    Truth,
+    format_summary,
+    latency_percentiles_ms,
+    score,
+)
 from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
-from services.recorder.metrics import Truth
+from services.recorder.mcapio import RecordingWriter
+from services.recorder.report import report
 from services.runtime.launch import Launcher
 from services.runtime.profile import ServiceSpec
 from services.runtime.session import open_session
@@ -90,7 +103,7 @@ class PhaseResult:
     """One run of the demo: its data and the pids of its processes."""
 
     name: str
-    data: RunData
+    data: LiveRun
     pids: dict[str, list[int]]
     restarts: dict[str, int]
     sim_summary: dict[str, Any]
@@ -185,17 +198,27 @@ class Demo:
             the_map = store.all()
         dgps = self._truth_with_heading(loc.data, mapping=False)
         truth = self._exact_truth(loc.data) if o.dataset is None else dgps
-        sc, errors = score(loc.data.track, truth, latency_ns=loc.data.latency_ns,
-                           scans=len(loc.data.landmarks))
+        recording = self.out / "localization.mcap"
+        write_recording(recording, loc.data.raw, {"vehicle_id": o.vehicle_id})
+        result["recording"] = str(recording)
+        record = replace(loc.data.record, truth=truth, map_xy_m=the_map.xy_m,
+                         map_cov=the_map.cov_m2)
+        scan = None
+        if o.figures and loc.data.scans:
+            s = loc.data.scans[len(loc.data.scans) // 2]
+            scan = (np.asarray(s.ranges_m, dtype=float), s.angles_rad())
+        run_title = o.dataset and f"ACFR run {o.run}" or (o.scenario or "paper_trial")
+        scored, files = report(record, self.out, command="demo", title=run_title,
+                               paper_names=True, figures=o.figures, world=self._world(),
+                               scan=scan)
+        sc = scored.view("demo", latency_ms=latency_percentiles_ms(loc.data.latency_ns))
         result.update(sc.to_json())
         result["latency_landmarks_ms"] = latency_percentiles_ms(loc.data.landmarks_latency_ns)
         result["latency_scan_ms"] = latency_percentiles_ms(loc.data.scan_latency_ns)
         result["truth"] = "simulator (noise-free)" if o.dataset is None else "RTK GPS"
         if o.dataset is None:
             # the same run against the DGPS stream hw_sim published (1-2 cm noise)
-            sd, _ = score(loc.data.track, dgps, latency_ns=loc.data.latency_ns,
-                          scans=len(loc.data.landmarks))
-            j = sd.to_json()
+            j = score(replace(record, truth=dgps), innovations_of=False).view("demo").to_json()
             result["vs_dgps"] = {k: j[k] for k in ("peak_pos_m", "rms_pos_m", "peak_heading_deg",
                                                    "within_2sigma", "within_2sigma_axes",
                                                    "nees_mean")}
@@ -207,19 +230,8 @@ class Demo:
         result["instances"] = instances
         result["targets"] = targets_met(sc)
         if o.figures:
-            scan = None
-            if loc.data.scans:
-                s = loc.data.scans[len(loc.data.scans) // 2]
-                scan = (np.asarray(s.ranges_m, dtype=float), s.angles_rad())
-            obs = observed_world_xy(posed_scans(loc.data.landmarks, truth))
-            paths = write_paper_figures(self.out, loc.data.track, truth, errors, the_map.xy_m,
-                                        the_map.cov_m2, loc.data.landmarks, obs, scan,
-                                        world=self._world(),
-                                        title=o.dataset and f"ACFR run {o.run}" or
-                                        (o.scenario or "paper_trial"))
-            result["figures"] = [str(p) for p in paths]
-        table = format_table(sc, title=f"natnav demo: localization run "
-                                       f"({o.dataset and f'ACFR run {o.run}' or o.scenario or 'paper_trial'})")
+            result["figures"] = [str(p) for p in files if p.suffix == ".png"]
+        table = format_table(sc, title=f"natnav demo: localization run ({run_title})")
         table += f"\nscored against the {result['truth']} truth"
         if "vs_dgps" in result:
             v = result["vs_dgps"]
@@ -273,7 +285,7 @@ class Demo:
         track with them; see docs/demo.md.)"""
         return BuildParams()
 
-    def _mapping_poses(self, data: RunData) -> Truth:
+    def _mapping_poses(self, data: LiveRun) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
 
         Simulation: the DGPS ground truth stream (position and heading). Real data: the
@@ -286,7 +298,7 @@ class Demo:
             return data.truth
         return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data)
 
-    def _exact_truth(self, data: RunData) -> Truth:
+    def _exact_truth(self, data: LiveRun) -> Truth:
         """The simulator's noise-free pose of the laser point at each ground-truth message.
 
         hw_sim numbers its fixes from 0 (``header.seq``) at ``k / gps.rate_hz`` of
@@ -307,7 +319,7 @@ class Demo:
                      np.arctan2(np.sin(pose[:, 2]), np.cos(pose[:, 2])),
                      np.zeros(len(t_s)))
 
-    def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
+    def _truth_with_heading(self, data: LiveRun, *, mapping: bool) -> Truth:
         """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
         heading of the laser point filled in (services.evaluation.groundtruth)."""
         truth = data.truth
@@ -443,7 +455,33 @@ class Demo:
             time.sleep(0.05)
 
 
-def save_run_data(path: Path, data: RunData) -> None:
+def write_recording(path: Path, raw: list[tuple[str, bytes, int]],
+                    metadata: dict[str, str]) -> None:
+    """Write a run's raw messages as an MCAP recording, as ``natnav record`` does
+    (:class:`services.recorder.mcapio.RecordingWriter`: raw and Foxglove channels)."""
+    w = RecordingWriter(path, metadata={"source": "natnav demo", **metadata})
+    try:
+        for key, data, t_ns in raw:
+            w.write(key, data, t_ns)
+    finally:
+        w.close()
+
+
+def demo_score(track: Track, truth: Truth, *, latency_ns: np.ndarray, scans: int
+               ) -> tuple[ScoreView, Errors]:
+    """The demo's view of a run's score (its ``--json`` names, with ``latency_ms``) and
+    the aligned errors."""
+    s = score(RunRecord(track, truth, scans=scans))
+    return s.view("demo", latency_ms=latency_percentiles_ms(latency_ns)), s.errors
+
+
+def format_table(s: ScoreView, title: str = "natnav demo") -> str:
+    """The end-of-run table as text (one metric per line)."""
+    lat = s.extra.get("latency_ms")
+    return format_summary(s.score, title, lat if isinstance(lat, dict) else None)
+
+
+def save_run_data(path: Path, data: LiveRun) -> None:
     """Write the streams of a run to an NPZ file (poses, truth, landmark observations),
     for offline analysis (e.g. re-building the map with other parameters)."""
     lms = data.landmarks
@@ -504,8 +542,8 @@ def progress_line(name: str, col: Collector) -> str:
     parts = [f"{name:<12} sim {t_sim:5.1f} s", f"{len(data.landmarks)} scans, "
              f"{n_lm / max(len(data.landmarks), 1):4.1f} landmarks/scan"]
     if len(data.track):
-        sc, _ = score(data.track, data.truth, latency_ns=data.latency_ns,
-                      scans=len(data.landmarks))
+        sc = score(RunRecord(data.track, data.truth, scans=len(data.landmarks)),
+                   innovations_of=False).view("demo")
         last = data.track.status[-1]
         if math.isfinite(sc.rms_pos_m):
             parts.append(f"pos err rms {sc.rms_pos_m * 100:4.1f} cm peak {sc.peak_pos_m * 100:4.1f}"
@@ -527,7 +565,7 @@ def _pct(v: Any) -> str:
     return f"{v * 100:.1f} %" if isinstance(v, float) and math.isfinite(v) else "n/a"
 
 
-def targets_met(s: Score) -> dict[str, bool]:
+def targets_met(s: ScoreView) -> dict[str, bool]:
     """The issue's targets on the default scenario, each True when reached."""
     def ok(v: float, fn: Callable[[float], bool]) -> bool:
         return bool(math.isfinite(v) and fn(v))
@@ -575,7 +613,7 @@ def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
+def _dataset_reference(folder: Path, run: int, data: LiveRun) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""

@@ -23,7 +23,8 @@ import numpy as np
 from protocol.paths import DATA_DIR
 from services.evaluation.acfr import load_run
 from services.evaluation.features import FeatureFn, css_feature_fn, simple_features
-from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score
+from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score_run
+from services.evaluation.replay import DEFAULT_PERSISTENCE, ExtractorChoice
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
@@ -64,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--features", choices=["auto", "css", "simple"], default="auto",
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
                    " css when available (default)")
+    a.add_argument("--persistence", action=argparse.BooleanOptionalAction,
+                   default=DEFAULT_PERSISTENCE,
+                   help="run the extractor service's k-of-n persistence over consecutive scans"
+                   " (as the live extractor node; css only)")
     a.add_argument("--gate-probability", type=float, default=DEFAULT_GATE_PROBABILITY)
     a.add_argument("--speed-std", type=float, default=DEFAULT_SPEED_STD_MPS, help="m/s")
     a.add_argument("--speed-scale-std", type=float, default=DEFAULT_SPEED_SCALE_STD,
@@ -103,13 +108,18 @@ def cli(argv: list[str]) -> int:
         print("natnav eval: --run must not be one of --map-runs", file=sys.stderr)
         return 2
     feature_fn, feature_name = _feature_fn(args.features)
-    progress(f"features: {feature_name}")
+    if args.persistence and feature_name != "css":
+        print("natnav eval: --persistence needs the css features", file=sys.stderr)
+        return 2
+    extractor: FeatureFn | ExtractorChoice = (
+        ExtractorChoice("css", persistence=True) if args.persistence else feature_fn)
+    progress(f"features: {feature_name}" + (" with persistence" if args.persistence else ""))
     geom = ACFR_UTE
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
         run = load_run(args.data, n)
-        runs.append((run, extract_run(run, feature_fn, progress)))
+        runs.append((run, extract_run(run, extractor, progress)))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
                         cov_of_mean=False)
     if args.map is not None:
@@ -124,7 +134,7 @@ def cli(argv: list[str]) -> int:
         lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
-    feats = extract_run(target, feature_fn, progress)
+    feats = extract_run(target, extractor, progress)
     cfg = LocalizerConfig(
         geometry=geom,
         process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
@@ -143,15 +153,16 @@ def cli(argv: list[str]) -> int:
 
         factory = slam_factory
 
-    traj = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
+    done = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
                         progress=progress)
     result: dict[str, object] = {
         "run": args.run, "map_runs": map_runs, "slam": bool(args.slam),
-        "features": feature_name, "map_landmarks": len(lms),
+        "features": feature_name, "persistence": bool(args.persistence),
+        "map_landmarks": len(lms),
     }
-    result.update(score(target, traj, geom))
+    result.update(score_run(done))
     if args.slam:
-        backend = traj.localizer.filter
+        backend = done.localizer.filter
         result["slam_landmarks"] = int(getattr(backend, "n_landmarks", 0))
     result["elapsed_s"] = round(time.monotonic() - t_start, 2)
     if args.json:
@@ -159,6 +170,6 @@ def cli(argv: list[str]) -> int:
     else:
         width = max(len(k) for k in result)
         for k, v in result.items():
-            vs = f"{v:.4f}" if isinstance(v, float) else str(v)
+            vs = f"{v:.4f}" if isinstance(v, float) else "n/a" if v is None else str(v)
             print(f"{k:<{width}}  {vs}")
     return 0

@@ -5,5 +5,6 @@
 - :mod:`.mcapio`: crash-safe MCAP writer and a lenient reader of (possibly cut) files.
 - :mod:`.record`, :mod:`.replay`, :mod:`.view`, :mod:`.report`: the ``natnav``
   subcommands (``cli(argv) -> int``).
-- :mod:`.metrics` (pure) and :mod:`.figures`: the scores and plots shared with the demo.
+- The scores and figures are :mod:`services.evaluation.scoring` and
+  :mod:`services.evaluation.figures`, shared with the demo, the eval and the HIL trial.
 """

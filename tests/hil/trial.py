@@ -12,8 +12,10 @@ in-process and free of I/O:
   (CSS + persistence), posed at the simulator's true laser pose of each scan and
   clustered by ``services.mapper.build.build_map``;
 - :func:`localize`: the extractor service and the localizer core consuming the
-  gateway's odometry and scans in stamp order (as the services do over Zenoh);
-- :func:`score`: poses against the simulator's truth of the live run.
+  gateway's odometry and scans in stamp order (as the services do over Zenoh), through
+  the one offline replay loop (:mod:`services.evaluation.replay`);
+- :func:`score`: poses against the simulator's truth of the live run (the one scorer,
+  :mod:`services.evaluation.scoring`).
 """
 
 from __future__ import annotations
@@ -28,10 +30,17 @@ from hw_sim.scenario import DEFAULT_SCENARIO, LaserSpec, Scenario, load_scenario
 from hw_sim.sim import Run, simulate
 from protocol.lms import encode_datagram
 from protocol.messages import LaserScan, Odometry
+from services.evaluation.replay import (
+    PersistentExtractor,
+    RunInputs,
+    extract_features,
+    replay_steps,
+)
+from services.evaluation.scoring import RunRecord, Track, Truth
+from services.evaluation.scoring import score as score_run
 from services.extractor.params import CssParams
-from services.extractor.service import ExtractorService
 from services.gateway.app import DEFAULTS, Gateway
-from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
+from services.localizer.core import Localizer, PoseEstimate
 from services.localizer.mapview import MapView
 from services.localizer.node import defaults as localizer_defaults
 from services.localizer.node import localizer_config
@@ -102,16 +111,10 @@ def mapping_view(live: Scenario, params: CssParams | None = None) -> MapView:
     """The map of the offline mapping run (see the module doc)."""
     run = simulate(mapping_scenario(live))
     odometry, scans = decode_offline(run)
-    svc = ExtractorService(params or CssParams())
-    for msg in odometry:
-        svc.on_odometry(msg)
-    posed: list[PosedScan] = []
-    for k, scan in scans:
-        lms, _ = svc.on_scan(scan)
-        if lms is None:
-            continue
-        posed.append(PosedScan(scan.header.stamp_ns, run.scan_pose[k], lms.range_m.astype(float),
-                               lms.bearing_rad.astype(float), lms.kind.astype(np.int64)))
+    inputs = RunInputs.from_messages(odometry, [s for _, s in scans])
+    feats = extract_features(inputs, PersistentExtractor(params))
+    posed = [PosedScan(scan.header.stamp_ns, run.scan_pose[k], f.range_m, f.bearing_rad, f.kind)
+             for (k, scan), f in zip(scans, feats, strict=True) if f is not None]
     built = build_map(posed, BuildParams())
     return MapView.from_arrays(built.xy_m, built.cov_m2, built.ids)
 
@@ -121,35 +124,25 @@ def localize(odometry: Sequence[Odometry], scans: Sequence[LaserScan], view: Map
              params: CssParams | None = None) -> list[PoseEstimate]:
     """The extractor service and the localizer core over the gateway's messages.
 
-    Inputs are merged by their gateway stamp (odometry before a scan of the same stamp);
-    the extractor's landmark message of each scan goes to the localizer at once, as the
-    localizer service would receive it. Returns every pose the localizer released.
+    The offline replay loop (:mod:`services.evaluation.replay`): inputs merged by their
+    gateway stamp (odometry before a scan of the same stamp); the extractor's landmark
+    message of each scan goes to the localizer at once, as the localizer service would
+    receive it. Returns every pose the localizer released.
     """
     cfg = replace(localizer_config(Config("localizer", localizer_defaults(), {})),
                   initial_pose=initial_pose, reorder_window_s=0.0)
     loc = Localizer(cfg, map_view=view)
-    svc = ExtractorService(params or CssParams())
-    events: list[tuple[int, int, Odometry | LaserScan]] = [
-        (m.header.stamp_ns, 0, m) for m in odometry] + [(s.header.stamp_ns, 1, s) for s in scans]
-    events.sort(key=lambda e: (e[0], e[1]))
+    inputs = RunInputs.from_messages(odometry, scans)
+    feats = extract_features(inputs, PersistentExtractor(params))
     out: list[PoseEstimate] = []
-    for stamp, _kind, msg in events:
-        if isinstance(msg, Odometry):
-            svc.on_odometry(msg)
-            inp = OdometryInput(stamp, float(msg.wheel_speed_mps), float(msg.steer_rad))
-            out += loc.handle(stamp, "odometry", inp)
-        else:
-            lms, _ = svc.on_scan(msg)
-            if lms is not None:
-                lin = LandmarksInput(stamp, lms.range_m.astype(float),
-                                     lms.bearing_rad.astype(float))
-                out += loc.handle(stamp, "landmarks", lin)
-    return out + loc.flush()
+    for _ in replay_steps(inputs, loc, feats, out):
+        pass
+    return out
 
 
 @dataclass(frozen=True)
 class TrialScore:
-    """Pose errors of the trial at the truth samples inside the pose track.
+    """The trial's figures (``natnav hil --json`` ``trial``), from the one scorer.
 
     Attributes:
         peak_pos_m, rms_pos_m: position error of the laser point, m.
@@ -169,29 +162,18 @@ class TrialScore:
 
 def score(poses: Sequence[PoseEstimate], truth_stamp_ns: np.ndarray,
           truth_pose: np.ndarray) -> TrialScore:
-    """Score poses against the truth (N,) stamps, (N, 3) ``[x_m, y_m, phi_rad]``.
-
-    The estimate is interpolated (heading unwrapped) at the truth stamps inside its span.
-    """
-    track = [e for e in poses if e.source in ("odometry", "update")]
-    te = np.array([e.stamp_ns for e in track], dtype=np.float64)
-    pe = np.array([e.pose for e in track], dtype=np.float64).reshape(-1, 3)
-    tg = np.asarray(truth_stamp_ns, dtype=np.float64)
-    inside = (tg >= te[0]) & (tg <= te[-1]) if len(te) else np.zeros(len(tg), dtype=bool)
-    t = tg[inside]
-    ex = np.interp(t, te, pe[:, 0]) - truth_pose[inside, 0]
-    ey = np.interp(t, te, pe[:, 1]) - truth_pose[inside, 1]
-    dphi = np.interp(t, te, np.unwrap(pe[:, 2])) - truth_pose[inside, 2]
-    eh = np.degrees(np.abs(np.arctan2(np.sin(dphi), np.cos(dphi))))
-    pos = np.hypot(ex, ey)
-    updates = [e for e in poses if e.source == "update"]
+    """Score poses against the truth (N,) stamps, (N, 3) ``[x_m, y_m, phi_rad]``
+    (:func:`services.evaluation.scoring.score`, keys of :data:`ALIASES` ``hil``)."""
+    s = score_run(RunRecord(Track.from_estimates(poses),
+                            Truth.from_poses(truth_stamp_ns, truth_pose))).to_json("hil")
     nan = math.nan
     return TrialScore(
-        peak_pos_m=float(pos.max()) if pos.size else nan,
-        rms_pos_m=float(np.sqrt(np.mean(pos**2))) if pos.size else nan,
-        peak_heading_deg=float(eh.max()) if eh.size else nan,
-        rms_heading_deg=float(np.sqrt(np.mean(eh**2))) if eh.size else nan,
-        samples=int(pos.size),
-        updates=len(updates),
-        matched_per_update=float(np.mean([e.matched for e in updates])) if updates else 0.0,
+        peak_pos_m=s["peak_pos_m"] if s["peak_pos_m"] is not None else nan,
+        rms_pos_m=s["rms_pos_m"] if s["rms_pos_m"] is not None else nan,
+        peak_heading_deg=s["peak_heading_deg"] if s["peak_heading_deg"] is not None else nan,
+        rms_heading_deg=s["rms_heading_deg"] if s["rms_heading_deg"] is not None else nan,
+        samples=int(s["samples"]),
+        updates=int(s["updates"]),
+        matched_per_update=s["matched_per_update"] if s["matched_per_update"] is not None
+        else 0.0,
     )
