@@ -862,3 +862,9 @@ def metrics_markdown() -> str:
     out += ["| eval | `status_s` | `status_reason_s` (seconds per status:reason) |",
             "| demo | `status_s` | seconds per status |"]
     return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":  # regenerate the table of docs/scoring.md
+    import sys
+
+    sys.stdout.write(metrics_markdown())
