@@ -68,6 +68,18 @@ def _t0(*stamps: np.ndarray) -> float:
     return min(firsts) if firsts else 0.0
 
 
+def _finish(fig: Figure, ax: Any, xlabel: str, ylabel: str, title: str) -> Figure:
+    """Labels, grid, legend (when anything is labelled) and title of a one-axes figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
 def path_figure(
     track: Track,
     truth: Truth,
@@ -96,15 +108,8 @@ def path_figure(
         ax.plot(track.pose[:, 0], track.pose[:, 1], "-", lw=1.2, c="tab:blue",
                 label="estimate", zorder=4)
         ax.plot(track.pose[0, 0], track.pose[0, 1], "o", c="tab:blue", ms=6)
-    ax.set_xlabel("x east [m]")
-    ax.set_ylabel("y north [m]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, "x east [m]", "y north [m]", title)
 
 
 def errors_figure(errors: Errors, title: str = "Errors with 2-sigma bounds") -> Figure:
@@ -139,14 +144,7 @@ def heading_figure(track: Track, truth: Truth, title: str = "Heading") -> Figure
     if ok.any():
         ax.plot((truth.stamp_ns[ok] - t0) / 1e9, np.degrees(np.unwrap(truth.phi_rad[ok])), ".",
                 ms=3, c="tab:green", label="ground truth")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("heading [deg]")
-    ax.grid(True, alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, "time [s]", "heading [deg]", title)
 
 
 def innovations_figure(track: Track, innov: Innovations | None = None,
