@@ -6,6 +6,10 @@
 - ``slam_update_ms``: one EKF-SLAM update of one observation of a state landmark
   (partitioned H, in-place rank-2 BLAS update of P) with 10, 100 and 500 landmarks
   in the state; median. ``slam_scan_ms`` the same for a scan with 5 matched ones.
+- ``replay_scan_ms``: the offline replay loop (:mod:`services.evaluation.replay`) over
+  the first 10 s of the simulated paper trial, per scan: CSS features of the scan plus
+  the localizer's odometry steps and update (map from the world's landmarks);
+  ``score_ms``: the one scorer on that run record (every metric).
 - ``map_query_ms_1e6``: a 30 m radius query (R*Tree box, exact circle) on an SQLite
   map of 10^6 landmarks spread over 10 km x 10 km, median over random centres.
 
@@ -28,6 +32,11 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+# Run as a script, sys.path[0] is bench/, whose hw_sim.py would shadow the package.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
 
 import numpy as np  # noqa: E402
 
@@ -115,6 +124,33 @@ def bench_map_query(n: int = 1_000_000, side_m: float = 10_000.0, radius_m: floa
     return statistics.median(times) * 1e3, float(np.mean(counts)), build_s
 
 
+def bench_replay(duration_s: float = 10.0) -> tuple[float, float]:
+    """(ms per scan of the offline replay, ms of scoring its record)."""
+    from dataclasses import replace
+
+    from hw_sim.scenario import load_scenario
+    from hw_sim.sim import simulate
+    from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay
+    from services.evaluation.scoring import Truth, score
+    from services.localizer.core import Localizer, LocalizerConfig
+
+    sc = load_scenario()
+    run = simulate(replace(sc, duration_s=duration_s))
+    view = MapView.from_arrays(np.vstack([sc.world.corners_xy(), sc.world.point_landmarks_xy()]))
+    x0 = run.odom_pose[0]
+    cfg = LocalizerConfig(initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
+                          reorder_window_s=0.0)
+    inputs = RunInputs.from_sim(run)
+    t0 = time.perf_counter()
+    feats = extract_features(inputs, ExtractorChoice().make())
+    rec = replay(inputs, Localizer(cfg, map_view=view), feats,
+                 truth=Truth.from_poses(run.gps_t_ns, run.gps_true))
+    t1 = time.perf_counter()
+    score(rec)
+    t2 = time.perf_counter()
+    return 1e3 * (t1 - t0) / max(inputs.scans, 1), 1e3 * (t2 - t1)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -124,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     out["ekf_step_us"] = round(bench_ekf_step(), 2)
     out["slam_update_ms"] = {str(n): round(bench_slam_update(n, 1, 200), 4) for n in (10, 100, 500)}
     out["slam_scan_ms"] = {str(n): round(bench_slam_update(n, 5, 100), 4) for n in (10, 100, 500)}
+    replay_ms, score_ms = bench_replay()
+    out["replay_scan_ms"] = round(replay_ms, 3)
+    out["score_ms"] = round(score_ms, 2)
     n_map = 100_000 if args.quick else 1_000_000
     q_ms, q_n, build_s = bench_map_query(n_map, side_m=10_000.0 * math.sqrt(n_map / 1e6))
     out["map_query_ms_1e6" if not args.quick else "map_query_ms_1e5"] = round(q_ms, 4)
