@@ -50,6 +50,9 @@ def test_slam_without_a_map_stays_bounded(capsys: pytest.CaptureFixture[str]) ->
 
 def test_eval_rejects_run_in_its_own_map(capsys: pytest.CaptureFixture[str]) -> None:
     assert eval_cli(["acfr", "--map-runs", "2", "--run", "2", "--quiet"]) == 2
+    # the extractor service's persistence runs the CSS extractor only
+    assert eval_cli(["acfr", "--features", "simple", "--persistence", "--quiet"]) == 2
+    assert "--persistence needs the css features" in capsys.readouterr().err
 
 
 def test_map_cli_build_info_query(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -64,10 +67,17 @@ def test_map_cli_build_info_query(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert q["version"] == 1 and len(q["ids"]) > 0
     assert map_cli(["info", str(tmp_path / "missing.sqlite")]) == 2
     # the evaluation can localise on the stored map instead of building its own
+    figs = tmp_path / "figs"
     assert eval_cli(["acfr", "--data", str(DATA_DIR), "--map", str(out_map), "--run", "2",
-                     "--json", "--quiet"]) == 0
+                     "--json", "--quiet", "--figures", str(figs)]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["map_landmarks"] == info["landmarks"] and float(r["rms_pos_m"]) <= 0.15
+    # the one figure set, and the one scorer's keys next to the eval's own
+    for name in ("fig08_09_path.png", "fig09b_heading.png", "fig10a_errors.png",
+                 "fig10b_innovations.png"):
+        assert (figs / name).stat().st_size > 10_000, name
+    assert r["truth_samples"] == r["gps_fixes_scored"] and r["max_pos_m"] >= r["p95_pos_m"]
+    assert r["status_s"] == r["status_reason_s"]
     assert eval_cli(["acfr", "--map", str(tmp_path / "missing.sqlite"), "--quiet"]) == 2
 
 

@@ -2,7 +2,10 @@
 
 Usage::
 
-    natnav eval acfr --data DIR --map-runs 1 --run 2 [--slam] [--json]
+    natnav eval acfr --data DIR --map-runs 1 --run 2 [--slam] [--json] [--figures DIR]
+
+The metrics are the one scorer's (docs/scoring.md), with the eval's earlier keys
+(``gps_fixes_scored``, ``updates``, ``status_s``, ...) kept.
 
 Progress goes to stderr; the result (a table, or one JSON object with ``--json``)
 to stdout.
@@ -16,6 +19,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +29,7 @@ from services.evaluation.acfr import load_run
 from services.evaluation.features import FeatureFn, css_feature_fn, simple_features
 from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score_run
 from services.evaluation.replay import DEFAULT_PERSISTENCE, ExtractorChoice
+from services.evaluation.scoring import score
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
@@ -62,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--map", type=Path, default=None,
                    help="use this map file (natnav map build -o) instead of building one")
     a.add_argument("--json", action="store_true", help="print one JSON object")
+    a.add_argument("--figures", type=Path, default=None, metavar="DIR",
+                   help="also draw the paper's figures of the localised run into DIR"
+                   " (path, heading, errors with 2-sigma bounds, NIS)")
     a.add_argument("--features", choices=["auto", "css", "simple"], default="auto",
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
                    " css when available (default)")
@@ -160,7 +168,15 @@ def cli(argv: list[str]) -> int:
         "features": feature_name, "persistence": bool(args.persistence),
         "map_landmarks": len(lms),
     }
-    result.update(score_run(done))
+    done.record = replace(done.record, map_xy_m=lms.xy_m, map_cov=lms.cov_m2)
+    scored = score(done.record)
+    result.update(score_run(done, scored))
+    if args.figures is not None:
+        from services.evaluation.figures import write_figures  # noqa: PLC0415 - matplotlib
+
+        files = write_figures(args.figures, done.record, scored, paper_names=True,
+                              title=f"ACFR run {args.run}, map of runs {map_runs or args.map}")
+        progress(f"figures: {', '.join(str(f) for f in files)}")
     if args.slam:
         backend = done.localizer.filter
         result["slam_landmarks"] = int(getattr(backend, "n_landmarks", 0))

@@ -24,7 +24,7 @@ from services.evaluation.replay import (
     extract_features,
     replay,
 )
-from services.evaluation.scoring import RunRecord, Truth, score
+from services.evaluation.scoring import RunRecord, Score, Truth, score
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
@@ -99,10 +99,11 @@ def localize_run(
     return Localized(record, loc)
 
 
-def score_run(loc: Localized) -> dict[str, Any]:
+def score_run(loc: Localized, scored: Score | None = None) -> dict[str, Any]:
     """The eval's figures: every metric (docs/scoring.md) with the eval's legacy keys,
-    and the localizer's counters (rejected, ambiguous, resets)."""
-    out = score(loc.record).to_json("eval")
+    and the localizer's counters (rejected, ambiguous, resets). ``scored``: the score
+    of ``loc.record`` when already computed."""
+    out = (scored if scored is not None else score(loc.record)).to_json("eval")
     st = loc.localizer.stats
     out.update({"rejected": int(st.rejected), "ambiguous": int(st.ambiguous),
                 "resets": int(st.resets)})
