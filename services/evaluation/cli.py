@@ -24,18 +24,19 @@ from pathlib import Path
 
 import numpy as np
 
+from datasets.acfr import load_run
 from protocol.paths import DATA_DIR
-from services.evaluation.acfr import load_run
-from services.evaluation.features import FeatureFn, css_feature_fn, simple_features
-from services.evaluation.pipeline import extract_run, localize_run, map_from_runs, score_run
+from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
 from services.evaluation.replay import DEFAULT_PERSISTENCE, ExtractorChoice
 from services.evaluation.scoring import score
+from services.extractor.features import FEATURE_CHOICES, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
+from services.mapper.survey import map_from_runs
 
 #: Tuned on run 2 against a run-1 map (docs/localizer.md lists the sweep).
 DEFAULT_SPEED_STD_MPS = 0.05
@@ -70,7 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--figures", type=Path, default=None, metavar="DIR",
                    help="also draw the paper's figures of the localised run into DIR"
                    " (path, heading, errors with 2-sigma bounds, NIS)")
-    a.add_argument("--features", choices=["auto", "css", "simple"], default="auto",
+    a.add_argument("--features", choices=FEATURE_CHOICES, default="auto",
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
                    " css when available (default)")
     a.add_argument("--persistence", action=argparse.BooleanOptionalAction,
@@ -93,16 +94,6 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _feature_fn(choice: str) -> tuple[FeatureFn, str]:
-    if choice in ("auto", "css"):
-        try:
-            return css_feature_fn(), "css"
-        except ImportError:
-            if choice == "css":
-                raise
-    return simple_features, "simple"
-
-
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav eval``; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -115,19 +106,18 @@ def cli(argv: list[str]) -> int:
     if args.run in args.map_runs:
         print("natnav eval: --run must not be one of --map-runs", file=sys.stderr)
         return 2
-    feature_fn, feature_name = _feature_fn(args.features)
+    _, feature_name = feature_fn(args.features)
     if args.persistence and feature_name != "css":
         print("natnav eval: --persistence needs the css features", file=sys.stderr)
         return 2
-    extractor: FeatureFn | ExtractorChoice = (
-        ExtractorChoice("css", persistence=True) if args.persistence else feature_fn)
+    extractor = ExtractorChoice(feature_name, persistence=args.persistence)
     progress(f"features: {feature_name}" + (" with persistence" if args.persistence else ""))
     geom = ACFR_UTE
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
         run = load_run(args.data, n)
-        runs.append((run, extract_run(run, extractor, progress)))
+        runs.append((run, for_mapping(run_features(run, extractor, progress))))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
                         cov_of_mean=False)
     if args.map is not None:
@@ -142,7 +132,7 @@ def cli(argv: list[str]) -> int:
         lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
-    feats = extract_run(target, extractor, progress)
+    feats = run_features(target, extractor, progress)
     cfg = LocalizerConfig(
         geometry=geom,
         process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,

@@ -1,9 +1,10 @@
-"""In-process evaluation: build a map from GPS runs, localise another run, score it.
+"""In-process evaluation: localise a run on a map, score it.
 
-The same cores as the services: :mod:`services.mapper.build` and
-:class:`services.localizer.core.Localizer` (with the SLAM backend for ``slam=True``),
-fed by the one offline replay loop (:mod:`services.evaluation.replay`) and scored by
-the one scorer (:mod:`services.evaluation.scoring`).
+The same cores as the services: :class:`services.localizer.core.Localizer` (with the
+SLAM backend for ``slam=True``), fed by the one offline replay loop
+(:mod:`services.evaluation.replay`) and scored by the one scorer
+(:mod:`services.evaluation.scoring`); the map and the initial pose come from
+:mod:`services.mapper.survey`.
 """
 
 from __future__ import annotations
@@ -14,50 +15,37 @@ from typing import Any
 
 import numpy as np
 
-from services.evaluation.acfr import AcfrRun
-from services.evaluation.features import FeatureFn, ScanFeatures
-from services.evaluation.groundtruth import reference_poses, track_heading
-from services.evaluation.replay import (
-    ExtractorChoice,
-    PerScanExtractor,
-    RunInputs,
-    extract_features,
-    replay,
-)
+from datasets.acfr import AcfrRun
+from datasets.groundtruth import track_heading
+from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay
 from services.evaluation.scoring import RunRecord, Score, Truth, score
+from services.extractor.features import ScanFeatures
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
 from services.localizer.model import VehicleGeometry
-from services.mapper.build import BuildParams, PosedScan, build_map
-from services.mapper.store import Landmarks
+from services.mapper.survey import reference_poses
 
 Progress = Callable[[str], None]
 #: Minimum GPS speed for the track heading to be a heading reference (m/s).
 HEADING_MIN_SPEED_MPS = 1.0
 
 
-def extract_run(run: AcfrRun, extractor: FeatureFn | ExtractorChoice,
-                progress: Progress | None = None) -> list[ScanFeatures | None]:
-    """Landmarks of every scan of a run: per-scan features of a feature function, or
-    an :class:`ExtractorChoice` (which may run the extractor service's persistence)."""
-    ex = extractor.make() if isinstance(extractor, ExtractorChoice) else PerScanExtractor(extractor)
-    return extract_features(RunInputs.from_acfr(run), ex, progress, f"run {run.number}")
+def run_features(run: AcfrRun, extractor: ExtractorChoice,
+                 progress: Progress | None = None) -> list[ScanFeatures | None]:
+    """Landmarks of every scan of a logged run by the replay's extractor (which may run
+    the extractor service's persistence); None for a scan the extractor dropped."""
+    return extract_features(RunInputs.from_acfr(run), extractor.make(), progress,
+                            f"run {run.number}")
 
 
-def map_from_runs(
-    runs: Sequence[tuple[AcfrRun, Sequence[ScanFeatures | None]]], geom: VehicleGeometry,
-    params: BuildParams | None = None,
-) -> Landmarks:
-    """Map from the features of runs located by their GPS (reference poses)."""
-    scans: list[PosedScan] = []
-    for run, feats in runs:
-        poses = reference_poses(run, geom, run.laser.stamp_ns)
-        for k, f in enumerate(feats):
-            if f is not None:
-                scans.append(PosedScan(int(run.laser.stamp_ns[k]), poses[k], f.range_m,
-                                       f.bearing_rad, f.kind))
-    return build_map(scans, params)
+def for_mapping(feats: Sequence[ScanFeatures | None]) -> list[ScanFeatures]:
+    """The features of every scan for the map builder (none for a dropped scan)."""
+    return [f if f is not None else EMPTY_FEATURES for f in feats]
+
+
+#: The features of a dropped scan.
+EMPTY_FEATURES = ScanFeatures(np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
 
 
 def gps_truth(run: AcfrRun, geom: VehicleGeometry,

@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from protocol.messages import Header, LaserScan, Odometry
-from services.evaluation.features import (
+from services.evaluation.scoring import RunRecord, Track, Truth
+from services.extractor.features import (
     KIND_CORNER,
     KIND_POINT,
     FeatureFn,
@@ -32,12 +33,11 @@ from services.evaluation.features import (
     css_feature_fn,
     simple_features,
 )
-from services.evaluation.scoring import RunRecord, Track, Truth
 from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
 
 if TYPE_CHECKING:
+    from datasets.acfr import AcfrRun
     from hw_sim.sim import Run
-    from services.evaluation.acfr import AcfrRun
     from services.extractor.odometry import Geometry
     from services.extractor.params import CssParams
 
@@ -185,7 +185,7 @@ class ExtractorChoice:
 
     Attributes:
         features: ``css`` (the project's CSS extractor) or ``simple`` (the geometric
-            stand-in of :mod:`services.evaluation.features`).
+            stand-in of :mod:`services.extractor.features`).
         persistence: run the extractor service's k-of-n persistence over consecutive
             scans (css only), as the live node does.
         params: CSS parameters (default: the extractor's defaults).
