@@ -279,3 +279,17 @@ def test_replay_gives_a_scored_run_record(short_trial: object) -> None:
     assert v["truth_samples"] >= 0.9 * len(truth)
     # no map: dead reckoning from the true start, no landmark matched, error small but > 0
     assert v["landmark_updates"] == 0 and 0.0 < v["max_pos_m"] < 1.0
+
+
+def test_observation_covariance_round_trips_to_range_bearing() -> None:
+    """The replay's observations carry J R J^T in the laser frame; the innovations turn it
+    back into the range/bearing R (isotropic case: range std, bearing std)."""
+    from services.evaluation.replay import cov_xy_of
+
+    r, b = np.array([5.0, 12.0]), np.array([0.3, -1.1])
+    R = np.diag([0.07**2, math.radians(0.7) ** 2])
+    cov = cov_xy_of(r, b, R)
+    for k in range(2):
+        c, s = math.cos(b[k]), math.sin(b[k])
+        Jinv = np.linalg.inv(np.array([[c, -r[k] * s], [s, r[k] * c]]))
+        assert np.allclose(Jinv @ cov[k] @ Jinv.T, R)

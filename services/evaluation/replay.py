@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from protocol.messages import Header, LaserScan, Odometry
-from services.evaluation.scoring import RunRecord, Track, Truth
+from services.evaluation.scoring import Observations, RunRecord, Track, Truth
 from services.extractor.features import (
     KIND_CORNER,
     KIND_POINT,
@@ -271,7 +271,8 @@ def replay(inputs: RunInputs, localizer: Localizer,
            extractor: ExtractorChoice | None = None, truth: Truth | None = None,
            progress: Progress | None = None, label: str = "run") -> RunRecord:
     """Replay a run through the extractor (unless ``features`` are given) and the
-    localizer; the run record of every odometry and update pose, with ``truth``."""
+    localizer; the run record of every odometry and update pose, with ``truth`` and the
+    observations given (covariance from the localizer's configured R)."""
     if features is None:
         features = extract_features(inputs, (extractor or ExtractorChoice()).make(),
                                     progress, label)
@@ -284,5 +285,21 @@ def replay(inputs: RunInputs, localizer: Localizer,
             last = step.estimates[-1] if step.estimates else None
             progress(f"{label}: localised {step.index + 1}/{n} scans"
                      + (f" status={last.status}" if last else ""))
+    r_rb = localizer.config.observation_noise.r()
+    given = [(int(t), f) for t, f in zip(inputs.scan_stamp_ns, features, strict=True)
+             if f is not None]
+    obs = Observations(np.array([t for t, _ in given], dtype=np.int64),
+                       [(f.range_m, f.bearing_rad, cov_xy_of(f.range_m, f.bearing_rad, r_rb))
+                        for _, f in given])
     return RunRecord(Track.from_estimates(estimates), truth if truth is not None else Truth.empty(),
-                     scans=scans)
+                     scans=scans, observations=obs)
+
+
+def cov_xy_of(range_m: np.ndarray, bearing_rad: np.ndarray, r_rb: np.ndarray) -> np.ndarray:
+    """(M, 2, 2) laser-frame position covariances of observations with the range/bearing
+    covariance ``r_rb`` (2, 2): ``J R J^T``, J = d(x, y) / d(r, b)."""
+    r = np.asarray(range_m, dtype=float)
+    c, s = np.cos(bearing_rad), np.sin(bearing_rad)
+    J = np.stack([np.stack([c, -r * s], axis=-1), np.stack([s, r * c], axis=-1)], axis=-2)
+    out: np.ndarray = J @ r_rb @ J.transpose(0, 2, 1)
+    return out
