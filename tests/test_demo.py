@@ -250,9 +250,9 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
 def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
     from datasets.acfr import load_run
     from protocol.paths import DATA_DIR
+    from protocol.vehicle import load_profile
     from services.demo.collect import LiveRun
     from services.demo.run import _dataset_reference, _dataset_truth_heading
-    from services.localizer.model import ACFR_UTE
     from services.mapper.survey import reference_poses
     from services.recorder.report import Decoded
 
@@ -268,7 +268,7 @@ def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
                                                     strict=True))]
     data = LiveRun(Decoded([], np.zeros(0, np.int64), fixes, scans, None, 0))
     ref = _dataset_reference(DATA_DIR, 1, data)
-    want = reference_poses(run, ACFR_UTE, run.laser.stamp_ns[100:110])
+    want = reference_poses(run, load_profile("acfr_ute").geometry, run.laser.stamp_ns[100:110])
     assert np.array_equal(ref.stamp_ns, run.laser.stamp_ns[100:110] + offset)
     assert np.allclose(np.column_stack([ref.xy_m, ref.phi_rad]), want, atol=1e-9)
     filled = _dataset_truth_heading(DATA_DIR, 1, truth, np.arange(g))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from protocol.messages import GroundTruth, Header, Pose, encode
+from protocol.pose2d import wrap_angles as wrap_rad
 from protocol.streams import key_for
 from services.evaluation.scoring import (
     TWO_SIGMA_SHARE,
@@ -24,7 +25,6 @@ from services.evaluation.scoring import (
     score,
 )
 from services.evaluation.scoring import format_markdown as format_table
-from services.localizer.ekf import wrap_angles as wrap_rad
 from services.recorder.mcapio import RecordingWriter, read_recording
 from services.recorder.report import cli, extract
 from tests.test_record_helpers import landmarks, map_reply

@@ -17,13 +17,13 @@ import numpy as np
 
 from datasets.acfr import AcfrRun
 from datasets.groundtruth import track_heading
+from protocol.vehicle import VehicleGeometry
 from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay
 from services.evaluation.scoring import RunRecord, Score, Truth, score
 from services.extractor.features import ScanFeatures
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
-from services.localizer.model import VehicleGeometry
 from services.mapper.survey import reference_poses
 
 Progress = Callable[[str], None]

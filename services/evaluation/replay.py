@@ -38,7 +38,7 @@ from services.localizer.core import LandmarksInput, Localizer, OdometryInput, Po
 if TYPE_CHECKING:
     from datasets.acfr import AcfrRun
     from hw_sim.sim import Run
-    from services.extractor.odometry import Geometry
+    from protocol.vehicle import VehicleGeometry
     from services.extractor.params import CssParams
 
 Progress = Callable[[str], None]
@@ -151,12 +151,11 @@ class PersistentExtractor:
     """The extractor service's core (CSS + k-of-n persistence over consecutive scans,
     motion from odometry), exactly as the live extractor node runs it."""
 
-    def __init__(self, params: CssParams | None = None, geometry: Geometry | None = None) -> None:
+    def __init__(self, params: CssParams | None = None, geometry: VehicleGeometry | None = None) -> None:
         from services.extractor.params import CssParams  # noqa: PLC0415
         from services.extractor.service import ExtractorService  # noqa: PLC0415
 
-        kw = {} if geometry is None else {"geometry": geometry}
-        self.service = ExtractorService(params or CssParams(), **kw, source="replay")
+        self.service = ExtractorService(params or CssParams(), geometry, source="replay")
         self._seq = 0
 
     def odometry(self, stamp_ns: int, speed_mps: float, steer_rad: float) -> None:
@@ -196,7 +195,7 @@ class ExtractorChoice:
     features: str = "css"
     persistence: bool = DEFAULT_PERSISTENCE
     params: CssParams | None = None
-    geometry: Geometry | None = None
+    geometry: VehicleGeometry | None = None
 
     def make(self) -> Extractor:
         """A fresh extractor (persistence state starts empty)."""

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.special import chdtri
 
-from services.localizer.ekf import wrap_angles
+from protocol.pose2d import wrap_angles
 
 if TYPE_CHECKING:
     from protocol.messages import Landmarks, Pose

@@ -16,9 +16,12 @@ import numpy as np
 
 from datasets.acfr import AcfrRun
 from datasets.groundtruth import track_heading
+from protocol.kinematics import axle_speed_mps, motion_jacobians
+from protocol.pose2d import wrap_angle
+from protocol.vehicle import VehicleGeometry
 from services.extractor.features import ScanFeatures
-from services.localizer.ekf import motion_jacobians, position_update, wrap_angle
-from services.localizer.model import ProcessNoise, VehicleGeometry
+from services.localizer.ekf import position_update
+from services.localizer.model import ProcessNoise
 from services.mapper.build import BuildParams, PosedScan, build_map
 from services.mapper.store import Landmarks
 
@@ -80,7 +83,7 @@ def reference_poses(
         kind, i = int(ev_k[j]), int(ev_i[j])
         if kind == 0:
             steer = float(run.ute.steer_rad[i])
-            u = (geom.axle_speed_mps(float(run.ute.speed_mps[i]), steer), steer)
+            u = (axle_speed_mps(float(run.ute.speed_mps[i]), steer, geom), steer)
         elif kind == 1:
             sd = max(float(run.gps.sigma_m[i]), GPS_STD_FLOOR_M)
             res = position_update(x, P, run.gps.xy_m[i], np.eye(2) * sd * sd)
