@@ -6,7 +6,7 @@
 - ``slam_update_ms``: one EKF-SLAM update of one observation of a state landmark
   (partitioned H, in-place rank-2 BLAS update of P) with 10, 100 and 500 landmarks
   in the state; median. ``slam_scan_ms`` the same for a scan with 5 matched ones.
-- ``replay_scan_ms``: the offline replay loop (:mod:`services.evaluation.replay`) over
+- ``replay_scan_ms``: the offline replay loop (:mod:`services.scoring.replay`) over
   the first 10 s of the simulated paper trial, per scan: CSS features of the scan plus
   the localizer's odometry steps and update (map from the world's landmarks);
   ``score_ms``: the one scorer on that run record (every metric).
@@ -132,9 +132,9 @@ def bench_replay(duration_s: float = 10.0) -> tuple[float, float]:
 
     from hw_sim.scenario import load_scenario
     from hw_sim.sim import simulate
-    from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay
-    from services.evaluation.scoring import Truth, score
     from services.localizer.core import Localizer, LocalizerConfig
+    from services.scoring.metrics import Truth, score
+    from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay
 
     sc = load_scenario()
     run = simulate(replace(sc, duration_s=duration_s))

@@ -374,9 +374,9 @@ def main() -> int:
     print(f"drops (cumulative, by service:reason): {last_drops or 'none'}")
     mcap_path = tmp / "soak.mcap"
     if mcap_path.is_file():
-        from services.evaluation.scoring import score
         from services.recorder.mcapio import read_recording
         from services.recorder.report import extract
+        from services.scoring.metrics import score
 
         v = score(extract(read_recording(mcap_path).messages)).to_json("report")
         print(f"localization over the soak (from its recording): {int(v['poses'])} poses, "

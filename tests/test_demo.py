@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 
 from protocol.messages import GroundTruth, Header, Landmarks
+from protocol.paths import DEPLOY_DIR
 from services.demo import stack
 from services.demo.cli import _sets
 from services.demo.mapping import build_and_store, posed_scans, truth_at
 from services.demo.run import _cpu_pct, format_table, targets_met
 from services.demo.run import demo_score as score
-from services.evaluation.scoring import Track, Truth, latency_percentiles_ms
 from services.mapper.store import MapStore
+from services.scoring.metrics import Track, Truth, latency_percentiles_ms
 
 NS = 1_000_000_000
 
@@ -200,7 +201,7 @@ def test_localizer_sets_parse_toml_values() -> None:
 
 
 def test_scale_space_figure_of_a_synthetic_scan(tmp_path: Path) -> None:
-    from services.evaluation.figures import scale_space_figure
+    from services.scoring.figures import scale_space_figure
 
     # an L-shaped corner 8 m ahead (a parked car's corner)
     bearings = np.radians(np.arange(0, 361) * 0.5 - 90.0)
@@ -248,7 +249,7 @@ def test_launch_profiles_parse_and_use_known_keys(name: str) -> None:
 
 
 def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
-    from datasets.acfr import load_run
+    from navdata.acfr import load_run
     from protocol.paths import DATA_DIR
     from protocol.vehicle import load_profile
     from services.demo.collect import LiveRun
@@ -278,7 +279,7 @@ def test_dataset_reference_poses_follow_the_host_clock_offset() -> None:
 def test_systemd_units_one_per_service_with_restart_policies() -> None:
     import configparser
 
-    units = Path(__file__).resolve().parent.parent / "deploy" / "systemd"
+    units = DEPLOY_DIR / "systemd"
     for name in ("router", "gateway", "extractor", "localizer", "mapper"):
         cp = configparser.ConfigParser(strict=True, interpolation=None)
         cp.optionxform = str  # type: ignore[assignment, method-assign]

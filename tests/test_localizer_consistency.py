@@ -16,7 +16,6 @@ from scipy.stats import chi2
 from hw_sim.scenario import load_scenario
 from protocol.pose2d import wrap_angle
 from protocol.vehicle import load_profile
-from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -27,6 +26,7 @@ from services.localizer.core import (
 from services.localizer.mapview import MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
+from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 
 UTE = load_profile("acfr_ute").geometry
 

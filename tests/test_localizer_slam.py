@@ -11,13 +11,13 @@ import pytest
 from hw_sim.scenario import SCENARIOS_DIR, load_scenario
 from hw_sim.sim import Run, simulate
 from protocol.vehicle import load_profile
-from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.ekf import gate_threshold, observe, update
 from services.localizer.filters import MatchParams
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter, SlamParams
+from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 
 UTE = load_profile("acfr_ute").geometry
 

@@ -12,7 +12,9 @@ import pytest
 from protocol.messages import GroundTruth, Header, Pose, encode
 from protocol.pose2d import wrap_angles as wrap_rad
 from protocol.streams import key_for
-from services.evaluation.scoring import (
+from services.recorder.mcapio import RecordingWriter, read_recording
+from services.recorder.report import cli, extract
+from services.scoring.metrics import (
     TWO_SIGMA_SHARE,
     Observations,
     RunRecord,
@@ -24,9 +26,7 @@ from services.evaluation.scoring import (
     observed_world_xy,
     score,
 )
-from services.evaluation.scoring import format_markdown as format_table
-from services.recorder.mcapio import RecordingWriter, read_recording
-from services.recorder.report import cli, extract
+from services.scoring.metrics import format_markdown as format_table
 from tests.test_record_helpers import landmarks, map_reply
 
 VID = "ute1"

@@ -1,4 +1,4 @@
-"""The one scorer (services/evaluation/scoring.py): every metric on hand-built runs with
+"""The one scorer (services/scoring/metrics.py): every metric on hand-built runs with
 known answers, the legacy ``--json`` keys, the docs table, and the one replay loop."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.evaluation.scoring import (
+from services.scoring.metrics import (
     ALIASES,
     LOST_ERROR_M,
     METRIC_NAMES,
@@ -219,8 +219,8 @@ def test_docs_scoring_md_holds_the_generated_table() -> None:
     assert begin in text and end in text, "docs/scoring.md lost its generated section"
     got = text.split(begin, 1)[1].split(end, 1)[0]
     assert got == metrics_markdown(), (
-        "docs/scoring.md drifted from services/evaluation/scoring.py: regenerate with "
-        "python -m services.evaluation.scoring > the section between the markers")
+        "docs/scoring.md drifted from services/scoring/metrics.py: regenerate with "
+        "python -m services.scoring.metrics > the section between the markers")
 
 
 @pytest.fixture(scope="module")
@@ -239,8 +239,8 @@ def test_replay_persistence_switch_is_the_extractor_service(short_trial: object)
     subset of them."""
     from dataclasses import replace
 
-    from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features
     from services.extractor.params import CssParams
+    from services.scoring.replay import ExtractorChoice, RunInputs, extract_features
 
     inputs = RunInputs.from_sim(short_trial)  # type: ignore[arg-type]
     per_scan = extract_features(inputs, ExtractorChoice().make())
@@ -262,9 +262,9 @@ def test_replay_persistence_switch_is_the_extractor_service(short_trial: object)
 def test_replay_gives_a_scored_run_record(short_trial: object) -> None:
     """The replay loop over a simulated run: one update per scan, every odometry pose,
     and the record scores against the simulator's truth."""
-    from services.evaluation.replay import RunInputs, replay
     from services.localizer.core import Localizer, LocalizerConfig
     from services.localizer.mapview import MapView
+    from services.scoring.replay import RunInputs, replay
 
     run = short_trial
     x0 = run.odom_pose[0]  # type: ignore[attr-defined]
@@ -284,7 +284,7 @@ def test_replay_gives_a_scored_run_record(short_trial: object) -> None:
 def test_observation_covariance_round_trips_to_range_bearing() -> None:
     """The replay's observations carry J R J^T in the laser frame; the innovations turn it
     back into the range/bearing R (isotropic case: range std, bearing std)."""
-    from services.evaluation.replay import cov_xy_of
+    from services.scoring.replay import cov_xy_of
 
     r, b = np.array([5.0, 12.0]), np.array([0.3, -1.1])
     R = np.diag([0.07**2, math.radians(0.7) ** 2])

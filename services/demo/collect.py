@@ -28,8 +28,8 @@ import zenoh
 from protocol.errors import ProtocolError
 from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Pose, decode
 from protocol.streams import key_for
-from services.evaluation.scoring import RunRecord, Track, Truth
 from services.recorder.report import Decoded, record_of
+from services.scoring.metrics import RunRecord, Track, Truth
 
 #: Keep one scan out of this many for Fig. 4 (the middle one of those kept is drawn).
 SCAN_KEEP_EVERY = 10

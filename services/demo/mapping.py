@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import Landmarks
-from services.evaluation.scoring import Truth
 from services.mapper.build import BuildParams, PosedScan, build_map
 from services.mapper.store import Landmarks as MapLandmarks
 from services.mapper.store import MapStore
+from services.scoring.metrics import Truth
 
 #: Scans farther than this from any truth sample in time are not used, s.
 MAX_TRUTH_GAP_S = 0.5

@@ -24,12 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import load_run
+from navdata.acfr import load_run
 from protocol.paths import DATA_DIR
-from protocol.vehicle import add_vehicle_profile_argument
+from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
-from services.evaluation.replay import DEFAULT_PERSISTENCE, ExtractorChoice
-from services.evaluation.scoring import score
 from services.extractor.features import FEATURE_CHOICES, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
@@ -38,6 +36,8 @@ from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
 from services.mapper.survey import map_from_runs
+from services.scoring.metrics import score
+from services.scoring.replay import DEFAULT_PERSISTENCE, ExtractorChoice
 
 #: Tuned on run 2 against a run-1 map (docs/localizer.md lists the sweep).
 DEFAULT_SPEED_STD_MPS = 0.05
@@ -114,7 +114,7 @@ def cli(argv: list[str]) -> int:
         return 2
     extractor = ExtractorChoice(feature_name, persistence=args.persistence)
     progress(f"features: {feature_name}" + (" with persistence" if args.persistence else ""))
-    geom = args.vehicle_profile.geometry
+    geom = load_profile(args.vehicle_profile).geometry
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
@@ -164,7 +164,7 @@ def cli(argv: list[str]) -> int:
     scored = score(done.record)
     result.update(score_run(done, scored))
     if args.figures is not None:
-        from services.evaluation.figures import write_figures  # noqa: PLC0415 - matplotlib
+        from services.scoring.figures import write_figures  # noqa: PLC0415 - matplotlib
 
         files = write_figures(args.figures, done.record, scored, paper_names=True,
                               title=f"ACFR run {args.run}, map of runs {map_runs or args.map}")

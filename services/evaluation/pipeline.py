@@ -2,8 +2,8 @@
 
 The same cores as the services: :class:`services.localizer.core.Localizer` (with the
 SLAM backend for ``slam=True``), fed by the one offline replay loop
-(:mod:`services.evaluation.replay`) and scored by the one scorer
-(:mod:`services.evaluation.scoring`); the map and the initial pose come from
+(:mod:`services.scoring.replay`) and scored by the one scorer
+(:mod:`services.scoring.metrics`); the map and the initial pose come from
 :mod:`services.mapper.survey`.
 """
 
@@ -15,16 +15,16 @@ from typing import Any
 
 import numpy as np
 
-from datasets.acfr import AcfrRun
-from datasets.groundtruth import track_heading
+from navdata.acfr import AcfrRun
+from navdata.groundtruth import track_heading
 from protocol.vehicle import VehicleGeometry
-from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay
-from services.evaluation.scoring import RunRecord, Score, Truth, score
 from services.extractor.features import ScanFeatures
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
 from services.mapper.survey import reference_poses
+from services.scoring.metrics import RunRecord, Score, Truth, score
+from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay
 
 Progress = Callable[[str], None]
 #: Minimum GPS speed for the track heading to be a heading reference (m/s).

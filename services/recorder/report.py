@@ -1,9 +1,9 @@
 """``natnav report run.mcap -o DIR``: the metrics table and figures of a recording.
 
 Reads the raw channels of a recording (finished or cut short), decodes the poses,
-ground truth, landmarks and map into a :class:`~services.evaluation.scoring.RunRecord`
-(:func:`extract`), scores it with :func:`services.evaluation.scoring.score` and draws
-the paper's figures with :func:`services.evaluation.figures.write_figures`
+ground truth, landmarks and map into a :class:`~services.scoring.metrics.RunRecord`
+(:func:`extract`), scores it with :func:`services.scoring.metrics.score` and draws
+the paper's figures with :func:`services.scoring.figures.write_figures`
 (:func:`report`). Writes ``DIR/metrics.md`` (Markdown table), ``DIR/metrics.json``
 and ``DIR/path.png``, ``DIR/heading.png``, ``DIR/errors.png``,
 ``DIR/innovations.png``; prints the table. The metrics are defined in
@@ -27,7 +27,9 @@ import numpy as np
 
 from protocol import messages as pm
 from protocol.errors import DecodeError
-from services.evaluation.scoring import (
+from services.recorder import channels as ch
+from services.recorder.mcapio import RecordedMessage, read_recording
+from services.scoring.metrics import (
     Observations,
     RunRecord,
     Score,
@@ -36,8 +38,6 @@ from services.evaluation.scoring import (
     format_markdown,
     score,
 )
-from services.recorder import channels as ch
-from services.recorder.mcapio import RecordedMessage, read_recording
 
 if TYPE_CHECKING:
     from hw_sim.world import World
@@ -130,14 +130,14 @@ def report(record: RunRecord, out_dir: Path, *, header: str = "", command: str =
 
     ``metrics.json`` carries every metric and ``command``'s legacy keys; ``title``,
     ``paper_names``, ``world`` and ``scan`` go to
-    :func:`services.evaluation.figures.write_figures`."""
+    :func:`services.scoring.figures.write_figures`."""
     s = score(record)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.md").write_text(header + format_markdown(s))
     (out_dir / "metrics.json").write_text(json.dumps(s.to_json(command), indent=2) + "\n")
     files = [out_dir / "metrics.md", out_dir / "metrics.json"]
     if figures:
-        from services.evaluation.figures import write_figures  # matplotlib only when drawing
+        from services.scoring.figures import write_figures  # matplotlib only when drawing
 
         files += write_figures(out_dir, record, s, title=title, paper_names=paper_names,
                                world=world, scan=scan)

@@ -13,9 +13,9 @@ in-process and free of I/O:
   clustered by ``services.mapper.build.build_map``;
 - :func:`localize`: the extractor service and the localizer core consuming the
   gateway's odometry and scans in stamp order (as the services do over Zenoh), through
-  the one offline replay loop (:mod:`services.evaluation.replay`);
+  the one offline replay loop (:mod:`services.scoring.replay`);
 - :func:`score`: poses against the simulator's truth of the live run (the one scorer,
-  :mod:`services.evaluation.scoring`).
+  :mod:`services.scoring.metrics`).
 """
 
 from __future__ import annotations
@@ -30,14 +30,6 @@ from hw_sim.scenario import DEFAULT_SCENARIO, LaserSpec, Scenario, load_scenario
 from hw_sim.sim import Run, simulate
 from protocol.lms import encode_datagram
 from protocol.messages import LaserScan, Odometry
-from services.evaluation.replay import (
-    PersistentExtractor,
-    RunInputs,
-    extract_features,
-    replay_steps,
-)
-from services.evaluation.scoring import RunRecord, Track, Truth
-from services.evaluation.scoring import score as score_run
 from services.extractor.params import CssParams
 from services.gateway.app import DEFAULTS, Gateway
 from services.localizer.core import Localizer, PoseEstimate
@@ -47,6 +39,14 @@ from services.localizer.node import localizer_config
 from services.mapper.build import BuildParams, PosedScan, build_map
 from services.runtime.config import Config, flatten
 from services.runtime.health import HealthState
+from services.scoring.metrics import RunRecord, Track, Truth
+from services.scoring.metrics import score as score_run
+from services.scoring.replay import (
+    PersistentExtractor,
+    RunInputs,
+    extract_features,
+    replay_steps,
+)
 
 #: Drive of the shortened trial, simulated seconds (the paper's trial is 50 s).
 TRIAL_DURATION_S = 10.0
@@ -124,7 +124,7 @@ def localize(odometry: Sequence[Odometry], scans: Sequence[LaserScan], view: Map
              params: CssParams | None = None) -> list[PoseEstimate]:
     """The extractor service and the localizer core over the gateway's messages.
 
-    The offline replay loop (:mod:`services.evaluation.replay`): inputs merged by their
+    The offline replay loop (:mod:`services.scoring.replay`): inputs merged by their
     gateway stamp (odometry before a scan of the same stamp); the extractor's landmark
     message of each scan goes to the localizer at once, as the localizer service would
     receive it. Returns every pose the localizer released.
@@ -163,7 +163,7 @@ class TrialScore:
 def score(poses: Sequence[PoseEstimate], truth_stamp_ns: np.ndarray,
           truth_pose: np.ndarray) -> TrialScore:
     """Score poses against the truth (N,) stamps, (N, 3) ``[x_m, y_m, phi_rad]``
-    (:func:`services.evaluation.scoring.score`, keys of :data:`ALIASES` ``hil``)."""
+    (:func:`services.scoring.metrics.score`, keys of :data:`ALIASES` ``hil``)."""
     s = score_run(RunRecord(Track.from_estimates(poses),
                             Truth.from_poses(truth_stamp_ns, truth_pose))).to_json("hil")
     nan = math.nan

@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from protocol.messages import Header, LaserScan, Odometry
-from services.evaluation.scoring import Observations, RunRecord, Track, Truth
 from services.extractor.features import (
     KIND_CORNER,
     KIND_POINT,
@@ -34,10 +33,11 @@ from services.extractor.features import (
     simple_features,
 )
 from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
+from services.scoring.metrics import Observations, RunRecord, Track, Truth
 
 if TYPE_CHECKING:
-    from datasets.acfr import AcfrRun
     from hw_sim.sim import Run
+    from navdata.acfr import AcfrRun
     from protocol.vehicle import VehicleGeometry
     from services.extractor.params import CssParams
 

@@ -34,7 +34,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from services.evaluation.scoring import (  # noqa: E402
+from services.scoring.metrics import (  # noqa: E402
     Errors,
     Innovations,
     RunRecord,
@@ -203,7 +203,7 @@ def write_figures(
 
     Args:
         record: the run (track, truth, observations and map when known).
-        score: its score (:func:`services.evaluation.scoring.score`): the aligned
+        score: its score (:func:`services.scoring.metrics.score`): the aligned
             errors and the recomputed innovations.
         title: run description for the titles.
         paper_names: name the files after the paper's figures (:data:`FIGURE_FILES`).
