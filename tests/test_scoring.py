@@ -101,6 +101,8 @@ def test_heading_while_moving_and_unknown_truth_heading() -> None:
     s = score(RunRecord(track_at(truth, err, (1.0, 1.0, 1.0)), truth))
     assert s["max_heading_deg"] == pytest.approx(3.0)
     assert s["max_heading_moving_deg"] == pytest.approx(1.0)
+    assert s["rms_heading_moving_deg"] == pytest.approx(1.0)
+    assert s["rms_heading_deg"] > 2.0
     # Without a truth heading (RTK GPS): no heading metric, position NEES is nees_mean.
     blind = Truth(truth.stamp_ns, truth.xy_m, np.full(101, np.nan), truth.sigma_m)
     b = score(RunRecord(track_at(blind, np.nan_to_num(err), (1.0, 1.0, 1.0)), blind)).values

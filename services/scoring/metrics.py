@@ -485,6 +485,7 @@ METRICS: tuple[Metric, ...] = (
     Metric("max_heading_deg", "deg", "0", "largest absolute heading error, same samples"),
     Metric("max_heading_moving_deg", "deg", "0", "largest absolute heading error while "
            f"moving (truth speed >= {MOVING_MIN_SPEED_MPS} m/s, central differences)"),
+    Metric("rms_heading_moving_deg", "deg", "0", "RMS of the heading error while moving"),
     Metric("within_2sigma_x", "share", "0.954", "share of samples with `|ex| <= 2 sqrt(P_xx)`"),
     Metric("within_2sigma_y", "share", "0.954", "the same on y"),
     Metric("within_2sigma_phi", "share", "0.954", "the same on the heading (samples with "
@@ -715,6 +716,7 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
     v["rms_heading_deg"] = math.degrees(_rms(e[:, 2]))
     v["max_heading_deg"] = _max(hdg)
     v["max_heading_moving_deg"] = _max(hdg[moving])
+    v["rms_heading_moving_deg"] = math.degrees(_rms(e[moving, 2]))
     inside = np.abs(e) <= 2.0 * errors.sigma
     for i, axis in enumerate(("x", "y", "phi")):
         ok = np.isfinite(e[:, i])
