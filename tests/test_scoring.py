@@ -245,7 +245,7 @@ def test_replay_persistence_switch_is_the_extractor_service(short_trial: object)
     from services.scoring.replay import ExtractorChoice, RunInputs, extract_features
 
     inputs = RunInputs.from_sim(short_trial)  # type: ignore[arg-type]
-    per_scan = extract_features(inputs, ExtractorChoice().make())
+    per_scan = extract_features(inputs, ExtractorChoice(persistence=False).make())
     one_of_one = extract_features(inputs, ExtractorChoice(
         persistence=True, params=replace(CssParams(), persist_k=1, persist_n=1)).make())
     k_of_n = extract_features(inputs, ExtractorChoice(persistence=True).make())

@@ -77,9 +77,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
                    " css when available (default)")
     a.add_argument("--persistence", action=argparse.BooleanOptionalAction,
-                   default=DEFAULT_PERSISTENCE,
+                   default=None,
                    help="run the extractor service's k-of-n persistence over consecutive scans"
-                   " (as the live extractor node; css only)")
+                   " (as the live extractor node; css only; default: "
+                   + ("on" if DEFAULT_PERSISTENCE else "off") + " for css)")
     a.add_argument("--gate-probability", type=float, default=DEFAULT_GATE_PROBABILITY)
     a.add_argument("--speed-std", type=float, default=DEFAULT_SPEED_STD_MPS, help="m/s")
     a.add_argument("--speed-scale-std", type=float, default=DEFAULT_SPEED_SCALE_STD,
@@ -112,8 +113,9 @@ def cli(argv: list[str]) -> int:
     if args.persistence and feature_name != "css":
         print("natnav eval: --persistence needs the css features", file=sys.stderr)
         return 2
-    extractor = ExtractorChoice(feature_name, persistence=args.persistence)
-    progress(f"features: {feature_name}" + (" with persistence" if args.persistence else ""))
+    persistence = (DEFAULT_PERSISTENCE and feature_name == "css") if args.persistence is None else args.persistence
+    extractor = ExtractorChoice(feature_name, persistence=persistence)
+    progress(f"features: {feature_name}" + (" with persistence" if persistence else ""))
     geom = load_profile(args.vehicle_profile).geometry
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
@@ -157,7 +159,7 @@ def cli(argv: list[str]) -> int:
                         progress=progress)
     result: dict[str, object] = {
         "run": args.run, "map_runs": map_runs, "slam": bool(args.slam),
-        "features": feature_name, "persistence": bool(args.persistence),
+        "features": feature_name, "persistence": bool(persistence),
         "map_landmarks": len(lms),
     }
     done.record = replace(done.record, map_xy_m=lms.xy_m, map_cov=lms.cov_m2)

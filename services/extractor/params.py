@@ -71,7 +71,7 @@ class CssParams:
     loc_std_per_sigma: float = 0.5
     # --- persistence over consecutive scans
     persist_k: int = 2
-    persist_n: int = 3
+    persist_n: int = 2
     assoc_gate_m: float = 0.5
 
     def __post_init__(self) -> None:

@@ -42,8 +42,9 @@ if TYPE_CHECKING:
     from services.extractor.params import CssParams
 
 Progress = Callable[[str], None]
-#: Persistence over consecutive scans (the live extractor node's k-of-n) by default?
-DEFAULT_PERSISTENCE = False
+#: Persistence over consecutive scans (the live extractor node's k-of-n) by default:
+#: offline runs what runs live ([6/8]); per-scan features only when asked for.
+DEFAULT_PERSISTENCE = True
 #: Progress every this many scans.
 PROGRESS_EVERY_SCANS = 200
 NS_PER_S = 1e9
@@ -186,14 +187,15 @@ class ExtractorChoice:
         features: ``css`` (the project's CSS extractor) or ``simple`` (the geometric
             stand-in of :mod:`services.extractor.features`).
         persistence: run the extractor service's k-of-n persistence over consecutive
-            scans (css only), as the live node does.
+            scans (css only), as the live node does; None: :data:`DEFAULT_PERSISTENCE`
+            for css, per-scan for simple.
         params: CSS parameters (default: the extractor's defaults).
         geometry: vehicle geometry for the persistence's motion (default: the
             extractor service's).
     """
 
     features: str = "css"
-    persistence: bool = DEFAULT_PERSISTENCE
+    persistence: bool | None = None
     params: CssParams | None = None
     geometry: VehicleGeometry | None = None
 
@@ -201,7 +203,10 @@ class ExtractorChoice:
         """A fresh extractor (persistence state starts empty)."""
         if self.features not in ("css", "simple"):
             raise ValueError(f"features must be css or simple, got {self.features!r}")
-        if self.persistence:
+        persist = self.persistence
+        if persist is None:
+            persist = DEFAULT_PERSISTENCE and self.features == "css"
+        if persist:
             if self.features != "css":
                 raise ValueError("persistence runs the CSS extractor service; features=css")
             return PersistentExtractor(self.params, self.geometry)
