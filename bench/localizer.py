@@ -31,6 +31,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+# bench/protocol.py is named like the package: put the repo root, not bench/, first.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
 from protocol.vehicle import default_geometry  # noqa: E402
 from services.localizer.ekf import gate_threshold, observe  # noqa: E402
 from services.localizer.filters import MapFilter, MatchParams  # noqa: E402

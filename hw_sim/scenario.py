@@ -20,7 +20,7 @@ import numpy as np
 from hw_sim.errors import ScenarioError
 from hw_sim.vehicle import DriveProfile
 from hw_sim.world import Mover, World, car_row
-from protocol.vehicle import DEFAULT_PROFILE
+from protocol.vehicle import DEFAULT_PROFILE, VehicleProfileError, load_profile
 
 #: Folder of the shipped scenarios.
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -231,14 +231,16 @@ def _xy(v: np.ndarray) -> tuple[float, float]:
     return float(v[0]), float(v[1])
 
 
-def _drive(t: _Table) -> DriveProfile:
+def _drive(t: _Table, steer_limit_deg: float) -> DriveProfile:
+    """The drive table; ``steer_limit_deg``: the default of ``steer_limit_deg`` (the
+    vehicle profile's mechanical limit)."""
     knots = t.points("knots", cols=3, min_rows=2)
     if knots[0, 0] != 0.0:
         raise ScenarioError(f"{t.key}.knots[0]", "the first knot must be at t_s = 0", t.path)
     bad = np.flatnonzero(np.diff(knots[:, 0]) <= 0)
     if len(bad):
         raise ScenarioError(f"{t.key}.knots[{bad[0] + 1}]", "knot times must increase strictly", t.path)
-    steer_limit = t.number("steer_limit_deg", 36.0, lo=0.0, lo_open=True)
+    steer_limit = t.number("steer_limit_deg", steer_limit_deg, lo=0.0, lo_open=True)
     over = np.flatnonzero(np.abs(knots[:, 2]) > steer_limit)
     if len(over):
         raise ScenarioError(
@@ -337,6 +339,10 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
 
     ve = root.table("vehicle", required=True)
     profile = ve.string("profile", DEFAULT_PROFILE)
+    try:
+        limit_deg = math.degrees(load_profile(profile).steer_limit_rad)
+    except VehicleProfileError as e:
+        raise ve.error("profile", str(e)) from e
     wheel = ve.string("encoder_wheel", "")
     if wheel and wheel not in ENCODER_WHEELS:
         raise ve.error("encoder_wheel", f"must be one of {', '.join(ENCODER_WHEELS)}, got {wheel!r}")
@@ -344,7 +350,7 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
     heading = math.radians(ve.number("start_heading_deg"))
     ve.done()
 
-    drive = _drive(root.table("drive", required=True))
+    drive = _drive(root.table("drive", required=True), limit_deg)
     if drive.duration_s < duration_s:
         raise ScenarioError("drive.knots", f"the last knot ({drive.duration_s} s) is before "
                             f"scenario.duration_s ({duration_s} s)", path)

@@ -123,3 +123,24 @@ def test_a_folding_steering_polynomial_is_rejected() -> None:
     with pytest.raises(VehicleProfileError, match="steering.quadratic_per_rad: expected a"):
         profile_from_dict(doc)
     assert math.isfinite(profile_from_dict(_doc()).steer_rad(0.0))
+
+
+def test_scenario_checks_its_vehicle_profile_and_steering_limit(tmp_path: Path) -> None:
+    from hw_sim.errors import ScenarioError
+    from hw_sim.scenario import scenario_from_dict
+
+    doc = {
+        "scenario": {"name": "t", "seed": 1, "duration_s": 2.0},
+        "vehicle": {"start_laser_xy_m": [0.0, 0.0], "start_heading_deg": 0.0},
+        "drive": {"knots": [[0.0, 1.0, 0.0], [2.0, 1.0, 36.0]]},
+        "world": {"car_rows": [{"origin_xy_m": [5.0, 5.0], "heading_deg": 0.0, "count": 3,
+                                "pitch_m": 2.6}]},
+    }
+    assert scenario_from_dict(doc).profile == "acfr_ute"  # 36 deg < the ute's 0.63 rad
+    doc["drive"]["knots"][1][2] = 36.2
+    with pytest.raises(ScenarioError, match=r"drive.knots\[1\]: steering beyond"):
+        scenario_from_dict(doc)
+    doc["drive"]["knots"][1][2] = 0.0
+    doc["vehicle"]["profile"] = "no_such_vehicle"
+    with pytest.raises(ScenarioError, match="vehicle.profile: cannot read vehicle profile"):
+        scenario_from_dict(doc)
