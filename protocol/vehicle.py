@@ -84,6 +84,9 @@ class LaserConfig:
         masked_beams: beam indices that see the vehicle itself.
         reflector_min_intensity: intensity level at or above which a return is a reflector.
         scan_rate_hz: nominal scan rate of the logged data.
+        time_offset_s: optional ``[laser] time_offset_s`` (default 0): added to every
+            laser stamp to put it on the odometry's clock (``natnav calibrate``'s
+            laser_time_offset_s), s, any sign.
     """
 
     beams: int
@@ -95,6 +98,7 @@ class LaserConfig:
     masked_beams: tuple[int, ...]
     reflector_min_intensity: int
     scan_rate_hz: float
+    time_offset_s: float = 0.0
 
     @property
     def range_max_m(self) -> float:
@@ -266,6 +270,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
         "masked_beams": ("ints", "nonneg"),
         "reflector_min_intensity": ("int", "nonneg"),
         "scan_rate_hz": ("float", "pos"),
+        "time_offset_s": ("float", "optional"),
     },
 }
 
@@ -362,6 +367,7 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
         masked_beams=tuple(la["masked_beams"]),
         reflector_min_intensity=int(la["reflector_min_intensity"]),
         scan_rate_hz=float(la["scan_rate_hz"]),
+        time_offset_s=float(la["time_offset_s"]),
     )
     return VehicleProfile(
         name=s["vehicle"]["name"],

@@ -144,3 +144,13 @@ def test_scenario_checks_its_vehicle_profile_and_steering_limit(tmp_path: Path) 
     doc["vehicle"]["profile"] = "no_such_vehicle"
     with pytest.raises(ScenarioError, match="vehicle.profile: cannot read vehicle profile"):
         scenario_from_dict(doc)
+
+
+def test_laser_time_offset_is_optional() -> None:
+    assert load_profile("acfr_ute").laser.time_offset_s == 0.0
+    doc = _doc()
+    doc["laser"]["time_offset_s"] = -0.045
+    assert profile_from_dict(doc).laser.time_offset_s == -0.045
+    doc["laser"]["time_offset_s"] = float("nan")
+    with pytest.raises(VehicleProfileError, match="laser.time_offset_s: expected a finite"):
+        profile_from_dict(doc)
