@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import savgol_filter
 
-from datasets.acfr import AcfrRun
+from navdata.acfr import AcfrRun
 from protocol.kinematics import slip_angle_rad
 from protocol.pose2d import wrap_angles
 from protocol.vehicle import VehicleGeometry, default_geometry
