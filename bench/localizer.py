@@ -33,17 +33,13 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-# Run as a script, sys.path[0] is bench/, whose hw_sim.py would shadow the package.
+# Run as a script, sys.path[0] is bench/, whose hw_sim.py and protocol.py would shadow the
+# packages.
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
 import numpy as np  # noqa: E402
-
-# bench/protocol.py is named like the package: put the repo root, not bench/, first.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
 
 from protocol.vehicle import default_geometry  # noqa: E402
 from services.localizer.ekf import gate_threshold, observe  # noqa: E402
