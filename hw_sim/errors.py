@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from protocol.errors import BadFileError, DataError, NatnavError
 
-class HwSimError(Exception):
+
+class HwSimError(NatnavError):
     """Root of hw_sim errors."""
 
 
-class ScenarioError(HwSimError, ValueError):
+class ScenarioError(HwSimError, BadFileError):
     """A scenario file is malformed; ``key`` names the offending TOML key (dotted path).
 
     Attributes:
@@ -16,13 +18,11 @@ class ScenarioError(HwSimError, ValueError):
     """
 
     def __init__(self, key: str, message: str, path: str = "") -> None:
-        self.key = key
+        super().__init__(f"{key}: {message}", key=key, where=path)
         self.path = path
-        where = f"{path}: " if path else ""
-        super().__init__(f"{where}{key}: {message}")
 
 
-class DatasetError(HwSimError, ValueError):
+class DatasetError(HwSimError, DataError):
     """A dataset folder is missing a file or a column."""
 
 

@@ -1,13 +1,69 @@
-"""The typed error tree of the wire contract.
+"""The typed error tree of natnav, rooted at :class:`NatnavError`.
 
-Every decoder in :mod:`protocol` raises a subclass of :class:`ProtocolError` for bad
-input, and nothing else. Nodes catch :class:`ProtocolError` and count it as a drop.
+Every package's typed errors derive from :class:`NatnavError`, so a command's entry
+point catches that one class and prints one line, ``natnav CMD: what is wrong (where)``,
+with exit status 2 (``services.runtime.command``). Families:
+
+- :class:`ConfigError`: a configuration is wrong: :class:`UnknownKeyError`,
+  :class:`BadValueError`, :class:`BadFileError` (each names the key and/or the file),
+  :class:`UsageError` (a bad command-line argument);
+- :class:`DataError`: an input file or folder (dataset, map, recording) is missing,
+  unreadable or malformed;
+- :class:`ProtocolError`: the wire contract. Every decoder in :mod:`protocol` raises a
+  subclass of it for bad input, and nothing else; nodes catch it and count a drop.
+
+Packages add their own subclasses (``ExtractorError``, ``HwSimError``,
+``SessionError``, ...), always under one of these or :class:`NatnavError` itself.
 """
 
 from __future__ import annotations
 
 
-class ProtocolError(Exception):
+class NatnavError(Exception):
+    """Root of every natnav error: what a command reports in one line, exit status 2."""
+
+
+class ConfigError(NatnavError, ValueError):
+    """A configuration is wrong: an unknown key, a bad value, or an unreadable file.
+
+    The message is ``what`` followed by ``(where)`` when the layer or file is known:
+    ``count: expected int, got float 1.5 (--set)``.
+
+    Attributes:
+        what: what is wrong, naming the key when there is one.
+        key: the dotted config key ("" when the error is about a whole file).
+        where: the layer or file it came from (``--set``, ``env NATNAV_X``,
+            ``file deploy/x.toml [gateway]``), or "".
+    """
+
+    def __init__(self, what: str, *, key: str = "", where: str = "") -> None:
+        self.what = what
+        self.key = key
+        self.where = where
+        super().__init__(f"{what} ({where})" if where else what)
+
+
+class UnknownKeyError(ConfigError):
+    """A config key (or environment variable) that the service does not have."""
+
+
+class BadValueError(ConfigError):
+    """A config value of the wrong type, out of its range, or not one of its choices."""
+
+
+class BadFileError(ConfigError):
+    """A config file (TOML, JSON5, DBC, vehicle profile) is missing, unreadable or malformed."""
+
+
+class UsageError(ConfigError):
+    """A command-line argument is unknown or malformed (the top config layer)."""
+
+
+class DataError(NatnavError, ValueError):
+    """An input file or folder (dataset, map, recording) is missing, unreadable or malformed."""
+
+
+class ProtocolError(NatnavError):
     """Root of every wire-contract error."""
 
 

@@ -16,13 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from protocol.errors import BadFileError
 from protocol.paths import PROTOCOL_DIR
 
 #: Folder of the shipped vehicle profiles.
 VEHICLES_DIR = PROTOCOL_DIR / "vehicles"
 
 
-class VehicleProfileError(ValueError):
+class VehicleProfileError(BadFileError):
     """A vehicle profile file is missing, unreadable, or has a bad key."""
 
 

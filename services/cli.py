@@ -11,6 +11,9 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from protocol.errors import NatnavError
+from services.runtime.command import EXIT_BAD_INPUT, report
+
 #: subcommand -> (module, one-line help). Keep sorted by workflow, not alphabet.
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("services.demo", "run the full simulated trial (hw_sim + stack) and score it"),
@@ -70,6 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise
     try:
         return int(module.cli(rest))
+    except NatnavError as exc:  # a command without its own entry_point: same one line
+        report(name, exc)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return 130
 

@@ -13,6 +13,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from protocol.errors import BadFileError
 from protocol.paths import PROTOCOL_DIR
 
 #: The DBC of the ACFR ute shipped with natnav.
@@ -23,7 +24,7 @@ COUNTER_SIGNAL = "counter"
 CHECKSUM_SIGNAL = "checksum"
 
 
-class DbcError(ValueError):
+class DbcError(BadFileError):
     """The DBC file breaks one of natnav's frame rules (a configuration error)."""
 
 

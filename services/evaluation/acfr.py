@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocol.errors import DataError
+
 FloatArray = npt.NDArray[np.float64]
 
 #: Range codes >= this are not ranges (README: 8183..8191, 8191 = no return).
@@ -35,7 +37,7 @@ GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m")
 LASER_ARRAYS = ("t_ms", "range_cm", "intensity", "angle_rad")
 
 
-class AcfrDataError(ValueError):
+class AcfrDataError(DataError):
     """A dataset folder is missing a file, a column or an array."""
 
 

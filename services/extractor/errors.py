@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from protocol.errors import NatnavError
 
-class ExtractorError(ValueError):
+
+class ExtractorError(NatnavError, ValueError):
     """Bad input to the extractor (wrong array shapes, inconsistent parameters)."""

@@ -7,49 +7,46 @@ whole ``scale_space`` map). Health (1 Hz, by the runtime): counts ``scans_in``,
 ``scan_out_of_order``, ``odometry_out_of_order``, ``decode_*``); metric
 ``processing_ms`` (last scan) and ``processing_ms_max``.
 
-Config keys (besides the runtime's common ones): every field of
-:class:`~services.extractor.params.CssParams` under its own name (``sigma_min``,
-``sigma_unit``, ``persist_k``, ... see docs/extractor.md), ``vehicle_profile``
-(str, "acfr_ute": geometry for the odometry motion between scans) and
-``publish_scale_space`` (bool, false).
+Config keys (besides the runtime's common ones): :class:`ExtractorParams`, i.e. every
+field of :class:`~services.extractor.params.CssParams` under its own name
+(``sigma_min``, ``sigma_unit``, ``persist_k``, ...), ``vehicle_profile`` and
+``publish_scale_space``; ``natnav extractor --help`` lists them, docs/extractor.md
+explains the defaults.
 """
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Mapping
-from dataclasses import fields
 from typing import Any
 
 from protocol.messages import LaserScan, Odometry
-from protocol.vehicle import VehicleProfileError, load_profile
-from services.extractor.errors import ExtractorError
+from protocol.vehicle import load_profile
 from services.extractor.odometry import Geometry
-from services.extractor.params import CssParams
+from services.extractor.params import CssParams, ExtractorParams
 from services.extractor.service import ExtractorService
-from services.runtime.config import Config, ConfigError, load_config
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import Config
 from services.runtime.node import Node
+from services.runtime.params import build
+from services.runtime.params import defaults as schema_defaults
 
 SERVICE = "extractor"
 
 
 def defaults() -> dict[str, Any]:
     """Config defaults: the CssParams fields plus the node's own keys."""
-    base = CssParams()
-    out: dict[str, Any] = {f.name: getattr(base, f.name) for f in fields(CssParams)}
-    out["vehicle_profile"] = "acfr_ute"
-    out["publish_scale_space"] = False
-    return out
+    return schema_defaults(ExtractorParams)
 
 
 def params_from_config(config: Mapping[str, Any]) -> CssParams:
-    """CssParams from a config mapping (unknown keys ignored); raises ExtractorError."""
-    kw: dict[str, Any] = {}
-    for f in fields(CssParams):
-        if f.name in config:
-            v = config[f.name]
-            kw[f.name] = float(v) if isinstance(getattr(CssParams(), f.name), float) else v
-    return CssParams(**kw)
+    """CssParams from a config mapping (other keys ignored), checked.
+
+    Raises:
+        BadValueError: a value of the wrong type or out of range (naming the key).
+    """
+    sources = {k: config.source(k) for k in config} if isinstance(config, Config) else None
+    css: CssParams = build(CssParams, config, sources=sources)
+    return css
 
 
 def geometry_from_profile(name: str) -> Geometry:
@@ -91,27 +88,21 @@ def attach(node: Node, service: ExtractorService, *, publish_scale_space: bool =
 
 
 def main(config: Config) -> int:
-    """Run the extractor until SIGINT/SIGTERM; returns the exit code."""
-    params = params_from_config(config)
-    geometry = geometry_from_profile(config.get_str("vehicle_profile"))
+    """Run the extractor until SIGINT/SIGTERM; returns the exit code.
+
+    Raises:
+        ConfigError: a bad value or vehicle profile, before the session is opened.
+    """
+    params: ExtractorParams = config.build(ExtractorParams)
+    geometry = geometry_from_profile(params.vehicle_profile)
     with Node(SERVICE, config) as node:
-        service = ExtractorService(params, geometry, source=config.node_name)
-        attach(node, service, publish_scale_space=config.get_bool("publish_scale_space"))
+        service = ExtractorService(params.css, geometry, source=config.node_name)
+        attach(node, service, publish_scale_space=params.publish_scale_space)
         return node.spin()
 
 
+@entry_point(SERVICE)
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav extractor``."""
-    if argv and argv[0] in ("-h", "--help"):
-        sys.stdout.write(
-            "usage: natnav extractor [--set KEY=VALUE ...] [--config FILE] [--connect EP] "
-            "[--listen EP] [--name NAME] [--vehicle-id ID]\n"
-            "keys: " + ", ".join(sorted(defaults())) + "\n"
-        )
-        return 0
-    try:
-        config = load_config(SERVICE, defaults(), argv)
-        return main(config)
-    except (ConfigError, ExtractorError, VehicleProfileError) as exc:
-        sys.stderr.write(f"natnav extractor: {exc}\n")
-        return 2
+    config, _ = service_args(SERVICE, ExtractorParams, argv, description=__doc__)
+    return main(config)

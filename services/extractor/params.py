@@ -12,6 +12,7 @@ from functools import lru_cache
 from typing import Literal
 
 from services.extractor.errors import ExtractorError
+from services.runtime.params import nested, param
 
 SigmaUnit = Literal["arc_m", "normalised"]
 IdentifyMode = Literal["sigma_max", "above_tr"]
@@ -23,56 +24,76 @@ class CssParams:
 
     The scale parameters ``sigma_min``, ``sigma_tr``, ``sigma_max`` are in metres of
     arc length when ``sigma_unit == "arc_m"`` and in the paper's normalised path
-    length (s in [0, 1] over a segment) when ``sigma_unit == "normalised"``.
+    length (s in [0, 1] over a segment) when ``sigma_unit == "normalised"``. Each
+    field's unit and meaning is in its declaration (``natnav extractor --help``); why
+    each default has its value is in docs/extractor.md.
     """
 
     # --- scale space (A3-A5)
-    sigma_unit: SigmaUnit = "arc_m"
-    sigma_min: float = 0.10
-    sigma_tr: float = 0.30
-    sigma_max: float = 0.40
-    n_scales: int = 8
-    #: "sigma_max": identify at the coarsest scale only; "above_tr": every extremum
-    #: present at some scale >= sigma_tr starts a track (the paper's Section 2.2).
-    identify: IdentifyMode = "above_tr"
-    #: resampling step along the arc (m) in "arc_m" mode.
-    resample_step_m: float = 0.075
-    #: samples per segment in "normalised" mode (s = 0, 1/(N-1), ..., 1).
-    resample_n: int = 64
-    #: kernel half-width in sigmas (truncation of the Gaussian).
-    kernel_half_width_sigma: float = 4.0
-    #: extrema closer than this many sigmas (of their scale) to a segment end are ignored.
-    end_margin_sigma: float = 1.0
-    #: an identified extremum needs sigma_arc * |kappa| >= this (dimensionless).
-    min_kappa_sigma: float = 0.40
-    #: an extremum of the scale-space map needs sigma_arc * |kappa| >= this.
-    extremum_floor: float = 1e-3
-    #: tracking gate between adjacent scales, in sigmas of the coarser scale.
-    track_gate_sigma: float = 1.0
+    sigma_unit: SigmaUnit = param(
+        "arc_m", "", "unit of the three sigmas: arc_m = metres of arc length, normalised = "
+        "the paper's s in [0, 1] over a segment")
+    sigma_min: float = param(0.10, "sigma_unit", "finest scale, where points are localised",
+                             gt=0.0)
+    sigma_tr: float = param(0.30, "sigma_unit", "identification threshold scale: with "
+                            "identify = above_tr any extremum present at a scale >= sigma_tr "
+                            "is identified (Section 2.2)", gt=0.0)
+    sigma_max: float = param(0.40, "sigma_unit", "coarsest scale", gt=0.0)
+    n_scales: int = param(8, "", "scales, geometric from sigma_min to sigma_max", ge=1)
+    identify: IdentifyMode = param(
+        "above_tr", "", "sigma_max: identify at the coarsest scale only; above_tr: every "
+        "extremum present at some scale >= sigma_tr starts a track (Section 2.2)")
+    resample_step_m: float = param(0.075, "m", "resampling step along the arc in arc_m mode",
+                                   gt=0.0)
+    resample_n: int = param(64, "samples", "samples per segment in normalised mode", ge=8)
+    kernel_half_width_sigma: float = param(4.0, "sigma", "Gaussian kernel half-width "
+                                           "(truncation)", ge=2.0)
+    end_margin_sigma: float = param(1.0, "sigma", "extrema closer than this many sigmas (of "
+                                    "their scale) to a segment end are ignored", ge=0.0)
+    min_kappa_sigma: float = param(0.40, "", "sigma x |kappa| (dimensionless) an identified "
+                                   "extremum needs")
+    extremum_floor: float = param(1e-3, "", "sigma x |kappa| below which an extremum of the "
+                                  "scale-space map is numerical noise")
+    track_gate_sigma: float = param(1.0, "sigma", "tracking gate between adjacent scales, in "
+                                    "sigmas of the coarser scale", gt=0.0)
     # --- segmentation (A1)
-    min_range_m: float = 0.5
-    max_range_m: float = 30.0
-    seg_abs_m: float = 0.30
-    seg_rel: float = 0.03
-    #: invalid beams allowed inside a segment (0: any gap splits).
-    max_gap_beams: int = 0
-    min_curve_points: int = 7
+    min_range_m: float = param(0.5, "m", "closer returns are gaps", ge=0.0)
+    max_range_m: float = param(30.0, "m", "returns at or beyond this are gaps (the paper used "
+                               "returns < 30 m)", gt=0.0)
+    seg_abs_m: float = param(0.30, "m", "absolute part of the break threshold on the distance "
+                             "between consecutive points", gt=0.0)
+    seg_rel: float = param(0.03, "fraction of range", "relative part of the break threshold "
+                           "(times the smaller range of the two points)", ge=0.0)
+    max_gap_beams: int = param(0, "beams", "invalid beams allowed inside a segment (0: any gap "
+                               "splits)", ge=0)
+    min_curve_points: int = param(7, "points", "fewest points of a curve segment (the extremum "
+                                  "rule needs 5)", ge=5)
     # --- small isolated objects (poles, trunks)
-    small_objects: bool = True
-    small_extent_m: float = 0.40
-    small_min_points: int = 2
+    small_objects: bool = param(True, "", "small isolated segments (poles, trunks) become "
+                                "point landmarks")
+    small_extent_m: float = param(0.40, "m", "largest bounding-box diagonal of a small object",
+                                  ge=0.0)
+    small_min_points: int = param(2, "points", "fewest points of a small object", ge=1)
     # --- localisation refinement
-    refine_corners: bool = True
-    corner_fit_arc_m: float = 1.0
-    corner_fit_max_points: int = 10
+    refine_corners: bool = param(True, "", "place a corner at the intersection of two lines "
+                                 "fitted to the raw points either side")
+    corner_fit_arc_m: float = param(1.0, "m", "arc length of raw points fitted on each side "
+                                    "(plus always the two nearest points)", gt=0.0)
+    corner_fit_max_points: int = param(10, "points", "most raw points fitted on each side",
+                                       ge=2)
     # --- noise model of the output covariance
-    range_noise_m: float = 0.03
-    bearing_noise_rad: float = math.radians(0.25)
-    loc_std_per_sigma: float = 0.5
+    range_noise_m: float = param(0.03, "m", "range noise of a beam, in the output "
+                                 "covariance", ge=0.0)
+    bearing_noise_rad: float = param(math.radians(0.25), "rad", "bearing noise of a beam, in "
+                                     "the output covariance", ge=0.0)
+    loc_std_per_sigma: float = param(0.5, "", "isotropic localisation std of a corner per "
+                                     "metre of sigma_min, in the output covariance", ge=0.0)
     # --- persistence over consecutive scans
-    persist_k: int = 2
-    persist_n: int = 3
-    assoc_gate_m: float = 0.5
+    persist_k: int = param(2, "scans", "a dominant point becomes a landmark once seen in "
+                           "persist_k of the last persist_n scans", ge=1)
+    persist_n: int = param(3, "scans", "window of the persistence rule", ge=1)
+    assoc_gate_m: float = param(0.5, "m", "nearest-neighbour gate between a point and the "
+                                "previous scans' points (moved by odometry)", gt=0.0)
 
     def __post_init__(self) -> None:
         checks = [
@@ -116,6 +137,18 @@ def _sigmas(sigma_min: float, sigma_max: float, n_scales: int) -> tuple[float, .
         return (sigma_min,)
     ratio = (sigma_max / sigma_min) ** (1.0 / (n_scales - 1))
     return tuple(sigma_min * ratio**j for j in range(n_scales))
+
+
+@dataclass(frozen=True)
+class ExtractorParams:
+    """Every key of ``natnav extractor`` (besides the runtime's common ones)."""
+
+    vehicle_profile: str = param(
+        "acfr_ute", "", "vehicle profile (a name in protocol/vehicles/ or a TOML path): the "
+        "geometry of the odometry motion between scans")
+    publish_scale_space: bool = param(False, "", "also publish the whole scale-space map of "
+                                      "every scan on scale_space (for plots; costly)")
+    css: CssParams = nested(CssParams, "", "the CSS extractor (keys without prefix)")
 
 
 #: Parameters with the paper's normalised path length as the unit of sigma.

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.can import Hysteresis
+from protocol.errors import BadValueError
 from protocol.messages import LaserScan, Odometry
 from protocol.vehicle import load_profile
 from services.gateway.backoff import Backoff
@@ -30,78 +31,48 @@ from services.gateway.links import (
     SerialLink,
     UdpLink,
 )
+from services.gateway.params import GatewayConfigError, GatewayParams
+from services.runtime.config import Config
 from services.runtime.health import ERROR_HOLD_PERIODS, HealthState
+from services.runtime.params import build, defaults
 
 log = logging.getLogger("natnav.gateway")
 
-#: Config keys of the gateway and their defaults (see deploy/gateway.example.toml).
-DEFAULTS: dict[str, Any] = {
-    "vehicle_profile": "acfr_ute",
-    "dbc": "",
-    "can": {
-        "enabled": True,
-        "interface": "socketcan",
-        "channel": "can0",
-        "bitrate": 500000,
-        "timestamps": "auto",
-        "tty_baudrate": 115200,
-        "sleep_after_open_s": 0.5,
-        "valid_after": 3,
-        "invalid_after": 2,
-        "steer_max_age_s": 0.25,
-        "pair_window_s": 0.01,
-        "silence_s": 1.0,
-    },
-    "laser": {
-        "enabled": True,
-        "transport": "serial",
-        "port": "/dev/ttyUSB0",
-        "baud": 38400,
-        "udp_host": "127.0.0.1",
-        "udp_port": 2112,
-        "scan_rate_hz": 0.0,
-        "stamp_offset_s": 0.0,
-        "silence_s": 2.0,
-    },
-    "reconnect": {
-        "initial_s": 0.1,
-        "max_s": 5.0,
-        "factor": 2.0,
-    },
-}
+#: Config keys of the gateway and their defaults (dotted), from :class:`GatewayParams`.
+DEFAULTS: dict[str, Any] = defaults(GatewayParams)
 
-TIMESTAMP_MODES = ("auto", "interface", "host")
-LASER_TRANSPORTS = ("serial", "udp")
+__all__ = ["DEFAULTS", "Gateway", "GatewayConfigError", "GatewayParams", "check_config",
+           "gateway_params", "hw_timestamps_for"]
 
 
-class GatewayConfigError(ValueError):
-    """A gateway config value is out of its allowed set or range."""
+def gateway_params(cfg: Mapping[str, Any] | GatewayParams) -> GatewayParams:
+    """The gateway's parameters from a config mapping (its dotted keys), checked.
+
+    Raises:
+        GatewayConfigError: a value out of its type, set or range (naming the key).
+    """
+    if isinstance(cfg, GatewayParams):
+        return cfg
+    sources = {k: cfg.source(k) for k in cfg} if isinstance(cfg, Config) else None
+    try:
+        params: GatewayParams = build(GatewayParams, cfg, sources=sources)
+    except GatewayConfigError:
+        raise
+    except BadValueError as e:
+        raise GatewayConfigError(e.what, key=e.key, where=e.where) from e
+    return params
 
 
-def _choice(cfg: Mapping[str, Any], key: str, allowed: tuple[str, ...]) -> str:
-    value = str(cfg[key])
-    if value not in allowed:
-        raise GatewayConfigError(f"gateway.{key}: {value!r} is not one of {allowed}")
-    return value
-
-
-def check_config(cfg: Mapping[str, Any]) -> None:
+def check_config(cfg: Mapping[str, Any] | GatewayParams) -> GatewayParams:
     """Check the values a Gateway needs before any device or session is opened.
 
     Raises:
-        GatewayConfigError: a choice key is out of its set, or no link is enabled.
+        GatewayConfigError: a value out of its type, set or range, or no link enabled.
         VehicleProfileError: the vehicle profile cannot be loaded.
     """
-    load_profile(str(cfg["vehicle_profile"]))
-    _choice(cfg, "can.timestamps", TIMESTAMP_MODES)
-    _choice(cfg, "laser.transport", LASER_TRANSPORTS)
-    if not (cfg["can.enabled"] or cfg["laser.enabled"]):
-        raise GatewayConfigError("gateway: both can.enabled and laser.enabled are false")
-    for key in ("reconnect.initial_s", "reconnect.max_s", "can.steer_max_age_s"):
-        if not float(cfg[key]) > 0:
-            raise GatewayConfigError(f"gateway.{key}: must be > 0, got {cfg[key]}")
-    if not float(cfg["can.pair_window_s"]) >= 0:
-        raise GatewayConfigError(f"gateway.can.pair_window_s: must be >= 0, got {cfg['can.pair_window_s']}")
+    params = gateway_params(cfg)
+    load_profile(params.vehicle_profile)
+    return params
 
 
 def hw_timestamps_for(interface: str, mode: str) -> bool:
@@ -120,7 +91,9 @@ class Gateway:
     """CAN and laser ingest with their links, publishing through callables.
 
     Args:
-        cfg: the gateway config (keys of :data:`DEFAULTS`, dotted).
+        cfg: the gateway's parameters, or a config mapping of its keys (dotted, as
+            :data:`DEFAULTS`; missing keys take their defaults; ``health_period_s`` is
+            read from it when present).
         publish_odometry: called with each odometry message (from the CAN thread);
             it counts the out-rate (a runtime ``Publisher.put`` does).
         publish_scan: called with each scan (from the laser thread).
@@ -130,20 +103,21 @@ class Gateway:
 
     def __init__(
         self,
-        cfg: Mapping[str, Any],
+        cfg: Mapping[str, Any] | GatewayParams,
         *,
         publish_odometry: Callable[[Odometry], None],
         publish_scan: Callable[[LaserScan], None],
         health: HealthState,
         source: str = "gateway",
     ) -> None:
-        self.cfg = cfg
+        self.params = p = gateway_params(cfg)
         self.health = health
         self.publish_odometry = publish_odometry
         self.publish_scan = publish_scan
-        self.health_period_s = float(cfg.get("health_period_s", 1.0))
-        profile = load_profile(str(cfg["vehicle_profile"]))
-        dbc = str(cfg["dbc"]) or None
+        self.health_period_s = float(cfg.get("health_period_s", 1.0)) \
+            if isinstance(cfg, Mapping) else 1.0
+        profile = load_profile(p.vehicle_profile)
+        dbc = p.dbc or None
         self.links: list[Link] = []
         self.can: CanIngest | None = None
         self.can_link: CanLink | None = None
@@ -155,65 +129,60 @@ class Gateway:
         self._up_seen: dict[str, bool] = {}
         self._silent_seen: dict[str, bool] = {}
 
-        if cfg["can.enabled"]:
+        if p.can.enabled:
             self.can = CanIngest(
                 profile,
                 dbc_path=Path(dbc) if dbc else None,
-                hysteresis=Hysteresis(int(cfg["can.valid_after"]), int(cfg["can.invalid_after"])),
-                steer_max_age_ns=int(float(cfg["can.steer_max_age_s"]) * 1e9),
-                pair_window_ns=int(float(cfg["can.pair_window_s"]) * 1e9),
+                hysteresis=Hysteresis(p.can.valid_after, p.can.invalid_after),
+                steer_max_age_ns=int(p.can.steer_max_age_s * 1e9),
+                pair_window_ns=int(p.can.pair_window_s * 1e9),
                 source=source,
             )
-            interface = str(cfg["can.interface"])
-            mode = _choice(cfg, "can.timestamps", TIMESTAMP_MODES)
+            interface = p.can.interface
             bus_kwargs: dict[str, Any] = {}
             if interface == "slcan":
-                bus_kwargs = {"tty_baudrate": int(cfg["can.tty_baudrate"]),
-                              "sleep_after_open": float(cfg["can.sleep_after_open_s"])}
+                bus_kwargs = {"tty_baudrate": p.can.tty_baudrate,
+                              "sleep_after_open": p.can.sleep_after_open_s}
             self.can_link = CanLink(
                 interface=interface,
-                channel=str(cfg["can.channel"]),
-                bitrate=int(cfg["can.bitrate"]),
+                channel=p.can.channel,
+                bitrate=p.can.bitrate,
                 can_filters=self.can.can_filters(),
                 on_frame=self.on_can_frame,
                 backoff=self._backoff(),
-                hw_timestamps=hw_timestamps_for(interface, mode),
+                hw_timestamps=hw_timestamps_for(interface, p.can.timestamps),
                 bus_kwargs=bus_kwargs,
             )
             self.links.append(self.can_link)
 
-        if cfg["laser.enabled"]:
-            rate = float(cfg["laser.scan_rate_hz"])
+        if p.laser.enabled:
+            rate = p.laser.scan_rate_hz
             self.laser = LaserIngest(
                 profile.laser,
                 scan_rate_hz=rate if rate > 0 else None,
-                stamp_offset_ns=int(float(cfg["laser.stamp_offset_s"]) * 1e9),
+                stamp_offset_ns=int(p.laser.stamp_offset_s * 1e9),
                 source=source,
             )
-            transport = _choice(cfg, "laser.transport", LASER_TRANSPORTS)
-            if transport == "serial":
+            if p.laser.transport == "serial":
                 self.laser_link = SerialLink(
-                    port=str(cfg["laser.port"]),
-                    baud=int(cfg["laser.baud"]),
+                    port=p.laser.port,
+                    baud=p.laser.baud,
                     on_chunk=self.on_laser_chunk,
                     on_down=self.on_laser_down,
                     backoff=self._backoff(),
                 )
             else:
                 self.laser_link = UdpLink(
-                    host=str(cfg["laser.udp_host"]),
-                    port=int(cfg["laser.udp_port"]),
+                    host=p.laser.udp_host,
+                    port=p.laser.udp_port,
                     on_datagram=self.on_laser_datagram,
                     backoff=self._backoff(),
                 )
             self.links.append(self.laser_link)
-        if not self.links:
-            raise GatewayConfigError("gateway: both can.enabled and laser.enabled are false")
 
     def _backoff(self) -> Backoff:
-        c = self.cfg
-        return Backoff(float(c["reconnect.initial_s"]), float(c["reconnect.max_s"]),
-                       float(c["reconnect.factor"]))
+        r = self.params.reconnect
+        return Backoff(r.initial_s, r.max_s, r.factor)
 
     # ------------------------------------------------------------ lifecycle
 
@@ -293,7 +262,7 @@ class Gateway:
                 "bus_off": link.bus_off, "bad_lines": link.bad_lines,
                 "callback_errors": st.callback_errors,
             })
-            problems += self._link_problems(st, float(self.cfg["can.silence_s"]), now)
+            problems += self._link_problems(st, self.params.can.silence_s, now)
             h.metric("can_valid", 1.0 if self.can.valid() else 0.0)
         if self.laser is not None and self.laser_link is not None:
             st = self.laser_link.status
@@ -304,7 +273,7 @@ class Gateway:
                 "other_telegrams": ps.other_telegrams, "reconnects": st.reconnects,
                 "link_failures": st.failures, "callback_errors": st.callback_errors,
             })
-            problems += self._link_problems(st, float(self.cfg["laser.silence_s"]), now)
+            problems += self._link_problems(st, self.params.laser.silence_s, now)
         self._report_link_errors()
         if problems:
             self._last_outage_ns = now

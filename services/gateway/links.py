@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from protocol.errors import NatnavError
 from services.gateway.backoff import Backoff
 
 #: CAN error-frame class bit (``linux/can/error.h``): the controller went bus-off.
@@ -36,7 +37,7 @@ HW_TIMESTAMP_INTERFACES = frozenset({"socketcan", "kvaser", "pcan", "vector", "i
 POLL_S = 0.05
 
 
-class LinkDown(Exception):
+class LinkDown(NatnavError):
     """The device failed (closed, unplugged, bus-off): reopen it."""
 
 

@@ -2,22 +2,22 @@
 
 Publishes ``odometry`` (at the CAN encoder frame rate) and ``scan`` (one per telegram)
 for the configured vehicle, health at 1 Hz (from the runtime node) with the counts of
-both links. Config: ``[gateway]`` table (see ``deploy/gateway.example.toml``), layered
-defaults < file < environment < ``--set`` (docs/runtime.md).
+both links. Config: the keys of :class:`~services.gateway.params.GatewayParams`
+(``natnav gateway --help`` lists them; ``deploy/gateway.example.toml`` sets each), layered
+defaults < file < environment < command line (docs/runtime.md).
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 from protocol.errors import ProtocolError
 from protocol.messages import LaserScan, Message, Odometry
-from protocol.vehicle import VehicleProfileError
-from services.gateway.app import DEFAULTS, Gateway, GatewayConfigError, check_config
-from services.runtime.config import Config, ConfigError, parse_args
+from services.gateway.app import Gateway, check_config
+from services.gateway.params import GatewayParams
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import Config
 from services.runtime.node import Node
 from services.runtime.shutdown import shutdown_signals
 
@@ -30,13 +30,12 @@ MONITOR_PERIOD_S = 0.2
 
 
 def main(config: Config) -> int:
-    """Run the gateway until SIGINT/SIGTERM; return the exit code (0 on a clean stop,
-    2 for a bad config)."""
-    try:
-        check_config(config)
-    except (GatewayConfigError, VehicleProfileError) as e:
-        sys.stderr.write(f"natnav gateway: {e}\n")
-        return 2
+    """Run the gateway until SIGINT/SIGTERM; return the exit code (0 on a clean stop).
+
+    Raises:
+        ConfigError: a bad value or vehicle profile, before the session is opened.
+    """
+    check_config(config)
     with Node(SERVICE, config) as node:
         odom_pub = node.publisher("odometry")
         scan_pub = node.publisher("scan")
@@ -47,12 +46,8 @@ def main(config: Config) -> int:
         def put_scan(msg: LaserScan) -> None:
             _put(node, scan_pub.put, msg)
 
-        try:
-            gateway = Gateway(config, publish_odometry=put_odometry, publish_scan=put_scan,
-                              health=node.health, source=node.name)
-        except (GatewayConfigError, VehicleProfileError, ValueError) as e:
-            sys.stderr.write(f"natnav gateway: {e}\n")
-            return 2
+        gateway = Gateway(config, publish_odometry=put_odometry, publish_scan=put_scan,
+                          health=node.health, source=node.name)
         gateway.start()
         try:
             with shutdown_signals(node.stop):
@@ -71,22 +66,12 @@ def _put(node: Node, put: Callable[[Message], Message], msg: Message) -> None:
         node.health.drop("encode_error", detail=str(e))
 
 
-def cli(argv: list[str] | Sequence[str]) -> int:
+@entry_point(SERVICE)
+def cli(argv: list[str]) -> int:
     """Entry point of ``natnav gateway``: parse arguments, then :func:`main`."""
-    parser = argparse.ArgumentParser(
-        prog="natnav gateway",
-        description="CAN (python-can) and SICK LMS (serial/UDP) in, odometry and scans "
-        "out on Zenoh. Keys: see deploy/gateway.example.toml; set any with --set.",
-    )
-    parser.add_argument("--print-config", action="store_true",
-                        help="print the resolved config with the layer of each key, then exit")
-    try:
-        config, ns = parse_args(SERVICE, DEFAULTS, list(argv), parser=parser)
-    except ConfigError as e:
-        sys.stderr.write(f"natnav gateway: {e}\n")
-        return 2
-    if ns.print_config:
-        sys.stdout.write(config.describe() + "\n")
-        return 0
+    config, _ = service_args(
+        SERVICE, GatewayParams, argv,
+        description="CAN (python-can) and SICK LMS (serial/UDP) in, odometry and scans out "
+                    "on Zenoh.")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return main(config)

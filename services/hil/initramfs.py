@@ -22,6 +22,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from protocol.errors import NatnavError
+
 #: Modules the guest needs before it can mount the host root (dependencies are added
 #: from ``modules.dep``, in load order). Built-in ones are skipped.
 ROOT_MODULES: tuple[str, ...] = ("virtio_pci", "9pnet_virtio", "9p")
@@ -40,7 +42,7 @@ CMDLINE_STAGE2 = "natnav.stage2"
 CMDLINE_RESULTS = "natnav.results"
 
 
-class HilSetupError(RuntimeError):
+class HilSetupError(NatnavError, RuntimeError):
     """The host lacks something the guest needs (kernel package, busybox, qemu)."""
 
 

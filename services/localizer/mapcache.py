@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.localizer.mapview import MapView
+from services.runtime.params import param
 
 
 @dataclass(frozen=True)
@@ -24,9 +25,11 @@ class CacheParams:
             cached centre.
     """
 
-    radius_m: float = 80.0
-    lookahead_m: float = 20.0
-    refresh_m: float = 20.0
+    radius_m: float = param(80.0, "m", "radius of the map region asked for", gt=0.0)
+    lookahead_m: float = param(20.0, "m", "the region is centred this far ahead of the "
+                               "laser", ge=0.0)
+    refresh_m: float = param(20.0, "m", "a new region is asked for when the look-ahead point "
+                             "is farther than this from the cached centre", gt=0.0)
 
 
 class MapCache:

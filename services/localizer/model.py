@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.runtime.params import DEG, param
+
 #: Named slices of the vehicle state vector (textbook layout, not magic indices).
 STATE_DIM = 3
 POS = slice(0, 2)
@@ -73,10 +75,17 @@ class ProcessNoise:
             second does not depend on the odometry rate (white control noise).
     """
 
-    speed_std_mps: float = 0.05
-    speed_scale_std: float = 0.05
-    steer_std_rad: float = math.radians(5.0)
-    ref_period_s: float = 0.025
+    speed_std_mps: float = param(0.05, "m/s", "std of the axle speed error at one odometry "
+                                 "period (noise_ref_period_s)", ge=0.0)
+    speed_scale_std: float = param(0.05, "fraction of speed", "extra speed std proportional "
+                                   "to the speed", ge=0.0)
+    steer_std_rad: float = param(math.radians(5.0), "rad", "std of the steering angle error "
+                                 "at one odometry period", key="steer_std_deg", shown=DEG,
+                                 ge=0.0)
+    ref_period_s: float = param(0.025, "s", "odometry period the stds are given at; for "
+                                "another period the variances scale so that the covariance "
+                                "growth per second does not depend on the odometry rate",
+                                key="noise_ref_period_s", gt=0.0)
 
     def q(self, speed_mps: float, dt_s: float) -> np.ndarray:
         """Return the (2, 2) control covariance for one step of ``dt_s`` seconds."""
@@ -87,10 +96,16 @@ class ProcessNoise:
 
 @dataclass(frozen=True)
 class ObservationNoise:
-    """Range/bearing noise ``R = diag(range_std**2, bearing_std**2)`` (m, rad)."""
+    """Range/bearing noise ``R = diag(range_std**2, bearing_std**2)`` (m, rad).
 
-    range_std_m: float = 0.10
-    bearing_std_rad: float = math.radians(1.0)
+    The defaults are what the service and ``natnav eval`` run (tuned on ACFR run 2
+    against a run-1 map, docs/localizer.md).
+    """
+
+    range_std_m: float = param(0.07, "m", "range std of a landmark observation (R), used "
+                               "when the scan carries no covariance", ge=0.0)
+    bearing_std_rad: float = param(math.radians(0.7), "rad", "bearing std of a landmark "
+                                   "observation (R)", key="bearing_std_deg", shown=DEG, ge=0.0)
 
     def r(self) -> np.ndarray:
         """Return the (2, 2) observation covariance."""

@@ -7,35 +7,25 @@ map comes from the map service: a region ahead of the vehicle is asked for with
 ``map_query`` and cached; a new region is asked for when the vehicle nears its edge,
 and at once when a reply or a ``map_update`` carries a new map version.
 
-Config keys (besides the runtime's common ones; docs/runtime.md for the layers,
-docs/localizer.md for their meaning):
-- ``vehicle_profile`` (str, "acfr_ute"): geometry L, H, a, b.
-- noise: ``speed_std_mps`` (0.05), ``speed_scale_std`` (0.05, fraction of speed),
-  ``steer_std_deg`` (5.0), ``range_std_m`` (0.07), ``bearing_std_deg`` (0.7),
-  ``use_landmark_cov`` (false: the scan's cov_xy instead of the range/bearing stds).
-- gate and status: ``gate_probability`` (0.99), ``max_range_m`` (30),
-  ``reorder_window_s`` (0.05), ``tracking_timeout_s`` (2), ``lost_after_s`` (15),
-  ``lost_match_ratio`` (0.4), ``lost_pos_std_m`` (2.0; raise it for SLAM without a
-  map, where the absolute uncertainty grows by design), ``odometry_timeout_s`` (0.5).
-- start: ``initial_pose`` ([x_m, y_m, phi_deg], [0, 0, 0]), ``initial_std``
-  ([m, m, deg], [0.1, 0.1, 2]).
-- ``slam`` (false): EKF-SLAM backend (adds landmarks where the map has none).
-- map cache: ``map_radius_m`` (80), ``map_lookahead_m`` (20), ``map_refresh_m`` (20),
-  ``map_query_timeout_s`` (1.0), ``map_poll_period_s`` (0.1).
+Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
+:class:`~services.localizer.params.LocalizerParams`: every parameter of the core's
+``LocalizerConfig`` (noise, gate, status thresholds, start pose), the map cache
+(``map_*``) and ``vehicle_profile``, ``slam``, ``use_landmark_cov``;
+``natnav localizer --help`` and docs/localizer.md list them with units and defaults.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
-from protocol.vehicle import VehicleProfileError, load_profile
+from protocol.vehicle import load_profile
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -46,10 +36,13 @@ from services.localizer.core import (
 )
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
-from services.localizer.model import ObservationNoise, ProcessNoise, VehicleGeometry
+from services.localizer.model import VehicleGeometry
+from services.localizer.params import LocalizerParams
 from services.localizer.slam import SlamFilter
-from services.runtime.config import Config, ConfigError, load_config
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import Config
 from services.runtime.node import Node
+from services.runtime.params import defaults as schema_defaults
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "localizer"
@@ -58,59 +51,27 @@ STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0}
 
 def defaults() -> dict[str, Any]:
     """Config defaults of the localizer service."""
-    return {
-        "vehicle_profile": "acfr_ute",
-        "speed_std_mps": 0.05,
-        "speed_scale_std": 0.05,
-        "steer_std_deg": 5.0,
-        "range_std_m": 0.07,
-        "bearing_std_deg": 0.7,
-        "use_landmark_cov": False,
-        "gate_probability": 0.99,
-        "max_range_m": 30.0,
-        "reorder_window_s": 0.05,
-        "tracking_timeout_s": 2.0,
-        "lost_after_s": 15.0,
-        "lost_match_ratio": 0.4,
-        "lost_pos_std_m": 2.0,
-        "odometry_timeout_s": 0.5,
-        "initial_pose": [0.0, 0.0, 0.0],
-        "initial_std": [0.1, 0.1, 2.0],
-        "slam": False,
-        "map_radius_m": 80.0,
-        "map_lookahead_m": 20.0,
-        "map_refresh_m": 20.0,
-        "map_query_timeout_s": 1.0,
-        "map_poll_period_s": 0.1,
-    }
+    return schema_defaults(LocalizerParams)
+
+
+def localizer_params(config: Config) -> LocalizerParams:
+    """The service's parameters from its config, checked, with the core's geometry taken
+    from ``vehicle_profile``.
+
+    Raises:
+        BadValueError: a value of the wrong type or out of range (naming the key).
+        VehicleProfileError: the vehicle profile cannot be loaded.
+    """
+    params: LocalizerParams = config.build(LocalizerParams)
+    prof = load_profile(params.vehicle_profile)
+    geometry = VehicleGeometry(prof.wheelbase_m, prof.encoder_offset_m, prof.laser_a_m,
+                               prof.laser_b_m)
+    return replace(params, filter=replace(params.filter, geometry=geometry))
 
 
 def localizer_config(config: Config) -> LocalizerConfig:
-    """The core's config from the service config (raises VehicleProfileError, ValueError)."""
-    prof = load_profile(config.get_str("vehicle_profile"))
-    pose = [float(v) for v in config.get_list("initial_pose")]
-    std = [float(v) for v in config.get_list("initial_std")]
-    if len(pose) != 3 or len(std) != 3:
-        raise ValueError("initial_pose and initial_std take 3 numbers [m, m, deg]")
-    return LocalizerConfig(
-        geometry=VehicleGeometry(prof.wheelbase_m, prof.encoder_offset_m, prof.laser_a_m,
-                                 prof.laser_b_m),
-        process_noise=ProcessNoise(config.get_float("speed_std_mps"),
-                                   config.get_float("speed_scale_std"),
-                                   math.radians(config.get_float("steer_std_deg"))),
-        observation_noise=ObservationNoise(config.get_float("range_std_m"),
-                                           math.radians(config.get_float("bearing_std_deg"))),
-        gate_probability=config.get_float("gate_probability"),
-        max_range_m=config.get_float("max_range_m"),
-        reorder_window_s=config.get_float("reorder_window_s"),
-        tracking_timeout_s=config.get_float("tracking_timeout_s"),
-        lost_after_s=config.get_float("lost_after_s"),
-        lost_match_ratio=config.get_float("lost_match_ratio"),
-        lost_pos_std_m=config.get_float("lost_pos_std_m"),
-        odometry_timeout_s=config.get_float("odometry_timeout_s"),
-        initial_pose=(pose[0], pose[1], math.radians(pose[2])),
-        initial_cov=(std[0] ** 2, std[1] ** 2, math.radians(std[2]) ** 2),
-    )
+    """The core's config from the service config (raises ConfigError)."""
+    return localizer_params(config).filter
 
 
 def rb_covariance(msg: Landmarks) -> np.ndarray:
@@ -283,19 +244,16 @@ def refresh_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
 
 
 def main(config: Config) -> int:
-    """Run the localizer until SIGINT/SIGTERM; 0 on a clean stop, 2 for a bad config."""
-    try:
-        core = localizer_config(config)
-    except (VehicleProfileError, ValueError) as e:
-        sys.stderr.write(f"natnav localizer: {e}\n")
-        return 2
-    app = LocalizerApp(
-        core, slam=config.get_bool("slam"),
-        cache=CacheParams(config.get_float("map_radius_m"), config.get_float("map_lookahead_m"),
-                          config.get_float("map_refresh_m")),
-        use_landmark_cov=config.get_bool("use_landmark_cov"))
-    period = config.get_float("map_poll_period_s")
-    timeout = config.get_float("map_query_timeout_s")
+    """Run the localizer until SIGINT/SIGTERM; 0 on a clean stop.
+
+    Raises:
+        ConfigError: a bad value or vehicle profile, before the session is opened.
+    """
+    params = localizer_params(config)
+    app = LocalizerApp(params.filter, slam=params.slam, cache=params.cache,
+                       use_landmark_cov=params.use_landmark_cov)
+    period = params.map_poll_period_s
+    timeout = params.map_query_timeout_s
     with Node(SERVICE, config) as node:
         attach(node, app)
         with shutdown_signals(node.stop):
@@ -306,11 +264,8 @@ def main(config: Config) -> int:
     return 0
 
 
+@entry_point(SERVICE)
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav localizer``: parse the layered config, then :func:`main`."""
-    try:
-        config = load_config(SERVICE, defaults(), list(argv))
-    except ConfigError as e:
-        sys.stderr.write(f"natnav localizer: {e}\n")
-        return 2
+    config, _ = service_args(SERVICE, LocalizerParams, argv, description=__doc__)
     return main(config)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -14,8 +14,31 @@ from services.localizer.model import (
     ProcessNoise,
     VehicleGeometry,
 )
+from services.runtime.params import Shown, derived, nested, param
 
 Status = Literal["tracking", "dead_reckoning", "lost"]
+
+
+def _pose_to_config(p: tuple[float, float, float]) -> list[float]:
+    return [p[0], p[1], math.degrees(p[2])]
+
+
+def _pose_from_config(c: list[float]) -> tuple[float, float, float]:
+    return (c[0], c[1], math.radians(c[2]))
+
+
+def _std_to_config(v: tuple[float, float, float]) -> list[float]:
+    return [math.sqrt(v[0]), math.sqrt(v[1]), math.degrees(math.sqrt(v[2]))]
+
+
+def _std_from_config(s: list[float]) -> tuple[float, float, float]:
+    return (s[0] ** 2, s[1] ** 2, math.radians(s[2]) ** 2)
+
+
+#: A (3,) pose in (m, m, rad) shown in the config as [x_m, y_m, phi_deg].
+POSE_M_M_DEG = Shown("m, m, deg", _pose_to_config, _pose_from_config)
+#: A (3,) variance diagonal in (m^2, m^2, rad^2) shown as standard deviations [m, m, deg].
+STD_M_M_DEG = Shown("m, m, deg", _std_to_config, _std_from_config)
 InputKind = Literal["odometry", "landmarks", "set_pose"]
 
 
@@ -94,13 +117,18 @@ class PoseEstimate:
 class LocalizerConfig:
     """Localizer parameters (units in the names; thresholds as probabilities/seconds).
 
+    The defaults are the deployed filter: ``Localizer()`` runs what ``natnav localizer``
+    and ``natnav eval`` run; a deploy profile sets only what differs per deployment
+    (the start pose). Each field's unit and meaning is in its declaration; the config
+    keys are listed by ``natnav localizer --help`` and docs/localizer.md.
+
     Attributes:
         geometry: vehicle geometry (L, H, a, b).
         process_noise: control noise of the prediction.
         observation_noise: range/bearing noise used when a scan carries no covariance.
         gate_probability: chi-square (2 dof) probability of the association gate.
         max_range_m: observations beyond this range are ignored.
-        reorder_window_s: inputs are held this long to be sorted by stamp.
+        reorder_window_s: inputs are held this long to be sorted by stamp (0: none).
         late_tolerance_s: a landmarks input up to this much older than what was
             processed is not dropped: its points are moved into the current laser frame
             with the odometry motion since its stamp (flag ``late_scan_compensated``);
@@ -128,33 +156,70 @@ class LocalizerConfig:
         reset_cov: covariance after a divergence reset.
     """
 
-    geometry: VehicleGeometry = ACFR_UTE
-    process_noise: ProcessNoise = field(default_factory=ProcessNoise)
-    observation_noise: ObservationNoise = field(default_factory=ObservationNoise)
-    gate_probability: float = 0.99
-    max_range_m: float = 30.0
-    reorder_window_s: float = 0.05
-    late_tolerance_s: float = 0.3
-    odometry_gap_s: float = 0.1
-    odometry_timeout_s: float = 0.5
-    max_predict_s: float = 1.0
-    max_speed_mps: float = 20.0
-    max_steer_rad: float = 0.8
-    max_accel_mps2: float = 15.0
-    speed_jump_tolerance_mps: float = 0.5
-    moving_speed_mps: float = 0.2
-    tracking_timeout_s: float = 2.0
-    lost_after_s: float = 15.0
-    lost_pos_std_m: float = 2.0
-    nis_window_s: float = 5.0
-    nis_window_min: int = 10
-    nis_bound_probability: float = 0.999
-    match_window_s: float = 10.0
-    match_window_min_obs: int = 20
-    lost_match_ratio: float = 0.4
-    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    initial_cov: tuple[float, float, float] = (0.1**2, 0.1**2, math.radians(2.0) ** 2)
-    reset_cov: tuple[float, float, float] = (5.0**2, 5.0**2, math.radians(30.0) ** 2)
+    geometry: VehicleGeometry = derived(ACFR_UTE, "from the vehicle profile (vehicle_profile)")
+    process_noise: ProcessNoise = nested(ProcessNoise, "", "control noise Q")
+    observation_noise: ObservationNoise = nested(ObservationNoise, "", "observation noise R")
+    gate_probability: float = param(0.99, "probability", "chi-square (2 dof) probability of "
+                                    "the association gate", gt=0.0, lt=1.0)
+    max_range_m: float = param(30.0, "m", "observations beyond this range are ignored",
+                               gt=0.0)
+    reorder_window_s: float = param(
+        0.0, "s", "inputs are held this long to be sorted by stamp; 0 = a scan is used as "
+        "soon as it arrives (a late one is moved by odometry, late_tolerance_s), which is "
+        "what every deployment runs: a window adds its length to every update's latency",
+        ge=0.0)
+    late_tolerance_s: float = param(
+        0.3, "s", "a landmarks input up to this much older than what was processed is moved "
+        "into the current laser frame with the odometry since its stamp and used; 0 drops "
+        "every late input", ge=0.0)
+    odometry_gap_s: float = param(0.1, "s", "an odometry interval longer than this is "
+                                  "flagged odometry_gap", gt=0.0)
+    odometry_timeout_s: float = param(0.5, "s", "no odometry for this long: dead reckoning "
+                                      "is stale (odometry_timeout)", gt=0.0)
+    max_predict_s: float = param(1.0, "s", "a prediction step longer than this is clamped "
+                                 "(and flagged)", gt=0.0)
+    max_speed_mps: float = param(20.0, "m/s", "odometry faster than this is rejected (the "
+                                 "previous controls are held)", gt=0.0)
+    max_steer_rad: float = param(0.8, "rad", "odometry steering beyond this is rejected",
+                                 gt=0.0)
+    max_accel_mps2: float = param(15.0, "m/s^2", "a speed change larger than max_accel * dt "
+                                  "+ speed_jump_tolerance_mps since the last accepted sample "
+                                  "is a spike (rejected)", gt=0.0)
+    speed_jump_tolerance_mps: float = param(0.5, "m/s", "allowance of the spike test",
+                                            ge=0.0)
+    moving_speed_mps: float = param(0.2, "m/s", "the no-match timers run only while faster "
+                                    "than this (a standing vehicle does not drift)", ge=0.0)
+    tracking_timeout_s: float = param(2.0, "s", "no match for this long while moving -> "
+                                      "dead_reckoning", gt=0.0)
+    lost_after_s: float = param(15.0, "s", "no match for this long while moving -> lost",
+                                gt=0.0)
+    lost_pos_std_m: float = param(2.0, "m", "position std (sqrt of the larger eigenvalue) "
+                                  "above this -> lost; raise it for SLAM without a map, where "
+                                  "the absolute uncertainty grows by design", gt=0.0)
+    nis_window_s: float = param(5.0, "s", "window of the NIS consistency check", gt=0.0)
+    nis_window_min: int = param(10, "updates", "fewest updates in the window before it is "
+                                "judged", ge=1)
+    nis_bound_probability: float = param(0.999, "probability", "two-sided chi-square "
+                                         "probability of the windowed mean NIS (above the "
+                                         "bound -> lost)", gt=0.0, lt=1.0)
+    match_window_s: float = param(10.0, "s", "window of the matched-observation ratio check",
+                                  gt=0.0)
+    match_window_min_obs: int = param(20, "observations", "fewest observations in that window "
+                                      "before it is judged", ge=1)
+    lost_match_ratio: float = param(
+        0.4, "", "fewer matched / observed than this in the window -> lost (a diverged filter "
+        "stops matching what it sees; ambiguous observations are not counted); 0 disables. "
+        "It depends on the extractor: 0.4 for CSS, 0.1 for natnav eval's simple one",
+        ge=0.0, le=1.0)
+    initial_pose: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), "m, m, rad", "start pose of the laser point [x_m, y_m, phi]",
+        shown=POSE_M_M_DEG)
+    initial_cov: tuple[float, float, float] = param(
+        (0.1**2, 0.1**2, math.radians(2.0) ** 2), "m^2, m^2, rad^2", "standard deviations of "
+        "the start pose", key="initial_std", shown=STD_M_M_DEG, ge=0.0)
+    reset_cov: tuple[float, float, float] = param(
+        (5.0**2, 5.0**2, math.radians(30.0) ** 2), "m^2, m^2, rad^2", "standard deviations "
+        "of the pose after a divergence reset", key="reset_std", shown=STD_M_M_DEG, ge=0.0)
 
 
 @dataclass

@@ -6,32 +6,47 @@ on ``map_update`` at start and whenever the file's version changes (e.g. after
 ``natnav map build`` wrote to it).
 
 Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
-- ``map_path`` (str, required): SQLite map file (``natnav map build -o``).
-- ``watch_period_s`` (float, 1.0): how often the map version is checked, s.
-- ``publish_on_start`` (bool, true): publish the whole map once at start.
+:class:`MapperParams` (``natnav mapper --help``); ``natnav mapper MAP.sqlite`` sets
+``map_path``.
 """
 
 from __future__ import annotations
 
-import sys
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from protocol.errors import BadFileError
 from protocol.messages import Header, MapQuery, MapReply
 from services.mapper.store import Landmarks, MapStore
-from services.runtime.config import Config, ConfigError, load_config
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import ArgumentParser, Config
 from services.runtime.node import Node
+from services.runtime.params import defaults as schema_defaults
+from services.runtime.params import param
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "mapper"
 
 
+@dataclass(frozen=True)
+class MapperParams:
+    """Keys of ``natnav mapper``."""
+
+    map_path: str = param("", "path", "SQLite map file to serve (natnav map build -o); "
+                          "required")
+    watch_period_s: float = param(1.0, "s", "how often the file's map version is checked "
+                                  "(a new version is published on map_update)", gt=0.0)
+    publish_on_start: bool = param(True, "", "publish the whole map on map_update once at "
+                                   "start")
+
+
 def defaults() -> dict[str, Any]:
     """Config defaults of the map service."""
-    return {"map_path": "", "watch_period_s": 1.0, "publish_on_start": True}
+    return schema_defaults(MapperParams)
 
 
 def to_reply(lms: Landmarks, version: int, stamp_ns: int = 0) -> MapReply:
@@ -87,11 +102,16 @@ def attach(node: Node, service: MapService) -> None:
 
 
 def main(config: Config) -> int:
-    """Run the map service until SIGINT/SIGTERM; 0 on a clean stop, 2 for a bad config."""
+    """Run the map service until SIGINT/SIGTERM; 0 on a clean stop.
+
+    Raises:
+        BadFileError: no map file, before the session is opened.
+    """
     path = config.get_str("map_path")
     if not path or not Path(path).exists():
-        sys.stderr.write(f"natnav mapper: map_path {path!r} does not exist\n")
-        return 2
+        raise BadFileError(f"map_path {path!r} does not exist" if path else
+                           "no map file: give natnav mapper MAP.sqlite or --set map_path=...",
+                           key="map_path", where=config.source("map_path"))
     with MapStore(path, readonly=True) as store, Node(SERVICE, config) as node:
         service = MapService(store)
         attach(node, service)
@@ -112,14 +132,12 @@ def main(config: Config) -> int:
     return 0
 
 
+@entry_point(SERVICE)
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav mapper``: ``natnav mapper --set map_path=MAP.sqlite``."""
-    args = list(argv)
-    if args and not args[0].startswith("-"):  # natnav mapper MAP.sqlite
-        args = ["--set", f'map_path="{args[0]}"', *args[1:]]
-    try:
-        config = load_config(SERVICE, defaults(), args)
-    except ConfigError as e:
-        sys.stderr.write(f"natnav mapper: {e}\n")
-        return 2
+    """Entry point of ``natnav mapper``: ``natnav mapper [MAP.sqlite] [options]``."""
+    parser = ArgumentParser(prog=f"natnav {SERVICE}")
+    parser.add_argument("map", nargs="?", default=None, metavar="MAP.sqlite",
+                        help="the map file to serve (sets map_path)")
+    config, _ = service_args(SERVICE, MapperParams, argv, description=__doc__, parser=parser,
+                             flags={"map": "map_path"})
     return main(config)

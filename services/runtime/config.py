@@ -21,20 +21,42 @@ Values from the environment and ``--set`` are parsed as TOML values (``3``, ``0.
 is a quoted TOML string; for a list key a value that is not valid TOML is split on
 commas. Every value
 must match the type of its default (an int is accepted for a float); a default of
-``None`` accepts any value. An unknown key, a bad type or a bad value raises
-:class:`ConfigError` naming the key and the layer it came from.
+``None`` accepts any value. An unknown key, a bad type or a bad value raises a
+:class:`ConfigError` (:class:`UnknownKeyError`, :class:`BadValueError`,
+:class:`BadFileError`, :class:`UsageError`) naming the key and the layer it came from.
+
+A service declares its keys once, as a dataclass (:mod:`services.runtime.params`);
+``load_config`` takes that dataclass (or a plain ``{key: default}`` mapping), and
+:meth:`Config.build` turns the layered values into an instance, checked.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, is_dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
+from protocol.errors import (
+    BadFileError,
+    BadValueError,
+    ConfigError,
+    UnknownKeyError,
+    UsageError,
+)
 from protocol.streams import DEFAULT_VEHICLE_ID
+from services.runtime.params import build, check_type, defaults, format_value, param
+
+__all__ = [
+    "COMMON_DEFAULTS", "COMMON_ENV", "CONFIG_FILE_ENV", "DEFAULT_ZENOH_CONFIG", "REPO_ROOT",
+    "ZENOH_CONFIG_DIR", "ArgumentParser", "BadFileError", "BadValueError", "CommonParams",
+    "Config", "ConfigError", "UnknownKeyError", "UsageError", "add_common_args", "check_type",
+    "env_name", "flatten", "load_config", "parse_args", "parse_value", "resolve_zenoh_config",
+]
 
 #: Root of the repository / installed tree (parent of ``services/``).
 REPO_ROOT = Path(__file__).resolve().parent.parent.parent
@@ -43,15 +65,26 @@ ZENOH_CONFIG_DIR = REPO_ROOT / "deploy" / "zenoh"
 #: Default Zenoh session config of a service.
 DEFAULT_ZENOH_CONFIG = "deploy/zenoh/peer.json5"
 
+
+
+@dataclass(frozen=True)
+class CommonParams:
+    """The keys every service has (``[common]`` in a config file)."""
+
+    vehicle_id: str = param(DEFAULT_VEHICLE_ID, "", "vehicle id: the key chunk of every "
+                            "stream, natnav/<vehicle_id>/...")
+    zenoh_config: str = param(DEFAULT_ZENOH_CONFIG, "path", "Zenoh session config: a JSON5 "
+                              "file, or a name in deploy/zenoh/ (peer, client, router)")
+    connect: list[str] = param([], "endpoints", "Zenoh endpoints to connect to, e.g. "
+                               "tcp/127.0.0.1:7447 (replace the session config's)")
+    listen: list[str] = param([], "endpoints", "Zenoh endpoints to listen on (replace the "
+                              "session config's)")
+    name: str = param("", "", "node name in health and liveliness; empty = the service name")
+    health_period_s: float = param(1.0, "s", "health publication period", gt=0.0)
+
+
 #: Keys every service has, with their defaults.
-COMMON_DEFAULTS: dict[str, Any] = {
-    "vehicle_id": DEFAULT_VEHICLE_ID,  # str: key chunk natnav/<vehicle_id>/...
-    "zenoh_config": DEFAULT_ZENOH_CONFIG,  # str: path (or name in deploy/zenoh/) of a JSON5 file
-    "connect": [],  # list[str]: Zenoh endpoints to connect to, e.g. tcp/127.0.0.1:7447
-    "listen": [],  # list[str]: Zenoh endpoints to listen on
-    "name": "",  # str: name in health / liveliness; "" = the service name
-    "health_period_s": 1.0,  # float: health publication period, s
-}
+COMMON_DEFAULTS: dict[str, Any] = defaults(CommonParams)
 
 #: Environment variables of the common keys.
 COMMON_ENV: dict[str, str] = {
@@ -65,10 +98,6 @@ COMMON_ENV: dict[str, str] = {
 
 #: Environment variable naming the TOML config file (when ``--config`` is not given).
 CONFIG_FILE_ENV = "NATNAV_CONFIG"
-
-
-class ConfigError(ValueError):
-    """A configuration value is unknown, of the wrong type, or unreadable."""
 
 
 class Config(Mapping[str, Any]):
@@ -106,33 +135,37 @@ class Config(Mapping[str, Any]):
         """Value of ``key`` as a float (the key's default must be a number)."""
         return float(self[key])
 
+    def _typed(self, key: str, kind: type | tuple[type, ...], name: str) -> Any:
+        value = self[key]
+        if isinstance(value, bool) and kind is int or not isinstance(value, kind):
+            raise BadValueError(f"{self.service}.{key}: {value!r} is not {name}", key=key,
+                                where=self._sources.get(key, ""))
+        return value
+
     def get_int(self, key: str) -> int:
         """Value of ``key`` as an int."""
-        value = self[key]
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{self.service}.{key}: {value!r} is not an int")
-        return value
+        return int(self._typed(key, int, "an int"))
 
     def get_str(self, key: str) -> str:
         """Value of ``key`` as a str."""
-        value = self[key]
-        if not isinstance(value, str):
-            raise ConfigError(f"{self.service}.{key}: {value!r} is not a string")
-        return value
+        return str(self._typed(key, str, "a string"))
 
     def get_bool(self, key: str) -> bool:
         """Value of ``key`` as a bool."""
-        value = self[key]
-        if not isinstance(value, bool):
-            raise ConfigError(f"{self.service}.{key}: {value!r} is not a bool")
-        return value
+        return bool(self._typed(key, bool, "a bool"))
 
     def get_list(self, key: str) -> list[Any]:
         """Value of ``key`` as a list (a copy)."""
-        value = self[key]
-        if not isinstance(value, list):
-            raise ConfigError(f"{self.service}.{key}: {value!r} is not a list")
-        return list(value)
+        return list(self._typed(key, list, "a list"))
+
+    def build(self, schema: type) -> Any:
+        """An instance of the dataclass ``schema`` from these values, checked (type,
+        choices, bounds, the dataclass's own checks); keys of other schemas are ignored.
+
+        Raises:
+            BadValueError: naming the key and the layer it came from.
+        """
+        return build(schema, self._values, sources=self._sources)
 
     @property
     def vehicle_id(self) -> str:
@@ -145,9 +178,11 @@ class Config(Mapping[str, Any]):
         return self.get_str("name") or self.service
 
     def describe(self) -> str:
-        """One line per key: ``key = value  # source``, sorted by key."""
+        """One line per key, ``key = value  # source``, sorted by key (TOML values, so the
+        lines are a valid ``[<service>]`` table body)."""
         return "\n".join(
-            f"{k} = {self._values[k]!r}  # {self._sources[k]}" for k in sorted(self._values)
+            f"{k} = {format_value(self._values[k])}  # {self._sources[k]}"
+            for k in sorted(self._values)
         )
 
 
@@ -177,7 +212,7 @@ def parse_value(text: str, default: Any, key: str, origin: str) -> Any:
     """Parse ``text`` (from env or ``--set``) as a TOML value and check it against ``default``.
 
     Raises:
-        ConfigError: naming ``key`` and ``origin`` when it does not fit.
+        BadValueError: naming ``key`` and ``origin`` when it does not fit.
     """
     try:
         value: Any = tomllib.loads(f"v = {text}")["v"]
@@ -187,45 +222,14 @@ def parse_value(text: str, default: Any, key: str, origin: str) -> Any:
         elif isinstance(default, list):
             value = [part.strip() for part in text.split(",") if part.strip()]
         else:
-            raise ConfigError(
-                f"{key}: cannot parse {text!r} from {origin} as {type(default).__name__}"
-            ) from None
+            raise BadValueError(
+                f"{key}: cannot parse {text!r} as {type(default).__name__}", key=key,
+                where=origin) from None
     if isinstance(default, str) and not isinstance(value, str):
         value = text  # e.g. --set name=123 for a string key: take the text as written
     if isinstance(default, list) and isinstance(value, str):
         value = [value]
     return check_type(value, default, key, origin)
-
-
-def check_type(value: Any, default: Any, key: str, origin: str) -> Any:
-    """Return ``value`` if it has the type of ``default`` (ints widen to float).
-
-    Raises:
-        ConfigError: naming ``key``, the expected type and ``origin``.
-    """
-    if default is None:
-        return value
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        if ok:
-            value = float(value)
-    elif isinstance(default, list):
-        ok = isinstance(value, list)
-        if ok and default:
-            proto = default[0]
-            value = [check_type(v, proto, f"{key}[{i}]", origin) for i, v in enumerate(value)]
-    else:
-        ok = isinstance(value, type(default))
-    if not ok:
-        raise ConfigError(
-            f"{key}: expected {type(default).__name__}, got {type(value).__name__} "
-            f"{value!r} from {origin}"
-        )
-    return value
 
 
 def resolve_zenoh_config(value: str | Path) -> Path:
@@ -234,7 +238,7 @@ def resolve_zenoh_config(value: str | Path) -> Path:
     ``"client"`` resolves to ``deploy/zenoh/client.json5``.
 
     Raises:
-        ConfigError: when no such file exists.
+        BadFileError: when no such file exists.
     """
     p = Path(value).expanduser()
     candidates = [p]
@@ -245,20 +249,29 @@ def resolve_zenoh_config(value: str | Path) -> Path:
     for c in candidates:
         if c.is_file():
             return c.resolve()
-    raise ConfigError(f"zenoh_config: no file {str(value)!r} (looked in {[str(c) for c in candidates]})")
+    raise BadFileError(f"zenoh_config: no file {str(value)!r}", key="zenoh_config",
+                       where="looked in " + ", ".join(str(c) for c in candidates))
 
 
-class _RaisingParser(argparse.ArgumentParser):
-    """An ArgumentParser that raises ConfigError instead of exiting."""
+class ArgumentParser(argparse.ArgumentParser):
+    """An ``argparse.ArgumentParser`` that raises :class:`UsageError` instead of printing
+    the usage and exiting, so a bad argument is one line like any other bad input.
+    Sub-parsers (``add_subparsers``) are of this class too."""
 
     def error(self, message: str) -> NoReturn:
-        raise ConfigError(f"{self.prog}: {message}")
+        raise UsageError(message, where=f"see {self.prog} --help")
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add ``--config``, ``--set`` and the common flags to ``parser`` (returned)."""
+    """Add ``--config``, ``--set`` and the common flags to ``parser`` (returned).
+
+    A parser that already has a ``--config`` of its own (``natnav router``: its Zenoh
+    config) keeps it; the TOML file then comes from ``NATNAV_CONFIG`` only.
+    """
     g = parser.add_argument_group("natnav runtime")
-    g.add_argument("--config", metavar="FILE", help="TOML config file ([common] + [<service>])")
+    if "--config" not in parser._option_string_actions:
+        g.add_argument("--config", metavar="FILE", dest="config",
+                       help="TOML config file ([common] + [<service>])")
     g.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    dest="set_", help="override one config key (TOML value); repeatable")
     g.add_argument("--vehicle-id", metavar="ID", help="vehicle id (key chunk)")
@@ -276,7 +289,7 @@ def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def load_config(
     service: str,
-    defaults: Mapping[str, Any],
+    defaults: Mapping[str, Any] | type,
     argv: Sequence[str] | None = None,
     *,
     environ: Mapping[str, str] | None = None,
@@ -285,41 +298,60 @@ def load_config(
 
     Args:
         service: service name (selects the file table and the env prefix).
-        defaults: the service's own keys and defaults (nested mappings flatten to
-            dotted keys); the common keys are added.
+        defaults: the service's own keys: its parameter dataclass (see
+            :mod:`services.runtime.params`), or a ``{key: default}`` mapping (nested
+            mappings flatten to dotted keys); the common keys are added.
         argv: command-line arguments (``--config``, ``--set``, common flags only);
             ``None`` means no command-line layer.
         environ: environment to read (default ``os.environ``).
 
     Raises:
-        ConfigError: unknown key, wrong type, unreadable file, bad argument.
+        ConfigError: unknown key (:class:`UnknownKeyError`), wrong type or value
+            (:class:`BadValueError`), unreadable file (:class:`BadFileError`), bad
+            argument (:class:`UsageError`).
     """
     config, _ = parse_args(service, defaults, argv, environ=environ)
     return config
 
 
+def _defaults_of(schema: Mapping[str, Any] | type) -> dict[str, Any]:
+    if isinstance(schema, type):
+        if not is_dataclass(schema):
+            raise TypeError(f"{schema!r} is neither a mapping nor a dataclass type")
+        return defaults(schema)
+    return flatten(schema)
+
+
+def _unknown(service: str, key: str, known: Sequence[str], origin: str) -> UnknownKeyError:
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.75)
+    hint = f", did you mean {close[0]!r}?" if close else f"; 'natnav {service} --help' lists them"
+    return UnknownKeyError(f"unknown {service} config key {key!r}{hint}", key=key, where=origin)
+
+
 def parse_args(
     service: str,
-    defaults: Mapping[str, Any],
+    defaults: Mapping[str, Any] | type,
     argv: Sequence[str] | None,
     *,
     parser: argparse.ArgumentParser | None = None,
     environ: Mapping[str, str] | None = None,
+    flags: Mapping[str, str] | None = None,
 ) -> tuple[Config, argparse.Namespace]:
     """Like :func:`load_config`, for a service with its own extra arguments.
 
     ``parser`` (optional) holds the service's own arguments; the common ones are added
-    to it. Returns the config and the parsed namespace. With a caller-supplied parser,
-    argparse errors exit as usual (``SystemExit(2)``); without one they raise
-    :class:`ConfigError`.
+    to it. ``flags`` maps destinations of its own options (or positionals) to config
+    keys: a value given on the command line sets the key (after ``--set``). Returns the config and the parsed namespace. Argument errors raise
+    :class:`UsageError` with a parser of :class:`ArgumentParser` (the default); a plain
+    ``argparse.ArgumentParser`` exits as usual (``SystemExit(2)``).
     """
     env = os.environ if environ is None else environ
     if parser is None:
-        parser = _RaisingParser(prog=f"natnav {service}")
+        parser = ArgumentParser(prog=f"natnav {service}")
     add_common_args(parser)
     ns = parser.parse_args(list(argv or []))
 
-    base = flatten({**COMMON_DEFAULTS, **dict(defaults)})
+    base = {**COMMON_DEFAULTS, **_defaults_of(defaults)}
     values: dict[str, Any] = {}
     sources: dict[str, str] = {}
     for key, value in base.items():
@@ -328,8 +360,7 @@ def parse_args(
 
     def apply(key: str, value: Any, origin: str, parsed: bool) -> None:
         if key not in base:
-            known = ", ".join(sorted(base))
-            raise ConfigError(f"{service}: unknown config key {key!r} from {origin} (known: {known})")
+            raise _unknown(service, key, list(base), origin)
         if parsed:
             values[key] = check_type(value, base[key], key, origin)
         else:
@@ -337,19 +368,22 @@ def parse_args(
         sources[key] = origin
 
     # file
-    path = ns.config or env.get(CONFIG_FILE_ENV)
+    file_flag = ns.config if parser._option_string_actions["--config"].dest == "config" else None
+    path = file_flag or env.get(CONFIG_FILE_ENV)
     if path:
         try:
             with open(path, "rb") as f:
                 doc = tomllib.load(f)
         except OSError as exc:
-            raise ConfigError(f"{service}: cannot read config file {path}: {exc}") from exc
+            raise BadFileError(f"cannot read config file {path}: {exc.strerror or exc}",
+                               where="--config" if file_flag else f"env {CONFIG_FILE_ENV}") from exc
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{service}: config file {path} is not valid TOML: {exc}") from exc
+            raise BadFileError(f"config file {path} is not valid TOML: {exc}",
+                               where="--config" if file_flag else f"env {CONFIG_FILE_ENV}") from exc
         for table in ("common", service):
             section = doc.get(table, {})
             if not isinstance(section, Mapping):
-                raise ConfigError(f"{service}: [{table}] in {path} is not a table")
+                raise BadFileError(f"[{table}] in {path} is not a table", where=f"file {path}")
             for key, value in flatten(section).items():
                 apply(key, value, f"file {path} [{table}]", parsed=True)
 
@@ -362,26 +396,39 @@ def parse_args(
     for var in sorted(env):
         if var.startswith(prefix):
             if var not in by_var:
-                raise ConfigError(
-                    f"{service}: environment variable {var} names no config key "
-                    f"(known: {', '.join(sorted(by_var))})"
-                )
+                close = difflib.get_close_matches(var, list(by_var), n=1, cutoff=0.75)
+                hint = f", did you mean {close[0]}?" if close else \
+                    f"; 'natnav {service} --help' lists the keys"
+                raise UnknownKeyError(f"environment variable {var} names no {service} config "
+                                      f"key{hint}", key=var, where="environment")
             apply(by_var[var], env[var], f"env {var}", parsed=False)
 
     # command line
     for item in ns.set_:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
-            raise ConfigError(f"{service}: --set expects KEY=VALUE, got {item!r}")
+            raise UsageError(f"--set expects KEY=VALUE, got {item!r}", where="command line")
         apply(key.strip(), text.strip(), "--set", parsed=False)
-    flags: dict[str, Any] = {
+    common_flags: dict[str, Any] = {
         "vehicle_id": ns.vehicle_id,
         "zenoh_config": ns.zenoh_config,
         "connect": ns.connect,
         "listen": ns.listen,
         "name": ns.name,
     }
-    for key, value in flags.items():
+    for key, value in common_flags.items():
         if value is not None:
             apply(key, value, f"--{key.replace('_', '-')}", parsed=True)
+    for dest, key in (flags or {}).items():
+        value = getattr(ns, dest, None)
+        if value is not None:
+            apply(key, value, _flag_name(parser, dest), parsed=True)
     return Config(service, values, sources), ns
+
+
+def _flag_name(parser: argparse.ArgumentParser, dest: str) -> str:
+    for action in parser._actions:
+        if action.dest == dest:
+            return action.option_strings[-1] if action.option_strings else \
+                f"argument {action.metavar or dest}"
+    return dest

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.errors import BadFileError
 from protocol.streams import DEFAULT_VEHICLE_ID
 from services.runtime.config import REPO_ROOT
 
@@ -59,7 +60,7 @@ _PROFILE_KEYS = {"description", "vehicle_id", "endpoint", "router", "zenoh_confi
 _SERVICE_KEYS = {"name", "command", "argv", "set", "env", *_SERVICE_DEFAULTS}
 
 
-class ProfileError(ValueError):
+class ProfileError(BadFileError):
     """A launch profile is missing, unreadable or invalid (the message names the key)."""
 
 

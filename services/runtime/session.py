@@ -15,6 +15,7 @@ from typing import Any
 
 import zenoh
 
+from protocol.errors import NatnavError
 from services.runtime.config import DEFAULT_ZENOH_CONFIG, Config, resolve_zenoh_config
 
 #: Zenoh modes a session may be opened in.
@@ -24,7 +25,7 @@ _lock = threading.Lock()
 _sessions: list[zenoh.Session] = []
 
 
-class SessionError(RuntimeError):
+class SessionError(NatnavError, RuntimeError):
     """A Zenoh session could not be configured or opened."""
 
 

@@ -1,0 +1,34 @@
+"""The keys of ``natnav localizer``, declared once (``--help`` and docs/localizer.md are
+generated from :class:`LocalizerParams`).
+
+Every field of the core's :class:`~services.localizer.types.LocalizerConfig` is a key
+(its noise models too: ``range_std_m``, ``steer_std_deg``, ...), the map cache's fields
+are ``map_*`` keys, and the node has a few of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from services.localizer.mapcache import CacheParams
+from services.localizer.types import LocalizerConfig
+from services.runtime.params import nested, param
+
+
+@dataclass(frozen=True)
+class LocalizerParams:
+    """Every key of ``natnav localizer`` (besides the runtime's common ones)."""
+
+    vehicle_profile: str = param(
+        "acfr_ute", "", "vehicle profile (a name in protocol/vehicles/ or a TOML path): the "
+        "geometry L, H, a, b of the motion model")
+    slam: bool = param(False, "", "EKF-SLAM backend: adds landmarks where the map has none "
+                       "(the cached map is its prior)")
+    use_landmark_cov: bool = param(False, "", "use each scan's cov_xy as the observation "
+                                   "covariance instead of range_std_m / bearing_std_deg")
+    map_query_timeout_s: float = param(1.0, "s", "longest wait for the map service's reply "
+                                       "to a region query", gt=0.0)
+    map_poll_period_s: float = param(0.1, "s", "how often the node checks whether a new map "
+                                     "region is due (and the odometry timeout)", gt=0.0)
+    cache: CacheParams = nested(CacheParams, "map_", "the map region cache")
+    filter: LocalizerConfig = nested(LocalizerConfig, "", "the EKF (keys without prefix)")
