@@ -58,7 +58,7 @@ class _Schema:
     ids: list[int] = param([1, 2], "", "some ids")
     inner: _Inner = nested(_Inner, "inner.")
     flat: _Inner = nested(_Inner, "flat_")
-    geometry: str = derived("g", "set by the node")
+    geometry: str = derived("set by the node", default="g")
 
 
 def test_specs_flatten_prefix_and_show_config_units() -> None:
@@ -157,10 +157,11 @@ def test_the_localizer_exposes_every_core_parameter() -> None:
 
 
 def test_one_error_root() -> None:
+    from services.evaluation.acfr import AcfrDataError
+
     from hw_sim.errors import DatasetError, HwSimError, ScenarioError
     from protocol.can.dbc import DbcError
     from protocol.vehicle import VehicleProfileError
-    from services.evaluation.acfr import AcfrDataError
     from services.extractor.errors import ExtractorError
     from services.gateway.app import GatewayConfigError
     from services.hil.initramfs import HilSetupError

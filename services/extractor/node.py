@@ -21,7 +21,6 @@ from typing import Any
 
 from protocol.messages import LaserScan, Odometry
 from protocol.vehicle import load_profile
-from services.extractor.odometry import Geometry
 from services.extractor.params import CssParams, ExtractorParams
 from services.extractor.service import ExtractorService
 from services.runtime.command import entry_point, service_args
@@ -47,12 +46,6 @@ def params_from_config(config: Mapping[str, Any]) -> CssParams:
     sources = {k: config.source(k) for k in config} if isinstance(config, Config) else None
     css: CssParams = build(CssParams, config, sources=sources)
     return css
-
-
-def geometry_from_profile(name: str) -> Geometry:
-    """Odometry geometry of a vehicle profile (``protocol/vehicles/<name>.toml``)."""
-    prof = load_profile(name)
-    return Geometry(prof.wheelbase_m, prof.encoder_offset_m, prof.laser_a_m, prof.laser_b_m)
 
 
 def attach(node: Node, service: ExtractorService, *, publish_scale_space: bool = False) -> None:
@@ -94,7 +87,7 @@ def main(config: Config) -> int:
         ConfigError: a bad value or vehicle profile, before the session is opened.
     """
     params: ExtractorParams = config.build(ExtractorParams)
-    geometry = geometry_from_profile(params.vehicle_profile)
+    geometry = load_profile(params.vehicle_profile).geometry
     with Node(SERVICE, config) as node:
         service = ExtractorService(params.css, geometry, source=config.node_name)
         attach(node, service, publish_scale_space=params.publish_scale_space)

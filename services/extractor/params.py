@@ -12,7 +12,7 @@ from functools import lru_cache
 from typing import Literal
 
 from services.extractor.errors import ExtractorError
-from services.runtime.params import nested, param
+from services.runtime.params import nested, param, vehicle_profile_param
 
 SigmaUnit = Literal["arc_m", "normalised"]
 IdentifyMode = Literal["sigma_max", "above_tr"]
@@ -143,9 +143,8 @@ def _sigmas(sigma_min: float, sigma_max: float, n_scales: int) -> tuple[float, .
 class ExtractorParams:
     """Every key of ``natnav extractor`` (besides the runtime's common ones)."""
 
-    vehicle_profile: str = param(
-        "acfr_ute", "", "vehicle profile (a name in protocol/vehicles/ or a TOML path): the "
-        "geometry of the odometry motion between scans")
+    vehicle_profile: str = vehicle_profile_param(
+        "its geometry gives the odometry motion between scans")
     publish_scale_space: bool = param(False, "", "also publish the whole scale-space map of "
                                       "every scan on scale_space (for plots; costly)")
     css: CssParams = nested(CssParams, "", "the CSS extractor (keys without prefix)")

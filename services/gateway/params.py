@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from protocol.errors import BadValueError
-from services.runtime.params import nested, param
+from services.runtime.params import nested, param, vehicle_profile_param
 
 TimestampMode = Literal["auto", "interface", "host"]
 LaserTransport = Literal["serial", "udp"]
@@ -102,10 +102,9 @@ class ReconnectParams:
 class GatewayParams:
     """Every key of ``natnav gateway`` (besides the runtime's common ones)."""
 
-    vehicle_profile: str = param(
-        "acfr_ute", "", "vehicle profile: a name in protocol/vehicles/ or a path to a TOML "
-        "file; it gives the raw-count calibration (speed, steering) and the laser layout "
-        "(beams, angles, codes, masked beams)")
+    vehicle_profile: str = vehicle_profile_param(
+        "it gives the raw-count calibration (speed, steering) and the laser layout (beams, "
+        "angles, codes, masked beams)")
     dbc: str = param("", "path", "DBC file of the vehicle's CAN frames; empty = the shipped "
                      "protocol/can/vehicle.dbc")
     can: CanParams = nested(CanParams, "can.", "the CAN link")

@@ -36,7 +36,6 @@ from services.localizer.core import (
 )
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
-from services.localizer.model import VehicleGeometry
 from services.localizer.params import LocalizerParams
 from services.localizer.slam import SlamFilter
 from services.runtime.command import entry_point, service_args
@@ -63,9 +62,7 @@ def localizer_params(config: Config) -> LocalizerParams:
         VehicleProfileError: the vehicle profile cannot be loaded.
     """
     params: LocalizerParams = config.build(LocalizerParams)
-    prof = load_profile(params.vehicle_profile)
-    geometry = VehicleGeometry(prof.wheelbase_m, prof.encoder_offset_m, prof.laser_a_m,
-                               prof.laser_b_m)
+    geometry = load_profile(params.vehicle_profile).geometry
     return replace(params, filter=replace(params.filter, geometry=geometry))
 
 

@@ -12,16 +12,15 @@ from dataclasses import dataclass
 
 from services.localizer.mapcache import CacheParams
 from services.localizer.types import LocalizerConfig
-from services.runtime.params import nested, param
+from services.runtime.params import nested, param, vehicle_profile_param
 
 
 @dataclass(frozen=True)
 class LocalizerParams:
     """Every key of ``natnav localizer`` (besides the runtime's common ones)."""
 
-    vehicle_profile: str = param(
-        "acfr_ute", "", "vehicle profile (a name in protocol/vehicles/ or a TOML path): the "
-        "geometry L, H, a, b of the motion model")
+    vehicle_profile: str = vehicle_profile_param(
+        "its geometry (L, encoder side and H, a, b) is the motion model's")
     slam: bool = param(False, "", "EKF-SLAM backend: adds landmarks where the map has none "
                        "(the cached map is its prior)")
     use_landmark_cov: bool = param(False, "", "use each scan's cov_xy as the observation "

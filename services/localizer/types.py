@@ -8,12 +8,8 @@ from typing import Literal
 
 import numpy as np
 
-from services.localizer.model import (
-    ACFR_UTE,
-    ObservationNoise,
-    ProcessNoise,
-    VehicleGeometry,
-)
+from protocol.vehicle import VehicleGeometry, default_geometry
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.runtime.params import Shown, derived, nested, param
 
 Status = Literal["tracking", "dead_reckoning", "lost"]
@@ -51,7 +47,8 @@ class OdometryInput:
         speed_mps: speed of the encoder wheel (``is_encoder_wheel``) or of the
             rear-axle centre.
         steer_rad: steering angle, positive left.
-        is_encoder_wheel: convert with ``vc = ve / (1 - tan(g) H / L)`` when True.
+        is_encoder_wheel: convert to the rear-axle speed with
+            :func:`protocol.kinematics.axle_speed_mps` (either side) when True.
     """
 
     stamp_ns: int
@@ -123,7 +120,8 @@ class LocalizerConfig:
     keys are listed by ``natnav localizer --help`` and docs/localizer.md.
 
     Attributes:
-        geometry: vehicle geometry (L, H, a, b).
+        geometry: vehicle geometry (L, encoder side and H, a, b); default: the
+            profile ``protocol.vehicle.DEFAULT_PROFILE`` (the node loads ``vehicle_profile``).
         process_noise: control noise of the prediction.
         observation_noise: range/bearing noise used when a scan carries no covariance.
         gate_probability: chi-square (2 dof) probability of the association gate.
@@ -156,7 +154,8 @@ class LocalizerConfig:
         reset_cov: covariance after a divergence reset.
     """
 
-    geometry: VehicleGeometry = derived(ACFR_UTE, "from the vehicle profile (vehicle_profile)")
+    geometry: VehicleGeometry = derived("from the vehicle profile (vehicle_profile)",
+                                        factory=default_geometry)
     process_noise: ProcessNoise = nested(ProcessNoise, "", "control noise Q")
     observation_noise: ObservationNoise = nested(ObservationNoise, "", "observation noise R")
     gate_probability: float = param(0.99, "probability", "chi-square (2 dof) probability of "

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
 from protocol.errors import BadValueError, ConfigError, NatnavError
+from protocol.vehicle import DEFAULT_PROFILE
 
 #: Metadata key of the declarations below.
 META = "natnav.param"
@@ -134,9 +135,20 @@ def nested(cls: type, prefix: str = "", doc: str = "") -> Any:
     return field(default_factory=cls, metadata={META: Nested(prefix, doc)})
 
 
-def derived(default: Any, doc: str) -> Any:
-    """A dataclass field that is not a config key (``doc`` says where it comes from)."""
+def derived(doc: str, *, default: Any = dataclasses.MISSING,
+            factory: Callable[[], Any] | None = None) -> Any:
+    """A dataclass field that is not a config key (``doc`` says where it comes from), with
+    a ``default`` or a ``factory``."""
+    if factory is not None:
+        return field(default_factory=factory, metadata={META: Derived(doc)})
     return field(default=default, metadata={META: Derived(doc)})
+
+
+def vehicle_profile_param(use: str) -> Any:
+    """The ``vehicle_profile`` key of a service that needs the vehicle (one declaration
+    for all); ``use`` says what the service takes from the profile."""
+    return param(DEFAULT_PROFILE, "", "vehicle profile: a name in protocol/vehicles/ or a path "
+                 f"to a TOML file; {use}")
 
 
 @dataclass(frozen=True)
