@@ -157,8 +157,7 @@ def test_the_localizer_exposes_every_core_parameter() -> None:
 
 
 def test_one_error_root() -> None:
-    from services.evaluation.acfr import AcfrDataError
-
+    from datasets.acfr import AcfrDataError
     from hw_sim.errors import DatasetError, HwSimError, ScenarioError
     from protocol.can.dbc import DbcError
     from protocol.vehicle import VehicleProfileError
