@@ -23,7 +23,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from services.runtime.config import REPO_ROOT
+from protocol.paths import INSTALL_ROOT as REPO_ROOT
 from services.runtime.params import example_toml, markdown_table
 
 #: Schema name (a service, or ``common``) -> ``module:Class`` of its parameter dataclass.

@@ -9,7 +9,8 @@ calls :func:`load_config`. Layers, lowest first:
    Nested tables flatten to dotted keys (``[gateway.can] bitrate = 500000`` is the key
    ``can.bitrate`` of the service ``gateway``).
 3. **environment**: ``NATNAV_VEHICLE_ID``, ``NATNAV_ZENOH_CONFIG``, ``NATNAV_CONNECT``,
-   ``NATNAV_LISTEN``, ``NATNAV_NAME``, ``NATNAV_HEALTH_PERIOD_S`` for the common keys,
+   ``NATNAV_LISTEN``, ``NATNAV_NAME``, ``NATNAV_HEALTH_PERIOD_S``, ``NATNAV_ROS2``,
+   ``NATNAV_ROS2_DOMAIN_ID``, ``NATNAV_ROS2_NAMESPACE`` for the common keys,
    then ``NATNAV_<SERVICE>_<KEY>`` for any key (key upper-cased, ``.`` -> ``__``,
    ``-`` -> ``_``), which wins over the generic one.
 4. **command line**: ``--set key=value`` (repeatable), and the common flags
@@ -48,20 +49,17 @@ from protocol.errors import (
     UnknownKeyError,
     UsageError,
 )
+from protocol.paths import INSTALL_ROOT, ZENOH_CONFIG_DIR
 from protocol.streams import DEFAULT_VEHICLE_ID
 from services.runtime.params import build, check_type, defaults, format_value, param
 
 __all__ = [
-    "COMMON_DEFAULTS", "COMMON_ENV", "CONFIG_FILE_ENV", "DEFAULT_ZENOH_CONFIG", "REPO_ROOT",
+    "COMMON_DEFAULTS", "COMMON_ENV", "CONFIG_FILE_ENV", "DEFAULT_ZENOH_CONFIG",
     "ZENOH_CONFIG_DIR", "ArgumentParser", "BadFileError", "BadValueError", "CommonParams",
     "Config", "ConfigError", "UnknownKeyError", "UsageError", "add_common_args", "check_type",
     "env_name", "flatten", "load_config", "parse_args", "parse_value", "resolve_zenoh_config",
 ]
 
-#: Root of the repository / installed tree (parent of ``services/``).
-REPO_ROOT = Path(__file__).resolve().parent.parent.parent
-#: Folder of the Zenoh session configs.
-ZENOH_CONFIG_DIR = REPO_ROOT / "deploy" / "zenoh"
 #: Default Zenoh session config of a service.
 DEFAULT_ZENOH_CONFIG = "deploy/zenoh/peer.json5"
 
@@ -81,6 +79,11 @@ class CommonParams:
                               "session config's)")
     name: str = param("", "", "node name in health and liveliness; empty = the service name")
     health_period_s: float = param(1.0, "s", "health publication period", gt=0.0)
+    ros2: bool = param(False, "", "also present the node's streams as ROS 2 topics "
+                       "(docs/ros2.md)")
+    ros2_domain_id: int = param(0, "", "ROS_DOMAIN_ID of the ROS 2 side", ge=0)
+    ros2_namespace: str = param("/natnav", "", "ROS 2 namespace of the node and its relative "
+                                "topics")
 
 
 #: Keys every service has, with their defaults.
@@ -94,6 +97,9 @@ COMMON_ENV: dict[str, str] = {
     "listen": "NATNAV_LISTEN",
     "name": "NATNAV_NAME",
     "health_period_s": "NATNAV_HEALTH_PERIOD_S",
+    "ros2": "NATNAV_ROS2",
+    "ros2_domain_id": "NATNAV_ROS2_DOMAIN_ID",
+    "ros2_namespace": "NATNAV_ROS2_NAMESPACE",
 }
 
 #: Environment variable naming the TOML config file (when ``--config`` is not given).
@@ -233,7 +239,8 @@ def parse_value(text: str, default: Any, key: str, origin: str) -> Any:
 
 
 def resolve_zenoh_config(value: str | Path) -> Path:
-    """Find a Zenoh JSON5 config: an existing path, a repo-relative path, or a name.
+    """Find a Zenoh JSON5 config: an existing path, a path relative to the installed tree
+    (:data:`protocol.paths.INSTALL_ROOT`: ``deploy/zenoh/peer.json5``), or a name.
 
     ``"client"`` resolves to ``deploy/zenoh/client.json5``.
 
@@ -243,7 +250,7 @@ def resolve_zenoh_config(value: str | Path) -> Path:
     p = Path(value).expanduser()
     candidates = [p]
     if not p.is_absolute():
-        candidates.append(REPO_ROOT / p)
+        candidates.append(INSTALL_ROOT / p)
         if p.suffix == "" and len(p.parts) == 1:
             candidates.append(ZENOH_CONFIG_DIR / f"{p}.json5")
     for c in candidates:
