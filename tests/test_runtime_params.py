@@ -157,9 +157,8 @@ def test_the_localizer_exposes_every_core_parameter() -> None:
 
 
 def test_one_error_root() -> None:
-    from datasets.acfr import AcfrDataError
-
     from hw_sim.errors import DatasetError, HwSimError, ScenarioError
+    from navdata.acfr import AcfrDataError
     from protocol.can.dbc import DbcError
     from protocol.vehicle import VehicleProfileError
     from services.extractor.errors import ExtractorError
