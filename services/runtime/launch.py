@@ -36,6 +36,7 @@ from typing import IO, Any
 
 from protocol.paths import INSTALL_ROOT, checkout_root
 from services.runtime.config import parse_value
+from services.runtime.params import format_value
 from services.runtime.profile import (
     ROUTER_NAME,
     Profile,
@@ -248,7 +249,7 @@ class Launcher:
         if spec.natnav:
             argv = [self.python, "-m", "services.cli", *argv]
         for key, value in spec.overrides.items():
-            argv += ["--set", f"{key}={_toml_value(value)}"]
+            argv += ["--set", f"{key}={format_value(value)}"]
         return argv
 
     def env_for(self, spec: ServiceSpec) -> dict[str, str]:
@@ -510,19 +511,6 @@ class Launcher:
         self.say("stopped: " + ", ".join(f"{n} {describe_exit(c) if c is not None else 'never ran'}"
                                         for n, c in codes.items()))
         return 1 if failed or not_up else 0
-
-
-def _toml_value(value: Any) -> str:
-    """Render a profile ``set`` value as the TOML text ``--set`` expects."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
-    return repr(value)
 
 
 def apply_sets(profile: Profile, sets: Sequence[str]) -> Profile:

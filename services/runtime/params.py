@@ -204,12 +204,7 @@ def format_value(value: Any) -> str:
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        text = f"{value:.12g}"
-        return text if any(c in text for c in ".en") else text + ".0"
+        return repr(value)  # the shortest text that reads back the same float (inf, nan too)
     if isinstance(value, list | tuple):
         return "[" + ", ".join(format_value(v) for v in value) + "]"
     if isinstance(value, Mapping):
