@@ -18,6 +18,7 @@ from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 
+from protocol.errors import BadFileError
 from protocol.paths import PROTOCOL_DIR
 
 #: Folder of the shipped vehicle profiles.
@@ -33,7 +34,7 @@ EncoderSide = Literal["left", "right"]
 ENCODER_SIDES: tuple[str, ...] = get_args(EncoderSide)
 
 
-class VehicleProfileError(ValueError):
+class VehicleProfileError(BadFileError):
     """A vehicle profile file is missing, unreadable, or has a bad key."""
 
 
