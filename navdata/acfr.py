@@ -56,6 +56,19 @@ def run_files(data_dir: str | Path, number: int) -> RunFiles:
                     root / f"run{number}_gps.csv")
 
 
+def run_numbers(data_dir: str | Path) -> list[int]:
+    """Numbers of the runs in ``data_dir`` that have all three files, sorted."""
+    root = Path(data_dir)
+    out = []
+    for p in root.glob("run*_ute.csv"):
+        stem = p.name[len("run"):-len("_ute.csv")]
+        if stem.isdigit():
+            f = run_files(root, int(stem))
+            if f.laser.is_file() and f.gps.is_file():
+                out.append(int(stem))
+    return sorted(out)
+
+
 def read_csv(path: Path, columns: Sequence[str]) -> dict[str, FloatArray]:
     """Columns of a CSV file with a header row, each a float64 array (K,).
 

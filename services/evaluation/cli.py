@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navdata.acfr import load_run
+from navdata.acfr import load_run, run_numbers
 from protocol.paths import DATA_DIR
 from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
@@ -93,6 +93,12 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--lost-match-ratio", type=float, default=None,
                    help="lost below this windowed matched/observed ratio (default: 0.4 for"
                    " css, 0.1 for simple; 0 disables)")
+    a.add_argument("--cv", action="store_true",
+                   help="also cross-validate: every split of the runs in --data (map from one run"
+                   " localising another; both runs with the scored stretch held out; region-out"
+                   " splits scored in and out of the map); one table, --json adds 'cv'")
+    a.add_argument("--cv-duration", type=float, default=None, metavar="S",
+                   help="with --cv: localise only the first S seconds of each run (quick checks)")
     a.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return ap
 
@@ -174,12 +180,34 @@ def cli(argv: list[str]) -> int:
     if args.slam:
         backend = done.localizer.filter
         result["slam_landmarks"] = int(getattr(backend, "n_landmarks", 0))
+    cv_table = ""
+    if args.cv:
+        from services.evaluation import cv  # noqa: PLC0415 - only with --cv
+
+        numbers = run_numbers(args.data)
+        if len(numbers) < 2:
+            print(f"natnav eval: --cv needs two runs or more in {args.data}", file=sys.stderr)
+            return 2
+        data = {}
+        for n in numbers:
+            run = target if n == args.run else load_run(args.data, n)
+            data[n] = cv.RunData.make(run, feats if n == args.run
+                                      else run_features(run, extractor, progress), geom)
+        results = cv.run_cv(data, cfg, build, backend_factory=factory,
+                            duration_s=args.cv_duration, progress=progress)
+        result["cv"] = cv.summarize(results)
+        cv_table = cv.format_table(result["cv"])
     result["elapsed_s"] = round(time.monotonic() - t_start, 2)
     if args.json:
         print(json.dumps(result, sort_keys=False))
     else:
         width = max(len(k) for k in result)
         for k, v in result.items():
+            if k == "cv":
+                continue
             vs = f"{v:.4f}" if isinstance(v, float) else "n/a" if v is None else str(v)
             print(f"{k:<{width}}  {vs}")
+        if cv_table:
+            print()
+            print(cv_table)
     return 0
