@@ -30,10 +30,12 @@ from hw_sim.sim import Run, simulate
 from hw_sim.transports.base import ByteSink, CanSink
 from hw_sim.transports.factory import open_can_sink, open_laser_sink
 from protocol.vehicle import DEFAULT_PROFILE, add_vehicle_profile_argument
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav sim", description=__doc__,
+    p = ArgumentParser(prog="natnav sim", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_argument_group("source (one of)")
     src.add_argument("--scenario", default=None,
@@ -113,6 +115,7 @@ def _say(text: str) -> None:
     print(f"hw_sim: {text}", flush=True)
 
 
+@entry_point("sim")
 def cli(argv: Sequence[str]) -> int:
     """Entry point of ``natnav sim``; returns the exit code."""
     args = _parser().parse_args(list(argv))

@@ -20,27 +20,28 @@ from __future__ import annotations
 
 
 class NatnavError(Exception):
-    """Root of every natnav error: what a command reports in one line, exit status 2."""
+    """Root of every natnav error: what a command reports in one line, exit status 2.
 
-
-class ConfigError(NatnavError, ValueError):
-    """A configuration is wrong: an unknown key, a bad value, or an unreadable file.
-
-    The message is ``what`` followed by ``(where)`` when the layer or file is known:
+    The message is ``what`` followed by ``(where)`` when the place is known:
     ``count: expected int, got float 1.5 (--set)``.
 
     Attributes:
         what: what is wrong, naming the key when there is one.
-        key: the dotted config key ("" when the error is about a whole file).
-        where: the layer or file it came from (``--set``, ``env NATNAV_X``,
-            ``file deploy/x.toml [gateway]``), or "".
+        key: the dotted config key, or "".
+        where: the layer, file or folder it came from (``--set``, ``env NATNAV_X``,
+            ``file deploy/x.toml [gateway]``, a path), or "".
     """
 
-    def __init__(self, what: str, *, key: str = "", where: str = "") -> None:
+    def __init__(self, what: str = "", *, key: str = "", where: str = "") -> None:
         self.what = what
         self.key = key
         self.where = where
         super().__init__(f"{what} ({where})" if where else what)
+
+
+class ConfigError(NatnavError, ValueError):
+    """A configuration is wrong: an unknown key, a bad value, or an unreadable file (the
+    message names the key and/or the file, and the layer)."""
 
 
 class UnknownKeyError(ConfigError):

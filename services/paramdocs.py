@@ -34,10 +34,14 @@ SCHEMAS: dict[str, str] = {
     "localizer": "services.localizer.params:LocalizerParams",
     "mapper": "services.mapper.node:MapperParams",
     "heartbeat": "services.runtime.heartbeat:HeartbeatParams",
+    "recorder": "services.recorder.record:RecordParams",
+    "replay": "services.recorder.replay:ReplayParams",
+    "view": "services.recorder.view:ViewParams",
 }
 
 #: The files holding generated tables (paths relative to the repository root).
-DOCS = ("docs/runtime.md", "docs/gateway.md", "docs/extractor.md", "docs/localizer.md")
+DOCS = ("docs/runtime.md", "docs/gateway.md", "docs/extractor.md", "docs/localizer.md",
+        "docs/recording.md")
 #: Generated example config files: path -> service.
 EXAMPLES: dict[str, str] = {"deploy/gateway.example.toml": "gateway"}
 #: The line after which an example file is generated.

@@ -177,11 +177,15 @@ def test_one_error_root() -> None:
     assert (e.key, e.where, str(e)) == ("world.cars", "x.toml", "world.cars: bad (x.toml)")
 
 
-#: Every command that takes the layered config.
-SERVICES = ("gateway", "extractor", "localizer", "mapper", "heartbeat")
+#: Every command that takes the layered config: its schema name and the arguments it
+#: requires besides.
+SERVICES = {"gateway": ("gateway", []), "extractor": ("extractor", []),
+            "localizer": ("localizer", []), "mapper": ("mapper", []),
+            "heartbeat": ("heartbeat", []), "record": ("recorder", ["-o", "unused.mcap"]),
+            "replay": ("replay", ["unused.mcap"]), "view": ("view", [])}
 
 
-@pytest.mark.parametrize("service", SERVICES)
+@pytest.mark.parametrize("service", sorted(SERVICES))
 @pytest.mark.parametrize("args, message", [
     (["--set", "bogus_key=1"], "unknown {svc} config key 'bogus_key'"),
     (["--set", "health_period_s=\"fast\""], "health_period_s: expected float, got str"),
@@ -192,10 +196,11 @@ def test_bad_input_is_one_line_and_status_2(service: str, args: list[str], messa
                                             capsys: pytest.CaptureFixture[str],
                                             monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("NATNAV_CONFIG", raising=False)
-    assert natnav([service, *args]) == 2
+    schema, required = SERVICES[service]
+    assert natnav([service, *required, *args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"natnav {service}: ")
-    assert message.format(svc=service) in err
+    assert message.format(svc=schema) in err
 
 
 @pytest.mark.parametrize("service, bad", [
@@ -203,24 +208,27 @@ def test_bad_input_is_one_line_and_status_2(service: str, args: list[str], messa
     ("extractor", "sigma_min=0.5"),  # > sigma_tr: the dataclass's own check
     ("localizer", "gate_probability=1.5"),
     ("mapper", "watch_period_s=0"),
+    ("record", "compression=\"gzip\""),
+    ("view", "port=70000"),
 ])
 def test_bad_values_are_caught_before_the_network(service: str, bad: str,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    assert natnav([service, "--set", bad]) == 2
+    assert natnav([service, *SERVICES[service][1], "--set", bad]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"natnav {service}: ") and err.count("\n") == 1
     assert "(--set" in err or "from --set" in err
 
 
-@pytest.mark.parametrize("service", SERVICES)
+@pytest.mark.parametrize("service", sorted(SERVICES))
 def test_help_and_print_config_come_from_the_schema(service: str,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     assert natnav([service, "--help"]) == 0
     text = capsys.readouterr().out
-    schema = paramdocs.schema(service)
+    name, required = SERVICES[service]
+    schema = paramdocs.schema(name)
     for s in (*specs(schema), *specs(paramdocs.schema("common"))):
         assert f"  {s.key} = " in text, s.key
-    assert natnav([service, "--print-config", "--set", "health_period_s=2"]) == 0
+    assert natnav([service, *required, "--print-config", "--set", "health_period_s=2"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert "health_period_s = 2.0  # --set" in out
     assert len(out) == len(defaults(schema)) + len(defaults(paramdocs.schema("common")))
@@ -233,3 +241,49 @@ def test_a_service_subprocess_says_one_line() -> None:
     assert proc.returncode == 2
     assert proc.stderr == ("natnav localizer: unknown localizer config key 'range_std', "
                            "did you mean 'range_std_m'? (--set)\n")
+
+
+@pytest.mark.parametrize("profile_name", sorted(p.stem for p in (REPO / "deploy/profiles").glob("*.toml")))
+def test_profiles_set_only_what_differs_from_the_defaults(profile_name: str) -> None:
+    """A deploy profile sets only what differs per deployment: an override equal to the
+    service's default is a default nobody should need to repeat (or a wrong default)."""
+    from services.runtime.profile import load_profile
+
+    common = defaults(paramdocs.schema("common"))
+    for spec in load_profile(profile_name).services:
+        if not spec.natnav or spec.argv[0] not in SERVICES:
+            continue
+        own = defaults(paramdocs.schema(SERVICES[spec.argv[0]][0]))
+        for key, value in spec.overrides.items():
+            default = {**common, **own}[key]
+            same = value == default or (isinstance(default, float) and value == pytest.approx(default))
+            assert not same, f"{profile_name}: {spec.name}.{key} = {value!r} is the default"
+
+
+@pytest.mark.parametrize("argv", [
+    ["demo"], ["launch", "test"], ["status"], ["echo", "pose"], ["router"], ["map", "info", "m"],
+    ["css-plot", "--scan", "1"], ["eval", "acfr"], ["sim"], ["hil"], ["record", "-o", "x"],
+    ["replay", "x"], ["report", "x", "-o", "y"], ["view"], ["certs", "-o", "x"],
+    *[[s] for s in SERVICES if s not in ("record", "replay", "view")],
+])
+def test_every_command_says_a_bad_argument_in_one_line(argv: list[str],
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert natnav([*argv, "--frobnicate"]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"natnav {argv[0]}: unrecognized arguments: --frobnicate "
+                   f"(see natnav {argv[0]} --help)\n")
+
+
+def test_eval_takes_the_localizer_keys_and_checks_them_before_reading_data(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert natnav(["eval", "acfr", "--quiet", "--set", "range_std=0.1"]) == 2
+    assert capsys.readouterr().err == ("natnav eval: unknown localizer config key 'range_std', "
+                                       "did you mean 'range_std_m'? (--set)\n")
+    assert natnav(["eval", "acfr", "--quiet", "--data", "/nonexistent"]) == 2
+    assert capsys.readouterr().err.startswith("natnav eval: missing dataset file /nonexistent/")
+    from services.evaluation.cli import _parser, localizer_config
+
+    args = _parser().parse_args(["acfr", "--set", "late_tolerance_s=0", "--range-std", "0.05"])
+    cfg = localizer_config(args, "simple", LocalizerConfig().geometry)
+    assert cfg.late_tolerance_s == 0.0 and cfg.observation_noise.range_std_m == 0.05
+    assert cfg.lost_match_ratio == 0.1 and cfg.gate_probability == LocalizerConfig().gate_probability

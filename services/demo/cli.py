@@ -11,6 +11,8 @@ from typing import Any
 
 from protocol.vehicle import add_vehicle_profile_argument
 from services.demo.run import Demo, DemoInterrupted, DemoOptions
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 #: Services whose config ``--set`` may override.
 SERVICES = ("gateway", "extractor", "mapper", "localizer")
@@ -29,7 +31,7 @@ While it runs, watch it from another terminal through its router (printed at sta
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="natnav demo", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Run hw_sim (the paper's trial) and the natnav stack (gateway, extractor, "
                     "map service, localizer) as separate processes over Zenoh on the real wire "
@@ -107,6 +109,7 @@ def _sets(items: list[str]) -> dict[str, Any]:
     return out
 
 
+@entry_point("demo")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)

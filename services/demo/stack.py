@@ -34,8 +34,6 @@ from services.runtime.profile import Profile, ServiceSpec
 SIM_READY_TIMEOUT_S = 60.0
 #: How long hw_sim waits for the gateway to open the CAN channel before it drives, s.
 SIM_WAIT_CLIENT_S = 30.0
-#: Localizer reorder window of a live stack, s (see :func:`stack_services`).
-LOCALIZER_REORDER_WINDOW_S = 0.0
 #: Restart policy of the services: a killed service comes back after this delay, s.
 RESTART_BACKOFF_S = 0.3
 
@@ -262,11 +260,8 @@ def stack_services(opts: StackOptions) -> list[ServiceSpec]:
         x, y, phi = opts.initial_pose
         sx, sy, sphi_deg = opts.initial_std
         specs.append(_service("localizer", ["localizer"], {
-            **common,
-            # no reorder hold: a scan is used as soon as it arrives (a scan older than
-            # the newest odometry is moved by the odometry since its stamp); the
-            # default 50 ms window would add 50-75 ms to every update's latency
-            "reorder_window_s": LOCALIZER_REORDER_WINDOW_S, "initial_pose": [float(x), float(y), math.degrees(phi)],  # m, m, deg
+            **common,  # every other key: the deployed filter's default
+            "initial_pose": [float(x), float(y), math.degrees(phi)],  # m, m, deg
             "initial_std": [float(sx), float(sy), float(sphi_deg)],
             **opts.extra.get("localizer", {})}))
     return specs

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -26,36 +25,62 @@ import numpy as np
 
 from navdata.acfr import load_run
 from protocol.paths import DATA_DIR
-from protocol.vehicle import add_vehicle_profile_argument, load_profile
+from protocol.vehicle import VehicleGeometry, add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
 from services.extractor.features import FEATURE_CHOICES, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
-from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
 from services.mapper.survey import map_from_runs
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser, parse_sets
+from services.runtime.params import build, format_value
+from services.runtime.params import defaults as schema_defaults
 from services.scoring.metrics import score
 from services.scoring.replay import DEFAULT_PERSISTENCE, ExtractorChoice
 
-#: Tuned on run 2 against a run-1 map (docs/localizer.md lists the sweep).
-DEFAULT_SPEED_STD_MPS = 0.05
-DEFAULT_SPEED_SCALE_STD = 0.05
-DEFAULT_STEER_STD_DEG = 5.0
-DEFAULT_RANGE_STD_M = 0.07
-DEFAULT_BEARING_STD_DEG = 0.7
-DEFAULT_GATE_PROBABILITY = 0.99
+#: The flags kept for the localizer keys they set (``--set KEY=VALUE`` takes any key).
+#: Unset, every key is the deployed filter's default (``LocalizerConfig()``, tuned on
+#: run 2 against a run-1 map: docs/localizer.md lists the sweep).
+LOCALIZER_FLAGS = {"gate_probability": "gate_probability", "speed_std": "speed_std_mps",
+                   "speed_scale_std": "speed_scale_std", "steer_std_deg": "steer_std_deg",
+                   "range_std": "range_std_m", "bearing_std_deg": "bearing_std_deg",
+                   "lost_match_ratio": "lost_match_ratio"}
 DEFAULT_CLUSTER_RADIUS_M = 0.6
 DEFAULT_MIN_SIGHTINGS = 3
 #: Lost below this matched/observed ratio over 10 s. It depends on the extractor: on run
 #: 2 a healthy filter matches >= 75 % of CSS points (a diverged one ~30 %), but only
-#: >= 20 % of the simple extractor's (diverged ~7 %).
-DEFAULT_LOST_MATCH_RATIO = {"css": 0.4, "simple": 0.1}
+#: >= 20 % of the simple extractor's (diverged ~7 %). css: the localizer's default.
+DEFAULT_LOST_MATCH_RATIO = {"css": LocalizerConfig().lost_match_ratio, "simple": 0.1}
+
+
+def _localizer_default(key: str) -> str:
+    return format_value(schema_defaults(LocalizerConfig)[key])
+
+
+def localizer_config(args: argparse.Namespace, feature_name: str,
+                     geometry: VehicleGeometry) -> LocalizerConfig:
+    """The filter of the run: the deployed defaults, then ``--set`` and the legacy flags
+    (which win), with the vehicle profile's geometry.
+
+    Raises:
+        ConfigError: an unknown key or a bad value, naming it.
+    """
+    values, sources = parse_sets("localizer", LocalizerConfig, args.sets)
+    for dest, key in LOCALIZER_FLAGS.items():
+        value = getattr(args, dest)
+        if value is not None:
+            values[key] = value
+            sources[key] = "--" + dest.replace("_", "-")
+    values.setdefault("lost_match_ratio", DEFAULT_LOST_MATCH_RATIO[feature_name])
+    cfg: LocalizerConfig = build(LocalizerConfig, values, sources=sources)
+    return replace(cfg, geometry=geometry)
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="natnav eval", description=__doc__,
+    ap = ArgumentParser(prog="natnav eval", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="dataset", required=True)
     a = sub.add_parser("acfr", help="ACFR car-park runs (data/acfr-carpark-2001 layout)")
@@ -80,13 +105,24 @@ def _parser() -> argparse.ArgumentParser:
                    default=DEFAULT_PERSISTENCE,
                    help="run the extractor service's k-of-n persistence over consecutive scans"
                    " (as the live extractor node; css only)")
-    a.add_argument("--gate-probability", type=float, default=DEFAULT_GATE_PROBABILITY)
-    a.add_argument("--speed-std", type=float, default=DEFAULT_SPEED_STD_MPS, help="m/s")
-    a.add_argument("--speed-scale-std", type=float, default=DEFAULT_SPEED_SCALE_STD,
-                   help="fraction of speed")
-    a.add_argument("--steer-std-deg", type=float, default=DEFAULT_STEER_STD_DEG)
-    a.add_argument("--range-std", type=float, default=DEFAULT_RANGE_STD_M, help="m")
-    a.add_argument("--bearing-std-deg", type=float, default=DEFAULT_BEARING_STD_DEG)
+    a.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="any localizer key, as natnav localizer takes it (its --help lists "
+                        "them), e.g. --set late_tolerance_s=0; repeatable. Unset keys are "
+                        "the deployed filter's defaults")
+    _key = _localizer_default
+    a.add_argument("--gate-probability", type=float, default=None,
+                   help=f"= --set gate_probability (default {_key('gate_probability')})")
+    a.add_argument("--speed-std", type=float, default=None,
+                   help=f"m/s, = --set speed_std_mps (default {_key('speed_std_mps')})")
+    a.add_argument("--speed-scale-std", type=float, default=None,
+                   help=f"fraction of speed, = --set speed_scale_std (default "
+                        f"{_key('speed_scale_std')})")
+    a.add_argument("--steer-std-deg", type=float, default=None,
+                   help=f"= --set steer_std_deg (default {_key('steer_std_deg')})")
+    a.add_argument("--range-std", type=float, default=None,
+                   help=f"m, = --set range_std_m (default {_key('range_std_m')})")
+    a.add_argument("--bearing-std-deg", type=float, default=None,
+                   help=f"= --set bearing_std_deg (default {_key('bearing_std_deg')})")
     a.add_argument("--cluster-radius", type=float, default=DEFAULT_CLUSTER_RADIUS_M, help="m")
     a.add_argument("--min-sightings", type=int, default=DEFAULT_MIN_SIGHTINGS)
     a.add_argument("--lost-match-ratio", type=float, default=None,
@@ -96,6 +132,7 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+@entry_point("eval")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav eval``; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -115,6 +152,7 @@ def cli(argv: list[str]) -> int:
     extractor = ExtractorChoice(feature_name, persistence=args.persistence)
     progress(f"features: {feature_name}" + (" with persistence" if args.persistence else ""))
     geom = load_profile(args.vehicle_profile).geometry
+    cfg = localizer_config(args, feature_name, geom)  # checked before any data is read
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
@@ -135,15 +173,6 @@ def cli(argv: list[str]) -> int:
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
     feats = run_features(target, extractor, progress)
-    cfg = LocalizerConfig(
-        geometry=geom,
-        process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
-                                   math.radians(args.steer_std_deg)),
-        observation_noise=ObservationNoise(args.range_std, math.radians(args.bearing_std_deg)),
-        gate_probability=args.gate_probability,
-        lost_match_ratio=(DEFAULT_LOST_MATCH_RATIO[feature_name] if args.lost_match_ratio is None
-                          else args.lost_match_ratio),
-    )
     factory: Callable[[np.ndarray, np.ndarray], FilterBackend] | None = None
     if args.slam:
         prior = lms.to_view()

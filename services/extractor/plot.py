@@ -21,15 +21,18 @@ from pathlib import Path
 import numpy as np
 
 from navdata.acfr import AcfrDataError, load_run
+from protocol.errors import DataError, UsageError
 from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.extractor.core import extract
 from services.extractor.evaluate import posed_scans
 from services.extractor.params import NORMALISED_DEFAULTS, CssParams
 from services.extractor.types import ExtractionResult, SegmentScaleSpace
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="natnav css-plot", description=__doc__.split("\n")[0])
+    ap = ArgumentParser(prog="natnav css-plot", description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=None, help="data folder (default: the project's ACFR copy)")
     ap.add_argument("--run", type=int, default=1, help="run number (1 or 2)")
     ap.add_argument("--scan", type=int, required=True, help="scan index in the run (0-based)")
@@ -40,6 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+@entry_point("css-plot")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav css-plot``; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -49,11 +53,9 @@ def cli(argv: list[str]) -> int:
     try:
         run = posed_scans(load_run(data, args.run), load_profile(args.vehicle_profile).geometry)
     except (OSError, AcfrDataError) as exc:
-        sys.stderr.write(f"css-plot: cannot read run {args.run} in {data}: {exc}\n")
-        return 2
+        raise DataError(f"cannot read run {args.run}: {exc}", where=str(data)) from exc
     if not 0 <= args.scan < run.t_s.size:
-        sys.stderr.write(f"css-plot: scan must be in 0..{run.t_s.size - 1}\n")
-        return 2
+        raise UsageError(f"--scan must be in 0..{run.t_s.size - 1}", where="command line")
     params = CssParams() if args.unit == "arc_m" else NORMALISED_DEFAULTS
     res = extract(run.ranges_m[args.scan], run.angles_rad, params, want_scale_space=True)
     paths = draw(res, params, args.out, f"scan{args.scan}", args.segment)

@@ -22,13 +22,15 @@ from protocol.paths import checkout_root
 from services.hil import native
 from services.hil.initramfs import HilSetupError
 from services.hil.suite import CACHE_DIR, SuiteReport, probe_rates, run_guest, run_native
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 #: Run folders kept under ``.hil/runs`` (older ones are removed).
 KEEP_RUNS = 5
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav hil", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="natnav hil", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument(
         "--where",
@@ -119,6 +121,7 @@ def _rates(args: argparse.Namespace, results: Path, *, in_guest: bool) -> int:
     return 0
 
 
+@entry_point("hil")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav hil``; returns the exit status."""
     args = _parser().parse_args(argv)

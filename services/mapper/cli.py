@@ -20,10 +20,12 @@ from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.extractor.features import FEATURE_CHOICES
 from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="natnav map", description=__doc__,
+    ap = ArgumentParser(prog="natnav map", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="build a map from runs with RTK GPS (ACFR layout)")
@@ -77,6 +79,7 @@ def _build(args: argparse.Namespace) -> int:
     return 0
 
 
+@entry_point("map")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav map``; returns the exit code."""
     args = _parser().parse_args(argv)

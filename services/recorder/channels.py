@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from protocol.messages import SCHEMA_VERSION
-from protocol.streams import STREAMS, Stream, StreamKind, recorded_streams
+from protocol.streams import STREAMS, Stream, StreamKind, recorded_streams, stream
 
 #: MCAP message encoding of raw natnav payloads (msgpack maps, protocol.messages).
 RAW_ENCODING = "natnav-msgpack"
@@ -89,7 +89,7 @@ def subscription_keys(vehicle_id: str, names: list[str] | None = None) -> list[s
         names: registry stream names; None means :func:`protocol.streams.recorded_streams`.
             Queryables and liveliness streams cannot be recorded (ValueError).
     """
-    rows = recorded_streams() if names is None else [STREAMS[n] for n in names]
+    rows = recorded_streams() if names is None else [stream(n) for n in names]
     out = []
     for s in rows:
         if s.kind is not StreamKind.PUBLICATION:

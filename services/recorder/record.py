@@ -28,31 +28,48 @@ import os
 import queue
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import zenoh
 
+from protocol.errors import BadValueError, UsageError
 from services.recorder.channels import subscription_keys
 from services.recorder.mcapio import DEFAULT_CHUNK_BYTES, FLUSH_PERIOD_S, RecordingWriter
-from services.runtime.config import ConfigError, parse_args
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import ArgumentParser
 from services.runtime.node import Node
+from services.runtime.params import defaults, param, vehicle_profile_param
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "recorder"
-DEFAULTS = {
-    "chunk_kib": DEFAULT_CHUNK_BYTES // 1024,  # int: MCAP chunk size target, KiB
-    "flush_period_s": FLUSH_PERIOD_S,  # float: close a chunk and flush at least this often, s
-    "queue_max": 20_000,  # int: samples waiting to be written; beyond, new samples are dropped
-    "compression": "zstd",  # str: chunk compression, zstd | lz4 | none
-    "split_minutes": 0.0,  # float: start a new file (run-001.mcap, ...) this often, min; 0 = never
-    "vehicle_profile": "acfr_ute",  # str: vehicle model of the --ros2 odometry twist
-}
+
+
+@dataclass(frozen=True)
+class RecordParams:
+    """Keys of ``natnav record`` (config table ``[recorder]``)."""
+
+    chunk_kib: int = param(DEFAULT_CHUNK_BYTES // 1024, "KiB", "MCAP chunk size target",
+                           gt=0)
+    flush_period_s: float = param(FLUSH_PERIOD_S, "s", "close a chunk and flush at least this "
+                                  "often (what a recorder killed with SIGKILL loses at most)",
+                                  gt=0.0)
+    queue_max: int = param(20_000, "samples", "samples waiting to be written; beyond, new "
+                           "samples are dropped (drop queue_full)", ge=1)
+    compression: Literal["zstd", "lz4", "none"] = param("zstd", "", "chunk compression")
+    split_minutes: float = param(0.0, "min", "start a new file (run-001.mcap, ...) this often, "
+                                 "each a finished MCAP file; 0 = never", ge=0.0)
+    vehicle_profile: str = vehicle_profile_param("its model gives the --ros2 odometry twist")
+
+
+DEFAULTS = defaults(RecordParams)
 #: Longest wait for a queued sample before checking the flush clock and stop flag, s.
 POLL_S = 0.05
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav record", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="natnav record", description=__doc__.split("\n\n")[0])
     p.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--streams", default=None,
                    help="comma-separated registry streams (default: every recorded stream)")
@@ -66,30 +83,24 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+@entry_point("record")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav record``; returns the exit code."""
-    try:
-        config, ns = parse_args(SERVICE, DEFAULTS, argv, parser=_parser())
-    except ConfigError as exc:
-        sys.stderr.write(f"natnav record: {exc}\n")
-        return 2
+    config, ns = service_args(SERVICE, RecordParams, argv, parser=_parser())
     names = [s.strip() for s in ns.streams.split(",") if s.strip()] if ns.streams else None
     try:
         keys = subscription_keys(config.vehicle_id, names)
     except (KeyError, ValueError) as exc:
-        sys.stderr.write(f"natnav record: {exc}\n")
-        return 2
-    if config.get_str("compression") not in ("zstd", "lz4", "none"):
-        sys.stderr.write("natnav record: compression must be zstd, lz4 or none\n")
-        return 2
+        raise UsageError(str(exc.args[0] if isinstance(exc, KeyError) else exc),
+                         where="--streams") from exc
     twist_model = None
     if ns.ros2:
         from services.ros2.presentation import twist_model_for
         try:
             twist_model = twist_model_for(config.get_str("vehicle_profile"))
         except ValueError as exc:
-            sys.stderr.write(f"natnav record: {exc}\n")
-            return 2
+            raise BadValueError(str(exc), key="vehicle_profile",
+                                where=config.source("vehicle_profile")) from exc
     flush_period_s = config.get_float("flush_period_s")
     inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=config.get_int("queue_max"))
 

@@ -22,17 +22,29 @@ from pathlib import Path
 
 import zenoh
 
+from protocol.errors import DataError, UsageError
 from services.recorder import channels as ch
 from services.recorder.mcapio import RecordedMessage, read_recording
-from services.runtime.config import ConfigError, parse_args
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import ArgumentParser
 from services.runtime.node import Node
+from services.runtime.params import defaults, param
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "replay"
-DEFAULTS = {
-    "wait_subscribers_s": 5.0,  # float: at start, wait up to this for a subscriber of each key, s
-    "loop_gap_s": 0.5,  # float: pause between two passes with --loop, s (at rate 1)
-}
+
+
+@dataclass(frozen=True)
+class ReplayParams:
+    """Keys of ``natnav replay`` (config table ``[replay]``)."""
+
+    wait_subscribers_s: float = param(5.0, "s", "at start, wait up to this long for a "
+                                      "subscriber of each key", ge=0.0)
+    loop_gap_s: float = param(0.5, "s", "pause between two passes with --loop (at rate 1)",
+                              ge=0.0)
+
+
+DEFAULTS = defaults(ReplayParams)
 
 
 @dataclass(frozen=True)
@@ -99,7 +111,7 @@ def plan(
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav replay", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="natnav replay", description=__doc__.split("\n\n")[0])
     p.add_argument("recording", type=Path, help="MCAP file written by natnav record")
     p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1 = real time)")
     p.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
@@ -123,24 +135,19 @@ def _wait_matching(pubs: dict[str, zenoh.Publisher], timeout_s: float) -> bool:
     return False
 
 
+@entry_point("replay")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav replay``; returns the exit code."""
-    try:
-        config, ns = parse_args(SERVICE, DEFAULTS, argv, parser=_parser())
-    except ConfigError as exc:
-        sys.stderr.write(f"natnav replay: {exc}\n")
-        return 2
+    config, ns = service_args(SERVICE, ReplayParams, argv, parser=_parser())
     if not ns.recording.is_file():
-        sys.stderr.write(f"natnav replay: no such file {ns.recording}\n")
-        return 2
+        raise DataError(f"no such file {ns.recording}")
     rec = read_recording(ns.recording)
     names = [s.strip() for s in ns.streams.split(",") if s.strip()] if ns.streams else None
     try:
         items = plan(rec.messages, rate=ns.rate, start_s=ns.start, streams=names,
                      vehicle_id=ns.as_vehicle)
     except ValueError as exc:
-        sys.stderr.write(f"natnav replay: {exc}\n")
-        return 2
+        raise UsageError(str(exc), where="command line") from exc
     if not rec.finished:
         sys.stderr.write(f"natnav replay: {ns.recording} was not closed (recorder killed?); "
                          f"replaying its {len(rec.raw())} readable raw messages\n")

@@ -15,7 +15,6 @@ The demo records its localization run the same way and reports it through
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Iterable
@@ -29,6 +28,8 @@ from protocol import messages as pm
 from protocol.errors import DecodeError
 from services.recorder import channels as ch
 from services.recorder.mcapio import RecordedMessage, read_recording
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 from services.scoring.metrics import (
     Observations,
     RunRecord,
@@ -154,9 +155,10 @@ def write_report(recording: Path, out_dir: Path) -> tuple[Score, list[Path]]:
     return report(record, out_dir, header=header, title=recording.name)
 
 
+@entry_point("report")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav report``; returns the exit code."""
-    p = argparse.ArgumentParser(prog="natnav report", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="natnav report", description=__doc__.split("\n\n")[0])
     p.add_argument("recording", type=Path, help="MCAP file written by natnav record")
     p.add_argument("-o", "--out", type=Path, required=True, help="output directory")
     ns = p.parse_args(argv)

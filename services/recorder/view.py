@@ -18,6 +18,7 @@ import argparse
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,20 +26,32 @@ import foxglove
 import zenoh
 
 from protocol import messages as pm
-from protocol.errors import DecodeError
+from protocol.errors import BadFileError, DecodeError, UsageError
 from services.recorder.channels import subscription_keys
 from services.recorder.foxglove_map import STATIC_TOPICS, schema_for, to_foxglove
-from services.runtime.config import ConfigError, parse_args
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import ArgumentParser
 from services.runtime.node import Node
+from services.runtime.params import defaults, param
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "view"
 DEFAULT_PORT = 8765
-DEFAULTS = {
-    "host": "127.0.0.1",  # str: address the WebSocket server binds (127.0.0.1 = this machine only)
-    "port": DEFAULT_PORT,  # int: WebSocket port (0 = any free port; printed at start)
-    "backlog": 256,  # int: messages buffered per client; the oldest is dropped beyond
-}
+
+
+@dataclass(frozen=True)
+class ViewParams:
+    """Keys of ``natnav view``."""
+
+    host: str = param("127.0.0.1", "", "address the WebSocket server binds (127.0.0.1 = this "
+                      "machine only)")
+    port: int = param(DEFAULT_PORT, "", "WebSocket port (0 = any free port; printed at start)",
+                      ge=0, le=65535)
+    backlog: int = param(256, "messages", "messages buffered per client; the oldest is dropped "
+                         "beyond", ge=1)
+
+
+DEFAULTS = defaults(ViewParams)
 
 
 class Bridge:
@@ -88,9 +101,9 @@ class Bridge:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav view", description=__doc__.split("\n\n")[0])
-    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help=f"port (default {DEFAULT_PORT})")
+    p = ArgumentParser(prog="natnav view", description=__doc__.split("\n\n")[0])
+    p.add_argument("--host", default=None, help="bind address (sets the key host)")
+    p.add_argument("--port", type=int, default=None, help="port (sets the key port)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--tls-cert", type=Path, default=None, help="PEM certificate: serve wss:// only")
@@ -98,26 +111,27 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+@entry_point(SERVICE)
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav view``; returns the exit code."""
-    try:
-        config, ns = parse_args(SERVICE, DEFAULTS, argv, parser=_parser())
-    except ConfigError as exc:
-        sys.stderr.write(f"natnav view: {exc}\n")
-        return 2
-    host = ns.host if ns.host is not None else config.get_str("host")
-    port = ns.port if ns.port is not None else config.get_int("port")
+    config, ns = service_args(SERVICE, ViewParams, argv, parser=_parser(),
+                              flags={"host": "host", "port": "port"})
+    params: ViewParams = config.build(ViewParams)
+    host, port = params.host, params.port
     if (ns.tls_cert is None) != (ns.tls_key is None):
-        sys.stderr.write("natnav view: --tls-cert and --tls-key go together\n")
-        return 2
+        raise UsageError("--tls-cert and --tls-key go together", where="command line")
     tls: dict[str, Any] = {}
     if ns.tls_cert is not None:
-        tls = {"tls_cert": ns.tls_cert.read_bytes(), "tls_key": ns.tls_key.read_bytes()}
+        try:
+            tls = {"tls_cert": ns.tls_cert.read_bytes(), "tls_key": ns.tls_key.read_bytes()}
+        except OSError as exc:
+            raise BadFileError(f"cannot read {exc.filename}: {exc.strerror}",
+                               where="--tls-cert/--tls-key") from exc
     context = foxglove.Context()
     bridge = Bridge(context)
     server = foxglove.start_server(name=f"natnav {config.vehicle_id}", host=host, port=port,
                                    context=context,
-                                   message_backlog_size=config.get_int("backlog"), **tls)
+                                   message_backlog_size=params.backlog, **tls)
     try:
         with Node(SERVICE, config) as node:
             def on_sample(sample: zenoh.Sample) -> None:

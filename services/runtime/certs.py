@@ -26,7 +26,6 @@ access control.
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import ipaddress
 import os
@@ -39,6 +38,9 @@ from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 #: Common name of the CA certificate.
 CA_COMMON_NAME = "natnav private CA"
@@ -284,9 +286,10 @@ def write_bundle(
     return paths
 
 
+@entry_point("certs")
 def cli(argv: list[str]) -> int:
     """``natnav certs -o DIR [--client NAME ...] [--host H ...] [--days N]``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="natnav certs",
         description="Make a private CA, a router (server) certificate and client "
                     "certificates for Zenoh TLS with mutual authentication.",

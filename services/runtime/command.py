@@ -30,7 +30,7 @@ import argparse
 import functools
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from typing import IO
+from typing import IO, Any, TypeVar, cast
 
 from protocol.errors import NatnavError
 from services.runtime.config import (
@@ -50,7 +50,7 @@ __all__ = ["EXIT_BAD_INPUT", "entry_point", "keys_help", "report", "service_args
 #: Exit status of a command stopped by bad input (config, file, endpoint, argument).
 EXIT_BAD_INPUT = 2
 
-Cli = Callable[[list[str]], int]
+Cli = TypeVar("Cli", bound=Callable[..., int])
 
 
 def report(command: str, exc: BaseException, stream: IO[str] | None = None) -> None:
@@ -68,9 +68,9 @@ def entry_point(command: str) -> Callable[[Cli], Cli]:
 
     def decorate(fn: Cli) -> Cli:
         @functools.wraps(fn)
-        def wrapper(argv: list[str]) -> int:
+        def wrapper(*args: Any, **kwargs: Any) -> int:
             try:
-                return fn(argv)
+                return int(fn(*args, **kwargs))
             except NatnavError as exc:
                 report(command, exc)
                 return EXIT_BAD_INPUT
@@ -79,7 +79,7 @@ def entry_point(command: str) -> Callable[[Cli], Cli]:
                     return int(exc.code or 0)
                 raise
 
-        return wrapper
+        return cast(Cli, wrapper)
 
     return decorate
 

@@ -57,7 +57,8 @@ __all__ = [
     "COMMON_DEFAULTS", "COMMON_ENV", "CONFIG_FILE_ENV", "DEFAULT_ZENOH_CONFIG",
     "ZENOH_CONFIG_DIR", "ArgumentParser", "BadFileError", "BadValueError", "CommonParams",
     "Config", "ConfigError", "UnknownKeyError", "UsageError", "add_common_args", "check_type",
-    "env_name", "flatten", "load_config", "parse_args", "parse_value", "resolve_zenoh_config",
+    "env_name", "flatten", "load_config", "parse_args", "parse_sets", "parse_value",
+    "resolve_zenoh_config",
 ]
 
 #: Default Zenoh session config of a service.
@@ -431,6 +432,31 @@ def parse_args(
         if value is not None:
             apply(key, value, _flag_name(parser, dest), parsed=True)
     return Config(service, values, sources), ns
+
+
+def parse_sets(service: str, schema: Mapping[str, Any] | type, items: Sequence[str],
+               origin: str = "--set") -> tuple[dict[str, Any], dict[str, str]]:
+    """``KEY=VALUE`` items (TOML values) checked against the keys of ``schema``, for a
+    tool that takes a service's keys without its layered config (``natnav eval --set``).
+
+    Returns:
+        ``{key: value}`` and ``{key: origin}`` (what :func:`~services.runtime.params.build`
+        takes).
+
+    Raises:
+        UnknownKeyError, BadValueError, UsageError: naming the key and ``origin``.
+    """
+    base = _defaults_of(schema)
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UsageError(f"{origin} expects KEY=VALUE, got {item!r}", where="command line")
+        if key not in base:
+            raise _unknown(service, key, list(base), origin)
+        values[key] = parse_value(text.strip(), base[key], key, origin)
+    return values, dict.fromkeys(values, origin)
 
 
 def _flag_name(parser: argparse.ArgumentParser, dest: str) -> str:

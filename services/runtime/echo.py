@@ -18,7 +18,6 @@ as lists, NaN as null). Exit code 0 when something was received, 1 when nothing 
 
 from __future__ import annotations
 
-import argparse
 import json
 import queue
 import sys
@@ -32,7 +31,8 @@ import zenoh
 from protocol.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, Message, decode
 from protocol.streams import DEFAULT_VEHICLE_ID, STREAMS, StreamKind, key_for, stream
-from services.runtime.config import ConfigError
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser, ConfigError
 from services.runtime.render import message_dict, summary
 from services.runtime.session import SessionError, open_session
 from services.runtime.shutdown import shutdown_signals
@@ -202,10 +202,11 @@ def run(
     return printer.received
 
 
+@entry_point("echo")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav echo``."""
     names = [n for n, s in STREAMS.items() if s.kind is not StreamKind.QUERYABLE]
-    parser = argparse.ArgumentParser(prog="natnav echo", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="natnav echo", description=__doc__.splitlines()[0])
     parser.add_argument("stream", help=f"registry stream: {', '.join(names)}")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="router (or peer) endpoint, default tcp/127.0.0.1:7447")

@@ -18,7 +18,6 @@ Ctrl-C kills at once.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
 import os
@@ -35,7 +34,8 @@ from types import TracebackType
 from typing import IO, Any
 
 from protocol.paths import INSTALL_ROOT, checkout_root
-from services.runtime.config import parse_value
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser, parse_value
 from services.runtime.params import format_value
 from services.runtime.profile import (
     ROUTER_NAME,
@@ -533,9 +533,10 @@ def apply_sets(profile: Profile, sets: Sequence[str]) -> Profile:
     return replace(profile, services=tuple(specs[s.name] for s in profile.services))
 
 
+@entry_point("launch")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav launch``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="natnav launch",
         description="Start the services of a deploy profile as processes; restart them "
                     "when they die; stop them all on Ctrl-C.",

@@ -8,13 +8,13 @@ on ``health/router``), so ``natnav status`` lists it.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from services.runtime.certs import config_warnings
-from services.runtime.config import ConfigError, load_config
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser, load_config
 from services.runtime.node import Node
-from services.runtime.session import SessionError, open_session
+from services.runtime.session import open_session
 
 #: Default router config.
 DEFAULT_ROUTER_CONFIG = "deploy/zenoh/router.json5"
@@ -42,9 +42,13 @@ def main(
         return node.spin(duration_s)
 
 
+@entry_point("router")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav router``."""
-    parser = argparse.ArgumentParser(prog="natnav router", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="natnav router", description=__doc__.splitlines()[0],
+                            epilog="--config names the router's Zenoh JSON5 config (unlike the "
+                                   "services' TOML --config); its own health keys come from "
+                                   "[common] of $NATNAV_CONFIG.")
     parser.add_argument("--config", default=DEFAULT_ROUTER_CONFIG, metavar="FILE",
                         help=f"Zenoh router JSON5 config (default {DEFAULT_ROUTER_CONFIG})")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -55,9 +59,7 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--for-seconds", "--duration", dest="duration_s", type=float, metavar="S",
                         help="stop after S seconds")
     args = parser.parse_args(argv)
-    try:
-        return main(args.config, listen=args.listen, connect=args.connect,
-                    vehicle_id=args.vehicle_id, duration_s=args.duration_s)
-    except (ConfigError, SessionError) as exc:
-        sys.stderr.write(f"natnav router: {exc}\n")
-        return 1
+    # Its session comes from these flags only (not NATNAV_CONNECT / NATNAV_ZENOH_CONFIG,
+    # which name the hub for the services); a bad config or session is one line, status 2.
+    return main(args.config, listen=args.listen, connect=args.connect,
+                vehicle_id=args.vehicle_id, duration_s=args.duration_s)

@@ -10,7 +10,6 @@ service is alive, 1 when none is, 2 on a usage or connection error.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import threading
@@ -23,7 +22,8 @@ import zenoh
 from protocol.errors import ProtocolError
 from protocol.messages import Health, decode
 from protocol.streams import DEFAULT_VEHICLE_ID, key_for
-from services.runtime.config import ConfigError
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser, ConfigError
 from services.runtime.render import message_dict
 from services.runtime.session import SessionError, open_session
 
@@ -121,9 +121,10 @@ def to_json(views: list[ServiceView], vehicle_id: str) -> dict[str, Any]:
     }
 
 
+@entry_point("status")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav status``."""
-    parser = argparse.ArgumentParser(prog="natnav status", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="natnav status", description=__doc__.splitlines()[0])
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help="router (or peer) endpoint, default tcp/127.0.0.1:7447")
     parser.add_argument("--zenoh-config", default="client", metavar="FILE",
