@@ -194,10 +194,16 @@ def test_cpu_sampling_of_this_process() -> None:
 
 
 def test_localizer_sets_parse_toml_values() -> None:
-    assert _sets(["a=1", "b=0.5", 'c="x"', "d=[1, 2]", "e=plain"]) == {
-        "a": 1, "b": 0.5, "c": "x", "d": [1, 2], "e": "plain"}
+    """TOML values, checked against the localizer's keys (an int widens to a float key,
+    a plain word is a string key's text)."""
+    assert _sets("localizer", ["range_std_m=1", "late_tolerance_s=0.5", 'name="x"',
+                               "initial_pose=[1, 2, 3]", "vehicle_profile=plain"], "--x") == {
+        "range_std_m": 1.0, "late_tolerance_s": 0.5, "name": "x",
+        "initial_pose": [1.0, 2.0, 3.0], "vehicle_profile": "plain"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
-        _sets(["novalue"])
+        _sets("localizer", ["novalue"], "--x")
+    with pytest.raises(ValueError, match="unknown localizer config key 'a'"):
+        _sets("localizer", ["a=1"], "--x")
 
 
 def test_scale_space_figure_of_a_synthetic_scan(tmp_path: Path) -> None:

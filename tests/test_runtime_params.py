@@ -287,3 +287,16 @@ def test_eval_takes_the_localizer_keys_and_checks_them_before_reading_data(
     cfg = localizer_config(args, "simple", LocalizerConfig().geometry)
     assert cfg.late_tolerance_s == 0.0 and cfg.observation_noise.range_std_m == 0.05
     assert cfg.lost_match_ratio == 0.1 and cfg.gate_probability == LocalizerConfig().gate_probability
+
+
+def test_the_demo_checks_its_service_sets_before_starting(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert natnav(["demo", "--set", "gateway.bogus=1"]) == 2
+    assert capsys.readouterr().err == ("natnav demo: unknown gateway config key 'bogus'; "
+                                       "'natnav gateway --help' lists them (--set)\n")
+    assert natnav(["demo", "--localizer-set", "range_std_m=x"]) == 2
+    assert "range_std_m: cannot parse 'x' as float (--localizer-set)" in capsys.readouterr().err
+    from services.demo.cli import _service_sets
+
+    got = _service_sets(["extractor.persist_k=1", "localizer.health_period_s=2"])
+    assert got == {"extractor": {"persist_k": 1}, "localizer": {"health_period_s": 2.0}}

@@ -42,15 +42,15 @@ def _right_encoder_profile(tmp_path: Path) -> Path:
 def test_a_bad_vehicle_profile_is_one_usage_line(
     command, tmp_path: Path, capsys: pytest.CaptureFixture[str]  # type: ignore[no-untyped-def]
 ) -> None:
-    with pytest.raises(SystemExit) as e:
-        command(["--vehicle-profile", "no_such_vehicle"])
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()[-1]
+    # entry_point: a usage error is one line and status 2 (returned, not raised)
+    assert command(["--vehicle-profile", "no_such_vehicle"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    err = lines[-1]
+    assert len(lines) == 1 and err.startswith("natnav ")
     assert "--vehicle-profile" in err and "no_such_vehicle.toml" in err
     bad = tmp_path / "bad.toml"
     bad.write_text(PROFILE_FILE.read_text().replace('encoder_side = "left"', 'encoder_side = "up"'))
-    with pytest.raises(SystemExit):
-        command(["--vehicle-profile", str(bad)])
+    assert command(["--vehicle-profile", str(bad)]) == 2
     assert "geometry.encoder_side: must be one of" in capsys.readouterr().err
 
 

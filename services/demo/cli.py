@@ -5,17 +5,24 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
+from protocol.errors import UsageError
 from protocol.vehicle import add_vehicle_profile_argument
 from services.demo.run import Demo, DemoInterrupted, DemoOptions
+from services.extractor.params import ExtractorParams
+from services.gateway.params import GatewayParams
+from services.localizer.params import LocalizerParams
+from services.mapper.node import MapperParams
 from services.runtime.command import entry_point
-from services.runtime.config import ArgumentParser
+from services.runtime.config import COMMON_DEFAULTS, ArgumentParser, parse_sets
+from services.runtime.params import defaults as schema_defaults
 
-#: Services whose config ``--set`` may override.
-SERVICES = ("gateway", "extractor", "mapper", "localizer")
+#: Services whose config ``--set`` may override, and their parameters.
+SCHEMAS: dict[str, type] = {"gateway": GatewayParams, "extractor": ExtractorParams,
+                            "mapper": MapperParams, "localizer": LocalizerParams}
+SERVICES = tuple(SCHEMAS)
 
 EPILOG = """\
 examples:
@@ -84,29 +91,29 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _service_sets(items: list[str]) -> dict[str, dict[str, Any]]:
-    """``SVC.KEY=VALUE`` items -> service -> {key: value}."""
+    """``SVC.KEY=VALUE`` items -> service -> {key: value}, each key and value checked
+    against the service's parameters (before anything starts).
+
+    Raises:
+        UsageError: an item that is not SERVICE.KEY=VALUE of a demo service.
+        UnknownKeyError, BadValueError: naming the service's key.
+    """
     out: dict[str, dict[str, Any]] = {}
     for item in items:
         target, sep, value = item.partition("=")
         svc, dot, key = target.strip().partition(".")
         if not sep or not dot or svc not in SERVICES or not key:
-            raise ValueError(f"--set expects SERVICE.KEY=VALUE with SERVICE one of "
-                             f"{', '.join(SERVICES)}, got {item!r}")
-        out.setdefault(svc, {}).update(_sets([f"{key}={value}"]))
+            raise UsageError(f"--set expects SERVICE.KEY=VALUE with SERVICE one of "
+                             f"{', '.join(SERVICES)}, got {item!r}", where="command line")
+        out.setdefault(svc, {}).update(_sets(svc, [f"{key}={value}"], "--set"))
     return out
 
 
-def _sets(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--localizer-set expects KEY=VALUE, got {item!r}")
-        try:
-            out[key.strip()] = tomllib.loads(f"v = {text.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key.strip()] = text.strip()
-    return out
+def _sets(service: str, items: list[str], origin: str) -> dict[str, Any]:
+    """``KEY=VALUE`` items of one service, checked against its keys and the common ones."""
+    keys = {**COMMON_DEFAULTS, **schema_defaults(SCHEMAS[service])}
+    values, _ = parse_sets(service, keys, items, origin)
+    return values
 
 
 @entry_point("demo")
@@ -123,7 +130,8 @@ def cli(argv: list[str]) -> int:
             map_path=args.map_path, duration_s=args.duration_s, vehicle_id=args.vehicle_id,
             figures=args.figures, seed=args.seed, laser_rate_hz=args.laser_rate_hz,
             vehicle_profile=args.vehicle_profile,
-            service_sets=_service_sets(args.sets), localizer_set=_sets(args.localizer_set))
+            service_sets=_service_sets(args.sets),
+            localizer_set=_sets("localizer", args.localizer_set, "--localizer-set"))
     except ValueError as exc:
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 2
