@@ -91,7 +91,8 @@ class CssParams:
     # --- persistence over consecutive scans
     persist_k: int = param(2, "scans", "a dominant point becomes a landmark once seen in "
                            "persist_k of the last persist_n scans", ge=1)
-    persist_n: int = param(3, "scans", "window of the persistence rule", ge=1)
+    persist_n: int = param(2, "scans", "window of the persistence rule (2 of 2: this scan and "
+                           "the one before, the paper's consecutive scans)", ge=1)
     assoc_gate_m: float = param(0.5, "m", "nearest-neighbour gate between a point and the "
                                 "previous scans' points (moved by odometry)", gt=0.0)
 
