@@ -134,9 +134,20 @@ def _parser() -> argparse.ArgumentParser:
                    " localising another; both runs with the scored stretch held out; region-out"
                    " splits scored in and out of the map); one table, --json adds 'cv'")
     a.add_argument("--cv-duration", type=float, default=None, metavar="S",
-                   help="with --cv: localise only the first S seconds of each run (quick checks)")
+                   help="with --cv: localise each run only up to S seconds after it starts to move"
+                   " (quick checks; the maps use the whole runs)")
     a.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return ap
+
+
+def _slam_backend(lms: Landmarks) -> Callable[[np.ndarray, np.ndarray], FilterBackend]:
+    """The ``--slam`` backend, starting from the map ``lms``."""
+    prior = lms.to_view()
+
+    def slam_factory(x0: np.ndarray, P0: np.ndarray) -> FilterBackend:
+        return SlamFilter(x0, P0, prior=prior)
+
+    return slam_factory
 
 
 @entry_point("eval")
@@ -181,15 +192,8 @@ def cli(argv: list[str]) -> int:
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
     feats = run_features(target, extractor, progress)
-    factory: Callable[[np.ndarray, np.ndarray], FilterBackend] | None = None
-    if args.slam:
-        prior = lms.to_view()
-
-        def slam_factory(x0: np.ndarray, P0: np.ndarray) -> FilterBackend:
-            return SlamFilter(x0, P0, prior=prior)
-
-        factory = slam_factory
-
+    backend_for = _slam_backend if args.slam else None
+    factory = backend_for(lms) if backend_for else None
     done = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
                         progress=progress)
     result: dict[str, object] = {
@@ -222,10 +226,11 @@ def cli(argv: list[str]) -> int:
             run = target if n == args.run else load_run(args.data, n)
             data[n] = cv.RunData.make(run, feats if n == args.run
                                       else run_features(run, extractor, progress), geom)
-        results = cv.run_cv(data, cfg, build, backend_factory=factory,
+        results = cv.run_cv(data, cfg, build, backend_for=backend_for,
                             duration_s=args.cv_duration, progress=progress)
-        result["cv"] = cv.summarize(results)
-        cv_table = cv.format_table(result["cv"])
+        summary = cv.summarize(results)
+        result["cv"] = summary
+        cv_table = cv.format_table(summary)
     result["elapsed_s"] = round(time.monotonic() - t_start, 2)
     if args.json:
         print(json.dumps(result, sort_keys=False))

@@ -43,10 +43,12 @@ from services.localizer.filters import FilterBackend
 from services.mapper.build import BuildParams, PosedScan, build_map
 from services.mapper.store import Landmarks
 from services.mapper.survey import reference_poses
-from services.scoring.metrics import Errors, Score, Truth, align, moving_mask, score
+from services.scoring.metrics import Errors, Score, Truth, moving_mask, score
 
 Progress = Callable[[str], None]
 BackendFactory = Callable[[np.ndarray, np.ndarray], FilterBackend]
+#: The filter backend of a split, from the split's map (None = the localizer's default).
+BackendFor = Callable[[Landmarks], BackendFactory | None]
 NS_PER_S = 1_000_000_000
 #: Holdout stretches per target run (equal shares of its moving time).
 HOLDOUT_STRETCHES = 3
@@ -154,12 +156,12 @@ def make_splits(data: dict[int, RunData], stretches: int = HOLDOUT_STRETCHES) ->
                 continue
             xy = data[b].truth.xy_m
             for axis, names in ((0, ("west", "east")), (1, ("south", "north"))):
-                lo = float(np.quantile(xy[:, axis], REGION_QUANTILES[0]))
-                hi = float(np.quantile(xy[:, axis], REGION_QUANTILES[1]))
+                q_lo = float(np.quantile(xy[:, axis], REGION_QUANTILES[0]))
+                q_hi = float(np.quantile(xy[:, axis], REGION_QUANTILES[1]))
                 out.append(Split(f"map {a} {names[0]}-out -> run {b}", "region", (a,), b,
-                                 region=Region(f"{names[0]}-out", axis, lo, True)))
+                                 region=Region(f"{names[0]}-out", axis, q_lo, True)))
                 out.append(Split(f"map {a} {names[1]}-out -> run {b}", "region", (a,), b,
-                                 region=Region(f"{names[1]}-out", axis, hi, False)))
+                                 region=Region(f"{names[1]}-out", axis, q_hi, False)))
     return out
 
 
@@ -301,21 +303,23 @@ def stretch_mask(truth: Truth, window_ns: tuple[int, int] | None) -> np.ndarray:
 
 
 def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams,
-           backend_factory: BackendFactory | None = None, duration_s: float | None = None,
+           backend_for: BackendFor | None = None, duration_s: float | None = None,
            splits: Sequence[Split] | None = None, progress: Progress | None = None,
            ) -> list[SplitResult]:
     """Localise and score every split (default :func:`make_splits`).
 
     Args:
         data: the runs (features, reference poses, truth) by number.
-        config: the localizer configuration (the eval's); backend_factory: as
-            :func:`services.evaluation.pipeline.localize_run`.
-        duration_s: localise only the first ``duration_s`` of each target run (the
-            maps still use the whole map runs); for quick checks (CI).
+        config: the localizer configuration (the eval's); backend_for: the backend
+            factory of a split from its map (as the ``backend_factory`` of
+            :func:`services.evaluation.pipeline.localize_run`), or None for the default.
+        duration_s: localise each target run only up to ``duration_s`` after it starts
+            to move (a standstill at its start is kept; the maps still use the whole
+            map runs); for quick checks (CI).
     """
     targets = data
     if duration_s is not None:
-        targets = {n: cut_run(d, int(d.run.ute.stamp_ns[0] + duration_s * NS_PER_S))
+        targets = {n: cut_run(d, moving_span_ns(d)[0] + int(duration_s * NS_PER_S))
                    for n, d in data.items()}
     todo = list(splits) if splits is not None else make_splits(targets)
     out: list[SplitResult] = []
@@ -326,7 +330,7 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
         if progress:
             progress(f"cv {i + 1}/{len(todo)}: {sp.name} ({len(lms)} landmarks)")
         loc = localize_run(tgt.run, lms.to_view(), tgt.feats, config,
-                           backend_factory=backend_factory)
+                           backend_factory=backend_for(lms) if backend_for else None)
         scored = stretch_mask(loc.record.truth, sp.held_out_ns)
         res = SplitResult(sp, score_split(sp, loc, lms, scored), loc)
         if sp.kind == "pair":
@@ -361,6 +365,8 @@ def summarize(results: Sequence[SplitResult]) -> dict[str, Any]:
     two_sigma = [dict(r, w2=min(r["within_2sigma_x"], r["within_2sigma_y"])) for r in rows]
     claimed = sum(int(r["lost_claimed"]) for r in rows)
     truly = sum(int(r["truly_lost"]) for r in rows)
+    hits = sum(float(r["lost_precision"]) * int(r["lost_claimed"]) for r in rows
+               if r["lost_precision"] is not None and math.isfinite(float(r["lost_precision"])))
     holdouts = [r for r in rows if r["kind"] == "holdout"]
     never_worse = all(r["max_pos_m"] <= r["one_run_max_pos_m"] + 1e-9
                       and r["rms_pos_m"] <= r["one_run_rms_pos_m"] + 1e-9 for r in holdouts
@@ -374,6 +380,8 @@ def summarize(results: Sequence[SplitResult]) -> dict[str, Any]:
         "lost_precision": _worst(rows, "lost_precision", min),
         "lost_recall": _worst(rows, "lost_recall", min),
         "lost_claimed": claimed, "truly_lost": truly,
+        "lost_precision_pooled": hits / claimed if claimed else 1.0,
+        "lost_recall_pooled": hits / truly if truly else 1.0,
         "worst_max_heading_moving_deg": _worst(rows, "max_heading_moving_deg", max),
         "max_standstill_drift_m": _worst(rows, "standstill_drift_m", max),
         "more_data_never_worse": bool(never_worse),
@@ -446,6 +454,9 @@ def format_table(cv: dict[str, Any]) -> str:
         ("max mean NEES (2 dof)", _f(cv["max_nees_pos"], ".2f", 5), "<= 4", met["mean_nees_pos"]),
         ("min lost precision", _f(cv["lost_precision"], ".3f", 5), ">= 0.90", met["lost_precision"]),
         ("min lost recall", _f(cv["lost_recall"], ".3f", 5), ">= 0.90", met["lost_recall"]),
+        ("lost precision, recall pooled",
+         f"{_f(cv['lost_precision_pooled'], '.2f', 4)} {_f(cv['lost_recall_pooled'], '.2f', 4)}",
+         "", True),
         ("max standstill drift", _cm(cv["max_standstill_drift_m"]) + " cm", "", True),
         ("more data never worse", str(cv["more_data_never_worse"]), "True",
          bool(cv["more_data_never_worse"])),
