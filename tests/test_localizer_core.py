@@ -16,6 +16,7 @@ from services.localizer.core import (
     SetPoseInput,
 )
 from services.localizer.ekf import observe_many
+from services.localizer.mapaided import MapAidedParams
 from services.localizer.mapview import MapView
 from services.localizer.model import ObservationNoise
 
@@ -210,8 +211,11 @@ def test_unknown_kind_raises() -> None:
 
 
 def test_low_match_ratio_marks_lost() -> None:
-    """A filter that matches only 1 of 4 observations for 10 s is lost (match_ratio)."""
-    loc = make(reorder_window_s=0.0, lost_after_s=100.0)
+    """A filter that matches only 1 of 4 observations for 10 s is lost (match_ratio).
+    (The paper's fixed-map filter: the map-aided one makes landmarks of what it sees
+    again and again, see tests/test_localizer_mapaided.py.)"""
+    loc = make(reorder_window_s=0.0, lost_after_s=100.0,
+               map_aided=MapAidedParams(backend="map"))
     loc.handle(0, "odometry", odo(0, v=0.0))
     good = scan_from(np.zeros(3), 0, LMS[:1])
     junk = scan_from(np.zeros(3), 0, np.array([[5.0, -9.0], [25.0, 12.0], [7.0, 9.0]]))

@@ -13,7 +13,7 @@ from hw_sim.sim import Run, simulate
 from protocol.vehicle import load_profile
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.ekf import gate_threshold, observe, update
-from services.localizer.filters import MatchParams
+from services.localizer.filters import MapFilter, MatchParams
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter, SlamParams
@@ -135,7 +135,8 @@ def run_localizer(run: Run, slam: bool) -> np.ndarray:
                           observation_noise=ObservationNoise(0.05, math.radians(0.5)),
                           initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
                           reorder_window_s=0.0)
-    backend = SlamFilter(np.array(x0), np.diag(cfg.initial_cov)) if slam else None
+    backend: SlamFilter | MapFilter = (SlamFilter if slam else MapFilter)(
+        np.array(x0), np.diag(cfg.initial_cov))  # MapFilter with no map: dead reckoning
     loc = Localizer(cfg, map_view=MapView.empty(), backend=backend)
     errs = []
     inputs = RunInputs.from_sim(run)

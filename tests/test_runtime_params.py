@@ -150,9 +150,10 @@ def test_the_plain_localizer_is_the_deployed_filter() -> None:
 def test_the_localizer_exposes_every_core_parameter() -> None:
     keys = {s.path[-1] for s in specs(paramdocs.schema("localizer"))}
     core = {f.name for f in fields(LocalizerConfig)} - {"geometry", "process_noise",
-                                                        "observation_noise"}
+                                                        "observation_noise", "map_aided"}
     core |= {f.name for f in fields(LocalizerConfig().process_noise)}
     core |= {f.name for f in fields(LocalizerConfig().observation_noise)}
+    core |= {f.name for f in fields(LocalizerConfig().map_aided)}
     assert core <= keys
 
 

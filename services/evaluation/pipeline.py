@@ -72,12 +72,16 @@ def localize_run(
 ) -> Localized:
     """Run the localizer over a run's odometry and scan features (no GPS).
 
-    The initial pose is the reference pose at the first odometry stamp (as the paper).
+    The initial pose is the reference pose at the first odometry stamp (as the paper),
+    with the position std of the first GPS fix (the reference is that good: starting
+    with the config's 10 cm would let the first sightings of the map's landmarks, each
+    ~9 cm off, move a standing vehicle by as much) and the config's heading std.
     """
     geom = config.geometry
     x0 = reference_poses(run, geom, run.ute.stamp_ns[:1])[0]
+    var_xy = float(run.gps.sigma_m[0]) ** 2 if len(run.gps.sigma_m) else config.initial_cov[0]
     cfg = replace(config, initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
-                  reorder_window_s=0.0)
+                  initial_cov=(var_xy, var_xy, config.initial_cov[2]), reorder_window_s=0.0)
     backend = None
     if backend_factory is not None:
         backend = backend_factory(np.array(cfg.initial_pose), np.diag(cfg.initial_cov))

@@ -30,6 +30,7 @@ from protocol.kinematics import axle_speed_mps, laser_euler_step
 from protocol.pose2d import polar_to_world, wrap_angle, wrap_angles
 from services.localizer.ekf import gate_threshold
 from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
+from services.localizer.mapaided import MapAidedFilter
 from services.localizer.mapview import MapIndex, MapView
 from services.localizer.types import (
     InputKind,
@@ -50,6 +51,15 @@ __all__ = [
 NS_PER_S = 1_000_000_000
 
 MapProvider = Callable[[np.ndarray], MapView]
+
+
+def default_backend(config: LocalizerConfig) -> FilterBackend:
+    """The backend ``config.map_aided.backend`` names, at the config's initial pose."""
+    x0 = np.asarray(config.initial_pose, dtype=float)
+    P0 = np.diag(config.initial_cov)
+    if config.map_aided.backend == "map":
+        return MapFilter(x0, P0)
+    return MapAidedFilter(x0, P0, config.map_aided)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -83,7 +93,7 @@ class Localizer:
         c = self.config
         x0 = np.asarray(c.initial_pose, dtype=float)
         P0 = np.diag(c.initial_cov)
-        self.filter: FilterBackend = backend if backend is not None else MapFilter(x0, P0)
+        self.filter: FilterBackend = backend if backend is not None else default_backend(c)
         self.match = MatchParams(gate=gate_threshold(c.gate_probability), max_range_m=c.max_range_m)
         self.stats = LocalizerStats()
         self._provider = map_provider

@@ -17,17 +17,23 @@ class MapView:
         cov_m2: (N, 2, 2) position covariances, or None for an exact map.
         ids: (N,) int64 landmark ids.
         version: map version this view was taken from (0 if unknown).
+        kind: (N,) int64 feature kinds (the store's codes), or None when unknown.
+        exist_prob: (N,) probability that each landmark is still there (the map
+            service's existence estimate), or None when unknown (all 1).
     """
 
     xy_m: np.ndarray
     cov_m2: np.ndarray | None
     ids: np.ndarray
     version: int = 0
+    kind: np.ndarray | None = None
+    exist_prob: np.ndarray | None = None
 
     @staticmethod
     def from_arrays(
         xy_m: np.ndarray, cov_m2: np.ndarray | None = None, ids: np.ndarray | None = None,
-        version: int = 0,
+        version: int = 0, kind: np.ndarray | None = None,
+        exist_prob: np.ndarray | None = None,
     ) -> MapView:
         """Build a view, checking shapes; ids default to 0..N-1."""
         xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
@@ -36,7 +42,9 @@ class MapView:
         idv = np.arange(n, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
         if idv.shape != (n,):
             raise ValueError(f"ids must have shape ({n},), got {idv.shape}")
-        return MapView(xy, cov, idv, version)
+        kv = None if kind is None else np.asarray(kind, dtype=np.int64).reshape(n)
+        pv = None if exist_prob is None else np.asarray(exist_prob, dtype=float).reshape(n)
+        return MapView(xy, cov, idv, version, kv, pv)
 
     @staticmethod
     def empty() -> MapView:

@@ -9,6 +9,7 @@ from typing import Literal
 import numpy as np
 
 from protocol.vehicle import VehicleGeometry, default_geometry
+from services.localizer.mapaided import MapAidedParams
 from services.localizer.model import ObservationNoise, ProcessNoise
 from services.runtime.params import Shown, derived, nested, param
 
@@ -124,6 +125,7 @@ class LocalizerConfig:
             profile ``protocol.vehicle.DEFAULT_PROFILE`` (the node loads ``vehicle_profile``).
         process_noise: control noise of the prediction.
         observation_noise: range/bearing noise used when a scan carries no covariance.
+        map_aided: the default backend's keys (:mod:`services.localizer.mapaided`).
         gate_probability: chi-square (2 dof) probability of the association gate.
         max_range_m: observations beyond this range are ignored.
         reorder_window_s: inputs are held this long to be sorted by stamp (0: none).
@@ -158,6 +160,8 @@ class LocalizerConfig:
                                         factory=default_geometry)
     process_noise: ProcessNoise = nested(ProcessNoise, "", "control noise Q")
     observation_noise: ObservationNoise = nested(ObservationNoise, "", "observation noise R")
+    map_aided: MapAidedParams = nested(MapAidedParams, "", "the map-aided backend (map "
+                                       "landmarks' errors in the state, SLAM past the edge)")
     gate_probability: float = param(0.99, "probability", "chi-square (2 dof) probability of "
                                     "the association gate", gt=0.0, lt=1.0)
     max_range_m: float = param(30.0, "m", "observations beyond this range are ignored",
