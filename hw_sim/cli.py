@@ -82,12 +82,18 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 def _load_run(args: argparse.Namespace) -> Run:
     if sum(x is not None for x in (args.scenario, args.dataset, args.run_file)) > 1:
         raise HwSimError("give one of --scenario, --dataset, --run-file")
-    if args.dataset is not None:
-        from hw_sim.dataset import load_dataset
+    if args.dataset is not None or args.run_file is not None:
+        if args.dataset is not None:
+            from hw_sim.dataset import load_dataset
 
-        return load_dataset(args.dataset, args.run)
-    if args.run_file is not None:
-        return Run.load(args.run_file)
+            run = load_dataset(args.dataset, args.run)
+        else:
+            run = Run.load(args.run_file)
+        if args.duration is None:
+            return run
+        if not args.duration > 0:
+            raise HwSimError("--duration must be > 0")
+        return run.until(args.duration)
     return simulate(_scenario(args))
 
 

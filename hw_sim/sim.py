@@ -7,7 +7,7 @@ scenario (its seed included). The localizer and extractor tests use
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +99,26 @@ class Run:
     def odometry(self) -> np.ndarray:
         """(M, 3) odometry samples ``[t_s, wheel_speed_mps, steer_rad]``."""
         return np.column_stack([self.odom_t_s, self.odom_wheel_speed_mps, self.odom_steer_rad])
+
+    def until(self, t_s: float) -> Run:
+        """A copy holding only the events stamped at or before ``t_s`` (every stream cut
+        at the same simulated time; e.g. ``natnav sim --dataset ... --duration S``)."""
+        k_scan = self.scan_t_s <= t_s
+        k_odo = self.odom_t_s <= t_s
+        k_can = self.can_t_ns <= int(round(t_s * 1e9))
+        k_gps = self.gps_t_s <= t_s
+        per_stream = {
+            "scan": (k_scan, ("scan_t_s", "ranges_m", "intensity", "range_words",
+                              "true_ranges_m", "scan_pose")),
+            "odom": (k_odo, ("odom_t_s", "odom_wheel_speed_mps", "odom_steer_rad",
+                             "encoder_ticks", "speed_raw_counts", "steer_raw_counts",
+                             "true_speed_mps", "true_steer_rad", "odom_pose")),
+            "can": (k_can, ("can_t_ns", "can_id", "can_data")),
+            "gps": (k_gps, ("gps_t_s", "gps_xy_m", "gps_phi_rad", "gps_sigma_m", "gps_true")),
+        }
+        cut = {name: getattr(self, name)[keep] for keep, names in per_stream.values()
+               for name in names}
+        return replace(self, **cut)
 
     def schedule(self) -> Schedule:
         """All events of the run merged by simulated time."""

@@ -302,3 +302,17 @@ def test_service_sets_parse_per_service() -> None:
         "gateway": {"can.bitrate": 250000}}
     with pytest.raises(ValueError, match="SERVICE.KEY=VALUE"):
         _service_sets(["router.x=1"])
+
+
+def test_a_diverged_run_is_a_failure() -> None:
+    from services.demo.run import LOST_SHARE_MAX, failure
+
+    ok = {"status_s": {"tracking": 300.0, "dead_reckoning": 5.0, "lost": 6.0}, "rms_pos_m": 0.1}
+    assert failure(ok) == ""
+    bad = {"status_s": {"tracking": 70.0, "dead_reckoning": 5.0, "lost": 236.0},
+           "rms_pos_m": 6.1, "logs": "out/demo/logs"}
+    line = failure(bad)
+    assert "diverged" in line and "236 of 311 s" in line and "6.10 m" in line, line
+    edge = {"status_s": {"tracking": 100.0 * (1 - LOST_SHARE_MAX), "lost": 100.0 * LOST_SHARE_MAX}}
+    assert failure(edge) == ""
+    assert failure({}) == ""

@@ -94,3 +94,15 @@ def test_any_folder_in_the_layout_and_clear_errors(data_dir: Path, tmp_path: Pat
     (tmp_path / "run8_ute.csv").write_text("time_ms,speed_raw\n1,2\n", encoding="utf-8")
     with pytest.raises(DatasetError, match="counts_raw"):
         load_dataset(tmp_path, 8)
+
+
+def test_a_run_cut_at_a_time_keeps_every_stream_up_to_it(data_dir: Path) -> None:
+    run = load_dataset(data_dir, 1)
+    cut = run.until(10.0)
+    assert 0 < len(cut.scan_t_s) < len(run.scan_t_s) and cut.scan_t_s.max() <= 10.0
+    assert len(cut.odom_t_s) == np.count_nonzero(run.odom_t_s <= 10.0)
+    assert len(cut.can_id) == 2 * len(cut.odom_t_s) == len(cut.can_data) == len(cut.can_t_ns)
+    assert cut.range_words.shape == (len(cut.scan_t_s), run.range_words.shape[1])
+    assert len(cut.gps_xy_m) == len(cut.gps_t_s) == np.count_nonzero(run.gps_t_s <= 10.0)
+    sched = cut.schedule()
+    assert len(sched) == len(cut.can_id) + len(cut.scan_t_s) + len(cut.gps_t_s)

@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from services.demo.run import Demo, DemoInterrupted, DemoOptions
+from services.demo.run import Demo, DemoInterrupted, DemoOptions, failure
 
 #: Services whose config ``--set`` may override.
 SERVICES = ("gateway", "extractor", "mapper", "localizer")
@@ -105,7 +105,8 @@ def _sets(items: list[str]) -> dict[str, Any]:
 
 
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, 130 Ctrl-C)."""
+    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed or diverged
+    (:func:`~services.demo.run.failure`), 2 bad arguments, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)
     if args.clock != "realtime" and not args.clock.startswith("scaled:"):
         print("natnav demo: --clock must be realtime or scaled:N", file=sys.stderr)
@@ -140,4 +141,8 @@ def cli(argv: list[str]) -> int:
         for f in result.get("figures", []):
             print(f"figure: {f}")
         print(f"result: {Path(opts.out) / 'result.json'}")
+    why = failure(result)
+    if why:
+        print(f"natnav demo: {why}", file=sys.stderr)
+        return 1
     return 0

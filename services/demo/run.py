@@ -56,6 +56,9 @@ SETTLE_S = 1.0
 TAIL_S = 1.0
 #: Added to the scenario seed for the localization run (another noise draw).
 LOCALIZATION_SEED_OFFSET = 1
+#: A localization run whose localizer reported ``lost`` for more than this share of its
+#: time failed: the demo says so and exits 1 (a run that diverged once exited 0).
+LOST_SHARE_MAX = 0.10
 
 
 class DemoInterrupted(Exception):
@@ -157,7 +160,8 @@ class Demo:
         router.start()
         self._poll([router])
         result: dict[str, Any] = {"router": self.endpoint, "can_transport": self.can,
-                                  "clock": o.clock, "demo_pid": os.getpid()}
+                                  "clock": o.clock, "demo_pid": os.getpid(),
+                                  "logs": str(self.logs)}
         with open_session("client", connect=[self.endpoint]) as session, \
                 Collector(session, o.vehicle_id) as col:
             phases: list[PhaseResult] = []
@@ -168,7 +172,7 @@ class Demo:
                 phases.append(mapping)
                 map_path = self.out / "map.sqlite"
                 scans = posed_scans(mapping.data.landmarks, self._mapping_poses(mapping.data))
-                lms = build_and_store(scans, map_path, params=self._build_params(), meta={
+                lms = build_and_store(scans, map_path, params=map_build_params(), meta={
                     "source": "natnav demo mapping run", "scenario": o.scenario or o.dataset or
                     "paper_trial", "scans": len(scans)})
                 self.say(f"map: {len(lms)} landmarks from {len(scans)} scans at ground-truth "
@@ -264,14 +268,6 @@ class Demo:
         from hw_sim.scenario import load_scenario
 
         return load_scenario(self.opts.scenario).world
-
-    def _build_params(self) -> BuildParams:
-        """Map building parameters: the mapper's defaults (``services.mapper.build``).
-
-        (``natnav eval acfr``'s wider clusters with the spread of single sightings as
-        covariance localise well in-process, but the live run on the real data lost
-        track with them; see docs/demo.md.)"""
-        return BuildParams()
 
     def _mapping_poses(self, data: RunData) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
@@ -441,6 +437,27 @@ class Demo:
                 next_progress = now + period
                 self.say(progress_line(name, col))
             time.sleep(0.05)
+
+
+def failure(result: dict[str, Any]) -> str:
+    """One line saying why a finished demo failed ("" when it did not): the localizer
+    was ``lost`` for more than :data:`LOST_SHARE_MAX` of the localization run."""
+    status = result.get("status_s") or {}
+    total = sum(float(v) for v in status.values())
+    lost = float(status.get("lost", 0.0))
+    if total <= 0.0 or lost <= LOST_SHARE_MAX * total:
+        return ""
+    rms = result.get("rms_pos_m")
+    err = f", RMS position error {rms:.2f} m" if isinstance(rms, float) else ""
+    return (f"the localization diverged: the localizer was lost for {lost:.0f} of {total:.0f} s"
+            f"{err} (see the logs in {result.get('logs', 'the output folder')})")
+
+
+def map_build_params() -> BuildParams:
+    """Map building parameters of the mapping run: the mapper's defaults, the same as
+    ``natnav map build`` and ``natnav eval`` (``services.mapper.build``; docs/demo.md
+    tells what the covariance of the mean did to the live real-data run)."""
+    return BuildParams()
 
 
 def save_run_data(path: Path, data: RunData) -> None:

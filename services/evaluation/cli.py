@@ -39,8 +39,6 @@ DEFAULT_STEER_STD_DEG = 5.0
 DEFAULT_RANGE_STD_M = 0.07
 DEFAULT_BEARING_STD_DEG = 0.7
 DEFAULT_GATE_PROBABILITY = 0.99
-DEFAULT_CLUSTER_RADIUS_M = 0.6
-DEFAULT_MIN_SIGHTINGS = 3
 #: Lost below this matched/observed ratio over 10 s. It depends on the extractor: on run
 #: 2 a healthy filter matches >= 75 % of CSS points (a diverged one ~30 %), but only
 #: >= 20 % of the simple extractor's (diverged ~7 %).
@@ -72,8 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--steer-std-deg", type=float, default=DEFAULT_STEER_STD_DEG)
     a.add_argument("--range-std", type=float, default=DEFAULT_RANGE_STD_M, help="m")
     a.add_argument("--bearing-std-deg", type=float, default=DEFAULT_BEARING_STD_DEG)
-    a.add_argument("--cluster-radius", type=float, default=DEFAULT_CLUSTER_RADIUS_M, help="m")
-    a.add_argument("--min-sightings", type=int, default=DEFAULT_MIN_SIGHTINGS)
+    a.add_argument("--cluster-radius", type=float, default=BuildParams.cluster_radius_m, help="m")
+    a.add_argument("--min-sightings", type=int, default=BuildParams.min_sightings)
     a.add_argument("--lost-match-ratio", type=float, default=None,
                    help="lost below this windowed matched/observed ratio (default: 0.4 for"
                    " css, 0.1 for simple; 0 disables)")
@@ -81,9 +79,28 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def localizer_config(args: argparse.Namespace, feature_name: str) -> LocalizerConfig:
+    """The localizer config of an ``natnav eval acfr`` invocation (parsed ``args``);
+    ``natnav eval acfr``'s defaults: ``localizer_config(parse_args(["acfr"]), "css")``."""
+    return LocalizerConfig(
+        geometry=ACFR_UTE,
+        process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
+                                   math.radians(args.steer_std_deg)),
+        observation_noise=ObservationNoise(args.range_std, math.radians(args.bearing_std_deg)),
+        gate_probability=args.gate_probability,
+        lost_match_ratio=(DEFAULT_LOST_MATCH_RATIO[feature_name] if args.lost_match_ratio is None
+                          else args.lost_match_ratio),
+    )
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    """``natnav eval`` arguments (exits 2 on a bad command line, as argparse does)."""
+    return _parser().parse_args(argv)
+
+
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav eval``; returns the exit code."""
-    args = _parser().parse_args(argv)
+    args = parse_args(argv)
     t_start = time.monotonic()
 
     def progress(msg: str) -> None:
@@ -101,8 +118,7 @@ def cli(argv: list[str]) -> int:
     for n in map_runs:
         run = load_run(args.data, n)
         runs.append((run, extract_run(run, features, progress)))
-    build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
-                        cov_of_mean=False)
+    build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings)
     if args.map is not None:
         if not args.map.exists():
             print(f"natnav eval: no such map {args.map}", file=sys.stderr)
@@ -116,15 +132,7 @@ def cli(argv: list[str]) -> int:
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
     feats = extract_run(target, features, progress)
-    cfg = LocalizerConfig(
-        geometry=geom,
-        process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
-                                   math.radians(args.steer_std_deg)),
-        observation_noise=ObservationNoise(args.range_std, math.radians(args.bearing_std_deg)),
-        gate_probability=args.gate_probability,
-        lost_match_ratio=(DEFAULT_LOST_MATCH_RATIO[feature_name] if args.lost_match_ratio is None
-                          else args.lost_match_ratio),
-    )
+    cfg = localizer_config(args, feature_name)
     factory: Callable[[np.ndarray, np.ndarray], FilterBackend] | None = None
     if args.slam:
         prior = lms.to_view()

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -38,7 +38,8 @@ HEADING_MIN_SPEED_MPS = 1.0
 @dataclass
 class Trajectory:
     """Localizer outputs of a run: stamp_ns (K,), pose (K, 3), status (K,) str, reason (K,),
-    matched per scan (S,), nis (U,) of every update, and the localizer itself."""
+    matched per scan (S,), nis (U,) of every update, the localizer itself, and its pose
+    outputs (K ``PoseEstimate``, with covariance) behind the arrays."""
 
     stamp_ns: np.ndarray
     pose: np.ndarray
@@ -48,6 +49,7 @@ class Trajectory:
     matched_per_scan: np.ndarray
     nis: np.ndarray
     localizer: Localizer
+    estimates: list[PoseEstimate] = field(default_factory=list)
 
 
 def localize_run(
@@ -104,6 +106,7 @@ def localize_run(
         np.array(matched, dtype=float),
         np.array(nis, dtype=float),
         loc,
+        odo,
     )
 
 

@@ -69,9 +69,13 @@ class CssParams:
     range_noise_m: float = 0.03
     bearing_noise_rad: float = math.radians(0.25)
     loc_std_per_sigma: float = 0.5
-    # --- persistence over consecutive scans
-    persist_k: int = 2
-    persist_n: int = 3
+    # --- persistence over consecutive scans (k of n; 1 of 1 = every point is published).
+    # Off by default: on the ACFR runs it removes a quarter of the points (2.7 vs 3.5 per
+    # scan) and raised the peak error from 0.17 to 0.71 m (map run 1, run 2); the map
+    # builder's min_sightings and the localizer's gate already reject transient points
+    # (docs/demo.md, "Real data").
+    persist_k: int = 1
+    persist_n: int = 1
     assoc_gate_m: float = 0.5
 
     def __post_init__(self) -> None:

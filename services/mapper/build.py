@@ -3,8 +3,17 @@
 As in the paper (map from DGPS-located extractions): every observation is moved into
 the world with its pose, repeated sightings are clustered (greedy nearest-centroid
 within a radius, then re-assignment to the final centroids), clusters seen fewer than
-``min_sightings`` times are dropped, and each landmark gets the mean and the
-covariance of its mean (with a floor).
+``min_sightings`` times are dropped, and each landmark gets the mean of its sightings
+and, as its covariance, their spread (with a floor).
+
+Why the spread and not the covariance of the mean (spread / n): the sightings of one
+landmark are far from independent. Consecutive scans see it from nearly the same pose,
+the extractor's point moves with the viewpoint, and the reference poses' errors are
+correlated in time, so spread / n (2.7 cm std for ~100 sightings on the ACFR runs)
+claims about three times the precision the map has. The live demo built its real-data
+map that way and diverged (RMS 6 m, NEES ~5,000; docs/demo.md); with the spread the
+same messages localise at RMS 9 cm, and every map / run split of the ACFR data
+localises (``tests/test_live_offline.py``).
 """
 
 from __future__ import annotations
@@ -29,17 +38,21 @@ class BuildParams:
         min_std_m: floor of the landmark position std (m).
         max_range_m: observations beyond this range are not used (paper: 30 m).
         refine_passes: re-assignment passes after the greedy clustering.
-        cov_of_mean: store the covariance of the mean (spread / n); when False, store
-            the spread of single sightings (what one observation scatters by, which
-            includes viewpoint effects of the extractor).
+        cov_of_mean: store the covariance of the mean (spread / n) instead of the
+            spread of single sightings (what one observation scatters by, viewpoint
+            effects of the extractor included); see the module doc for why the
+            default is False.
+
+    One set of defaults for every map builder (``natnav demo``, ``natnav map build``,
+    ``natnav eval``): the live stack and the offline evaluation build the same map.
     """
 
-    cluster_radius_m: float = 0.3
+    cluster_radius_m: float = 0.6
     min_sightings: int = 3
     min_std_m: float = 0.02
     max_range_m: float = 30.0
     refine_passes: int = 2
-    cov_of_mean: bool = True
+    cov_of_mean: bool = False
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--output", type=Path, required=True, help="SQLite file to write")
     b.add_argument("--features", choices=FEATURE_CHOICES, default="auto",
                    help="feature extractor (auto: css)")
-    b.add_argument("--cluster-radius", type=float, default=0.6, help="m")
-    b.add_argument("--min-sightings", type=int, default=3)
+    b.add_argument("--cluster-radius", type=float, default=BuildParams.cluster_radius_m,
+                   help="m")
+    b.add_argument("--min-sightings", type=int, default=BuildParams.min_sightings)
     b.add_argument("--replace", action="store_true", help="clear an existing map first")
     i = sub.add_parser("info", help="print landmark count, bounds, version and metadata")
     i.add_argument("map", type=Path)
@@ -62,8 +63,7 @@ def _build(args: argparse.Namespace) -> int:
         run = load_run(args.data, n)
         runs.append((run, extract_run(run, fn, progress)))
     lms = map_from_runs(runs, ACFR_UTE, BuildParams(cluster_radius_m=args.cluster_radius,
-                                                    min_sightings=args.min_sightings,
-                                                    cov_of_mean=False))
+                                                    min_sightings=args.min_sightings))
     with MapStore(args.output) as store:
         if args.replace:
             store.clear()
