@@ -1,0 +1,283 @@
+"""Device time to the vehicle clock: a robust offset + skew tracker. Pure (time is passed in).
+
+Every stream the gateway reads has a **local** clock: an slcan adapter's millisecond
+counter, a UDP sender's stamp, a CAN sample counter or an LMS sweep index times its
+nominal period. Each input is **observed** on the host (or vehicle) clock no earlier
+than it happened::
+
+    obs = local + a + s (local - t_ref) + delay,    delay >= 0
+
+with an unknown offset ``a``, a skew ``s`` (the local clock's rate error) and a delay
+that is mostly small and sometimes large (a late sender, a stalled reader, scheduling).
+:class:`ClockTracker` estimates the line ``a + s (local - t_ref)`` as the lower
+support line of the points ``(local, obs - local)`` over a sliding window: the linear
+programme of Moon, Skelly & Towsley (1999, "Estimation and removal of clock skew from
+network delay measurements"), minimise the sum of the delays subject to every delay
+being >= 0. Its solution is the edge of the points' lower convex hull that spans their
+mean local time. Late arrivals lie above the line and do not move it; the line's
+offset is the smallest delay of the window, not the mean one.
+
+The points are kept as the minimum of each ``bucket_ns`` of local time (the lower
+envelope is unchanged, the hull stays small). A point far *below* the line (earlier
+than possible: the device clock stepped, an index was wrong) is not used and counted
+``early``; :data:`EARLY_RESET` of them in a row restart the tracker on the new line.
+
+:class:`VehicleClock` turns one tracked stream (the CAN bus, the vehicle's own sensor
+clock) into the gateway's output time base and maps host times into it, so that every
+stream ends up on one clock, also when the simulator runs faster than real time.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+#: Consecutive early points (below the line by more than ``early_ns``) that restart it.
+EARLY_RESET = 3
+#: Residuals kept for the latency / jitter statistics.
+STATS_SAMPLES = 512
+
+
+@dataclass(frozen=True)
+class ClockParams:
+    """Parameters of a :class:`ClockTracker` (ns unless named otherwise).
+
+    Attributes:
+        window_ns: local time span of the points the line is fitted to.
+        bucket_ns: the minimum of each bucket of local time is kept.
+        min_span_ns: the skew is fitted once the points span this much; before, it is
+            ``prior_skew``.
+        max_skew: largest |skew| accepted (clamped beyond); 1e-2 = 1 %.
+        prior_skew: skew before enough span (0: the local clock runs at host rate).
+        late_ns: an arrival later than the line by more than this is counted late.
+        early_ns: a point earlier than the line by more than this is not used (see
+            the module doc).
+    """
+
+    window_ns: int = 60_000_000_000
+    bucket_ns: int = 100_000_000
+    min_span_ns: int = 2_000_000_000
+    max_skew: float = 0.01
+    prior_skew: float = 0.0
+    late_ns: int = 20_000_000
+    early_ns: int = 20_000_000
+
+    def __post_init__(self) -> None:
+        if not (self.window_ns > 0 and 0 < self.bucket_ns <= self.window_ns):
+            raise ValueError("need 0 < bucket_ns <= window_ns")
+        if not 0 <= self.min_span_ns <= self.window_ns:
+            raise ValueError("need 0 <= min_span_ns <= window_ns")
+        if not (0.0 <= self.max_skew < 1.0 and abs(self.prior_skew) <= self.max_skew):
+            raise ValueError("need 0 <= |prior_skew| <= max_skew < 1")
+        if self.late_ns <= 0 or self.early_ns <= 0:
+            raise ValueError("late_ns and early_ns must be > 0")
+
+
+@dataclass(frozen=True)
+class Fit:
+    """The current line: ``obs = local + base_ns + offset_ns + skew * (local - ref_ns)``.
+
+    ``base_ns`` (int) carries the large part of the offset so the float part stays
+    small (epoch nanoseconds do not fit a double to the nanosecond).
+    """
+
+    base_ns: int
+    offset_ns: float
+    skew: float
+    ref_ns: int
+
+    def at(self, local_ns: int) -> int:
+        """Observation-clock time of local time ``local_ns``, ns."""
+        return local_ns + self.base_ns + int(round(self.offset_ns
+                                                   + self.skew * (local_ns - self.ref_ns)))
+
+    def local_of(self, obs_ns: int) -> int:
+        """Local time observed at ``obs_ns`` on the line (the inverse of :meth:`at`)."""
+        rel = obs_ns - self.base_ns - self.ref_ns  # = (1 + skew) (local - ref) + offset
+        return self.ref_ns + int(round((rel - self.offset_ns) / (1.0 + self.skew)))
+
+
+@dataclass
+class ClockStats:
+    """What a tracker saw (for health).
+
+    Attributes:
+        samples: points given. late: arrivals later than the line by ``late_ns``.
+        early: points rejected as earlier than possible. resets: restarts.
+    """
+
+    samples: int = 0
+    late: int = 0
+    early: int = 0
+    resets: int = 0
+
+
+class ClockTracker:
+    """Lower-envelope offset + skew of one local clock against an observation clock.
+
+    Use :meth:`update` with each input's local time and observation time; it returns
+    the input's stamp on the observation clock (the line at its local time).
+    """
+
+    def __init__(self, params: ClockParams | None = None) -> None:
+        self.params = params or ClockParams()
+        self.stats = ClockStats()
+        self._buckets: deque[tuple[int, int, int]] = deque()  # (bucket, local, d - base)
+        self._base = 0  # the first point's obs - local after a reset, ns
+        self._fit: Fit | None = None
+        self._dirty = True
+        self._early_run = 0
+        self._residuals: deque[int] = deque(maxlen=STATS_SAMPLES)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def fit(self) -> Fit | None:
+        """The current line (None before the first point)."""
+        if self._dirty:
+            self._refit()
+        return self._fit
+
+    def stamp(self, local_ns: int) -> int:
+        """Observation-clock time of ``local_ns`` on the current line (needs a point)."""
+        f = self.fit
+        if f is None:
+            raise RuntimeError("ClockTracker.stamp before the first update")
+        return f.at(local_ns)
+
+    def latency_ns(self) -> tuple[float, float]:
+        """(median, p90 - p10) of the recent arrivals' delays above the line, ns
+        (the stream's latency beyond its fastest arrival, and its jitter)."""
+        if not self._residuals:
+            return math.nan, math.nan
+        r = sorted(self._residuals)
+        n = len(r)
+
+        def q(p: float) -> float:
+            return float(r[min(n - 1, int(p * (n - 1) + 0.5))])
+
+        return q(0.5), q(0.9) - q(0.1)
+
+    @property
+    def skew(self) -> float:
+        """Current skew (0 before the first point)."""
+        f = self.fit
+        return 0.0 if f is None else f.skew
+
+    # ------------------------------------------------------------------ input
+    def update(self, local_ns: int, obs_ns: int) -> int:
+        """Add one input; return its stamp on the observation clock, ns.
+
+        Once the points span ``min_span_ns``, an input earlier than the line by more
+        than ``early_ns`` is not used for the fit (counted ``early``); after
+        :data:`EARLY_RESET` in a row the tracker restarts. (Before, an early point simply
+        lowers the line: a late first arrival is not an error.)
+        A local time that went backwards, or jumped past the window, restarts it too.
+        """
+        p = self.params
+        self.stats.samples += 1
+        newest = self._buckets[-1][1] if self._buckets else None
+        if newest is not None and (local_ns < newest - p.bucket_ns
+                                   or local_ns > newest + p.window_ns):
+            self.reset()
+        f = self.fit
+        if f is not None and self._span_ns() >= p.min_span_ns:
+            resid = obs_ns - f.at(local_ns)
+            if resid < -p.early_ns:
+                self.stats.early += 1
+                self._early_run += 1
+                if self._early_run < EARLY_RESET:
+                    return f.at(local_ns)
+                self.reset()
+            else:
+                self._early_run = 0
+                if resid > p.late_ns:
+                    self.stats.late += 1
+        if not self._buckets:
+            self._base = obs_ns - local_ns
+        self._add(local_ns, obs_ns - local_ns - self._base)
+        f = self.fit
+        assert f is not None
+        stamp = f.at(local_ns)
+        self._residuals.append(max(0, obs_ns - stamp))
+        return stamp
+
+    def reset(self) -> None:
+        """Forget every point (a new line starts with the next input)."""
+        if self._buckets:
+            self.stats.resets += 1
+        self._buckets.clear()
+        self._fit = None
+        self._dirty = True
+        self._early_run = 0
+
+    # ------------------------------------------------------------------ internals
+    def _span_ns(self) -> int:
+        bk = self._buckets
+        return bk[-1][1] - bk[0][1] if bk else 0
+
+    def _add(self, local_ns: int, d: int) -> None:
+        p = self.params
+        b = local_ns // p.bucket_ns
+        bk = self._buckets
+        if bk and bk[-1][0] == b:
+            if d < bk[-1][2]:
+                bk[-1] = (b, local_ns, d)
+                self._dirty = True
+        elif not bk or b > bk[-1][0]:
+            bk.append((b, local_ns, d))
+            self._dirty = True
+        else:  # an older bucket (local time slightly back): keep its minimum
+            for i in range(len(bk) - 1, -1, -1):
+                if bk[i][0] == b:
+                    if d < bk[i][2]:
+                        bk[i] = (b, local_ns, d)
+                        self._dirty = True
+                    break
+        horizon = local_ns - p.window_ns
+        while len(bk) > 1 and bk[0][1] < horizon:
+            bk.popleft()
+            self._dirty = True
+
+    def _refit(self) -> None:
+        self._dirty = False
+        bk = self._buckets
+        if not bk:
+            self._fit = None
+            return
+        p = self.params
+        ref = bk[-1][1]
+        pts = [(t - ref, d) for _, t, d in bk]  # relative local time keeps floats exact
+        span = pts[-1][0] - pts[0][0]
+        if len(pts) < 2 or span < p.min_span_ns:
+            self._fit = Fit(self._base, _support(pts, p.prior_skew), p.prior_skew, ref)
+            return
+        hull = _lower_hull(pts)
+        t_mean = sum(t for t, _ in pts) / len(pts)
+        skew = p.prior_skew
+        for (t0, d0), (t1, d1) in zip(hull, hull[1:], strict=False):
+            if t0 <= t_mean <= t1:
+                skew = (d1 - d0) / (t1 - t0) if t1 > t0 else p.prior_skew
+                break
+        skew = max(-p.max_skew, min(p.max_skew, skew))
+        self._fit = Fit(self._base, _support(pts, skew), skew, ref)
+
+
+def _support(pts: list[tuple[int, int]], slope: float) -> float:
+    """Offset of the highest line of ``slope`` under every point (at relative time 0)."""
+    return float(min(d - slope * t for t, d in pts))
+
+
+def _lower_hull(pts: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Lower convex hull of points sorted by t (Andrew's monotone chain)."""
+    hull: list[tuple[int, int]] = []
+    for q in pts:
+        while len(hull) >= 2:
+            (t0, d0), (t1, d1) = hull[-2], hull[-1]
+            # drop hull[-1] when it lies on or above the segment hull[-2] -> q
+            if (t1 - t0) * (q[1] - d0) - (d1 - d0) * (q[0] - t0) <= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(q)
+    return hull
