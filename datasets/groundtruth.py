@@ -32,11 +32,9 @@ import numpy.typing as npt
 from scipy.signal import savgol_filter
 
 from datasets.acfr import AcfrRun
-
-# The vehicle geometry and the angle wrap move to the one kinematics module ([1/8] item 1);
-# until then they are read from the localizer (the one exception of the layer contract).
-from services.localizer.ekf import wrap_angles
-from services.localizer.model import ACFR_UTE, VehicleGeometry
+from protocol.kinematics import slip_angle_rad
+from protocol.pose2d import wrap_angles
+from protocol.vehicle import VehicleGeometry, default_geometry
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -45,11 +43,12 @@ NS_PER_S = 1e9
 SMOOTH_MIN_SPEED_MPS = 0.3
 
 
-def laser_slip_rad(steer_rad: npt.ArrayLike, geom: VehicleGeometry = ACFR_UTE) -> FloatArray:
+def laser_slip_rad(steer_rad: npt.ArrayLike, geom: VehicleGeometry | None = None) -> FloatArray:
     """Side-slip beta (rad), same shape as ``steer_rad``: angle from the vehicle heading to
-    the laser point's velocity, forward motion (:meth:`VehicleGeometry.slip_angle_rad`)."""
-    slip = np.vectorize(geom.slip_angle_rad, otypes=[np.float64])
-    return np.asarray(slip(np.asarray(steer_rad, dtype=np.float64)), dtype=np.float64)
+    the laser point's velocity, forward motion (:func:`protocol.kinematics.slip_angle_rad`;
+    ``geom`` default: :func:`protocol.vehicle.default_geometry`)."""
+    steer = np.asarray(steer_rad, dtype=np.float64)
+    return np.asarray(slip_angle_rad(steer, geom or default_geometry()), dtype=np.float64)
 
 
 def track_heading(
@@ -81,7 +80,7 @@ def track_heading(
 
 def heading_from_track(
     t_s: FloatArray, x_m: FloatArray, y_m: FloatArray, steer_rad: FloatArray,
-    *, window: int = 7, geom: VehicleGeometry = ACFR_UTE,
+    *, window: int = 7, geom: VehicleGeometry | None = None,
 ) -> FloatArray:
     """Vehicle heading phi (K,) (rad, unwrapped) at the GPS fixes ``t_s`` (K,) s, with
     ``x_m``, ``y_m`` (K,) the fixes and ``steer_rad`` (K,) the steer at each fix.
@@ -111,7 +110,7 @@ def pose_at(t_query_s: FloatArray, t_s: FloatArray, x_m: FloatArray, y_m: FloatA
     )
 
 
-def scan_poses(run: AcfrRun, geom: VehicleGeometry = ACFR_UTE) -> tuple[FloatArray, FloatArray]:
+def scan_poses(run: AcfrRun, geom: VehicleGeometry | None = None) -> tuple[FloatArray, FloatArray]:
     """GPS laser pose at every scan by interpolating the track (no filter).
 
     Times are seconds from the first GPS fix; the steer is interpolated to the fixes.

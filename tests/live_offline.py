@@ -24,6 +24,7 @@ from datasets.acfr import AcfrRun, load_run
 from datasets.groundtruth import track_heading
 from hw_sim.dataset import load_dataset
 from protocol.messages import Landmarks, LaserScan, Odometry
+from protocol.vehicle import default_geometry
 from services.demo import stack
 from services.demo.collect import RunData
 from services.demo.mapping import posed_scans
@@ -38,7 +39,6 @@ from services.extractor.node import params_from_config
 from services.extractor.service import ExtractorService
 from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
 from services.localizer.mapview import MapView
-from services.localizer.model import ACFR_UTE
 from services.localizer.node import defaults as localizer_defaults
 from services.localizer.node import localizer_config
 from services.mapper.build import build_map
@@ -79,7 +79,7 @@ def extractor_landmarks(odometry: list[Odometry], scans: list[LaserScan]) -> lis
 def gps_truth(run: AcfrRun, stamp_offset_ns: int = 0) -> Truth:
     """The RTK fixes with the slip-corrected GPS track heading (NaN where too slow), as
     the demo scores real data; stamps on the log clock plus ``stamp_offset_ns``."""
-    _, hdg, valid = track_heading(run, ACFR_UTE)
+    _, hdg, valid = track_heading(run, default_geometry())
     return Truth(run.gps.stamp_ns + stamp_offset_ns, run.gps.xy_m.copy(),
                  np.where(valid, hdg, np.nan), run.gps.sigma_m.copy())
 

@@ -31,9 +31,9 @@ import pytest
 from datasets.acfr import load_run
 from protocol.messages import Landmarks, Odometry
 from protocol.paths import DATA_DIR
+from protocol.vehicle import default_geometry
 from services.demo.metrics import Score
 from services.extractor.features import css_feature_fn, extract_run
-from services.localizer.model import ACFR_UTE
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks as MapLandmarks
 from services.mapper.store import MapStore
@@ -79,7 +79,7 @@ def live_paths() -> dict[int, LivePath]:
 def _eval_map(run: int) -> MapLandmarks:
     """``natnav eval acfr``'s map of ``run`` (CSS points at GPS reference poses)."""
     r = load_run(DATA_DIR, run)
-    return map_from_runs([(r, extract_run(r, css_feature_fn()))], ACFR_UTE, BuildParams())
+    return map_from_runs([(r, extract_run(r, css_feature_fn()))], default_geometry(), BuildParams())
 
 
 @pytest.mark.parametrize(("map_run", "run"), [(1, 2), (2, 1)])

@@ -22,11 +22,12 @@ import numpy as np
 
 from datasets.acfr import load_run
 from protocol.paths import DATA_DIR
+from protocol.vehicle import add_vehicle_profile_argument
 from services.evaluation.pipeline import localize_run, score
 from services.extractor.features import FEATURE_CHOICES, extract_run, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
-from services.localizer.model import ACFR_UTE, ObservationNoise, ProcessNoise
+from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
@@ -54,6 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--map-runs", type=int, nargs="+", default=[1],
                    help="runs whose GPS-located features build the map")
     a.add_argument("--run", type=int, default=2, help="run to localise (without GPS)")
+    add_vehicle_profile_argument(a)
     a.add_argument("--slam", action="store_true",
                    help="EKF-SLAM: start from the map of --map-runs (none with --map-runs 0)"
                    " and add landmarks")
@@ -83,7 +85,7 @@ def localizer_config(args: argparse.Namespace, feature_name: str) -> LocalizerCo
     """The localizer config of an ``natnav eval acfr`` invocation (parsed ``args``);
     ``natnav eval acfr``'s defaults: ``localizer_config(parse_args(["acfr"]), "css")``."""
     return LocalizerConfig(
-        geometry=ACFR_UTE,
+        geometry=args.vehicle_profile.geometry,
         process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
                                    math.radians(args.steer_std_deg)),
         observation_noise=ObservationNoise(args.range_std, math.radians(args.bearing_std_deg)),
@@ -112,7 +114,7 @@ def cli(argv: list[str]) -> int:
         return 2
     features, feature_name = feature_fn(args.features)
     progress(f"features: {feature_name}")
-    geom = ACFR_UTE
+    geom = args.vehicle_profile.geometry
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
