@@ -100,8 +100,9 @@ def test_node_in_process_publishes_landmarks(free_port: Callable[[], int]) -> No
     port = free_port()
     vid = "extest"
     config = load_config(
-        "extractor", defaults(), ["--listen", f"tcp/127.0.0.1:{port}", "--vehicle-id", vid], environ={}
-    )
+        "extractor", defaults(), ["--listen", f"tcp/127.0.0.1:{port}", "--vehicle-id", vid,
+                                  "--set", "persist_k=2", "--set", "persist_n=3"], environ={}
+    )  # persistence is off by default: this test checks it through the node
     service = ExtractorService(params_from_config(config))
     collector = Collector()
     with Node("extractor", config) as node:

@@ -106,5 +106,7 @@ def test_params_are_checked() -> None:
         ClockParams(bucket_ns=0)
     with pytest.raises(ValueError):
         ClockParams(prior_skew=0.5, max_skew=0.01)
+    with pytest.raises(ValueError):
+        ClockParams(prior_skew=-1.0, max_skew=2.0)
     with pytest.raises(RuntimeError):
         ClockTracker().stamp(0)

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 #: Consecutive early points (below the line by more than ``early_ns``) that restart it.
 EARLY_RESET = 3
+#: The most negative skew: the local clock advancing at 1 % of the observation clock.
+MAX_SLOWDOWN = 0.99
 #: Residuals kept for the latency / jitter statistics.
 STATS_SAMPLES = 512
 
@@ -48,7 +50,9 @@ class ClockParams:
         bucket_ns: the minimum of each bucket of local time is kept.
         min_span_ns: the skew is fitted once the points span this much; before, it is
             ``prior_skew``.
-        max_skew: largest |skew| accepted (clamped beyond); 1e-2 = 1 %.
+        max_skew: largest |skew| accepted (clamped beyond; never below -0.99, the local
+            clock must advance); 1e-2 = 1 %, a real device. A simulator paced N times
+            faster than real time has skew 1/N - 1 against the host.
         prior_skew: skew before enough span (0: the local clock runs at host rate).
         late_ns: an arrival later than the line by more than this is counted late.
         early_ns: a point earlier than the line by more than this is not used (see
@@ -68,8 +72,9 @@ class ClockParams:
             raise ValueError("need 0 < bucket_ns <= window_ns")
         if not 0 <= self.min_span_ns <= self.window_ns:
             raise ValueError("need 0 <= min_span_ns <= window_ns")
-        if not (0.0 <= self.max_skew < 1.0 and abs(self.prior_skew) <= self.max_skew):
-            raise ValueError("need 0 <= |prior_skew| <= max_skew < 1")
+        if not (0.0 <= self.max_skew and abs(self.prior_skew) <= self.max_skew
+                and self.prior_skew > -1.0):
+            raise ValueError("need 0 <= |prior_skew| <= max_skew and prior_skew > -1")
         if self.late_ns <= 0 or self.early_ns <= 0:
             raise ValueError("late_ns and early_ns must be > 0")
 
@@ -259,7 +264,7 @@ class ClockTracker:
             if t0 <= t_mean <= t1:
                 skew = (d1 - d0) / (t1 - t0) if t1 > t0 else p.prior_skew
                 break
-        skew = max(-p.max_skew, min(p.max_skew, skew))
+        skew = max(-min(p.max_skew, MAX_SLOWDOWN), min(p.max_skew, skew))
         self._fit = Fit(self._base, _support(pts, skew), skew, ref)
 
 
@@ -281,3 +286,71 @@ def _lower_hull(pts: list[tuple[int, int]]) -> list[tuple[int, int]]:
                 break
         hull.append(q)
     return hull
+
+
+#: Output time bases of the gateway (``clock.time_base``).
+TIME_BASES = ("host", "device")
+
+
+class Timebase:
+    """The gateway's output clock, fed by one reference stream (the CAN bus).
+
+    - ``host`` (a vehicle): every stamp is an estimate of the host (``time.time_ns``)
+      time at which the sample was taken: device times go through their stream's
+      tracker, so a late arrival is not a late stamp and a skewed device clock is
+      corrected.
+    - ``device`` (a simulator running N times faster or slower than real time): stamps
+      are on the reference device's own clock, shifted so that it starts at the host time
+      of its first sample; host receive times of the other streams are mapped onto it
+      through the reference's tracker (``local = (host - offset) / (1 + skew)``).
+
+    Without a reference input yet (or none at all), both bases are the host clock.
+
+    Args:
+        mode: one of :data:`TIME_BASES`.
+        params: the reference tracker's parameters (``device`` needs a skew range that
+            holds the simulator's speed-up: ``max_skew`` up to 0.99).
+    """
+
+    #: Reference tracker of ``device`` mode: any speed-up, skew fitted after 0.2 s.
+    DEVICE_PARAMS = ClockParams(window_ns=20_000_000_000, bucket_ns=20_000_000,
+                                min_span_ns=200_000_000, max_skew=100.0)
+
+    def __init__(self, mode: str = "host", params: ClockParams | None = None) -> None:
+        if mode not in TIME_BASES:
+            raise ValueError(f"time base {mode!r}: expected one of {TIME_BASES}")
+        self.mode = mode
+        if params is None and mode == "device":
+            params = self.DEVICE_PARAMS
+        self.reference = ClockTracker(params)
+        self._shift_ns: int | None = None  # device mode: output = local + shift
+        self._resets = 0
+        self._last: tuple[int, int] | None = None  # (output, host) of the last reference input
+
+    def from_reference(self, local_ns: int, obs_ns: int) -> int:
+        """Stamp of a reference-stream input (device time ``local_ns``, observed on the
+        host at ``obs_ns``); updates the reference tracker."""
+        host = self.reference.update(local_ns, obs_ns)
+        if self.mode == "host":
+            return host
+        if self._shift_ns is None:
+            self._shift_ns = host - local_ns
+        elif self.reference.stats.resets != self._resets and self._last is not None:
+            # the device clock restarted: continue the output from where it was
+            out0, host0 = self._last
+            self._shift_ns = out0 + max(0, host - host0) - local_ns
+        self._resets = self.reference.stats.resets
+        out = local_ns + self._shift_ns
+        self._last = (out, host)
+        return out
+
+    def from_host(self, host_ns: int) -> int:
+        """The output-clock time of host time ``host_ns``."""
+        f = self.reference.fit
+        if self.mode == "host" or f is None or self._shift_ns is None:
+            return host_ns
+        return f.local_of(host_ns) + self._shift_ns
+
+    def scale(self) -> float:
+        """Output-clock seconds per host second (1 in ``host`` mode)."""
+        return 1.0 if self.mode == "host" else 1.0 / (1.0 + self.reference.skew)
