@@ -1,0 +1,105 @@
+"""End-of-sweep stamps of serial LMS telegrams (services/gateway/laser_time.py).
+
+A synthetic scanner whose period is 0.14 % short of the nominal (as the ACFR ute's,
+213.63 ms against 16/75 s) sends 732-byte telegrams; they arrive after their sweep, the
+transmission at the baud, and a late-only delay. Bounds are about twice the errors
+measured over seeds 0-4 (after 30 s: p99 0.75-1.0 ms with 20 ms of jitter at 4.68-5 Hz,
+with or without 300 ms stalls every 5 s; 0.02 ms at 37.5 Hz with 5 ms of jitter).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.gateway.laser_time import BEHIND_SAMPLES, SweepClock
+
+EPOCH_NS = 1_700_000_000_000_000_000
+TELEGRAM_BYTES = 732
+SHORT = 0.0014  # the scanner's period is 0.14 % below the nominal
+
+
+def _arrivals(rate_hz: float, seconds: float, jitter_s: float, baud: int, seed: int,
+              stall_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    period = 1e9 / rate_hz
+    n = int(seconds * rate_hz)
+    true = EPOCH_NS + np.round(np.arange(n) * period * (1.0 - SHORT)).astype(np.int64)
+    delay = np.round(rng.uniform(0.0, jitter_s, n) * 1e9).astype(np.int64)
+    if stall_s:
+        phase = (true - true[0]) % 5_000_000_000
+        stalled = phase < int(stall_s * 1e9)
+        delay[stalled] = np.maximum(delay[stalled], int(stall_s * 1e9) - phase[stalled])
+    tx = TELEGRAM_BYTES * 10 * 1_000_000_000 // baud
+    return true, true + tx + delay
+
+
+def _errors_ms(clock: SweepClock, true: np.ndarray, rx: np.ndarray, keep: np.ndarray | None = None
+               ) -> np.ndarray:
+    idx = np.arange(len(true)) if keep is None else np.flatnonzero(keep)
+    return np.array([clock.stamp(int(rx[i]), TELEGRAM_BYTES).stamp_ns - true[i] for i in idx]) / 1e6
+
+
+@pytest.mark.parametrize(("rate_hz", "stall_s"), [(4.68, 0.0), (5.0, 0.0), (5.0, 0.3)])
+@pytest.mark.parametrize("seed", range(2))
+def test_stamps_converge_with_20ms_jitter_and_a_skewed_scanner(rate_hz: float, stall_s: float,
+                                                               seed: int) -> None:
+    true, rx = _arrivals(rate_hz, 200.0, 0.020, 38400, seed, stall_s)
+    clock = SweepClock(int(1e9 / rate_hz), 38400)
+    err = np.abs(_errors_ms(clock, true, rx))[int(30 * rate_hz):]
+    raw = (rx - true)[int(30 * rate_hz):] / 1e6
+    assert raw.min() > 190.0  # 732 bytes at 38400 baud take 190.6 ms
+    assert np.percentile(err, 99) < 2.0 and err.max() < 2.5, (np.percentile(err, 99), err.max())
+    assert clock.tracker.skew == pytest.approx(-SHORT, abs=1e-4)
+    assert clock.renumbered == 0
+
+
+def test_a_fast_stream_through_a_stalling_reader() -> None:
+    true, rx = _arrivals(37.5, 100.0, 0.005, 500_000, 0, stall_s=0.3)
+    clock = SweepClock(int(1e9 / 37.5), 500_000)
+    err = np.abs(_errors_ms(clock, true, rx))[1000:]
+    assert err.max() < 0.1, err.max()
+    assert clock.renumbered == 0
+
+
+def test_sweeps_skipped_silently_are_renumbered_after_a_few_telegrams() -> None:
+    true, rx = _arrivals(5.0, 200.0, 0.020, 38400, 3)
+    keep = np.ones(len(true), dtype=bool)
+    keep[np.arange(300, len(true), 97)] = False
+    clock = SweepClock(200_000_000, 38400)
+    err = np.abs(_errors_ms(clock, true, rx, keep))
+    assert clock.renumbered == int((~keep).sum())
+    bad = err > 5.0
+    # each skip costs the telegram after it and BEHIND_SAMPLES - 1 more (the last of them
+    # is renumbered), one more for the jitter; then it is right again
+    assert bad.sum() <= (~keep).sum() * (BEHIND_SAMPLES + 1), bad.sum()
+    assert np.percentile(err[150:], 90) < 2.0
+
+
+def test_a_gap_the_parser_saw_is_numbered_from_the_time() -> None:
+    true, rx = _arrivals(5.0, 60.0, 0.002, 38400, 4)
+    clock = SweepClock(200_000_000, 38400)
+    for i in range(100):
+        clock.stamp(int(rx[i]), TELEGRAM_BYTES)
+    s = clock.stamp(int(rx[103]), TELEGRAM_BYTES, gap=True)  # 3 telegrams lost to bad CRCs
+    assert s.sweep == 103 and abs(s.stamp_ns - true[103]) < 3_000_000
+    clock.reset()  # the port went down; 10 more sweeps passed
+    s = clock.stamp(int(rx[114]), TELEGRAM_BYTES)
+    assert s.sweep == 114 and abs(s.stamp_ns - true[114]) < 3_000_000
+
+
+def test_a_wrong_nominal_period_is_measured_instead() -> None:
+    true, rx = _arrivals(37.5, 30.0, 0.003, 500_000, 5)
+    clock = SweepClock(int(1e9 / 4.67), 500_000)  # the profile's rate, not the scanner's mode
+    err = np.abs(_errors_ms(clock, true, rx))[200:]
+    assert clock.period_changes == 1 and clock.period_ns == 2 * 13_333_333
+    assert np.percentile(err, 99) < 0.2, np.percentile(err, 99)
+
+
+def test_transmission_time_and_arguments() -> None:
+    assert SweepClock(200_000_000, 38400).transmit_ns(732) == 190_625_000
+    assert SweepClock(200_000_000, 0).transmit_ns(732) == 0
+    with pytest.raises(ValueError):
+        SweepClock(0, 38400)
+    with pytest.raises(ValueError):
+        SweepClock(200_000_000, -1)
