@@ -12,6 +12,12 @@ measured over the 37.5 Hz run.
     python bench/latency.py [--json] [--duration S] [--out DIR]
 
 Target: p99 <= 10 ms at 75 Hz.
+
+Stamp error (issue [3/8]): the gateway's stamp of each odometry message and scan minus
+the true time of its sample (the simulator's ``k / rate``, on the host clock through the
+ground truth's stamps), p50 / p99 / max of the absolute error. Targets: CAN p99 <= 1 ms
+(device time: slcan adapter timestamps, or the sample counter on socketcan), laser p99
+<= 2 ms (end-of-sweep stamps on the tracked sweep line).
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ RATES_HZ = (5.0, 37.5, 75.0)
 CPU_RATE_HZ = 37.5
 #: The issue's target: p99 latency at 75 Hz, ms.
 TARGET_P99_MS_AT_75HZ = 10.0
+#: Stamp error targets (p99 of |stamp - true sample time|), ms.
+TARGET_STAMP_P99_MS = {"can": 1.0, "laser": 2.0}
 
 
 def _run(opts: DemoOptions, log: IO[str] | None) -> dict[str, Any]:
@@ -74,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
                   "landmarks_p99": r["latency_landmarks_ms"]["p99"]}
               for k, r in results.items()}
     cpu = results[f"{CPU_RATE_HZ:g}"]["phases"]["localization"]["cpu_pct"]
+    stamp = {k: r.get("stamp_error_ms", {}) for k, r in results.items()}
+    stamp_met = all(v.get(s_, {}).get("p99", float("inf")) <= TARGET_STAMP_P99_MS[s_]
+                    for v in stamp.values() for s_ in TARGET_STAMP_P99_MS)
     p99_75 = latency[f"{RATES_HZ[-1]:g}"]["p99"]
     summary = {
         "latency_ms": latency,
@@ -85,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         "duration_s": args.duration,
         "target_p99_ms_at_75_hz": TARGET_P99_MS_AT_75HZ,
         "target_met": p99_75 is not None and p99_75 <= TARGET_P99_MS_AT_75HZ,
+        "stamp_error_ms": stamp,
+        "target_stamp_p99_ms": TARGET_STAMP_P99_MS,
+        "stamp_target_met": stamp_met,
     }
     if args.json:
         print(json.dumps(summary))
@@ -102,6 +116,14 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{n} {c:.1f}" for n, c in sorted(cpu.items())))
     print(f"target p99 <= {TARGET_P99_MS_AT_75HZ:g} ms at 75 Hz: "
           f"{'met' if summary['target_met'] else 'NOT met'}")
+    print("stamp error |stamp - true sample time| (p50 / p99 / max ms; median signed):")
+    for k, v in stamp.items():
+        print(f"{k + ' Hz':>10} " + "; ".join(
+            f"{s_} {e['p50']:.3f} / {e['p99']:.3f} / {e['max']:.3f} ({e['median']:+.3f})"
+            for s_, e in v.items()))
+    print("stamp targets (p99): " + ", ".join(f"{s_} <= {t:g} ms" for s_, t in
+                                                 TARGET_STAMP_P99_MS.items())
+          + f": {'met' if stamp_met else 'NOT met'}")
     return 0
 
 

@@ -54,6 +54,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--can", default="slcan",
                    help="slcan | socketcan[:IFACE] | virtual[:CHANNEL] | none (default slcan)")
     p.add_argument("--laser", default="pty", help="pty | udp:PORT | none (default pty)")
+    p.add_argument("--laser-baud", type=int, default=38400, metavar="BAUD",
+                   help="serial baud the pty models: each telegram reaches the reader when its "
+                   "last byte would (default 38400, the gateway's laser.baud)")
+    p.add_argument("--laser-sweep-to-send", type=float, default=0.0, metavar="S",
+                   help="the scanner's delay from the end of a sweep to its first byte, s "
+                   "(default 0, the gateway's laser.sweep_to_send_s)")
+    p.add_argument("--stall", default=None, metavar="S/EVERY",
+                   help="a late sender: stop S seconds of wall time every EVERY seconds of "
+                   "simulated time, e.g. 0.3/5 (device times are not affected)")
     p.add_argument("--truth", default="zenoh", choices=("zenoh", "none"),
                    help="ground truth over Zenoh (default) or not at all")
     p.add_argument("--clock", default="realtime", help="realtime | scaled:N | fast")
@@ -147,7 +156,8 @@ def _serve(args: argparse.Namespace, run: Run, clock: ClockMode) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         can_sink = open_can_sink(args.can)
-        laser_sink = open_laser_sink(args.laser)
+        laser_sink = open_laser_sink(args.laser, baud=args.laser_baud,
+                                     sweep_to_send_s=args.laser_sweep_to_send)
         if args.truth == "zenoh":
             from hw_sim.transports.zenoh_truth import ZenohTruthSink
 
@@ -164,9 +174,11 @@ def _serve(args: argparse.Namespace, run: Run, clock: ClockMode) -> int:
         wait_open = getattr(can_sink, "wait_open", None)
         if args.wait_client > 0 and callable(wait_open) and not wait_open(args.wait_client):
             _say(f"no client opened the CAN channel within {args.wait_client} s; starting anyway")
-        from hw_sim.player import play
+        from hw_sim.player import Stall, play
 
-        stats = play(run, Pacer(clock, stop=stop), can=can_sink, laser=laser_sink, truth=truth)
+        stall = Stall.parse(args.stall) if args.stall else None
+        stats = play(run, Pacer(clock, stop=stop), can=can_sink, laser=laser_sink, truth=truth,
+                     stall=stall)
         summary = {
             "events": stats.events, "can_frames": stats.can_frames, "scans": stats.scans,
             "fixes": stats.fixes, "wall_s": round(stats.wall_s, 3), "sim_s": round(stats.sim_s, 3),

@@ -87,6 +87,17 @@ class Pacer:
         assert self._wall0 is not None
         return self._wall0 + int(round((sim_t_ns - self._sim0) / self.mode.scale))
 
+    def pause(self, wall_s: float) -> bool:
+        """Sleep ``wall_s`` seconds of wall time (a stalled sender); False if stopped."""
+        end = self._now() + int(wall_s * 1e9)
+        while True:
+            left = end - self._now()
+            if self.stop.is_set():
+                return False
+            if left <= 0:
+                return True
+            self._sleep(min(left / 1e9, MAX_SLEEP_S))
+
     def wait_until(self, sim_t_ns: int) -> bool:
         """Sleep until ``sim_t_ns`` is due (no wait in fast mode); False if stopped."""
         if self.stop.is_set():

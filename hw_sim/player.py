@@ -1,9 +1,16 @@
 """Play a :class:`~hw_sim.sim.Run` (simulated or logged) onto the sinks with pacing.
 
-The run's merged schedule (:meth:`Run.schedule`) fixes the order; the pacer fixes
-when. CAN frames go out as packed in the run; laser words become LMS 0xB0 telegrams
-(:func:`protocol.lms.encode_measured_values`); GPS fixes become
-:class:`~protocol.messages.GroundTruth` messages stamped ``stamp_base_ns + t_sim``.
+The run's merged schedule fixes the order; the pacer fixes when. CAN frames go out as
+packed in the run; laser words become LMS 0xB0 telegrams
+(:func:`protocol.lms.encode_measured_values`), each sent its sink's ``delay_ns`` after its
+sweep (the scanner's output delay and, on a serial line, its bytes at the baud); GPS
+fixes become :class:`~protocol.messages.GroundTruth` messages stamped
+``stamp_base_ns + t_sim``.
+
+**Device time.** Every sink is given the simulated time of what it sends (``t_ns``, ns
+from the run's first event): the slcan adapter serves it as its Lawicel timestamps, the
+UDP laser sink in its stamped carriage. A sender that falls behind (``stall``, or a busy
+machine) then delays the bytes but not their device time.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from hw_sim.clock import Pacer
-from hw_sim.schedule import Stream
+from hw_sim.schedule import Stream, merge
 from hw_sim.sim import Run
 from hw_sim.transports.base import ByteSink, CanSink
 from protocol.lms import encode_measured_values
@@ -63,6 +70,26 @@ def truth_message(run: Run, k: int, seq: int, stamp_ns: int) -> GroundTruth:
     )
 
 
+@dataclass(frozen=True)
+class Stall:
+    """A sender that stops ``stall_s`` of wall time every ``every_s`` of simulated time
+    (``natnav sim --stall 0.3/5``): what fell due meanwhile goes out late, at once."""
+
+    stall_s: float
+    every_s: float
+
+    @classmethod
+    def parse(cls, text: str) -> Stall:
+        """``"S/EVERY"`` seconds, e.g. ``"0.3/5"``; raises ValueError."""
+        try:
+            a, b = (float(x) for x in text.split("/"))
+        except ValueError:
+            raise ValueError(f"stall {text!r}: expected S/EVERY in seconds, e.g. 0.3/5") from None
+        if not (a > 0 and b > a and math.isfinite(b)):
+            raise ValueError(f"stall {text!r}: need 0 < S < EVERY")
+        return cls(a, b)
+
+
 def play(
     run: Run,
     pacer: Pacer,
@@ -71,6 +98,7 @@ def play(
     laser: ByteSink | None = None,
     truth: TruthSink | None = None,
     stamp_base_ns: int | None = None,
+    stall: Stall | None = None,
 ) -> PlayStats:
     """Send every event of ``run`` in schedule order, paced by ``pacer``.
 
@@ -81,8 +109,12 @@ def play(
         stamp_base_ns: added to simulated time for ground-truth stamps; default the
             wall clock (``time.time_ns()``) at the first event, so stamps track real
             time in ``realtime`` mode.
+        stall: make the sender stop now and then (a late sender, for tests).
     """
-    sched = run.schedule()
+    laser_delay = 0
+    if laser is not None and len(run.scan_t_s):
+        laser_delay = int(laser.delay_ns(len(encode_measured_values(run.range_words[0]))))
+    sched = merge(run.can_t_ns, run.scan_t_ns + laser_delay, run.gps_t_ns)
     stats = PlayStats()
     if not len(sched):
         return stats
@@ -91,18 +123,25 @@ def play(
     pacer.start(t_first)
     wall0 = time.monotonic()
     can_ids = run.can_id.tolist()
+    next_stall = t_first + int(stall.every_s * 1e9) if stall else None
     for t_ns, stream, idx in zip(sched.t_ns.tolist(), sched.stream.tolist(), sched.index.tolist(),
                                  strict=True):
+        if stall is not None and next_stall is not None and t_ns >= next_stall:
+            next_stall += int(stall.every_s * 1e9)
+            if not pacer.wait_until(t_ns) or not pacer.pause(stall.stall_s):
+                stats.stopped = True
+                break
         if not pacer.wait_until(t_ns):
             stats.stopped = True
             break
+        device_ns = t_ns - t_first
         if stream == Stream.CAN:
             if can is not None:
-                can.send(can_ids[idx], run.can_data[idx].tobytes())
+                can.send(can_ids[idx], run.can_data[idx].tobytes(), t_ns=device_ns)
             stats.can_frames += 1
         elif stream == Stream.SCAN:
             if laser is not None:
-                laser.send(encode_measured_values(run.range_words[idx]))
+                laser.send(encode_measured_values(run.range_words[idx]), t_ns=device_ns)
             stats.scans += 1
         else:
             if truth is not None:

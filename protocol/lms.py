@@ -21,8 +21,23 @@ C routine ``createCRC`` (generator 0x8005): per byte the register is shifted lef
 linear over GF(2), so :func:`crc16` evaluates it with one table lookup per byte
 (``table[distance from end][byte]``) and one numpy XOR-reduction.
 
+**Layouts.** The LMS2xx scans 180 degrees at 1 or 0.5 degree steps (181 or 361 values)
+or 100 degrees at 1, 0.5 or 0.25 degree steps (101, 201 or 401 values); the value count
+says which (:func:`layout_of`), the count word's unit bits say cm or mm. Value 0 is at
+the scanner's 0 degree direction (its right) for 180 degrees and at 40 degrees for 100
+degrees (the 100 degree field is centred on the scanner's axis).
+
 The same bytes travel one telegram per UDP datagram (:func:`encode_datagram`,
-:func:`decode_datagram`). Everything here is pure: no serial port, no socket.
+:func:`decode_datagram`), optionally behind a **stamped carriage** that adds the
+sender's clock at the moment it sent the datagram::
+
+    offset  size  field
+    0       4     magic b"NNT1"
+    4       8     send stamp, ns, unsigned little-endian (the sender's clock)
+    12      ...   the telegram
+
+A bare telegram starts with STX (0x02), so both forms can share a socket
+(:func:`decode_stamped_datagram`). Everything here is pure: no serial port, no socket.
 """
 
 from __future__ import annotations
@@ -63,6 +78,45 @@ MAX_VALUES = (MAX_LEN - 4) // 2
 #: Unit codes of the value-count word (bits 14-15).
 UNIT_CM = 0
 UNIT_MM = 1
+
+#: Magic of the stamped UDP carriage (see the module doc).
+CARRIAGE_MAGIC = b"NNT1"
+#: Bytes of the carriage before the telegram.
+CARRIAGE_BYTES = 12
+
+
+@dataclass(frozen=True)
+class LmsLayout:
+    """Angular layout of a measured-values telegram.
+
+    Attributes:
+        values: number of values. field_deg: 180 or 100.
+        resolution_deg: 1, 0.5 or 0.25. start_deg: scanner angle of value 0 (0 for
+            180 degrees, 40 for 100 degrees; the scanner's 0 degrees is its right).
+    """
+
+    values: int
+    field_deg: int
+    resolution_deg: float
+    start_deg: float
+
+    def __str__(self) -> str:
+        return f"{self.field_deg} deg at {self.resolution_deg:g} deg ({self.values} values)"
+
+
+#: Every LMS2xx layout, by value count.
+LAYOUTS: dict[int, LmsLayout] = {
+    n: LmsLayout(n, field, res, start) for n, field, res, start in (
+        (181, 180, 1.0, 0.0), (361, 180, 0.5, 0.0),
+        (101, 100, 1.0, 40.0), (201, 100, 0.5, 40.0), (401, 100, 0.25, 40.0))
+}
+
+
+def layout_of(n_values: int) -> LmsLayout | None:
+    """The layout of a telegram of ``n_values`` values, or None when no LMS2xx mode
+    sends that many."""
+    return LAYOUTS.get(n_values)
+
 
 _COUNT_MASK = 0x03FF
 # STX, address, LEN, command, count word.
@@ -300,14 +354,46 @@ def encode_datagram(
     address: int = HOST_ADDRESS,
     status: int = DEFAULT_STATUS,
     unit_mm: bool = False,
+    send_stamp_ns: int | None = None,
 ) -> bytes:
-    """Encode one UDP datagram: exactly one telegram (same bytes as the serial form)."""
-    return encode_measured_values(words, address=address, status=status, unit_mm=unit_mm)
+    """Encode one UDP datagram: exactly one telegram (same bytes as the serial form),
+    behind the stamped carriage when ``send_stamp_ns`` is given.
+
+    Raises:
+        FramingError: as :func:`encode_measured_values`, or a stamp outside 0..2**64-1.
+    """
+    tel = encode_measured_values(words, address=address, status=status, unit_mm=unit_mm)
+    return tel if send_stamp_ns is None else stamp_datagram(tel, send_stamp_ns)
+
+
+def stamp_datagram(telegram: bytes, send_stamp_ns: int) -> bytes:
+    """The stamped carriage of an encoded telegram (see the module doc)."""
+    if not 0 <= send_stamp_ns < 1 << 64:
+        raise FramingError(f"send stamp {send_stamp_ns} outside 0..2**64-1")
+    return CARRIAGE_MAGIC + struct.pack("<Q", send_stamp_ns) + telegram
 
 
 def decode_datagram(data: bytes | bytearray | memoryview) -> LmsTelegram:
-    """Decode one UDP datagram holding exactly one telegram (see :func:`decode_telegram`)."""
-    return decode_telegram(data)
+    """Decode one UDP datagram holding exactly one telegram, bare or in the stamped
+    carriage (see :func:`decode_telegram`)."""
+    return decode_stamped_datagram(data)[0]
+
+
+def decode_stamped_datagram(data: bytes | bytearray | memoryview
+                            ) -> tuple[LmsTelegram, int | None]:
+    """``(telegram, send stamp ns or None)`` of one datagram, bare or stamped.
+
+    Raises:
+        FramingError: a carriage shorter than its header, or a bad telegram.
+        CrcError: the telegram's CRC does not match.
+    """
+    buf = bytes(data)
+    if buf[:4] != CARRIAGE_MAGIC:
+        return decode_telegram(buf), None
+    if len(buf) < CARRIAGE_BYTES:
+        raise FramingError(f"stamped carriage of {len(buf)} bytes is shorter than its header")
+    (stamp,) = struct.unpack_from("<Q", buf, 4)
+    return decode_telegram(buf[CARRIAGE_BYTES:]), int(stamp)
 
 
 # --------------------------------------------------------------------------- stream
@@ -379,11 +465,18 @@ class LmsStreamParser:
 
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[LmsTelegram]:
         """Consume ``chunk`` and return the telegrams completed by it, in stream order."""
+        return [t for t, _, _ in self.feed_ends(chunk)]
+
+    def feed_ends(self, chunk: bytes | bytearray | memoryview
+                  ) -> list[tuple[LmsTelegram, int, int]]:
+        """As :meth:`feed`, with each telegram's size in bytes and the number of bytes of
+        ``chunk`` that came after its last byte (to date the last byte of a telegram
+        that completed early in a chunk read late: ``tail / byte rate`` before the read)."""
         st = self.stats
         st.bytes_in += len(chunk)
         data = self._pending + bytes(chunk) if self._pending else bytes(chunk)
         n = len(data)
-        out: list[LmsTelegram] = []
+        out: list[tuple[LmsTelegram, int, int]] = []
         pos = 0
         find = data.find
         while True:
@@ -437,9 +530,9 @@ class LmsStreamParser:
                 st.garbage_bytes += 1
                 pos += 1
                 continue
-            out.append(tel)
             st.telegrams += 1
             st.telegram_bytes += total
             pos += total
+            out.append((tel, total, n - pos))
         self._pending = data[pos:]
         return out

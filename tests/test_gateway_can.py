@@ -96,14 +96,15 @@ def test_stale_steering_marks_odometry_invalid() -> None:
     ingest = CanIngest(PROFILE, hysteresis=Hysteresis(1, 1), steer_max_age_ns=50_000_000)
     packer = CanPacker()
     ingest.feed(*packer.encode_steering(2022), None, 0)
-    # Steering frames stop: each encoder frame waits for its steering, then goes out
-    # with the latest one when the next encoder frame comes (or on flush).
-    assert ingest.feed(*packer.encode_wheel_encoder(1, 1), None, 40_000_000).messages == []
-    (ok,) = ingest.feed(*packer.encode_wheel_encoder(2, 1), None, 60_000_000).messages
+    # the encoder frame of the same sample (same counter) pairs at once
+    (ok,) = ingest.feed(*packer.encode_wheel_encoder(1, 1), None, 40_000_000).messages
+    # Steering frames stop: the next encoder frame waits for its steering, then goes
+    # out with the latest one when the next frame comes (or on flush).
+    assert ingest.feed(*packer.encode_wheel_encoder(2, 1), None, 60_000_000).messages == []
     (late,) = ingest.flush().messages
     assert (ok.header.stamp_ns, late.header.stamp_ns) == (40_000_000, 60_000_000)
     assert ok.header.valid and not late.header.valid
-    assert ingest.flush().messages == []
+    assert ingest.flush().messages == [] and ingest.steer_unpaired == 1
 
 
 def test_encoder_first_order_pairs_with_the_same_sample() -> None:
@@ -197,13 +198,20 @@ def test_validity_drops_after_bad_frames_and_recovers() -> None:
     for _ in range(5):
         good()
     assert ingest.valid()
-    for _ in range(2):  # two bad steering frames in a row -> invalid
+    flags = []
+    for _ in range(2):  # two samples whose steering frame is corrupted -> invalid
+        rx += PERIOD_NS
         i, d = packer.encode_steering(2022)
         ingest.feed(i, d[:7] + bytes([d[7] ^ 0xFF]), None, rx)
+        flags += [o.header.valid for o in
+                  ingest.feed(*packer.encode_wheel_encoder(rx // PERIOD_NS, 1), None, rx).messages]
     assert not ingest.valid()
-    flags = [good()[0].header.valid for _ in range(4)]
-    # First good steering frame after the loss is a counter skip (bad), then 3 good.
-    assert flags == [False, False, False, True]
+    flags += [o.header.valid for _ in range(4) for o in good()]
+    # The encoder frame of each bad sample waits for a steering frame that never comes and
+    # goes out (invalid) when the next frame arrives (the second one inside good(), not
+    # collected here); the first good steering frame after the loss is a counter skip
+    # (bad), then 3 good ones make the steering valid again.
+    assert flags == [False, False, False, False, True], flags
 
 
 def test_extended_and_remote_frames_are_dropped() -> None:

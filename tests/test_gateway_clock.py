@@ -110,3 +110,57 @@ def test_params_are_checked() -> None:
         ClockParams(prior_skew=-1.0, max_skew=2.0)
     with pytest.raises(RuntimeError):
         ClockTracker().stamp(0)
+
+
+def test_a_wrapping_adapter_clock_unwraps() -> None:
+    from services.gateway.clock import WrappingClock
+
+    w = WrappingClock(60_000_000_000)
+    raw = [59_990_000_000, 59_999_000_000, 5_000_000, 20_000_000_000, 40_000_000_000,
+           59_000_000_000, 1_000_000_000, 999_000_000]
+    got = [w.unwrap(r) for r in raw]
+    assert got == [59_990_000_000, 59_999_000_000, 60_005_000_000, 80_000_000_000,
+                   100_000_000_000, 119_000_000_000, 121_000_000_000, 120_999_000_000]
+
+
+def test_a_4x_simulator_maps_host_times_onto_its_clock() -> None:
+    """Device mode: the reference (CAN at 40 Hz, sim time) runs 4x the host; a host
+    receive time maps back to the sim time of the moment."""
+    from services.gateway.clock import Timebase
+
+    rng = np.random.default_rng(7)
+    tb = Timebase("device")
+    period = 25_000_000
+    errs = []
+    for k in range(4000):  # 100 s of sim time, 25 s of host time
+        sim = k * period
+        host = EPOCH_NS + sim // 4 + int(rng.uniform(0, 1e6))
+        out = tb.from_reference(sim, host)
+        assert out == sim + tb.from_reference.__self__._shift_ns  # type: ignore[attr-defined]
+        if k % 8 == 3 and k > 40:  # a laser sample taken at sim + 5 ms, received 0-1 ms later
+            t_sim = sim + 5_000_000
+            rx = EPOCH_NS + t_sim // 4 + int(rng.uniform(0, 1e6))
+            assert tb._shift_ns is not None
+            errs.append(tb.from_host(rx) - (t_sim + tb._shift_ns))
+    e = np.array(errs) / 1e6
+    assert tb.scale() == pytest.approx(4.0, rel=1e-3)
+    assert 0.0 <= np.median(e) < 4.0 and e.max() < 4.5 and e.min() > -0.5, (e.min(), e.max())
+
+
+def test_device_mode_anchors_on_the_fastest_arrivals_not_the_first() -> None:
+    """The device clock's zero is placed at its host time (a simulator stamps its ground
+    truth from it), though the first frame comes 90 ms of device time after zero and
+    arrives 50 ms late (the reader just opened)."""
+    from services.gateway.clock import Timebase
+
+    tb = Timebase("device")
+    period = 25_000_000
+    rng = np.random.default_rng(8)
+    outs = []
+    for k in range(400):
+        sim = 90_000_000 + k * period
+        delay = 50_000_000 if k == 0 else int(rng.uniform(0, 2e6))
+        outs.append(tb.from_reference(sim, EPOCH_NS + sim // 4 + delay) - sim)
+    shift = outs[-1]
+    assert all(o == shift for o in outs[40:])  # frozen after 0.2 s of device time
+    assert 0 <= shift - EPOCH_NS < 2_000_000  # the jitter, not the 50 ms of the first frame

@@ -125,8 +125,9 @@ def test_garbage_stream_gives_no_scans_and_counts(acfr_words: np.ndarray) -> Non
 
 def test_wrong_beam_count_and_partial_scan_dropped() -> None:
     ingest = LaserIngest(LASER)
-    r = ingest.feed(encode_measured_values(np.full(181, 500, np.uint16)), 1)
+    r = ingest.feed(encode_measured_values(np.full(200, 500, np.uint16)), 1)
     assert r.messages == [] and r.drops == {"beam_count": 1}
+    assert "200 values" in r.last_error and "181, 201, 361" in r.last_error
     r = ingest.feed(encode_measured_values(np.full(361, 500, np.uint16), partial_scan=True), 1)
     assert r.messages == [] and r.drops == {"partial_scan": 1}
 

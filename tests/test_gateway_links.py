@@ -61,7 +61,7 @@ def test_slcan_pty_frames_filters_and_reconnect(tmp_path: Path) -> None:
     port = PtyPort(tmp_path / "slcan0")
     sink = _Sink()
     link = CanLink(interface="slcan", channel=str(port.path), bitrate=500000,
-                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), hw_timestamps=False,
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), timestamps="host",
                    bus_kwargs={"sleep_after_open": 0.0})
     packer = CanPacker()
     try:
@@ -95,7 +95,7 @@ def test_slcan_pty_frames_filters_and_reconnect(tmp_path: Path) -> None:
 def test_virtual_bus_in_process() -> None:
     sink = _Sink()
     link = CanLink(interface="virtual", channel="gw-test-virtual", bitrate=500000,
-                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), hw_timestamps=False)
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), timestamps="host")
     link.start()
     try:
         assert wait_until(lambda: link.status.up)
@@ -118,7 +118,7 @@ def test_callback_errors_are_counted_not_fatal() -> None:
         raise RuntimeError("boom")
 
     link = CanLink(interface="virtual", channel="gw-test-cb", bitrate=500000,
-                   can_filters=FILTERS, on_frame=bad, backoff=_fast(), hw_timestamps=False)
+                   can_filters=FILTERS, on_frame=bad, backoff=_fast(), timestamps="host")
     link.start()
     try:
         assert wait_until(lambda: link.status.up)
@@ -184,7 +184,7 @@ def test_bus_off_error_frame_reopens_the_bus() -> None:
     # error frames; on socketcan the kernel delivers them beside the id filters.
     sink = _Sink()
     link = CanLink(interface="virtual", channel="gw-test-busoff", bitrate=500000,
-                   can_filters=[], on_frame=sink, backoff=_fast(), hw_timestamps=False)
+                   can_filters=[], on_frame=sink, backoff=_fast(), timestamps="host")
     link.start()
     try:
         assert wait_until(lambda: link.status.up)
@@ -204,7 +204,7 @@ def test_slcan_garbage_never_kills_the_link(tmp_path: Path) -> None:
     port = PtyPort(tmp_path / "slcan0")
     sink = _Sink()
     link = CanLink(interface="slcan", channel=str(port.path), bitrate=500000,
-                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), hw_timestamps=False,
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), timestamps="host",
                    bus_kwargs={"sleep_after_open": 0.0})
     rng = np.random.default_rng(11)
     try:
@@ -223,3 +223,30 @@ def test_slcan_garbage_never_kills_the_link(tmp_path: Path) -> None:
     finally:
         link.stop()
         port.close()
+
+
+def test_slcan_adapter_timestamps_are_turned_on_and_read() -> None:
+    """The gateway's slcan bus sends Z1 with the channel closed (as the Lawicel protocol
+    wants) and reads the adapter's millisecond stamps; hw_sim's adapter serves the
+    simulated time of each frame."""
+    from hw_sim.transports.slcan import SlcanAdapter
+
+    adapter = SlcanAdapter()
+    sink = _Sink()
+    link = CanLink(interface="slcan", channel=adapter.channel, bitrate=500000,
+                   can_filters=FILTERS, on_frame=sink, backoff=_fast(), timestamps="adapter",
+                   bus_kwargs={"sleep_after_open": 0.0})
+    packer = CanPacker()
+    try:
+        link.start()
+        assert adapter.wait_open(5.0) and wait_until(lambda: adapter.device.timestamps)
+        assert adapter.is_open  # reopened after Z1
+        for k, t_ns in enumerate((1_234_567_890, 59_999_999_999, 61_000_400_000)):
+            assert adapter.send(*packer.encode_wheel_encoder(k, 1), t_ns=t_ns)
+        assert wait_until(lambda: len(sink) == 3)
+        got = [f.device_ns for f in sink.items]
+        assert got == [1_234_000_000, 59_999_000_000, 1_000_000_000]  # ms, modulo 60 s
+        assert all(f.hw_stamp_ns is None and f.rx_stamp_ns > 0 for f in sink.items)
+    finally:
+        link.stop()
+        adapter.close()

@@ -185,7 +185,10 @@ def test_gateway_process_robustness_and_reconnection(
         assert odom.header.valid and odom.header.source == "gateway"
         assert odom.wheel_speed_mps == pytest.approx(2.0, abs=PROFILE.speed_mps_per_count)
         assert odom.steer_rad == pytest.approx(0.1, abs=PROFILE.steer_rad_per_count * 2)
-        assert odom.hw_stamp_ns is None and odom.header.stamp_ns == odom.rx_stamp_ns
+        # the stamp is the sample's time on the tracked device clock (the pty adapter here
+        # does not stamp: the sample counter), never after the frame was received
+        assert odom.hw_stamp_ns is None
+        assert 0 <= odom.rx_stamp_ns - odom.header.stamp_ns < 500_000_000
         assert abs(odom.rx_stamp_ns - time.time_ns()) < 5e9
         assert scan.ranges_m.shape == (361,) and np.isnan(scan.ranges_m[200])
         assert np.isnan(scan.ranges_m[:7]).all()

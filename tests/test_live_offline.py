@@ -9,12 +9,14 @@ two paths and compare them with one scorer:
 - in-process, whole runs, both map/run splits: the demo's pipeline (hw_sim packing,
   gateway decoding, extractor service, demo mapping, localizer service config) against
   ``natnav eval acfr``'s (logged values, CSS points, its map, its config);
-- live, shortened: ``natnav demo --dataset ... --map M`` as processes over Zenoh,
-  real-time, against the offline localization in the same map over the same span.
+- live, shortened: ``natnav demo --dataset ... --clock scaled:4`` as processes over
+  Zenoh (device time: hw_sim's adapter carries simulated time), against the offline
+  localization in the demo's map over the same span.
 
 Bounds (the issue's): RMS and peak within 15 % of offline, NEES within 2x. Measured
 (docs/demo.md): in-process the two paths agree to the digit (same map, same features,
-identical inputs); the live run adds the receive-time stamps (p99 10-30 ms here).
+identical inputs); live at 4x, 7.2 vs 7.3 cm RMS over the whole run (scan stamps within
+a few ms, the reorder window sized from the measured lateness).
 """
 
 from __future__ import annotations
@@ -43,11 +45,11 @@ from tests import live_offline as lo
 #: The issue's bounds: live within 15 % of offline on RMS and peak, NEES within 2x.
 REL_TOL = 0.15
 NEES_FACTOR = 2.0
-#: Span of run 2 the live test drives, s: past the first sharp turn (about 70 s in),
-#: where the old demo map lost the track.
-LIVE_SPAN_S = 90.0
-#: Longest the live demo may take (startup ~15-30 s on a loaded machine + the span), s.
-LIVE_TIMEOUT_S = 300.0
+#: Span of each run the live test drives, s of the logs (30 s of wall time at 4x): past
+#: the first sharp turn of run 2 (about 70 s in), where the old demo map lost the track.
+LIVE_SPAN_S = 120.0
+#: Longest the live demo may take (startup 15-40 s per phase on a loaded machine), s.
+LIVE_TIMEOUT_S = 400.0
 
 
 def _close(live: Score, offline: Score) -> None:
@@ -102,25 +104,24 @@ def test_demo_pipeline_localises_like_the_eval(live_paths: dict[int, LivePath], 
 
 
 @pytest.fixture(scope="module")
-def live_demo(live_paths: dict[int, LivePath], tmp_path_factory: pytest.TempPathFactory
-              ) -> Iterator[tuple[dict[str, object], Path]]:
-    """``natnav demo --dataset`` localising the first LIVE_SPAN_S of run 2 in the demo's
-    map of run 1, at real time, every service a process over Zenoh."""
+def live_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[dict[str, object], Path]]:
+    """``natnav demo --dataset ... --map-run 1 --run 2 --clock scaled:4``, each run cut to
+    its first LIVE_SPAN_S: the mapping run builds the map, the localization run tracks;
+    every service a process over Zenoh, hw_sim 4 times faster than real time."""
     out = tmp_path_factory.mktemp("live-real")
-    map_path = out / "map.sqlite"
-    with MapStore(map_path) as store:
-        store.upsert(lo.demo_map(DATA_DIR, 1, live_paths[1].landmarks))
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "demo", "--dataset", str(DATA_DIR),
-         "--run", "2", "--map", str(map_path), "--duration", str(LIVE_SPAN_S),
+         "--map-run", "1", "--run", "2", "--clock", "scaled:4", "--duration", str(LIVE_SPAN_S),
          "--out", str(out), "--no-figures", "--json"],
         capture_output=True, text=True, timeout=LIVE_TIMEOUT_S, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    yield json.loads(proc.stdout.strip().splitlines()[-1]), map_path
+    yield json.loads(proc.stdout.strip().splitlines()[-1]), out / "map.sqlite"
 
 
-def test_live_real_data_run_equals_the_offline_one(live_demo: tuple[dict[str, object], Path]
-                                                   ) -> None:
+def test_live_real_data_run_at_4x_equals_the_offline_one(live_demo: tuple[dict[str, object], Path]
+                                                         ) -> None:
+    """Within 15 % of ``natnav eval acfr`` in the same map (the demo's) on RMS and peak,
+    NEES within 2x, over the same span of run 2."""
     result, map_path = live_demo
     with MapStore(map_path, readonly=True) as store:
         view = store.all().to_view()
@@ -129,6 +130,7 @@ def test_live_real_data_run_equals_the_offline_one(live_demo: tuple[dict[str, ob
     offline = lo.score_track(lo.localize_offline(run, view, until_ns=until),
                              lo.gps_truth(lo.truncate(run, until)))
     live = Score(**{k: result[k] for k in Score.__dataclass_fields__})  # type: ignore[arg-type]
+    assert result["clock"] == "scaled:4"
     assert live.truth_samples >= 0.9 * offline.truth_samples, (live.truth_samples,
                                                                 offline.truth_samples)
     _close(live, offline)

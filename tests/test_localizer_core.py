@@ -228,11 +228,12 @@ def test_low_match_ratio_marks_lost() -> None:
     assert reasons[-1] == "match_ratio" and e.status == "lost"
 
 
-def _late_run(late_tolerance_s: float) -> tuple[Localizer, list[PoseEstimate], np.ndarray]:
+def _late_run(late_tolerance_s: float, measured: bool = False
+              ) -> tuple[Localizer, list[PoseEstimate], np.ndarray]:
     """Drive east at 3 m/s; each scan is delivered 150 ms after its stamp."""
     lms = np.array([[x, y] for x in range(5, 60, 6) for y in (-6.0, 6.0)], dtype=float)
     cfg = LocalizerConfig(reorder_window_s=0.0, late_tolerance_s=late_tolerance_s,
-                          initial_pose=(0.0, 0.0, 0.0))
+                          initial_pose=(0.0, 0.0, 0.0), reorder_measured=measured)
     loc = Localizer(cfg, map_view=MapView.from_arrays(lms))
     updates: list[PoseEstimate] = []
     pending: list[tuple[int, LandmarksInput]] = []
@@ -267,3 +268,41 @@ def test_set_pose_now_applies_at_once_even_when_late() -> None:
     assert out[-1].source == "set_pose" and out[-1].stamp_ns == 1975 * MS  # after the held ones
     np.testing.assert_allclose(out[-1].pose, [7.0, 8.0, 0.0])
     assert loc.stats.dropped_late == 0 and loc.stats.set_poses == 1
+
+
+def test_a_scan_ahead_of_its_odometry_waits_for_it() -> None:
+    """A CAN path slower than the laser path: a scan arrives before the odometry up to its
+    stamp. It waits (the odometry behind it is not dropped as late) and goes once the
+    odometry is within one period of it; ``release_held`` frees it if odometry stops."""
+    cfg = LocalizerConfig(reorder_window_s=0.0)
+    loc = Localizer(cfg)
+    period = 25_000_000
+    for k in range(8):
+        loc.handle(k * period, "odometry", OdometryInput(k * period, 1.0, 0.0))
+    scan_t = 12 * period + 5_000_000
+    assert loc.handle(scan_t, "landmarks", LandmarksInput(scan_t, np.zeros(0), np.zeros(0))) == []
+    out = []
+    for k in range(8, 13):
+        out += loc.handle(k * period, "odometry", OdometryInput(k * period, 1.0, 0.0))
+    assert loc.stats.dropped_late == 0
+    assert [e.source for e in out] == ["odometry"] * 4 + ["odometry", "update"]
+    assert out[-1].stamp_ns == scan_t
+    # the odometry stops: a scan far ahead is released after scan_hold_s of arrival time
+    late_t = 40 * period
+    assert loc.handle(0, "landmarks", LandmarksInput(late_t, np.zeros(0), np.zeros(0))) == []
+    assert loc.release_held(int(0.4e9)) == []
+    (e,) = loc.release_held(int(0.6e9))
+    assert e.source == "update" and e.stamp_ns == late_t and loc.stats.held_released == 1
+
+
+def test_a_measured_reorder_window_uses_late_scans_in_stamp_order() -> None:
+    """The same 150 ms late scans with the window sized from their measured lateness:
+    after the first few, they are held for and used at their own stamp."""
+    loc, updates, _ = _late_run(0.3, measured=True)
+    assert loc.reorder_window_ns() == 150 * MS
+    assert loc.stats.dropped_late == 0 and loc.stats.late_compensated <= 8
+    in_order = [e for e in updates if "late_scan_compensated" not in e.flags]
+    assert len(in_order) > 40
+    # each refers to its scan's stamp (k * 25 ms with k % 8 == 3), and sits on the truth
+    assert all((e.stamp_ns // MS) % 200 == 75 for e in in_order)
+    assert all(abs(e.pose[0] - 3.0 * e.stamp_ns / 1e9) < 0.05 for e in in_order[5:])

@@ -20,8 +20,12 @@ class CanSink(Protocol):
 
     stats: SinkStats
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        """Put one classic standard-id frame on the bus; False when dropped."""
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
+        """Put one classic standard-id frame on the bus; False when dropped.
+
+        ``t_ns``: the frame's device time (simulated time of its sample, ns), which an
+        adapter that stamps frames (slcan with timestamps on) serves; None = its own clock.
+        """
         ...
 
     def describe(self) -> str:
@@ -38,8 +42,15 @@ class ByteSink(Protocol):
 
     stats: SinkStats
 
-    def send(self, data: bytes) -> bool:
-        """Write one telegram; False when dropped."""
+    def send(self, data: bytes, t_ns: int | None = None) -> bool:
+        """Write one telegram; False when dropped. ``t_ns``: its device time (the
+        simulated time it is sent, ns), which a sink with a stamped carriage carries."""
+        ...
+
+    def delay_ns(self, n_bytes: int) -> int:
+        """Time from the end of a sweep to the moment a telegram of ``n_bytes`` is
+        written whole (the scanner's output delay, plus the bytes at the line's baud on
+        a serial sink), ns: the player sends each telegram that much after its sweep."""
         ...
 
     def describe(self) -> str:

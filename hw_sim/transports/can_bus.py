@@ -29,8 +29,9 @@ class PythonCanSink:
         """Banner text."""
         return f"{self.interface} {self.channel}"
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        """Send one standard-id frame; a bus error is counted as a drop."""
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
+        """Send one standard-id frame; a bus error is counted as a drop. (``t_ns`` is not
+        carried: a SocketCAN frame has no device time; the kernel stamps its reception.)"""
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         try:
             self._bus.send(msg, timeout=0.5)

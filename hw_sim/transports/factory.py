@@ -36,8 +36,14 @@ def open_can_sink(spec: str) -> CanSink | None:
     raise TransportError(f"CAN sink {spec!r}: expected one of {', '.join(CAN_KINDS)}")
 
 
-def open_laser_sink(spec: str) -> ByteSink | None:
+def open_laser_sink(spec: str, *, baud: int = 38400, sweep_to_send_s: float = 0.0
+                    ) -> ByteSink | None:
     """Open the laser sink named by ``spec``; None for ``none``.
+
+    Args:
+        spec: see the module doc.
+        baud: the serial line's baud the pty sink models, bit/s.
+        sweep_to_send_s: the scanner's output delay, s.
 
     Raises:
         TransportError: unknown kind or bad port.
@@ -48,7 +54,7 @@ def open_laser_sink(spec: str) -> ByteSink | None:
     if kind == "pty":
         from hw_sim.transports.laser_link import PtyLaserSink
 
-        return PtyLaserSink()
+        return PtyLaserSink(baud=baud, sweep_to_send_s=sweep_to_send_s)
     if kind == "udp":
         from hw_sim.transports.laser_link import UdpLaserSink
 
@@ -56,5 +62,5 @@ def open_laser_sink(spec: str) -> ByteSink | None:
             port = int(arg)
         except ValueError:
             raise TransportError(f"laser sink {spec!r}: expected udp:PORT") from None
-        return UdpLaserSink(port)
+        return UdpLaserSink(port, sweep_to_send_s=sweep_to_send_s)
     raise TransportError(f"laser sink {spec!r}: expected pty, udp:PORT or none")

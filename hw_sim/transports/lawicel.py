@@ -14,7 +14,7 @@ command    meaning                            reply
 ``v``      firmware version (CANable)         ``vhwsim`` CR
 ``N``      serial number                      ``NSIM1`` CR
 ``F``      status flags                       ``F00`` CR
-``Zn``     timestamps off / on                CR
+``Zn``     timestamps off / on                CR (BEL while the channel is open)
 ``tIIIL``  transmit a standard frame          ``z`` CR (BEL when closed / listen-only)
 ``TIIIIIIIIL``  transmit an extended frame    ``Z`` CR
 (empty)    no-op                              CR
@@ -23,54 +23,24 @@ other      unknown                            BEL
 
 Frames received from the bus are sent to the host as ``tIIILDD..`` CR (standard) or
 ``TIIIIIIIILDD..`` CR (extended), upper-case hex; with timestamps on, 4 hex digits of
-milliseconds (mod 60000) follow the data.
+milliseconds (mod 60000) follow the data. The line codec is :mod:`protocol.can.slcan`
+(the gateway decodes with it).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from protocol.can.slcan import decode_frame as _decode_line
+from protocol.can.slcan import encode_frame
+
+__all__ = ["BITRATES", "ERROR", "OK", "LawicelDevice", "decode_frame", "encode_frame"]
+
 OK = b"\r"
 ERROR = b"\a"
 #: Bitrate presets of the ``Sn`` command, bit/s.
 BITRATES = {0: 10_000, 1: 20_000, 2: 50_000, 3: 100_000, 4: 125_000, 5: 250_000,
             6: 500_000, 7: 800_000, 8: 1_000_000}
-
-
-def encode_frame(arbitration_id: int, data: bytes, *, extended: bool = False,
-                 timestamp_ms: int | None = None) -> bytes:
-    """ASCII line for one received frame, CR included.
-
-    Raises:
-        ValueError: id out of range for its format, or more than 8 data bytes.
-    """
-    if len(data) > 8:
-        raise ValueError(f"classic CAN carries at most 8 bytes, got {len(data)}")
-    if extended:
-        if not 0 <= arbitration_id < 1 << 29:
-            raise ValueError(f"extended id 0x{arbitration_id:X} out of range")
-        head = f"T{arbitration_id:08X}{len(data)}"
-    else:
-        if not 0 <= arbitration_id < 1 << 11:
-            raise ValueError(f"standard id 0x{arbitration_id:X} out of range")
-        head = f"t{arbitration_id:03X}{len(data)}"
-    tail = "" if timestamp_ms is None else f"{timestamp_ms % 60000:04X}"
-    return (head + data.hex().upper() + tail).encode("ascii") + OK
-
-
-def decode_frame(line: bytes) -> tuple[int, bytes, bool]:
-    """``(id, data, extended)`` of a ``t``/``T`` line (CR optional); raises ValueError."""
-    s = line.rstrip(b"\r").decode("ascii")
-    if s[:1] == "t":
-        fid, dlc, off = int(s[1:4], 16), int(s[4]), 5
-    elif s[:1] == "T":
-        fid, dlc, off = int(s[1:9], 16), int(s[9]), 10
-    else:
-        raise ValueError(f"not a frame line: {s!r}")
-    hexdata = s[off: off + 2 * dlc]
-    if len(hexdata) != 2 * dlc or dlc > 8:
-        raise ValueError(f"bad data length in {s!r}")
-    return fid, bytes.fromhex(hexdata), s[0] == "T"
 
 
 @dataclass
@@ -139,6 +109,8 @@ class LawicelDevice:
         if c == "F":
             return b"F00\r"
         if op == "Z" and c[1:] in ("0", "1"):
+            if self.is_open:  # as a real adapter: only while the channel is closed
+                return ERROR
             self.timestamps = c[1:] == "1"
             return OK
         if op in "tT":
@@ -150,3 +122,11 @@ class LawicelDevice:
                 return ERROR
             return b"z\r" if op == "t" else b"Z\r"
         return ERROR
+
+
+def decode_frame(line: bytes) -> tuple[int, bytes, bool]:
+    """``(id, data, extended)`` of a ``t``/``T`` line (CR optional); raises ValueError."""
+    f = _decode_line(line)
+    if f.remote:
+        raise ValueError(f"not a data frame line: {line!r}")
+    return f.arbitration_id, f.data, f.extended

@@ -68,11 +68,20 @@ class SlcanAdapter:
         """Banner text: where a client connects."""
         return f"slcan {self.channel}"
 
-    def send(self, arbitration_id: int, data: bytes, extended: bool = False) -> bool:
-        """Deliver one frame to the host; False (and counted) when closed or the pty is full."""
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None,
+             extended: bool = False) -> bool:
+        """Deliver one frame to the host; False (and counted) when closed or the pty is full.
+
+        With timestamps on (the host sent ``Z1``), the line carries the adapter's clock:
+        ``t_ns`` (the frame's simulated time) when given, else the time since the adapter
+        was made, in whole milliseconds (a real adapter's counter truncates too).
+        """
         with self._state_lock:
             open_ = self.device.is_open
-            stamp = (int((time.monotonic() - self._t0) * 1000) if self.device.timestamps else None)
+            stamp = None
+            if self.device.timestamps:
+                stamp = (t_ns // 1_000_000 if t_ns is not None
+                         else int((time.monotonic() - self._t0) * 1000))
         if not open_:
             self.stats.dropped += 1
             return False

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from protocol.errors import ProtocolError
-from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Pose, decode
+from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Odometry, Pose, decode
 from protocol.streams import key_for
 from services.recorder.metrics import Track, Truth
 
@@ -48,6 +48,8 @@ class RunData:
             gateway's receive time of its scan, ns (the extractor's share of the latency).
         scan_latency_ns: (S,) receive time of each scan minus the gateway's receive
             time of its telegram, ns (the gateway's and the router's share).
+        odometry_stamp_ns, scan_stamp_ns: the gateway's stamp of every odometry message
+            and scan, in arrival order (for the stamp error against the simulator).
     """
 
     track: Track
@@ -59,6 +61,8 @@ class RunData:
     truth_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     landmarks_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     scan_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    odometry_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    scan_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 class Collector:
@@ -80,6 +84,7 @@ class Collector:
             session.declare_subscriber(key_for("ground_truth", vehicle_id), self._on_truth),
             session.declare_subscriber(key_for("landmarks", vehicle_id), self._on_landmarks),
             session.declare_subscriber(key_for("scan", vehicle_id), self._on_scan),
+            session.declare_subscriber(key_for("odometry", vehicle_id), self._on_odometry),
             session.declare_subscriber(key_for("health", vehicle_id), self._on_health),
             session.liveliness().declare_subscriber(key_for("liveliness", vehicle_id),
                                                     self._on_token, history=True),
@@ -108,6 +113,8 @@ class Collector:
         self._scans: list[LaserScan] = []
         self._scan_count = 0
         self._scan_latency: list[int] = []
+        self._scan_stamps: list[int] = []
+        self._odometry_stamps: list[int] = []
         self._statuses: list[tuple[float, str]] = []
 
     def begin(self) -> None:
@@ -157,10 +164,17 @@ class Collector:
         if isinstance(msg, LaserScan):
             with self._lock:
                 self._scan_count += 1
+                self._scan_stamps.append(msg.header.stamp_ns)
                 if msg.rx_stamp_ns > 0:
                     self._scan_latency.append(rx - msg.rx_stamp_ns)
                 if self._scan_count % SCAN_KEEP_EVERY == 0:
                     self._scans.append(msg)
+
+    def _on_odometry(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Odometry)
+        if isinstance(msg, Odometry):
+            with self._lock:
+                self._odometry_stamps.append(msg.header.stamp_ns)
 
     def _on_health(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Health)
@@ -207,6 +221,8 @@ class Collector:
             scan_lat = np.array(self._scan_latency, dtype=np.int64)
             scans = list(self._scans)
             statuses = list(self._statuses)
+            odo_st = np.array(self._odometry_stamps, dtype=np.int64)
+            scan_st = np.array(self._scan_stamps, dtype=np.int64)
         order = np.argsort([p.header.stamp_ns for p in poses], kind="stable")
         poses = [poses[i] for i in order]
         rx = rx[order] if len(rx) else rx
@@ -241,4 +257,5 @@ class Collector:
         seq = np.array([m.header.seq for m in truth], dtype=np.int64)
         lm_in = np.array([m.scan_rx_stamp_ns for m in landmarks], dtype=np.int64)
         lm_lat = np.where(lm_in > 0, lm_rx - lm_in, -1) if len(landmarks) else lm_rx
-        return RunData(track, tr, latency, landmarks, scans, statuses, seq, lm_lat, scan_lat)
+        return RunData(track, tr, latency, landmarks, scans, statuses, seq, lm_lat, scan_lat,
+                       odo_st, scan_st)

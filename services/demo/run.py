@@ -55,6 +55,8 @@ ALIVE_TIMEOUT_S = 45.0
 SETTLE_S = 1.0
 #: After hw_sim ends, keep recording this long for the last poses, s.
 TAIL_S = 1.0
+#: hw_sim has driven this long (wall time) and no scan reached the demo: stop, s.
+FIRST_SCANS_TIMEOUT_S = 10.0
 #: Added to the scenario seed for the localization run (another noise draw).
 LOCALIZATION_SEED_OFFSET = 1
 #: A localization run whose localizer reported ``lost`` for more than this share of its
@@ -153,9 +155,8 @@ class Demo:
         self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over {laser}, "
                  f"clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
         if o.clock != "realtime":
-            self.say(f"warning: clock {o.clock}: hw_sim paces faster than real time, but the "
-                     "services stamp with the host clock and the CAN speeds are of simulated "
-                     "time, so the localization will not follow; use --duration to shorten")
+            self.say(f"clock {o.clock}: hw_sim's devices carry simulated time and the gateway "
+                     "stamps on it (time_base = device), so the stack runs at that pace")
         router = stack.router_launcher(self.endpoint, o.vehicle_id, self.logs, self._launcher_out)
         self._launchers.append(router)
         router.start()
@@ -194,6 +195,8 @@ class Demo:
                            scans=len(loc.data.landmarks))
         result.update(sc.to_json())
         result["latency_landmarks_ms"] = latency_percentiles_ms(loc.data.landmarks_latency_ns)
+        if o.dataset is None:
+            result["stamp_error_ms"] = self._stamp_errors(loc.data)
         result["latency_scan_ms"] = latency_percentiles_ms(loc.data.scan_latency_ns)
         result["truth"] = "simulator (noise-free)" if o.dataset is None else "RTK GPS"
         if o.dataset is None:
@@ -251,7 +254,8 @@ class Demo:
             base = seed if seed is not None else _scenario_seed(o.scenario)
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
-                                duration_s=o.duration_s, laser_rate_hz=rate)
+                                duration_s=o.duration_s, laser_rate_hz=rate,
+                                laser_baud=laser_baud(o.laser_rate_hz))
 
     def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
         o = self.opts
@@ -303,6 +307,33 @@ class Demo:
         return Truth(data.truth.stamp_ns, pose[:, :2].copy(),
                      wrap_angles(pose[:, 2]),
                      np.zeros(len(t_s)))
+
+    def _stamp_errors(self, data: RunData) -> dict[str, dict[str, float]]:
+        """The gateway's stamps minus the true sample times, ms (p50, p99, max of the
+        absolute error, and the median signed error), for CAN (odometry) and the laser.
+
+        The simulator's sample k of a stream is at ``k / rate`` of simulated time, its
+        fix j at ``j / gps rate``, and a fix is stamped ``base + t_j`` on the host clock:
+        the true time of sample k is ``base + t_k``. Messages are matched in order (the
+        demo checks that nothing was dropped)."""
+        from hw_sim.scenario import load_scenario
+        from hw_sim.schedule import sample_times_ns
+
+        sc = load_scenario(self.opts.scenario)
+        duration = self.opts.duration_s if self.opts.duration_s is not None else sc.duration_s
+        if not len(data.truth):
+            return {}
+        t_fix = np.round(data.truth_seq * (1e9 / sc.gps.rate_hz)).astype(np.int64)
+        base = int(np.median(data.truth.stamp_ns - t_fix))
+        laser_rate = self.opts.laser_rate_hz or sc.laser.rate_hz
+        out = {}
+        for name, stamps, rate in (("can", data.odometry_stamp_ns, sc.encoder.rate_hz),
+                                   ("laser", data.scan_stamp_ns, laser_rate)):
+            true = base + sample_times_ns(rate, duration)
+            n = min(len(true), len(stamps))
+            out[name] = stamp_error_ms(np.asarray(stamps[:n]) - true[:n])
+            out[name]["n"] = float(n)
+        return out
 
     def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
         """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
@@ -427,6 +458,7 @@ class Demo:
         """
         period = self.opts.progress_period_s
         next_progress = time.monotonic() + period if period > 0 else math.inf
+        first_scans_by = time.monotonic() + FIRST_SCANS_TIMEOUT_S
         cpu0 = _cpu_sample(launchers)
         while True:
             self._check_stop()
@@ -434,10 +466,40 @@ class Demo:
             if not sim.running():
                 return _cpu_pct(cpu0, _cpu_sample(launchers))
             now = time.monotonic()
+            if first_scans_by and now >= first_scans_by:
+                if col.counts()["scan"] == 0:
+                    raise RuntimeError(no_scans_reason(col, FIRST_SCANS_TIMEOUT_S))
+                first_scans_by = 0.0
             if now >= next_progress:
                 next_progress = now + period
                 self.say(progress_line(name, col))
             time.sleep(0.05)
+
+
+def no_scans_reason(col: Collector, waited_s: float) -> str:
+    """One line on why no scan came: the gateway's own reason (its health names the drop
+    reason and count, e.g. ``gateway dropped 375 laser telegrams: beam_count (...)``)
+    when it gave one, else what its health counts show."""
+    h = col.health.get("gateway")
+    if h is not None and h.last_error.startswith("gateway "):
+        return h.last_error
+    if h is None:
+        return f"no scan after {waited_s:.0f} s of driving and no health from the gateway"
+    c = h.counts
+    return (f"no scan after {waited_s:.0f} s of driving: the gateway read "
+            f"{c.get('laser_bytes_in', 0)} laser bytes, {c.get('laser_telegrams', 0)} telegrams"
+            + (f"; last error: {h.last_error}" if h.last_error else ""))
+
+
+def stamp_error_ms(err_ns: np.ndarray) -> dict[str, float]:
+    """``p50``, ``p99``, ``max`` of |error| and the signed ``median`` of errors (ns in,
+    ms out)."""
+    e = np.asarray(err_ns, dtype=np.float64) / 1e6
+    if not e.size:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan, "median": math.nan}
+    a = np.abs(e)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "median": float(np.median(e))}
 
 
 def failure(result: dict[str, Any]) -> str:
@@ -506,11 +568,26 @@ def _cpu_pct(a: dict[str, tuple[int, float, float]],
 
 
 def _service_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:
-    """service -> config overrides: ``--set`` items, then ``--localizer-set``."""
+    """service -> config overrides: the gateway's clock and serial baud for the run, then
+    ``--set`` items, then ``--localizer-set``.
+
+    A scaled clock makes the gateway stamp on the devices' (simulated) time; a laser
+    faster than 5 Hz is on a 500 kbaud line (a 361-value telegram takes 190 ms at the
+    default 38,400 baud), hw_sim and the gateway alike.
+    """
+    gateway: dict[str, Any] = {"laser.baud": laser_baud(o.laser_rate_hz)}
+    if o.clock != "realtime":
+        gateway["time_base"] = "device"
     out = {name: dict(v) for name, v in o.service_sets.items()}
+    out["gateway"] = {**gateway, **out.get("gateway", {})}
     if o.localizer_set:
         out.setdefault("localizer", {}).update(o.localizer_set)
     return out
+
+
+def laser_baud(rate_hz: float | None) -> int:
+    """Serial baud of the simulated LMS at a scan rate (None: the scenario's, <= 5 Hz)."""
+    return stack.FAST_LASER_BAUD if rate_hz is not None and rate_hz > 5.0 else stack.LASER_BAUD
 
 
 def progress_line(name: str, col: Collector) -> str:

@@ -36,6 +36,10 @@ SIM_READY_TIMEOUT_S = 60.0
 SIM_WAIT_CLIENT_S = 30.0
 #: Localizer reorder window of a live stack, s (see :func:`stack_services`).
 LOCALIZER_REORDER_WINDOW_S = 0.0
+#: Serial baud of the simulated LMS (hw_sim --laser-baud and gateway laser.baud), bit/s.
+LASER_BAUD = 38400
+#: ... for scan rates above 5 Hz (a real LMS2xx at 37.5 / 75 Hz is on RS-422).
+FAST_LASER_BAUD = 500_000
 #: Restart policy of the services: a killed service comes back after this delay, s.
 RESTART_BACKOFF_S = 0.3
 
@@ -109,6 +113,7 @@ class SimOptions:
         laser_rate_hz: LMS scan rate override (5, 37.5 or 75 Hz), None: the scenario's.
         can: ``slcan`` or ``socketcan``.
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
+        laser_baud: the serial baud hw_sim models on the pty, bit/s.
         truth: publish ground truth over Zenoh.
     """
 
@@ -121,11 +126,13 @@ class SimOptions:
     laser_rate_hz: float | None = None
     can: str = "slcan"
     laser: str = "pty"
+    laser_baud: int = LASER_BAUD
     truth: bool = True
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
         a = ["sim", "--can", self.can, "--laser", self.laser, "--clock", self.clock,
+             "--laser-baud", str(self.laser_baud),
              "--truth", "zenoh" if self.truth else "none", "--zenoh-config", "client",
              "--connect", endpoint, "--vehicle-id", "{vehicle_id}",
              *(["--wait-client", str(SIM_WAIT_CLIENT_S)] if self.can == "slcan" else [])]

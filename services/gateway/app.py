@@ -19,11 +19,13 @@ from protocol.can import Hysteresis
 from protocol.messages import LaserScan, Odometry
 from protocol.vehicle import load_profile
 from services.gateway.backoff import Backoff
-from services.gateway.can_ingest import CanIngest
+from services.gateway.can_ingest import CAN_CLOCKS, CanIngest
+from services.gateway.clock import TIME_BASES, ClockTracker, Timebase
 from services.gateway.ingest import IngestResult
-from services.gateway.laser_ingest import LaserIngest
+from services.gateway.laser_ingest import LASER_CLOCKS, LaserIngest
 from services.gateway.links import (
     HW_TIMESTAMP_INTERFACES,
+    TIMESTAMP_KINDS,
     CanFrame,
     CanLink,
     Link,
@@ -38,12 +40,15 @@ log = logging.getLogger("natnav.gateway")
 DEFAULTS: dict[str, Any] = {
     "vehicle_profile": "acfr_ute",
     "dbc": "",
+    "time_base": "host",
     "can": {
         "enabled": True,
         "interface": "socketcan",
         "channel": "can0",
         "bitrate": 500000,
         "timestamps": "auto",
+        "clock": "auto",
+        "sample_period_s": 0.0,
         "tty_baudrate": 115200,
         "sleep_after_open_s": 0.5,
         "valid_after": 3,
@@ -60,6 +65,8 @@ DEFAULTS: dict[str, Any] = {
         "udp_host": "127.0.0.1",
         "udp_port": 2112,
         "scan_rate_hz": 0.0,
+        "sweep_to_send_s": 0.0,
+        "clock": "auto",
         "stamp_offset_s": 0.0,
         "silence_s": 2.0,
     },
@@ -70,8 +77,14 @@ DEFAULTS: dict[str, Any] = {
     },
 }
 
-TIMESTAMP_MODES = ("auto", "interface", "host")
+#: Laser bytes without a single telegram that make the laser "stalled" (two 361-value
+#: telegrams' worth: the stream is not an LMS at this baud).
+MIN_STALL_BYTES = 1500
+TIMESTAMP_MODES = ("auto", *TIMESTAMP_KINDS)
+CAN_CLOCK_MODES = ("auto", *CAN_CLOCKS)
 LASER_TRANSPORTS = ("serial", "udp")
+#: Interfaces whose adapter has the Lawicel timestamp option (``Z1``).
+ADAPTER_TIMESTAMP_INTERFACES = frozenset({"slcan"})
 
 
 class GatewayConfigError(ValueError):
@@ -93,27 +106,49 @@ def check_config(cfg: Mapping[str, Any]) -> None:
         VehicleProfileError: the vehicle profile cannot be loaded.
     """
     load_profile(str(cfg["vehicle_profile"]))
+    _choice(cfg, "time_base", TIME_BASES)
     _choice(cfg, "can.timestamps", TIMESTAMP_MODES)
+    _choice(cfg, "can.clock", CAN_CLOCK_MODES)
     _choice(cfg, "laser.transport", LASER_TRANSPORTS)
+    _choice(cfg, "laser.clock", LASER_CLOCKS)
     if not (cfg["can.enabled"] or cfg["laser.enabled"]):
         raise GatewayConfigError("gateway: both can.enabled and laser.enabled are false")
     for key in ("reconnect.initial_s", "reconnect.max_s", "can.steer_max_age_s"):
         if not float(cfg[key]) > 0:
             raise GatewayConfigError(f"gateway.{key}: must be > 0, got {cfg[key]}")
-    if not float(cfg["can.pair_window_s"]) >= 0:
-        raise GatewayConfigError(f"gateway.can.pair_window_s: must be >= 0, got {cfg['can.pair_window_s']}")
+    for key in ("can.pair_window_s", "can.sample_period_s", "laser.sweep_to_send_s",
+                "laser.stamp_offset_s"):
+        if not float(cfg[key]) >= 0:
+            raise GatewayConfigError(f"gateway.{key}: must be >= 0, got {cfg[key]}")
+
+
+def timestamps_for(interface: str, mode: str) -> str:
+    """What ``Message.timestamp`` of ``interface`` is taken for (one of
+    :data:`~services.gateway.links.TIMESTAMP_KINDS`).
+
+    ``auto``: ``adapter`` on slcan (the gateway turns the Lawicel timestamps on),
+    ``interface`` on socketcan and the vendor drivers of :data:`HW_TIMESTAMP_INTERFACES`
+    (kernel or hardware receive time), ``host`` otherwise (python-can's ``time.time()``).
+    """
+    if mode != "auto":
+        return mode
+    if interface in ADAPTER_TIMESTAMP_INTERFACES:
+        return "adapter"
+    return "interface" if interface in HW_TIMESTAMP_INTERFACES else "host"
 
 
 def hw_timestamps_for(interface: str, mode: str) -> bool:
-    """Whether ``Message.timestamp`` of ``interface`` is an interface (kernel/hardware) time.
+    """Whether ``Message.timestamp`` of ``interface`` is a kernel/hardware time on the
+    host clock (:func:`timestamps_for` is ``interface``)."""
+    return timestamps_for(interface, mode) == "interface"
 
-    ``mode``: ``interface`` (trust it), ``host`` (never), ``auto`` (trust it for
-    interfaces that stamp in the kernel or the adapter: socketcan and the vendor
-    drivers in :data:`HW_TIMESTAMP_INTERFACES`; slcan and virtual stamp in Python).
-    """
-    if mode == "auto":
-        return interface in HW_TIMESTAMP_INTERFACES
-    return mode == "interface"
+
+def can_clock_for(timestamps: str, mode: str) -> str:
+    """The CAN frames' local clock (:data:`~services.gateway.can_ingest.CAN_CLOCKS`):
+    ``auto`` is the adapter's clock when the adapter stamps, else the sample counter."""
+    if mode != "auto":
+        return mode
+    return "adapter" if timestamps == "adapter" else "counter"
 
 
 class Gateway:
@@ -152,20 +187,26 @@ class Gateway:
         self._laser_lock = threading.Lock()
         self._last_outage_ns = 0
         self._errors_seen: dict[str, tuple[int, int]] = {}
+        self._laser_drop_detail: dict[str, str] = {}
+        self._stall_logged = False
         self._up_seen: dict[str, bool] = {}
         self._silent_seen: dict[str, bool] = {}
 
+        self.timebase = Timebase(_choice(cfg, "time_base", TIME_BASES))
         if cfg["can.enabled"]:
+            interface = str(cfg["can.interface"])
+            timestamps = timestamps_for(interface, _choice(cfg, "can.timestamps", TIMESTAMP_MODES))
+            period_s = float(cfg["can.sample_period_s"])
             self.can = CanIngest(
                 profile,
                 dbc_path=Path(dbc) if dbc else None,
                 hysteresis=Hysteresis(int(cfg["can.valid_after"]), int(cfg["can.invalid_after"])),
                 steer_max_age_ns=int(float(cfg["can.steer_max_age_s"]) * 1e9),
-                pair_window_ns=int(float(cfg["can.pair_window_s"]) * 1e9),
+                clock=can_clock_for(timestamps, _choice(cfg, "can.clock", CAN_CLOCK_MODES)),
+                sample_period_ns=int(round(period_s * 1e9)) if period_s > 0 else None,
+                timebase=self.timebase,
                 source=source,
             )
-            interface = str(cfg["can.interface"])
-            mode = _choice(cfg, "can.timestamps", TIMESTAMP_MODES)
             bus_kwargs: dict[str, Any] = {}
             if interface == "slcan":
                 bus_kwargs = {"tty_baudrate": int(cfg["can.tty_baudrate"]),
@@ -177,20 +218,25 @@ class Gateway:
                 can_filters=self.can.can_filters(),
                 on_frame=self.on_can_frame,
                 backoff=self._backoff(),
-                hw_timestamps=hw_timestamps_for(interface, mode),
+                timestamps=timestamps,
                 bus_kwargs=bus_kwargs,
             )
             self.links.append(self.can_link)
 
         if cfg["laser.enabled"]:
             rate = float(cfg["laser.scan_rate_hz"])
+            transport = _choice(cfg, "laser.transport", LASER_TRANSPORTS)
             self.laser = LaserIngest(
                 profile.laser,
                 scan_rate_hz=rate if rate > 0 else None,
                 stamp_offset_ns=int(float(cfg["laser.stamp_offset_s"]) * 1e9),
+                baud=int(cfg["laser.baud"]) if transport == "serial" else 0,
+                sweep_to_send_ns=int(round(float(cfg["laser.sweep_to_send_s"]) * 1e9)),
+                time_offset_ns=int(round(float(getattr(profile.laser, "time_offset_s", 0.0)) * 1e9)),
+                clock=_choice(cfg, "laser.clock", LASER_CLOCKS),
+                timebase=self.timebase,
                 source=source,
             )
-            transport = _choice(cfg, "laser.transport", LASER_TRANSPORTS)
             if transport == "serial":
                 self.laser_link = SerialLink(
                     port=str(cfg["laser.port"]),
@@ -238,7 +284,7 @@ class Gateway:
         assert self.can is not None
         self.health.message_in("can")
         r = self.can.feed(frame.arbitration_id, frame.data, frame.hw_stamp_ns, frame.rx_stamp_ns,
-                          is_extended_id=frame.is_extended_id,
+                          device_ns=frame.device_ns, is_extended_id=frame.is_extended_id,
                           is_remote_frame=frame.is_remote_frame)
         self._drops(r)
         for msg in r.messages:
@@ -246,6 +292,9 @@ class Gateway:
 
     def _publish_scans(self, r: IngestResult[LaserScan]) -> None:
         self._drops(r)
+        if r.drops and r.last_error:
+            for reason in r.drops:
+                self._laser_drop_detail[reason] = r.last_error
         for msg in r.messages:
             self.publish_scan(msg)
 
@@ -295,6 +344,9 @@ class Gateway:
             })
             problems += self._link_problems(st, float(self.cfg["can.silence_s"]), now)
             h.metric("can_valid", 1.0 if self.can.valid() else 0.0)
+            self._set_counts("can", {"steer_unpaired": self.can.steer_unpaired,
+                                     "renumbered": self.can.renumbered})
+            self._time_health("can", self.timebase.reference)
         if self.laser is not None and self.laser_link is not None:
             st = self.laser_link.status
             ps = self.laser.parser.stats
@@ -305,6 +357,18 @@ class Gateway:
                 "link_failures": st.failures, "callback_errors": st.callback_errors,
             })
             problems += self._link_problems(st, float(self.cfg["laser.silence_s"]), now)
+            sw = self.laser.sweeps
+            self._set_counts("laser", {"renumbered": sw.renumbered,
+                                       "period_changes": sw.period_changes})
+            h.metric("laser_period_hz", self.laser.scan_rate_hz)
+            tracker = self.laser.sender if self.laser.sender.stats.samples else sw.tracker
+            self._time_health("laser", tracker)
+            stall = self.laser_stall()
+            if stall:
+                h.error(stall)
+                if not self._stall_logged:
+                    log.warning("%s", stall)
+                    self._stall_logged = True
         self._report_link_errors()
         if problems:
             self._last_outage_ns = now
@@ -317,6 +381,35 @@ class Gateway:
             status = "ok"
         h.metric("links_down", float(sum(not link.status.up for link in self.links)))
         return status
+
+    def laser_stall(self) -> str:
+        """One line saying why no scan came out although laser telegrams came in ("" when
+        scans do come out, or nothing came in yet), e.g. ``gateway dropped 375 laser
+        telegrams: beam_count (telegram of 250 values: no LMS2xx layout has that count
+        ...)``: the most frequent drop reason, with what the last such drop saw."""
+        laser = self.laser
+        if laser is None or laser.scans_out > 0:
+            return ""
+        dropped = {r: n for r, n in laser.drops.items() if n > 0}
+        if not dropped:
+            ps = laser.parser.stats
+            if ps.bytes_in >= MIN_STALL_BYTES and ps.telegrams == 0:
+                return (f"gateway read {ps.bytes_in} laser bytes but found no LMS telegram in "
+                        f"them ({ps.garbage_bytes} garbage bytes): check laser.baud and the port")
+            return ""
+        reason = max(dropped, key=lambda r: dropped[r])
+        n = sum(dropped.values())
+        detail = self._laser_drop_detail.get(reason, "")
+        return f"gateway dropped {n} laser telegrams: {reason}" + (f" ({detail})" if detail else "")
+
+    def _time_health(self, name: str, tracker: ClockTracker) -> None:
+        """The stream's time: latency of its arrivals beyond the fastest one (p50) and
+        their spread (p90 - p10), ms; the skew of its device clock, ppm; late arrivals."""
+        latency_ns, jitter_ns = tracker.latency_ns()
+        self.health.metric(f"{name}_latency_ms", latency_ns / 1e6)
+        self.health.metric(f"{name}_jitter_ms", jitter_ns / 1e6)
+        self.health.metric(f"{name}_skew_ppm", tracker.skew * 1e6)
+        self._set_counts(name, {"late": tracker.stats.late, "clock_resets": tracker.stats.resets})
 
     def _set_counts(self, prefix: str, values: Mapping[str, int]) -> None:
         current = self.health.counts()

@@ -3,18 +3,28 @@
 Each received frame goes through :class:`protocol.can.CanParser` (DBC id, DLC,
 CRC-8 checksum, rolling counter, validity with hysteresis). Every good ``WheelEncoder``
 frame gives one :class:`Odometry` (so odometry comes at the encoder frame rate, 40 Hz
-on the ACFR ute) with the encoder frame's time stamps, and the steering of the same
-logger sample: the vehicle sends both frames of a sample back to back, in either
-order. The pairing rule:
+on the ACFR ute) with the steering of the same logger sample.
 
-- a steering frame received since the last pairing and at most ``pair_window_ns``
-  from the encoder frame belongs to its sample: the odometry is emitted at once;
-- otherwise the encoder frame waits for the next steering frame (emitted when it comes
-  within ``pair_window_ns``); if the next encoder frame comes first, the waiting one is
-  emitted with the latest steering (one sample old).
+**Pairing by counter.** The logger sends the two frames of a sample back to back, in
+either order, with the same rolling counter value (protocol/can/vehicle.dbc). An
+encoder frame is paired with the steering frame of its counter: at once when that came
+first, else when it comes. When a frame of a later sample comes first (the steering
+of this one was lost), the encoder goes out with the latest steering (one sample old,
+counted ``steer_unpaired``). No timing is involved, so the pairing holds at any rate.
+No odometry is emitted before the first steering value.
 
-No odometry is emitted before the first steering value. Raw counts become m/s and rad
-through the vehicle profile.
+**Time.** Each frame has a local time on the clock of its source:
+
+- ``adapter``: the interface's own clock (an slcan adapter's millisecond timestamps,
+  unwrapped from their one-minute wrap);
+- ``counter``: the logger's sample clock, the encoder counter unwrapped into a sample
+  number times the nominal sample period (both frames of a sample share it);
+- ``host``: the best host stamp itself (kernel or receive time; no dejittering).
+
+The local times go through the gateway's :class:`~services.gateway.clock.Timebase`
+(the CAN bus is its reference stream) against the best host stamp of each frame, so a
+frame that arrives late keeps the stamp of when it was sampled. Raw counts become m/s
+and rad through the vehicle profile.
 
 ``header.valid`` is True only while both frames are valid under the parser's
 hysteresis and the steering value is at most ``steer_max_age_ns`` older than the
@@ -30,6 +40,7 @@ parser's hysteresis counts it as a bad frame.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +55,7 @@ from protocol.errors import (
 )
 from protocol.messages import Header, Odometry
 from protocol.vehicle import VehicleProfile
+from services.gateway.clock import Timebase, WrappingClock
 from services.gateway.ingest import IngestResult, best_stamp_ns
 
 #: DBC name of the wheel encoder frame.
@@ -53,11 +65,17 @@ STEERING_FRAME = "SteeringLvdt"
 #: Default largest age of the steering value behind a valid odometry message, ns
 #: (10 frame periods at 40 Hz).
 STEER_MAX_AGE_NS = 250_000_000
-#: Default largest time between the encoder and steering frames of one sample, ns
-#: (less than half the 25 ms frame period).
-PAIR_WINDOW_NS = 10_000_000
 #: Drop reasons this core reports, in the order of the checks.
 DROP_REASONS = ("bad_frame", "unknown_id", "bad_dlc", "bad_checksum", "stale_counter")
+#: Local clocks of the CAN frames (see the module doc).
+CAN_CLOCKS = ("adapter", "counter", "host")
+#: The slcan adapter's timestamps wrap at one minute, ns.
+ADAPTER_WRAP_NS = 60_000_000_000
+#: The adapter counts whole milliseconds: a frame came in the middle of its one, ns.
+ADAPTER_HALF_TICK_NS = 500_000
+#: Encoder frames at the regular period but late by half a counter period that show a
+#: whole counter period of samples was lost (``counter`` clock).
+BEHIND_FRAMES = 3
 
 _REASON_OF: tuple[tuple[type[ProtocolError], str], ...] = (
     (UnknownFrameError, "unknown_id"),
@@ -71,6 +89,7 @@ class _Steering:
     raw_counts: int
     steer_rad: float
     stamp_ns: int
+    counter: int
 
 
 @dataclass(frozen=True)
@@ -80,17 +99,21 @@ class _Encoder:
     stamp_ns: int
     hw_stamp_ns: int | None
     rx_stamp_ns: int
+    counter: int
 
 
 class CanIngest:
     """Turns the vehicle's CAN frames into odometry messages.
 
     Args:
-        profile: vehicle profile (calibration of raw counts).
+        profile: vehicle profile (calibration of raw counts, sample period).
         dbc_path: DBC file; default the ACFR ute's ``protocol/can/vehicle.dbc``.
         hysteresis: frame validity hysteresis (default :class:`Hysteresis()`).
         steer_max_age_ns: largest steering age for a valid odometry message, ns.
-        pair_window_ns: largest time between the two frames of one sample, ns.
+        clock: local clock of the frames, one of :data:`CAN_CLOCKS`.
+        sample_period_ns: the logger's sample period for the ``counter`` clock, ns
+            (default the profile's ``sample_period_s``).
+        timebase: the gateway's output clock (default a fresh host-mode one).
         source: ``header.source`` of the messages.
 
     Attributes:
@@ -98,6 +121,10 @@ class CanIngest:
         frames_ok: frames that passed every check.
         odometry_out: odometry messages produced.
         lost_frames: frames missing on the bus, from counter gaps.
+        steer_unpaired: odometry sent with the previous sample's steering.
+        renumbered: whole counter periods of samples found missing (``counter`` clock).
+        clock_fallbacks: 1 once an ``adapter`` clock fell back to ``counter`` (frames
+            without an adapter time: the adapter has no timestamp option).
         drops: reason -> cumulative count of dropped frames.
     """
 
@@ -108,15 +135,23 @@ class CanIngest:
         dbc_path: str | Path | None = None,
         hysteresis: Hysteresis | None = None,
         steer_max_age_ns: int = STEER_MAX_AGE_NS,
-        pair_window_ns: int = PAIR_WINDOW_NS,
+        clock: str = "host",
+        sample_period_ns: int | None = None,
+        timebase: Timebase | None = None,
         source: str = "gateway",
     ) -> None:
         if steer_max_age_ns <= 0:
             raise ValueError(f"steer_max_age_ns must be > 0, got {steer_max_age_ns}")
-        if pair_window_ns < 0:
-            raise ValueError(f"pair_window_ns must be >= 0, got {pair_window_ns}")
-        self.pair_window_ns = pair_window_ns
+        if clock not in CAN_CLOCKS:
+            raise ValueError(f"clock {clock!r}: expected one of {CAN_CLOCKS}")
+        period = (int(round(profile.sample_period_s * 1e9)) if sample_period_ns is None
+                  else sample_period_ns)
+        if period <= 0:
+            raise ValueError(f"sample_period_ns must be > 0, got {period}")
         self.profile = profile
+        self.clock = clock
+        self.sample_period_ns = period
+        self.timebase = timebase or Timebase()
         self.parser = CanParser(dbc_path, counter_hysteresis=hysteresis)
         for name in (ENCODER_FRAME, STEERING_FRAME):
             if name not in self.parser.frame_names():
@@ -126,10 +161,17 @@ class CanIngest:
         self._ticks_mask = (1 << profile.ticks_bits) - 1
         self._specs = {self.parser.frame(n).frame_id: self.parser.frame(n)
                        for n in self.parser.frame_names()}
+        self._modulo = self.parser.frame(ENCODER_FRAME).counter_modulo
         self._last_counter: dict[str, int] = {}
+        self._adapter = WrappingClock(ADAPTER_WRAP_NS)
+        self._sample: tuple[int, int, int] | None = None  # (counter, sample number, obs)
+        self._behind: deque[bool] = deque(maxlen=BEHIND_FRAMES)
+        self.renumbered = 0
+        self.clock_fallbacks = 0
         self.lost_frames = 0
+        self.steer_unpaired = 0
         self._steering: _Steering | None = None
-        self._steering_unpaired = False
+        self._steering_used = False
         self._pending: _Encoder | None = None
         self.frames_in = 0
         self.frames_ok = 0
@@ -155,6 +197,7 @@ class CanIngest:
         hw_stamp_ns: int | None,
         rx_stamp_ns: int,
         *,
+        device_ns: int | None = None,
         is_extended_id: bool = False,
         is_remote_frame: bool = False,
     ) -> IngestResult[Odometry]:
@@ -163,14 +206,17 @@ class CanIngest:
         Args:
             arbitration_id: CAN id.
             data: payload, 0..64 bytes.
-            hw_stamp_ns: interface (hardware or kernel) receive time, ns, or None.
+            hw_stamp_ns: kernel or interface receive time on the host clock, ns, or None.
             rx_stamp_ns: host receive time, ns.
+            device_ns: the interface's own time of the frame (slcan adapter clock,
+                modulo its wrap), ns, or None; used by the ``adapter`` clock.
             is_extended_id: a 29-bit id frame (never one of the vehicle's).
             is_remote_frame: a remote frame (carries no data).
 
         Returns:
-            zero or one :class:`Odometry`, and the drop (if any) with its error text.
-            Never raises for any frame content.
+            zero or one :class:`Odometry` (sometimes two: a waiting encoder sample and
+            this one), and the drop (if any) with its error text. Never raises for any
+            frame content.
         """
         self.frames_in += 1
         out: IngestResult[Odometry] = IngestResult()
@@ -178,9 +224,9 @@ class CanIngest:
             kind = "extended-id" if is_extended_id else "remote"
             self._drop(out, "bad_frame", f"{kind} frame 0x{arbitration_id:X}")
             return out
-        stamp_ns = best_stamp_ns(hw_stamp_ns, rx_stamp_ns)
+        obs_ns = best_stamp_ns(hw_stamp_ns, rx_stamp_ns)
         try:
-            frame = self.parser.parse(arbitration_id, data, stamp_ns)
+            frame = self.parser.parse(arbitration_id, data, obs_ns)
         except CounterError as e:
             skipped = self._skipped_frame(arbitration_id, data)
             if skipped is None:
@@ -195,29 +241,131 @@ class CanIngest:
             return out
         self._last_counter[frame.name] = frame.counter
         self.frames_ok += 1
+        stamp_ns, device_stamp_ns = self._stamp(frame, obs_ns, device_ns)
+        if hw_stamp_ns is None:
+            hw_stamp_ns = device_stamp_ns
         if frame.name == STEERING_FRAME:
-            raw = frame.values["steer_raw_counts"]
-            self._steering = _Steering(raw, self.profile.steer_rad(raw), stamp_ns)
-            self._steering_unpaired = True
-            pending = self._pending
-            if pending is not None and abs(stamp_ns - pending.stamp_ns) <= self.pair_window_ns:
-                self._pending = None
-                self._steering_unpaired = False
-                self._emit(out, pending)
+            self._on_steering(out, frame, stamp_ns)
         elif frame.name == ENCODER_FRAME:
-            enc = self._encoder(frame, stamp_ns, hw_stamp_ns, rx_stamp_ns)
-            if self._pending is not None:  # its steering never came: use the latest
-                self._emit(out, self._pending)
-                self._pending = None
-            steering = self._steering
-            if (steering is not None and self._steering_unpaired
-                    and abs(stamp_ns - steering.stamp_ns) <= self.pair_window_ns):
-                self._steering_unpaired = False
-                self._emit(out, enc)
-            else:
-                self._pending = enc
+            enc = _Encoder(
+                ticks=frame.values["encoder_ticks"] & self._ticks_mask,
+                speed_raw=frame.values["speed_raw_counts"],
+                stamp_ns=stamp_ns, hw_stamp_ns=hw_stamp_ns, rx_stamp_ns=rx_stamp_ns,
+                counter=frame.counter)
+            self._on_encoder(out, enc)
         return out
 
+    def flush(self) -> IngestResult[Odometry]:
+        """Emit a waiting encoder sample with the latest steering (e.g. at shutdown)."""
+        out: IngestResult[Odometry] = IngestResult()
+        if self._pending is not None:
+            self._emit(out, self._pending, paired=False)
+            self._pending = None
+        return out
+
+    # ------------------------------------------------------------------ pairing
+    def _on_steering(self, out: IngestResult[Odometry], frame: ParsedFrame, stamp_ns: int) -> None:
+        pending = self._pending
+        if pending is not None and pending.counter != frame.counter:
+            # a later sample's steering: the waiting encoder's own steering was lost
+            self._pending = None
+            self._emit(out, pending, paired=False)
+        raw = frame.values["steer_raw_counts"]
+        self._steering = _Steering(raw, self.profile.steer_rad(raw), stamp_ns, frame.counter)
+        self._steering_used = False
+        if pending is not None and pending.counter == frame.counter:
+            self._pending = None
+            self._emit(out, pending, paired=True)
+
+    def _on_encoder(self, out: IngestResult[Odometry], enc: _Encoder) -> None:
+        if self._pending is not None:  # its steering never came: use the latest
+            self._emit(out, self._pending, paired=False)
+            self._pending = None
+        st = self._steering
+        if st is not None and not self._steering_used and st.counter == enc.counter:
+            self._emit(out, enc, paired=True)
+        else:
+            self._pending = enc
+
+    def _emit(self, out: IngestResult[Odometry], enc: _Encoder, *, paired: bool) -> None:
+        steering = self._steering
+        if steering is None:
+            return  # no steering value yet: nothing to publish
+        if paired:
+            self._steering_used = True
+        else:
+            self.steer_unpaired += 1
+        fresh = abs(enc.stamp_ns - steering.stamp_ns) <= self.steer_max_age_ns
+        out.messages.append(Odometry(
+            Header(stamp_ns=enc.stamp_ns, seq=0, source=self.source,
+                   valid=self.valid() and fresh),
+            wheel_speed_mps=self.profile.wheel_speed_mps(enc.speed_raw),
+            steer_rad=steering.steer_rad,
+            encoder_ticks=enc.ticks,
+            speed_raw_counts=enc.speed_raw,
+            steer_raw_counts=steering.raw_counts,
+            rx_stamp_ns=enc.rx_stamp_ns,
+            hw_stamp_ns=enc.hw_stamp_ns,
+        ))
+        self.odometry_out += 1
+
+    # ------------------------------------------------------------------ time
+    def _stamp(self, frame: ParsedFrame, obs_ns: int, device_ns: int | None
+               ) -> tuple[int, int | None]:
+        """(stamp on the output clock, the device's own stamp on it or None)."""
+        if self.clock == "adapter" and device_ns is None:
+            # the adapter does not stamp (no Lawicel timestamp option): the sample
+            # counter is the device clock from now on
+            self.clock = "counter"
+            self.clock_fallbacks += 1
+        if self.clock == "adapter" and device_ns is not None:
+            # the adapter truncates to its millisecond, and the tracked line rests on the
+            # earliest arrivals, i.e. on the start of the millisecond: the frame came in
+            # its middle on average
+            stamp = self.timebase.from_reference(self._adapter.unwrap(device_ns), obs_ns)
+            stamp += ADAPTER_HALF_TICK_NS
+            return stamp, stamp
+        if self.clock == "counter":
+            return self.timebase.from_reference(self._sample_time(frame, obs_ns), obs_ns), None
+        return self.timebase.from_reference(obs_ns, obs_ns), None
+
+    def _sample_time(self, frame: ParsedFrame, obs_ns: int) -> int:
+        """Local time of a frame on the ``counter`` clock: its sample number times the
+        sample period.
+
+        The sample number follows the rolling counter (both frames of a sample share
+        it; a skip of m counts m samples). Losses of a whole counter period are invisible
+        in it: when the last :data:`BEHIND_FRAMES` encoder frames came at the regular
+        period but more than half a counter period late on the line, the number moves
+        on by the whole periods missed.
+        """
+        c = frame.counter
+        if self._sample is None:
+            self._sample = (c, 0, obs_ns)
+            return 0
+        c0, k0, t0 = self._sample
+        k = k0 + (c - c0) % self._modulo
+        if frame.name == ENCODER_FRAME:
+            k += self._periods_missed(k, obs_ns, t0)
+        self._sample = (c, k, obs_ns)
+        return k * self.sample_period_ns
+
+    def _periods_missed(self, k: int, obs_ns: int, prev_obs_ns: int) -> int:
+        f = self.timebase.reference.fit
+        if f is None:
+            return 0
+        period = self.sample_period_ns
+        late = obs_ns - f.at(k * period)
+        cycle = self._modulo * period
+        regular = abs(obs_ns - prev_obs_ns - period) < period // 4
+        self._behind.append(regular and late > cycle // 2)
+        if len(self._behind) < BEHIND_FRAMES or not all(self._behind):
+            return 0
+        self._behind.clear()
+        self.renumbered += 1
+        return self._modulo * round(late / cycle)
+
+    # ------------------------------------------------------------------ drops
     def _skipped_frame(
         self, arbitration_id: int, data: bytes | bytearray
     ) -> tuple[ParsedFrame, int] | None:
@@ -239,43 +387,6 @@ class CanIngest:
         lost = (counter - last - 1) % spec.counter_modulo
         values = {k: int(v) for k, v in raw.items() if k not in (COUNTER_SIGNAL, CHECKSUM_SIGNAL)}
         return ParsedFrame(spec.name, values, counter), lost
-
-    def flush(self) -> IngestResult[Odometry]:
-        """Emit a waiting encoder sample with the latest steering (e.g. at shutdown)."""
-        out: IngestResult[Odometry] = IngestResult()
-        if self._pending is not None:
-            self._emit(out, self._pending)
-            self._pending = None
-        return out
-
-    def _encoder(
-        self, frame: ParsedFrame, stamp_ns: int, hw_stamp_ns: int | None, rx_stamp_ns: int
-    ) -> _Encoder:
-        return _Encoder(
-            ticks=frame.values["encoder_ticks"] & self._ticks_mask,
-            speed_raw=frame.values["speed_raw_counts"],
-            stamp_ns=stamp_ns,
-            hw_stamp_ns=hw_stamp_ns,
-            rx_stamp_ns=rx_stamp_ns,
-        )
-
-    def _emit(self, out: IngestResult[Odometry], enc: _Encoder) -> None:
-        steering = self._steering
-        if steering is None:
-            return  # no steering value yet: nothing to publish
-        fresh = abs(enc.stamp_ns - steering.stamp_ns) <= self.steer_max_age_ns
-        out.messages.append(Odometry(
-            Header(stamp_ns=enc.stamp_ns, seq=0, source=self.source,
-                   valid=self.valid() and fresh),
-            wheel_speed_mps=self.profile.wheel_speed_mps(enc.speed_raw),
-            steer_rad=steering.steer_rad,
-            encoder_ticks=enc.ticks,
-            speed_raw_counts=enc.speed_raw,
-            steer_raw_counts=steering.raw_counts,
-            rx_stamp_ns=enc.rx_stamp_ns,
-            hw_stamp_ns=enc.hw_stamp_ns,
-        ))
-        self.odometry_out += 1
 
     def _drop(self, out: IngestResult[Odometry], reason: str, error: str) -> None:
         self.drops[reason] = self.drops.get(reason, 0) + 1

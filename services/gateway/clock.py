@@ -14,8 +14,8 @@ support line of the points ``(local, obs - local)`` over a sliding window: the l
 programme of Moon, Skelly & Towsley (1999, "Estimation and removal of clock skew from
 network delay measurements"), minimise the sum of the delays subject to every delay
 being >= 0. Its solution is the edge of the points' lower convex hull that spans their
-mean local time. Late arrivals lie above the line and do not move it; the line's
-offset is the smallest delay of the window, not the mean one.
+mean local time (found by bisection on the slope). Late arrivals lie above the line and
+do not move it; the line's offset is the smallest delay of the window, not the mean one.
 
 The points are kept as the minimum of each ``bucket_ns`` of local time (the lower
 envelope is unchanged, the hull stays small). A point far *below* the line (earlier
@@ -33,10 +33,18 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 #: Consecutive early points (below the line by more than ``early_ns``) that restart it.
 EARLY_RESET = 3
 #: The most negative skew: the local clock advancing at 1 % of the observation clock.
 MAX_SLOWDOWN = 0.99
+#: Below this many buckets the line is refitted at every input.
+REFIT_ALWAYS_BUCKETS = 32
+#: Otherwise it is refitted when an input falls below it, and every this much local time.
+REFIT_PERIOD_NS = 1_000_000_000
+#: Bisection stops when the slope is known to this (1e-10: 0.1 ppb).
+SLOPE_TOLERANCE = 1e-10
 #: Residuals kept for the latency / jitter statistics.
 STATS_SAMPLES = 512
 
@@ -131,16 +139,21 @@ class ClockTracker:
         self._buckets: deque[tuple[int, int, int]] = deque()  # (bucket, local, d - base)
         self._base = 0  # the first point's obs - local after a reset, ns
         self._fit: Fit | None = None
-        self._dirty = True
+        self._next_refit_ns = 0
         self._early_run = 0
         self._residuals: deque[int] = deque(maxlen=STATS_SAMPLES)
 
     # ------------------------------------------------------------------ queries
     @property
     def fit(self) -> Fit | None:
-        """The current line (None before the first point)."""
-        if self._dirty:
-            self._refit()
+        """The current line (None before the first point).
+
+        It is refitted in :meth:`update` only (so other threads may read it): at every
+        input while there are few points, then when an input falls below it (the only
+        way the support line can move down) and every :data:`REFIT_PERIOD_NS` of local
+        time (the window slides): the line is not refitted at every input of a 1 kHz
+        stream.
+        """
         return self._fit
 
     def stamp(self, local_ns: int) -> int:
@@ -186,7 +199,7 @@ class ClockTracker:
                                    or local_ns > newest + p.window_ns):
             self.reset()
         f = self.fit
-        if f is not None and self._span_ns() >= p.min_span_ns:
+        if f is not None and self.span_ns() >= p.min_span_ns:
             resid = obs_ns - f.at(local_ns)
             if resid < -p.early_ns:
                 self.stats.early += 1
@@ -194,6 +207,7 @@ class ClockTracker:
                 if self._early_run < EARLY_RESET:
                     return f.at(local_ns)
                 self.reset()
+                f = None
             else:
                 self._early_run = 0
                 if resid > p.late_ns:
@@ -201,7 +215,10 @@ class ClockTracker:
         if not self._buckets:
             self._base = obs_ns - local_ns
         self._add(local_ns, obs_ns - local_ns - self._base)
-        f = self.fit
+        if (f is None or obs_ns < f.at(local_ns) or len(self._buckets) < REFIT_ALWAYS_BUCKETS
+                or local_ns >= self._next_refit_ns):
+            self._refit()
+        f = self._fit
         assert f is not None
         stamp = f.at(local_ns)
         self._residuals.append(max(0, obs_ns - stamp))
@@ -213,11 +230,11 @@ class ClockTracker:
             self.stats.resets += 1
         self._buckets.clear()
         self._fit = None
-        self._dirty = True
         self._early_run = 0
 
     # ------------------------------------------------------------------ internals
-    def _span_ns(self) -> int:
+    def span_ns(self) -> int:
+        """Local time spanned by the points, ns."""
         bk = self._buckets
         return bk[-1][1] - bk[0][1] if bk else 0
 
@@ -228,64 +245,60 @@ class ClockTracker:
         if bk and bk[-1][0] == b:
             if d < bk[-1][2]:
                 bk[-1] = (b, local_ns, d)
-                self._dirty = True
         elif not bk or b > bk[-1][0]:
             bk.append((b, local_ns, d))
-            self._dirty = True
         else:  # an older bucket (local time slightly back): keep its minimum
             for i in range(len(bk) - 1, -1, -1):
                 if bk[i][0] == b:
                     if d < bk[i][2]:
                         bk[i] = (b, local_ns, d)
-                        self._dirty = True
                     break
         horizon = local_ns - p.window_ns
         while len(bk) > 1 and bk[0][1] < horizon:
             bk.popleft()
-            self._dirty = True
 
     def _refit(self) -> None:
-        self._dirty = False
         bk = self._buckets
         if not bk:
             self._fit = None
             return
         p = self.params
         ref = bk[-1][1]
-        pts = [(t - ref, d) for _, t, d in bk]  # relative local time keeps floats exact
-        span = pts[-1][0] - pts[0][0]
-        if len(pts) < 2 or span < p.min_span_ns:
-            self._fit = Fit(self._base, _support(pts, p.prior_skew), p.prior_skew, ref)
-            return
-        hull = _lower_hull(pts)
-        t_mean = sum(t for t, _ in pts) / len(pts)
-        skew = p.prior_skew
-        for (t0, d0), (t1, d1) in zip(hull, hull[1:], strict=False):
-            if t0 <= t_mean <= t1:
-                skew = (d1 - d0) / (t1 - t0) if t1 > t0 else p.prior_skew
-                break
-        skew = max(-min(p.max_skew, MAX_SLOWDOWN), min(p.max_skew, skew))
-        self._fit = Fit(self._base, _support(pts, skew), skew, ref)
+        self._next_refit_ns = ref + REFIT_PERIOD_NS
+        t = np.array([b[1] - ref for b in bk], dtype=np.float64)  # relative: exact floats
+        d = np.array([b[2] for b in bk], dtype=np.float64)
+        span = t[-1] - t[0]
+        if len(t) < 2 or span < p.min_span_ns:
+            skew = p.prior_skew
+        else:
+            skew = _support_slope(t, d, -min(p.max_skew, MAX_SLOWDOWN), p.max_skew)
+        self._fit = Fit(self._base, float(np.min(d - skew * t)), skew, ref)
 
 
-def _support(pts: list[tuple[int, int]], slope: float) -> float:
-    """Offset of the highest line of ``slope`` under every point (at relative time 0)."""
-    return float(min(d - slope * t for t, d in pts))
+def _support_slope(t: np.ndarray, d: np.ndarray, lo: float, hi: float) -> float:
+    """Slope in ``[lo, hi]`` of the support line under the points ``(t, d)`` that is
+    highest at their mean ``t`` (the Moon et al. LP).
 
+    ``f(s) = min_i (d_i - s (t_i - mean t))`` is concave; its slope at ``s`` is
+    ``-(t_i* - mean t)`` for the point ``i*`` the line rests on, so the maximum is where
+    that point crosses the mean: found by bisection, each step one vectorised min.
+    """
+    tc = t - t.mean()
 
-def _lower_hull(pts: list[tuple[int, int]]) -> list[tuple[int, int]]:
-    """Lower convex hull of points sorted by t (Andrew's monotone chain)."""
-    hull: list[tuple[int, int]] = []
-    for q in pts:
-        while len(hull) >= 2:
-            (t0, d0), (t1, d1) = hull[-2], hull[-1]
-            # drop hull[-1] when it lies on or above the segment hull[-2] -> q
-            if (t1 - t0) * (q[1] - d0) - (d1 - d0) * (q[0] - t0) <= 0:
-                hull.pop()
-            else:
-                break
-        hull.append(q)
-    return hull
+    def rising(s: float) -> bool:
+        return bool(tc[int(np.argmin(d - s * tc))] < 0.0)
+
+    if not rising(lo):
+        return lo
+    if rising(hi):
+        return hi
+    while hi - lo > SLOPE_TOLERANCE:
+        mid = 0.5 * (lo + hi)
+        if rising(mid):
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
 
 
 #: Output time bases of the gateway (``clock.time_base``).
@@ -300,11 +313,15 @@ class Timebase:
       tracker, so a late arrival is not a late stamp and a skewed device clock is
       corrected.
     - ``device`` (a simulator running N times faster or slower than real time): stamps
-      are on the reference device's own clock, shifted so that it starts at the host time
-      of its first sample; host receive times of the other streams are mapped onto it
-      through the reference's tracker (``local = (host - offset) / (1 + skew)``).
+      are on the reference device's own clock, shifted so that its zero (the
+      simulation's start) is at its host time on the tracked line (the fastest
+      arrivals; fixed once the line spans ``min_span_ns``), as the simulator stamps its
+      ground truth; host receive times of the other streams are mapped onto it through
+      the reference's tracker (``local = (host - offset) / (1 + skew)``).
 
     Without a reference input yet (or none at all), both bases are the host clock.
+    :meth:`from_reference` is called by one thread (the CAN link's); :meth:`from_host`
+    may be called by others (it reads one snapshot of the line).
 
     Args:
         mode: one of :data:`TIME_BASES`.
@@ -324,33 +341,78 @@ class Timebase:
             params = self.DEVICE_PARAMS
         self.reference = ClockTracker(params)
         self._shift_ns: int | None = None  # device mode: output = local + shift
+        self._anchor_ns: int | None = None  # local time the shift is taken at, until frozen
         self._resets = 0
         self._last: tuple[int, int] | None = None  # (output, host) of the last reference input
+        self._fit: Fit | None = None
 
     def from_reference(self, local_ns: int, obs_ns: int) -> int:
         """Stamp of a reference-stream input (device time ``local_ns``, observed on the
         host at ``obs_ns``); updates the reference tracker."""
         host = self.reference.update(local_ns, obs_ns)
+        self._fit = self.reference.fit  # one atomic read for the other threads
         if self.mode == "host":
             return host
-        if self._shift_ns is None:
-            self._shift_ns = host - local_ns
-        elif self.reference.stats.resets != self._resets and self._last is not None:
+        f = self._fit
+        assert f is not None
+        if self.reference.stats.resets != self._resets and self._last is not None:
             # the device clock restarted: continue the output from where it was
             out0, host0 = self._last
             self._shift_ns = out0 + max(0, host - host0) - local_ns
+            self._anchor_ns = None
+        elif self._anchor_ns is None and self._shift_ns is None:
+            self._anchor_ns = 0
+        if self._anchor_ns is not None:
+            # the device clock's zero (a simulator's start: what its ground truth is
+            # stamped from) sits at its host time on the tracked line (the fastest
+            # arrivals), not at the first frame's arrival; before the line has its span
+            # (and its skew), the first arrival stands in
+            if self.reference.span_ns() >= self.reference.params.min_span_ns:
+                self._shift_ns = f.at(self._anchor_ns) - self._anchor_ns
+                self._anchor_ns = None
+            elif self._shift_ns is None:
+                self._shift_ns = host - local_ns
         self._resets = self.reference.stats.resets
+        assert self._shift_ns is not None
         out = local_ns + self._shift_ns
         self._last = (out, host)
         return out
 
     def from_host(self, host_ns: int) -> int:
         """The output-clock time of host time ``host_ns``."""
-        f = self.reference.fit
-        if self.mode == "host" or f is None or self._shift_ns is None:
+        f, shift = self._fit, self._shift_ns
+        if self.mode == "host" or f is None or shift is None:
             return host_ns
-        return f.local_of(host_ns) + self._shift_ns
+        return f.local_of(host_ns) + shift
 
     def scale(self) -> float:
         """Output-clock seconds per host second (1 in ``host`` mode)."""
         return 1.0 if self.mode == "host" else 1.0 / (1.0 + self.reference.skew)
+
+
+class WrappingClock:
+    """Unwraps a device clock that counts modulo ``modulo_ns`` (an slcan adapter's
+    milliseconds wrap every minute) into a continuous local time, ns.
+
+    Each reading is placed within half a period of the previous one, so readings more
+    than half a period apart (a long outage) are ambiguous; the tracker then sees a
+    jump and restarts.
+    """
+
+    def __init__(self, modulo_ns: int) -> None:
+        if modulo_ns <= 0:
+            raise ValueError(f"modulo_ns must be > 0, got {modulo_ns}")
+        self.modulo_ns = modulo_ns
+        self._last: int | None = None  # last unwrapped value
+
+    def unwrap(self, raw_ns: int) -> int:
+        """Continuous local time of a reading in ``[0, modulo_ns)``."""
+        m = self.modulo_ns
+        if self._last is None:
+            self._last = raw_ns % m
+            return self._last
+        delta = (raw_ns - self._last) % m
+        if delta > m // 2:
+            delta -= m
+        self._last += delta
+        return self._last

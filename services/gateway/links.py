@@ -32,6 +32,11 @@ CAN_ERR_FATAL = CAN_ERR_BUSOFF
 #: others stamp in Python with ``time.time()`` at read, i.e. host time).
 HW_TIMESTAMP_INTERFACES = frozenset({"socketcan", "kvaser", "pcan", "vector", "ixxat",
                                      "neovi", "gs_usb", "nican", "nixnet", "etas"})
+#: What ``Message.timestamp`` of a CAN interface is (``CanLink.timestamps``):
+#: ``interface`` a kernel or hardware receive time on the host clock, ``adapter`` the
+#: adapter's own clock (slcan with the Lawicel timestamp option, ms modulo one minute),
+#: ``host`` nothing usable (python-can stamps it with ``time.time()``).
+TIMESTAMP_KINDS = ("interface", "adapter", "host")
 #: Read timeout of every link, s (how quickly a stop request is seen).
 POLL_S = 0.05
 
@@ -184,9 +189,9 @@ class CanFrame:
     Attributes:
         arbitration_id: CAN id (11 or 29 bit).
         data: payload bytes.
-        hw_stamp_ns: interface receive time, ns, or None when the interface only
-            stamps in host software.
+        hw_stamp_ns: kernel or hardware receive time on the host clock, ns, or None.
         rx_stamp_ns: host receive time, ns.
+        device_ns: the adapter's own time of the frame (modulo its wrap), ns, or None.
         is_extended_id: 29-bit id.
         is_remote_frame: remote frame.
     """
@@ -197,6 +202,7 @@ class CanFrame:
     rx_stamp_ns: int
     is_extended_id: bool = False
     is_remote_frame: bool = False
+    device_ns: int | None = None
 
 
 class CanLink(Link):
@@ -209,8 +215,8 @@ class CanLink(Link):
         can_filters: python-can filters (on socketcan they are kernel filters).
         on_frame: called with each data frame.
         backoff: reconnection policy.
-        hw_timestamps: treat ``Message.timestamp`` as the interface's receive time
-            (True for socketcan: kernel time); else only the host receive time is kept.
+        timestamps: what ``Message.timestamp`` is, one of :data:`TIMESTAMP_KINDS`
+            (``adapter`` on slcan turns the adapter's timestamps on with ``Z1``).
         bus_kwargs: extra arguments for ``can.Bus`` (e.g. slcan ``tty_baudrate``).
 
     Error frames (socketcan) are counted in :attr:`error_frames`; a bus-off error frame
@@ -227,16 +233,18 @@ class CanLink(Link):
         can_filters: Sequence[dict[str, Any]],
         on_frame: Callable[[CanFrame], None],
         backoff: Backoff,
-        hw_timestamps: bool,
+        timestamps: str,
         bus_kwargs: dict[str, Any] | None = None,
     ) -> None:
+        if timestamps not in TIMESTAMP_KINDS:
+            raise ValueError(f"timestamps {timestamps!r}: expected one of {TIMESTAMP_KINDS}")
         super().__init__("can", backoff)
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
         self.can_filters = [dict(f) for f in can_filters]
         self.on_frame = on_frame
-        self.hw_timestamps = hw_timestamps
+        self.timestamps = timestamps
         self.bus_kwargs = dict(bus_kwargs or {})
         self.error_frames = 0
         self.bus_off = 0
@@ -246,6 +254,10 @@ class CanLink(Link):
     def _open(self) -> None:
         import can  # the only module of natnav's services that imports python-can
 
+        if self.interface == "slcan" and self.timestamps == "adapter":
+            self._bus = _timestamped_slcan(channel=self.channel, bitrate=self.bitrate,
+                                           can_filters=self.can_filters, **self.bus_kwargs)
+            return
         self._bus = can.Bus(
             interface=self.interface,
             channel=self.channel,
@@ -279,7 +291,10 @@ class CanLink(Link):
                 self.bus_off += 1
                 raise LinkDown(f"bus-off on {self.channel} (error class 0x{msg.arbitration_id:X})")
             return
-        hw_ns = int(round(msg.timestamp * 1e9)) if self.hw_timestamps and msg.timestamp else None
+        ts = msg.timestamp
+        hw_ns = int(round(ts * 1e9)) if self.timestamps == "interface" and ts else None
+        device_ns = (int(round(ts * 1e9)) if self.timestamps == "adapter" and ts is not None
+                     and ts >= 0 else None)
         frame = CanFrame(
             arbitration_id=int(msg.arbitration_id),
             data=bytes(msg.data),
@@ -287,6 +302,7 @@ class CanLink(Link):
             rx_stamp_ns=rx_ns,
             is_extended_id=bool(msg.is_extended_id),
             is_remote_frame=bool(msg.is_remote_frame),
+            device_ns=device_ns,
         )
         self._deliver(lambda: self.on_frame(frame))
 
@@ -308,6 +324,39 @@ class CanLink(Link):
         if bus is not None:
             with contextlib.suppress(Exception):  # the device may already be gone
                 bus.shutdown()
+
+
+def _timestamped_slcan(**kwargs: Any) -> Any:
+    """A python-can slcan bus with the Lawicel timestamp option on (``Z1``, sent while
+    the channel is closed, as the protocol requires) whose ``Message.timestamp`` is
+    the adapter's time in seconds (modulo 60 s), or -1 for a line without one.
+
+    python-can's own slcan bus ignores the 4 timestamp digits and stamps each frame
+    with ``time.time()``; the lines are decoded here by :mod:`protocol.can.slcan`.
+    """
+    import can
+    from can.interfaces.slcan import slcanBus
+
+    from protocol.can.slcan import decode_frame
+
+    class TimestampedSlcanBus(slcanBus):
+        def __init__(self, **kw: Any) -> None:
+            super().__init__(**kw)
+            self.close()
+            self._write("Z1")
+            self.open()
+
+        def _recv_internal(self, timeout: float | None) -> tuple[Any, bool]:
+            line = self._queue.get_nowait() if self._queue.qsize() else self._read(timeout)
+            if not line or line[0] not in "tTrR":
+                return None, False  # a reply (CR, BEL, z) or nothing
+            f = decode_frame(line)  # ValueError: a garbled line (CanLink counts it)
+            ts = -1.0 if f.timestamp_ms is None else f.timestamp_ms / 1000.0
+            return can.Message(arbitration_id=f.arbitration_id, is_extended_id=f.extended,
+                               is_remote_frame=f.remote, dlc=len(f.data), data=f.data,
+                               timestamp=ts), False
+
+    return TimestampedSlcanBus(**kwargs)
 
 
 # --------------------------------------------------------------------------- laser

@@ -2,7 +2,20 @@
 
 No clock, no I/O: the caller passes the arrival time ``t_ns`` and each payload carries
 its own ``stamp_ns``. Inputs are ordered by stamp inside a reorder window; an input
-older than what was already processed is counted and dropped.
+older than what was already processed is counted and dropped (a late scan within
+``late_tolerance_s`` is moved into the current laser frame instead).
+
+Scans wait for their odometry: a landmarks input is processed once odometry has reached
+within one odometry period (the median interval) of its stamp, as a replay in stamp order
+would, whatever the two streams' relative delays (a CAN path slower than the laser path
+no longer makes the odometry behind a scan "late"), or when it has waited ``scan_hold_s``
+of arrival time (:meth:`Localizer.release_held`: the odometry stopped). Before a few
+odometry inputs, and without any, inputs are released by the reorder window alone.
+
+The reorder window is measured (``reorder_measured``): a quantile of how far behind the
+newest odometry the scans arrive (the extractor's time, the laser path's delay), so that
+scans are used in stamp order rather than moved by the odometry since their stamp; it
+holds the odometry that long, and never longer than ``late_tolerance_s``.
 
 Status, decided from evidence:
 - ``tracking``: a landmark matched within ``tracking_timeout_s`` and the windowed NIS
@@ -48,6 +61,12 @@ __all__ = [
 ]
 
 NS_PER_S = 1_000_000_000
+#: Odometry intervals whose median is the odometry period, and the fewest before it counts.
+ODOM_PERIOD_WINDOW = 16
+ODOM_PERIOD_SAMPLES = 4
+#: Scans whose lateness sizes the measured reorder window, and the fewest before it does.
+LATENESS_WINDOW = 64
+LATENESS_MIN_SAMPLES = 8
 
 MapProvider = Callable[[np.ndarray], MapView]
 
@@ -91,6 +110,10 @@ class Localizer:
         self._heap: list[tuple[int, int, str, object]] = []
         self._seq = 0
         self._newest_ns: int | None = None
+        self._newest_odom_ns: int | None = None
+        self._odom_intervals: deque[int] = deque(maxlen=ODOM_PERIOD_WINDOW)
+        self._lateness: deque[int] = deque(maxlen=LATENESS_WINDOW)  # scans behind odometry
+        self._arrival: dict[int, int] = {}  # heap seq -> arrival time (for release_held)
         self._processed_ns: int | None = None  # stamp of the last processed input
         self._filter_ns: int | None = None  # time the filter state refers to
         self._last_odom_ns: int | None = None
@@ -133,6 +156,8 @@ class Localizer:
         stamp = int(getattr(payload, "stamp_ns"))  # noqa: B009 - payload is any input type
         if kind not in ("odometry", "landmarks", "set_pose"):
             raise ValueError(f"unknown input kind {kind!r}")
+        if kind == "landmarks" and self._newest_odom_ns is not None:
+            self._lateness.append(self._newest_odom_ns - stamp)
         if self._processed_ns is not None and stamp < self._processed_ns:
             if kind == "landmarks" and self._can_compensate(stamp):
                 assert isinstance(payload, LandmarksInput)
@@ -141,22 +166,69 @@ class Localizer:
             return []
         if kind == "odometry":
             self._last_odom_arrival_ns = t_ns
+            self._note_odometry(stamp)
         heapq.heappush(self._heap, (stamp, self._seq, kind, payload))
+        self._arrival[self._seq] = t_ns
         self._seq += 1
         self._newest_ns = stamp if self._newest_ns is None else max(self._newest_ns, stamp)
-        release_until = self._newest_ns - int(self.config.reorder_window_s * NS_PER_S)
+        return self._release(self._newest_ns - self.reorder_window_ns())
+
+    def reorder_window_ns(self) -> int:
+        """The reorder window now, ns: ``reorder_window_s``, or with ``reorder_measured``
+        the ``reorder_quantile`` of how late the recent scans arrived behind the newest
+        odometry when that is longer, at most ``late_tolerance_s`` (later scans are
+        moved by the odometry instead of waited for)."""
+        c = self.config
+        base = int(c.reorder_window_s * NS_PER_S)
+        if not c.reorder_measured or len(self._lateness) < LATENESS_MIN_SAMPLES:
+            return base
+        lat = sorted(self._lateness)
+        q = lat[min(len(lat) - 1, int(c.reorder_quantile * len(lat)))]
+        return max(base, min(q, int(c.late_tolerance_s * NS_PER_S)))
+
+    def _note_odometry(self, stamp: int) -> None:
+        """Track the newest odometry stamp and the odometry period (median interval)."""
+        last = self._newest_odom_ns
+        if last is not None and stamp > last:
+            self._odom_intervals.append(stamp - last)
+        self._newest_odom_ns = stamp if last is None else max(last, stamp)
+
+    def _scan_may_go(self, stamp: int) -> bool:
+        """A scan goes once odometry reaches within one odometry period of its stamp (the
+        prediction to it then holds the last controls, as in a replay by stamp)."""
+        if self._newest_odom_ns is None or len(self._odom_intervals) < ODOM_PERIOD_SAMPLES:
+            return True
+        period = sorted(self._odom_intervals)[len(self._odom_intervals) // 2]
+        return stamp <= self._newest_odom_ns + period
+
+    def release_held(self, t_ns: int) -> list[PoseEstimate]:
+        """Release the inputs held longer than ``scan_hold_s`` of arrival time (caller's
+        clock ``t_ns``): the odometry they wait for stopped coming. Call it now and then."""
+        hold = int(self.config.scan_hold_s * NS_PER_S)
+        out: list[PoseEstimate] = []
+        while self._heap and t_ns - self._arrival.get(self._heap[0][1], t_ns) > hold:
+            self.stats.held_released += 1
+            out.extend(self._pop())
+        return out
+
+    def _release(self, release_until: int) -> list[PoseEstimate]:
         out: list[PoseEstimate] = []
         while self._heap and self._heap[0][0] <= release_until:
-            item = heapq.heappop(self._heap)
-            out.extend(self._process(item[0], item[2], item[3]))
+            if self._heap[0][2] == "landmarks" and not self._scan_may_go(self._heap[0][0]):
+                break  # its odometry is not in yet: everything after it waits too
+            out.extend(self._pop())
         return out
+
+    def _pop(self) -> list[PoseEstimate]:
+        stamp, seq, kind, payload = heapq.heappop(self._heap)
+        self._arrival.pop(seq, None)
+        return self._process(stamp, kind, payload)
 
     def flush(self) -> list[PoseEstimate]:
         """Process every held input regardless of the reorder window."""
         out: list[PoseEstimate] = []
         while self._heap:
-            item = heapq.heappop(self._heap)
-            out.extend(self._process(item[0], item[2], item[3]))
+            out.extend(self._pop())
         return out
 
     def set_pose_now(self, request: SetPoseInput) -> list[PoseEstimate]:

@@ -14,7 +14,9 @@ docs/localizer.md for their meaning):
   ``steer_std_deg`` (5.0), ``range_std_m`` (0.07), ``bearing_std_deg`` (0.7),
   ``use_landmark_cov`` (false: the scan's cov_xy instead of the range/bearing stds).
 - gate and status: ``gate_probability`` (0.99), ``max_range_m`` (30),
-  ``reorder_window_s`` (0.05), ``tracking_timeout_s`` (2), ``lost_after_s`` (15),
+  ``reorder_window_s`` (0.05), ``reorder_measured`` (true: at least the 0.95
+  ``reorder_quantile`` of the scans' lateness), ``scan_hold_s`` (0.5: longest a scan
+  waits for its odometry), ``tracking_timeout_s`` (2), ``lost_after_s`` (15),
   ``lost_match_ratio`` (0.4), ``lost_pos_std_m`` (2.0; raise it for SLAM without a
   map, where the absolute uncertainty grows by design), ``odometry_timeout_s`` (0.5).
 - start: ``initial_pose`` ([x_m, y_m, phi_deg], [0, 0, 0]), ``initial_std``
@@ -30,6 +32,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -69,6 +72,9 @@ def defaults() -> dict[str, Any]:
         "gate_probability": 0.99,
         "max_range_m": 30.0,
         "reorder_window_s": 0.05,
+        "reorder_measured": True,
+        "reorder_quantile": 0.95,
+        "scan_hold_s": 0.5,
         "tracking_timeout_s": 2.0,
         "lost_after_s": 15.0,
         "lost_match_ratio": 0.4,
@@ -102,6 +108,9 @@ def localizer_config(config: Config) -> LocalizerConfig:
         gate_probability=config.get_float("gate_probability"),
         max_range_m=config.get_float("max_range_m"),
         reorder_window_s=config.get_float("reorder_window_s"),
+        reorder_measured=config.get_bool("reorder_measured"),
+        reorder_quantile=config.get_float("reorder_quantile"),
+        scan_hold_s=config.get_float("scan_hold_s"),
         tracking_timeout_s=config.get_float("tracking_timeout_s"),
         lost_after_s=config.get_float("lost_after_s"),
         lost_match_ratio=config.get_float("lost_match_ratio"),
@@ -192,6 +201,11 @@ class LocalizerApp:
         with self._lock:
             return self._out(self.localizer.set_pose_now(inp), 0)
 
+    def release_held(self, now_ns: int) -> list[Pose]:
+        """Scans held for their odometry longer than the core's ``scan_hold_s``."""
+        with self._lock:
+            return self._out(self.localizer.release_held(now_ns), 0)
+
     def map_due(self) -> tuple[float, float, float] | None:
         """The region query to make now, if any."""
         with self._lock:
@@ -212,10 +226,12 @@ class LocalizerApp:
             return True
 
 
-def attach(node: Node, app: LocalizerApp) -> None:
-    """Wire the app into a started node: subscriptions, the pose publisher, set_pose."""
+def attach(node: Node, app: LocalizerApp) -> Callable[[list[Pose]], None]:
+    """Wire the app into a started node: subscriptions, the pose publisher, set_pose.
+    Returns the function that publishes poses (and counts them in health)."""
     pub = node.publisher("pose")
     dropped = [0]
+    held = [0]
 
     def publish(poses: list[Pose]) -> None:
         for p in poses:
@@ -225,6 +241,11 @@ def attach(node: Node, app: LocalizerApp) -> None:
         if st.dropped_late > dropped[0]:
             node.health.drop("late_input", st.dropped_late - dropped[0])
             dropped[0] = st.dropped_late
+        node.health.metric("reorder_window_ms", app.localizer.reorder_window_ns() / 1e6)
+        node.health.metric("late_compensated", float(st.late_compensated))
+        if st.held_released > held[0]:
+            node.health.count("scans_released_unheld", st.held_released - held[0])
+            held[0] = st.held_released
         if poses:
             last = poses[-1]
             node.health.metric("status", STATUS_CODE.get(last.status, 2.0))
@@ -257,6 +278,7 @@ def attach(node: Node, app: LocalizerApp) -> None:
     node.subscribe("landmarks", on_landmarks, Landmarks)
     node.subscribe("map_update", on_map_update, MapReply, min_rate_hz=0.0)
     node.queryable("set_pose", on_set_pose, SetPose)
+    return publish
 
 
 def refresh_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
@@ -296,10 +318,11 @@ def main(config: Config) -> int:
     period = config.get_float("map_poll_period_s")
     timeout = config.get_float("map_query_timeout_s")
     with Node(SERVICE, config) as node:
-        attach(node, app)
+        publish = attach(node, app)
         with shutdown_signals(node.stop):
             while not node.wait(period):
                 refresh_map(node, app, timeout)
+                publish(app.release_held(time.time_ns()))
                 flags = app.localizer.check_timeouts(time.time_ns())
                 node.health.metric("odometry_timeout", 1.0 if "odometry_timeout" in flags else 0.0)
     return 0

@@ -98,7 +98,13 @@ class LocalizerConfig:
         observation_noise: range/bearing noise used when a scan carries no covariance.
         gate_probability: chi-square (2 dof) probability of the association gate.
         max_range_m: observations beyond this range are ignored.
-        reorder_window_s: inputs are held this long to be sorted by stamp.
+        reorder_window_s: inputs are held this long to be sorted by stamp (behind the
+            newest odometry stamp once odometry flows: a scan waits for its odometry).
+        reorder_measured: size the window from the measured lateness of the scans
+            (``reorder_quantile`` of it, within ``[reorder_window_s, late_tolerance_s]``).
+        reorder_quantile: quantile of the scans' lateness behind the newest odometry.
+        scan_hold_s: a scan waiting for its odometry is released after this much
+            arrival time (``Localizer.release_held``; the odometry stopped).
         late_tolerance_s: a landmarks input up to this much older than what was
             processed is not dropped: its points are moved into the current laser frame
             with the odometry motion since its stamp (flag ``late_scan_compensated``);
@@ -132,6 +138,9 @@ class LocalizerConfig:
     gate_probability: float = 0.99
     max_range_m: float = 30.0
     reorder_window_s: float = 0.05
+    reorder_measured: bool = True
+    reorder_quantile: float = 0.95
+    scan_hold_s: float = 0.5
     late_tolerance_s: float = 0.3
     odometry_gap_s: float = 0.1
     odometry_timeout_s: float = 0.5
@@ -165,6 +174,7 @@ class LocalizerStats:
     rejected: int = 0
     ambiguous: int = 0
     dropped_late: int = 0
+    held_released: int = 0
     late_compensated: int = 0
     odometry_gaps: int = 0
     odometry_timeouts: int = 0

@@ -35,7 +35,7 @@ class CanLink(Protocol):
 
     name: str
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
         """Put one frame on the bus; return False when the link refused it (down)."""
         ...
 
@@ -79,8 +79,8 @@ class SocketcanLink:
         _ip_link(channel, "up")
         self._tx = PythonCanSink("socketcan", channel)
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        return self._tx.send(arbitration_id, data)
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
+        return self._tx.send(arbitration_id, data)  # a SocketCAN frame carries no device time
 
     def gateway_side(self) -> tuple[str, str]:
         return "socketcan", self.channel
@@ -114,8 +114,9 @@ class SlcanLink:
         self._adapter: SlcanAdapter | None = None
         self.up()
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        return self._adapter is not None and self._adapter.send(arbitration_id, data)
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
+        """Send one frame; ``t_ns`` (simulated time) is the adapter's timestamp."""
+        return self._adapter is not None and self._adapter.send(arbitration_id, data, t_ns=t_ns)
 
     def gateway_side(self) -> tuple[str, str]:
         return "slcan", str(self.path)

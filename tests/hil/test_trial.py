@@ -69,9 +69,9 @@ class _CountingSink:
         self.stats = SinkStats()
         self.sent_ns: list[int] = []
 
-    def send(self, arbitration_id: int, data: bytes) -> bool:
+    def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
         now_ns = time.time_ns()
-        ok = self.link.send(arbitration_id, data)
+        ok = self.link.send(arbitration_id, data, t_ns)
         if ok:
             self.stats.sent += 1
             self.sent_ns.append(now_ns)
@@ -94,12 +94,15 @@ class _TimedLaser:
         self.stats = sink.stats
         self.sent_ns: list[int] = []
 
-    def send(self, data: bytes) -> bool:
+    def send(self, data: bytes, t_ns: int | None = None) -> bool:
         now_ns = time.time_ns()
-        ok = self.sink.send(data)
+        ok = self.sink.send(data, t_ns)
         if ok:
             self.sent_ns.append(now_ns)
         return ok
+
+    def delay_ns(self, n_bytes: int) -> int:
+        return self.sink.delay_ns(n_bytes)
 
     def describe(self) -> str:
         return self.sink.describe()
