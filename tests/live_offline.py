@@ -3,48 +3,49 @@
 The **live path** is what ``natnav demo --dataset`` runs, stage by stage, in-process:
 hw_sim's dataset source packs the logged raw values into CAN frames and LMS telegrams,
 the gateway's ingest cores decode them (:func:`tests.hil.trial.decode_offline`), the
-extractor service (node defaults) turns scans into landmark messages, the demo's
-mapping code poses them and builds the map, and a localizer with the node's config
-(and the demo's reorder window) tracks the other run. The **offline path** is
-``natnav eval acfr``: the logged engineering values, CSS points per scan, its own
-localizer config (:func:`services.evaluation.cli.localizer_config`).
+extractor service (node defaults: CSS and k-of-n persistence) turns scans into landmark
+messages, the demo's mapping code poses them and builds the map, and a localizer with the
+service's config (and the demo's reorder window) tracks the other run. The **offline
+path** is ``natnav eval acfr --persistence``: the logged engineering values, the same
+extractor service, its own localizer config.
 
-Both are scored by one scorer (:func:`services.demo.metrics.score`, the demo's)
-against the same truth: the RTK fixes with the slip-corrected track heading.
+Both are scored by one scorer (:func:`services.scoring.metrics.score`) against the same
+truth (:func:`services.evaluation.pipeline.gps_truth`).
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import AcfrRun, load_run
-from datasets.groundtruth import track_heading
 from hw_sim.dataset import load_dataset
+from navdata.acfr import AcfrRun, load_run
 from protocol.messages import Landmarks, LaserScan, Odometry
 from protocol.vehicle import default_geometry
 from services.demo import stack
-from services.demo.collect import RunData
 from services.demo.mapping import posed_scans
-from services.demo.metrics import Score, score
 from services.demo.run import _dataset_reference, _dataset_start_pose, map_build_params
-from services.evaluation.cli import localizer_config as eval_localizer_config
-from services.evaluation.cli import parse_args as eval_args
-from services.evaluation.pipeline import localize_run
-from services.extractor.features import css_feature_fn, extract_run
-from services.extractor.node import defaults as extractor_defaults
-from services.extractor.node import params_from_config
+from services.evaluation import cli as ev
+from services.evaluation.pipeline import gps_truth, localize_run, run_features
+from services.extractor.params import CssParams
 from services.extractor.service import ExtractorService
-from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
+from services.localizer.core import (
+    LandmarksInput,
+    Localizer,
+    LocalizerConfig,
+    OdometryInput,
+    PoseEstimate,
+)
 from services.localizer.mapview import MapView
-from services.localizer.node import defaults as localizer_defaults
-from services.localizer.node import localizer_config
+from services.localizer.model import ObservationNoise, ProcessNoise
+from services.localizer.params import LocalizerParams
 from services.mapper.build import build_map
 from services.mapper.store import Landmarks as MapLandmarks
-from services.recorder.metrics import Track, Truth
-from services.runtime.config import Config
+from services.scoring.metrics import RunRecord, Score, Track, Truth, score
+from services.scoring.replay import ExtractorChoice
 from tests.hil.trial import decode_offline
 
 #: Origin of the in-process live path's clock, ns (any value: stamps are relative).
@@ -59,9 +60,9 @@ def gateway_messages(data: Path, run: int) -> tuple[list[Odometry], list[LaserSc
 
 
 def extractor_landmarks(odometry: list[Odometry], scans: list[LaserScan]) -> list[Landmarks]:
-    """The extractor service's landmark message of every scan (node defaults), inputs
-    merged by stamp as the service receives them."""
-    svc = ExtractorService(params_from_config(extractor_defaults()))
+    """The extractor service's landmark message of every scan (its defaults, as the node),
+    inputs merged by stamp as the service receives them."""
+    svc = ExtractorService(CssParams())
     events: list[tuple[int, int, Odometry | LaserScan]] = (
         [(m.header.stamp_ns, 0, m) for m in odometry] + [(s.header.stamp_ns, 1, s) for s in scans])
     events.sort(key=lambda e: (e[0], e[1]))
@@ -76,30 +77,29 @@ def extractor_landmarks(odometry: list[Odometry], scans: list[LaserScan]) -> lis
     return out
 
 
-def gps_truth(run: AcfrRun, stamp_offset_ns: int = 0) -> Truth:
-    """The RTK fixes with the slip-corrected GPS track heading (NaN where too slow), as
-    the demo scores real data; stamps on the log clock plus ``stamp_offset_ns``."""
-    _, hdg, valid = track_heading(run, default_geometry())
-    return Truth(run.gps.stamp_ns + stamp_offset_ns, run.gps.xy_m.copy(),
-                 np.where(valid, hdg, np.nan), run.gps.sigma_m.copy())
+@dataclass
+class _Mapped:
+    """What the demo's mapping code reads of a run (the shape of ``LiveRun``)."""
+
+    truth: Truth
+    landmarks: list[Landmarks]
+    truth_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def demo_map(data: Path, run: int, landmarks: list[Landmarks]) -> MapLandmarks:
     """The map the demo's mapping run builds from these landmark messages (its posing
     with GPS + odometry reference poses, its build parameters)."""
-    r = load_run(data, run)
-    truth = gps_truth(r, BASE_NS)
-    rd = RunData(track=_empty_track(), truth=truth, latency_ns=np.zeros(0, np.int64),
-                 landmarks=landmarks, scans=[], truth_seq=np.arange(len(truth), dtype=np.int64))
-    posed = posed_scans(landmarks, _dataset_reference(data, run, rd))
+    truth = gps_truth(load_run(data, run), default_geometry())
+    mapped = _Mapped(truth, landmarks, np.arange(len(truth), dtype=np.int64))
+    posed = posed_scans(landmarks, _dataset_reference(data, run, mapped))  # type: ignore[arg-type]
     return build_map(posed, map_build_params())
 
 
 def localize_live(data: Path, run: int, odometry: list[Odometry], landmarks: list[Landmarks],
-                  view: MapView, until_ns: int | None = None) -> Track:
-    """The localizer service's core (node defaults, the demo's reorder window and start
+                  view: MapView) -> RunRecord:
+    """The localizer service's core (its defaults, the demo's reorder window and start
     pose) over the gateway's odometry and the extractor's landmarks, by stamp."""
-    cfg = replace(localizer_config(Config("localizer", localizer_defaults(), {})),
+    cfg = replace(LocalizerParams().filter, geometry=default_geometry(),
                   initial_pose=_dataset_start_pose(data, run),
                   reorder_window_s=stack.LOCALIZER_REORDER_WINDOW_S)
     loc = Localizer(cfg, map_view=view)
@@ -108,25 +108,36 @@ def localize_live(data: Path, run: int, odometry: list[Odometry], landmarks: lis
     events.sort(key=lambda e: (e[0], e[1]))
     out: list[PoseEstimate] = []
     for stamp, _, msg in events:
-        if until_ns is not None and stamp > until_ns:
-            break
         if isinstance(msg, Odometry):
             out += loc.handle(stamp, "odometry", OdometryInput(
                 stamp, float(msg.wheel_speed_mps), float(msg.steer_rad)))
         else:
             out += loc.handle(stamp, "landmarks", LandmarksInput(
                 stamp, msg.range_m.astype(float), msg.bearing_rad.astype(float)))
-    return track_of(out + loc.flush())
+    out += loc.flush()
+    return RunRecord(Track.from_estimates(out), gps_truth(load_run(data, run), default_geometry()),
+                     scans=len(landmarks))
 
 
-def localize_offline(run: AcfrRun, view: MapView, until_ns: int | None = None) -> Track:
-    """``natnav eval acfr``'s localization of ``run`` in ``view`` (its defaults), cut at
+def eval_config() -> LocalizerConfig:
+    """``natnav eval acfr``'s localizer config (its defaults: css features)."""
+    return LocalizerConfig(
+        geometry=default_geometry(),
+        process_noise=ProcessNoise(ev.DEFAULT_SPEED_STD_MPS, ev.DEFAULT_SPEED_SCALE_STD,
+                                   math.radians(ev.DEFAULT_STEER_STD_DEG)),
+        observation_noise=ObservationNoise(ev.DEFAULT_RANGE_STD_M,
+                                           math.radians(ev.DEFAULT_BEARING_STD_DEG)),
+        gate_probability=ev.DEFAULT_GATE_PROBABILITY,
+        lost_match_ratio=ev.DEFAULT_LOST_MATCH_RATIO["css"])
+
+
+def localize_offline(run: AcfrRun, view: MapView, until_ns: int | None = None) -> RunRecord:
+    """``natnav eval acfr --persistence``'s localization of ``run`` in ``view``, cut at
     ``until_ns`` on the log clock when given."""
     if until_ns is not None:
         run = truncate(run, until_ns)
-    feats = extract_run(run, css_feature_fn())
-    traj = localize_run(run, view, feats, eval_localizer_config(eval_args(["acfr"]), "css"))
-    return track_of(traj.estimates)
+    feats = run_features(run, ExtractorChoice("css", persistence=True))
+    return localize_run(run, view, feats, eval_config()).record
 
 
 def truncate(run: AcfrRun, until_ns: int) -> AcfrRun:
@@ -143,28 +154,6 @@ def truncate(run: AcfrRun, until_ns: int) -> AcfrRun:
                    gps=replace(g, stamp_ns=g.stamp_ns[kg], xy_m=g.xy_m[kg], sigma_m=g.sigma_m[kg]))
 
 
-def track_of(estimates: list[PoseEstimate]) -> Track:
-    """The scorer's track of a localizer's outputs (odometry and update poses)."""
-    est = [e for e in estimates if e.source in ("odometry", "update")]
-    return Track(
-        np.array([e.stamp_ns for e in est], dtype=np.int64),
-        np.array([e.pose for e in est], dtype=float).reshape(-1, 3),
-        np.array([e.cov for e in est], dtype=float).reshape(-1, 3, 3),
-        np.array([e.status for e in est]),
-        np.array([e.source == "update" for e in est], dtype=bool),
-        np.array([float(np.mean(e.nis)) if e.nis else np.nan for e in est]),
-        np.array([e.matched for e in est], dtype=np.int64),
-    )
-
-
-def score_track(track: Track, truth: Truth) -> Score:
-    """The demo's score of a track (latency not scored)."""
-    scans = int(track.updated.sum())
-    s, _ = score(track, truth, latency_ns=np.zeros(0, np.int64), scans=scans)
-    return s
-
-
-def _empty_track() -> Track:
-    z = np.zeros(0)
-    return Track(z.astype(np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)), z.astype(str),
-                 z.astype(bool), z, z.astype(np.int64))
+def scored(record: RunRecord) -> Score:
+    """The one scorer's score of a record."""
+    return score(record, innovations_of=False)

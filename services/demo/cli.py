@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from protocol.vehicle import add_vehicle_profile_argument
 from services.demo.run import Demo, DemoInterrupted, DemoOptions, failure
 
 #: Services whose config ``--set`` may override.
@@ -49,9 +50,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
                    help="output folder: figures, map, result.json, logs/ (default out/demo)")
     p.add_argument("--clock", default="realtime", metavar="CLOCK",
-                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim paces N times "
-                        "faster, but the services stamp with the host clock, so the "
-                        "localization does not follow: shorten with --duration instead)")
+                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim and the stack "
+                        "run N times faster: the devices carry simulated time and the gateway "
+                        "stamps on it)")
     p.add_argument("--duration", dest="duration_s", type=float, metavar="S",
                    help="cut each run to its first S seconds")
     p.add_argument("--laser-rate", dest="laser_rate_hz", type=float, choices=(5.0, 37.5, 75.0),
@@ -66,6 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, metavar="PORT",
                    help="TCP port of the demo's router on 127.0.0.1 (default: a free one)")
     p.add_argument("--vehicle-id", default="ute1", metavar="ID")
+    add_vehicle_profile_argument(p, default=None, default_text="the scenario's [vehicle] "
+                                 "profile; acfr_ute for --dataset")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="SVC.KEY=VALUE",
                    help="config override for one service (gateway, extractor, mapper, "
                         "localizer; TOML value), e.g. extractor.persist_k=1; repeatable")
@@ -117,6 +120,7 @@ def cli(argv: list[str]) -> int:
             out=args.out, clock=args.clock, can=args.can, port=args.port,
             map_path=args.map_path, duration_s=args.duration_s, vehicle_id=args.vehicle_id,
             figures=args.figures, seed=args.seed, laser_rate_hz=args.laser_rate_hz,
+            vehicle_profile=args.vehicle_profile,
             service_sets=_service_sets(args.sets), localizer_set=_sets(args.localizer_set))
     except ValueError as exc:
         print(f"natnav demo: {exc}", file=sys.stderr)

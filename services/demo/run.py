@@ -7,8 +7,12 @@
 2. **Localization run**: hw_sim drives the scenario again with another noise seed;
    the map service serves the map, the localizer tracks the vehicle from the
    scenario's start pose; ground truth is only recorded, for scoring.
-3. Progress every few seconds, then the table (``services.demo.metrics``).
-4. The paper's figures in the output folder (``services.demo.figures``).
+3. Progress every few seconds. The run is recorded as ``natnav record`` does
+   (``localization.mcap`` in the output folder, which ``natnav report`` reads), then
+   reported through the same path as ``natnav report``
+   (:func:`services.recorder.report.report`: the one scorer,
+   :mod:`services.scoring.metrics`, and the one figure set,
+   :mod:`services.scoring.figures`), scored against the simulator's exact truth.
 
 With ``--dataset DIR`` the ACFR logs are replayed through hw_sim's dataset source
 instead (map from ``--map-run``, localise ``--run``, scored against RTK GPS).
@@ -31,18 +35,28 @@ import numpy as np
 
 from protocol.pose2d import wrap_angles
 from protocol.streams import DEFAULT_VEHICLE_ID
+from protocol.vehicle import DEFAULT_PROFILE, VehicleGeometry, default_geometry, load_profile
 from services.demo import stack
-from services.demo.collect import Collector, RunData
-from services.demo.figures import write_paper_figures
-from services.demo.mapping import build_and_store, observed_world_xy, posed_scans
-from services.demo.metrics import Score, format_table, latency_percentiles_ms, score
+from services.demo.collect import Collector, LiveRun
+from services.demo.mapping import build_and_store, posed_scans
 from services.mapper.build import BuildParams
 from services.mapper.store import MapStore
-from services.recorder.metrics import Truth
+from services.recorder.mcapio import RecordingWriter
+from services.recorder.report import report
 from services.runtime.launch import Launcher
 from services.runtime.profile import ServiceSpec
 from services.runtime.session import open_session
 from services.runtime.shutdown import shutdown_signals
+from services.scoring.metrics import (
+    Errors,
+    RunRecord,
+    ScoreView,
+    Track,
+    Truth,
+    format_summary,
+    latency_percentiles_ms,
+    score,
+)
 
 if TYPE_CHECKING:
     from hw_sim.world import World
@@ -55,13 +69,13 @@ ALIVE_TIMEOUT_S = 45.0
 SETTLE_S = 1.0
 #: After hw_sim ends, keep recording this long for the last poses, s.
 TAIL_S = 1.0
+#: A localization run whose localizer reported ``lost`` for more than this share of its
+#: time failed: the demo says so and exits 1 (a run that diverged once exited 0).
+LOST_SHARE_MAX = 0.10
 #: hw_sim has driven this long (wall time) and no scan reached the demo: stop, s.
 FIRST_SCANS_TIMEOUT_S = 10.0
 #: Added to the scenario seed for the localization run (another noise draw).
 LOCALIZATION_SEED_OFFSET = 1
-#: A localization run whose localizer reported ``lost`` for more than this share of its
-#: time failed: the demo says so and exits 1 (a run that diverged once exited 0).
-LOST_SHARE_MAX = 0.10
 
 
 class DemoInterrupted(Exception):
@@ -86,6 +100,7 @@ class DemoOptions:
     figures: bool = True
     seed: int | None = None
     laser_rate_hz: float | None = None
+    vehicle_profile: str | None = None
     localizer_set: dict[str, Any] = field(default_factory=dict)
     service_sets: dict[str, dict[str, Any]] = field(default_factory=dict)
     progress_period_s: float = PROGRESS_PERIOD_S
@@ -96,7 +111,7 @@ class PhaseResult:
     """One run of the demo: its data and the pids of its processes."""
 
     name: str
-    data: RunData
+    data: LiveRun
     pids: dict[str, list[int]]
     restarts: dict[str, int]
     sim_summary: dict[str, Any]
@@ -161,9 +176,9 @@ class Demo:
         self._launchers.append(router)
         router.start()
         self._poll([router])
-        result: dict[str, Any] = {"router": self.endpoint, "can_transport": self.can,
-                                  "clock": o.clock, "demo_pid": os.getpid(),
-                                  "logs": str(self.logs)}
+        result: dict[str, Any] = {"logs": str(self.logs), "router": self.endpoint,
+                                  "can_transport": self.can,
+                                  "clock": o.clock, "demo_pid": os.getpid()}
         with open_session("client", connect=[self.endpoint]) as session, \
                 Collector(session, o.vehicle_id) as col:
             phases: list[PhaseResult] = []
@@ -191,8 +206,20 @@ class Demo:
             the_map = store.all()
         dgps = self._truth_with_heading(loc.data, mapping=False)
         truth = self._exact_truth(loc.data) if o.dataset is None else dgps
-        sc, errors = score(loc.data.track, truth, latency_ns=loc.data.latency_ns,
-                           scans=len(loc.data.landmarks))
+        recording = self.out / "localization.mcap"
+        write_recording(recording, loc.data.raw, {"vehicle_id": o.vehicle_id})
+        result["recording"] = str(recording)
+        record = replace(loc.data.record, truth=truth, map_xy_m=the_map.xy_m,
+                         map_cov=the_map.cov_m2)
+        scan = None
+        if o.figures and loc.data.scans:
+            s = loc.data.scans[len(loc.data.scans) // 2]
+            scan = (np.asarray(s.ranges_m, dtype=float), s.angles_rad())
+        run_title = o.dataset and f"ACFR run {o.run}" or (o.scenario or "paper_trial")
+        scored, files = report(record, self.out, command="demo", title=run_title,
+                               paper_names=True, figures=o.figures, world=self._world(),
+                               scan=scan)
+        sc = scored.view("demo", latency_ms=latency_percentiles_ms(loc.data.latency_ns))
         result.update(sc.to_json())
         result["latency_landmarks_ms"] = latency_percentiles_ms(loc.data.landmarks_latency_ns)
         if o.dataset is None:
@@ -201,9 +228,7 @@ class Demo:
         result["truth"] = "simulator (noise-free)" if o.dataset is None else "RTK GPS"
         if o.dataset is None:
             # the same run against the DGPS stream hw_sim published (1-2 cm noise)
-            sd, _ = score(loc.data.track, dgps, latency_ns=loc.data.latency_ns,
-                          scans=len(loc.data.landmarks))
-            j = sd.to_json()
+            j = score(replace(record, truth=dgps), innovations_of=False).view("demo").to_json()
             result["vs_dgps"] = {k: j[k] for k in ("peak_pos_m", "rms_pos_m", "peak_heading_deg",
                                                    "within_2sigma", "within_2sigma_axes",
                                                    "nees_mean")}
@@ -215,19 +240,8 @@ class Demo:
         result["instances"] = instances
         result["targets"] = targets_met(sc)
         if o.figures:
-            scan = None
-            if loc.data.scans:
-                s = loc.data.scans[len(loc.data.scans) // 2]
-                scan = (np.asarray(s.ranges_m, dtype=float), s.angles_rad())
-            obs = observed_world_xy(posed_scans(loc.data.landmarks, truth))
-            paths = write_paper_figures(self.out, loc.data.track, truth, errors, the_map.xy_m,
-                                        the_map.cov_m2, loc.data.landmarks, obs, scan,
-                                        world=self._world(),
-                                        title=o.dataset and f"ACFR run {o.run}" or
-                                        (o.scenario or "paper_trial"))
-            result["figures"] = [str(p) for p in paths]
-        table = format_table(sc, title=f"natnav demo: localization run "
-                                       f"({o.dataset and f'ACFR run {o.run}' or o.scenario or 'paper_trial'})")
+            result["figures"] = [str(p) for p in files if p.suffix == ".png"]
+        table = format_table(sc, title=f"natnav demo: localization run ({run_title})")
         table += f"\nscored against the {result['truth']} truth"
         if "vs_dgps" in result:
             v = result["vs_dgps"]
@@ -247,7 +261,8 @@ class Demo:
         o = self.opts
         if o.dataset is not None:
             return stack.SimOptions(dataset=o.dataset, run=o.map_run if mapping else o.run,
-                                    clock=o.clock, can=self.can, duration_s=o.duration_s)
+                                    clock=o.clock, can=self.can, duration_s=o.duration_s,
+                                    vehicle_profile=o.vehicle_profile)
         rate = None if mapping else o.laser_rate_hz
         seed = o.seed
         if not mapping:
@@ -255,12 +270,29 @@ class Demo:
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
                                 duration_s=o.duration_s, laser_rate_hz=rate,
+                                vehicle_profile=o.vehicle_profile,
                                 laser_baud=laser_baud(o.laser_rate_hz))
+
+    def _vehicle_profile(self) -> str:
+        """The vehicle of the run: ``--vehicle-profile``, else the scenario's (the
+        services and the simulator must agree), else the default (real data)."""
+        o = self.opts
+        if o.vehicle_profile is not None:
+            return o.vehicle_profile
+        if o.dataset is not None:
+            return DEFAULT_PROFILE
+        from hw_sim.scenario import load_scenario
+
+        return load_scenario(o.scenario).profile
+
+    def _geometry(self) -> VehicleGeometry:
+        return load_profile(self._vehicle_profile()).geometry
 
     def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
         o = self.opts
         if o.dataset is not None:
-            return _dataset_start_pose(Path(o.dataset), o.map_run if mapping else o.run)
+            return _dataset_start_pose(Path(o.dataset), o.map_run if mapping else o.run,
+                                       self._geometry())
         from hw_sim.scenario import load_scenario
 
         x, y, phi = load_scenario(o.scenario).start_laser_pose
@@ -274,7 +306,7 @@ class Demo:
 
         return load_scenario(self.opts.scenario).world
 
-    def _mapping_poses(self, data: RunData) -> Truth:
+    def _mapping_poses(self, data: LiveRun) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
 
         Simulation: the DGPS ground truth stream (position and heading). Real data: the
@@ -285,9 +317,10 @@ class Demo:
         """
         if self.opts.dataset is None:
             return data.truth
-        return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data)
+        return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data,
+                                  self._geometry())
 
-    def _exact_truth(self, data: RunData) -> Truth:
+    def _exact_truth(self, data: LiveRun) -> Truth:
         """The simulator's noise-free pose of the laser point at each ground-truth message.
 
         hw_sim numbers its fixes from 0 (``header.seq``) at ``k / gps.rate_hz`` of
@@ -297,7 +330,7 @@ class Demo:
         from hw_sim.scenario import load_scenario
         from hw_sim.sim import trajectory
 
-        sc = load_scenario(self.opts.scenario)
+        sc = replace(load_scenario(self.opts.scenario), profile=self._vehicle_profile())
         if self.opts.duration_s is not None:
             sc = replace(sc, duration_s=self.opts.duration_s)
         t_s = np.round(data.truth_seq * (1e9 / sc.gps.rate_hz)) / 1e9
@@ -308,7 +341,7 @@ class Demo:
                      wrap_angles(pose[:, 2]),
                      np.zeros(len(t_s)))
 
-    def _stamp_errors(self, data: RunData) -> dict[str, dict[str, float]]:
+    def _stamp_errors(self, data: LiveRun) -> dict[str, dict[str, float]]:
         """The gateway's stamps minus the true sample times, ms (p50, p99, max of the
         absolute error, and the median signed error), for CAN (odometry) and the laser.
 
@@ -335,14 +368,15 @@ class Demo:
             out[name]["n"] = float(n)
         return out
 
-    def _truth_with_heading(self, data: RunData, *, mapping: bool) -> Truth:
+    def _truth_with_heading(self, data: LiveRun, *, mapping: bool) -> Truth:
         """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
-        heading of the laser point filled in (datasets.groundtruth)."""
+        heading of the laser point filled in (navdata.groundtruth)."""
         truth = data.truth
         if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
             return truth
         run = self.opts.map_run if mapping else self.opts.run
-        return _dataset_truth_heading(Path(self.opts.dataset), run, truth, data.truth_seq)
+        return _dataset_truth_heading(Path(self.opts.dataset), run, truth, data.truth_seq,
+                                      self._geometry())
 
     def _phase(self, name: str, col: Collector, sim_opts: stack.SimOptions,
                map_path: Path | None, start_pose: tuple[float, float, float]) -> PhaseResult:
@@ -357,7 +391,7 @@ class Demo:
         sim_log = self.logs / f"{sim_name}.log"
         if sim_log.exists():
             sim_log.unlink()
-        extra = _service_extra(o)
+        extra = _service_extra(o, self._vehicle_profile())
         core_specs = [s for s in stack.stack_services(stack.StackOptions(
             stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose, extra=extra))
             if s.name != "gateway"]
@@ -406,7 +440,8 @@ class Demo:
 
     def _gateway_specs(self, devices: stack.SimDevices) -> list[ServiceSpec]:
         return [s for s in stack.stack_services(stack.StackOptions(
-            devices, extra=_service_extra(self.opts))) if s.name == "gateway"]
+            devices, extra=_service_extra(self.opts, self._vehicle_profile())))
+            if s.name == "gateway"]
 
     def _launcher(self, specs: list[ServiceSpec], label: str) -> Launcher:
         la = stack.services_launcher(specs, label, self.endpoint, self.opts.vehicle_id,
@@ -476,6 +511,7 @@ class Demo:
             time.sleep(0.05)
 
 
+
 def no_scans_reason(col: Collector, waited_s: float) -> str:
     """One line on why no scan came: the gateway's own reason (its health names the drop
     reason and count, e.g. ``gateway dropped 375 laser telegrams: beam_count (...)``)
@@ -522,8 +558,33 @@ def map_build_params() -> BuildParams:
     tells what the covariance of the mean did to the live real-data run)."""
     return BuildParams()
 
+def write_recording(path: Path, raw: list[tuple[str, bytes, int]],
+                    metadata: dict[str, str]) -> None:
+    """Write a run's raw messages as an MCAP recording, as ``natnav record`` does
+    (:class:`services.recorder.mcapio.RecordingWriter`: raw and Foxglove channels)."""
+    w = RecordingWriter(path, metadata={"source": "natnav demo", **metadata})
+    try:
+        for key, data, t_ns in raw:
+            w.write(key, data, t_ns)
+    finally:
+        w.close()
 
-def save_run_data(path: Path, data: RunData) -> None:
+
+def demo_score(track: Track, truth: Truth, *, latency_ns: np.ndarray, scans: int
+               ) -> tuple[ScoreView, Errors]:
+    """The demo's view of a run's score (its ``--json`` names, with ``latency_ms``) and
+    the aligned errors."""
+    s = score(RunRecord(track, truth, scans=scans))
+    return s.view("demo", latency_ms=latency_percentiles_ms(latency_ns)), s.errors
+
+
+def format_table(s: ScoreView, title: str = "natnav demo") -> str:
+    """The end-of-run table as text (one metric per line)."""
+    lat = s.extra.get("latency_ms")
+    return format_summary(s.score, title, lat if isinstance(lat, dict) else None)
+
+
+def save_run_data(path: Path, data: LiveRun) -> None:
     """Write the streams of a run to an NPZ file (poses, truth, landmark observations),
     for offline analysis (e.g. re-building the map with other parameters)."""
     lms = data.landmarks
@@ -567,19 +628,25 @@ def _cpu_pct(a: dict[str, tuple[int, float, float]],
     return out
 
 
-def _service_extra(o: DemoOptions) -> dict[str, dict[str, Any]]:
-    """service -> config overrides: the gateway's clock and serial baud for the run, then
-    ``--set`` items, then ``--localizer-set``.
+#: Services that read ``vehicle_profile`` (the demo gives them the run's vehicle).
+_VEHICLE_SERVICES = ("gateway", "extractor", "localizer")
+
+
+def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, Any]]:
+    """service -> config overrides: the run's ``vehicle_profile``, the gateway's clock and
+    serial baud for the run, then ``--set`` items, then ``--localizer-set``.
 
     A scaled clock makes the gateway stamp on the devices' (simulated) time; a laser
     faster than 5 Hz is on a 500 kbaud line (a 361-value telegram takes 190 ms at the
     default 38,400 baud), hw_sim and the gateway alike.
     """
-    gateway: dict[str, Any] = {"laser.baud": laser_baud(o.laser_rate_hz)}
+    out: dict[str, dict[str, Any]] = {name: {"vehicle_profile": vehicle_profile}
+                                      for name in _VEHICLE_SERVICES}
+    out["gateway"]["laser.baud"] = laser_baud(o.laser_rate_hz)
     if o.clock != "realtime":
-        gateway["time_base"] = "device"
-    out = {name: dict(v) for name, v in o.service_sets.items()}
-    out["gateway"] = {**gateway, **out.get("gateway", {})}
+        out["gateway"]["time_base"] = "device"
+    for name, v in o.service_sets.items():
+        out.setdefault(name, {}).update(v)
     if o.localizer_set:
         out.setdefault("localizer", {}).update(o.localizer_set)
     return out
@@ -599,8 +666,8 @@ def progress_line(name: str, col: Collector) -> str:
     parts = [f"{name:<12} sim {t_sim:5.1f} s", f"{len(data.landmarks)} scans, "
              f"{n_lm / max(len(data.landmarks), 1):4.1f} landmarks/scan"]
     if len(data.track):
-        sc, _ = score(data.track, data.truth, latency_ns=data.latency_ns,
-                      scans=len(data.landmarks))
+        sc = score(RunRecord(data.track, data.truth, scans=len(data.landmarks)),
+                   innovations_of=False).view("demo")
         last = data.track.status[-1]
         if math.isfinite(sc.rms_pos_m):
             parts.append(f"pos err rms {sc.rms_pos_m * 100:4.1f} cm peak {sc.peak_pos_m * 100:4.1f}"
@@ -622,7 +689,7 @@ def _pct(v: Any) -> str:
     return f"{v * 100:.1f} %" if isinstance(v, float) and math.isfinite(v) else "n/a"
 
 
-def targets_met(s: Score) -> dict[str, bool]:
+def targets_met(s: ScoreView) -> dict[str, bool]:
     """The issue's targets on the default scenario, each True when reached."""
     def ok(v: float, fn: Callable[[float], bool]) -> bool:
         return bool(math.isfinite(v) and fn(v))
@@ -658,24 +725,24 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
     return {}
 
 
-def _dataset_start_pose(folder: Path, run: int) -> tuple[float, float, float]:
+def _dataset_start_pose(folder: Path, run: int,
+                        geom: VehicleGeometry | None = None) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
-    from datasets.acfr import load_run
-    from protocol.vehicle import default_geometry
+    from navdata.acfr import load_run
     from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
-    p = reference_poses(r, default_geometry(), np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
+    p = reference_poses(r, geom or default_geometry(), np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
+def _dataset_reference(folder: Path, run: int, data: LiveRun,
+                       geom: VehicleGeometry | None = None) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
     truth messages: message k (``header.seq``) is fix k of the log."""
-    from datasets.acfr import load_run
-    from protocol.vehicle import default_geometry
+    from navdata.acfr import load_run
     from services.mapper.survey import reference_poses
 
     r = load_run(folder, run)
@@ -685,23 +752,23 @@ def _dataset_reference(folder: Path, run: int, data: RunData) -> Truth:
         return data.truth
     offset = int(np.median(data.truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
     stamps = np.array(sorted({m.header.stamp_ns for m in data.landmarks}), dtype=np.int64)
-    pose = reference_poses(r, default_geometry(), stamps - offset)
+    pose = reference_poses(r, geom or default_geometry(), stamps - offset)
     return Truth(stamps, pose[:, :2].copy(), pose[:, 2].copy(), np.zeros(len(stamps)))
 
 
-def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray) -> Truth:
+def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray,
+                           geom: VehicleGeometry | None = None) -> Truth:
     """Fill the truth heading from the dataset's slip-corrected GPS track heading.
 
     The truth messages are the run's GPS fixes, numbered from 0 by hw_sim (``seq``):
     message k carries fix k, whose heading is the track heading at that fix (NaN where
     the vehicle is too slow for a track heading).
     """
-    from datasets.acfr import load_run
-    from datasets.groundtruth import track_heading
-    from protocol.vehicle import default_geometry
+    from navdata.acfr import load_run
+    from navdata.groundtruth import track_heading
 
     r = load_run(folder, run)
-    _, hdg, valid = track_heading(r, default_geometry())
+    _, hdg, valid = track_heading(r, geom or default_geometry())
     phi = np.full(len(truth), np.nan)
     k = np.asarray(seq, dtype=np.int64)
     ok = (k >= 0) & (k < len(hdg))

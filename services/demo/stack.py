@@ -115,6 +115,7 @@ class SimOptions:
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         laser_baud: the serial baud hw_sim models on the pty, bit/s.
         truth: publish ground truth over Zenoh.
+        vehicle_profile: vehicle profile name or path (None: the scenario's).
     """
 
     scenario: str | None = None
@@ -128,6 +129,7 @@ class SimOptions:
     laser: str = "pty"
     laser_baud: int = LASER_BAUD
     truth: bool = True
+    vehicle_profile: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
@@ -140,6 +142,8 @@ class SimOptions:
             a += ["--dataset", self.dataset, "--run", str(self.run)]
         elif self.scenario is not None:
             a += ["--scenario", self.scenario]
+        if self.vehicle_profile is not None:
+            a += ["--vehicle-profile", self.vehicle_profile]
         if self.seed is not None:
             a += ["--seed", str(self.seed)]
         if self.duration_s is not None:

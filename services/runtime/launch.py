@@ -34,7 +34,9 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
-from services.runtime.config import REPO_ROOT, parse_value
+from protocol.paths import INSTALL_ROOT, checkout_root
+from services.runtime.config import parse_value
+from services.runtime.params import format_value
 from services.runtime.profile import (
     ROUTER_NAME,
     Profile,
@@ -237,7 +239,7 @@ class Launcher:
     def _fill(self, item: str, spec: ServiceSpec) -> str:
         for token, value in (("{python}", self.python), ("{endpoint}", self.endpoint),
                              ("{vehicle_id}", self.vehicle_id), ("{name}", spec.name),
-                             ("{repo}", str(REPO_ROOT))):
+                             ("{repo}", str(INSTALL_ROOT))):
             item = item.replace(token, value)
         return item
 
@@ -247,7 +249,7 @@ class Launcher:
         if spec.natnav:
             argv = [self.python, "-m", "services.cli", *argv]
         for key, value in spec.overrides.items():
-            argv += ["--set", f"{key}={_toml_value(value)}"]
+            argv += ["--set", f"{key}={format_value(value)}"]
         return argv
 
     def env_for(self, spec: ServiceSpec) -> dict[str, str]:
@@ -258,10 +260,10 @@ class Launcher:
             NATNAV_NAME=spec.name,
             PYTHONUNBUFFERED="1",
         )
-        root = str(REPO_ROOT)
+        checkout = checkout_root()  # a checkout runs without an install; a wheel is on sys.path
         paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
-        if root not in paths:
-            env["PYTHONPATH"] = os.pathsep.join([root, *paths])
+        if checkout is not None and str(checkout) not in paths:
+            env["PYTHONPATH"] = os.pathsep.join([str(checkout), *paths])
         if spec.name == ROUTER_NAME and self.profile.router:
             env.pop("NATNAV_CONNECT", None)
             env.pop("NATNAV_ZENOH_CONFIG", None)
@@ -269,6 +271,8 @@ class Launcher:
             env["NATNAV_ZENOH_CONFIG"] = self.profile.zenoh_config
             if self.profile.router or self.endpoint:
                 env["NATNAV_CONNECT"] = self.endpoint
+        if self.profile.ros2:
+            env["NATNAV_ROS2"] = "true"  # docs/ros2.md
         env.update(self._extra_env)
         env.update(spec.env)
         return env
@@ -507,19 +511,6 @@ class Launcher:
         self.say("stopped: " + ", ".join(f"{n} {describe_exit(c) if c is not None else 'never ran'}"
                                         for n, c in codes.items()))
         return 1 if failed or not_up else 0
-
-
-def _toml_value(value: Any) -> str:
-    """Render a profile ``set`` value as the TOML text ``--set`` expects."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
-    return repr(value)
 
 
 def apply_sets(profile: Profile, sets: Sequence[str]) -> Profile:
