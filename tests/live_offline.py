@@ -25,7 +25,6 @@ from hw_sim.dataset import load_dataset
 from navdata.acfr import AcfrRun, load_run
 from protocol.messages import Landmarks, LaserScan, Odometry
 from protocol.vehicle import default_geometry
-from services.demo import stack
 from services.demo.mapping import posed_scans
 from services.demo.run import _dataset_reference, _dataset_start_pose, map_build_params
 from services.evaluation import cli as ev
@@ -97,11 +96,10 @@ def demo_map(data: Path, run: int, landmarks: list[Landmarks]) -> MapLandmarks:
 
 def localize_live(data: Path, run: int, odometry: list[Odometry], landmarks: list[Landmarks],
                   view: MapView) -> RunRecord:
-    """The localizer service's core (its defaults, the demo's reorder window and start
+    """The localizer service's core (its defaults, as the demo runs it, and the demo's start
     pose) over the gateway's odometry and the extractor's landmarks, by stamp."""
     cfg = replace(LocalizerParams().filter, geometry=default_geometry(),
-                  initial_pose=_dataset_start_pose(data, run),
-                  reorder_window_s=stack.LOCALIZER_REORDER_WINDOW_S)
+                  initial_pose=_dataset_start_pose(data, run))
     loc = Localizer(cfg, map_view=view)
     events: list[tuple[int, int, Odometry | Landmarks]] = (
         [(m.header.stamp_ns, 0, m) for m in odometry] + [(m.header.stamp_ns, 1, m) for m in landmarks])
