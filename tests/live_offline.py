@@ -15,7 +15,6 @@ truth (:func:`services.evaluation.pipeline.gps_truth`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -39,7 +38,6 @@ from services.localizer.core import (
     PoseEstimate,
 )
 from services.localizer.mapview import MapView
-from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.params import LocalizerParams
 from services.mapper.build import build_map
 from services.mapper.store import Landmarks as MapLandmarks
@@ -119,14 +117,8 @@ def localize_live(data: Path, run: int, odometry: list[Odometry], landmarks: lis
 
 def eval_config() -> LocalizerConfig:
     """``natnav eval acfr``'s localizer config (its defaults: css features)."""
-    return LocalizerConfig(
-        geometry=default_geometry(),
-        process_noise=ProcessNoise(ev.DEFAULT_SPEED_STD_MPS, ev.DEFAULT_SPEED_SCALE_STD,
-                                   math.radians(ev.DEFAULT_STEER_STD_DEG)),
-        observation_noise=ObservationNoise(ev.DEFAULT_RANGE_STD_M,
-                                           math.radians(ev.DEFAULT_BEARING_STD_DEG)),
-        gate_probability=ev.DEFAULT_GATE_PROBABILITY,
-        lost_match_ratio=ev.DEFAULT_LOST_MATCH_RATIO["css"])
+    args = ev._parser().parse_args(["acfr"])
+    return ev.localizer_config(args, "css", default_geometry())
 
 
 def localize_offline(run: AcfrRun, view: MapView, until_ns: int | None = None) -> RunRecord:
