@@ -48,8 +48,6 @@ LOCALIZER_FLAGS = {"gate_probability": "gate_probability", "speed_std": "speed_s
                    "speed_scale_std": "speed_scale_std", "steer_std_deg": "steer_std_deg",
                    "range_std": "range_std_m", "bearing_std_deg": "bearing_std_deg",
                    "lost_match_ratio": "lost_match_ratio"}
-DEFAULT_CLUSTER_RADIUS_M = 0.6
-DEFAULT_MIN_SIGHTINGS = 3
 #: Lost below this matched/observed ratio over 10 s. It depends on the extractor: on run
 #: 2 a healthy filter matches >= 75 % of CSS points (a diverged one ~30 %), but only
 #: >= 20 % of the simple extractor's (diverged ~7 %). css: the localizer's default.
@@ -124,8 +122,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"m, = --set range_std_m (default {_key('range_std_m')})")
     a.add_argument("--bearing-std-deg", type=float, default=None,
                    help=f"= --set bearing_std_deg (default {_key('bearing_std_deg')})")
-    a.add_argument("--cluster-radius", type=float, default=DEFAULT_CLUSTER_RADIUS_M, help="m")
-    a.add_argument("--min-sightings", type=int, default=DEFAULT_MIN_SIGHTINGS)
+    a.add_argument("--cluster-radius", type=float, default=BuildParams.cluster_radius_m, help="m")
+    a.add_argument("--min-sightings", type=int, default=BuildParams.min_sightings)
     a.add_argument("--lost-match-ratio", type=float, default=None,
                    help="lost below this windowed matched/observed ratio (default: 0.4 for"
                    " css, 0.1 for simple; 0 disables)")
@@ -177,8 +175,7 @@ def cli(argv: list[str]) -> int:
     for n in map_runs:
         run = load_run(args.data, n)
         runs.append((run, for_mapping(run_features(run, extractor, progress))))
-    build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
-                        cov_of_mean=False)
+    build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings)
     if args.map is not None:
         if not args.map.exists():
             print(f"natnav eval: no such map {args.map}", file=sys.stderr)

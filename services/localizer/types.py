@@ -128,7 +128,13 @@ class LocalizerConfig:
         map_aided: the default backend's keys (:mod:`services.localizer.mapaided`).
         gate_probability: chi-square (2 dof) probability of the association gate.
         max_range_m: observations beyond this range are ignored.
-        reorder_window_s: inputs are held this long to be sorted by stamp (0: none).
+        reorder_window_s: inputs are held at least this long to be sorted by stamp
+            (behind the newest stamp; a scan also waits for its odometry).
+        reorder_measured: size the window from the measured lateness of the scans
+            (``reorder_quantile`` of it, within ``[reorder_window_s, late_tolerance_s]``).
+        reorder_quantile: quantile of the scans' lateness behind the newest odometry.
+        scan_hold_s: a scan waiting for its odometry is released after this much
+            arrival time (``Localizer.release_held``; the odometry stopped).
         late_tolerance_s: a landmarks input up to this much older than what was
             processed is not dropped: its points are moved into the current laser frame
             with the odometry motion since its stamp (flag ``late_scan_compensated``);
@@ -167,10 +173,20 @@ class LocalizerConfig:
     max_range_m: float = param(30.0, "m", "observations beyond this range are ignored",
                                gt=0.0)
     reorder_window_s: float = param(
-        0.0, "s", "inputs are held this long to be sorted by stamp; 0 = a scan is used as "
-        "soon as it arrives (a late one is moved by odometry, late_tolerance_s), which is "
-        "what every deployment runs: a window adds its length to every update's latency",
+        0.0, "s", "inputs are held at least this long to be sorted by stamp (behind the "
+        "newest stamp); with reorder_measured the window grows to the measured lateness of "
+        "the scans; a scan later than the window is moved by odometry (late_tolerance_s)",
         ge=0.0)
+    reorder_measured: bool = param(
+        True, "", "size the reorder window from the measured lateness of the scans behind the "
+        "newest odometry (reorder_quantile of it, at most late_tolerance_s): scans are then "
+        "used at their own stamp rather than moved by the odometry since then; the "
+        "odometry waits that long")
+    reorder_quantile: float = param(0.95, "probability", "quantile of the scans' lateness "
+                                    "that sizes the measured window", gt=0.0, le=1.0)
+    scan_hold_s: float = param(
+        0.5, "s", "a scan waiting for its odometry (it arrived ahead of it: the CAN path "
+        "slower than the laser's) is used after this much arrival time without it", gt=0.0)
     late_tolerance_s: float = param(
         0.3, "s", "a landmarks input up to this much older than what was processed is moved "
         "into the current laser frame with the odometry since its stamp and used; 0 drops "
@@ -235,6 +251,7 @@ class LocalizerStats:
     rejected: int = 0
     ambiguous: int = 0
     dropped_late: int = 0
+    held_released: int = 0
     late_compensated: int = 0
     odometry_gaps: int = 0
     odometry_timeouts: int = 0
