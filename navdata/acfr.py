@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.errors import DataError
-from protocol.vehicle import LaserConfig, default_profile
+from protocol.vehicle import LaserConfig, VehicleProfile, default_profile
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -200,3 +200,29 @@ def load_run(data_dir: Path, number: int, laser: LaserConfig | None = None) -> A
             np.asarray(sigma, dtype=float),
         ),
     )
+
+
+def as_profile(run: AcfrRun, profile: VehicleProfile,
+               logged_with: VehicleProfile | None = None) -> AcfrRun:
+    """The run as a vehicle with ``profile`` reads it: the log's speed and steering were
+    converted by ACFR with ``logged_with`` (default: the nominal profile
+    ``protocol.vehicle.DEFAULT_PROFILE``); they are taken back to raw counts and through
+    ``profile`` (a calibrated profile's wheel scale and steering polynomial), and the
+    laser stamps get ``profile.laser.time_offset_s`` (onto the odometry's clock, as the
+    gateway does). With the nominal profile the run is returned unchanged.
+    """
+    nominal = logged_with if logged_with is not None else default_profile()
+    speed = np.asarray(run.ute.speed_mps, dtype=float)
+    if profile.speed_mps_per_count != nominal.speed_mps_per_count:
+        speed = speed * (profile.speed_mps_per_count / nominal.speed_mps_per_count)
+    steer = np.asarray(run.ute.steer_rad, dtype=float)
+    keys = ("steer_gain", "steer_centre_counts", "steer_rad_per_count", "steer_offset_rad",
+            "steer_quadratic_per_rad", "steer_cubic_per_rad2")
+    if any(getattr(profile, k) != getattr(nominal, k) for k in keys):
+        steer = np.asarray(profile.steer_rad(nominal.steer_raw_from_rad(steer)), dtype=float)
+    shift_ns = int(round(profile.laser.time_offset_s * 1000 * NS_PER_MS))
+    laser = run.laser
+    if shift_ns:
+        laser = LaserLog(laser.stamp_ns + shift_ns, laser.range_m, laser.intensity,
+                         laser.bearing_rad)
+    return AcfrRun(run.number, UteLog(run.ute.stamp_ns, speed, steer), laser, run.gps)

@@ -136,8 +136,14 @@ def test_cv_on_shortened_splits_meets_the_targets_that_hold(
     kinds = {s["kind"] for s in c["splits"]}
     assert kinds == {"pair", "holdout", "region"}
     inside = [s for s in c["splits"] if s["kind"] in ("pair", "holdout")]
-    # floors of the map-covered splits (measured when written with the paper's MapFilter:
-    # worst max 28.4 cm, worst RMS 9.6 cm); the [4/8] targets that do not hold yet are
-    # named in docs/localizer.md "On data it has not seen" with their numbers
-    assert max(s["max_pos_in_map_m"] for s in inside) <= 0.40
-    assert max(s["rms_pos_m"] for s in inside) <= 0.15
+    region = [s for s in c["splits"] if s["kind"] == "region"]
+    # floors (at most 2x what was measured when written with the map-aided default;
+    # the paper's filter, --set backend=map, measured in brackets, fails them): the [4/8]
+    # targets that do not hold yet are named with their numbers in docs/localizer.md
+    # "On data it has not seen"
+    assert max(s["max_pos_in_map_m"] for s in inside) <= 0.40  # 27.9 cm (28.4)
+    assert max(s["rms_pos_m"] for s in inside) <= 0.15  # 9.0 cm (9.6)
+    assert max(s["mean_nees_pos"] for s in inside) <= 8.0  # 3.9 (38)
+    assert min(min(s["within_2sigma_x"], s["within_2sigma_y"]) for s in inside) >= 0.6  # 0.74 (0.36)
+    assert max(s["max_pos_in_map_m"] for s in region) <= 0.70  # 38.2 cm (686)
+    assert c["max_standstill_drift_m"] <= 0.09  # 4.4 cm (13.3)

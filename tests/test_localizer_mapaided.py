@@ -170,3 +170,29 @@ def test_the_config_picks_the_backend(backend: str) -> None:
 
     loc = Localizer(LocalizerConfig(map_aided=MapAidedParams(backend=backend)))
     assert isinstance(loc.filter, MapFilter if backend == "map" else MapAidedFilter)
+
+
+def test_matching_its_own_landmarks_is_no_evidence_either_way() -> None:
+    """Standing, one map landmark and three things the map does not have: the map-aided
+    filter makes provisional landmarks of the three and matches them; the status judges
+    only what met the map (1 of 1 here: tracking). The paper's filter, with the same
+    scans, counts the three as misses (1 of 4: lost by match ratio)."""
+    from services.localizer.core import LandmarksInput, Localizer, LocalizerConfig, OdometryInput
+
+    mapped = TRUE_XY[:1]
+    junk = np.array([[5.0, -9.0], [-8.0, 12.0], [7.0, 9.0]])
+    ms = 1_000_000
+    for backend in ("map_aided", "map"):
+        loc = Localizer(LocalizerConfig(reorder_window_s=0.0, lost_after_s=100.0,
+                                        map_aided=MapAidedParams(backend=backend)),
+                        map_view=view(mapped))
+        loc.handle(0, "odometry", OdometryInput(0, 0.0, 0.0))
+        for k in range(1, 80):
+            loc.handle(0, "odometry", OdometryInput(200 * k * ms - 10 * ms, 0.0, 0.0))
+            z, _ = scan(np.zeros(3), np.concatenate([mapped, junk]))
+            e = loc.handle(0, "landmarks", LandmarksInput(200 * k * ms, z[:, 0], z[:, 1]))[-1]
+        if backend == "map_aided":
+            assert isinstance(loc.filter, MapAidedFilter) and loc.filter.n_provisional == 3
+            assert e.matched == 4 and e.status == "tracking"
+        else:
+            assert e.matched == 1 and (e.status, e.status_reason) == ("lost", "match_ratio")

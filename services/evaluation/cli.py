@@ -23,10 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
-from navdata.acfr import load_run, run_numbers
+from navdata.acfr import AcfrRun, as_profile, load_run, run_numbers
 from protocol.paths import DATA_DIR
 from protocol.vehicle import VehicleGeometry, add_vehicle_profile_argument, load_profile
-from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
+from services.evaluation.pipeline import (
+    for_mapping,
+    localize_run,
+    map_view,
+    run_features,
+    score_run,
+)
 from services.extractor.features import FEATURE_CHOICES, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
@@ -140,7 +146,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _slam_backend(lms: Landmarks) -> Callable[[np.ndarray, np.ndarray], FilterBackend]:
     """The ``--slam`` backend, starting from the map ``lms``."""
-    prior = lms.to_view()
+    prior = map_view(lms)
 
     def slam_factory(x0: np.ndarray, P0: np.ndarray) -> FilterBackend:
         return SlamFilter(x0, P0, prior=prior)
@@ -168,12 +174,19 @@ def cli(argv: list[str]) -> int:
     persistence = (DEFAULT_PERSISTENCE and feature_name == "css") if args.persistence is None else args.persistence
     extractor = ExtractorChoice(feature_name, persistence=persistence)
     progress(f"features: {feature_name}" + (" with persistence" if persistence else ""))
-    geom = load_profile(args.vehicle_profile).geometry
+    profile = load_profile(args.vehicle_profile)
+    geom = profile.geometry
     cfg = localizer_config(args, feature_name, geom)  # checked before any data is read
+
+    def load(number: int) -> AcfrRun:
+        """Run ``number`` as the profile reads it (a calibrated profile's steering,
+        wheel scale and laser time offset)."""
+        return as_profile(load_run(args.data, number, profile.laser), profile)
+
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
-        run = load_run(args.data, n)
+        run = load(n)
         runs.append((run, for_mapping(run_features(run, extractor, progress))))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings)
     if args.map is not None:
@@ -187,11 +200,11 @@ def cli(argv: list[str]) -> int:
     else:
         lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
-    target = load_run(args.data, args.run)
+    target = load(args.run)
     feats = run_features(target, extractor, progress)
     backend_for = _slam_backend if args.slam else None
     factory = backend_for(lms) if backend_for else None
-    done = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
+    done = localize_run(target, map_view(lms), feats, cfg, backend_factory=factory,
                         progress=progress)
     result: dict[str, object] = {
         "run": args.run, "map_runs": map_runs, "slam": bool(args.slam),
@@ -220,7 +233,7 @@ def cli(argv: list[str]) -> int:
             return 2
         data = {}
         for n in numbers:
-            run = target if n == args.run else load_run(args.data, n)
+            run = target if n == args.run else load(n)
             data[n] = cv.RunData.make(run, feats if n == args.run
                                       else run_features(run, extractor, progress), geom)
         results = cv.run_cv(data, cfg, build, backend_for=backend_for,

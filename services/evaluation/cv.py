@@ -36,7 +36,7 @@ from scipy.spatial import Delaunay
 from navdata.acfr import AcfrRun, GpsLog, LaserLog, UteLog
 from protocol.pose2d import polar_to_world
 from protocol.vehicle import VehicleGeometry
-from services.evaluation.pipeline import Localized, gps_truth, localize_run
+from services.evaluation.pipeline import Localized, gps_truth, localize_run, map_view
 from services.extractor.features import ScanFeatures
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
@@ -329,7 +329,7 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
         tgt = targets[sp.run]
         if progress:
             progress(f"cv {i + 1}/{len(todo)}: {sp.name} ({len(lms)} landmarks)")
-        loc = localize_run(tgt.run, lms.to_view(), tgt.feats, config,
+        loc = localize_run(tgt.run, map_view(lms), tgt.feats, config,
                            backend_factory=backend_for(lms) if backend_for else None)
         scored = stretch_mask(loc.record.truth, sp.held_out_ns)
         res = SplitResult(sp, score_split(sp, loc, lms, scored), loc)

@@ -22,6 +22,7 @@ from services.extractor.features import ScanFeatures
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.mapview import MapView
+from services.mapper.store import Landmarks
 from services.mapper.survey import reference_poses
 from services.scoring.metrics import RunRecord, Score, Truth, score
 from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay
@@ -46,6 +47,14 @@ def for_mapping(feats: Sequence[ScanFeatures | None]) -> list[ScanFeatures]:
 
 #: The features of a dropped scan.
 EMPTY_FEATURES = ScanFeatures(np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+
+
+def map_view(lms: Landmarks) -> MapView:
+    """The localizer's view of a map with its landmarks' kinds and, when the store
+    has them, existence probabilities (the map-aided backend weighs by both)."""
+    prob = getattr(lms, "exist_prob", None)
+    return MapView.from_arrays(lms.xy_m, lms.cov_m2, lms.ids, kind=lms.kind,
+                               exist_prob=None if prob is None else np.asarray(prob, float))
 
 
 def gps_truth(run: AcfrRun, geom: VehicleGeometry,

@@ -406,14 +406,19 @@ class Localizer:
         self.stats.matched += corr.matched
         self.stats.rejected += corr.rejected
         self.stats.ambiguous += corr.ambiguous
-        if corr.matched:
+        # matches with the filter's own (provisional) landmarks keep the estimate going
+        # past the map's edge but are no evidence that it agrees with the map: a
+        # diverged filter would match what it made of its own wrong view
+        with_map = corr.matched - corr.matched_own
+        if with_map:
             self._last_match_ns = stamp
             self._unmatched_motion_s = 0.0
             self._diverged = False
         # ambiguous observations are not evidence either way (close map landmarks)
-        judged = corr.matched + corr.rejected - corr.ambiguous
-        self._match_window.append((stamp, corr.matched, judged))
-        self._match_sums[0] += corr.matched
+        # nor are matches with its own landmarks (they are what the map does not have)
+        judged = with_map + corr.rejected - corr.ambiguous
+        self._match_window.append((stamp, with_map, judged))
+        self._match_sums[0] += with_map
         self._match_sums[1] += judged
         m_horizon = stamp - int(self.config.match_window_s * NS_PER_S)
         while self._match_window and self._match_window[0][0] < m_horizon:

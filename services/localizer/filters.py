@@ -45,6 +45,9 @@ class Correction:
         conflicts: observations that lost their landmark to a better observation.
         added: landmarks added to the state (SLAM only).
         matched_ids: ids of the landmarks used.
+        matched_own: of ``matched``, observations used against landmarks the filter
+            made itself (map-aided SLAM's provisional ones): not evidence that the
+            pose agrees with the map.
     """
 
     nis: list[float] = field(default_factory=list)
@@ -54,6 +57,7 @@ class Correction:
     conflicts: int = 0
     added: int = 0
     matched_ids: list[int] = field(default_factory=list)
+    matched_own: int = 0
 
     @property
     def rejected(self) -> int:

@@ -61,8 +61,10 @@ class MapAidedParams:
                          "EKF against a fixed map); --slam / slam=true overrides both",
                          choices=("map_aided", "map"))
     map_decorrelation_m: float = param(
-        5.0, "m", "path length over which a map landmark's error as seen by the laser "
-        "decorrelates (Gauss-Markov); measured 5 m on the ACFR runs", gt=0.0)
+        10.0, "m", "path length over which a map landmark's error as seen by the laser "
+        "decorrelates (Gauss-Markov e-folding); ACFR runs: sightings of one landmark "
+        "correlate 0.4-0.7 over the first 4 m, ~0 after 8-16 m (5-10 m fits; 10 m has "
+        "the better worst cv split)", gt=0.0)
     map_drop_correlation: float = param(
         0.05, "", "a map landmark leaves the state when its correlation with its last "
         "sighting falls below this", gt=0.0, lt=1.0)
@@ -250,6 +252,7 @@ class MapAidedFilter(SlamFilter):
             out.matched_ids.append(self._meta.ids[col])
             ref = self._refs[col]
             if ref.map_index < 0:
+                out.matched_own += 1
                 if self._odometer_m - ref.last_seen_s_m >= PASS_GAP_M:
                     ref.passes += 1
                 ref.sightings += 1
