@@ -98,6 +98,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav eval``; returns the exit code."""
+    if argv and argv[0] in ("slam", "slam-sim", "slam-export"):  # docs/slam.md
+        from services.evaluation.slam import COMMANDS  # noqa: PLC0415 - gtsam, hw_sim
+
+        return COMMANDS[argv[0]](argv[1:])
     args = _parser().parse_args(argv)
     t_start = time.monotonic()
 

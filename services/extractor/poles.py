@@ -37,6 +37,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 
 def circle_centre(
     ranges_m: list[float], bearings_rad: list[float], spacing_rad: float
@@ -54,3 +56,32 @@ def circle_centre(
         total += r * (cp + math.sqrt(max(cp * cp - ca2, 0.0))) / ca2
     d = total / len(ranges_m)
     return d, psi, d * math.sin(alpha)
+
+
+#: Default beam spacing of a trunk detector when the source does not say (SICK LMS, 0.5 deg).
+DEFAULT_BEAM_SPACING_RAD = math.radians(0.5)
+#: A trunk's centre, as a detector finds it, moves with the view by about this share of
+#: its radius (trunks are not circles: bark, forks, lean).
+SHAPE_SHARE = 0.15
+
+
+def trunk_cov_rb(range_m: np.ndarray, radius_m: np.ndarray, range_noise_m: float,
+                 bearing_noise_rad: float, spacing_rad: float = DEFAULT_BEAM_SPACING_RAD,
+                 shape_share: float = SHAPE_SHARE) -> np.ndarray:
+    """(M, 2, 2) range/bearing covariance of trunk or pole centres at ``range_m`` (M,)
+    with radius ``radius_m`` (M,), the model of :func:`circle_centre`'s errors:
+
+    - range: the beam's range noise, the radius error from the half-angle quantisation
+      (``alpha`` uniform within a beam spacing: ``D Delta / sqrt(12)``, which moves the
+      centre as much along the beam) and the shape term ``shape_share * R``;
+    - bearing: the beam's bearing noise, the edge quantisation of the midpoint of the
+      first and last hit (``Delta / sqrt(24)``) and the shape term over the range.
+    """
+    r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
+    rad = np.maximum(np.asarray(radius_m, dtype=float), 0.0)
+    var_r = range_noise_m**2 + (r * spacing_rad) ** 2 / 12.0 + (shape_share * rad) ** 2
+    var_b = (bearing_noise_rad**2 + spacing_rad**2 / 24.0 + (shape_share * rad / r) ** 2)
+    out = np.zeros((r.shape[0], 2, 2))
+    out[:, 0, 0] = var_r
+    out[:, 1, 1] = var_b
+    return out

@@ -316,7 +316,8 @@ class Localizer:
         keep = np.isfinite(r) & np.isfinite(b) & (r > 0.0) & (r <= self.config.max_range_m)
         z = np.stack([r[keep], b[keep]], axis=1)
         if obs.cov_rb is not None:
-            R = np.asarray(obs.cov_rb, dtype=float).reshape(-1, 2, 2)[keep]
+            R = self.config.observation_noise.floor(
+                np.asarray(obs.cov_rb, dtype=float).reshape(-1, 2, 2)[keep])
         else:
             R = np.broadcast_to(self.config.observation_noise.r(), (z.shape[0], 2, 2)).copy()
         corr = self.filter.correct(stamp, z, R, self._index, self.match)
@@ -369,6 +370,8 @@ class Localizer:
         c = self.config
         if self._diverged:
             return "lost", "diverged_reset"
+        if getattr(self.filter, "builds_map", False):
+            return self._slam_status(stamp)
         P = self.filter.cov
         half_tr = 0.5 * (P[0, 0] + P[1, 1])
         big = half_tr + math.sqrt(max(0.25 * (P[0, 0] - P[1, 1]) ** 2 + P[0, 1] ** 2, 0.0))
@@ -389,6 +392,31 @@ class Localizer:
         if self._last_match_ns is None:
             return "dead_reckoning", "no_match_yet"
         if no_match_s >= c.tracking_timeout_s:
+            return "dead_reckoning", "no_match"
+        if self._last_odom_ns is not None and (
+            stamp - self._last_odom_ns > c.odometry_timeout_s * NS_PER_S
+        ):
+            return "dead_reckoning", "odometry_timeout"
+        return "tracking", "matching"
+
+    def _slam_status(self, stamp: int) -> tuple[Status, str]:
+        """Status of a map-building backend (``builds_map``): unmatched detections are
+        normal there (new landmarks) and the absolute std grows by design, so ``lost``
+        means an inconsistent filter: the windowed NIS above its bound, or the std of
+        the motion since the last match with a confirmed landmark
+        (``motion_std_since_match_m()``) above ``lost_pos_std_m``."""
+        c = self.config
+        n = len(self._nis_window)
+        if n >= c.nis_window_min and self._nis_sum / n > self.windowed_nis_bounds(n)[1]:
+            return "lost", "nis_window"
+        drift = getattr(self.filter, "motion_std_since_match_m", None)
+        if drift is not None and self._last_match_ns is not None:
+            std = float(drift())
+            if not math.isfinite(std) or std > c.lost_pos_std_m:
+                return "lost", "motion_std"
+        if self._last_match_ns is None:
+            return "dead_reckoning", "no_match_yet"
+        if self._unmatched_motion_s >= c.tracking_timeout_s:
             return "dead_reckoning", "no_match"
         if self._last_odom_ns is not None and (
             stamp - self._last_odom_ns > c.odometry_timeout_s * NS_PER_S

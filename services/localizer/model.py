@@ -74,3 +74,22 @@ class ObservationNoise:
     def r(self) -> np.ndarray:
         """Return the (2, 2) observation covariance."""
         return np.diag([self.range_std_m**2, self.bearing_std_rad**2])
+
+    def floor(self, cov_rb: np.ndarray) -> np.ndarray:
+        """(M, 2, 2) range/bearing covariances of a detector floored by this R: each
+        std is at least ``range_std_m`` / ``bearing_std_rad``, the correlation is
+        kept; a non-finite or non-positive-definite covariance is replaced by R."""
+        c = np.asarray(cov_rb, dtype=float).reshape(-1, 2, 2)
+        with np.errstate(invalid="ignore"):
+            sr = np.sqrt(c[:, 0, 0])
+            sb = np.sqrt(c[:, 1, 1])
+            rho = c[:, 0, 1] / (sr * sb)
+        ok = np.all(np.isfinite(c), axis=(1, 2)) & (sr > 0.0) & (sb > 0.0) & (np.abs(rho) < 1.0)
+        sr = np.where(ok, np.maximum(sr, self.range_std_m), self.range_std_m)
+        sb = np.where(ok, np.maximum(sb, self.bearing_std_rad), self.bearing_std_rad)
+        rho = np.where(ok, rho, 0.0)
+        out = np.empty_like(c)
+        out[:, 0, 0] = sr * sr
+        out[:, 1, 1] = sb * sb
+        out[:, 0, 1] = out[:, 1, 0] = rho * sr * sb
+        return out

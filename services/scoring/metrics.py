@@ -670,7 +670,7 @@ def _ratio(a: float, b: float) -> float:
 
 def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = False,
           moving_min_speed_mps: float = MOVING_MIN_SPEED_MPS,
-          innovations_of: bool = True) -> Score:
+          innovations_of: bool = True, truth_sigma: bool = False) -> Score:
     """Score a run: every metric of :data:`METRICS`.
 
     Args:
@@ -682,6 +682,9 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
         moving_min_speed_mps: truth speed of "while moving" for the heading.
         innovations_of: recompute the innovations when the record has observations
             and a map.
+        truth_sigma: add the truth's own variance (``Truth.sigma_m``, on x and y) to the
+            estimate's covariance before the 2-sigma shares and the NEES: the honest
+            consistency test against a reference that is itself metres off (non-RTK GPS).
     """
     track, truth = record.track, record.truth
     v: dict[str, float] = {}
@@ -704,6 +707,15 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
         est[:, 2] = truth.phi_rad[errors.index] + errors.err[:, 2]
         est_t, cov_t = fit.apply(np.nan_to_num(est), errors.cov)
         errors = _errors(errors.stamp_ns, errors.index, est_t, cov_t, truth, errors.status)
+    if truth_sigma and len(errors):
+        est = errors.err.copy()
+        est[:, :2] += truth.xy_m[errors.index]
+        est[:, 2] += truth.phi_rad[errors.index]
+        cov = errors.cov.copy()
+        s2 = np.square(np.nan_to_num(truth.sigma_m[errors.index]))
+        cov[:, 0, 0] += s2
+        cov[:, 1, 1] += s2
+        errors = _errors(errors.stamp_ns, errors.index, est, cov, truth, errors.status)
     e = errors.err
     pos = np.hypot(e[:, 0], e[:, 1])
     hdg = np.degrees(np.abs(e[:, 2]))

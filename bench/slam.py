@@ -1,0 +1,106 @@
+"""SLAM over kilometres: the loop table and the per-scan cost table (docs/slam.md).
+
+Runs ``natnav eval slam``'s loop (services.evaluation.slam) on simulated parks
+(hw_sim.park: trunks and poles, odometry with scale/gain/bias errors, detection noise
+that grows with the trunk and moves with the view, misses, occlusion, clutter, GPS with
+gaps) and prints, per park: route length, trunks, landmarks, final error after the loop
+closes, RMS / max against the truth and against the GPS (after the rigid alignment),
+share within 2 sigma, and the per-scan CPU time of the localizer (mean, p99, max; one
+thread: BLAS and the solver are single-threaded). ``--json`` prints one object.
+
+Asserted here (not in a timed unit test): mean < 10 ms and p99 < 50 ms per scan on
+every park (the target of issue [8/8]); exit status 1 when a target fails.
+
+    python bench/slam.py                    # 2 km loop, and the 4 km / 2 laps park
+    python bench/slam.py --parks 2:1 --json
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+# Run as a script, sys.path[0] is bench/, whose hw_sim.py and protocol.py would shadow the
+# packages.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+from hw_sim.park import ParkParams, generate  # noqa: E402
+from services.evaluation.slam import SlamOptions, run, summary  # noqa: E402
+from services.localizer.types import LocalizerConfig  # noqa: E402
+
+MEAN_MS = 10.0
+P99_MS = 50.0
+
+
+def one(km: float, laps: int, seed: int, backend: str) -> dict[str, float | int | str]:
+    park = generate(ParkParams(seed=seed, loop_length_m=1000.0 * km / laps, laps=laps))
+    start = park.data.meta["initial_pose"]
+    assert isinstance(start, list)
+    opt = SlamOptions(config=LocalizerConfig(initial_pose=(
+        float(start[0]), float(start[1]), math.radians(float(start[2])))), backend=backend,
+        start_in_truth_frame=True)
+    res = run(park.data, opt)
+    s = summary(park.data, opt, res)
+    t = s["truth"]
+    return {
+        "park": f"{km:g} km / {laps} lap(s), seed {seed}", "backend": backend,
+        "route_m": round(park.route_length_m), "trunks": len(park.trees_xy_m),
+        "scans": int(s["scans"]), "detections": int(s["detections"]),
+        "landmarks": int(s["landmarks"]), "loop_closures": int(s.get("loop_closures", 0)),
+        "final_m": round(t["final_pos_m"], 3), "truth_rms_m": round(t["rms_pos_m"], 3),
+        "truth_max_m": round(t["max_pos_m"], 3),
+        "truth_within_2sigma": round(t["within_2sigma_xy"], 3),
+        "truth_nees_pos": round(t["mean_nees_pos"], 2),
+        "gps_rms_m": round(s["rms_pos_m"], 3), "gps_p95_m": round(s["p95_pos_m"], 3),
+        "gps_max_m": round(s["max_pos_m"], 3),
+        "gps_within_2sigma": round(s["within_2sigma_xy"], 3),
+        "scan_ms_mean": round(s["scan_cpu_ms_mean"], 2),
+        "scan_ms_p99": round(s["scan_cpu_ms_p99"], 2),
+        "scan_ms_max": round(s["scan_cpu_ms_max"], 2),
+        "scan_wall_ms_mean": round(s["scan_wall_ms_mean"], 2),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--parks", nargs="+", default=["2:1", "4:2"],
+                    help="KM:LAPS of each park (default: 2 km in one lap, 4 km in two)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--backend", default="isam2", choices=("isam2", "ekf"))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    rows = []
+    for spec in args.parks:
+        km, laps = spec.split(":")
+        rows.append(one(float(km), int(laps), args.seed, args.backend))
+        print(f"done {spec}", file=sys.stderr, flush=True)
+    failed = [r["park"] for r in rows
+              if not (float(r["scan_ms_mean"]) < MEAN_MS and float(r["scan_ms_p99"]) < P99_MS)]
+    if args.json:
+        print(json.dumps({"parks": rows, "cost_targets_ms": {"mean": MEAN_MS, "p99": P99_MS},
+                          "cost_failed": failed}))
+    else:
+        keys = list(rows[0])
+        print("| " + " | ".join(keys) + " |")
+        print("|" + "---|" * len(keys))
+        for r in rows:
+            print("| " + " | ".join(str(r[k]) for k in keys) + " |")
+        print(f"cost target (mean < {MEAN_MS} ms, p99 < {P99_MS} ms per scan): "
+              + ("met" if not failed else f"FAILED on {failed}"))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
