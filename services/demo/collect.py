@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from protocol.errors import ProtocolError
-from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Pose, decode
+from protocol.messages import GroundTruth, Health, Landmarks, LaserScan, Odometry, Pose, decode
 from protocol.streams import key_for
 from services.recorder.report import Decoded, record_of
 from services.scoring.metrics import RunRecord, Track, Truth
@@ -49,6 +49,8 @@ class LiveRun:
         scan_latency_ns: (S,) receive time of each scan minus the gateway's receive
             time of its telegram, ns (the gateway's and the router's share).
         landmarks_rx_ns: (L,) receive time of each landmark message, ns.
+        odometry_stamp_ns, scan_stamp_ns: the gateway's stamp of every odometry message
+            and scan, in arrival order (the stamp error against the simulator).
     """
 
     decoded: Decoded
@@ -57,6 +59,8 @@ class LiveRun:
     statuses: list[tuple[float, str]] = field(default_factory=list)
     scan_latency_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     landmarks_rx_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    odometry_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    scan_stamp_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __post_init__(self) -> None:
         self.record: RunRecord = record_of(self.decoded)
@@ -125,6 +129,7 @@ class Collector:
             session.declare_subscriber(key_for("ground_truth", vehicle_id), self._on_truth),
             session.declare_subscriber(key_for("landmarks", vehicle_id), self._on_landmarks),
             session.declare_subscriber(key_for("scan", vehicle_id), self._on_scan),
+            session.declare_subscriber(key_for("odometry", vehicle_id), self._on_odometry),
             session.declare_subscriber(key_for("health", vehicle_id), self._on_health),
             session.liveliness().declare_subscriber(key_for("liveliness", vehicle_id),
                                                     self._on_token, history=True),
@@ -154,6 +159,8 @@ class Collector:
         self._scans: list[LaserScan] = []
         self._scan_count = 0
         self._scan_latency: list[int] = []
+        self._scan_stamps: list[int] = []
+        self._odometry_stamps: list[int] = []
         self._statuses: list[tuple[float, str]] = []
 
     def begin(self) -> None:
@@ -210,10 +217,17 @@ class Collector:
         if isinstance(msg, LaserScan):
             with self._lock:
                 self._scan_count += 1
+                self._scan_stamps.append(msg.header.stamp_ns)
                 if msg.rx_stamp_ns > 0:
                     self._scan_latency.append(rx - msg.rx_stamp_ns)
                 if self._scan_count % SCAN_KEEP_EVERY == 0:
                     self._scans.append(msg)
+
+    def _on_odometry(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Odometry)
+        if isinstance(msg, Odometry):
+            with self._lock:
+                self._odometry_stamps.append(msg.header.stamp_ns)
 
     def _on_health(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Health)
@@ -261,5 +275,7 @@ class Collector:
             scans = list(self._scans)
             statuses = list(self._statuses)
             raw = list(self._raw)
+            odo_st = np.array(self._odometry_stamps, dtype=np.int64)
+            scan_st = np.array(self._scan_stamps, dtype=np.int64)
         decoded = Decoded(poses, rx, truth, landmarks, None, 0)
-        return LiveRun(decoded, raw, scans, statuses, scan_lat, lm_rx)
+        return LiveRun(decoded, raw, scans, statuses, scan_lat, lm_rx, odo_st, scan_st)
