@@ -16,6 +16,7 @@ from protocol.vehicle import default_geometry
 from services.evaluation import cv
 from services.evaluation.cli import cli as eval_cli
 from services.evaluation.pipeline import run_features
+from services.localizer.core import LocalizerConfig
 from services.mapper.build import BuildParams
 from services.scoring.replay import ExtractorChoice
 
@@ -122,19 +123,14 @@ def test_summary_reports_the_worst_split() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # 16 localisations: ~30 s on a quiet 2-core machine
 def test_cv_on_shortened_splits_meets_the_targets_that_hold(
-        capsys: pytest.CaptureFixture[str]) -> None:
-    rc = eval_cli(["acfr", "--data", str(DATA_DIR), "--cv", "--cv-duration", str(CI_DURATION_S),
-                   "--json"])
-    out, err = capsys.readouterr()
-    assert rc == 0 and "cv 16/16" in err
-    r = json.loads(out)
-    c = r["cv"]
+        runs: dict[int, cv.RunData]) -> None:
+    results = cv.run_cv(runs, LocalizerConfig(geometry=default_geometry()), BuildParams(),
+                        duration_s=CI_DURATION_S)
+    c = cv.summarize(results)
     assert len(c["splits"]) == 16
-    assert {"worst_max_pos_m", "worst_rms_pos_m", "min_within_2sigma", "max_nees_pos",
-            "lost_precision", "lost_recall", "splits"} <= set(c)
-    kinds = {s["kind"] for s in c["splits"]}
-    assert kinds == {"pair", "holdout", "region"}
+    assert {s["kind"] for s in c["splits"]} == {"pair", "holdout", "region"}
     inside = [s for s in c["splits"] if s["kind"] in ("pair", "holdout")]
     region = [s for s in c["splits"] if s["kind"] == "region"]
     # floors (at most 2x what was measured when written with the map-aided default;
@@ -147,3 +143,15 @@ def test_cv_on_shortened_splits_meets_the_targets_that_hold(
     assert min(min(s["within_2sigma_x"], s["within_2sigma_y"]) for s in inside) >= 0.6  # 0.74 (0.36)
     assert max(s["max_pos_in_map_m"] for s in region) <= 0.70  # 38.2 cm (686)
     assert c["max_standstill_drift_m"] <= 0.09  # 4.4 cm (13.3)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_eval_cli_prints_the_cv_table_and_json(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = eval_cli(["acfr", "--data", str(DATA_DIR), "--cv", "--cv-duration", "10", "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 0 and "cv 16/16" in err
+    c = json.loads(out)["cv"]
+    assert {"worst_max_pos_m", "worst_rms_pos_m", "min_within_2sigma", "max_nees_pos",
+            "lost_precision", "lost_recall", "splits"} <= set(c)
+    assert len(c["splits"]) == 16 and all(s["truth_samples"] > 0 for s in c["splits"])
