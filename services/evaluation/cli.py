@@ -209,7 +209,7 @@ def cli(argv: list[str]) -> int:
     backend_for = _slam_backend if args.slam else None
     factory = backend_for(lms) if backend_for else None
     done = localize_run(target, map_view(lms), feats, cfg, backend_factory=factory,
-                        progress=progress)
+                        progress=progress, start_std_from_gps=True)
     result: dict[str, object] = {
         "run": args.run, "map_runs": map_runs, "slam": bool(args.slam),
         "features": feature_name, "persistence": bool(persistence),

@@ -330,7 +330,8 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
         if progress:
             progress(f"cv {i + 1}/{len(todo)}: {sp.name} ({len(lms)} landmarks)")
         loc = localize_run(tgt.run, map_view(lms), tgt.feats, config,
-                           backend_factory=backend_for(lms) if backend_for else None)
+                           backend_factory=backend_for(lms) if backend_for else None,
+                           start_std_from_gps=True)
         scored = stretch_mask(loc.record.truth, sp.held_out_ns)
         res = SplitResult(sp, score_split(sp, loc, lms, scored), loc)
         if sp.kind == "pair":

@@ -77,20 +77,24 @@ class Localized:
 def localize_run(
     run: AcfrRun, view: MapView, feats: Sequence[ScanFeatures | None], config: LocalizerConfig,
     backend_factory: Callable[[np.ndarray, np.ndarray], FilterBackend] | None = None,
-    progress: Progress | None = None,
+    progress: Progress | None = None, start_std_from_gps: bool = False,
 ) -> Localized:
     """Run the localizer over a run's odometry and scan features (no GPS).
 
-    The initial pose is the reference pose at the first odometry stamp (as the paper),
-    with the position std of the first GPS fix (the reference is that good: starting
-    with the config's 10 cm would let the first sightings of the map's landmarks, each
-    ~9 cm off, move a standing vehicle by as much) and the config's heading std.
+    The initial pose is the reference pose at the first odometry stamp (as the paper)
+    with the config's std (as the demo starts), or with ``start_std_from_gps`` the
+    position std of the first GPS fix (the reference is that good: starting with 10 cm
+    lets the first sightings of the map's landmarks, each ~9 cm off, move a standing
+    vehicle by as much; ``natnav eval acfr`` and ``--cv`` start so).
     """
     geom = config.geometry
     x0 = reference_poses(run, geom, run.ute.stamp_ns[:1])[0]
-    var_xy = float(run.gps.sigma_m[0]) ** 2 if len(run.gps.sigma_m) else config.initial_cov[0]
+    cov = config.initial_cov
+    if start_std_from_gps and len(run.gps.sigma_m):
+        var_xy = float(run.gps.sigma_m[0]) ** 2
+        cov = (var_xy, var_xy, config.initial_cov[2])
     cfg = replace(config, initial_pose=(float(x0[0]), float(x0[1]), float(x0[2])),
-                  initial_cov=(var_xy, var_xy, config.initial_cov[2]), reorder_window_s=0.0)
+                  initial_cov=cov, reorder_window_s=0.0)
     backend = None
     if backend_factory is not None:
         backend = backend_factory(np.array(cfg.initial_pose), np.diag(cfg.initial_cov))
