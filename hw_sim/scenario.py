@@ -23,6 +23,8 @@ from hw_sim.world import Mover, World, car_row
 
 #: Folder of the shipped scenarios.
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
+#: Folder of the shipped sensor blocks (``[scenario] sensors = "<name>"``).
+SENSORS_DIR = Path(__file__).resolve().parent / "sensors"
 #: The default scenario: the paper's trial among parked cars.
 DEFAULT_SCENARIO = SCENARIOS_DIR / "paper_trial.toml"
 #: Scan rates of the SICK LMS200, Hz.
@@ -53,20 +55,43 @@ class LaserSpec:
 
 @dataclass(frozen=True)
 class EncoderSpec:
-    """Wheel encoder model (``[encoder]``)."""
+    """Wheel encoder model (``[encoder]``).
+
+    Measured travel per sample = true travel * (1 + scale_error) * (1 - slip) + white
+    noise, with slip = slip_fraction + a Gauss-Markov process of std ``slip_std`` and
+    correlation time ``slip_tau_s`` (0: independent per sample).
+    """
 
     rate_hz: float = 40.0
     speed_noise_mps: float = 0.01
     slip_fraction: float = 0.0
     slip_std: float = 0.0
+    slip_tau_s: float = 0.0
+    scale_error: float = 0.0
 
 
 @dataclass(frozen=True)
 class SteeringSpec:
-    """Steering LVDT model (``[steering]``)."""
+    """Steering LVDT model (``[steering]``).
+
+    The angle the LVDT reports (decoded with the profile's calibration) for a true angle
+    g is ``bias + (1 + gain_error) g + quadratic g^2 + cubic g^3 + drift + noise``:
+    drift is a Gauss-Markov process (``drift_std_rad``, ``drift_tau_s``), noise is white.
+    """
 
     noise_rad: float = 0.001
     bias_rad: float = 0.0
+    gain_error: float = 0.0
+    quadratic_per_rad: float = 0.0
+    cubic_per_rad2: float = 0.0
+    drift_std_rad: float = 0.0
+    drift_tau_s: float = 1.0
+
+    def reading_rad(self, steer_rad: np.ndarray) -> np.ndarray:
+        """(M,) noise-free reading for true angles ``steer_rad`` (M,), rad."""
+        g = np.asarray(steer_rad, dtype=np.float64)
+        return (self.bias_rad + (1.0 + self.gain_error) * g + self.quadratic_per_rad * g**2
+                + self.cubic_per_rad2 * g**3)
 
 
 @dataclass(frozen=True)
@@ -315,40 +340,70 @@ def _world(t: _Table, rng: np.random.Generator) -> World:
     )
 
 
-def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = None) -> Scenario:
-    """Build a :class:`Scenario` from a parsed TOML document.
 
-    ``seed`` overrides ``scenario.seed`` for everything, the parking jitter of the world
-    included (``dataclasses.replace(scenario, seed=...)`` changes the sensor noise only).
+#: Sensor tables of a scenario (and of a sensor block file).
+SENSOR_TABLES = ("laser", "encoder", "steering", "gps")
+
+
+def sensors_path(name_or_path: str, scenario_path: str = "") -> Path:
+    """Resolve ``[scenario] sensors``: a bare name is ``hw_sim/sensors/<name>.toml``, a
+    relative path is taken from the scenario file's folder."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and p.parent == Path("."):
+        return SENSORS_DIR / f"{name_or_path}.toml"
+    if not p.is_absolute() and scenario_path:
+        return Path(scenario_path).parent / p
+    return p
+
+
+def _read_toml(p: Path, what: str) -> dict[str, Any]:
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ScenarioError("<file>", f"cannot read {what}: {e}", str(p)) from e
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError("<toml>", f"not valid TOML: {e}", str(p)) from e
+
+
+def load_sensor_block(name_or_path: str, scenario_path: str = "") -> dict[str, dict[str, Any]]:
+    """Read and check a sensor block file: ``{table: {key: value}}`` for the tables of
+    :data:`SENSOR_TABLES` it has (a leading ``[sensors]`` table with ``name`` and
+    ``description`` is allowed and dropped).
 
     Raises:
-        ScenarioError: naming the first bad, missing or unknown key.
+        ScenarioError: file missing, not TOML, or a bad or unknown key (naming the file).
     """
-    root = _Table(doc, "", path)
-    sc = root.table("scenario", required=True)
-    name = sc.string("name")
-    description = sc.string("description", "")
-    file_seed = sc.integer("seed", lo=0)
-    seed = file_seed if seed is None else seed
-    duration_s = sc.number("duration_s", lo=0.0, lo_open=True)
-    sc.done()
+    p = sensors_path(name_or_path, scenario_path)
+    doc = _read_toml(p, "sensor block")
+    root = _Table(doc, "", str(p))
+    head = root.table("sensors")
+    head.string("name", "")
+    head.string("description", "")
+    head.done()
+    out = {name: dict(root.table(name).data) for name in SENSOR_TABLES if root.has(name)}
+    for name in SENSOR_TABLES:
+        root.raw(name, {})
+    root.done()
+    _sensor_specs(_Table({k: v for k, v in out.items()}, "", str(p)), "", str(p))  # check keys
+    return out
 
-    ve = root.table("vehicle", required=True)
-    profile = ve.string("profile", "acfr_ute")
-    wheel = ve.string("encoder_wheel", "rear_left", choices=ENCODER_WHEELS)
-    xy = ve.vec("start_laser_xy_m", 2)
-    heading = math.radians(ve.number("start_heading_deg"))
-    ve.done()
 
-    drive = _drive(root.table("drive", required=True))
-    if drive.duration_s < duration_s:
-        raise ScenarioError("drive.knots", f"the last knot ({drive.duration_s} s) is before "
-                            f"scenario.duration_s ({duration_s} s)", path)
-    # The world's random parking jitter has its own stream so sensor noise changes
-    # never move a car.
-    world = _world(root.table("world", required=True), np.random.default_rng([seed, 1]))
+def _sensor_specs(
+    root: _Table, sensors: str, path: str
+) -> tuple[LaserSpec, EncoderSpec, SteeringSpec, GpsSpec]:
+    """The four sensor models: the sensor block ``sensors`` (if any), overridden key by
+    key by the scenario's own tables."""
+    base = load_sensor_block(sensors, path) if sensors else {}
 
-    la = root.table("laser")
+    def table(name: str) -> _Table:
+        own = root.table(name)
+        merged = {**base.get(name, {}), **own.data}
+        t = _Table(merged, own.key, path)
+        return t
+
+    la = table("laser")
     d = LaserSpec()
     rate = la.number("rate_hz", d.rate_hz)
     if rate not in LMS_SCAN_RATES_HZ:
@@ -366,23 +421,30 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
         mixed_pixel_jump_m=la.number("mixed_pixel_jump_m", d.mixed_pixel_jump_m, lo=0.0, lo_open=True),
     )
     la.done()
-    en = root.table("encoder")
+    en = table("encoder")
     de = EncoderSpec()
     encoder = EncoderSpec(
         rate_hz=en.number("rate_hz", de.rate_hz, lo=0.0, lo_open=True, hi=1000.0),
         speed_noise_mps=en.number("speed_noise_mps", de.speed_noise_mps, lo=0.0),
         slip_fraction=en.number("slip_fraction", de.slip_fraction, lo=-0.5, hi=0.5),
         slip_std=en.number("slip_std", de.slip_std, lo=0.0),
+        slip_tau_s=en.number("slip_tau_s", de.slip_tau_s, lo=0.0),
+        scale_error=en.number("scale_error", de.scale_error, lo=-0.5, hi=0.5),
     )
     en.done()
-    st = root.table("steering")
+    st = table("steering")
     ds = SteeringSpec()
     steering = SteeringSpec(
         noise_rad=st.number("noise_rad", ds.noise_rad, lo=0.0),
         bias_rad=st.number("bias_rad", ds.bias_rad),
+        gain_error=st.number("gain_error", ds.gain_error, lo=-0.5, hi=0.5),
+        quadratic_per_rad=st.number("quadratic_per_rad", ds.quadratic_per_rad, lo=-1.0, hi=1.0),
+        cubic_per_rad2=st.number("cubic_per_rad2", ds.cubic_per_rad2, lo=-1.0, hi=1.0),
+        drift_std_rad=st.number("drift_std_rad", ds.drift_std_rad, lo=0.0),
+        drift_tau_s=st.number("drift_tau_s", ds.drift_tau_s, lo=0.0, lo_open=True),
     )
     st.done()
-    gp = root.table("gps")
+    gp = table("gps")
     dg = GpsSpec()
     gps = GpsSpec(
         rate_hz=gp.number("rate_hz", dg.rate_hz, lo=0.0, lo_open=True, hi=100.0),
@@ -390,6 +452,44 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
         heading_noise_rad=gp.number("heading_noise_rad", dg.heading_noise_rad, lo=0.0),
     )
     gp.done()
+    return laser, encoder, steering, gps
+
+
+def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = None) -> Scenario:
+    """Build a :class:`Scenario` from a parsed TOML document.
+
+    ``seed`` overrides ``scenario.seed`` for everything, the parking jitter of the world
+    included (``dataclasses.replace(scenario, seed=...)`` changes the sensor noise only).
+
+    Raises:
+        ScenarioError: naming the first bad, missing or unknown key.
+    """
+    root = _Table(doc, "", path)
+    sc = root.table("scenario", required=True)
+    name = sc.string("name")
+    description = sc.string("description", "")
+    file_seed = sc.integer("seed", lo=0)
+    seed = file_seed if seed is None else seed
+    duration_s = sc.number("duration_s", lo=0.0, lo_open=True)
+    sensors = sc.string("sensors", "")
+    sc.done()
+
+    ve = root.table("vehicle", required=True)
+    profile = ve.string("profile", "acfr_ute")
+    wheel = ve.string("encoder_wheel", "rear_left", choices=ENCODER_WHEELS)
+    xy = ve.vec("start_laser_xy_m", 2)
+    heading = math.radians(ve.number("start_heading_deg"))
+    ve.done()
+
+    drive = _drive(root.table("drive", required=True))
+    if drive.duration_s < duration_s:
+        raise ScenarioError("drive.knots", f"the last knot ({drive.duration_s} s) is before "
+                            f"scenario.duration_s ({duration_s} s)", path)
+    # The world's random parking jitter has its own stream so sensor noise changes
+    # never move a car.
+    world = _world(root.table("world", required=True), np.random.default_rng([seed, 1]))
+
+    laser, encoder, steering, gps = _sensor_specs(root, sensors, path)
     root.done()
     return Scenario(name, description, seed, duration_s, profile, wheel,
                     (float(xy[0]), float(xy[1]), heading), drive, world,
@@ -412,12 +512,5 @@ def load_scenario(path: str | Path | None = None, seed: int | None = None) -> Sc
         p = Path(path)
         if p.suffix != ".toml" and p.parent == Path(".") and (SCENARIOS_DIR / f"{p}.toml").exists():
             p = SCENARIOS_DIR / f"{p}.toml"
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ScenarioError("<file>", f"cannot read scenario: {e}", str(p)) from e
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError("<toml>", f"not valid TOML: {e}", str(p)) from e
+    doc = _read_toml(p, "scenario")
     return scenario_from_dict(doc, str(p), seed)

@@ -7,6 +7,7 @@ Their outputs are raw counts and words exactly as the devices put them on the wi
 from __future__ import annotations
 
 import numpy as np
+from scipy.signal import lfilter
 
 from hw_sim.raycast import cast_rays
 from hw_sim.scenario import EncoderSpec, GpsSpec, LaserSpec, SteeringSpec
@@ -88,6 +89,20 @@ def words_to_ranges(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ranges.astype(np.float32), (w >> np.uint16(RANGE_BITS)).astype(np.uint8)
 
 
+def gauss_markov(
+    n: int, std: float, tau_s: float, dt_s: float, rng: np.random.Generator
+) -> np.ndarray:
+    """(n,) first-order Gauss-Markov process sampled every ``dt_s``: stationary std
+    ``std``, correlation time ``tau_s`` (``exp(-lag / tau)``), started in its stationary
+    distribution; ``tau_s = 0`` gives independent samples."""
+    w = rng.normal(0.0, std, n)
+    if tau_s <= 0.0 or n == 0:
+        return w
+    rho = float(np.exp(-dt_s / tau_s))
+    w[1:] *= np.sqrt(1.0 - rho * rho)
+    return np.asarray(lfilter([1.0], [1.0, -rho], w))
+
+
 def encoder_ticks(
     wheel_travel_m: np.ndarray,
     spec: EncoderSpec,
@@ -99,7 +114,8 @@ def encoder_ticks(
 
     Args:
         wheel_travel_m: (M,) true travel of the encoder wheel from sample k to k+1, m.
-        spec: noise (white speed noise, mean slip fraction, slip jitter).
+        spec: errors (scale error, white speed noise, mean slip fraction, slip as a
+            Gauss-Markov process of std ``slip_std`` and time ``slip_tau_s``).
         profile: ``ticks_per_m`` and the speed-count calibration.
         dt_s: sample period, s.
 
@@ -110,9 +126,10 @@ def encoder_ticks(
         ``sample_period_s`` when the CAN rate differs from it.
     """
     m = len(wheel_travel_m)
-    slip = spec.slip_fraction + (rng.normal(0.0, spec.slip_std, m) if spec.slip_std > 0 else 0.0)
+    jitter = gauss_markov(m, spec.slip_std, spec.slip_tau_s, dt_s, rng) if spec.slip_std > 0 else 0.0
+    slip = spec.slip_fraction + jitter
     noise = rng.normal(0.0, spec.speed_noise_mps, m) * dt_s if spec.speed_noise_mps > 0 else 0.0
-    measured = wheel_travel_m * (1.0 - slip) + noise
+    measured = wheel_travel_m * (1.0 + spec.scale_error) * (1.0 - slip) + noise
     cum = np.concatenate([[0.0], np.cumsum(measured)])
     ticks_all = np.floor(cum * profile.ticks_per_m).astype(np.int64)
     delta = np.diff(ticks_all)
@@ -122,13 +139,18 @@ def encoder_ticks(
 
 
 def steering_counts(
-    steer_rad: np.ndarray, spec: SteeringSpec, profile: VehicleProfile, rng: np.random.Generator
+    steer_rad: np.ndarray, spec: SteeringSpec, profile: VehicleProfile, rng: np.random.Generator,
+    dt_s: float = 0.025,
 ) -> np.ndarray:
-    """(M,) int64 raw LVDT counts for true steering angles (bias + white noise, then the
-    profile's inverse calibration, rounded and clipped to the A/D range)."""
-    noisy = steer_rad + spec.bias_rad
+    """(M,) int64 raw LVDT counts for true steering angles sampled every ``dt_s`` (the
+    reading model of :class:`SteeringSpec`: bias, gain, quadratic and cubic errors,
+    Gauss-Markov drift and white noise; then the profile's inverse calibration, rounded
+    and clipped to the A/D range)."""
+    noisy = spec.reading_rad(steer_rad)
     if spec.noise_rad > 0:
         noisy = noisy + rng.normal(0.0, spec.noise_rad, len(steer_rad))
+    if spec.drift_std_rad > 0:
+        noisy = noisy + gauss_markov(len(steer_rad), spec.drift_std_rad, spec.drift_tau_s, dt_s, rng)
     raw = np.round(
         (noisy - profile.steer_offset_rad) / (profile.steer_gain * profile.steer_rad_per_count)
         + profile.steer_centre_counts

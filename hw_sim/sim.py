@@ -180,7 +180,7 @@ def simulate(scenario: Scenario) -> Run:
     dt = 1.0 / enc.rate_hz
     ticks, speed_raw = encoder_ticks(_wheel_travel(tr, odom_t_s, dt), enc, profile, dt, rng_enc)
     v_true, g_true = scenario.drive.inputs_at(odom_t_s)
-    steer_raw = steering_counts(g_true, scenario.steering, profile, rng_steer)
+    steer_raw = steering_counts(g_true, scenario.steering, profile, rng_steer, dt)
     packer = CanPacker()
     can_id = np.zeros(2 * len(odom_t_s), dtype=np.int64)
     can_data = np.zeros((2 * len(odom_t_s), 8), dtype=np.uint8)

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mapper": ("services.mapper.node", "run the map service (Zenoh queryable)"),
     "map": ("services.mapper.cli", "build or inspect a landmark map (natnav map build ...)"),
     "css-plot": ("services.extractor.plot", "draw the scale-space map and dominant points of a scan"),
+    "calibrate": ("services.calibration.cli", "fit odometry, laser and GPS errors from GPS runs (natnav calibrate --data DIR)"),
     "eval": ("services.evaluation.cli", "score localization on real data (natnav eval acfr ...)"),
     "sim": ("hw_sim.cli", "run the simulated vehicle (hw_sim) on the real wire protocols"),
     "hil": ("services.hil.cli", "run the vcan hardware-in-the-loop suite (natively or in a guest)"),
