@@ -54,9 +54,10 @@ def laser_scan(
     r = true_r.copy()
     n = len(r)
     if spec.mixed_pixel_prob > 0.0 and n > 1:
-        # A beam straddling a range discontinuity returns a blend of both surfaces.
+        # A beam straddling an occluding edge (two different surfaces, a range jump)
+        # returns a blend of both; a surface seen at grazing incidence is no edge.
         a, b = r[:-1], r[1:]
-        both = np.isfinite(a) & np.isfinite(b)
+        both = np.isfinite(a) & np.isfinite(b) & (hit[:-1] != hit[1:])
         with np.errstate(invalid="ignore"):
             edge = both & (np.abs(a - b) > spec.mixed_pixel_jump_m)
         pick = edge & (rng.random(n - 1) < spec.mixed_pixel_prob)

@@ -38,6 +38,7 @@ from services.calibration import outputs
 from services.calibration.core import Calibration, Settings, calibrate
 from services.calibration.logs import Geometry, SensorLogs, logs_from_run
 
+
 #: Optional profile keys the loader knows (calibrated values for others become comments).
 def _supported_keys() -> set[str]:
     try:
@@ -73,6 +74,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None,
                    help="name of the sensor block (default: the data folder's name)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument("--markdown", action="store_true",
+                   help="print the table as markdown (as in docs/calibration.md)")
     d = Settings()
     p.add_argument("--bootstrap", type=int, default=d.n_boot, metavar="N",
                    help=f"bootstrap resamples for every standard error (default {d.n_boot}; "
@@ -177,6 +180,8 @@ def cli(argv: list[str]) -> int:
         doc = outputs.to_json(cal)
         doc["written"] = [str(p) for p in written]
         print(json.dumps(doc))
+    elif args.markdown:
+        print(outputs.markdown_table(cal))
     else:
         print(outputs.table(cal))
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -106,7 +107,11 @@ QUANTITIES: dict[str, tuple[str, str]] = {
 }
 
 
-def _derived(fit: odometry.OdometryFit, name: str, fn: Callable[[np.ndarray], float]) -> Estimate:
+def _ratio_at(theta: np.ndarray, reading_rad: float) -> float:
+    return odometry.turn_rate_ratio(theta, reading_rad)
+
+
+def _derived(fit: odometry.OdometryFit, fn: Callable[[np.ndarray], float]) -> Estimate:
     se = float(np.std([fn(b) for b in fit.boot])) if len(fit.boot) > 1 else math.nan
     return Estimate(fn(fit.theta), se, fit.windows)
 
@@ -132,31 +137,40 @@ def calibrate_set(
     v: dict[str, Estimate] = {name: fit.estimate(name) for name in odometry.PARAMS}
     for a in TURN_RATE_AT_DEG:
         key = f"turn_rate_ratio_{'L' if a > 0 else 'R'}{abs(a):.0f}deg"
-        v[key] = _derived(fit, key, lambda t, a=a: odometry.turn_rate_ratio(t, math.radians(a)))
+        v[key] = _derived(fit, functools.partial(_ratio_at, reading_rad=math.radians(a)))
+    say(f"{label}: white noise, laser, GPS")
+    speed_hf = noise.speed_noise(logs.wheel_speed_mps, logs.speed_quantum_mps, nb, rng,
+                                 settings.min_speed_mps)
+    steer_hf = noise.steer_noise(logs.steer_rad, logs.steer_quantum_rad, nb, rng)
+    gain = float(th[2])
+    moving = np.abs(logs.wheel_speed_mps) > settings.min_speed_mps
+    v2 = float(np.mean(logs.wheel_speed_mps[moving] ** 2)) if moving.any() else 1.0
+    dt = float(np.median(np.diff(logs.odom_t_s)))
     say(f"{label}: residual slip and steering drift (windows of "
         f"{settings.residual_windows_s[0]:g} and {settings.residual_windows_s[1]:g} s)")
     ts, tl = settings.residual_windows_s
     short = odometry.window_offsets(th, list(windows[1]), geom)
     long = odometry.window_offsets(th, list(windows[2]), geom)
-    slip, drift = odometry.residual_models(short, long, ts, tl, nb, rng)
-    gain = float(th[2])
+    slip, drift = odometry.residual_models(
+        short, long, ts, tl, nb, rng,
+        hf_var=(speed_hf.value**2 / v2, (steer_hf.value * gain) ** 2), dt_s=dt)
     v["slip_std"] = slip.std
     v["slip_tau_s"] = slip.tau_s
     v["steer_drift_std_rad"] = drift.std.scaled(1.0 / gain)  # a reading error, not a true-angle one
     v["steer_drift_tau_s"] = drift.tau_s
+    v["speed_noise_mps"] = noise.remove_slow_share(speed_hf, slip.density, slip.tau_s, dt, v2)
+    v["steer_noise_rad"] = noise.remove_slow_share(steer_hf, drift.density, drift.tau_s, dt,
+                                                   1.0 / gain**2)
     ref = settings.filter_ref_period_s
     for key, res in (("filter_speed_scale_std", slip), ("filter_steer_std_rad", drift)):
         d = res.density
         val = math.sqrt(d.value / ref) if d.value > 0 else 0.0
         v[key] = Estimate(val, 0.5 * d.se / math.sqrt(d.value * ref) if d.value > 0 else math.nan, d.n)
-    say(f"{label}: white noise, laser, GPS")
-    v["speed_noise_mps"] = noise.speed_noise(logs.wheel_speed_mps, logs.speed_quantum_mps, nb, rng,
-                                             settings.min_speed_mps)
-    v["steer_noise_rad"] = noise.steer_noise(logs.steer_rad, logs.steer_quantum_rad, nb, rng)
     v["range_noise_m"] = laser.range_noise(logs, nb, rng)
     v["dropout_prob"] = laser.dropout_rate(logs, nb, rng)
     v["mixed_pixel_prob"] = laser.mixed_pixel_rate(logs, nb, rng)
-    v["gps_noise_m"] = noise.gps_noise(logs.gps_xy_m, nb, rng)
+    v["gps_noise_m"] = noise.gps_noise(logs.gps_t_s, logs.gps_xy_m, logs.odom_t_s,
+                                       logs.wheel_speed_mps, logs.steer_rad, nb, rng)
     v["gps_static_std_m"] = noise.gps_static_scatter(logs.gps_t_s, logs.gps_xy_m, logs.odom_t_s,
                                                      logs.wheel_speed_mps)
     steer_fix = odometry.true_steer(th, np.interp(logs.gps_t_s, logs.odom_t_s, logs.steer_rad))

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 from scipy.signal import savgol_filter
+from scipy.special import chdtri
 
 from services.calibration.logs import Geometry, SensorLogs
 from services.calibration.stats import NAN, Estimate, block_sums, ratio_with_se
@@ -32,6 +33,9 @@ DROPOUT_MAX_RANGE_M = 20.0
 #: beams of one surface may differ by, m.
 EDGE_JUMP_M = 0.5
 SMOOTH_M = 0.1
+#: Edges are only judged where a surface spans several beams (farther, one beam can be
+#: a whole car end seen edge-on), m.
+EDGE_MAX_RANGE_M = 15.0
 #: Laser time offsets searched against the GPS, s.
 TIME_SEARCH_S = 0.25
 TIME_STEP_S = 0.005
@@ -50,8 +54,10 @@ def range_noise(logs: SensorLogs, n_boot: int, rng: np.random.Generator) -> Esti
 
     Per window: total least squares line through the points; the residual of each beam
     is its range minus the range at which its ray meets the line, with 2 dof per window
-    spent on the line. Windows whose RMS is above :data:`PLANE_GATE` times the median
-    window's (a corner, a curved surface) are left out.
+    spent on the line, so a window's sum of squares is ``sigma^2 chi2(n - 2)``. The
+    estimate uses the MEDIAN window (robust to the windows that straddle a corner or a
+    curved panel): ``sigma^2 = median(ss) / median(chi2(n - 2))``; windows whose RMS is
+    above :data:`PLANE_GATE` times the median window's are left out first.
     """
     r = logs.ranges_m
     k_scans, n = r.shape
@@ -86,13 +92,24 @@ def range_noise(logs: SensorLogs, n_boot: int, rng: np.random.Generator) -> Esti
     keep = good & (rms <= PLANE_GATE * med)
     if keep.sum() < 20:
         return NAN
-    num = np.zeros(k_scans)
-    den = np.zeros(k_scans)
-    np.add.at(num, ks[keep], ss[keep])
-    np.add.at(den, ks[keep], dof)
     q2 = logs.range_quantum_m**2 / 12.0
-    return ratio_with_se(num, den, SCAN_BLOCK, n_boot, rng,
-                         lambda v: np.sqrt(np.maximum(v - q2, 0.0)))
+    chi2_median = float(chdtri(dof, 0.5))
+    scan_of = ks[keep]
+    ss_k = ss[keep]
+
+    def sigma(sel: np.ndarray) -> float:
+        return math.sqrt(max(float(np.median(sel)) / chi2_median - q2, 0.0))
+
+    value = sigma(ss_k)
+    blocks = scan_of // SCAN_BLOCK
+    nb = int(blocks.max()) + 1
+    se = math.nan
+    if n_boot > 1 and nb > 1:
+        members = [ss_k[blocks == i] for i in range(nb)]
+        boot = [sigma(np.concatenate([members[i] for i in rng.integers(0, nb, nb)]))
+                for _ in range(n_boot)]
+        se = float(np.std(boot))
+    return Estimate(value, se, int(keep.sum()))
 
 
 def dropout_rate(logs: SensorLogs, n_boot: int, rng: np.random.Generator) -> Estimate:
@@ -115,7 +132,8 @@ def mixed_pixel_rate(logs: SensorLogs, n_boot: int, rng: np.random.Generator) ->
     weight uniform in 0..1).
 
     Edges are found on five beams ``i-2..i+2`` with smooth pairs on both sides; the
-    middle beam is mixed when it lies more than :data:`SMOOTH_M` inside the step. A clean
+    middle beam is mixed when it lies more than :data:`SMOOTH_M` inside the step and off
+    the straight continuation of both sides (a surface at grazing incidence). A clean
     edge shows at two middle beams and counts one half at each; a blend within
     SMOOTH_M of either side cannot be seen, so each edge counts ``1 - 2 SMOOTH_M / step``.
     """
@@ -127,9 +145,11 @@ def mixed_pixel_rate(logs: SensorLogs, n_boot: int, rng: np.random.Generator) ->
         frame = (np.isfinite(m2) & np.isfinite(m1) & np.isfinite(c) & np.isfinite(p1)
                  & np.isfinite(p2) & (np.abs(m1 - m2) < SMOOTH_M) & (np.abs(p2 - p1) < SMOOTH_M))
         step = np.abs(p1 - m1)
-        edge = frame & (step > EDGE_JUMP_M)
+        edge = frame & (step > EDGE_JUMP_M) & (np.maximum(m1, p1) < EDGE_MAX_RANGE_M)
         lo, hi = np.minimum(m1, p1), np.maximum(m1, p1)
-        mixed = edge & (c > lo + SMOOTH_M) & (c < hi - SMOOTH_M)
+        # not the next point of either surface (a surface seen at grazing incidence)
+        alone = (np.abs(c - (2 * m1 - m2)) > SMOOTH_M) & (np.abs(c - (2 * p1 - p2)) > SMOOTH_M)
+        mixed = edge & alone & (c > lo + SMOOTH_M) & (c < hi - SMOOTH_M)
         clean = edge & ((np.abs(c - m1) < SMOOTH_M) | (np.abs(c - p1) < SMOOTH_M))
         visible = np.where(edge, np.maximum(0.0, 1.0 - 2.0 * SMOOTH_M / np.where(edge, step, 1.0)), 0.0)
     weight = np.where(mixed, 1.0, np.where(clean, 0.5, 0.0))

@@ -9,7 +9,8 @@ what is reported is the noise a simulator adds before it quantises:
 - a steering reading is rounded once: ``6 q^2 / 12`` on top of ``6 sigma^2``.
 
 The GPS noise is the residual of a Savitzky-Golay fit (cubic over 11 fixes, 2 s at
-5 Hz) with the filter's own share removed (``var(x - Sx) = (1 - h0) sigma^2``).
+5 Hz) with the filter's own share removed (``var(x - Sx) = (1 - h0) sigma^2``), from
+the median residual.
 """
 
 from __future__ import annotations
@@ -31,6 +32,11 @@ GPS_SG_WINDOW = 11
 GPS_SG_ORDER = 3
 #: GPS fixes per bootstrap block (5 s at 5 Hz).
 GPS_BLOCK = 25
+#: Odometry that counts as steady over a GPS noise window: speed and steering ranges,
+#: largest steering (m/s, rad).
+STEADY_SPEED_MPS = 0.1
+STEADY_STEER_RAD = 0.01
+STEADY_MAX_STEER_RAD = 0.25
 
 
 def _trimmed_d2(x: np.ndarray, use: np.ndarray) -> np.ndarray:
@@ -72,6 +78,25 @@ def white_noise(
                          to_sigma)
 
 
+def remove_slow_share(white: Estimate, density: Estimate, tau_s: Estimate, dt_s: float,
+                      scale2: float = 1.0) -> Estimate:
+    """The white noise left when a Gauss-Markov process of spectral density ``density``
+    (unit^2 s, times ``scale2`` to put it in the signal's unit) and time ``tau_s`` is
+    also on the signal: its share of the second-difference variance (``4 dt / tau`` of
+    its variance ``density / (2 tau)``) is taken out, in the same sigma^2 units; the SE
+    carries the uncertainty of that share too."""
+    if not math.isfinite(white.value):
+        return white
+    slow = scale2 * density.value * dt_s / (3.0 * tau_s.value * tau_s.value)
+    rel = math.hypot(density.se / density.value if density.value > 0 else 0.0,
+                     2.0 * tau_s.se / tau_s.value if tau_s.value > 0 else 0.0)
+    slow_se = slow * (min(rel, 1.0) if math.isfinite(rel) else 1.0)
+    v = max(white.value**2 - slow, 0.0)
+    var_se = math.hypot(2.0 * white.value * white.se if math.isfinite(white.se) else 0.0, slow_se)
+    se = 0.5 * var_se / math.sqrt(v) if v > 0 else math.sqrt(var_se)
+    return Estimate(math.sqrt(v), se, white.n)
+
+
 def speed_noise(wheel_speed_mps: np.ndarray, quantum_mps: float, n_boot: int,
                 rng: np.random.Generator, min_speed_mps: float = 0.5) -> Estimate:
     """White noise on the encoder-wheel speed while moving, m/s (quantisation removed)."""
@@ -86,20 +111,51 @@ def steer_noise(steer_rad: np.ndarray, quantum_rad: float, n_boot: int,
                        n_boot, rng)
 
 
-def gps_noise(gps_xy_m: np.ndarray, n_boot: int, rng: np.random.Generator) -> Estimate:
-    """Per-axis std of the white GPS noise, m, from the residual of a local cubic."""
+def gps_noise(gps_t_s: np.ndarray, gps_xy_m: np.ndarray, odom_t_s: np.ndarray,
+              wheel_speed_mps: np.ndarray, steer_rad: np.ndarray, n_boot: int,
+              rng: np.random.Generator) -> Estimate:
+    """Per-axis std of the white GPS noise, m, from the residual of a local cubic.
+
+    Only fixes whose 2 s window has steady odometry (speed within
+    :data:`STEADY_SPEED_MPS`, steering within :data:`STEADY_STEER_RAD` and under
+    :data:`STEADY_MAX_STEER_RAD`) are used: there the motion is an arc a cubic fits to
+    well under a millimetre. For white noise the squared 2-D residual is
+    ``(1 - h0) sigma^2 chi2(2)``; the MEDIAN is used
+    (``sigma^2 = median / ((1 - h0) 2 ln 2)``) against the odd jump.
+    """
     xy = np.asarray(gps_xy_m, dtype=np.float64)
     if len(xy) < 3 * GPS_SG_WINDOW:
         return NAN
     h0 = float(savgol_coeffs(GPS_SG_WINDOW, GPS_SG_ORDER)[GPS_SG_WINDOW // 2])
     res = xy - savgol_filter(xy, GPS_SG_WINDOW, GPS_SG_ORDER, axis=0)
     half = GPS_SG_WINDOW // 2
-    res = res[half:-half]
-    e2 = (res**2).sum(axis=1)  # two axes per fix
-    med = float(np.median(e2))
-    keep = e2 <= 25.0 * med  # a jump of the fix or of the motion, not noise
-    return ratio_with_se(np.where(keep, e2, 0.0), 2.0 * keep, GPS_BLOCK, n_boot, rng,
-                         lambda r: np.sqrt(np.maximum(r, 0.0) / (1.0 - h0)))
+    e2_all = (res**2).sum(axis=1)
+    steady = np.zeros(len(xy), dtype=bool)
+    span = half * float(np.median(np.diff(gps_t_s)))
+    lo = np.searchsorted(odom_t_s, gps_t_s - span)
+    hi = np.searchsorted(odom_t_s, gps_t_s + span)
+    for i in range(half, len(xy) - half):
+        a, b = lo[i], hi[i]
+        if b - a < 3:
+            continue
+        v, g = wheel_speed_mps[a:b], steer_rad[a:b]
+        steady[i] = bool(np.ptp(v) <= STEADY_SPEED_MPS and np.ptp(g) <= STEADY_STEER_RAD
+                         and float(np.max(np.abs(g))) <= STEADY_MAX_STEER_RAD)
+    e2 = e2_all[steady]
+    if len(e2) < 20:
+        return NAN
+    k = (1.0 - h0) * 2.0 * math.log(2.0)
+
+    def sigma(x: np.ndarray) -> float:
+        return math.sqrt(float(np.median(x)) / k)
+
+    value = sigma(e2)
+    nb = len(e2) // GPS_BLOCK
+    se = math.nan
+    if n_boot > 1 and nb > 1:
+        blocks = e2[: nb * GPS_BLOCK].reshape(nb, GPS_BLOCK)
+        se = float(np.std([sigma(blocks[rng.integers(0, nb, nb)].ravel()) for _ in range(n_boot)]))
+    return Estimate(value, se, len(e2))
 
 
 def gps_static_scatter(gps_t_s: np.ndarray, gps_xy_m: np.ndarray, odom_t_s: np.ndarray,

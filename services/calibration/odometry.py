@@ -4,7 +4,9 @@ Model (the paper's Eq. 1 at the rear axle, the laser point as Eq. 2, integrated 
 exact arcs): the true steering angle is a cubic of the reading decoded with the
 nominal profile, ``g = c0 + c1 r + c2 r^2 + c3 r^3``; the rear-axle speed is
 ``k ve / (1 - tan(g) y_e / L)`` for the encoder wheel at lateral offset ``y_e``; an
-odometry sample stamped ``t`` happened at GPS time ``t + tau``.
+odometry sample stamped ``t`` happened at GPS time ``t + tau``. A speed count covers
+the interval after its stamp and a steering reading is an instant, so the steering
+over an interval is the mean of its two end readings.
 
 Fit: the run is cut into windows of ``window_s`` seconds in which the vehicle moves;
 in each window the dead-reckoned laser track is laid on the GPS fixes by the best
@@ -90,7 +92,7 @@ def true_steer(theta: np.ndarray, reading: np.ndarray) -> np.ndarray:
 def dead_reckon(theta: np.ndarray, w: Window, geom: Geometry) -> tuple[np.ndarray, np.ndarray]:
     """Laser-point track of a window from a zero start pose: ``(t_s (N+1,), xy (N+1, 2))``
     with the times on the GPS clock."""
-    g = true_steer(theta, w.steer)
+    g = true_steer(theta, interval_steer(w.steer))
     tg = np.tan(g)
     vc = theta[0] * w.ve / (1.0 - tg * geom.encoder_y_m / geom.wheelbase_m)
     dphi = vc * tg / geom.wheelbase_m * w.dt_s
@@ -131,7 +133,7 @@ class Batch:
     t_s: np.ndarray
     dt_s: np.ndarray
     ve: np.ndarray
-    steer: np.ndarray
+    steer_mid: np.ndarray
     owner: np.ndarray
     gps_t_s: np.ndarray
     gps_xy_m: np.ndarray
@@ -147,7 +149,7 @@ class Batch:
         st = np.zeros((k, n))
         for i, w in enumerate(windows):
             m = len(w.t_s)
-            t[i, :m], dt[i, :m], ve[i, :m], st[i, :m] = w.t_s, w.dt_s, w.ve, w.steer
+            t[i, :m], dt[i, :m], ve[i, :m], st[i, :m] = w.t_s, w.dt_s, w.ve, interval_steer(w.steer)
             t[i, m:] = w.t_s[-1] + w.dt_s[-1] + 1e-9 * np.arange(1, n - m + 1)
         owner = np.concatenate([np.full(len(w.gps_t_s), i) for i, w in enumerate(windows)])
         return cls(t, dt, ve, st, owner,
@@ -160,9 +162,16 @@ class Batch:
 _ROW_SPAN_S = 1e6
 
 
+def interval_steer(steer: np.ndarray) -> np.ndarray:
+    """Steering over each sample interval: the mean of the readings at its two ends
+    (a reading is an instant, a speed count covers the interval after its stamp), (..., N)."""
+    nxt = np.concatenate([steer[..., 1:], steer[..., -1:]], axis=-1)
+    return 0.5 * (steer + nxt)
+
+
 def batch_residuals(theta: np.ndarray, b: Batch, geom: Geometry) -> np.ndarray:
     """All windows' GPS residuals after each window's rigid alignment, (2 F,), m."""
-    g = true_steer(theta, b.steer)
+    g = true_steer(theta, b.steer_mid)
     tg = np.tan(g)
     vc = theta[0] * b.ve / (1.0 - tg * geom.encoder_y_m / geom.wheelbase_m)
     dphi = vc * tg / geom.wheelbase_m * b.dt_s
@@ -345,9 +354,17 @@ class Residual:
 def residual_models(
     short: tuple[np.ndarray, np.ndarray], long: tuple[np.ndarray, np.ndarray],
     t_short: float, t_long: float, n_boot: int, rng: np.random.Generator,
+    hf_var: tuple[float, float] = (math.inf, math.inf), dt_s: float = 0.025,
 ) -> tuple[Residual, Residual]:
     """Gauss-Markov models of the scale and steering-offset residuals from the per-window
-    corrections (:func:`window_offsets`) at two window lengths."""
+    corrections (:func:`window_offsets`) at two window lengths.
+
+    ``hf_var`` is, per quantity, the white-equivalent variance the second differences
+    measure at the sample period ``dt_s`` (in the residual's unit). A Gauss-Markov
+    process puts ``density dt / (3 tau^2)`` there, so tau is raised until it takes at
+    most half of it: the windows only resolve times of seconds, the second differences
+    bound what is faster.
+    """
     def variances(d: np.ndarray, var: np.ndarray) -> np.ndarray:
         ok = np.all(np.isfinite(var), axis=1)
         d, var = d[ok], var[ok]
@@ -359,7 +376,14 @@ def residual_models(
         out = []
         for j in range(2):
             std, tau = gauss_markov_fit(float(vs[j]), float(vl[j]), t_short, t_long)
-            out.append([std, tau, 2.0 * std * std * tau])
+            density = 2.0 * std * std * tau
+            if math.isfinite(hf_var[j]) and hf_var[j] > 0:
+                tau_hf = math.sqrt(2.0 * density * dt_s / (3.0 * hf_var[j]))
+                if tau_hf > tau:
+                    tau = min(tau_hf, TAU_RANGE_S[1])
+                    std = math.sqrt(float(vl[j]) / _g(t_long / tau))
+                    density = 2.0 * std * std * tau
+            out.append([std, tau, density])
         return np.array(out)
 
     vs, vl = variances(*short), variances(*long)

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from protocol.vehicle import VehicleProfile
 from services.calibration.core import QUANTITIES, Calibration, Result
 from services.calibration.stats import Estimate
-from protocol.vehicle import VehicleProfile
 
 
 def _fmt(e: Estimate) -> str:
@@ -40,6 +40,20 @@ def table(cal: Calibration) -> str:
     line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
                                    for i, (c, w) in enumerate(zip(cells, widths, strict=True)))
     return "\n".join([line(["quantity", *cols]), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def markdown_table(cal: Calibration) -> str:
+    """The table of :func:`table` as GitHub markdown (docs/calibration.md)."""
+    cols = [r.label for r in cal.runs] + (["joint", "spread"] if len(cal.runs) > 1 else [])
+    out = ["| quantity | unit | " + " | ".join(cols) + " |",
+           "|---|---|" + "---:|" * len(cols)]
+    for name, (unit, _) in QUANTITIES.items():
+        cells = [_fmt(r.values[name]) for r in cal.runs]
+        if len(cal.runs) > 1:
+            sp = cal.spread(name)
+            cells += [_fmt(cal.joint.values[name]), f"{sp:.3g}" if math.isfinite(sp) else "n/a"]
+        out.append(f"| `{name}` | {unit} | " + " | ".join(c.replace("+-", "±") for c in cells) + " |")
+    return "\n".join(out)
 
 
 def _clean(x: float) -> float | None:
