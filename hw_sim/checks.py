@@ -42,9 +42,9 @@ def min_clearance_m(scenario: Scenario, t_s: np.ndarray) -> float:
     Negative means the drive goes through an object (a broken scenario).
     """
     rear = trajectory(scenario).rear_at(t_s)
-    cars = scenario.world.car_corners()
+    cars = scenario.active_world.car_corners()
     centres = cars.mean(axis=1) if len(cars) else np.zeros((0, 2))
-    discs = np.vstack([scenario.world.poles, scenario.world.trees]).reshape(-1, 3)
+    discs = np.vstack([scenario.active_world.poles, scenario.active_world.trees]).reshape(-1, 3)
     near_m = BODY_LENGTH_M + 6.0  # objects farther than this cannot be the closest
     best = math.inf
     for x, y, phi in rear:
@@ -61,7 +61,7 @@ def min_clearance_m(scenario: Scenario, t_s: np.ndarray) -> float:
 def visible_corners(scenario: Scenario, run: Run, max_range_m: float = 30.0) -> np.ndarray:
     """(K,) number of parked-car corners in line of sight of each scan, within
     ``max_range_m`` and the laser's 180 degree field of view (static world only)."""
-    geo = scenario.world.static_geometry
+    geo = scenario.active_world.static_geometry
     out = np.zeros(len(run.scan_t_s), dtype=np.int64)
     for k, (x, y, phi) in enumerate(run.scan_pose):
         d = run.corners_xy - [x, y]

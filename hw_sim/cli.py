@@ -44,6 +44,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="sensor-noise seed (the world stays as the file builds it)")
     p.add_argument("--world-seed", type=int, default=None,
                    help="rebuild the world (parking jitter) and all noise from this seed")
+    p.add_argument("--phase", default="mapping", choices=("mapping", "localization"),
+                   help="mapping: the world as built (default); localization: with the "
+                        "scenario's [world.changes] (cars gone, new, re-parked; extra movers)")
     p.add_argument("--duration", type=float, default=None, help="override the duration, s")
     p.add_argument("--laser-rate", type=float, default=None, choices=LMS_SCAN_RATES_HZ,
                    help="override the LMS scan rate, Hz")
@@ -67,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
-    sc = load_scenario(args.scenario, seed=args.world_seed)
+    sc = load_scenario(args.scenario, seed=args.world_seed, phase=args.phase)
     if args.seed is not None:  # noise only: the world (and so the map) stays the file's
         sc = dataclasses.replace(sc, seed=args.seed)
     if args.duration is not None:

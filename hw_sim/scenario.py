@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from hw_sim.errors import ScenarioError
 from hw_sim.vehicle import DriveProfile
-from hw_sim.world import Mover, World, car_row
+from hw_sim.world import Mover, World, WorldChanges, apply_changes, car_row_bays
 
 #: Folder of the shipped scenarios.
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -29,6 +29,9 @@ SENSORS_DIR = Path(__file__).resolve().parent / "sensors"
 DEFAULT_SCENARIO = SCENARIOS_DIR / "paper_trial.toml"
 #: Scan rates of the SICK LMS200, Hz.
 LMS_SCAN_RATES_HZ = (5.0, 37.5, 75.0)
+#: Phases of a scenario: the mapping run sees the world as built, the localization run
+#: the changes of ``[world.changes]``.
+PHASES = ("mapping", "localization")
 #: Encoder wheels the simulator knows.
 ENCODER_WHEELS = ("rear_left", "rear_right")
 
@@ -118,6 +121,11 @@ class Scenario:
         world: objects and movers.
         laser, encoder, steering, gps: sensor models.
         source: file it came from ("" if built in memory).
+        changes: what ``[world.changes]`` says differs in the localization run.
+        changed_world: the world of the localization run (None without changes).
+        corner_exists: (4 Nc,) bool per corner of ``world``: still there in
+            ``changed_world`` (None without changes).
+        phase: ``mapping`` (the world as built) or ``localization`` (the changed one).
     """
 
     name: str
@@ -134,6 +142,25 @@ class Scenario:
     steering: SteeringSpec = field(default_factory=SteeringSpec)
     gps: GpsSpec = field(default_factory=GpsSpec)
     source: str = ""
+    changes: WorldChanges | None = None
+    changed_world: World | None = None
+    corner_exists: np.ndarray | None = None
+    phase: str = "mapping"
+
+    @property
+    def active_world(self) -> World:
+        """The world of this run: the changed one in the localization phase."""
+        if self.phase == "localization" and self.changed_world is not None:
+            return self.changed_world
+        return self.world
+
+    def for_phase(self, phase: str, seed: int | None = None) -> Scenario:
+        """The same scenario in ``phase`` (``mapping`` or ``localization``), optionally
+        with another noise seed (the world and its changes stay)."""
+        if phase not in PHASES:
+            raise ScenarioError("phase", f"must be one of {', '.join(PHASES)}, got {phase!r}",
+                                self.source)
+        return replace(self, phase=phase, seed=self.seed if seed is None else seed)
 
 
 # --------------------------------------------------------------------------- checking
@@ -271,15 +298,51 @@ def _drive(t: _Table) -> DriveProfile:
     return DriveProfile(knots[:, 0].copy(), knots[:, 1].copy(), np.radians(knots[:, 2]))
 
 
-def _world(t: _Table, rng: np.random.Generator) -> World:
+def _movers(t: _Table) -> tuple[Mover, ...]:
+    movers = []
+    for name, kind in (("people", "person"), ("passing_cars", "car")):
+        for m in t.array_of_tables(name):
+            movers.append(Mover(
+                kind=kind,
+                path_xy=m.points("path_m", min_rows=2),
+                speed_mps=m.number("speed_mps", lo=0.0, lo_open=True),
+                start_s=m.number("start_s", 0.0),
+                loop=m.boolean("loop", False),
+                radius_m=m.number("radius_m", 0.3, lo=0.0, lo_open=True) if kind == "person" else 0.3,
+                length_m=m.number("length_m", 4.5, lo=0.0, lo_open=True) if kind == "car" else 4.5,
+                width_m=m.number("width_m", 1.8, lo=0.0, lo_open=True) if kind == "car" else 1.8,
+            ))
+            m.done()
+    return tuple(movers)
+
+
+def _changes(t: _Table) -> WorldChanges | None:
+    if not t.data:
+        t.done()
+        return None
+    d = WorldChanges()
+    ch = WorldChanges(
+        leave_share=t.number("leave_share", d.leave_share, lo=0.0, hi=1.0),
+        arrive_share=t.number("arrive_share", d.arrive_share, lo=0.0, hi=1.0),
+        repark_share=t.number("repark_share", d.repark_share, lo=0.0, hi=1.0),
+        repark_m=t.number("repark_m", d.repark_m, lo=0.0),
+        repark_rad=math.radians(t.number("repark_deg", math.degrees(d.repark_rad), lo=0.0)),
+        movers=_movers(t),
+    )
+    t.done()
+    return ch
+
+
+def _world(t: _Table, rng: np.random.Generator) -> tuple[World, WorldChanges | None]:
     cars: list[np.ndarray] = []
+    bays: list[np.ndarray] = []
     for row in t.array_of_tables("car_rows"):
         count = row.integer("count", lo=1)
         gaps = row.ints("gaps", [])
         for i, g in enumerate(gaps):
             if not 0 <= g < count:
                 raise ScenarioError(f"{row.key}.gaps[{i}]", f"slot {g} outside 0..{count - 1}", row.path)
-        cars.append(car_row(
+        row_cars, row_bays = car_row_bays(
             _xy(row.vec("origin_xy_m", 2)),
             math.radians(row.number("heading_deg")),
             count,
@@ -291,7 +354,9 @@ def _world(t: _Table, rng: np.random.Generator) -> World:
             row.number("jitter_m", 0.0, lo=0.0),
             math.radians(row.number("jitter_deg", 0.0, lo=0.0)),
             rng,
-        ))
+        )
+        cars.append(row_cars)
+        bays.append(row_bays)
         row.done()
     for c in t.array_of_tables("cars"):
         xy = c.vec("xy_m", 2)
@@ -315,20 +380,8 @@ def _world(t: _Table, rng: np.random.Generator) -> World:
             pts = w.points("points_m", min_rows=2)
             lines.extend(np.hstack([pts[:-1], pts[1:]]))
             w.done()
-    movers = []
-    for name, kind in (("people", "person"), ("passing_cars", "car")):
-        for m in t.array_of_tables(name):
-            movers.append(Mover(
-                kind=kind,
-                path_xy=m.points("path_m", min_rows=2),
-                speed_mps=m.number("speed_mps", lo=0.0, lo_open=True),
-                start_s=m.number("start_s", 0.0),
-                loop=m.boolean("loop", False),
-                radius_m=m.number("radius_m", 0.3, lo=0.0, lo_open=True) if kind == "person" else 0.3,
-                length_m=m.number("length_m", 4.5, lo=0.0, lo_open=True) if kind == "car" else 4.5,
-                width_m=m.number("width_m", 1.8, lo=0.0, lo_open=True) if kind == "car" else 1.8,
-            ))
-            m.done()
+    movers = _movers(t)
+    changes = _changes(t.table("changes"))
     t.done()
     return World(
         cars=np.vstack(cars) if cars else np.zeros((0, 5)),
@@ -336,8 +389,9 @@ def _world(t: _Table, rng: np.random.Generator) -> World:
         pole_reflective=np.array(refl, dtype=bool),
         trees=np.array(trees).reshape(-1, 3),
         lines=np.array(lines).reshape(-1, 4),
-        movers=tuple(movers),
-    )
+        movers=movers,
+        empty_bays=np.vstack(bays) if bays else np.zeros((0, 7)),
+    ), changes
 
 
 
@@ -455,7 +509,8 @@ def _sensor_specs(
     return laser, encoder, steering, gps
 
 
-def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = None) -> Scenario:
+def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = None,
+                       phase: str = "mapping") -> Scenario:
     """Build a :class:`Scenario` from a parsed TOML document.
 
     ``seed`` overrides ``scenario.seed`` for everything, the parking jitter of the world
@@ -464,6 +519,8 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
     Raises:
         ScenarioError: naming the first bad, missing or unknown key.
     """
+    if phase not in PHASES:
+        raise ScenarioError("phase", f"must be one of {', '.join(PHASES)}, got {phase!r}", path)
     root = _Table(doc, "", path)
     sc = root.table("scenario", required=True)
     name = sc.string("name")
@@ -487,19 +544,24 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
                             f"scenario.duration_s ({duration_s} s)", path)
     # The world's random parking jitter has its own stream so sensor noise changes
     # never move a car.
-    world = _world(root.table("world", required=True), np.random.default_rng([seed, 1]))
+    world, changes = _world(root.table("world", required=True), np.random.default_rng([seed, 1]))
+    changed_world, exists = (None, None)
+    if changes is not None:  # its own random stream: the mapping world never moves
+        changed_world, exists = apply_changes(world, changes, np.random.default_rng([seed, 6]))
 
     laser, encoder, steering, gps = _sensor_specs(root, sensors, path)
     root.done()
     return Scenario(name, description, seed, duration_s, profile, wheel,
                     (float(xy[0]), float(xy[1]), heading), drive, world,
-                    laser, encoder, steering, gps, path)
+                    laser, encoder, steering, gps, path, changes, changed_world, exists, phase)
 
 
-def load_scenario(path: str | Path | None = None, seed: int | None = None) -> Scenario:
+def load_scenario(path: str | Path | None = None, seed: int | None = None,
+                  phase: str = "mapping") -> Scenario:
     """Load a scenario file; ``None`` or a bare name loads a shipped scenario.
 
-    ``seed`` overrides the file's seed (world jitter and sensor noise alike).
+    ``seed`` overrides the file's seed (world jitter and sensor noise alike); ``phase``
+    is ``mapping`` (the world as built) or ``localization`` (with ``[world.changes]``).
 
     ``"paper_trial"`` and ``"figure_eight"`` name files in :data:`SCENARIOS_DIR`.
 
@@ -513,4 +575,4 @@ def load_scenario(path: str | Path | None = None, seed: int | None = None) -> Sc
         if p.suffix != ".toml" and p.parent == Path(".") and (SCENARIOS_DIR / f"{p}.toml").exists():
             p = SCENARIOS_DIR / f"{p}.toml"
     doc = _read_toml(p, "scenario")
-    return scenario_from_dict(doc, str(p), seed)
+    return scenario_from_dict(doc, str(p), seed, phase)

@@ -7,7 +7,7 @@ scenario (its seed included). The localizer and extractor tests use
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +52,10 @@ class Run:
         gps_t_s (G,); gps_xy_m (G, 2) noisy fix of the laser point; gps_phi_rad (G,);
         gps_sigma_m (G,); gps_true (G, 3) true laser pose.
     World truth:
-        corners_xy (C, 2) parked-car corners; poles_xy (P, 2) pole and tree centres.
+        corners_xy (C, 2) parked-car corners; poles_xy (P, 2) pole and tree centres, of
+        this run's world; map_corners_xy (C0, 2) the corners of the MAPPING run's world
+        and map_corners_exist (C0,) bool: whether each is still there in this run (all
+        True in the mapping run; ``[world.changes]`` moves or removes some).
     """
 
     name: str
@@ -84,6 +87,8 @@ class Run:
     gps_true: np.ndarray
     corners_xy: np.ndarray
     poles_xy: np.ndarray
+    map_corners_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    map_corners_exist: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def scan_t_ns(self) -> np.ndarray:
@@ -113,7 +118,9 @@ class Run:
     def load(cls, path: str | Path) -> Run:
         """Read a run written by :meth:`save`."""
         with np.load(Path(path)) as z:
-            kw = {f.name: z[f.name] for f in fields(cls)}
+            # fields added later (with a default) may be missing from older files
+            kw = {f.name: z[f.name] for f in fields(cls)
+                  if f.name in z or (f.default is MISSING and f.default_factory is MISSING)}
         kw["name"] = str(kw["name"])
         kw["seed"] = int(kw["seed"])
         kw["scan_rate_hz"] = float(kw["scan_rate_hz"])
@@ -161,6 +168,7 @@ def simulate(scenario: Scenario) -> Run:
     rng_gps = np.random.default_rng([scenario.seed, 5])
 
     # ---- laser
+    world = scenario.active_world
     spec = scenario.laser
     scan_t_ns = sample_times_ns(spec.rate_hz, scenario.duration_s)
     scan_t_s = scan_t_ns / 1e9
@@ -168,7 +176,7 @@ def simulate(scenario: Scenario) -> Run:
     words = np.zeros((len(scan_t_s), spec.beams), dtype=np.uint16)
     true_r = np.zeros((len(scan_t_s), spec.beams), dtype=np.float32)
     for k, t in enumerate(scan_t_s):
-        w, r = laser_scan(scenario.world.geometry_at(float(t)), scan_pose[k], spec, rng_laser)
+        w, r = laser_scan(world.geometry_at(float(t)), scan_pose[k], spec, rng_laser)
         words[k] = w
         true_r[k] = np.where(np.isfinite(r), r, np.nan)
     ranges, intensity = words_to_ranges(words)
@@ -223,6 +231,10 @@ def simulate(scenario: Scenario) -> Run:
         gps_phi_rad=gps_phi,
         gps_sigma_m=np.full(len(gps_t_ns), scenario.gps.noise_m),
         gps_true=gps_true,
-        corners_xy=scenario.world.corners_xy(),
-        poles_xy=scenario.world.point_landmarks_xy(),
+        corners_xy=world.corners_xy(),
+        poles_xy=world.point_landmarks_xy(),
+        map_corners_xy=scenario.world.corners_xy(),
+        map_corners_exist=(scenario.corner_exists if world is not scenario.world
+                           and scenario.corner_exists is not None
+                           else np.ones(len(scenario.world.corners_xy()), dtype=bool)),
     )

@@ -105,6 +105,8 @@ class World:
         trees: (Nt, 3) ``[x_m, y_m, radius_m]`` trunks.
         lines: (Nl, 4) walls and kerbs ``[x1, y1, x2, y2]``, two-sided.
         movers: moving people and cars.
+        empty_bays: (Ne, 7) empty slots of the car rows ``[x_m, y_m, heading_rad,
+            length_m, width_m, jitter_m, jitter_rad]`` (where a car may arrive).
     """
 
     cars: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
@@ -113,6 +115,7 @@ class World:
     trees: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     lines: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     movers: tuple[Mover, ...] = ()
+    empty_bays: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
 
     def car_corners(self) -> np.ndarray:
         """(Nc, 4, 2) corners of every parked car, CCW, m."""
@@ -189,22 +192,110 @@ def car_row(
     jitter_rad: float = 0.0,
     rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """(n, 5) cars parked side by side along a row (a car park bay row).
+    """(n, 5) cars parked side by side along a row (:func:`car_row_bays` without the
+    empty bays)."""
+    return car_row_bays(origin_xy, row_heading_rad, count, pitch_m, length_m, width_m, gaps,
+                        angle_offset_rad, jitter_m, jitter_rad, rng)[0]
+
+
+def car_row_bays(
+    origin_xy: tuple[float, float],
+    row_heading_rad: float,
+    count: int,
+    pitch_m: float,
+    length_m: float,
+    width_m: float,
+    gaps: frozenset[int] = frozenset(),
+    angle_offset_rad: float = np.pi / 2,
+    jitter_m: float = 0.0,
+    jitter_rad: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cars parked side by side along a row (a car park bay row), and its empty bays.
 
     Slot ``i`` is centred at ``origin + i * pitch * u`` with ``u`` the row direction; the
     car's long axis is at ``row_heading + angle_offset`` (pi/2: nose-in, 0: parallel
     parking). Slots in ``gaps`` are empty. ``jitter_m`` / ``jitter_rad`` are the 1-sigma
     parking imperfections (position along both axes, angle), drawn from ``rng``.
+
+    Returns:
+        ``(cars (n, 5), empty (g, 7))``: ``[x, y, heading, length, width]`` per car; per
+        empty bay the same of the slot plus ``[jitter_m, jitter_rad]``.
     """
     u = np.array([np.cos(row_heading_rad), np.sin(row_heading_rad)])
     out = []
+    empty = []
     for i in range(count):
-        if i in gaps:
-            continue
         p = np.asarray(origin_xy, dtype=np.float64) + i * pitch_m * u
         h = row_heading_rad + angle_offset_rad
+        if i in gaps:
+            empty.append([p[0], p[1], h, length_m, width_m, jitter_m, jitter_rad])
+            continue
         if rng is not None and (jitter_m > 0 or jitter_rad > 0):
             p = p + rng.normal(0.0, jitter_m, 2)
             h = h + rng.normal(0.0, jitter_rad)
         out.append([p[0], p[1], h, length_m, width_m])
-    return np.array(out).reshape(-1, 5)
+    return np.array(out).reshape(-1, 5), np.array(empty).reshape(-1, 7)
+
+
+@dataclass(frozen=True)
+class WorldChanges:
+    """What differs in the localization run from the world the map was made in.
+
+    Attributes:
+        leave_share: share of the parked cars that are gone (rounded to whole cars).
+        arrive_share: share of the empty bays that now hold a car (parked with the
+            row's jitter).
+        repark_share: share of the remaining cars that were moved a little.
+        repark_m, repark_rad: 1-sigma position and heading change of a re-parked car.
+        movers: extra people and passing cars of the localization run.
+    """
+
+    leave_share: float = 0.0
+    arrive_share: float = 0.0
+    repark_share: float = 0.0
+    repark_m: float = 0.3
+    repark_rad: float = float(np.radians(5.0))
+    movers: tuple[Mover, ...] = ()
+
+
+#: A corner moved less than this still counts as the same landmark, m.
+SAME_CORNER_M = 0.05
+
+
+def apply_changes(world: World, ch: WorldChanges, rng: np.random.Generator
+                  ) -> tuple[World, np.ndarray]:
+    """The changed world and, per corner of ``world`` (4 per car, as
+    :meth:`World.corners_xy`), whether it is still there (within :data:`SAME_CORNER_M`).
+
+    Counts are whole cars: ``round(share * n)``, chosen without replacement.
+    """
+    n = len(world.cars)
+    order = rng.permutation(n)
+    n_leave = int(round(ch.leave_share * n))
+    gone = np.zeros(n, dtype=bool)
+    gone[order[:n_leave]] = True
+    stay = np.flatnonzero(~gone)
+    n_move = int(round(ch.repark_share * len(stay)))
+    moved_idx = rng.choice(stay, size=n_move, replace=False) if n_move else np.zeros(0, int)
+    cars = world.cars.copy()
+    for i in moved_idx:
+        cars[i, :2] += rng.normal(0.0, ch.repark_m, 2)
+        cars[i, 2] += rng.normal(0.0, ch.repark_rad)
+    bays = world.empty_bays
+    n_arrive = int(round(ch.arrive_share * len(bays)))
+    pick = rng.choice(len(bays), size=n_arrive, replace=False) if n_arrive else np.zeros(0, int)
+    arrivals = []
+    for j in np.sort(pick):
+        x, y, h, length, width, jm, jr = bays[j]
+        dx = rng.normal(0.0, jm, 2) if jm > 0 else np.zeros(2)
+        dh = rng.normal(0.0, jr) if jr > 0 else 0.0
+        arrivals.append([x + dx[0], y + dx[1], h + dh, length, width])
+    new_cars = np.vstack([cars[~gone], np.array(arrivals).reshape(-1, 5)])
+    left_bays = np.delete(bays, pick, axis=0) if n_arrive else bays
+    changed = World(new_cars, world.poles, world.pole_reflective, world.trees, world.lines,
+                    world.movers + ch.movers, left_bays)
+    before = world.car_corners().reshape(-1, 2)
+    after = np.stack([rectangle_corners(*c) for c in cars]).reshape(-1, 2) if n else before
+    exists = np.repeat(~gone, 4) & (np.hypot(*(after - before).T) < SAME_CORNER_M)
+    return changed, exists

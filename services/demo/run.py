@@ -246,7 +246,8 @@ class Demo:
             base = seed if seed is not None else _scenario_seed(o.scenario)
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
-                                duration_s=o.duration_s, laser_rate_hz=rate)
+                                duration_s=o.duration_s, laser_rate_hz=rate,
+                                phase="mapping" if mapping else "localization")
 
     def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
         o = self.opts
@@ -263,7 +264,7 @@ class Demo:
             return None
         from hw_sim.scenario import load_scenario
 
-        return load_scenario(self.opts.scenario).world
+        return load_scenario(self.opts.scenario, phase="localization").active_world
 
     def _build_params(self) -> BuildParams:
         """Map building parameters: the mapper's defaults (``services.mapper.build``).

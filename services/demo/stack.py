@@ -110,6 +110,7 @@ class SimOptions:
         can: ``slcan`` or ``socketcan``.
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         truth: publish ground truth over Zenoh.
+        phase: ``mapping`` or ``localization`` (the scenario's ``[world.changes]``).
     """
 
     scenario: str | None = None
@@ -122,6 +123,7 @@ class SimOptions:
     can: str = "slcan"
     laser: str = "pty"
     truth: bool = True
+    phase: str = "mapping"
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
@@ -139,6 +141,8 @@ class SimOptions:
             a += ["--duration", repr(float(self.duration_s))]
         if self.laser_rate_hz is not None:
             a += ["--laser-rate", f"{self.laser_rate_hz:g}"]
+        if self.dataset is None and self.phase != "mapping":
+            a += ["--phase", self.phase]
         return a
 
 
