@@ -25,7 +25,7 @@ from hw_sim.sim import simulate
 from protocol.vehicle import load_profile
 from services.calibration import odometry
 from services.calibration.core import TURN_RATE_AT_DEG, Calibration, Settings, calibrate
-from services.calibration.logs import Geometry, logs_from_run
+from services.calibration.logs import geometry_for, logs_from_run
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Scan stamps are shifted by this to check the laser time offset, s.
@@ -41,7 +41,7 @@ def sim_cal() -> tuple[Calibration, object]:
     run.scan_t_s = run.scan_t_s + SCAN_SHIFT_S
     profile = load_profile(sc.profile)
     logs = logs_from_run(run, profile, "sim")
-    cal = calibrate([logs], Geometry.from_profile(profile, sc.encoder_wheel),
+    cal = calibrate([logs], geometry_for(profile, sc.encoder_wheel),
                     Settings(n_boot=30, seed=1))
     return cal, sc
 
@@ -128,7 +128,7 @@ def test_calibrate_cli_on_the_acfr_logs(tmp_path: Path) -> None:
     sc_text = (out / "sensors.toml").read_text()
     scen = tmp_path / "s.toml"
     base = (ROOT / "hw_sim/scenarios/paper_trial.toml").read_text()
-    scen.write_text(base.replace('duration_s = 50.0', f'duration_s = 50.0\nsensors = "{out / "sensors.toml"}"', 1))
+    scen.write_text(base.replace('sensors = "acfr_carpark_2001"', f'sensors = "{out / "sensors.toml"}"', 1))
     sc = load_scenario(scen)  # the written sensor block is a valid one
     assert "scale_error" in sc_text and sc.encoder.scale_error == pytest.approx(1.0 / k - 1.0, rel=1e-4)
 

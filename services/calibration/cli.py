@@ -36,16 +36,7 @@ from pathlib import Path
 from protocol.vehicle import VehicleProfileError, load_profile, profile_path
 from services.calibration import outputs
 from services.calibration.core import Calibration, Settings, calibrate
-from services.calibration.logs import Geometry, SensorLogs, logs_from_run
-
-
-#: Optional profile keys the loader knows (calibrated values for others become comments).
-def _supported_keys() -> set[str]:
-    try:
-        from protocol.vehicle import OPTIONAL_KEYS  # type: ignore[attr-defined]
-    except ImportError:
-        return set()
-    return set(OPTIONAL_KEYS)
+from services.calibration.logs import SensorLogs, geometry_for, logs_from_run
 
 
 class CalibrateError(Exception):
@@ -66,8 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="acfr_ute",
                    help="NOMINAL vehicle profile the logs are decoded with (name or path; "
                         "default acfr_ute)")
-    p.add_argument("--encoder-wheel", default="rear_left", choices=("rear_left", "rear_right"),
-                   help="where the encoder sits (default rear_left)")
+    p.add_argument("--encoder-wheel", default="", choices=("", "rear_left", "rear_right"),
+                   help="where the encoder sits (default: the profile's encoder_side)")
     p.add_argument("--out", default="out/calibration", metavar="DIR",
                    help="folder for the written files (default out/calibration)")
     p.add_argument("--no-write", action="store_true", help="print only, write no file")
@@ -140,7 +131,7 @@ def _write(cal: Calibration, args: argparse.Namespace, source: str) -> list[Path
     name = args.name or (Path(args.data).name.replace("-", "_") if args.data else "calibrated")
     files = {
         out / f"{profile.name}_calibrated.toml":
-            outputs.calibrated_profile(text, profile, cal, source, _supported_keys()),
+            outputs.calibrated_profile(text, profile, cal, source),
         out / "localizer_noise.toml": outputs.localizer_noise(cal, source),
         out / "sensors.toml": outputs.sensor_block(cal, name, source),
         out / "calibration.json": json.dumps(outputs.to_json(cal), indent=1) + "\n",
@@ -164,7 +155,7 @@ def cli(argv: list[str]) -> int:
         logs, source = _load(args)
         progress(f"{len(logs)} run(s) from {source}")
         profile = load_profile(args.profile)
-        geom = Geometry.from_profile(profile, args.encoder_wheel)
+        geom = geometry_for(profile, args.encoder_wheel)
         settings = Settings(window_s=args.window, n_boot=args.bootstrap, seed=args.seed)
         try:
             cal = calibrate(logs, geom, settings, progress)

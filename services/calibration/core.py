@@ -9,8 +9,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from protocol.vehicle import VehicleGeometry
 from services.calibration import laser, noise, odometry
-from services.calibration.logs import Geometry, SensorLogs
+from services.calibration.logs import SensorLogs
 from services.calibration.stats import NAN, Estimate
 
 Progress = Callable[[str], None]
@@ -121,7 +122,7 @@ def _quadrature(a: Estimate, b: Estimate, sign: float) -> Estimate:
 
 
 def calibrate_set(
-    label: str, logs: SensorLogs, windows: Sequence[Sequence[odometry.Window]], geom: Geometry,
+    label: str, logs: SensorLogs, windows: Sequence[Sequence[odometry.Window]], geom: VehicleGeometry,
     settings: Settings, progress: Progress | None = None,
 ) -> Result:
     """Every estimate for one set of runs: ``logs`` (one run, or several concatenated on
@@ -216,7 +217,7 @@ def concatenate(logs: Sequence[SensorLogs]) -> SensorLogs:
     )
 
 
-def calibrate(logs: Sequence[SensorLogs], geom: Geometry, settings: Settings | None = None,
+def calibrate(logs: Sequence[SensorLogs], geom: VehicleGeometry, settings: Settings | None = None,
               progress: Progress | None = None) -> Calibration:
     """Calibrate each run and all runs jointly.
 

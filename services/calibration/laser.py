@@ -13,7 +13,9 @@ import numpy as np
 from scipy.signal import savgol_filter
 from scipy.special import chdtri
 
-from services.calibration.logs import Geometry, SensorLogs
+from protocol.kinematics import slip_angle_rad
+from protocol.vehicle import VehicleGeometry
+from services.calibration.logs import SensorLogs
 from services.calibration.stats import NAN, Estimate, block_sums, ratio_with_se
 
 #: Scans per bootstrap block.
@@ -157,7 +159,7 @@ def mixed_pixel_rate(logs: SensorLogs, n_boot: int, rng: np.random.Generator) ->
     return ratio_with_se(mixed.sum(axis=1).astype(float), den, SCAN_BLOCK, n_boot, rng)
 
 
-def track_pose(logs: SensorLogs, geom: Geometry, steer_fn: np.ndarray | None = None
+def track_pose(logs: SensorLogs, geom: VehicleGeometry, steer_fn: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """GPS laser pose at the fixes: ``(xy (G, 2), phi_rad (G,) unwrapped, moving (G,))``.
 
@@ -171,8 +173,7 @@ def track_pose(logs: SensorLogs, geom: Geometry, steer_fn: np.ndarray | None = N
     vx = savgol_filter(xy[:, 0], 7, 2, deriv=1, delta=dt)
     vy = savgol_filter(xy[:, 1], 7, 2, deriv=1, delta=dt)
     g = np.interp(t, logs.odom_t_s, logs.steer_rad) if steer_fn is None else steer_fn
-    tg = np.tan(g) / geom.wheelbase_m
-    slip = np.arctan2(geom.laser_a_m * tg, 1.0 - geom.laser_b_m * tg)
+    slip = slip_angle_rad(np.asarray(g, dtype=np.float64), geom)
     ve = np.interp(t, logs.odom_t_s, logs.wheel_speed_mps)
     moving = (np.hypot(vx, vy) >= TRACK_MIN_SPEED_MPS) & (ve > 0.0)
     phi = np.arctan2(vy, vx) - slip
@@ -182,7 +183,7 @@ def track_pose(logs: SensorLogs, geom: Geometry, steer_fn: np.ndarray | None = N
     return xy, np.interp(t, t[moving], ph), moving
 
 
-def laser_time_offset(logs: SensorLogs, geom: Geometry, n_boot: int, rng: np.random.Generator,
+def laser_time_offset(logs: SensorLogs, geom: VehicleGeometry, n_boot: int, rng: np.random.Generator,
                       steer_at_fix: np.ndarray | None = None) -> Estimate:
     """Offset (s) to add to a scan stamp to put it on the GPS clock.
 

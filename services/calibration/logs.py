@@ -7,39 +7,25 @@ and on simulated data.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from protocol.vehicle import VehicleProfile
+from protocol.vehicle import EncoderSide, VehicleGeometry, VehicleProfile
 
 if TYPE_CHECKING:
     from hw_sim.sim import Run
 
 
-@dataclass(frozen=True)
-class Geometry:
-    """Kinematic geometry the fit uses (rear-axle frame, x forward, y left).
-
-    Attributes:
-        wheelbase_m: L.
-        encoder_y_m: lateral position of the encoder wheel, m (+H rear left, -H rear right).
-        laser_a_m, laser_b_m: laser (and GPS antenna) ahead of the rear axle / left of the
-            centreline, m.
-    """
-
-    wheelbase_m: float
-    encoder_y_m: float
-    laser_a_m: float
-    laser_b_m: float
-
-    @classmethod
-    def from_profile(cls, profile: VehicleProfile, encoder_wheel: str = "rear_left") -> Geometry:
-        """The geometry of a vehicle profile with the encoder on ``encoder_wheel``."""
-        side = -1.0 if encoder_wheel == "rear_right" else 1.0
-        return cls(profile.wheelbase_m, side * profile.encoder_offset_m,
-                   profile.laser_a_m, profile.laser_b_m)
+def geometry_for(profile: VehicleProfile, encoder_wheel: str = "") -> VehicleGeometry:
+    """The profile's geometry, with the encoder moved to ``encoder_wheel``
+    (``"rear_left"`` / ``"rear_right"``) when given (``""``: the profile's side)."""
+    if not encoder_wheel:
+        return profile.geometry
+    side: EncoderSide = "left" if encoder_wheel == "rear_left" else "right"
+    return dataclasses.replace(profile.geometry, encoder_side=side)
 
 
 @dataclass(frozen=True)

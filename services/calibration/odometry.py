@@ -29,7 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from services.calibration.logs import Geometry, SensorLogs
+from protocol.kinematics import arc_increments, axle_speed_mps
+from protocol.vehicle import VehicleGeometry
+from services.calibration.logs import SensorLogs
 from services.calibration.stats import Estimate
 
 #: Parameter names of the fit, in order.
@@ -89,21 +91,19 @@ def true_steer(theta: np.ndarray, reading: np.ndarray) -> np.ndarray:
     return theta[1] + theta[2] * r + theta[3] * r * r + theta[4] * r**3
 
 
-def dead_reckon(theta: np.ndarray, w: Window, geom: Geometry) -> tuple[np.ndarray, np.ndarray]:
+def dead_reckon(theta: np.ndarray, w: Window, geom: VehicleGeometry) -> tuple[np.ndarray, np.ndarray]:
     """Laser-point track of a window from a zero start pose: ``(t_s (N+1,), xy (N+1, 2))``
     with the times on the GPS clock."""
     g = true_steer(theta, interval_steer(w.steer))
-    tg = np.tan(g)
-    vc = theta[0] * w.ve / (1.0 - tg * geom.encoder_y_m / geom.wheelbase_m)
-    dphi = vc * tg / geom.wheelbase_m * w.dt_s
+    vc = axle_speed_mps(theta[0] * w.ve, g, geom)
+    chord, dphi = arc_increments(vc, g, w.dt_s, geom)
     phi = np.concatenate([[0.0], np.cumsum(dphi)])
-    chord = vc * w.dt_s * np.sinc(dphi / (2.0 * math.pi))
     mid = phi[:-1] + 0.5 * dphi
     x = np.concatenate([[0.0], np.cumsum(chord * np.cos(mid))])
     y = np.concatenate([[0.0], np.cumsum(chord * np.sin(mid))])
     c, s = np.cos(phi), np.sin(phi)
-    lx = x + geom.laser_a_m * c - geom.laser_b_m * s
-    ly = y + geom.laser_a_m * s + geom.laser_b_m * c
+    lx = x + geom.laser_ahead_m * c - geom.laser_left_m * s
+    ly = y + geom.laser_ahead_m * s + geom.laser_left_m * c
     t = np.concatenate([w.t_s, [w.t_s[-1] + w.dt_s[-1]]]) + theta[5]
     return t, np.column_stack([lx, ly])
 
@@ -118,7 +118,7 @@ def procrustes_residual(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return pc @ np.array([[c, s], [-s, c]]) - qc
 
 
-def window_residuals(theta: np.ndarray, w: Window, geom: Geometry) -> np.ndarray:
+def window_residuals(theta: np.ndarray, w: Window, geom: VehicleGeometry) -> np.ndarray:
     """(2 F,) GPS residuals of one window after the rigid alignment, m."""
     t, xy = dead_reckon(theta, w, geom)
     p = np.column_stack([np.interp(w.gps_t_s, t, xy[:, 0]), np.interp(w.gps_t_s, t, xy[:, 1])])
@@ -169,21 +169,19 @@ def interval_steer(steer: np.ndarray) -> np.ndarray:
     return 0.5 * (steer + nxt)
 
 
-def batch_residuals(theta: np.ndarray, b: Batch, geom: Geometry) -> np.ndarray:
+def batch_residuals(theta: np.ndarray, b: Batch, geom: VehicleGeometry) -> np.ndarray:
     """All windows' GPS residuals after each window's rigid alignment, (2 F,), m."""
     g = true_steer(theta, b.steer_mid)
-    tg = np.tan(g)
-    vc = theta[0] * b.ve / (1.0 - tg * geom.encoder_y_m / geom.wheelbase_m)
-    dphi = vc * tg / geom.wheelbase_m * b.dt_s
+    vc = axle_speed_mps(theta[0] * b.ve, g, geom)
+    chord, dphi = arc_increments(vc, g, b.dt_s, geom)
     zero = np.zeros((len(b.ve), 1))
     phi = np.hstack([zero, np.cumsum(dphi, axis=1)])
-    chord = vc * b.dt_s * np.sinc(dphi / (2.0 * math.pi))
     mid = phi[:, :-1] + 0.5 * dphi
     x = np.hstack([zero, np.cumsum(chord * np.cos(mid), axis=1)])
     y = np.hstack([zero, np.cumsum(chord * np.sin(mid), axis=1)])
     c, s = np.cos(phi), np.sin(phi)
-    lx = x + geom.laser_a_m * c - geom.laser_b_m * s
-    ly = y + geom.laser_a_m * s + geom.laser_b_m * c
+    lx = x + geom.laser_ahead_m * c - geom.laser_left_m * s
+    ly = y + geom.laser_ahead_m * s + geom.laser_left_m * c
     t = np.hstack([b.t_s, b.t_s[:, -1:] + 1e-3]) + theta[5]
     rows = np.arange(len(t))[:, None] * _ROW_SPAN_S
     tf = (t - t[:, :1] + rows).ravel()
@@ -205,7 +203,7 @@ def batch_residuals(theta: np.ndarray, b: Batch, geom: Geometry) -> np.ndarray:
     return np.column_stack([rx, ry]).ravel()
 
 
-def residuals(theta: np.ndarray, windows: list[Window], geom: Geometry) -> np.ndarray:
+def residuals(theta: np.ndarray, windows: list[Window], geom: VehicleGeometry) -> np.ndarray:
     """All windows' residuals, concatenated, m."""
     return batch_residuals(theta, Batch.of(windows), geom)
 
@@ -229,13 +227,13 @@ class OdometryFit:
         return Estimate(float(self.theta[i]), float(self.se[i]), self.windows)
 
 
-def _solve(windows: list[Window], geom: Geometry, x0: np.ndarray) -> np.ndarray:
+def _solve(windows: list[Window], geom: VehicleGeometry, x0: np.ndarray) -> np.ndarray:
     sol = least_squares(batch_residuals, x0, args=(Batch.of(windows), geom), loss="soft_l1",
                         f_scale=LOSS_SCALE_M, x_scale=_X_SCALE)
     return np.asarray(sol.x)
 
 
-def fit_odometry(windows: list[Window], geom: Geometry, n_boot: int,
+def fit_odometry(windows: list[Window], geom: VehicleGeometry, n_boot: int,
                  rng: np.random.Generator) -> OdometryFit:
     """Fit :data:`PARAMS` on ``windows``; bootstrap ``n_boot`` times over windows.
 
@@ -261,7 +259,7 @@ def fit_odometry(windows: list[Window], geom: Geometry, n_boot: int,
 # ------------------------------------------------------------------ what the fit leaves
 
 
-def window_offsets(theta: np.ndarray, windows: list[Window], geom: Geometry
+def window_offsets(theta: np.ndarray, windows: list[Window], geom: VehicleGeometry
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Per window, the free scale and steering-offset corrections on top of ``theta``.
 

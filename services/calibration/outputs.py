@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import math
 import re
+import tomllib
 from typing import Any
 
 import numpy as np
 
-from protocol.vehicle import VehicleProfile
+from protocol.vehicle import VehicleProfile, VehicleProfileError, profile_from_dict
 from services.calibration.core import QUANTITIES, Calibration, Result
 from services.calibration.stats import Estimate
 
@@ -200,32 +201,37 @@ def _set_key(text: str, section: str, key: str, value: str, comment: str = "") -
 
 
 def calibrated_profile(profile_text: str, profile: VehicleProfile, cal: Calibration,
-                       source: str, supported: set[str]) -> str:
+                       source: str) -> str:
     """The nominal profile's TOML text with the calibrated values (joint fit) put in.
 
-    ``supported`` names the optional ``section.key`` entries the profile loader accepts;
-    calibrated values for keys it does not know yet go into comments.
+    The steering nonlinearity (``steering.quadratic_per_rad``, ``cubic_per_rad2``) and
+    the laser time offset (``laser.time_offset_s``) are written as keys when the profile
+    loader knows them, else as comments (the file must always load).
     """
     j = cal.joint
     k = _v(j, "speed_scale", 1.0)
     text = (f"# Calibrated by `natnav calibrate` from {source} (joint fit of all runs):\n"
-            "# wheel scale, steering polynomial and timing; see docs/calibration.md.\n"
+            "# wheel scale, steering calibration and timing; see docs/calibration.md.\n"
             + profile_text)
     text = _set_key(text, "vehicle", "name", f'"{profile.name}_calibrated"')
     corr = 1.0 - k * (1.0 - profile.speed_correction)
     text = _set_key(text, "wheel_encoder", "speed_correction", _num(corr))
     text = _set_key(text, "wheel_encoder", "ticks_per_m", _num(profile.ticks_per_m / k))
     steer = profile_steering(profile, j.theta)
-    for key, val in steer.items():
-        if key in ("gain", "offset_rad") or f"steering.{key}" in supported:
-            text = _set_key(text, "steering", key, _num(val), "calibrated nonlinearity")
-        else:
-            text += f"# steering.{key} = {_num(val)}  (not yet a profile key)\n"
+    text = _set_key(text, "steering", "gain", _num(steer["gain"]))
+    text = _set_key(text, "steering", "offset_rad", _num(steer["offset_rad"]))
+    optional = [("steering", "quadratic_per_rad", steer["quadratic_per_rad"],
+                 "calibrated: true angle = l + quadratic l^2 + cubic l^3 (l: the linear value)"),
+                ("steering", "cubic_per_rad2", steer["cubic_per_rad2"], "")]
     off = j.values["laser_time_offset_s"]
     if math.isfinite(off.value):
-        if "laser.time_offset_s" in supported:
-            text = _set_key(text, "laser", "time_offset_s", _num(off.value),
-                            "add to a scan stamp to get odometry time, s")
-        else:
-            text += f"# laser.time_offset_s = {_num(off.value)}  (not yet a profile key)\n"
+        optional.append(("laser", "time_offset_s", off.value,
+                         "add to a scan stamp to get odometry time, s"))
+    for section, key, value, comment in optional:
+        trial = _set_key(text, section, key, _num(value), comment)
+        try:
+            profile_from_dict(tomllib.loads(trial))
+            text = trial
+        except VehicleProfileError:
+            text += f"# {section}.{key} = {_num(value)}  (not a key this profile format knows yet)\n"
     return text
