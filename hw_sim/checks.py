@@ -60,15 +60,38 @@ def min_clearance_m(scenario: Scenario, t_s: np.ndarray) -> float:
 
 def visible_corners(scenario: Scenario, run: Run, max_range_m: float = 30.0) -> np.ndarray:
     """(K,) number of parked-car corners in line of sight of each scan, within
-    ``max_range_m`` and the laser's 180 degree field of view (static world only)."""
+    ``max_range_m`` and the laser's field of view (static world only)."""
+    return _visible(scenario, run.scan_pose, run.corners_xy, max_range_m)
+
+
+def visible_landmarks(scenario: Scenario, laser_pose: np.ndarray, max_range_m: float = 30.0
+                      ) -> np.ndarray:
+    """(N,) number of landmarks (car corners, pole and tree centres) in line of sight from
+    each of the (N, 3) laser poses, within ``max_range_m`` and the laser's field of view
+    (the scenario's active world, static objects only; a pole counts when the ray to its
+    centre reaches its surface)."""
+    w = scenario.active_world
+    corners = _visible(scenario, laser_pose, w.corners_xy(), max_range_m)
+    discs = np.vstack([w.poles, w.trees]).reshape(-1, 3)
+    return corners + _visible(scenario, laser_pose, discs[:, :2], max_range_m,
+                              slack_m=discs[:, 2] + 0.05)
+
+
+def _visible(scenario: Scenario, laser_pose: np.ndarray, points_xy: np.ndarray,
+             max_range_m: float, slack_m: np.ndarray | float = 0.05) -> np.ndarray:
     geo = scenario.active_world.static_geometry
-    out = np.zeros(len(run.scan_t_s), dtype=np.int64)
-    for k, (x, y, phi) in enumerate(run.scan_pose):
-        d = run.corners_xy - [x, y]
+    lo = np.radians(scenario.laser.angle_min_deg)
+    hi = lo + np.radians(scenario.laser.angle_increment_deg * (scenario.laser.beams - 1))
+    slack = np.broadcast_to(np.asarray(slack_m, dtype=float), (len(points_xy),))
+    out = np.zeros(len(laser_pose), dtype=np.int64)
+    if not len(points_xy):
+        return out
+    for k, (x, y, phi) in enumerate(np.asarray(laser_pose, dtype=float)):
+        d = points_xy - [x, y]
         r = np.hypot(d[:, 0], d[:, 1])
         b = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - phi)))
-        idx = np.flatnonzero((r < max_range_m) & (np.abs(b) <= np.pi / 2))
+        idx = np.flatnonzero((r < max_range_m) & (b >= lo - 1e-9) & (b <= hi + 1e-9))
         if len(idx):
             rr, _ = cast_rays(np.array([x, y]), b[idx] + phi, geo.segments, geo.circles, 50.0)
-            out[k] = int((rr >= r[idx] - 0.05).sum())
+            out[k] = int((rr >= r[idx] - slack[idx]).sum())
     return out

@@ -28,8 +28,14 @@ SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
 SENSORS_DIR = Path(__file__).resolve().parent / "sensors"
 #: The default scenario: the paper's trial among parked cars.
 DEFAULT_SCENARIO = SCENARIOS_DIR / "paper_trial.toml"
-#: Scan rates of the SICK LMS200, Hz.
-LMS_SCAN_RATES_HZ = (5.0, 37.5, 75.0)
+#: Scan rates of the SICK LMS200, Hz: 75 Hz at 1 deg, 37.5 Hz at 0.5 deg (two interlaced
+#: sweeps), 18.75 Hz at 0.25 deg (four), and 5 Hz (the ACFR ute's, limited by its serial
+#: line, at any resolution).
+LMS_SCAN_RATES_HZ = (5.0, 18.75, 37.5, 75.0)
+#: Fastest scan rate of each LMS200 angular resolution (deg -> Hz).
+LMS_MAX_RATE_HZ = {1.0: 75.0, 0.5: 37.5, 0.25: 18.75}
+#: Fields of view of the LMS200 (deg) and the resolutions each allows.
+LMS_FIELDS_DEG = {180.0: (1.0, 0.5), 100.0: (1.0, 0.5, 0.25)}
 #: Phases of a scenario: the mapping run sees the world as built, the localization run
 #: the changes of ``[world.changes]``.
 PHASES = ("mapping", "localization")
@@ -128,6 +134,9 @@ class Scenario:
         corner_exists: (4 Nc,) bool per corner of ``world``: still there in
             ``changed_world`` (None without changes).
         phase: ``mapping`` (the world as built) or ``localization`` (the changed one).
+        initial_error: ``(dx_m, dy_m, dphi_rad)`` of the start pose a localizer is given
+            from the true one; initial_std: ``(std_xy_m, std_phi_rad)`` it is told, or
+            None (its default).
     """
 
     name: str
@@ -148,6 +157,20 @@ class Scenario:
     changed_world: World | None = None
     corner_exists: np.ndarray | None = None
     phase: str = "mapping"
+    initial_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_std: tuple[float, float] | None = None
+
+    def initial_estimate(self) -> tuple[tuple[float, float, float], tuple[float, float, float] | None]:
+        """The start pose a localizer is given (the true laser start plus
+        ``[vehicle] initial_error_*``) and its variances ``(var_x, var_y, var_phi)``
+        from ``initial_std_*`` (None: the localizer's own default)."""
+        x, y, phi = self.start_laser_pose
+        dx, dy, dphi = self.initial_error
+        pose = (x + dx, y + dy, phi + dphi)
+        if self.initial_std is None:
+            return pose, None
+        sxy, sphi = self.initial_std
+        return pose, (sxy * sxy, sxy * sxy, sphi * sphi)
 
     @property
     def active_world(self) -> World:
@@ -446,6 +469,28 @@ def load_sensor_block(name_or_path: str, scenario_path: str = "") -> dict[str, d
     return out
 
 
+def _check_lms_layout(la: _Table, laser: LaserSpec) -> None:
+    """A laser at one of the LMS200's resolutions must be one of its layouts (a field of
+    180 or 100 deg, centred) at a rate that resolution allows; other spacings are free
+    (synthetic lasers)."""
+    inc = laser.angle_increment_deg
+    if inc not in LMS_MAX_RATE_HZ:
+        return
+    field = (laser.beams - 1) * inc
+    allowed = [f for f, incs in LMS_FIELDS_DEG.items() if inc in incs]
+    if not any(abs(field - f) < 1e-9 for f in allowed):
+        raise la.error("beams", f"{laser.beams} beams at {inc:g} deg span {field:g} deg; the "
+                       f"LMS200 scans {' or '.join(f'{f:g}' for f in allowed)} deg at {inc:g} deg "
+                       f"({', '.join(str(int(f / inc) + 1) for f in allowed)} beams)")
+    if abs(laser.angle_min_deg + field / 2.0) > 1e-9:
+        raise la.error("angle_min_deg", f"must be {-field / 2.0:g} for a {field:g} deg field, "
+                       f"got {laser.angle_min_deg:g}")
+    top = LMS_MAX_RATE_HZ[inc]
+    if laser.rate_hz > top:
+        raise la.error("rate_hz", f"{laser.rate_hz:g} Hz needs a coarser resolution: at {inc:g} "
+                       f"deg the LMS200 scans at most {top:g} Hz")
+
+
 def _sensor_specs(
     root: _Table, sensors: str, path: str
 ) -> tuple[LaserSpec, EncoderSpec, SteeringSpec, GpsSpec]:
@@ -477,6 +522,7 @@ def _sensor_specs(
         mixed_pixel_jump_m=la.number("mixed_pixel_jump_m", d.mixed_pixel_jump_m, lo=0.0, lo_open=True),
     )
     la.done()
+    _check_lms_layout(la, laser)
     en = table("encoder")
     de = EncoderSpec()
     encoder = EncoderSpec(
@@ -540,6 +586,13 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
         raise ve.error("encoder_wheel", f"must be one of {', '.join(ENCODER_WHEELS)}, got {wheel!r}")
     xy = ve.vec("start_laser_xy_m", 2)
     heading = math.radians(ve.number("start_heading_deg"))
+    err_xy = ve.vec("initial_error_xy_m", 2, [0.0, 0.0])
+    initial_error = (float(err_xy[0]), float(err_xy[1]),
+                     math.radians(ve.number("initial_error_deg", 0.0)))
+    initial_std: tuple[float, float] | None = None
+    if ve.has("initial_std_xy_m") or ve.has("initial_std_deg"):
+        initial_std = (ve.number("initial_std_xy_m", 0.1, lo=0.0, lo_open=True),
+                       math.radians(ve.number("initial_std_deg", 2.0, lo=0.0, lo_open=True)))
     ve.done()
 
     drive = _drive(root.table("drive", required=True))
@@ -557,7 +610,8 @@ def scenario_from_dict(doc: dict[str, Any], path: str = "", seed: int | None = N
     root.done()
     return Scenario(name, description, seed, duration_s, profile, wheel,
                     (float(xy[0]), float(xy[1]), heading), drive, world,
-                    laser, encoder, steering, gps, path, changes, changed_world, exists, phase)
+                    laser, encoder, steering, gps, path, changes, changed_world, exists, phase,
+                    initial_error, initial_std)
 
 
 def load_scenario(path: str | Path | None = None, seed: int | None = None,
@@ -572,11 +626,49 @@ def load_scenario(path: str | Path | None = None, seed: int | None = None,
     Raises:
         ScenarioError: file missing or unreadable, not TOML, or a bad key.
     """
-    if path is None:
-        p = DEFAULT_SCENARIO
-    else:
-        p = Path(path)
-        if p.suffix != ".toml" and p.parent == Path(".") and (SCENARIOS_DIR / f"{p}.toml").exists():
-            p = SCENARIOS_DIR / f"{p}.toml"
-    doc = _read_toml(p, "scenario")
+    p = scenario_path(path)
+    doc = _with_base(_read_toml(p, "scenario"), p, frozenset())
     return scenario_from_dict(doc, str(p), seed, phase)
+
+
+def scenario_path(name_or_path: str | Path | None, relative_to: Path | None = None) -> Path:
+    """A scenario file: None is the default, a bare name a shipped one (when it exists),
+    a relative path is taken from ``relative_to``'s folder when given."""
+    if name_or_path is None:
+        return DEFAULT_SCENARIO
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and p.parent == Path(".") and (SCENARIOS_DIR / f"{p}.toml").exists():
+        return SCENARIOS_DIR / f"{p}.toml"
+    if relative_to is not None and not p.is_absolute():
+        return relative_to.parent / p
+    return p
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``: tables merge key by key, anything else (values,
+    arrays, arrays of tables) is replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _with_base(doc: dict[str, Any], path: Path, seen: frozenset[Path]) -> dict[str, Any]:
+    """Resolve ``[scenario] base = "NAME|path"``: the base file's document with this one
+    merged on top (:func:`_merge`), recursively."""
+    head = doc.get("scenario")
+    base = head.get("base") if isinstance(head, dict) else None
+    if base is None:
+        return doc
+    if not isinstance(base, str):
+        raise ScenarioError("scenario.base", f"expected a string, got {base!r}", str(path))
+    bp = scenario_path(base, path).resolve()
+    if bp in seen or bp == path.resolve():
+        raise ScenarioError("scenario.base", f"{base!r} is part of a cycle of bases", str(path))
+    try:
+        bdoc = _with_base(_read_toml(bp, "base scenario"), bp, seen | {path.resolve()})
+    except ScenarioError as e:
+        raise ScenarioError("scenario.base", str(e), str(path)) from e
+    merged = _merge(bdoc, doc)
+    merged["scenario"] = {k: v for k, v in merged["scenario"].items() if k != "base"}
+    return merged

@@ -7,7 +7,6 @@ Their outputs are raw counts and words exactly as the devices put them on the wi
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import lfilter
 
 from hw_sim.raycast import cast_rays
 from hw_sim.scenario import EncoderSpec, GpsSpec, LaserSpec, SteeringSpec
@@ -102,7 +101,12 @@ def gauss_markov(
         return w
     rho = float(np.exp(-dt_s / tau_s))
     w[1:] *= np.sqrt(1.0 - rho * rho)
-    return np.asarray(lfilter([1.0], [1.0, -rho], w))
+    # a plain recursion (a few ms for a run): scipy.signal costs seconds to import, and
+    # hw_sim runs inside the emulated HIL guest
+    out = w.tolist()
+    for k in range(1, n):
+        out[k] += rho * out[k - 1]
+    return np.asarray(out)
 
 
 def encoder_ticks(

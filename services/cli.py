@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "css-plot": ("services.extractor.plot", "draw the scale-space map and dominant points of a scan"),
     "calibrate": ("services.calibration.cli", "fit odometry, laser and GPS errors from GPS runs (natnav calibrate --data DIR)"),
     "eval": ("services.evaluation.cli", "score localization on real data (natnav eval acfr ...)"),
+    "bench": ("services.suite.cli", "benchmarks: natnav bench suite runs the scenario suite offline, one table"),
     "sim": ("hw_sim.cli", "run the simulated vehicle (hw_sim) on the real wire protocols"),
     "hil": ("services.hil.cli", "run the vcan hardware-in-the-loop suite (natively or in a guest)"),
     "record": ("services.recorder.record", "record the registry's recorded streams to MCAP"),

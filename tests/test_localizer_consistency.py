@@ -138,7 +138,17 @@ def test_monte_carlo_on_full_hw_sim_runs() -> None:
 
     from hw_sim.sim import simulate
 
+    # The sensor models this process noise matches: the format's own small white noise
+    # (EncoderSpec(), SteeringSpec() and the old laser), not the calibrated ACFR block the
+    # default scenario now uses (its steering gain and nonlinearity are biases a filter
+    # with white noise of this size cannot be consistent with; the suite measures that).
+    from hw_sim.scenario import EncoderSpec, SteeringSpec
+
     sc0 = load_scenario()
+    sc0 = dataclasses.replace(
+        sc0, encoder=EncoderSpec(slip_std=0.002), steering=SteeringSpec(bias_rad=0.002),
+        laser=dataclasses.replace(sc0.laser, range_noise_m=0.01, dropout_prob=0.005,
+                                  mixed_pixel_prob=0.3))
     lms = np.vstack([sc0.world.corners_xy(), sc0.world.point_landmarks_xy()])
     view = MapView.from_arrays(lms, np.tile(np.eye(2) * 1e-6, (len(lms), 1, 1)))
     pn = ProcessNoise(0.02, 0.01, math.radians(0.5))
