@@ -26,7 +26,7 @@ from services.localizer.core import (
 from services.localizer.mapview import MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
 from services.localizer.synthetic import SyntheticTrial, make_trial
-from tests.run_replay import replay_run
+from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
 
 UTE = load_profile("acfr_ute").geometry
 
@@ -136,13 +136,12 @@ def test_monte_carlo_on_full_hw_sim_runs() -> None:
     NEES blow up, so R stays conservative."""
     import dataclasses
 
-    from hw_sim.sim import simulate
-
     # The sensor models this process noise matches: the format's own small white noise
     # (EncoderSpec(), SteeringSpec() and the old laser), not the calibrated ACFR block the
     # default scenario now uses (its steering gain and nonlinearity are biases a filter
     # with white noise of this size cannot be consistent with; the suite measures that).
     from hw_sim.scenario import EncoderSpec, SteeringSpec
+    from hw_sim.sim import simulate
 
     sc0 = load_scenario()
     sc0 = dataclasses.replace(
@@ -162,7 +161,9 @@ def test_monte_carlo_on_full_hw_sim_runs() -> None:
                               initial_cov=P0_DIAG, reorder_window_s=0.0)
         loc = Localizer(cfg, map_view=view)
         nees = []
-        for k, e in replay_run(loc, run):
+        inputs = RunInputs.from_sim(run)
+        for step in replay_steps(inputs, loc, extract_features(inputs, ExtractorChoice().make())):
+            k, e = step.index, step.estimates[-1]
             err = e.pose - run.scan_pose[k]
             err[2] = wrap_angle(float(err[2]))
             nees.append(float(err @ np.linalg.solve(e.cov, err)))

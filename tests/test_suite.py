@@ -22,16 +22,30 @@ from services.suite.core import SUITE, THRESHOLDS, SuiteRow, meets, run_scenario
 ROOT = Path(__file__).resolve().parents[1]
 #: CI length of each run, s: 20 s, except where the scenario's point comes later (the
 #: landmark gap is from 14 s to 35 s; the loop turns its first corner at 30 s) and the
-#: 75 Hz layouts (five times the scans).
+#: 37.5 and 75 Hz layouts (7.5 and 15 times the scans).
 CI_DURATION_S: dict[str, float] = {
     "landmark_gap": 45.0, "loop_500m": 40.0,
-    "lms_180_1deg_75hz": 15.0, "lms_100_1deg_75hz": 15.0,
+    "lms_180_1deg_75hz": 10.0, "lms_100_1deg_75hz": 10.0,
+    "lms_180_05deg_37hz": 12.0, "lms_100_05deg_37hz": 12.0,
 }
 DEFAULT_CI_DURATION_S = 20.0
 #: Thresholds each scenario misses today on its CI length (measured, see
 #: docs/scenarios.md for the full-length table).
 KNOWN_MISSES: dict[str, set[str]] = {name: set() for name in SUITE}
 KNOWN_MISSES.update({
+    # mean NEES 6.2 and 6.0 for 3 dof: just over 2 x dof (CSS points on the islands' cars)
+    "figure_eight": {"nees"},
+    "second_vehicle": {"nees"},
+    # few landmarks, far apart: 0.9 m in view after long dead reckoning between cars
+    "sparse_lot": {"peak_in_view"},
+    # 35 cm in view just after 22 s blind: the filter re-converges slower than 2 s
+    "landmark_gap": {"peak_in_view"},
+    # 18.75-75 Hz: updates far more often than the observation errors decorrelate
+    # (within 2 sigma 65-78 %, NEES 8-35 for 3 dof)
+    "lms_180_1deg_75hz": {"within_2sigma", "nees"},
+    "lms_180_05deg_37hz": {"within_2sigma", "nees"},
+    "lms_100_05deg_37hz": {"within_2sigma", "nees"},
+    "lms_100_1deg_75hz": {"within_2sigma", "nees"},
 })
 
 

@@ -111,6 +111,7 @@ class SimOptions:
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         truth: publish ground truth over Zenoh.
         phase: ``mapping`` or ``localization`` (the scenario's ``[world.changes]``).
+        vehicle_profile: vehicle profile name or path (None: the scenario's).
     """
 
     scenario: str | None = None
@@ -124,6 +125,7 @@ class SimOptions:
     laser: str = "pty"
     truth: bool = True
     phase: str = "mapping"
+    vehicle_profile: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
@@ -135,6 +137,8 @@ class SimOptions:
             a += ["--dataset", self.dataset, "--run", str(self.run)]
         elif self.scenario is not None:
             a += ["--scenario", self.scenario]
+        if self.vehicle_profile is not None:
+            a += ["--vehicle-profile", self.vehicle_profile]
         if self.seed is not None:
             a += ["--seed", str(self.seed)]
         if self.duration_s is not None:

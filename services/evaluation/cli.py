@@ -2,7 +2,10 @@
 
 Usage::
 
-    natnav eval acfr --data DIR --map-runs 1 --run 2 [--slam] [--json]
+    natnav eval acfr --data DIR --map-runs 1 --run 2 [--slam] [--json] [--figures DIR]
+
+The metrics are the one scorer's (docs/scoring.md), with the eval's earlier keys
+(``gps_fixes_scored``, ``updates``, ``status_s``, ...) kept.
 
 Progress goes to stderr; the result (a table, or one JSON object with ``--json``)
 to stdout.
@@ -16,15 +19,16 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from datasets.acfr import load_run
+from navdata.acfr import load_run
 from protocol.paths import DATA_DIR
-from protocol.vehicle import add_vehicle_profile_argument
-from services.evaluation.pipeline import localize_run, score
-from services.extractor.features import FEATURE_CHOICES, extract_run, feature_fn
+from protocol.vehicle import add_vehicle_profile_argument, load_profile
+from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
+from services.extractor.features import FEATURE_CHOICES, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
 from services.localizer.model import ObservationNoise, ProcessNoise
@@ -32,6 +36,8 @@ from services.localizer.slam import SlamFilter
 from services.mapper.build import BuildParams
 from services.mapper.store import Landmarks, MapStore
 from services.mapper.survey import map_from_runs
+from services.scoring.metrics import score
+from services.scoring.replay import DEFAULT_PERSISTENCE, ExtractorChoice
 
 #: Tuned on run 2 against a run-1 map (docs/localizer.md lists the sweep).
 DEFAULT_SPEED_STD_MPS = 0.05
@@ -64,9 +70,16 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--map", type=Path, default=None,
                    help="use this map file (natnav map build -o) instead of building one")
     a.add_argument("--json", action="store_true", help="print one JSON object")
+    a.add_argument("--figures", type=Path, default=None, metavar="DIR",
+                   help="also draw the paper's figures of the localised run into DIR"
+                   " (path, heading, errors with 2-sigma bounds, NIS)")
     a.add_argument("--features", choices=FEATURE_CHOICES, default="auto",
                    help="feature extractor: the CSS extractor, the simple geometric one, or"
                    " css when available (default)")
+    a.add_argument("--persistence", action=argparse.BooleanOptionalAction,
+                   default=DEFAULT_PERSISTENCE,
+                   help="run the extractor service's k-of-n persistence over consecutive scans"
+                   " (as the live extractor node; css only)")
     a.add_argument("--gate-probability", type=float, default=DEFAULT_GATE_PROBABILITY)
     a.add_argument("--speed-std", type=float, default=DEFAULT_SPEED_STD_MPS, help="m/s")
     a.add_argument("--speed-scale-std", type=float, default=DEFAULT_SPEED_SCALE_STD,
@@ -95,14 +108,18 @@ def cli(argv: list[str]) -> int:
     if args.run in args.map_runs:
         print("natnav eval: --run must not be one of --map-runs", file=sys.stderr)
         return 2
-    features, feature_name = feature_fn(args.features)
-    progress(f"features: {feature_name}")
-    geom = args.vehicle_profile.geometry
+    _, feature_name = feature_fn(args.features)
+    if args.persistence and feature_name != "css":
+        print("natnav eval: --persistence needs the css features", file=sys.stderr)
+        return 2
+    extractor = ExtractorChoice(feature_name, persistence=args.persistence)
+    progress(f"features: {feature_name}" + (" with persistence" if args.persistence else ""))
+    geom = load_profile(args.vehicle_profile).geometry
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     runs = []
     for n in map_runs:
         run = load_run(args.data, n)
-        runs.append((run, extract_run(run, features, progress)))
+        runs.append((run, for_mapping(run_features(run, extractor, progress))))
     build = BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
                         cov_of_mean=False)
     if args.map is not None:
@@ -117,7 +134,7 @@ def cli(argv: list[str]) -> int:
         lms = map_from_runs(runs, geom, build) if runs else Landmarks.make(np.zeros((0, 2)))
         progress(f"map: {len(lms)} landmarks from runs {map_runs}")
     target = load_run(args.data, args.run)
-    feats = extract_run(target, features, progress)
+    feats = run_features(target, extractor, progress)
     cfg = LocalizerConfig(
         geometry=geom,
         process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
@@ -136,15 +153,24 @@ def cli(argv: list[str]) -> int:
 
         factory = slam_factory
 
-    traj = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
+    done = localize_run(target, lms.to_view(), feats, cfg, backend_factory=factory,
                         progress=progress)
     result: dict[str, object] = {
         "run": args.run, "map_runs": map_runs, "slam": bool(args.slam),
-        "features": feature_name, "map_landmarks": len(lms),
+        "features": feature_name, "persistence": bool(args.persistence),
+        "map_landmarks": len(lms),
     }
-    result.update(score(target, traj, geom))
+    done.record = replace(done.record, map_xy_m=lms.xy_m, map_cov=lms.cov_m2)
+    scored = score(done.record)
+    result.update(score_run(done, scored))
+    if args.figures is not None:
+        from services.scoring.figures import write_figures  # noqa: PLC0415 - matplotlib
+
+        files = write_figures(args.figures, done.record, scored, paper_names=True,
+                              title=f"ACFR run {args.run}, map of runs {map_runs or args.map}")
+        progress(f"figures: {', '.join(str(f) for f in files)}")
     if args.slam:
-        backend = traj.localizer.filter
+        backend = done.localizer.filter
         result["slam_landmarks"] = int(getattr(backend, "n_landmarks", 0))
     result["elapsed_s"] = round(time.monotonic() - t_start, 2)
     if args.json:
@@ -152,6 +178,6 @@ def cli(argv: list[str]) -> int:
     else:
         width = max(len(k) for k in result)
         for k, v in result.items():
-            vs = f"{v:.4f}" if isinstance(v, float) else str(v)
+            vs = f"{v:.4f}" if isinstance(v, float) else "n/a" if v is None else str(v)
             print(f"{k:<{width}}  {vs}")
     return 0

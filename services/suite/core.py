@@ -24,11 +24,11 @@ from hw_sim.checks import visible_landmarks
 from hw_sim.scenario import Scenario, load_scenario
 from hw_sim.sim import Run, simulate, vehicle_geometry
 from protocol.vehicle import load_profile
-from services.evaluation.replay import ExtractorChoice, RunInputs, extract_features, replay
-from services.evaluation.scoring import Truth, score
 from services.localizer.core import Localizer, LocalizerConfig
 from services.localizer.mapview import MapView
 from services.mapper.build import BuildParams, PosedScan, build_map
+from services.scoring.metrics import Truth, score
+from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay
 
 Progress = Callable[[str], None]
 
@@ -97,13 +97,15 @@ def _map(run: Run, extractor: ExtractorChoice) -> tuple[MapView, np.ndarray]:
 
 def in_view_mask(scenario: Scenario, truth: Truth) -> tuple[np.ndarray, np.ndarray]:
     """``(mask (N,), count (N,))`` over the truth samples: landmarks in view for the whole
-    last :data:`SETTLE_S` (:data:`IN_VIEW_MIN` of them within :data:`IN_VIEW_RANGE_M`)."""
+    last :data:`SETTLE_S` (:data:`IN_VIEW_MIN` of them within :data:`IN_VIEW_RANGE_M`),
+    and not within :data:`SETTLE_S` of the start (the filter converges from its start
+    estimate as after a stretch without landmarks)."""
     pose = np.column_stack([truth.xy_m, truth.phi_rad])
     count = visible_landmarks(scenario, pose, IN_VIEW_RANGE_M)
     ok = count >= IN_VIEW_MIN
     t = truth.stamp_ns / 1e9
     mask = np.zeros(len(t), dtype=bool)
-    last_bad = -math.inf
+    last_bad = float(t[0]) if len(t) else 0.0  # the start counts as coming from nowhere
     for i in range(len(t)):
         if not ok[i]:
             last_bad = t[i]
@@ -138,7 +140,7 @@ def run_scenario(
     pose0, var0 = sc.initial_estimate()
     base = config or LocalizerConfig()
     cfg = dataclasses.replace(base, geometry=geom, initial_pose=pose0, reorder_window_s=0.0,
-                              **({"initial_cov": var0} if var0 is not None else {}))
+                              initial_cov=base.initial_cov if var0 is None else var0)
     truth = Truth.from_poses(run.gps_t_ns, run.gps_true)
     record = replay(RunInputs.from_sim(run), Localizer(cfg, map_view=view), extractor=ex,
                     truth=truth)
