@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocol.errors import DataError
 from protocol.vehicle import LaserConfig, default_profile
 
 FloatArray = npt.NDArray[np.float64]
@@ -35,7 +36,7 @@ GPS_COLUMNS = ("time_ms", "x_east_m", "y_north_m", "sigma_lat_m", "sigma_lon_m")
 LASER_ARRAYS = ("t_ms", "range_cm", "intensity", "angle_rad")
 
 
-class AcfrDataError(ValueError):
+class AcfrDataError(DataError):
     """A dataset folder is missing a file, a column or an array."""
 
 

@@ -93,8 +93,9 @@ def test_sensor_block_is_overridden_key_by_key(tmp_path: Path) -> None:
 
 def test_sensor_block_errors_name_the_file_and_key(tmp_path: Path) -> None:
     p = _write(tmp_path, 'sensors = "blk.toml"', "[encoder]\nscale_eror = 0.02\n")
-    with pytest.raises(ScenarioError, match=r"blk\.toml: encoder\.scale_eror: unknown key"):
+    with pytest.raises(ScenarioError, match=r"encoder\.scale_eror: unknown key") as e:
         load_scenario(p)
+    assert "blk.toml" in str(e.value)
     p = _write(tmp_path, 'sensors = "nope"')
     with pytest.raises(ScenarioError, match="cannot read sensor block"):
         load_scenario(p)
