@@ -40,13 +40,15 @@ KNOWN_MISSES.update({
     "sparse_lot": {"peak_in_view"},
     # 35 cm in view just after 22 s blind: the filter re-converges slower than 2 s
     "landmark_gap": {"peak_in_view"},
-    # 18.75-75 Hz: updates far more often than the observation errors decorrelate
-    # (within 2 sigma 65-78 %, NEES 8-35 for 3 dof)
+    # 37.5-75 Hz over 180 deg: updates far more often than the observation errors
+    # decorrelate (within 2 sigma 69-80 %, NEES 9-13 for 3 dof)
     "lms_180_1deg_75hz": {"within_2sigma", "nees"},
     "lms_180_05deg_37hz": {"within_2sigma", "nees"},
-    "lms_100_05deg_37hz": {"within_2sigma", "nees"},
-    "lms_100_1deg_75hz": {"within_2sigma", "nees"},
 })
+#: Fewest map landmarks a mapping run of CI length must give (sparse_lot: a car every
+#: 20-30 m, 4 landmarks in its first 20 s; every other scenario 19 or more).
+MIN_MAP_LANDMARKS: dict[str, int] = {"sparse_lot": 3}
+DEFAULT_MIN_MAP_LANDMARKS = 10
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +75,8 @@ def test_every_scenario_stays_in_the_table_with_its_numbers(rows: dict[str, Suit
         assert name in table
         for _, metric, _, _ in COLUMNS:
             assert math.isfinite(row.values[metric]), f"{name}: {metric} is not a number"
-        assert row.values["scans"] > 0 and row.values["map_landmarks"] > 10
+        assert row.values["scans"] > 0
+        assert row.values["map_landmarks"] >= MIN_MAP_LANDMARKS.get(name, DEFAULT_MIN_MAP_LANDMARKS)
         # the misses are reported, never hidden
         assert set(row.misses) == {t for t in THRESHOLDS if not meets(row.values, t)}
 

@@ -33,18 +33,21 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.vehicle import VehicleProfileError, load_profile, profile_path
+from protocol.errors import NatnavError
+from protocol.vehicle import load_profile, profile_path
 from services.calibration import outputs
 from services.calibration.core import Calibration, Settings, calibrate
 from services.calibration.logs import SensorLogs, geometry_for, logs_from_run
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 
 
-class CalibrateError(Exception):
+class CalibrateError(NatnavError, ValueError):
     """A user error of ``natnav calibrate`` (printed as one line, exit status 2)."""
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav calibrate", description=__doc__,
+    p = ArgumentParser(prog="natnav calibrate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_argument_group("source (one of)")
     src.add_argument("--data", default=None, metavar="DIR",
@@ -78,12 +81,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace) -> tuple[list[SensorLogs], str]:
-    try:
-        profile = load_profile(args.profile)
-    except VehicleProfileError as e:
-        raise CalibrateError(str(e)) from e
+    profile = load_profile(args.profile)
     from hw_sim.dataset import load_dataset
-    from hw_sim.errors import DatasetError
     from hw_sim.sim import Run
 
     logs: list[SensorLogs] = []
@@ -104,10 +103,7 @@ def _load(args: argparse.Namespace) -> tuple[list[SensorLogs], str]:
         if not numbers:
             raise CalibrateError(f"--data {root}: no runN_ute.csv found")
         for n in numbers:
-            try:
-                run = load_dataset(root, n, str(profile_path(args.profile)))
-            except DatasetError as e:
-                raise CalibrateError(str(e)) from e
+            run = load_dataset(root, n, str(profile_path(args.profile)))
             logs.append(logs_from_run(run, profile, f"run{n}"))
         source = f"{root.as_posix()} runs {', '.join(map(str, numbers))}"
     elif args.run_file:
@@ -141,30 +137,29 @@ def _write(cal: Calibration, args: argparse.Namespace, source: str) -> list[Path
     return list(files)
 
 
+@entry_point("calibrate")
 def cli(argv: list[str]) -> int:
-    """Entry point; returns the exit status (2 on a user error)."""
+    """Entry point; returns the exit status (2 on a user error: one line on stderr)."""
     args = _parser().parse_args(argv)
     t0 = time.monotonic()
 
     def progress(msg: str) -> None:
         print(f"calibrate: [{time.monotonic() - t0:5.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    if args.bootstrap < 0 or args.window <= 0:
+        raise CalibrateError("--bootstrap must be >= 0 and --window > 0")
+    logs, source = _load(args)
+    progress(f"{len(logs)} run(s) from {source}")
+    profile = load_profile(args.profile)
+    geom = geometry_for(profile, args.encoder_wheel)
+    settings = Settings(window_s=args.window, n_boot=args.bootstrap, seed=args.seed)
     try:
-        if args.bootstrap < 0 or args.window <= 0:
-            raise CalibrateError("--bootstrap must be >= 0 and --window > 0")
-        logs, source = _load(args)
-        progress(f"{len(logs)} run(s) from {source}")
-        profile = load_profile(args.profile)
-        geom = geometry_for(profile, args.encoder_wheel)
-        settings = Settings(window_s=args.window, n_boot=args.bootstrap, seed=args.seed)
-        try:
-            cal = calibrate(logs, geom, settings, progress)
-        except ValueError as e:
-            raise CalibrateError(str(e)) from e
-        written = [] if args.no_write else _write(cal, args, source)
-    except CalibrateError as e:
-        print(f"natnav calibrate: {e}", file=sys.stderr)
-        return 2
+        cal = calibrate(logs, geom, settings, progress)
+    except NatnavError:
+        raise
+    except ValueError as e:
+        raise CalibrateError(str(e)) from e
+    written = [] if args.no_write else _write(cal, args, source)
     for p in written:
         progress(f"wrote {p}")
     if args.json:

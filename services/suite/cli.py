@@ -29,7 +29,9 @@ import sys
 import time
 from collections.abc import Sequence
 
-from hw_sim.errors import HwSimError
+from protocol.errors import UsageError
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser
 from services.suite.core import SUITE, THRESHOLDS, SuiteRow, run_scenario
 
 #: (header, metric, format, scale) of the table's columns.
@@ -68,7 +70,7 @@ def rows_table(rows: Sequence[SuiteRow], markdown: bool = False) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="natnav bench suite", description=__doc__,
+    p = ArgumentParser(prog="natnav bench suite", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenarios", nargs="*", metavar="SCENARIO",
                    help=f"shipped names or files (default: the suite, {len(SUITE)} scenarios)")
@@ -89,20 +91,20 @@ def _json(rows: Sequence[SuiteRow]) -> dict[str, object]:
     }
 
 
+@entry_point("bench")
 def cli(argv: list[str]) -> int:
-    """``natnav bench suite ...``; returns the exit status (2 on a user error)."""
+    """``natnav bench suite ...``; returns the exit status (2 on a user error: one line)."""
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: natnav bench suite [SCENARIO ...] [--duration S] [--json] [--markdown]\n\n"
               "benchmarks:\n  suite  the scenario suite, offline, one table "
               "(natnav bench suite --help)")
         return 0 if argv else 2
     if argv[0] != "suite":
-        print(f"natnav bench: unknown benchmark {argv[0]!r} (known: suite)", file=sys.stderr)
-        return 2
+        raise UsageError(f"unknown benchmark {argv[0]!r} (known: suite)",
+                         where="see natnav bench --help")
     args = _parser().parse_args(argv[1:])
     if args.duration is not None and args.duration <= 0:
-        print("natnav bench suite: --duration must be > 0", file=sys.stderr)
-        return 2
+        raise UsageError("--duration must be > 0", where="see natnav bench suite --help")
     names = args.scenarios or list(SUITE)
     t0 = time.monotonic()
 
@@ -112,11 +114,7 @@ def cli(argv: list[str]) -> int:
     rows = []
     for i, name in enumerate(names):
         progress(f"scenario {i + 1}/{len(names)}: {name}")
-        try:
-            rows.append(run_scenario(name, args.duration, progress=progress))
-        except HwSimError as e:
-            print(f"natnav bench suite: {e}", file=sys.stderr)
-            return 2
+        rows.append(run_scenario(name, args.duration, progress=progress))
     if args.json:
         print(json.dumps(_json(rows)))
     else:
