@@ -69,6 +69,11 @@ ALIVE_TIMEOUT_S = 45.0
 SETTLE_S = 1.0
 #: After hw_sim ends, keep recording this long for the last poses, s.
 TAIL_S = 1.0
+#: A localization run whose localizer reported ``lost`` for more than this share of its
+#: time failed: the demo says so and exits 1 (a run that diverged once exited 0).
+LOST_SHARE_MAX = 0.10
+#: hw_sim has driven this long (wall time) and no scan reached the demo: stop, s.
+FIRST_SCANS_TIMEOUT_S = 10.0
 #: Added to the scenario seed for the localization run (another noise draw).
 LOCALIZATION_SEED_OFFSET = 1
 
@@ -165,14 +170,14 @@ class Demo:
         self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over {laser}, "
                  f"clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
         if o.clock != "realtime":
-            self.say(f"warning: clock {o.clock}: hw_sim paces faster than real time, but the "
-                     "services stamp with the host clock and the CAN speeds are of simulated "
-                     "time, so the localization will not follow; use --duration to shorten")
+            self.say(f"clock {o.clock}: hw_sim's devices carry simulated time and the gateway "
+                     "stamps on it (time_base = device), so the stack runs at that pace")
         router = stack.router_launcher(self.endpoint, o.vehicle_id, self.logs, self._launcher_out)
         self._launchers.append(router)
         router.start()
         self._poll([router])
-        result: dict[str, Any] = {"router": self.endpoint, "can_transport": self.can,
+        result: dict[str, Any] = {"logs": str(self.logs), "router": self.endpoint,
+                                  "can_transport": self.can,
                                   "clock": o.clock, "demo_pid": os.getpid()}
         with open_session("client", connect=[self.endpoint]) as session, \
                 Collector(session, o.vehicle_id) as col:
@@ -184,7 +189,7 @@ class Demo:
                 phases.append(mapping)
                 map_path = self.out / "map.sqlite"
                 scans = posed_scans(mapping.data.landmarks, self._mapping_poses(mapping.data))
-                lms = build_and_store(scans, map_path, params=self._build_params(), meta={
+                lms = build_and_store(scans, map_path, params=map_build_params(), meta={
                     "source": "natnav demo mapping run", "scenario": o.scenario or o.dataset or
                     "paper_trial", "scans": len(scans)})
                 self.say(f"map: {len(lms)} landmarks from {len(scans)} scans at ground-truth "
@@ -217,6 +222,8 @@ class Demo:
         sc = scored.view("demo", latency_ms=latency_percentiles_ms(loc.data.latency_ns))
         result.update(sc.to_json())
         result["latency_landmarks_ms"] = latency_percentiles_ms(loc.data.landmarks_latency_ns)
+        if o.dataset is None:
+            result["stamp_error_ms"] = self._stamp_errors(loc.data)
         result["latency_scan_ms"] = latency_percentiles_ms(loc.data.scan_latency_ns)
         result["truth"] = "simulator (noise-free)" if o.dataset is None else "RTK GPS"
         if o.dataset is None:
@@ -264,7 +271,9 @@ class Demo:
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
                                 duration_s=o.duration_s, laser_rate_hz=rate,
                                 phase="mapping" if mapping else "localization",
-                                vehicle_profile=o.vehicle_profile)
+                                vehicle_profile=o.vehicle_profile,
+                                laser_baud=laser_baud(rate if rate is not None
+                                                      else _scenario_laser_rate(o.scenario)))
 
     def _vehicle_profile(self) -> str:
         """The vehicle of the run: ``--vehicle-profile``, else the scenario's (the
@@ -298,14 +307,6 @@ class Demo:
         from hw_sim.scenario import load_scenario
 
         return load_scenario(self.opts.scenario, phase="localization").active_world
-
-    def _build_params(self) -> BuildParams:
-        """Map building parameters: the mapper's defaults (``services.mapper.build``).
-
-        (``natnav eval acfr``'s wider clusters with the spread of single sightings as
-        covariance localise well in-process, but the live run on the real data lost
-        track with them; see docs/demo.md.)"""
-        return BuildParams()
 
     def _mapping_poses(self, data: LiveRun) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
@@ -341,6 +342,33 @@ class Demo:
         return Truth(data.truth.stamp_ns, pose[:, :2].copy(),
                      wrap_angles(pose[:, 2]),
                      np.zeros(len(t_s)))
+
+    def _stamp_errors(self, data: LiveRun) -> dict[str, dict[str, float]]:
+        """The gateway's stamps minus the true sample times, ms (p50, p99, max of the
+        absolute error, and the median signed error), for CAN (odometry) and the laser.
+
+        The simulator's sample k of a stream is at ``k / rate`` of simulated time, its
+        fix j at ``j / gps rate``, and a fix is stamped ``base + t_j`` on the host clock:
+        the true time of sample k is ``base + t_k``. Messages are matched in order (the
+        demo checks that nothing was dropped)."""
+        from hw_sim.scenario import load_scenario
+        from hw_sim.schedule import sample_times_ns
+
+        sc = load_scenario(self.opts.scenario)
+        duration = self.opts.duration_s if self.opts.duration_s is not None else sc.duration_s
+        if not len(data.truth):
+            return {}
+        t_fix = np.round(data.truth_seq * (1e9 / sc.gps.rate_hz)).astype(np.int64)
+        base = int(np.median(data.truth.stamp_ns - t_fix))
+        laser_rate = self.opts.laser_rate_hz or sc.laser.rate_hz
+        out = {}
+        for name, stamps, rate in (("can", data.odometry_stamp_ns, sc.encoder.rate_hz),
+                                   ("laser", data.scan_stamp_ns, laser_rate)):
+            true = base + sample_times_ns(rate, duration)
+            n = min(len(true), len(stamps))
+            out[name] = stamp_error_ms(np.asarray(stamps[:n]) - true[:n])
+            out[name]["n"] = float(n)
+        return out
 
     def _truth_with_heading(self, data: LiveRun, *, mapping: bool) -> Truth:
         """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
@@ -467,6 +495,7 @@ class Demo:
         """
         period = self.opts.progress_period_s
         next_progress = time.monotonic() + period if period > 0 else math.inf
+        first_scans_by = time.monotonic() + FIRST_SCANS_TIMEOUT_S
         cpu0 = _cpu_sample(launchers)
         while True:
             self._check_stop()
@@ -474,11 +503,62 @@ class Demo:
             if not sim.running():
                 return _cpu_pct(cpu0, _cpu_sample(launchers))
             now = time.monotonic()
+            if first_scans_by and now >= first_scans_by:
+                if col.counts()["scan"] == 0:
+                    raise RuntimeError(no_scans_reason(col, FIRST_SCANS_TIMEOUT_S))
+                first_scans_by = 0.0
             if now >= next_progress:
                 next_progress = now + period
                 self.say(progress_line(name, col))
             time.sleep(0.05)
 
+
+
+def no_scans_reason(col: Collector, waited_s: float) -> str:
+    """One line on why no scan came: the gateway's own reason (its health names the drop
+    reason and count, e.g. ``gateway dropped 375 laser telegrams: beam_count (...)``)
+    when it gave one, else what its health counts show."""
+    h = col.health.get("gateway")
+    if h is not None and h.last_error.startswith("gateway "):
+        return h.last_error
+    if h is None:
+        return f"no scan after {waited_s:.0f} s of driving and no health from the gateway"
+    c = h.counts
+    return (f"no scan after {waited_s:.0f} s of driving: the gateway read "
+            f"{c.get('laser_bytes_in', 0)} laser bytes, {c.get('laser_telegrams', 0)} telegrams"
+            + (f"; last error: {h.last_error}" if h.last_error else ""))
+
+
+def stamp_error_ms(err_ns: np.ndarray) -> dict[str, float]:
+    """``p50``, ``p99``, ``max`` of |error| and the signed ``median`` of errors (ns in,
+    ms out)."""
+    e = np.asarray(err_ns, dtype=np.float64) / 1e6
+    if not e.size:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan, "median": math.nan}
+    a = np.abs(e)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "median": float(np.median(e))}
+
+
+def failure(result: dict[str, Any]) -> str:
+    """One line saying why a finished demo failed ("" when it did not): the localizer
+    was ``lost`` for more than :data:`LOST_SHARE_MAX` of the localization run."""
+    status = result.get("status_s") or {}
+    total = sum(float(v) for v in status.values())
+    lost = float(status.get("lost", 0.0))
+    if total <= 0.0 or lost <= LOST_SHARE_MAX * total:
+        return ""
+    rms = result.get("rms_pos_m")
+    err = f", RMS position error {rms:.2f} m" if isinstance(rms, float) else ""
+    return (f"the localization diverged: the localizer was lost for {lost:.0f} of {total:.0f} s"
+            f"{err} (see the logs in {result.get('logs', 'the output folder')})")
+
+
+def map_build_params() -> BuildParams:
+    """Map building parameters of the mapping run: the mapper's defaults, the same as
+    ``natnav map build`` and ``natnav eval`` (``services.mapper.build``; docs/demo.md
+    tells what the covariance of the mean did to the live real-data run)."""
+    return BuildParams()
 
 def write_recording(path: Path, raw: list[tuple[str, bytes, int]],
                     metadata: dict[str, str]) -> None:
@@ -555,15 +635,29 @@ _VEHICLE_SERVICES = ("gateway", "extractor", "localizer")
 
 
 def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, Any]]:
-    """service -> config overrides: the run's ``vehicle_profile``, then ``--set`` items,
-    then ``--localizer-set``."""
+    """service -> config overrides: the run's ``vehicle_profile``, the gateway's clock and
+    serial baud for the run, then ``--set`` items, then ``--localizer-set``.
+
+    A scaled clock makes the gateway stamp on the devices' (simulated) time; a laser
+    faster than 5 Hz is on a 500 kbaud line (a 361-value telegram takes 190 ms at the
+    default 38,400 baud), hw_sim and the gateway alike.
+    """
     out: dict[str, dict[str, Any]] = {name: {"vehicle_profile": vehicle_profile}
                                       for name in _VEHICLE_SERVICES}
+    out["gateway"]["laser.baud"] = laser_baud(o.laser_rate_hz)
+    if o.clock != "realtime":
+        out["gateway"]["time_base"] = "device"
     for name, v in o.service_sets.items():
         out.setdefault(name, {}).update(v)
     if o.localizer_set:
         out.setdefault("localizer", {}).update(o.localizer_set)
     return out
+
+
+def laser_baud(rate_hz: float | None) -> int:
+    """Serial baud of the simulated LMS at a scan rate (None: 5 Hz or less): the LMS200's
+    500 kbaud above 5 Hz (the 18.75-75 Hz modes of the shipped lms_* scenarios too)."""
+    return stack.FAST_LASER_BAUD if rate_hz is not None and rate_hz > 5.0 else stack.LASER_BAUD
 
 
 def progress_line(name: str, col: Collector) -> str:
@@ -614,6 +708,13 @@ def _scenario_seed(scenario: str | None) -> int:
     from hw_sim.scenario import load_scenario
 
     return int(load_scenario(scenario).seed)
+
+
+def _scenario_laser_rate(scenario: str | None) -> float:
+    """The scan rate the scenario's ``[laser]`` sets, Hz."""
+    from hw_sim.scenario import load_scenario
+
+    return float(load_scenario(scenario).laser.rate_hz)
 
 
 def _describe_source(s: stack.SimOptions) -> str:
