@@ -131,6 +131,16 @@ def test_calibrate_cli_on_the_acfr_logs(tmp_path: Path) -> None:
     scen.write_text(base.replace('sensors = "acfr_carpark_2001"', f'sensors = "{out / "sensors.toml"}"', 1))
     sc = load_scenario(scen)  # the written sensor block is a valid one
     assert "scale_error" in sc_text and sc.encoder.scale_error == pytest.approx(1.0 / k - 1.0, rel=1e-4)
+    # the written process noise is a config file the localizer service takes
+    from services.localizer.node import localizer_config
+    from services.localizer.params import LocalizerParams
+    from services.runtime.config import load_config
+
+    cfg = localizer_config(load_config("localizer", LocalizerParams,
+                                       ["--config", str(out / "localizer_noise.toml")]))
+    q = cfg.process_noise
+    assert q.steer_std_rad == pytest.approx(v["filter_steer_std_rad"]["value"], rel=1e-4)
+    assert q.speed_scale_std == pytest.approx(v["filter_speed_scale_std"]["value"], rel=1e-4)
 
 
 def test_calibrate_cli_errors_are_one_line(tmp_path: Path) -> None:

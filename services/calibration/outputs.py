@@ -146,18 +146,20 @@ def sensor_block(cal: Calibration, name: str, source: str) -> str:
 def localizer_noise(cal: Calibration, source: str) -> str:
     """The localizer's process noise (``LocalizerConfig.process_noise``) for a filter that
     uses the calibrated vehicle profile: the white-noise equivalents of what the fit
-    leaves, as TOML."""
+    leaves, as a config file of the localizer service (``natnav localizer --config``,
+    ``natnav eval acfr --set``: the keys of ``natnav localizer --help``)."""
     j = cal.joint
     return "\n".join([
         f"# Localizer process noise written by `natnav calibrate` from {source}, for a",
-        "# filter that uses the calibrated vehicle profile written next to this file.",
-        "# White-noise equivalents (spectral density / ref_period_s) of the slip and steering",
-        "# error the fit leaves; docs/calibration.md says how.",
-        "[localizer.process_noise]",
+        "# filter that uses the calibrated vehicle profile written next to this file",
+        "# (give it as vehicle_profile / --vehicle-profile). White-noise equivalents",
+        "# (spectral density / noise_ref_period_s) of the slip and steering error the fit",
+        "# leaves; docs/calibration.md says how. Use: natnav localizer --config THIS_FILE",
+        "[localizer]",
         f"speed_std_mps = {_num(max(_v(j, 'speed_noise_mps'), 1e-3))}",
         f"speed_scale_std = {_num(_v(j, 'filter_speed_scale_std'))}",
-        f"steer_std_rad = {_num(_v(j, 'filter_steer_std_rad'))}",
-        f"ref_period_s = {_num(cal.settings.filter_ref_period_s)}",
+        f"steer_std_deg = {_num(math.degrees(_v(j, 'filter_steer_std_rad')))}",
+        f"noise_ref_period_s = {_num(cal.settings.filter_ref_period_s)}",
         "",
     ])
 
