@@ -5,6 +5,7 @@ The end-to-end runs (separate processes over Zenoh) are in tests/test_stack.py.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from pathlib import Path
@@ -325,3 +326,19 @@ def test_a_diverged_run_is_a_failure() -> None:
     edge = {"status_s": {"tracking": 100.0 * (1 - LOST_SHARE_MAX), "lost": 100.0 * LOST_SHARE_MAX}}
     assert failure(edge) == ""
     assert failure({}) == ""
+
+
+def test_the_laser_line_baud_is_the_scan_rate_s_for_hw_sim_and_the_gateway() -> None:
+    """A scenario at 75 Hz without --laser-rate runs on the 500 kbaud line in both phases,
+    and the gateway, which dates a serial scan by its bytes at the baud, is told the same
+    (at 38,400 baud a 181-value telegram takes ~96 ms: 13 scans/s at most)."""
+    from services.demo.run import Demo, DemoOptions, _service_extra
+
+    for opts, want in ((DemoOptions(scenario="lms_180_1deg_75hz"), stack.FAST_LASER_BAUD),
+                       (DemoOptions(scenario="paper_trial"), stack.LASER_BAUD),
+                       (DemoOptions(scenario="paper_trial", laser_rate_hz=37.5),
+                        stack.FAST_LASER_BAUD)):
+        demo = Demo(opts, log=io.StringIO())
+        for mapping in (True, False):
+            assert demo._sim_options(mapping=mapping).laser_baud == want, (opts, mapping)
+        assert _service_extra(opts, "acfr_ute")["gateway"]["laser.baud"] == want, opts

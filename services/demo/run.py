@@ -272,8 +272,7 @@ class Demo:
                                 duration_s=o.duration_s, laser_rate_hz=rate,
                                 phase="mapping" if mapping else "localization",
                                 vehicle_profile=o.vehicle_profile,
-                                laser_baud=laser_baud(rate if rate is not None
-                                                      else _scenario_laser_rate(o.scenario)))
+                                laser_baud=run_laser_baud(o))
 
     def _vehicle_profile(self) -> str:
         """The vehicle of the run: ``--vehicle-profile``, else the scenario's (the
@@ -644,7 +643,7 @@ def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, 
     """
     out: dict[str, dict[str, Any]] = {name: {"vehicle_profile": vehicle_profile}
                                       for name in _VEHICLE_SERVICES}
-    out["gateway"]["laser.baud"] = laser_baud(o.laser_rate_hz)
+    out["gateway"]["laser.baud"] = run_laser_baud(o)
     if o.clock != "realtime":
         out["gateway"]["time_base"] = "device"
     for name, v in o.service_sets.items():
@@ -656,8 +655,18 @@ def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, 
 
 def laser_baud(rate_hz: float | None) -> int:
     """Serial baud of the simulated LMS at a scan rate (None: 5 Hz or less): the LMS200's
-    500 kbaud above 5 Hz (the 18.75-75 Hz modes of the shipped lms_* scenarios too)."""
+    500 kbaud above 5 Hz."""
     return stack.FAST_LASER_BAUD if rate_hz is not None and rate_hz > 5.0 else stack.LASER_BAUD
+
+
+def run_laser_baud(o: DemoOptions) -> int:
+    """The one serial baud of a demo run, hw_sim's and the gateway's (the gateway dates a
+    serial scan by its bytes at that baud): :func:`laser_baud` of ``--laser-rate``, else
+    of the scenario's own ``[laser] rate_hz`` (the lms_* scenarios run at 18.75-75 Hz)."""
+    rate = o.laser_rate_hz
+    if rate is None and o.dataset is None:
+        rate = _scenario_laser_rate(o.scenario)
+    return laser_baud(rate)
 
 
 def progress_line(name: str, col: Collector) -> str:
