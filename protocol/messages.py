@@ -465,7 +465,7 @@ class ScaleSpace(Message):
     kappa: np.ndarray
 
 
-POSE_STATUSES = ("initialising", "tracking", "dead_reckoning", "lost")
+POSE_STATUSES = ("initialising", "tracking", "dead_reckoning", "lost", "relocalizing")
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,7 +12,19 @@ Status, decided from evidence:
 - ``lost``: no match for ``lost_after_s`` of motion, or fewer than
   ``lost_match_ratio`` of the observations matched over ``match_window_s``, or the position std exceeds
   ``lost_pos_std_m``, or the windowed mean NIS is above its chi-square bound, or the
-  filter was reset by the divergence guard and has not matched since.
+  filter was reset by the divergence guard and has not matched since, or the start
+  pose is not trusted (``no_trusted_pose``);
+- ``relocalizing``: lost, and a :class:`~services.localizer.relocalize.Relocalizer`
+  searches the whole map for the pose (reason: the lost evidence, or
+  ``no_trusted_pose``), or checks a pose it found (``verifying``): the offered pose
+  must match ``verify_min_matched`` landmarks in the EKF gate over ``verify_scans``
+  scans (``verify_match_ratio`` of the judged observations) before ``tracking``.
+
+Restart: :meth:`Localizer.resume` takes a
+:class:`~services.localizer.checkpoint.Checkpoint`; at the first odometry sample the
+pose is bridged over the gap (:func:`~services.localizer.checkpoint.bridge`) and
+trusted when its position std is within ``lost_pos_std_m`` (status ``dead_reckoning``,
+reason ``resumed``, until a match), else it is a pose not trusted.
 """
 
 from __future__ import annotations
@@ -28,9 +40,11 @@ from scipy.special import chdtri  # chi-square quantile; scipy.stats costs ~1 s 
 
 from protocol.kinematics import axle_speed_mps, laser_euler_step
 from protocol.pose2d import polar_to_world, wrap_angle, wrap_angles
+from services.localizer.checkpoint import Checkpoint, bridge
 from services.localizer.ekf import gate_threshold
 from services.localizer.filters import Correction, FilterBackend, MapFilter, MatchParams
 from services.localizer.mapview import MapIndex, MapView
+from services.localizer.relocalize import Fix, Relocalizer
 from services.localizer.types import (
     InputKind,
     LandmarksInput,
@@ -70,6 +84,8 @@ class Localizer:
             (the node's cache); when it returns a view with another version the index
             is rebuilt.
         backend: filter backend (default :class:`MapFilter`).
+        relocalizer: global search used while lost or without a trusted pose (its map:
+            :meth:`set_global_map`, else the map in use).
     """
 
     def __init__(
@@ -78,11 +94,12 @@ class Localizer:
         map_view: MapView | None = None,
         map_provider: MapProvider | None = None,
         backend: FilterBackend | None = None,
+        relocalizer: Relocalizer | None = None,
     ) -> None:
         self.config = config or LocalizerConfig()
         c = self.config
         x0 = np.asarray(c.initial_pose, dtype=float)
-        P0 = np.diag(c.initial_cov)
+        P0 = np.diag(c.initial_cov if c.start_trusted else c.untrusted_cov)
         self.filter: FilterBackend = backend if backend is not None else MapFilter(x0, P0)
         self.match = MatchParams(gate=gate_threshold(c.gate_probability), max_range_m=c.max_range_m)
         self.stats = LocalizerStats()
@@ -108,13 +125,67 @@ class Localizer:
         self._match_window: deque[tuple[int, int, int]] = deque()  # (stamp, matched, obs)
         self._match_sums = [0, 0]
         self._last_good = (x0.copy(), P0.copy())
-        self.status: Status = "dead_reckoning"
-        self.status_reason = "start"
+        self.reloc = relocalizer
+        self._global_map = False  # the relocalizer was given the whole map
+        # "trusted": the EKF as usual; "untrusted": no landmark used, the relocalizer
+        # searches; "verifying": an offered pose is checked by the EKF gate
+        self._mode = "trusted" if c.start_trusted else "untrusted"
+        self._verify = [0, 0, 0]  # scans, matched, judged while verifying
+        self._reloc_active = False
+        self._resume: Checkpoint | None = None
+        self._resume_max_gap_s = 30.0
+        self.status: Status = "dead_reckoning" if c.start_trusted else "lost"
+        self.status_reason = "start" if c.start_trusted else "no_trusted_pose"
+        if self.reloc is not None and map_view is not None:
+            self.reloc.set_map(map_view)
 
     # ----------------------------------------------------------------- inputs
     def set_map(self, view: MapView) -> None:
-        """Replace the map used for association."""
+        """Replace the map used for association (and searched, unless a whole map was
+        given with :meth:`set_global_map`)."""
         self._index = MapIndex(view)
+        if self.reloc is not None and not self._global_map:
+            self.reloc.set_map(view)
+
+    def set_global_map(self, view: MapView) -> None:
+        """The whole map, for the relocalizer's search (the node's cache holds a region)."""
+        if self.reloc is not None:
+            self._global_map = True
+            self.reloc.set_map(view)
+
+    @property
+    def trusted(self) -> bool:
+        """False while the pose is not trusted (untrusted start, or a fix being checked)."""
+        return self._mode == "trusted"
+
+    def resume(self, ckpt: Checkpoint, max_gap_s: float = 30.0) -> None:
+        """Resume from a checkpoint: its pose is bridged over the restart gap at the first
+        odometry sample (see the module docstring). A checkpoint of a pose that was not
+        trusted, or a gap (first odometry stamp minus the checkpoint's) outside
+        ``[0, max_gap_s]`` (another clock, or too long) starts untrusted at that pose."""
+        self._resume = ckpt
+        self._resume_max_gap_s = max_gap_s
+        self.filter.reset(np.asarray(ckpt.pose, float), np.asarray(ckpt.cov, float))
+        self._dr = np.asarray(ckpt.pose, float).copy()
+        self._mode = "untrusted"
+        self.status, self.status_reason = "lost", "resuming"
+
+    def distrust(self) -> None:
+        """Do not trust the current pose (e.g. a checkpoint that could not be read):
+        status ``lost`` until a verified relocalization or a set-pose."""
+        self._mode = "untrusted"
+        self._resume = None
+        self.filter.reset(self.filter.pose[:3].copy(), np.diag(self.config.untrusted_cov))
+        self.status, self.status_reason = "lost", "no_trusted_pose"
+
+    def checkpoint(self, written_ns: int = 0, vehicle_id: str = "") -> Checkpoint | None:
+        """The state to checkpoint now (None before the first input)."""
+        if self._filter_ns is None:
+            return None
+        return Checkpoint(int(self._filter_ns), self.filter.pose[:3].copy(),
+                          self.filter.cov[:3, :3].copy(), self.status, self.status_reason,
+                          self.map_version, float(self._u[0]), float(self._u[1]),
+                          int(written_ns), vehicle_id)
 
     @property
     def map_version(self) -> int:
@@ -188,6 +259,8 @@ class Localizer:
             self.filter.reset(payload.pose, payload.cov)
             self._filter_ns = stamp
             self._diverged = False
+            self._mode = "trusted"
+            self._resume = None
             self._last_good = (np.array(payload.pose, dtype=float), np.array(payload.cov))
             self.stats.set_poses += 1
             return [self._estimate(stamp, "set_pose", None, ("set_pose",))]
@@ -217,13 +290,105 @@ class Localizer:
             )
             self._u = (v, payload.steer_rad)
             self.stats.odometry += 1
+            if self._resume is not None:
+                flags += self._apply_resume(stamp)
             flags += self._guard()
             return [self._estimate(stamp, "odometry", None, tuple(flags))]
         assert isinstance(payload, LandmarksInput)
         flags += self._advance(stamp)
-        corr = self._correct(stamp, payload)
+        corr = self._scan(stamp, payload, flags)
         flags += self._guard()
         return [self._estimate(stamp, "update", corr, tuple(flags))]
+
+    def _apply_resume(self, stamp: int) -> list[str]:
+        """Bridge the checkpoint over the restart gap (first odometry after a restart)."""
+        ckpt, self._resume = self._resume, None
+        assert ckpt is not None
+        c = self.config
+        gap_s = (stamp - ckpt.stamp_ns) / NS_PER_S
+        if not 0.0 <= gap_s <= self._resume_max_gap_s:
+            self._mode = "untrusted"
+            self._filter_ns = stamp
+            self.filter.reset(np.asarray(ckpt.pose, float), np.diag(c.untrusted_cov))
+            return ["resume_gap_rejected"]
+        x, P = bridge(ckpt, stamp, self._u[0], self._u[1], c.geometry, c.gap_noise)
+        self.filter.reset(x, P)
+        self._dr = x.copy()
+        self._filter_ns = stamp
+        self._last_good = (x.copy(), P.copy())
+        self.stats.resumed += 1
+        std = math.sqrt(max(float(np.linalg.eigvalsh(P[:2, :2])[-1]), 0.0))
+        if ckpt.trusted and std <= c.lost_pos_std_m:
+            self._mode = "trusted"
+            return ["resumed"]
+        self._mode = "untrusted"
+        self.filter.reset(x, np.diag(c.untrusted_cov))
+        return ["resumed_untrusted"]
+
+    def _scan(self, stamp: int, obs: LandmarksInput, flags: list[str]) -> Correction:
+        """One scan: the relocalizer's search when due, then the EKF correction (none
+        while the pose is not trusted)."""
+        z, R = self._observations(obs)
+        searching = self._searching()
+        if searching != self._reloc_active:
+            self._reloc_active = searching
+            if searching and self.reloc is not None:
+                self.reloc.reset()
+        if searching and self.reloc is not None:
+            fix = self.reloc.observe(stamp, self._dr.copy(), z)
+            if fix is not None:
+                self._accept_fix(fix)
+                flags.append("relocalized")
+                self._reloc_active = False
+                self.stats.scans += 1
+                return Correction()  # this scan found the fix: not used again
+        if self._mode == "untrusted":
+            self.stats.scans += 1
+            return Correction()
+        corr = self._correct(stamp, obs, z, R)
+        if self._mode == "verifying":
+            flags += self._check_fix(corr)
+        return corr
+
+    def _searching(self) -> bool:
+        if self.reloc is None or not self.reloc.has_map or self._mode == "verifying":
+            return False
+        return self._mode == "untrusted" or self.status in ("lost", "relocalizing")
+
+    def _accept_fix(self, fix: Fix) -> None:
+        """Reset the filter to a relocalizer's fix and start checking it."""
+        self.filter.reset(fix.pose, fix.cov)
+        self._last_good = (fix.pose.copy(), fix.cov.copy())
+        self._mode = "verifying"
+        self._verify = [0, 0, 0]
+        self._diverged = False
+        self._nis_window.clear()
+        self._nis_sum = 0.0
+        self._match_window.clear()
+        self._match_sums = [0, 0]
+        self._unmatched_motion_s = 0.0
+        self._last_match_ns = None
+        self.stats.relocalized += 1
+
+    def _check_fix(self, corr: Correction) -> list[str]:
+        """Count a verifying scan; trusted when the EKF gate confirmed the fix."""
+        assert self.reloc is not None
+        vp = self.reloc.params
+        judged = corr.matched + corr.rejected - corr.ambiguous
+        if judged <= 0:
+            return []
+        v = self._verify
+        v[0] += 1
+        v[1] += corr.matched
+        v[2] += judged
+        if v[0] < vp.verify_scans:
+            return []
+        if v[1] >= vp.verify_min_matched and v[1] >= vp.verify_match_ratio * v[2]:
+            self._mode = "trusted"
+            return ["relocalization_verified"]
+        self._mode = "untrusted"
+        self.stats.verify_failed += 1
+        return ["relocalization_rejected"]
 
     def _implausible(self, stamp: int, odo: OdometryInput) -> str:
         """Name of the check an odometry sample fails ("" when plausible).
@@ -302,15 +467,13 @@ class Localizer:
         moved = LandmarksInput(now, np.hypot(dx, dy),
                                wrap_angles(np.arctan2(dy, dx) - now_pose[2]), obs.cov_rb)
         self.stats.late_compensated += 1
-        corr = self._correct(now, moved)
-        flags = ["late_scan_compensated", *self._guard()]
+        flags = ["late_scan_compensated"]
+        corr = self._scan(now, moved, flags)
+        flags += self._guard()
         return [self._estimate(now, "update", corr, tuple(flags))]
 
-    def _correct(self, stamp: int, obs: LandmarksInput) -> Correction:
-        if self._provider is not None:
-            view = self._provider(self.filter.pose.copy())
-            if view is not self._index.view:
-                self._index = MapIndex(view)
+    def _observations(self, obs: LandmarksInput) -> tuple[np.ndarray, np.ndarray]:
+        """``(z (M, 2), R (M, 2, 2))`` of a scan's usable observations."""
         r = np.asarray(obs.range_m, dtype=float).reshape(-1)
         b = np.asarray(obs.bearing_rad, dtype=float).reshape(-1)
         keep = np.isfinite(r) & np.isfinite(b) & (r > 0.0) & (r <= self.config.max_range_m)
@@ -319,6 +482,14 @@ class Localizer:
             R = np.asarray(obs.cov_rb, dtype=float).reshape(-1, 2, 2)[keep]
         else:
             R = np.broadcast_to(self.config.observation_noise.r(), (z.shape[0], 2, 2)).copy()
+        return z, R
+
+    def _correct(self, stamp: int, obs: LandmarksInput, z: np.ndarray,
+                 R: np.ndarray) -> Correction:
+        if self._provider is not None:
+            view = self._provider(self.filter.pose.copy())
+            if view is not self._index.view:
+                self._index = MapIndex(view)
         corr = self.filter.correct(stamp, z, R, self._index, self.match)
         self.stats.scans += 1
         self.stats.matched += corr.matched
@@ -366,7 +537,17 @@ class Localizer:
 
     def _decide_status(self, stamp: int) -> tuple[Status, str]:
         """Status and the evidence that decided it."""
+        status, reason = self._evidence_status(stamp)
+        if status == "lost" and self.reloc is not None and self.reloc.has_map:
+            return "relocalizing", reason
+        return status, reason
+
+    def _evidence_status(self, stamp: int) -> tuple[Status, str]:
         c = self.config
+        if self._mode == "untrusted":
+            return "lost", "no_trusted_pose"
+        if self._mode == "verifying":
+            return "relocalizing", "verifying"
         if self._diverged:
             return "lost", "diverged_reset"
         P = self.filter.cov
@@ -387,7 +568,7 @@ class Localizer:
                 and m < c.lost_match_ratio * n_obs):
             return "lost", "match_ratio"
         if self._last_match_ns is None:
-            return "dead_reckoning", "no_match_yet"
+            return "dead_reckoning", "resumed" if self.stats.resumed else "no_match_yet"
         if no_match_s >= c.tracking_timeout_s:
             return "dead_reckoning", "no_match"
         if self._last_odom_ns is not None and (

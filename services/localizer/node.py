@@ -17,8 +17,16 @@ docs/localizer.md for their meaning):
   ``reorder_window_s`` (0.05), ``tracking_timeout_s`` (2), ``lost_after_s`` (15),
   ``lost_match_ratio`` (0.4), ``lost_pos_std_m`` (2.0; raise it for SLAM without a
   map, where the absolute uncertainty grows by design), ``odometry_timeout_s`` (0.5).
-- start: ``initial_pose`` ([x_m, y_m, phi_deg], [0, 0, 0]), ``initial_std``
-  ([m, m, deg], [0.1, 0.1, 2]).
+- start: ``initial_pose`` ([x_m, y_m, phi_deg]; default [] = not known: the localizer
+  starts ``lost`` and relocalizes from the map), ``initial_std`` ([m, m, deg],
+  [0.1, 0.1, 2]; a pose with a position std above ``lost_pos_std_m`` is not trusted).
+- restart: ``checkpoint_path`` (path, "": none) the state is written to at most every
+  ``checkpoint_period_s`` (0.5) and resumed from at start when at most
+  ``checkpoint_max_age_s`` (30) old; an existing checkpoint that is older, torn or of
+  another vehicle starts the localizer ``lost`` (never from ``initial_pose``: the
+  vehicle has moved since).
+- ``relocalize`` (true): search the whole map for the pose while lost or without a
+  trusted pose (status ``relocalizing``; services/localizer/relocalize.py).
 - ``slam`` (false): EKF-SLAM backend (adds landmarks where the map has none).
 - map cache: ``map_radius_m`` (80), ``map_lookahead_m`` (20), ``map_refresh_m`` (20),
   ``map_query_timeout_s`` (1.0), ``map_poll_period_s`` (0.1).
@@ -30,12 +38,16 @@ import math
 import sys
 import threading
 import time
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
 from protocol.vehicle import DEFAULT_PROFILE, VehicleProfileError, load_profile
+from services.localizer.checkpoint import Checkpoint
+from services.localizer.checkpoint_file import CheckpointWriter, load
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -47,13 +59,14 @@ from services.localizer.core import (
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
+from services.localizer.relocalize import Relocalizer
 from services.localizer.slam import SlamFilter
 from services.runtime.config import Config, ConfigError, load_config
 from services.runtime.node import Node
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "localizer"
-STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0}
+STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0, "relocalizing": 3.0}
 
 
 def defaults() -> dict[str, Any]:
@@ -74,8 +87,12 @@ def defaults() -> dict[str, Any]:
         "lost_match_ratio": 0.4,
         "lost_pos_std_m": 2.0,
         "odometry_timeout_s": 0.5,
-        "initial_pose": [0.0, 0.0, 0.0],
+        "initial_pose": [],
         "initial_std": [0.1, 0.1, 2.0],
+        "checkpoint_path": "",
+        "checkpoint_period_s": 0.5,
+        "checkpoint_max_age_s": 30.0,
+        "relocalize": True,
         "slam": False,
         "map_radius_m": 80.0,
         "map_lookahead_m": 20.0,
@@ -90,8 +107,12 @@ def localizer_config(config: Config) -> LocalizerConfig:
     prof = load_profile(config.get_str("vehicle_profile"))
     pose = [float(v) for v in config.get_list("initial_pose")]
     std = [float(v) for v in config.get_list("initial_std")]
-    if len(pose) != 3 or len(std) != 3:
-        raise ValueError("initial_pose and initial_std take 3 numbers [m, m, deg]")
+    if len(pose) not in (0, 3) or len(std) != 3:
+        raise ValueError("initial_pose takes 3 numbers [m, m, deg] (or none: not known), "
+                         "initial_std 3 numbers [m, m, deg]")
+    trusted = len(pose) == 3 and max(std[0], std[1]) <= config.get_float("lost_pos_std_m")
+    if not pose:
+        pose = [0.0, 0.0, 0.0]
     return LocalizerConfig(
         geometry=prof.geometry,
         process_noise=ProcessNoise(config.get_float("speed_std_mps"),
@@ -109,6 +130,7 @@ def localizer_config(config: Config) -> LocalizerConfig:
         odometry_timeout_s=config.get_float("odometry_timeout_s"),
         initial_pose=(pose[0], pose[1], math.radians(pose[2])),
         initial_cov=(std[0] ** 2, std[1] ** 2, math.radians(std[2]) ** 2),
+        start_trusted=trusted,
     )
 
 
@@ -146,19 +168,59 @@ class LocalizerApp:
 
     Args:
         config: core config; slam: use the SLAM backend; cache: map cache parameters;
-        use_landmark_cov: take each scan's cov_xy as the observation covariance.
+        use_landmark_cov: take each scan's cov_xy as the observation covariance;
+        relocalize: search the whole map while lost (not with the SLAM backend).
     """
 
     def __init__(self, config: LocalizerConfig, *, slam: bool = False,
-                 cache: CacheParams | None = None, use_landmark_cov: bool = False) -> None:
+                 cache: CacheParams | None = None, use_landmark_cov: bool = False,
+                 relocalize: bool = True) -> None:
         self.cache = MapCache(cache)
         backend = None
         if slam:
             backend = SlamFilter(np.array(config.initial_pose), np.diag(config.initial_cov))
-        self.localizer = Localizer(config, map_provider=self.cache.provider, backend=backend)
+        reloc = Relocalizer() if relocalize and not slam else None
+        self.localizer = Localizer(config, map_provider=self._provider, backend=backend,
+                                   relocalizer=reloc)
         self.use_landmark_cov = use_landmark_cov
         self._lock = threading.Lock()
         self._pose = np.array(config.initial_pose, dtype=float)
+        self._global: MapView | None = None
+
+    def _provider(self, pose: np.ndarray) -> MapView:
+        """The cached region, or the whole map when the pose is outside the region
+        (right after a relocalization, before the next region query)."""
+        view = self.cache.provider(pose)
+        g = self._global
+        if g is None or self.cache.whole:
+            return view
+        c = self.cache.centre_xy
+        inner = self.cache.params.radius_m - self.localizer.config.max_range_m
+        if c is None or float(np.hypot(pose[0] - c[0], pose[1] - c[1])) > inner:
+            return g if g.version >= view.version else view
+        return view
+
+    def needs_whole_map(self) -> bool:
+        """True when the relocalizer has no whole map of the current version."""
+        with self._lock:
+            if self.localizer.reloc is None:
+                return False
+            g = self._global
+            return g is None or (self.cache.version != 0 and g.version != self.cache.version)
+
+    def on_whole_map(self, reply: MapReply) -> None:
+        """The whole map (a whole-map reply or a ``map_update``): for the relocalizer."""
+        view = view_from_reply(reply)
+        with self._lock:
+            if self._global is not None and self._global.version == view.version:
+                return
+            self._global = view
+            self.localizer.set_global_map(view)
+
+    def checkpoint(self, now_ns: int, vehicle_id: str) -> Checkpoint | None:
+        """The localizer's checkpoint now (wall clock ``now_ns``)."""
+        with self._lock:
+            return self.localizer.checkpoint(now_ns, vehicle_id)
 
     def pose(self) -> np.ndarray:
         """(3,) latest pose estimate."""
@@ -204,7 +266,9 @@ class LocalizerApp:
             return self.cache.store(view, centre_xy)
 
     def on_map_update(self, reply: MapReply) -> bool:
-        """A whole-map publication: a new version invalidates the cached region."""
+        """A whole-map publication: a new version invalidates the cached region (and
+        the relocalizer searches the new map)."""
+        self.on_whole_map(reply)
         with self._lock:
             if int(reply.map_version) == self.cache.version:
                 return False
@@ -229,7 +293,8 @@ def attach(node: Node, app: LocalizerApp) -> None:
             last = poses[-1]
             node.health.metric("status", STATUS_CODE.get(last.status, 2.0))
             node.health.metric("pos_std_m", float(math.sqrt(max(last.cov[0, 0], last.cov[1, 1]))))
-            node.health.set_status("degraded" if last.status == "lost" else None)
+            node.health.set_status("degraded" if last.status in ("lost", "relocalizing")
+                                   else None)
 
     def on_odometry(msg: Odometry) -> None:
         node.health.count("odometry_in")
@@ -283,6 +348,44 @@ def refresh_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
     return True
 
 
+def fetch_whole_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
+    """Ask the map service for the whole map (the relocalizer's); True when stored."""
+    q = MapQuery(header=Header(stamp_ns=time.time_ns(), seq=0, source=SERVICE),
+                 centre_x_m=0.0, centre_y_m=0.0, radius_m=0.0, whole=True)
+    replies = [r for r in node.query("map_query", q, timeout_s=timeout_s)
+               if isinstance(r, MapReply)]
+    if not replies:
+        return False
+    app.on_whole_map(max(replies, key=lambda r: int(r.map_version)))
+    node.health.count("whole_map_queries")
+    return True
+
+
+def start_from_checkpoint(app: LocalizerApp, config: Config, now_ns: int) -> str:
+    """Resume from the configured checkpoint if there is a usable one; the log line of
+    what the start is based on ("" when no checkpoint is configured)."""
+    path = config.get_str("checkpoint_path")
+    if not path:
+        return ""
+    loaded = load(Path(path), now_ns, config.get_float("checkpoint_max_age_s"),
+                  config.vehicle_id)
+    loc = app.localizer
+    if loaded.state == "missing":
+        how = "from its configured pose" if loc.trusted else "lost, relocalizing from the map"
+        return f"no checkpoint at {path}: starting {how}"
+    ckpt = loaded.checkpoint
+    if loaded.state == "fresh" and ckpt is not None:
+        loc.resume(ckpt, config.get_float("checkpoint_max_age_s"))
+        return f"resuming from checkpoint {loaded.detail}"
+    # the vehicle ran before and may have moved since: never the configured pose
+    guess = ckpt if ckpt is not None and loaded.state == "too_old" else None
+    if guess is not None:
+        loc.resume(replace(guess, status="lost"), 0.0)
+    else:
+        loc.distrust()
+    return f"checkpoint {loaded.detail}: starting lost, relocalizing from the map"
+
+
 def main(config: Config) -> int:
     """Run the localizer until SIGINT/SIGTERM; 0 on a clean stop, 2 for a bad config."""
     try:
@@ -294,16 +397,38 @@ def main(config: Config) -> int:
         core, slam=config.get_bool("slam"),
         cache=CacheParams(config.get_float("map_radius_m"), config.get_float("map_lookahead_m"),
                           config.get_float("map_refresh_m")),
-        use_landmark_cov=config.get_bool("use_landmark_cov"))
+        use_landmark_cov=config.get_bool("use_landmark_cov"),
+        relocalize=config.get_bool("relocalize"))
     period = config.get_float("map_poll_period_s")
     timeout = config.get_float("map_query_timeout_s")
+    start = start_from_checkpoint(app, config, time.time_ns())
+    if start:
+        sys.stderr.write(f"natnav localizer: {start}\n")
+        sys.stderr.flush()
+    ckpt_path = config.get_str("checkpoint_path")
+    writer = (CheckpointWriter(Path(ckpt_path), config.get_float("checkpoint_period_s"))
+              if ckpt_path else None)
     with Node(SERVICE, config) as node:
         attach(node, app)
         with shutdown_signals(node.stop):
             while not node.wait(period):
                 refresh_map(node, app, timeout)
-                flags = app.localizer.check_timeouts(time.time_ns())
+                if app.needs_whole_map():
+                    fetch_whole_map(node, app, timeout)
+                now = time.time_ns()
+                flags = app.localizer.check_timeouts(now)
                 node.health.metric("odometry_timeout", 1.0 if "odometry_timeout" in flags else 0.0)
+                if writer is not None:
+                    failures = writer.failures
+                    if writer.maybe_write(app.checkpoint(now, config.vehicle_id), now):
+                        node.health.count("checkpoints_written")
+                    elif writer.failures > failures:
+                        node.health.drop("checkpoint_write_failed")
+                        node.health.error(writer.last_error)
+                st = app.localizer.stats
+                node.health.metric("relocalized", float(st.relocalized))
+                node.health.metric("relocalization_rejected", float(st.verify_failed))
+                node.health.metric("resumed", float(st.resumed))
     return 0
 
 

@@ -9,9 +9,10 @@ from typing import Literal
 import numpy as np
 
 from protocol.vehicle import VehicleGeometry, default_geometry
+from services.localizer.checkpoint import GapNoise
 from services.localizer.model import ObservationNoise, ProcessNoise
 
-Status = Literal["tracking", "dead_reckoning", "lost"]
+Status = Literal["tracking", "dead_reckoning", "lost", "relocalizing"]
 InputKind = Literal["odometry", "landmarks", "set_pose"]
 
 
@@ -66,7 +67,8 @@ class PoseEstimate:
     Attributes:
         stamp_ns: time the pose refers to.
         pose: (3,) laser-point pose ``[x_m, y_m, phi_rad]``; cov: (3, 3).
-        status: tracking / dead_reckoning / lost.
+        status: tracking / dead_reckoning / lost / relocalizing (searching the whole
+            map for its pose, or checking a pose found so, :mod:`~services.localizer.relocalize`).
         status_reason: the evidence behind the status (e.g. ``no_match``,
             ``nis_window``, ``position_std``, ``diverged_reset``).
         source: ``odometry`` (after a prediction) or ``update`` (after a scan).
@@ -123,7 +125,13 @@ class LocalizerConfig:
             diverged filter stops matching what it sees; ambiguous observations are
             not counted); 0 disables the check.
         initial_pose: (3,) start pose; initial_cov: (3, 3) its covariance.
+        start_trusted: the start pose is known (e.g. from DGPS, or a set-pose); False:
+            it is only a guess, the localizer reports ``lost`` (``relocalizing`` while
+            a relocalizer searches) and uses no landmark until a verified global fix.
+        untrusted_cov: covariance published with a pose it does not trust.
         reset_cov: covariance after a divergence reset.
+        gap_noise: how a restart's unknown controls grow the resumed covariance
+            (:func:`services.localizer.checkpoint.bridge`).
     """
 
     geometry: VehicleGeometry = field(default_factory=default_geometry)
@@ -152,7 +160,10 @@ class LocalizerConfig:
     lost_match_ratio: float = 0.4
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_cov: tuple[float, float, float] = (0.1**2, 0.1**2, math.radians(2.0) ** 2)
+    start_trusted: bool = True
+    untrusted_cov: tuple[float, float, float] = (100.0**2, 100.0**2, math.pi**2)
     reset_cov: tuple[float, float, float] = (5.0**2, 5.0**2, math.radians(30.0) ** 2)
+    gap_noise: GapNoise = field(default_factory=GapNoise)
 
 
 @dataclass
@@ -172,3 +183,6 @@ class LocalizerStats:
     odometry_rejected: int = 0
     resets: int = 0
     set_poses: int = 0
+    relocalized: int = 0
+    verify_failed: int = 0
+    resumed: int = 0

@@ -45,7 +45,9 @@ MOVING_MIN_SPEED_MPS = 0.5
 #: Association gate of the recomputed innovations (chi-square, 2 dof).
 INNOVATION_GATE_P = 0.99
 NS_PER_S = 1e9
-STATUSES = ("tracking", "dead_reckoning", "lost")
+STATUSES = ("tracking", "dead_reckoning", "lost", "relocalizing")
+#: Statuses that claim the pose is not known (lost, or searching the map for it).
+LOST_STATUSES = ("lost", "relocalizing")
 
 
 def chi2_quantile(p: float, dof: float) -> float:
@@ -64,7 +66,7 @@ class Track:
 
     Attributes:
         stamp_ns: (K,) int64. pose: (K, 3) x_m, y_m, phi_rad. cov: (K, 3, 3).
-        status: (K,) str (``tracking``, ``dead_reckoning``, ``lost``).
+        status: (K,) str (``tracking``, ``dead_reckoning``, ``lost``, ``relocalizing``).
         updated: (K,) bool, True for poses right after a landmark update (a scan).
         nis: (K,) float, the mean over the update's matched landmarks of each one's
             2-dof NIS (as ``Pose.nis``), NaN when no landmark matched.
@@ -525,9 +527,12 @@ METRICS: tuple[Metric, ...] = (
            "until the next pose"),
     Metric("dead_reckoning_s", "s", "", "time in status dead_reckoning, the same way"),
     Metric("lost_s", "s", "0", "time in status lost, the same way (seconds lost)"),
+    Metric("relocalizing_s", "s", "", "time in status relocalizing (lost, searching the "
+           "map for its pose or checking one found), the same way"),
     Metric("truly_lost", "", "", f"samples truly lost: position error > {LOST_ERROR_M} m "
            f"or > {LOST_SIGMAS:g} sigma (position NEES > {LOST_SIGMAS ** 2:g})"),
-    Metric("lost_claimed", "", "", "samples whose status (the last pose's) is lost"),
+    Metric("lost_claimed", "", "", "samples whose status (the last pose's) is lost or "
+           "relocalizing"),
     Metric("lost_precision", "share", "1", "truly lost among the claimed lost (1 when "
            "none is claimed)"),
     Metric("lost_recall", "share", "1", "claimed lost among the truly lost (1 when none "
@@ -759,7 +764,7 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
     for s in STATUSES:
         v[f"{s}_s"] = status_s[s]
     truly = (pos > LOST_ERROR_M) | (errors.nees_pos > LOST_SIGMAS**2)
-    claimed = errors.status == "lost"
+    claimed = np.isin(errors.status, LOST_STATUSES)
     tp = float(np.sum(truly & claimed))
     v["truly_lost"] = float(truly.sum())
     v["lost_claimed"] = float(claimed.sum())

@@ -1,0 +1,237 @@
+"""Global relocalization from random unknown starts, in-process (the bench and its test).
+
+For each case (a map and a run localised in it: the ACFR runs, the simulated lots),
+each random start takes the run from a random time on, gives the localizer a random
+pose it does not trust (``start_trusted=False``, anywhere in the map's bounding box,
+any heading) and a :class:`~services.localizer.relocalize.Relocalizer`, and replays
+odometry and scan landmarks (no GPS, no set-pose) through the one replay loop until
+the status is ``tracking``. Then, for ``after_s`` more seconds, every ``tracking`` pose
+is scored against the truth with the one scorer.
+
+- **time to relocalize**: seconds of *driving* (odometry speed above the localizer's
+  ``moving_speed_mps``) from the start to the first ``tracking`` pose;
+- **wrong acceptance**: a ``tracking`` pose within ``after_s`` of the acceptance more
+  than ``wrong_m`` (1 m: another place, not a less accurate fix) from the truth.
+
+Starts are drawn among the scans that are followed by at least ``min_drive_s`` of
+driving (a start on a vehicle that never moves again cannot relocalize by design).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from protocol.vehicle import VehicleGeometry, default_geometry
+from services.extractor.features import ScanFeatures
+from services.localizer.core import Localizer, LocalizerConfig, PoseEstimate
+from services.localizer.mapview import MapView
+from services.localizer.relocalize import Relocalizer, RelocParams
+from services.mapper.build import BuildParams
+from services.scoring.metrics import RunRecord, Track, Truth, score
+from services.scoring.replay import ExtractorChoice, RunInputs, extract_features, replay_steps
+
+NS_PER_S = 1_000_000_000
+#: How the maps are built: as ``natnav map build`` and ``natnav eval`` (the spread of
+#: single sightings, 0.6 m clusters).
+MAP_PARAMS = BuildParams(cluster_radius_m=0.6, cov_of_mean=False)
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Case:
+    """A map and a run to relocalize in it.
+
+    Attributes:
+        name: e.g. ``acfr map 1 -> run 2`` or ``sim dense_lot``.
+        view: the whole map. inputs: the run's odometry and scans.
+        features: the extractor's landmarks of each scan (None: dropped).
+        truth: ground truth of the laser point (RTK GPS, or the simulator's pose).
+        config: localizer config (geometry, noise) of the run.
+    """
+
+    name: str
+    view: MapView
+    inputs: RunInputs
+    features: list[ScanFeatures | None]
+    truth: Truth
+    config: LocalizerConfig
+
+
+@dataclass(frozen=True)
+class StartResult:
+    """One random start.
+
+    Attributes:
+        t0_s: start, seconds into the run. drive_s: driving until ``tracking`` (NaN:
+        never). wall_s: simulated seconds until then. worst_m: largest error of a
+        tracking pose within ``after_s`` (NaN when none). wrong: worst_m > wrong_m.
+        verify_failed: offered poses the EKF check rejected.
+    """
+
+    t0_s: float
+    drive_s: float
+    wall_s: float
+    worst_m: float
+    wrong: bool
+    verify_failed: int
+
+
+def _moving_drive_s(inputs: RunInputs, moving_mps: float) -> np.ndarray:
+    """(N,) cumulative driving seconds at each odometry sample."""
+    t = inputs.odom_stamp_ns.astype(np.float64) / NS_PER_S
+    dt = np.diff(t, prepend=t[:1])
+    moving = np.abs(np.concatenate([[0.0], inputs.speed_mps[:-1]])) >= moving_mps
+    return np.cumsum(np.where(moving, dt, 0.0))
+
+
+def random_starts(case: Case, n: int, rng: np.random.Generator,
+                  min_drive_s: float = 12.0) -> np.ndarray:
+    """(n,) start stamps (ns): scans followed by at least ``min_drive_s`` of driving."""
+    inp = case.inputs
+    drive = _moving_drive_s(inp, case.config.moving_speed_mps)
+    at_scan = np.interp(inp.scan_stamp_ns.astype(float), inp.odom_stamp_ns.astype(float), drive)
+    ok = np.flatnonzero(drive[-1] - at_scan >= min_drive_s)
+    if not len(ok):
+        return np.zeros(0, dtype=np.int64)
+    return np.asarray(inp.scan_stamp_ns[rng.choice(ok, size=n, replace=True)], dtype=np.int64)
+
+
+def _slice(case: Case, t0_ns: int) -> tuple[RunInputs, list[ScanFeatures | None]]:
+    inp = case.inputs
+    o = inp.odom_stamp_ns >= t0_ns
+    s = inp.scan_stamp_ns >= t0_ns
+    sub = RunInputs(inp.odom_stamp_ns[o], inp.speed_mps[o], inp.steer_rad[o],
+                    inp.scan_stamp_ns[s], inp.ranges_m[s], inp.bearing_rad, inp.intensity[s])
+    feats = [f for f, k in zip(case.features, s, strict=True) if k]
+    return sub, feats
+
+
+def run_start(case: Case, t0_ns: int, rng: np.random.Generator, *,
+              params: RelocParams | None = None, max_drive_s: float = 30.0,
+              after_s: float = 10.0, wrong_m: float = 1.0) -> StartResult:
+    """Relocalize from an unknown pose at ``t0_ns`` (see the module docstring)."""
+    lo, hi = case.view.xy_m.min(axis=0), case.view.xy_m.max(axis=0)
+    guess = (float(rng.uniform(lo[0], hi[0])), float(rng.uniform(lo[1], hi[1])),
+             float(rng.uniform(-math.pi, math.pi)))
+    cfg = replace(case.config, start_trusted=False, initial_pose=guess, reorder_window_s=0.0)
+    loc = Localizer(cfg, map_view=case.view, relocalizer=Relocalizer(params))
+    sub, feats = _slice(case, t0_ns)
+    estimates: list[PoseEstimate] = []
+    drive = _moving_drive_s(sub, cfg.moving_speed_mps)
+    t_acc: int | None = None
+    for _ in replay_steps(sub, loc, feats, estimates):
+        last = estimates[-1]
+        if t_acc is None and last.status == "tracking":
+            t_acc = last.stamp_ns
+        k = int(np.searchsorted(sub.odom_stamp_ns, last.stamp_ns, side="right")) - 1
+        if t_acc is None and drive[max(k, 0)] > max_drive_s:
+            break
+        if t_acc is not None and last.stamp_ns - t_acc > after_s * NS_PER_S:
+            break
+    t0_s = (t0_ns - int(case.inputs.scan_stamp_ns[0])) / NS_PER_S
+    failed = loc.stats.verify_failed
+    if t_acc is None:
+        return StartResult(t0_s, math.nan, math.nan, math.nan, False, failed)
+    k = int(np.searchsorted(sub.odom_stamp_ns, t_acc, side="right")) - 1
+    t_end = t_acc + int(after_s * NS_PER_S)
+    rec = RunRecord(Track.from_estimates(estimates), case.truth)
+    window = (case.truth.stamp_ns >= t_acc) & (case.truth.stamp_ns <= t_end)
+    s = score(rec, mask=window, innovations_of=False)
+    err = s.errors
+    tracking = err.status == "tracking"
+    in_window = (err.stamp_ns >= t_acc) & (err.stamp_ns <= t_end)
+    sel = tracking & in_window
+    worst = float(np.max(np.hypot(err.err[sel, 0], err.err[sel, 1]))) if sel.any() else math.nan
+    return StartResult(t0_s, float(drive[max(k, 0)]), (t_acc - t0_ns) / NS_PER_S, worst,
+                       bool(np.isfinite(worst) and worst > wrong_m), failed)
+
+
+@dataclass(frozen=True)
+class CaseSummary:
+    """Relocalization over a case's starts (the bench's row)."""
+
+    name: str
+    starts: int
+    relocalized: int
+    drive_s_p50: float
+    drive_s_p90: float
+    drive_s_max: float
+    within_5s: int
+    wrong: int
+    worst_m: float
+    verify_failed: int
+
+    def to_json(self) -> dict[str, object]:
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in self.__dict__.items()}
+
+
+def summarize(name: str, results: Sequence[StartResult]) -> CaseSummary:
+    d = np.array([r.drive_s for r in results], dtype=float)
+    ok = np.isfinite(d)
+    w = np.array([r.worst_m for r in results], dtype=float)
+
+    def pct(q: float) -> float:
+        return float(np.percentile(d[ok], q)) if ok.any() else math.nan
+
+    return CaseSummary(name, len(results), int(ok.sum()), pct(50), pct(90),
+                       float(d[ok].max()) if ok.any() else math.nan,
+                       int(np.sum(d[ok] <= 5.0)), int(sum(r.wrong for r in results)),
+                       float(np.nanmax(w)) if np.isfinite(w).any() else math.nan,
+                       int(sum(r.verify_failed for r in results)))
+
+
+# ------------------------------------------------------------------------- cases
+def acfr_case(data_dir: Path, map_run: int, run: int, *, extractor: ExtractorChoice | None = None,
+              geometry: VehicleGeometry | None = None, progress: Progress | None = None) -> Case:
+    """Map of ACFR run ``map_run`` (GPS-referenced), run ``run`` to relocalize in it."""
+    from navdata.acfr import load_run  # noqa: PLC0415 - reads files
+    from services.evaluation.pipeline import for_mapping, gps_truth, run_features  # noqa: PLC0415
+    from services.mapper.survey import map_from_runs  # noqa: PLC0415
+
+    geom = geometry or default_geometry()
+    ex = extractor or ExtractorChoice()
+    mrun = load_run(data_dir, map_run)
+    lms = map_from_runs([(mrun, for_mapping(run_features(mrun, ex, progress)))], geom,
+                        MAP_PARAMS)
+    target = load_run(data_dir, run)
+    feats = run_features(target, ex, progress)
+    return Case(f"acfr map {map_run} -> run {run}", lms.to_view(1), RunInputs.from_acfr(target),
+                list(feats), gps_truth(target, geom), LocalizerConfig(geometry=geom))
+
+
+def sim_case(scenario: str | Path, *, extractor: ExtractorChoice | None = None,
+             progress: Progress | None = None) -> Case:
+    """A hw_sim scenario: map of its mapping run (true poses), its localization run
+    (another noise seed; the changed world where the scenario has one)."""
+    from hw_sim.scenario import load_scenario  # noqa: PLC0415
+    from hw_sim.sim import simulate  # noqa: PLC0415
+    from services.mapper.build import PosedScan, build_map  # noqa: PLC0415
+
+    ex = extractor or ExtractorChoice()
+    base = load_scenario(scenario)
+    kw: dict[str, object] = {}
+    if "phase" in inspect.signature(load_scenario).parameters:
+        kw["phase"] = "localization"
+    mapping = simulate(base)
+    # another sensor-noise seed on the same world (as natnav demo's localization run)
+    loc_sc = replace(load_scenario(scenario, **kw), seed=base.seed + 1)  # type: ignore[arg-type]
+    run = simulate(loc_sc)
+    m_in = RunInputs.from_sim(mapping)
+    m_feats = extract_features(m_in, ex.make(), progress, f"{base.name} mapping")
+    scans = [PosedScan(int(m_in.scan_stamp_ns[k]), mapping.scan_pose[k], f.range_m,
+                       f.bearing_rad, f.kind) for k, f in enumerate(m_feats) if f is not None]
+    lms = build_map(scans, MAP_PARAMS)
+    inputs = RunInputs.from_sim(run)
+    feats = extract_features(inputs, ex.make(), progress, f"{base.name} localization")
+    from protocol.vehicle import load_profile  # noqa: PLC0415
+
+    geom = load_profile(loc_sc.profile).geometry
+    return Case(f"sim {base.name}", lms.to_view(1), inputs, list(feats),
+                Truth.from_poses(run.gps_t_ns, run.gps_true), LocalizerConfig(geometry=geom))
