@@ -30,6 +30,7 @@ import numpy as np
 
 from protocol.kinematics import motion_jacobians
 from protocol.vehicle import VehicleGeometry
+from services.runtime.params import DEG, Shown, param
 
 MAGIC = b"NNCK"
 FORMAT_VERSION = 1
@@ -124,6 +125,10 @@ def decode(data: bytes) -> Checkpoint:
     return ckpt
 
 
+#: A rate in rad/s shown in deg/s.
+DEG_PER_S = Shown("deg/s", math.degrees, math.radians)
+
+
 @dataclass(frozen=True)
 class GapNoise:
     """How much the unknown controls of a restart gap may differ from the interpolation.
@@ -135,10 +140,15 @@ class GapNoise:
         steer_rate_std_rps: steering change the gap could hide, per second of gap.
     """
 
-    speed_std_mps: float = 0.05
-    accel_std_mps2: float = 0.5
-    steer_std_rad: float = math.radians(1.0)
-    steer_rate_std_rps: float = math.radians(5.0)
+    speed_std_mps: float = param(0.05, "m/s", "floor of the speed error over a restart gap",
+                                 ge=0.0)
+    accel_std_mps2: float = param(0.5, "m/s^2", "speed change a restart gap could hide, per "
+                                  "second of gap", ge=0.0)
+    steer_std_rad: float = param(math.radians(1.0), "rad", "floor of the steering error over "
+                                 "a restart gap", key="steer_std_deg", shown=DEG, ge=0.0)
+    steer_rate_std_rps: float = param(math.radians(5.0), "rad/s", "steering change a restart "
+                                      "gap could hide, per second of gap",
+                                      key="steer_rate_std_deg_s", shown=DEG_PER_S, ge=0.0)
 
 
 def bridge(ckpt: Checkpoint, stamp_ns: int, speed_mps: float, steer_rad: float,

@@ -7,29 +7,18 @@ map comes from the map service: a region ahead of the vehicle is asked for with
 ``map_query`` and cached; a new region is asked for when the vehicle nears its edge,
 and at once when a reply or a ``map_update`` carries a new map version.
 
-Config keys (besides the runtime's common ones; docs/runtime.md for the layers,
-docs/localizer.md for their meaning):
-- ``vehicle_profile`` (str, "acfr_ute"): geometry L, H, a, b.
-- noise: ``speed_std_mps`` (0.05), ``speed_scale_std`` (0.05, fraction of speed),
-  ``steer_std_deg`` (5.0), ``range_std_m`` (0.07), ``bearing_std_deg`` (0.7),
-  ``use_landmark_cov`` (false: the scan's cov_xy instead of the range/bearing stds).
-- gate and status: ``gate_probability`` (0.99), ``max_range_m`` (30),
-  ``reorder_window_s`` (0.05), ``tracking_timeout_s`` (2), ``lost_after_s`` (15),
-  ``lost_match_ratio`` (0.4), ``lost_pos_std_m`` (2.0; raise it for SLAM without a
-  map, where the absolute uncertainty grows by design), ``odometry_timeout_s`` (0.5).
-- start: ``initial_pose`` ([x_m, y_m, phi_deg]; default [] = not known: the localizer
-  starts ``lost`` and relocalizes from the map), ``initial_std`` ([m, m, deg],
-  [0.1, 0.1, 2]; a pose with a position std above ``lost_pos_std_m`` is not trusted).
-- restart: ``checkpoint_path`` (path, "": none) the state is written to at most every
-  ``checkpoint_period_s`` (0.5) and resumed from at start when at most
-  ``checkpoint_max_age_s`` (30) old; an existing checkpoint that is older, torn or of
-  another vehicle starts the localizer ``lost`` (never from ``initial_pose``: the
-  vehicle has moved since).
-- ``relocalize`` (true): search the whole map for the pose while lost or without a
-  trusted pose (status ``relocalizing``; services/localizer/relocalize.py).
-- ``slam`` (false): EKF-SLAM backend (adds landmarks where the map has none).
-- map cache: ``map_radius_m`` (80), ``map_lookahead_m`` (20), ``map_refresh_m`` (20),
-  ``map_query_timeout_s`` (1.0), ``map_poll_period_s`` (0.1).
+Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
+:class:`~services.localizer.params.LocalizerParams`: every parameter of the core's
+``LocalizerConfig`` (noise, gate, status thresholds, start pose), the map cache
+(``map_*``) and ``vehicle_profile``, ``slam``, ``use_landmark_cov``;
+``natnav localizer --help`` and docs/localizer.md list them with units and defaults.
+
+Start and restart: with ``checkpoint_path`` the state is written there at most every
+``checkpoint_period_s`` (atomic replace; :mod:`services.localizer.checkpoint_file`) and
+resumed from at start when at most ``checkpoint_max_age_s`` old (the covariance grown
+over the restart gap). Without a fresh checkpoint the localizer starts ``lost`` unless
+``initial_pose_known``, and searches the whole map for its pose (``relocalize``; status
+``relocalizing``; :mod:`services.localizer.relocalize`).
 """
 
 from __future__ import annotations
@@ -45,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
-from protocol.vehicle import DEFAULT_PROFILE, VehicleProfileError, load_profile
+from protocol.vehicle import load_profile
 from services.localizer.checkpoint import Checkpoint
 from services.localizer.checkpoint_file import CheckpointWriter, load
 from services.localizer.core import (
@@ -58,11 +47,13 @@ from services.localizer.core import (
 )
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
-from services.localizer.model import ObservationNoise, ProcessNoise
-from services.localizer.relocalize import Relocalizer
+from services.localizer.params import LocalizerParams
+from services.localizer.relocalize import Relocalizer, RelocParams
 from services.localizer.slam import SlamFilter
-from services.runtime.config import Config, ConfigError, load_config
+from services.runtime.command import entry_point, service_args
+from services.runtime.config import Config
 from services.runtime.node import Node
+from services.runtime.params import defaults as schema_defaults
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "localizer"
@@ -71,67 +62,26 @@ STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0, "relocalizin
 
 def defaults() -> dict[str, Any]:
     """Config defaults of the localizer service."""
-    return {
-        "vehicle_profile": DEFAULT_PROFILE,
-        "speed_std_mps": 0.05,
-        "speed_scale_std": 0.05,
-        "steer_std_deg": 5.0,
-        "range_std_m": 0.07,
-        "bearing_std_deg": 0.7,
-        "use_landmark_cov": False,
-        "gate_probability": 0.99,
-        "max_range_m": 30.0,
-        "reorder_window_s": 0.05,
-        "tracking_timeout_s": 2.0,
-        "lost_after_s": 15.0,
-        "lost_match_ratio": 0.4,
-        "lost_pos_std_m": 2.0,
-        "odometry_timeout_s": 0.5,
-        "initial_pose": [],
-        "initial_std": [0.1, 0.1, 2.0],
-        "checkpoint_path": "",
-        "checkpoint_period_s": 0.5,
-        "checkpoint_max_age_s": 30.0,
-        "relocalize": True,
-        "slam": False,
-        "map_radius_m": 80.0,
-        "map_lookahead_m": 20.0,
-        "map_refresh_m": 20.0,
-        "map_query_timeout_s": 1.0,
-        "map_poll_period_s": 0.1,
-    }
+    return schema_defaults(LocalizerParams)
+
+
+def localizer_params(config: Config) -> LocalizerParams:
+    """The service's parameters from its config, checked, with the core's geometry taken
+    from ``vehicle_profile``.
+
+    Raises:
+        BadValueError: a value of the wrong type or out of range (naming the key).
+        VehicleProfileError: the vehicle profile cannot be loaded.
+    """
+    params: LocalizerParams = config.build(LocalizerParams)
+    geometry = load_profile(params.vehicle_profile).geometry
+    return replace(params, filter=replace(params.filter, geometry=geometry,
+                                          start_trusted=params.initial_pose_known))
 
 
 def localizer_config(config: Config) -> LocalizerConfig:
-    """The core's config from the service config (raises VehicleProfileError, ValueError)."""
-    prof = load_profile(config.get_str("vehicle_profile"))
-    pose = [float(v) for v in config.get_list("initial_pose")]
-    std = [float(v) for v in config.get_list("initial_std")]
-    if len(pose) not in (0, 3) or len(std) != 3:
-        raise ValueError("initial_pose takes 3 numbers [m, m, deg] (or none: not known), "
-                         "initial_std 3 numbers [m, m, deg]")
-    trusted = len(pose) == 3 and max(std[0], std[1]) <= config.get_float("lost_pos_std_m")
-    if not pose:
-        pose = [0.0, 0.0, 0.0]
-    return LocalizerConfig(
-        geometry=prof.geometry,
-        process_noise=ProcessNoise(config.get_float("speed_std_mps"),
-                                   config.get_float("speed_scale_std"),
-                                   math.radians(config.get_float("steer_std_deg"))),
-        observation_noise=ObservationNoise(config.get_float("range_std_m"),
-                                           math.radians(config.get_float("bearing_std_deg"))),
-        gate_probability=config.get_float("gate_probability"),
-        max_range_m=config.get_float("max_range_m"),
-        reorder_window_s=config.get_float("reorder_window_s"),
-        tracking_timeout_s=config.get_float("tracking_timeout_s"),
-        lost_after_s=config.get_float("lost_after_s"),
-        lost_match_ratio=config.get_float("lost_match_ratio"),
-        lost_pos_std_m=config.get_float("lost_pos_std_m"),
-        odometry_timeout_s=config.get_float("odometry_timeout_s"),
-        initial_pose=(pose[0], pose[1], math.radians(pose[2])),
-        initial_cov=(std[0] ** 2, std[1] ** 2, math.radians(std[2]) ** 2),
-        start_trusted=trusted,
-    )
+    """The core's config from the service config (raises ConfigError)."""
+    return localizer_params(config).filter
 
 
 def rb_covariance(msg: Landmarks) -> np.ndarray:
@@ -169,19 +119,20 @@ class LocalizerApp:
     Args:
         config: core config; slam: use the SLAM backend; cache: map cache parameters;
         use_landmark_cov: take each scan's cov_xy as the observation covariance;
-        relocalize: search the whole map while lost (not with the SLAM backend).
+        reloc: parameters of the whole-map search while lost (None: no search; never
+            with the SLAM backend).
     """
 
     def __init__(self, config: LocalizerConfig, *, slam: bool = False,
                  cache: CacheParams | None = None, use_landmark_cov: bool = False,
-                 relocalize: bool = True) -> None:
+                 reloc: RelocParams | None = None) -> None:
         self.cache = MapCache(cache)
         backend = None
         if slam:
             backend = SlamFilter(np.array(config.initial_pose), np.diag(config.initial_cov))
-        reloc = Relocalizer() if relocalize and not slam else None
+        relocalizer = Relocalizer(reloc) if reloc is not None and not slam else None
         self.localizer = Localizer(config, map_provider=self._provider, backend=backend,
-                                   relocalizer=reloc)
+                                   relocalizer=relocalizer)
         self.use_landmark_cov = use_landmark_cov
         self._lock = threading.Lock()
         self._pose = np.array(config.initial_pose, dtype=float)
@@ -361,21 +312,21 @@ def fetch_whole_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
     return True
 
 
-def start_from_checkpoint(app: LocalizerApp, config: Config, now_ns: int) -> str:
+def start_from_checkpoint(app: LocalizerApp, params: LocalizerParams, vehicle_id: str,
+                          now_ns: int) -> str:
     """Resume from the configured checkpoint if there is a usable one; the log line of
     what the start is based on ("" when no checkpoint is configured)."""
-    path = config.get_str("checkpoint_path")
+    path = params.checkpoint_path
     if not path:
         return ""
-    loaded = load(Path(path), now_ns, config.get_float("checkpoint_max_age_s"),
-                  config.vehicle_id)
+    loaded = load(Path(path), now_ns, params.checkpoint_max_age_s, vehicle_id)
     loc = app.localizer
     if loaded.state == "missing":
         how = "from its configured pose" if loc.trusted else "lost, relocalizing from the map"
         return f"no checkpoint at {path}: starting {how}"
     ckpt = loaded.checkpoint
     if loaded.state == "fresh" and ckpt is not None:
-        loc.resume(ckpt, config.get_float("checkpoint_max_age_s"))
+        loc.resume(ckpt, params.checkpoint_max_age_s)
         return f"resuming from checkpoint {loaded.detail}"
     # the vehicle ran before and may have moved since: never the configured pose
     guess = ckpt if ckpt is not None and loaded.state == "too_old" else None
@@ -387,27 +338,23 @@ def start_from_checkpoint(app: LocalizerApp, config: Config, now_ns: int) -> str
 
 
 def main(config: Config) -> int:
-    """Run the localizer until SIGINT/SIGTERM; 0 on a clean stop, 2 for a bad config."""
-    try:
-        core = localizer_config(config)
-    except (VehicleProfileError, ValueError) as e:
-        sys.stderr.write(f"natnav localizer: {e}\n")
-        return 2
-    app = LocalizerApp(
-        core, slam=config.get_bool("slam"),
-        cache=CacheParams(config.get_float("map_radius_m"), config.get_float("map_lookahead_m"),
-                          config.get_float("map_refresh_m")),
-        use_landmark_cov=config.get_bool("use_landmark_cov"),
-        relocalize=config.get_bool("relocalize"))
-    period = config.get_float("map_poll_period_s")
-    timeout = config.get_float("map_query_timeout_s")
-    start = start_from_checkpoint(app, config, time.time_ns())
+    """Run the localizer until SIGINT/SIGTERM; 0 on a clean stop.
+
+    Raises:
+        ConfigError: a bad value or vehicle profile, before the session is opened.
+    """
+    params = localizer_params(config)
+    app = LocalizerApp(params.filter, slam=params.slam, cache=params.cache,
+                       use_landmark_cov=params.use_landmark_cov,
+                       reloc=params.reloc if params.relocalize else None)
+    period = params.map_poll_period_s
+    timeout = params.map_query_timeout_s
+    start = start_from_checkpoint(app, params, config.vehicle_id, time.time_ns())
     if start:
         sys.stderr.write(f"natnav localizer: {start}\n")
         sys.stderr.flush()
-    ckpt_path = config.get_str("checkpoint_path")
-    writer = (CheckpointWriter(Path(ckpt_path), config.get_float("checkpoint_period_s"))
-              if ckpt_path else None)
+    writer = (CheckpointWriter(Path(params.checkpoint_path), params.checkpoint_period_s)
+              if params.checkpoint_path else None)
     with Node(SERVICE, config) as node:
         attach(node, app)
         with shutdown_signals(node.stop):
@@ -432,11 +379,8 @@ def main(config: Config) -> int:
     return 0
 
 
+@entry_point(SERVICE)
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav localizer``: parse the layered config, then :func:`main`."""
-    try:
-        config = load_config(SERVICE, defaults(), list(argv))
-    except ConfigError as e:
-        sys.stderr.write(f"natnav localizer: {e}\n")
-        return 2
+    config, _ = service_args(SERVICE, LocalizerParams, argv, description=__doc__)
     return main(config)

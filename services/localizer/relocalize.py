@@ -46,80 +46,78 @@ from scipy.spatial import cKDTree
 
 from protocol.pose2d import polar_to_world, to_world, wrap_angle, wrap_angles
 from services.localizer.mapview import MapView
+from services.runtime.params import param
 
 NS_PER_S = 1_000_000_000
 
 
 @dataclass(frozen=True)
 class RelocParams:
-    """Parameters of the global search (units in the names).
+    """Parameters of the global search (units in the names; keys ``reloc_*`` of
+    ``natnav localizer``). The verification ones (``verify_*``) are applied by the
+    localizer's EKF to an offered pose before it reports ``tracking``."""
 
-    Attributes:
-        window_s: observations older than this are forgotten (odometry drifts).
-        cluster_radius_m: sightings closer than this (odometry frame) are one landmark.
-        min_sightings: a local landmark needs this many sightings to count.
-        sighting_cap: a local landmark weighs at most this many sightings in the
-            scores (a standing vehicle sees the same few landmarks in every scan: that
-            is not more evidence).
-        max_local_landmarks: pairs are formed among this many best-seen local landmarks.
-        max_scored_landmarks: hypotheses are scored on this many best-seen ones (with
-            ``max_hypotheses``, a bound on the work of one search).
-        min_pair_m, max_pair_m: pair lengths used for hypotheses.
-        pair_tolerance_m: a map pair matches a local pair within this length difference.
-        vote_bin_m, vote_bin_deg: bin size of the transform vote.
-        max_hypotheses: best-voted bins refined and scored per search.
-        inlier_radius_m: a local landmark explains a sighting of a map landmark
-            within this distance under the hypothesis.
-        min_inliers: local landmarks a hypothesis must explain.
-        min_inlier_fraction: share of the sightings in the window it must explain.
-        margin_inliers: the best must explain this many more local landmarks than the
-            best different hypothesis (an absolute count: the evidence between two
-            places grows with the landmarks only one of them explains, not with their
-            share, which stays near 1 along a long row of identical cars).
-        distinct_m, distinct_deg: hypotheses farther apart than this (at the current
-            pose) are different places.
-        confirm_scans: consecutive searches the same hypothesis must win.
-        agree_m, agree_deg: two searches found the same hypothesis when the current
-            pose under both differs less than this.
-        min_travel_m: the winning evidence must span this much driving.
-        search_period_s: at most one search per this many seconds of scan time.
-        refit_decay_m: travel over which a sighting's weight in the final fit falls by e.
-        verify_scans: scans with observations the localizer's EKF checks an offered
-            pose over before it reports ``tracking``;
-        verify_min_matched: ... landmarks it must match over them (EKF gate) ...
-        verify_match_ratio: ... and the share of the judged observations matched.
-        fix_std_floor_m, fix_std_floor_deg: floor of the offered pose's std.
-    """
-
-    window_s: float = 8.0
-    cluster_radius_m: float = 0.6
-    min_sightings: int = 2
-    sighting_cap: int = 3
-    max_local_landmarks: int = 14
-    max_scored_landmarks: int = 40
-    min_pair_m: float = 1.5
-    max_pair_m: float = 40.0
-    pair_tolerance_m: float = 0.3
-    vote_bin_m: float = 1.0
-    vote_bin_deg: float = 3.0
-    max_hypotheses: int = 200
-    inlier_radius_m: float = 0.6
-    min_inliers: int = 5
-    min_inlier_fraction: float = 0.6
-    margin_inliers: int = 2
-    distinct_m: float = 1.5
-    distinct_deg: float = 8.0
-    confirm_scans: int = 2
-    agree_m: float = 0.6
-    agree_deg: float = 4.0
-    min_travel_m: float = 2.0
-    search_period_s: float = 0.15
-    refit_decay_m: float = 6.0
-    verify_scans: int = 3
-    verify_min_matched: int = 4
-    verify_match_ratio: float = 0.5
-    fix_std_floor_m: float = 0.15
-    fix_std_floor_deg: float = 1.5
+    window_s: float = param(8.0, "s", "observations older than this are forgotten by the "
+                            "search (odometry drifts)", gt=0.0)
+    cluster_radius_m: float = param(0.6, "m", "sightings closer than this (odometry frame) "
+                                    "are one local landmark", gt=0.0)
+    min_sightings: int = param(2, "sightings", "a local landmark needs this many sightings "
+                               "to count", ge=1)
+    sighting_cap: int = param(3, "sightings", "a local landmark weighs at most this many "
+                              "sightings in the scores (a standing vehicle sees the same few "
+                              "landmarks in every scan: that is not more evidence)", ge=1)
+    max_local_landmarks: int = param(14, "landmarks", "pairs are formed among this many "
+                                     "best-seen local landmarks", ge=3)
+    max_scored_landmarks: int = param(40, "landmarks", "hypotheses are scored on this many "
+                                      "best-seen local landmarks", ge=3)
+    min_pair_m: float = param(1.5, "m", "shortest pair of landmarks used for hypotheses",
+                              ge=0.0)
+    max_pair_m: float = param(40.0, "m", "longest pair of landmarks used for hypotheses",
+                              gt=0.0)
+    pair_tolerance_m: float = param(0.3, "m", "a map pair matches a local pair within this "
+                                    "length difference", gt=0.0)
+    vote_bin_m: float = param(1.0, "m", "translation bin of the transform vote", gt=0.0)
+    vote_bin_deg: float = param(3.0, "deg", "rotation bin of the transform vote", gt=0.0)
+    max_hypotheses: int = param(200, "hypotheses", "best-voted bins refined and scored per "
+                                "search (bounds the work of one search)", ge=1)
+    inlier_radius_m: float = param(0.6, "m", "a local landmark is explained by a map "
+                                   "landmark within this distance under a hypothesis", gt=0.0)
+    min_inliers: int = param(5, "landmarks", "local landmarks a hypothesis must explain",
+                             ge=3)
+    min_inlier_fraction: float = param(0.6, "share", "share of the window's sightings a "
+                                       "hypothesis must explain", ge=0.0, le=1.0)
+    margin_inliers: int = param(
+        2, "landmarks", "the best hypothesis must explain this many more local landmarks than "
+        "the best one at a different place (an absolute count: along a row of identical cars "
+        "the share stays near 1, only the landmarks one place explains tell them apart)", ge=1)
+    distinct_m: float = param(1.5, "m", "hypotheses farther apart than this at the current "
+                              "pose are different places", gt=0.0)
+    distinct_deg: float = param(8.0, "deg", "... or whose headings differ more than this",
+                                gt=0.0)
+    confirm_scans: int = param(2, "searches", "consecutive searches the same hypothesis must "
+                               "win", ge=1)
+    agree_m: float = param(0.6, "m", "two searches found the same hypothesis when the pose "
+                           "under both differs less than this ...", gt=0.0)
+    agree_deg: float = param(4.0, "deg", "... and the heading less than this", gt=0.0)
+    min_travel_m: float = param(2.0, "m", "the winning evidence must span this much driving "
+                                "(one rigid transform explaining sightings from different "
+                                "places)", ge=0.0)
+    search_period_s: float = param(0.15, "s", "at most one search per this much scan time",
+                                   ge=0.0)
+    refit_decay_m: float = param(6.0, "m", "travel over which a sighting's weight in the "
+                                 "final fit falls by e (odometry drift over the window)",
+                                 gt=0.0)
+    verify_scans: int = param(3, "scans", "scans with observations over which the EKF gate "
+                              "checks an offered pose before tracking", ge=1)
+    verify_min_matched: int = param(4, "landmarks", "matches (EKF gate) the offered pose needs "
+                                    "over those scans", ge=1)
+    verify_match_ratio: float = param(0.5, "share", "share of the judged observations the "
+                                      "offered pose must match over those scans", ge=0.0,
+                                      le=1.0)
+    fix_std_floor_m: float = param(0.15, "m", "floor of the offered pose's position std",
+                                   ge=0.0)
+    fix_std_floor_deg: float = param(1.5, "deg", "floor of the offered pose's heading std",
+                                     ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,6 @@ Ctrl-C kills at once.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
 import os
@@ -35,7 +34,9 @@ from types import TracebackType
 from typing import IO, Any
 
 from protocol.paths import INSTALL_ROOT, checkout_root
-from services.runtime.config import parse_value
+from services.runtime.command import entry_point
+from services.runtime.config import ArgumentParser, parse_value
+from services.runtime.params import format_value
 from services.runtime.profile import (
     ROUTER_NAME,
     Profile,
@@ -248,7 +249,7 @@ class Launcher:
         if spec.natnav:
             argv = [self.python, "-m", "services.cli", *argv]
         for key, value in spec.overrides.items():
-            argv += ["--set", f"{key}={_toml_value(value)}"]
+            argv += ["--set", f"{key}={format_value(value)}"]
         return argv
 
     def env_for(self, spec: ServiceSpec) -> dict[str, str]:
@@ -512,19 +513,6 @@ class Launcher:
         return 1 if failed or not_up else 0
 
 
-def _toml_value(value: Any) -> str:
-    """Render a profile ``set`` value as the TOML text ``--set`` expects."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
-    return repr(value)
-
-
 def apply_sets(profile: Profile, sets: Sequence[str]) -> Profile:
     """Apply ``SERVICE.KEY=VALUE`` overrides (TOML values) to a profile's services.
 
@@ -545,9 +533,10 @@ def apply_sets(profile: Profile, sets: Sequence[str]) -> Profile:
     return replace(profile, services=tuple(specs[s.name] for s in profile.services))
 
 
+@entry_point("launch")
 def cli(argv: list[str]) -> int:
     """Entry point of ``natnav launch``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="natnav launch",
         description="Start the services of a deploy profile as processes; restart them "
                     "when they die; stop them all on Ctrl-C.",

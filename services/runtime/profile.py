@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.errors import BadFileError
 from protocol.paths import PROFILE_DIR
 from protocol.streams import DEFAULT_VEHICLE_ID
 
@@ -59,7 +60,7 @@ _PROFILE_KEYS = {"description", "vehicle_id", "endpoint", "router", "zenoh_confi
 _SERVICE_KEYS = {"name", "command", "argv", "set", "env", *_SERVICE_DEFAULTS}
 
 
-class ProfileError(ValueError):
+class ProfileError(BadFileError):
     """A launch profile is missing, unreadable or invalid (the message names the key)."""
 
 
