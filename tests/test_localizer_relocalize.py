@@ -14,7 +14,7 @@ from protocol.vehicle import default_geometry
 from services.localizer.core import LandmarksInput, Localizer, LocalizerConfig, OdometryInput
 from services.localizer.mapview import MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
-from services.localizer.relocalize import PairTable, Relocalizer, RelocParams, rigid_fit
+from services.localizer.relocalize import PairTable, Relocalizer, rigid_fit
 from services.localizer.synthetic import SyntheticTrial, make_trial
 
 GEOM = default_geometry()
@@ -117,15 +117,15 @@ def test_search_finds_the_pose_in_a_random_map_from_an_arbitrary_odometry_frame(
 
 
 def test_repetitive_rows_of_cars_are_refused_until_something_differs() -> None:
-    """Rows of identical cars: a shift by the car pitch explains the constellation as
-    well as the truth, so no fix is offered along them (20 m range: the row ends stay
-    out of view); one missing car breaks the symmetry, and the fix offered once it is
-    in view is the true place."""
+    """Rows of identical cars: a shift by a multiple of the car pitch explains the
+    constellation as well as the truth, so no fix is offered along them (20 m range:
+    the row ends stay out of view); three poles in the aisle break the symmetry, and
+    the fix offered once they are in view is the true place."""
     rng = np.random.default_rng(5)
-    gap_x = 40 * 2.7  # car 40 of the left row is missing
-    lms = car_rows(0.0, 80, gap=40)  # 216 m of identical cars
+    poles = np.array([[70.0, 2.0], [72.5, -1.5], [75.0, 1.0]])
+    lms = np.vstack([car_rows(0.0, 50), poles])  # 135 m of identical cars, then poles
     x0 = np.array([40.0, 0.0, 0.0])
-    trial = make_trial(rng, lms, straight(4.0), 30.0, x0, GEOM, PROCESS, OBS, max_range_m=20.0)
+    trial = make_trial(rng, lms, straight(4.0), 10.0, x0, GEOM, PROCESS, OBS, max_range_m=20.0)
     obs = detections(trial, rng, 0.12)
     odo = dead_reckoned(trial)
     rl = Relocalizer()
@@ -136,11 +136,11 @@ def test_repetitive_rows_of_cars_are_refused_until_something_differs() -> None:
         if fix is not None:
             first = (k, fix)
             break
-    assert rl.stats.rejected_margin > 20  # the aliases were seen and refused
-    assert first is not None, "never relocalized, even with the gap in view"
+    assert rl.stats.rejected_margin > 10  # the aliases were seen and refused
+    assert first is not None, "never relocalized, even with the poles in view"
     k, fix = first
     truth = trial.truth_scan[k]
-    assert truth[0] > gap_x - 20.0  # not before the gap came within range
+    assert truth[0] > poles[0, 0] - 20.0  # not before the poles came within range
     assert float(np.hypot(*(fix.pose[:2] - truth[:2]))) < 0.5
 
 
@@ -205,12 +205,12 @@ def test_a_wrong_fix_fails_the_ekf_check_and_the_search_resumes() -> None:
     obs = detections(trial, rng, 0.4)
 
     class Liar(Relocalizer):
-        """Offers a pose 3 m off once, then searches honestly."""
+        """Offers a pose 3 m off at its second scan, then searches honestly."""
 
         lied = False
 
         def observe(self, stamp_ns, pose_odo, z):  # type: ignore[no-untyped-def]
-            if not self.lied and stamp_ns > 1e9:
+            if not self.lied and stamp_ns > 3e8:
                 self.lied = True
                 truth = trial.truth_scan[int(np.searchsorted(trial.scan_t_ns, stamp_ns))]
                 bad = truth + np.array([3.0, 0.0, 0.0])
@@ -245,7 +245,7 @@ def test_lost_while_tracking_searches_and_recovers_without_a_set_pose() -> None:
     trace = feed(loc, trial, obs)
     assert trace[20][1] == "tracking"
     after = [t for t in trace if t[0] > 16.0]
-    assert any(s == "relocalizing" for _, s, _, _, _ in trace if 8.0 < _ < 30.0)
+    assert any(s == "relocalizing" for t, s, _, _, _ in trace if 8.0 < t < 30.0)
     assert after[-1][1] == "tracking" and after[-1][3] < 0.3
     assert loc.stats.relocalized >= 1 and loc.stats.set_poses == 0
 

@@ -371,12 +371,18 @@ class Relocalizer:
         if table is None or table.tree is None:
             return None, None
         self.stats.searches += 1
-        loc, raw, _ = self.local_landmarks()
+        loc, raw, label = self.local_landmarks()
+        recency = np.full(len(loc), -1, dtype=np.int64)
+        seen = label >= 0
+        np.maximum.at(recency, label[seen], np.flatnonzero(seen))
         if len(loc) < max(p.min_inliers, 2):
             return None, None
-        order = np.argsort(-raw, kind="stable")
-        loc, raw = loc[order[: p.max_scored_landmarks]], raw[order[: p.max_scored_landmarks]]
-        count = np.minimum(raw, p.sighting_cap)
+        # the best-seen first (capped: a long look is not more evidence), the most
+        # recently seen among equals (what differs between two places may just have
+        # come into view)
+        capped = np.minimum(raw, p.sighting_cap)
+        order = np.lexsort((-recency, -capped))[: p.max_scored_landmarks]
+        loc, count = loc[order], capped[order]
         total = int(count.sum())
         theta, t = self._vote(loc[: p.max_local_landmarks])
         self.stats.hypotheses += len(theta)
