@@ -311,3 +311,26 @@ def test_service_sets_parse_per_service() -> None:
         "gateway": {"can.bitrate": 250000}}
     with pytest.raises(ValueError, match="SERVICE.KEY=VALUE"):
         _service_sets(["router.x=1"])
+
+
+def test_paper_verdict_fails_at_the_papers_figure_and_on_no_score() -> None:
+    from services.demo.run import paper_verdict
+
+    ok, line = paper_verdict(0.081, 0.9)
+    assert ok and line.startswith("ok: within the paper's figure") and "8.1 cm" in line
+    for pos, head, what in ((0.25, 0.5, "peak position error 25.0 cm >= 25 cm"),
+                            (0.1, 2.0, "peak heading error 2.00 deg >= 2 deg"),
+                            (1.46, 8.5, "146.0 cm >= 25 cm; peak heading error 8.50 deg")):
+        ok, line = paper_verdict(pos, head)
+        assert not ok and line.startswith("FAILED: worse than the paper's figure") and what in line
+    ok, line = paper_verdict(math.nan, math.nan)
+    assert not ok and "could not be scored" in line
+
+
+def test_demo_gives_the_localizer_a_known_start_and_a_checkpoint(tmp_path: Path) -> None:
+    specs = stack.stack_services(stack.StackOptions(
+        stack.SimDevices("slcan", "/dev/pts/9"), map_path=tmp_path / "m.sqlite",
+        initial_pose=(1.0, 2.0, 0.5), checkpoint_path=tmp_path / "localizer.ckpt"))
+    loc = next(s for s in specs if s.name == "localizer")
+    assert loc.overrides["initial_pose_known"] is True
+    assert loc.overrides["checkpoint_path"] == str(tmp_path / "localizer.ckpt")

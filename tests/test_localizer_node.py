@@ -89,7 +89,7 @@ def test_in_process_with_map_service(tmp_path: Path, free_port: Callable[[], int
     ep = f"tcp/127.0.0.1:{port}"
     cfg = load_config("localizer", defaults(), [
         "--listen", ep, "--vehicle-id", vid, "--set", "reorder_window_s=0.0",
-        "--set", "initial_pose=[0.0, 0.0, 0.0]",
+        "--set", "initial_pose=[0.0, 0.0, 0.0]", "--set", "initial_pose_known=true",
         "--set", "map_radius_m=60.0"], environ={})
     mcfg = load_config("mapper", mapper_defaults(), ["--connect", ep, "--vehicle-id", vid],
                        environ={})

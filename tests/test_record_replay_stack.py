@@ -122,7 +122,7 @@ def test_replayed_run_gives_the_same_landmarks_and_poses(
         # (compensated or dropped) in one run and not in the other. Poses then come
         # out 2 s behind the inputs: the last 2 s of the run are not compared.
         ["localizer", *common, "--set", f"reorder_window_s={WINDOW_S}",
-         "--set", "initial_pose=[0.0, 0.0, 0.0]"],
+         "--set", "initial_pose=[0.0, 0.0, 0.0]", "--set", "initial_pose_known=true"],
     ]
 
     def wait_stack() -> None:

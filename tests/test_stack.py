@@ -107,9 +107,12 @@ class DemoProcess:
             pytest.fail("natnav demo timed out:\n" + self.log_tail())
         assert self.proc.stdout is not None
         out = self.proc.stdout.read()
-        assert self.proc.returncode == 0, f"natnav demo exited {self.proc.returncode}:\n" \
+        # 1: a scored run worse than the paper's figure (the accuracy test says which)
+        assert self.proc.returncode in (0, 1), f"natnav demo exited {self.proc.returncode}:\n" \
             + self.log_tail()
         result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+        result["_returncode"] = self.proc.returncode
+        result["_last_line"] = self.lines[-1] if self.lines else ""
         return result
 
     def stop(self, timeout_s: float = 30.0) -> Stopped:
@@ -159,6 +162,11 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory, stop_process: StopProcess
 
 def test_demo_beats_the_papers_accuracy(demo_run: DemoRun) -> None:
     r = demo_run.result
+    # the verdict: exit status and last line agree with the score
+    ok = r["peak_pos_m"] < 0.25 and r["peak_heading_deg"] < 2.0
+    assert r["paper"]["ok"] == ok and r["_returncode"] == (0 if ok else 1)
+    assert r["_last_line"].startswith("natnav demo: ok: within the paper's figure" if ok
+                                      else "natnav demo: FAILED: worse than the paper's")
     assert r["truth_samples"] >= 0.8 * DURATION_S * 5  # 5 Hz truth over the run
     assert r["updates"] >= 0.6 * r["scans"] > 0
     assert r["peak_pos_m"] < 0.25, r

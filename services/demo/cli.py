@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="skip the PNG figures")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (progress stays on stderr)")
+    p.add_argument("--no-fail", dest="fail", action="store_false",
+                   help="exit 0 even when the scored run is worse than the paper's figure "
+                        "(peak error 25 cm, 2 deg); for exploring")
     return p
 
 
@@ -118,7 +121,8 @@ def _sets(service: str, items: list[str], origin: str) -> dict[str, Any]:
 
 @entry_point("demo")
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, 130 Ctrl-C)."""
+    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed or worse than
+    the paper's figure without ``--no-fail``, 2 bad usage, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)
     if args.clock != "realtime" and not args.clock.startswith("scaled:"):
         print("natnav demo: --clock must be realtime or scaled:N", file=sys.stderr)
@@ -147,12 +151,19 @@ def cli(argv: list[str]) -> int:
             return 130
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 1
+    paper = result.get("paper", {"ok": False, "line": "FAILED: no score"})
+    failed = not paper["ok"] and args.fail
+    verdict = f"natnav demo: {paper['line']}" + (
+        " (--no-fail: exit 0)" if not paper["ok"] and not args.fail else
+        "; exit 1 (--no-fail to exit 0)" if failed else "")
     if args.json:
         out = {k: v for k, v in result.items() if k != "table"}
-        print(json.dumps(out, default=str))
+        print(json.dumps(out, default=str), flush=True)
+        print(verdict, file=sys.stderr)
     else:
         print(result["table"])
         for f in result.get("figures", []):
             print(f"figure: {f}")
         print(f"result: {Path(opts.out) / 'result.json'}")
-    return 0
+        print(verdict)
+    return 1 if failed else 0

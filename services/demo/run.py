@@ -232,6 +232,9 @@ class Demo:
                             for p in phases}
         result["instances"] = instances
         result["targets"] = targets_met(sc)
+        ok, line = paper_verdict(float(sc.peak_pos_m), float(sc.peak_heading_deg))
+        result["paper"] = {"ok": ok, "line": line, "peak_pos_m": PAPER_PEAK_POS_M,
+                           "peak_heading_deg": PAPER_PEAK_HEADING_DEG}
         if o.figures:
             result["figures"] = [str(p) for p in files if p.suffix == ".png"]
         table = format_table(sc, title=f"natnav demo: localization run ({run_title})")
@@ -365,8 +368,12 @@ class Demo:
         if sim_log.exists():
             sim_log.unlink()
         extra = _service_extra(o, self._vehicle_profile())
+        # the start pose of this run is known: no checkpoint of an earlier run may win
+        checkpoint = self.out / "localizer.ckpt"
+        checkpoint.unlink(missing_ok=True)
         core_specs = [s for s in stack.stack_services(stack.StackOptions(
-            stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose, extra=extra))
+            stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose,
+            checkpoint_path=checkpoint, extra=extra))
             if s.name != "gateway"]
         core = self._launcher(core_specs, "core")
         core.start()
@@ -595,6 +602,31 @@ def _cm(v: Any) -> str:
 
 def _pct(v: Any) -> str:
     return f"{v * 100:.1f} %" if isinstance(v, float) and math.isfinite(v) else "n/a"
+
+
+#: The paper's result (Madhavan & Durrant-Whyte 2004): peak errors under these.
+PAPER_PEAK_POS_M = 0.25
+PAPER_PEAK_HEADING_DEG = 2.0
+
+
+def paper_verdict(peak_pos_m: float, peak_heading_deg: float) -> tuple[bool, str]:
+    """``(ok, one line)``: is the scored run within the paper's figure (peak position
+    error < 25 cm and peak heading error < 2 deg)? A run that could not be scored
+    (NaN) is not."""
+    pos = f"peak position error {_cm(peak_pos_m)}"
+    head = (f"peak heading error {peak_heading_deg:.2f} deg" if math.isfinite(peak_heading_deg)
+            else "peak heading error n/a")
+    if not (math.isfinite(peak_pos_m) and math.isfinite(peak_heading_deg)):
+        return False, f"FAILED: the localization run could not be scored ({pos}, {head})"
+    bad = []
+    if peak_pos_m >= PAPER_PEAK_POS_M:
+        bad.append(f"{pos} >= {PAPER_PEAK_POS_M * 100:.0f} cm")
+    if peak_heading_deg >= PAPER_PEAK_HEADING_DEG:
+        bad.append(f"{head} >= {PAPER_PEAK_HEADING_DEG:g} deg")
+    if bad:
+        return False, f"FAILED: worse than the paper's figure: {'; '.join(bad)}"
+    return True, (f"ok: within the paper's figure ({pos} < {PAPER_PEAK_POS_M * 100:.0f} cm, "
+                  f"{head} < {PAPER_PEAK_HEADING_DEG:g} deg)")
 
 
 def targets_met(s: ScoreView) -> dict[str, bool]:

@@ -221,7 +221,10 @@ class StackOptions:
         devices: hw_sim's devices (the gateway opens them).
         map_path: SQLite map for the map service (None: mapping run, no localizer).
         initial_pose: ``(x_m, y_m, phi_rad)`` of the laser point at the start.
-        initial_std: ``(x_m, y_m, phi_deg)`` 1-sigma of the initial pose.
+        initial_std: ``(x_m, y_m, phi_deg)`` 1-sigma of the initial pose (known: the
+            run starts there).
+        checkpoint_path: the localizer's checkpoint file (None: none); a restarted
+            localizer resumes from it.
         health_period_s: health publication period of every service, s.
         extra: service name -> extra ``key = value`` overrides.
     """
@@ -230,6 +233,7 @@ class StackOptions:
     map_path: Path | None = None
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_std: tuple[float, float, float] = (0.1, 0.1, 2.0)
+    checkpoint_path: Path | None = None
     health_period_s: float = 0.5
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -263,6 +267,8 @@ def stack_services(opts: StackOptions) -> list[ServiceSpec]:
             **common,  # every other key: the deployed filter's default
             "initial_pose": [float(x), float(y), math.degrees(phi)],  # m, m, deg
             "initial_std": [float(sx), float(sy), float(sphi_deg)],
+            "initial_pose_known": True,
+            **({"checkpoint_path": str(opts.checkpoint_path)} if opts.checkpoint_path else {}),
             **opts.extra.get("localizer", {})}))
     return specs
 

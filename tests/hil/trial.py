@@ -130,7 +130,7 @@ def localize(odometry: Sequence[Odometry], scans: Sequence[LaserScan], view: Map
     receive it. Returns every pose the localizer released.
     """
     cfg = replace(localizer_config(Config("localizer", localizer_defaults(), {})),
-                  initial_pose=initial_pose, reorder_window_s=0.0)
+                  initial_pose=initial_pose, start_trusted=True, reorder_window_s=0.0)
     loc = Localizer(cfg, map_view=view)
     inputs = RunInputs.from_messages(odometry, scans)
     feats = extract_features(inputs, PersistentExtractor(params))
