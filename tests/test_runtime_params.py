@@ -143,17 +143,26 @@ def test_the_plain_localizer_is_the_deployed_filter() -> None:
                                        environ={}))
     core = Localizer().config
     for f in fields(LocalizerConfig):
+        if f.name == "start_trusted":
+            # the one deliberate difference: a service's configured start pose is not
+            # known unless initial_pose_known (it starts lost and relocalizes); an
+            # in-process caller hands the pose it knows
+            assert svc.start_trusted is False and core.start_trusted is True
+            continue
         assert getattr(svc, f.name) == pytest.approx(getattr(core, f.name)), f.name
     assert core.observation_noise.range_std_m == 0.07 and core.reorder_window_s == 0.0
 
 
 def test_the_localizer_exposes_every_core_parameter() -> None:
     keys = {s.path[-1] for s in specs(paramdocs.schema("localizer"))}
+    # start_trusted is the node's initial_pose_known
     core = {f.name for f in fields(LocalizerConfig)} - {"geometry", "process_noise",
-                                                        "observation_noise"}
+                                                        "observation_noise", "gap_noise",
+                                                        "start_trusted"}
     core |= {f.name for f in fields(LocalizerConfig().process_noise)}
     core |= {f.name for f in fields(LocalizerConfig().observation_noise)}
-    assert core <= keys
+    core |= {f.name for f in fields(LocalizerConfig().gap_noise)}
+    assert core <= keys and "initial_pose_known" in keys
 
 
 def test_one_error_root() -> None:

@@ -149,7 +149,7 @@ def test_status_times_and_reasons() -> None:
     tr = Track(t, np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), st, np.zeros(n, bool),
                np.full(n, np.nan), np.zeros(n, np.int64), reason=reason)
     s = score(RunRecord(tr, Truth.empty()))
-    assert s.status_s == {"tracking": 5.0, "dead_reckoning": 1.0, "lost": 4.0}
+    assert s.status_s == {"tracking": 5.0, "dead_reckoning": 1.0, "lost": 4.0, "relocalizing": 0.0}
     assert s.status_reason_s == {"dead_reckoning:start": 1.0, "tracking:matching": 5.0,
                                  "lost:no_match": 4.0}
     assert (s["tracking_s"], s["lost_s"], s["dead_reckoning_s"], s["duration_s"]) == (5, 4, 1, 10)
