@@ -18,7 +18,9 @@ Status, decided from evidence:
   searches the whole map for the pose (reason: the lost evidence, or
   ``no_trusted_pose``), or checks a pose it found (``verifying``): the offered pose
   must match ``verify_min_matched`` landmarks in the EKF gate over ``verify_scans``
-  scans (``verify_match_ratio`` of the judged observations) before ``tracking``.
+  scans (``verify_match_ratio`` of the judged observations), spanning
+  ``verify_travel_m`` of driving (a scan counts only ``VERIFY_STEP_M`` from the last
+  one: a standing vehicle matches the same landmarks again), before ``tracking``.
 
 Restart: :meth:`Localizer.resume` takes a
 :class:`~services.localizer.checkpoint.Checkpoint`; at the first odometry sample the
@@ -62,6 +64,8 @@ __all__ = [
 ]
 
 NS_PER_S = 1_000_000_000
+#: A verifying scan counts only this far (m, dead reckoned) from the last counted one.
+VERIFY_STEP_M = 0.1
 
 MapProvider = Callable[[np.ndarray], MapView]
 
@@ -131,6 +135,8 @@ class Localizer:
         # searches; "verifying": an offered pose is checked by the EKF gate
         self._mode = "trusted" if c.start_trusted else "untrusted"
         self._verify = [0, 0, 0]  # scans, matched, judged while verifying
+        self._verify_from = np.zeros(2)  # dead-reckoned position at the fix
+        self._verify_last: np.ndarray | None = None  # ... at the last counted scan
         self._reloc_active = False
         self._resume: Checkpoint | None = None
         self._resume_max_gap_s = 30.0
@@ -361,6 +367,8 @@ class Localizer:
         self._last_good = (fix.pose.copy(), fix.cov.copy())
         self._mode = "verifying"
         self._verify = [0, 0, 0]
+        self._verify_from = self._dr[:2].copy()
+        self._verify_last = None
         self._diverged = False
         self._nis_window.clear()
         self._nis_sum = 0.0
@@ -375,13 +383,17 @@ class Localizer:
         assert self.reloc is not None
         vp = self.reloc.params
         judged = corr.matched + corr.rejected - corr.ambiguous
-        if judged <= 0:
-            return []
+        here = self._dr[:2].copy()
+        if judged <= 0 or (self._verify_last is not None and float(
+                np.hypot(*(here - self._verify_last))) < VERIFY_STEP_M):
+            return []  # nothing judged, or no new viewpoint (standing): not evidence
+        self._verify_last = here
         v = self._verify
         v[0] += 1
         v[1] += corr.matched
         v[2] += judged
-        if v[0] < vp.verify_scans:
+        travelled = float(np.hypot(*(here - self._verify_from)))
+        if v[0] < vp.verify_scans or travelled < vp.verify_travel_m:
             return []
         if v[1] >= vp.verify_min_matched and v[1] >= vp.verify_match_ratio * v[2]:
             self._mode = "trusted"

@@ -95,7 +95,9 @@ class RelocParams:
     distinct_deg: float = param(8.0, "deg", "... or whose headings differ more than this",
                                 gt=0.0)
     confirm_scans: int = param(2, "searches", "consecutive searches the same hypothesis must "
-                               "win", ge=1)
+                               "win, each at least confirm_travel_m from the last", ge=1)
+    confirm_travel_m: float = param(0.5, "m", "driving between two wins that count (a "
+                                    "standing vehicle sees the same evidence again)", ge=0.0)
     agree_m: float = param(0.6, "m", "two searches found the same hypothesis when the pose "
                            "under both differs less than this ...", gt=0.0)
     agree_deg: float = param(4.0, "deg", "... and the heading less than this", gt=0.0)
@@ -114,6 +116,9 @@ class RelocParams:
     verify_match_ratio: float = param(0.5, "share", "share of the judged observations the "
                                       "offered pose must match over those scans", ge=0.0,
                                       le=1.0)
+    verify_travel_m: float = param(1.5, "m", "the check lasts at least this much driving (a "
+                                   "standing vehicle matches the same landmarks again)",
+                                   ge=0.0)
     fix_std_floor_m: float = param(0.15, "m", "floor of the offered pose's position std",
                                    ge=0.0)
     fix_std_floor_deg: float = param(1.5, "deg", "floor of the offered pose's heading std",
@@ -334,7 +339,11 @@ class Relocalizer:
             return None
         if self._streak and not self._agree(self._streak[-1][0], best, pose):
             self._streak.clear()
-        self._streak.append((best, stamp_ns, pose))
+        if self._streak and math.hypot(*(pose[:2] - self._streak[-1][2][:2])) < p.confirm_travel_m:
+            # no new viewpoint since the last win (standing): the same evidence again
+            self._streak[-1] = (best, self._streak[-1][1], self._streak[-1][2])
+        else:
+            self._streak.append((best, stamp_ns, pose))
         if len(self._streak) < p.confirm_scans:
             return None
         if self._travel_m() < p.min_travel_m:
