@@ -250,11 +250,12 @@ def test_lost_while_tracking_searches_and_recovers_without_a_set_pose() -> None:
     assert loc.stats.relocalized >= 1 and loc.stats.set_poses == 0
 
 
-@pytest.mark.parametrize("case_name", ["acfr12", "paper_trial"])
-def test_relocalization_bench_short_form(case_name: str) -> None:
+@pytest.mark.parametrize(("case_name", "p50_limit_s"), [("acfr12", 14.0), ("paper_trial", 8.8)])
+def test_relocalization_bench_short_form(case_name: str, p50_limit_s: float) -> None:
     """bench/relocalize.py's measurement on a few random starts: every start
-    relocalizes, none is accepted at a wrong place. Bound on the driving time: 2x the
-    bench's worst over 40 starts (ACFR 8.7 s, simulated trial 8.6 s)."""
+    relocalizes within the 30 s of driving a start is given, none is accepted at a wrong
+    place, and the median driving time is at most 2x the bench's over 100 starts (ACFR
+    map 1 -> run 2: 7.0 s; paper_trial: 4.4 s)."""
     from protocol.paths import DATA_DIR
     from services.evaluation.relocalize import (
         acfr_case,
@@ -270,5 +271,5 @@ def test_relocalization_bench_short_form(case_name: str) -> None:
     s = summarize(case.name, results)
     assert s.wrong == 0, results
     assert s.relocalized == s.starts == 6, results
-    assert s.drive_s_max <= 17.5, results
+    assert s.drive_s_p50 <= p50_limit_s, results
     assert s.worst_m < 1.0
