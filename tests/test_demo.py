@@ -334,3 +334,33 @@ def test_demo_gives_the_localizer_a_known_start_and_a_checkpoint(tmp_path: Path)
     loc = next(s for s in specs if s.name == "localizer")
     assert loc.overrides["initial_pose_known"] is True
     assert loc.overrides["checkpoint_path"] == str(tmp_path / "localizer.ckpt")
+
+
+def test_a_diverged_run_is_a_failure() -> None:
+    from services.demo.run import LOST_SHARE_MAX, failure
+
+    ok = {"status_s": {"tracking": 300.0, "dead_reckoning": 5.0, "lost": 6.0}, "rms_pos_m": 0.1}
+    assert failure(ok) == ""
+    bad = {"status_s": {"tracking": 70.0, "dead_reckoning": 5.0, "lost": 236.0},
+           "rms_pos_m": 6.1, "logs": "out/demo/logs"}
+    line = failure(bad)
+    assert "diverged" in line and "236 of 311 s" in line and "6.10 m" in line, line
+    edge = {"status_s": {"tracking": 100.0 * (1 - LOST_SHARE_MAX), "lost": 100.0 * LOST_SHARE_MAX}}
+    assert failure(edge) == ""
+    assert failure({}) == ""
+
+
+def test_the_verdict_line_joins_both_failures_and_no_fail_keeps_it() -> None:
+    from services.demo.cli import _verdict
+
+    good = {"paper": {"ok": True, "line": "ok: within the paper's figure (x)"},
+            "status_s": {"tracking": 100.0}}
+    assert _verdict(good, True) == ("natnav demo: ok: within the paper's figure (x)", False)
+    bad = {"paper": {"ok": False, "line": "FAILED: worse than the paper's figure: p"},
+           "status_s": {"tracking": 10.0, "relocalizing": 90.0}, "rms_pos_m": 3.0}
+    line, fails = _verdict(bad, True)
+    assert fails and line.startswith("natnav demo: FAILED: worse than the paper's figure: p; "
+                                     "the localization diverged")
+    assert line.endswith("exit 1 (--no-fail to exit 0)")
+    line, fails = _verdict(bad, False)
+    assert not fails and line.endswith("(--no-fail: exit 0)")

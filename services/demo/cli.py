@@ -10,7 +10,7 @@ from typing import Any
 
 from protocol.errors import UsageError
 from protocol.vehicle import add_vehicle_profile_argument
-from services.demo.run import Demo, DemoInterrupted, DemoOptions
+from services.demo.run import Demo, DemoInterrupted, DemoOptions, failure
 from services.extractor.params import ExtractorParams
 from services.gateway.params import GatewayParams
 from services.localizer.params import LocalizerParams
@@ -59,9 +59,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
                    help="output folder: figures, map, result.json, logs/ (default out/demo)")
     p.add_argument("--clock", default="realtime", metavar="CLOCK",
-                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim paces N times "
-                        "faster, but the services stamp with the host clock, so the "
-                        "localization does not follow: shorten with --duration instead)")
+                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim and the stack "
+                        "run N times faster: the devices carry simulated time and the gateway "
+                        "stamps on it)")
     p.add_argument("--duration", dest="duration_s", type=float, metavar="S",
                    help="cut each run to its first S seconds")
     p.add_argument("--laser-rate", dest="laser_rate_hz", type=float, choices=(5.0, 37.5, 75.0),
@@ -119,10 +119,26 @@ def _sets(service: str, items: list[str], origin: str) -> dict[str, Any]:
     return values
 
 
+def _verdict(result: dict[str, Any], fail: bool) -> tuple[str, bool]:
+    """The demo's last line and whether it exits 1: worse than the paper's figure
+    (``result["paper"]``) or diverged (:func:`~services.demo.run.failure`); with
+    ``fail`` False (``--no-fail``) the line still says so, the exit is 0."""
+    paper = result.get("paper", {"ok": False, "line": "FAILED: no score"})
+    problems = [] if paper["ok"] else [str(paper["line"]).removeprefix("FAILED: ")]
+    why = failure(result)
+    if why:
+        problems.append(why)
+    if not problems:
+        return f"natnav demo: {paper['line']}", False
+    tail = "; exit 1 (--no-fail to exit 0)" if fail else " (--no-fail: exit 0)"
+    return f"natnav demo: FAILED: {'; '.join(problems)}{tail}", fail
+
+
 @entry_point("demo")
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed or worse than
-    the paper's figure without ``--no-fail``, 2 bad usage, 130 Ctrl-C)."""
+    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, diverged
+    (:func:`~services.demo.run.failure`) or worse than the paper's figure, unless
+    ``--no-fail``; 2 bad arguments, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)
     if args.clock != "realtime" and not args.clock.startswith("scaled:"):
         print("natnav demo: --clock must be realtime or scaled:N", file=sys.stderr)
@@ -151,11 +167,7 @@ def cli(argv: list[str]) -> int:
             return 130
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 1
-    paper = result.get("paper", {"ok": False, "line": "FAILED: no score"})
-    failed = not paper["ok"] and args.fail
-    verdict = f"natnav demo: {paper['line']}" + (
-        " (--no-fail: exit 0)" if not paper["ok"] and not args.fail else
-        "; exit 1 (--no-fail to exit 0)" if failed else "")
+    verdict, failed = _verdict(result, args.fail)
     if args.json:
         out = {k: v for k, v in result.items() if k != "table"}
         print(json.dumps(out, default=str), flush=True)

@@ -21,6 +21,7 @@ from protocol.messages import LaserScan, Odometry
 from protocol.vehicle import load_profile
 from services.gateway.backoff import Backoff
 from services.gateway.can_ingest import CanIngest
+from services.gateway.clock import ClockTracker, Timebase
 from services.gateway.ingest import IngestResult
 from services.gateway.laser_ingest import LaserIngest
 from services.gateway.links import (
@@ -41,8 +42,14 @@ log = logging.getLogger("natnav.gateway")
 #: Config keys of the gateway and their defaults (dotted), from :class:`GatewayParams`.
 DEFAULTS: dict[str, Any] = defaults(GatewayParams)
 
-__all__ = ["DEFAULTS", "Gateway", "GatewayConfigError", "GatewayParams", "check_config",
-           "gateway_params", "hw_timestamps_for"]
+#: Interfaces whose adapter has the Lawicel timestamp option (``Z1``).
+ADAPTER_TIMESTAMP_INTERFACES = frozenset({"slcan"})
+#: Laser bytes without a single telegram that make the laser "stalled" (two 361-value
+#: telegrams' worth: the stream is not an LMS at this baud).
+MIN_STALL_BYTES = 1500
+
+__all__ = ["DEFAULTS", "Gateway", "GatewayConfigError", "GatewayParams", "can_clock_for",
+           "check_config", "gateway_params", "hw_timestamps_for", "timestamps_for"]
 
 
 def gateway_params(cfg: Mapping[str, Any] | GatewayParams) -> GatewayParams:
@@ -75,16 +82,33 @@ def check_config(cfg: Mapping[str, Any] | GatewayParams) -> GatewayParams:
     return params
 
 
-def hw_timestamps_for(interface: str, mode: str) -> bool:
-    """Whether ``Message.timestamp`` of ``interface`` is an interface (kernel/hardware) time.
+def timestamps_for(interface: str, mode: str) -> str:
+    """What ``Message.timestamp`` of ``interface`` is taken for (one of
+    :data:`~services.gateway.links.TIMESTAMP_KINDS`).
 
-    ``mode``: ``interface`` (trust it), ``host`` (never), ``auto`` (trust it for
-    interfaces that stamp in the kernel or the adapter: socketcan and the vendor
-    drivers in :data:`HW_TIMESTAMP_INTERFACES`; slcan and virtual stamp in Python).
+    ``auto``: ``adapter`` on slcan (the gateway turns the Lawicel timestamps on),
+    ``interface`` on socketcan and the vendor drivers of :data:`HW_TIMESTAMP_INTERFACES`
+    (kernel or hardware receive time), ``host`` otherwise (python-can's ``time.time()``).
     """
-    if mode == "auto":
-        return interface in HW_TIMESTAMP_INTERFACES
-    return mode == "interface"
+    if mode != "auto":
+        return mode
+    if interface in ADAPTER_TIMESTAMP_INTERFACES:
+        return "adapter"
+    return "interface" if interface in HW_TIMESTAMP_INTERFACES else "host"
+
+
+def hw_timestamps_for(interface: str, mode: str) -> bool:
+    """Whether ``Message.timestamp`` of ``interface`` is a kernel/hardware time on the
+    host clock (:func:`timestamps_for` is ``interface``)."""
+    return timestamps_for(interface, mode) == "interface"
+
+
+def can_clock_for(timestamps: str, mode: str) -> str:
+    """The CAN frames' local clock (:data:`~services.gateway.can_ingest.CAN_CLOCKS`):
+    ``auto`` is the adapter's clock when the adapter stamps, else the sample counter."""
+    if mode != "auto":
+        return mode
+    return "adapter" if timestamps == "adapter" else "counter"
 
 
 class Gateway:
@@ -126,19 +150,26 @@ class Gateway:
         self._laser_lock = threading.Lock()
         self._last_outage_ns = 0
         self._errors_seen: dict[str, tuple[int, int]] = {}
+        self._laser_drop_detail: dict[str, str] = {}
+        self._stall_logged = False
         self._up_seen: dict[str, bool] = {}
         self._silent_seen: dict[str, bool] = {}
 
+        self.timebase = Timebase(p.time_base)
         if p.can.enabled:
+            interface = p.can.interface
+            timestamps = timestamps_for(interface, p.can.timestamps)
+            period_s = p.can.sample_period_s
             self.can = CanIngest(
                 profile,
                 dbc_path=Path(dbc) if dbc else None,
                 hysteresis=Hysteresis(p.can.valid_after, p.can.invalid_after),
                 steer_max_age_ns=int(p.can.steer_max_age_s * 1e9),
-                pair_window_ns=int(p.can.pair_window_s * 1e9),
+                clock=can_clock_for(timestamps, p.can.clock),
+                sample_period_ns=int(round(period_s * 1e9)) if period_s > 0 else None,
+                timebase=self.timebase,
                 source=source,
             )
-            interface = p.can.interface
             bus_kwargs: dict[str, Any] = {}
             if interface == "slcan":
                 bus_kwargs = {"tty_baudrate": p.can.tty_baudrate,
@@ -150,7 +181,7 @@ class Gateway:
                 can_filters=self.can.can_filters(),
                 on_frame=self.on_can_frame,
                 backoff=self._backoff(),
-                hw_timestamps=hw_timestamps_for(interface, p.can.timestamps),
+                timestamps=timestamps,
                 bus_kwargs=bus_kwargs,
             )
             self.links.append(self.can_link)
@@ -161,6 +192,12 @@ class Gateway:
                 profile.laser,
                 scan_rate_hz=rate if rate > 0 else None,
                 stamp_offset_ns=int(p.laser.stamp_offset_s * 1e9),
+                baud=p.laser.baud if p.laser.transport == "serial" else 0,
+                sweep_to_send_ns=int(round(p.laser.sweep_to_send_s * 1e9)),
+                time_offset_ns=int(round(float(getattr(profile.laser, "time_offset_s", 0.0))
+                                         * 1e9)),
+                clock=p.laser.clock,
+                timebase=self.timebase,
                 source=source,
             )
             if p.laser.transport == "serial":
@@ -207,7 +244,7 @@ class Gateway:
         assert self.can is not None
         self.health.message_in("can")
         r = self.can.feed(frame.arbitration_id, frame.data, frame.hw_stamp_ns, frame.rx_stamp_ns,
-                          is_extended_id=frame.is_extended_id,
+                          device_ns=frame.device_ns, is_extended_id=frame.is_extended_id,
                           is_remote_frame=frame.is_remote_frame)
         self._drops(r)
         for msg in r.messages:
@@ -215,6 +252,9 @@ class Gateway:
 
     def _publish_scans(self, r: IngestResult[LaserScan]) -> None:
         self._drops(r)
+        if r.drops and r.last_error:
+            for reason in r.drops:
+                self._laser_drop_detail[reason] = r.last_error
         for msg in r.messages:
             self.publish_scan(msg)
 
@@ -264,6 +304,9 @@ class Gateway:
             })
             problems += self._link_problems(st, self.params.can.silence_s, now)
             h.metric("can_valid", 1.0 if self.can.valid() else 0.0)
+            self._set_counts("can", {"steer_unpaired": self.can.steer_unpaired,
+                                     "renumbered": self.can.renumbered})
+            self._time_health("can", self.timebase.reference)
         if self.laser is not None and self.laser_link is not None:
             st = self.laser_link.status
             ps = self.laser.parser.stats
@@ -274,6 +317,18 @@ class Gateway:
                 "link_failures": st.failures, "callback_errors": st.callback_errors,
             })
             problems += self._link_problems(st, self.params.laser.silence_s, now)
+            sw = self.laser.sweeps
+            self._set_counts("laser", {"renumbered": sw.renumbered,
+                                       "period_changes": sw.period_changes})
+            h.metric("laser_period_hz", self.laser.scan_rate_hz)
+            tracker = self.laser.sender if self.laser.sender.stats.samples else sw.tracker
+            self._time_health("laser", tracker)
+            stall = self.laser_stall()
+            if stall:
+                h.error(stall)
+                if not self._stall_logged:
+                    log.warning("%s", stall)
+                    self._stall_logged = True
         self._report_link_errors()
         if problems:
             self._last_outage_ns = now
@@ -286,6 +341,35 @@ class Gateway:
             status = "ok"
         h.metric("links_down", float(sum(not link.status.up for link in self.links)))
         return status
+
+    def laser_stall(self) -> str:
+        """One line saying why no scan came out although laser telegrams came in ("" when
+        scans do come out, or nothing came in yet), e.g. ``gateway dropped 375 laser
+        telegrams: beam_count (telegram of 250 values: no LMS2xx layout has that count
+        ...)``: the most frequent drop reason, with what the last such drop saw."""
+        laser = self.laser
+        if laser is None or laser.scans_out > 0:
+            return ""
+        dropped = {r: n for r, n in laser.drops.items() if n > 0}
+        if not dropped:
+            ps = laser.parser.stats
+            if ps.bytes_in >= MIN_STALL_BYTES and ps.telegrams == 0:
+                return (f"gateway read {ps.bytes_in} laser bytes but found no LMS telegram in "
+                        f"them ({ps.garbage_bytes} garbage bytes): check laser.baud and the port")
+            return ""
+        reason = max(dropped, key=lambda r: dropped[r])
+        n = sum(dropped.values())
+        detail = self._laser_drop_detail.get(reason, "")
+        return f"gateway dropped {n} laser telegrams: {reason}" + (f" ({detail})" if detail else "")
+
+    def _time_health(self, name: str, tracker: ClockTracker) -> None:
+        """The stream's time: latency of its arrivals beyond the fastest one (p50) and
+        their spread (p90 - p10), ms; the skew of its device clock, ppm; late arrivals."""
+        latency_ns, jitter_ns = tracker.latency_ns()
+        self.health.metric(f"{name}_latency_ms", latency_ns / 1e6)
+        self.health.metric(f"{name}_jitter_ms", jitter_ns / 1e6)
+        self.health.metric(f"{name}_skew_ppm", tracker.skew * 1e6)
+        self._set_counts(name, {"late": tracker.stats.late, "clock_resets": tracker.stats.resets})
 
     def _set_counts(self, prefix: str, values: Mapping[str, int]) -> None:
         current = self.health.counts()
