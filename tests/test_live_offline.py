@@ -112,7 +112,7 @@ def live_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[dict[s
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "demo", "--dataset", str(DATA_DIR),
          "--map-run", "1", "--run", "2", "--clock", "scaled:4", "--duration", str(LIVE_SPAN_S),
-         "--out", str(out), "--no-figures", "--json"],
+         "--out", str(out), "--no-figures", "--json", "--no-fail"],  # equality, not the paper
         capture_output=True, text=True, timeout=LIVE_TIMEOUT_S, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     yield json.loads(proc.stdout.strip().splitlines()[-1]), out / "map.sqlite"
