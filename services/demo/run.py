@@ -273,8 +273,10 @@ class Demo:
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
                                 duration_s=o.duration_s, laser_rate_hz=rate,
+                                phase="mapping" if mapping else "localization",
                                 vehicle_profile=o.vehicle_profile,
-                                laser_baud=laser_baud(o.laser_rate_hz))
+                                laser_baud=laser_baud(rate if rate is not None
+                                                      else _scenario_laser_rate(o.scenario)))
 
     def _vehicle_profile(self) -> str:
         """The vehicle of the run: ``--vehicle-profile``, else the scenario's (the
@@ -307,7 +309,7 @@ class Demo:
             return None
         from hw_sim.scenario import load_scenario
 
-        return load_scenario(self.opts.scenario).world
+        return load_scenario(self.opts.scenario, phase="localization").active_world
 
     def _mapping_poses(self, data: LiveRun) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
@@ -661,7 +663,8 @@ def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, 
 
 
 def laser_baud(rate_hz: float | None) -> int:
-    """Serial baud of the simulated LMS at a scan rate (None: the scenario's, <= 5 Hz)."""
+    """Serial baud of the simulated LMS at a scan rate (None: 5 Hz or less): the LMS200's
+    500 kbaud above 5 Hz (the 18.75-75 Hz modes of the shipped lms_* scenarios too)."""
     return stack.FAST_LASER_BAUD if rate_hz is not None and rate_hz > 5.0 else stack.LASER_BAUD
 
 
@@ -738,6 +741,13 @@ def _scenario_seed(scenario: str | None) -> int:
     from hw_sim.scenario import load_scenario
 
     return int(load_scenario(scenario).seed)
+
+
+def _scenario_laser_rate(scenario: str | None) -> float:
+    """The scan rate the scenario's ``[laser]`` sets, Hz."""
+    from hw_sim.scenario import load_scenario
+
+    return float(load_scenario(scenario).laser.rate_hz)
 
 
 def _describe_source(s: stack.SimOptions) -> str:

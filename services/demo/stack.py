@@ -113,6 +113,7 @@ class SimOptions:
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         laser_baud: the serial baud hw_sim models on the pty, bit/s.
         truth: publish ground truth over Zenoh.
+        phase: ``mapping`` or ``localization`` (the scenario's ``[world.changes]``).
         vehicle_profile: vehicle profile name or path (None: the scenario's).
     """
 
@@ -127,6 +128,7 @@ class SimOptions:
     laser: str = "pty"
     laser_baud: int = LASER_BAUD
     truth: bool = True
+    phase: str = "mapping"
     vehicle_profile: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
@@ -148,6 +150,8 @@ class SimOptions:
             a += ["--duration", repr(float(self.duration_s))]
         if self.laser_rate_hz is not None:
             a += ["--laser-rate", f"{self.laser_rate_hz:g}"]
+        if self.dataset is None and self.phase != "mapping":
+            a += ["--phase", self.phase]
         return a
 
 
