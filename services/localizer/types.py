@@ -9,10 +9,11 @@ from typing import Literal
 import numpy as np
 
 from protocol.vehicle import VehicleGeometry, default_geometry
+from services.localizer.checkpoint import GapNoise
 from services.localizer.model import ObservationNoise, ProcessNoise
 from services.runtime.params import Shown, derived, nested, param
 
-Status = Literal["tracking", "dead_reckoning", "lost"]
+Status = Literal["tracking", "dead_reckoning", "lost", "relocalizing"]
 
 
 def _pose_to_config(p: tuple[float, float, float]) -> list[float]:
@@ -157,7 +158,13 @@ class LocalizerConfig:
             diverged filter stops matching what it sees; ambiguous observations are
             not counted); 0 disables the check.
         initial_pose: (3,) start pose; initial_cov: (3, 3) its covariance.
+        start_trusted: the start pose is known (e.g. from DGPS, or a set-pose); False:
+            it is only a guess, the localizer reports ``lost`` (``relocalizing`` while
+            a relocalizer searches) and uses no landmark until a verified global fix.
+        untrusted_cov: covariance published with a pose it does not trust.
         reset_cov: covariance after a divergence reset.
+        gap_noise: how a restart's unknown controls grow the resumed covariance
+            (:func:`services.localizer.checkpoint.bridge`).
     """
 
     geometry: VehicleGeometry = derived("from the vehicle profile (vehicle_profile)",
@@ -232,9 +239,17 @@ class LocalizerConfig:
     initial_cov: tuple[float, float, float] = param(
         (0.1**2, 0.1**2, math.radians(2.0) ** 2), "m^2, m^2, rad^2", "standard deviations of "
         "the start pose", key="initial_std", shown=STD_M_M_DEG, ge=0.0)
+    start_trusted: bool = derived("the node's initial_pose_known (True in-process: the caller "
+                                  "gave the start pose)", default=True)
+    untrusted_cov: tuple[float, float, float] = param(
+        (100.0**2, 100.0**2, math.pi**2), "m^2, m^2, rad^2", "standard deviations published "
+        "with a pose the localizer does not trust (no known start, a checkpoint too old)",
+        key="untrusted_std", shown=STD_M_M_DEG, gt=0.0)
     reset_cov: tuple[float, float, float] = param(
         (5.0**2, 5.0**2, math.radians(30.0) ** 2), "m^2, m^2, rad^2", "standard deviations "
         "of the pose after a divergence reset", key="reset_std", shown=STD_M_M_DEG, ge=0.0)
+    gap_noise: GapNoise = nested(GapNoise, "gap_", "how a restart's unknown controls grow the "
+                                 "resumed covariance")
 
 
 @dataclass
@@ -255,3 +270,6 @@ class LocalizerStats:
     odometry_rejected: int = 0
     resets: int = 0
     set_poses: int = 0
+    relocalized: int = 0
+    verify_failed: int = 0
+    resumed: int = 0
