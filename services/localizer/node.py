@@ -12,21 +12,32 @@ Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
 ``LocalizerConfig`` (noise, gate, status thresholds, start pose), the map cache
 (``map_*``) and ``vehicle_profile``, ``slam``, ``use_landmark_cov``;
 ``natnav localizer --help`` and docs/localizer.md list them with units and defaults.
+
+Start and restart: with ``checkpoint_path`` the state is written there at most every
+``checkpoint_period_s`` (atomic replace; :mod:`services.localizer.checkpoint_file`) and
+resumed from at start when at most ``checkpoint_max_age_s`` old (the covariance grown
+over the restart gap). Without a fresh checkpoint the localizer starts ``lost`` unless
+``initial_pose_known``, and searches the whole map for its pose (``relocalize``; status
+``relocalizing``; :mod:`services.localizer.relocalize`).
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
 from protocol.vehicle import load_profile
+from services.localizer.checkpoint import Checkpoint
+from services.localizer.checkpoint_file import CheckpointWriter, load
 from services.localizer.core import (
     LandmarksInput,
     Localizer,
@@ -38,6 +49,7 @@ from services.localizer.core import (
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
 from services.localizer.params import LocalizerParams
+from services.localizer.relocalize import Relocalizer, RelocParams
 from services.localizer.slam import SlamFilter
 from services.runtime.command import entry_point, service_args
 from services.runtime.config import Config
@@ -46,7 +58,7 @@ from services.runtime.params import defaults as schema_defaults
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "localizer"
-STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0}
+STATUS_CODE = {"tracking": 0.0, "dead_reckoning": 1.0, "lost": 2.0, "relocalizing": 3.0}
 
 
 def defaults() -> dict[str, Any]:
@@ -64,7 +76,8 @@ def localizer_params(config: Config) -> LocalizerParams:
     """
     params: LocalizerParams = config.build(LocalizerParams)
     geometry = load_profile(params.vehicle_profile).geometry
-    return replace(params, filter=replace(params.filter, geometry=geometry))
+    return replace(params, filter=replace(params.filter, geometry=geometry,
+                                          start_trusted=params.initial_pose_known))
 
 
 def localizer_config(config: Config) -> LocalizerConfig:
@@ -106,19 +119,60 @@ class LocalizerApp:
 
     Args:
         config: core config; slam: use the SLAM backend; cache: map cache parameters;
-        use_landmark_cov: take each scan's cov_xy as the observation covariance.
+        use_landmark_cov: take each scan's cov_xy as the observation covariance;
+        reloc: parameters of the whole-map search while lost (None: no search; never
+            with the SLAM backend).
     """
 
     def __init__(self, config: LocalizerConfig, *, slam: bool = False,
-                 cache: CacheParams | None = None, use_landmark_cov: bool = False) -> None:
+                 cache: CacheParams | None = None, use_landmark_cov: bool = False,
+                 reloc: RelocParams | None = None) -> None:
         self.cache = MapCache(cache)
         backend = None
         if slam:
             backend = SlamFilter(np.array(config.initial_pose), np.diag(config.initial_cov))
-        self.localizer = Localizer(config, map_provider=self.cache.provider, backend=backend)
+        relocalizer = Relocalizer(reloc) if reloc is not None and not slam else None
+        self.localizer = Localizer(config, map_provider=self._provider, backend=backend,
+                                   relocalizer=relocalizer)
         self.use_landmark_cov = use_landmark_cov
         self._lock = threading.Lock()
         self._pose = np.array(config.initial_pose, dtype=float)
+        self._global: MapView | None = None
+
+    def _provider(self, pose: np.ndarray) -> MapView:
+        """The cached region, or the whole map when the pose is outside the region
+        (right after a relocalization, before the next region query)."""
+        view = self.cache.provider(pose)
+        g = self._global
+        if g is None or self.cache.whole:
+            return view
+        c = self.cache.centre_xy
+        inner = self.cache.params.radius_m - self.localizer.config.max_range_m
+        if c is None or float(np.hypot(pose[0] - c[0], pose[1] - c[1])) > inner:
+            return g if g.version >= view.version else view
+        return view
+
+    def needs_whole_map(self) -> bool:
+        """True when the relocalizer has no whole map of the current version."""
+        with self._lock:
+            if self.localizer.reloc is None:
+                return False
+            g = self._global
+            return g is None or (self.cache.version != 0 and g.version != self.cache.version)
+
+    def on_whole_map(self, reply: MapReply) -> None:
+        """The whole map (a whole-map reply or a ``map_update``): for the relocalizer."""
+        view = view_from_reply(reply)
+        with self._lock:
+            if self._global is not None and self._global.version == view.version:
+                return
+            self._global = view
+            self.localizer.set_global_map(view)
+
+    def checkpoint(self, now_ns: int, vehicle_id: str) -> Checkpoint | None:
+        """The localizer's checkpoint now (wall clock ``now_ns``)."""
+        with self._lock:
+            return self.localizer.checkpoint(now_ns, vehicle_id)
 
     def pose(self) -> np.ndarray:
         """(3,) latest pose estimate."""
@@ -169,7 +223,9 @@ class LocalizerApp:
             return self.cache.store(view, centre_xy)
 
     def on_map_update(self, reply: MapReply) -> bool:
-        """A whole-map publication: a new version invalidates the cached region."""
+        """A whole-map publication: a new version invalidates the cached region (and
+        the relocalizer searches the new map)."""
+        self.on_whole_map(reply)
         with self._lock:
             if int(reply.map_version) == self.cache.version:
                 return False
@@ -201,7 +257,8 @@ def attach(node: Node, app: LocalizerApp) -> Callable[[list[Pose]], None]:
             last = poses[-1]
             node.health.metric("status", STATUS_CODE.get(last.status, 2.0))
             node.health.metric("pos_std_m", float(math.sqrt(max(last.cov[0, 0], last.cov[1, 1]))))
-            node.health.set_status("degraded" if last.status == "lost" else None)
+            node.health.set_status("degraded" if last.status in ("lost", "relocalizing")
+                                   else None)
 
     def on_odometry(msg: Odometry) -> None:
         node.health.count("odometry_in")
@@ -256,6 +313,44 @@ def refresh_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
     return True
 
 
+def fetch_whole_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
+    """Ask the map service for the whole map (the relocalizer's); True when stored."""
+    q = MapQuery(header=Header(stamp_ns=time.time_ns(), seq=0, source=SERVICE),
+                 centre_x_m=0.0, centre_y_m=0.0, radius_m=0.0, whole=True)
+    replies = [r for r in node.query("map_query", q, timeout_s=timeout_s)
+               if isinstance(r, MapReply)]
+    if not replies:
+        return False
+    app.on_whole_map(max(replies, key=lambda r: int(r.map_version)))
+    node.health.count("whole_map_queries")
+    return True
+
+
+def start_from_checkpoint(app: LocalizerApp, params: LocalizerParams, vehicle_id: str,
+                          now_ns: int) -> str:
+    """Resume from the configured checkpoint if there is a usable one; the log line of
+    what the start is based on ("" when no checkpoint is configured)."""
+    path = params.checkpoint_path
+    if not path:
+        return ""
+    loaded = load(Path(path), now_ns, params.checkpoint_max_age_s, vehicle_id)
+    loc = app.localizer
+    if loaded.state == "missing":
+        how = "from its configured pose" if loc.trusted else "lost, relocalizing from the map"
+        return f"no checkpoint at {path}: starting {how}"
+    ckpt = loaded.checkpoint
+    if loaded.state == "fresh" and ckpt is not None:
+        loc.resume(ckpt, params.checkpoint_max_age_s)
+        return f"resuming from checkpoint {loaded.detail}"
+    # the vehicle ran before and may have moved since: never the configured pose
+    guess = ckpt if ckpt is not None and loaded.state == "too_old" else None
+    if guess is not None:
+        loc.resume(replace(guess, status="lost"), 0.0)
+    else:
+        loc.distrust()
+    return f"checkpoint {loaded.detail}: starting lost, relocalizing from the map"
+
+
 def main(config: Config) -> int:
     """Run the localizer until SIGINT/SIGTERM; 0 on a clean stop.
 
@@ -264,17 +359,38 @@ def main(config: Config) -> int:
     """
     params = localizer_params(config)
     app = LocalizerApp(params.filter, slam=params.slam, cache=params.cache,
-                       use_landmark_cov=params.use_landmark_cov)
+                       use_landmark_cov=params.use_landmark_cov,
+                       reloc=params.reloc if params.relocalize else None)
     period = params.map_poll_period_s
     timeout = params.map_query_timeout_s
+    start = start_from_checkpoint(app, params, config.vehicle_id, time.time_ns())
+    if start:
+        sys.stderr.write(f"natnav localizer: {start}\n")
+        sys.stderr.flush()
+    writer = (CheckpointWriter(Path(params.checkpoint_path), params.checkpoint_period_s)
+              if params.checkpoint_path else None)
     with Node(SERVICE, config) as node:
         publish = attach(node, app)
         with shutdown_signals(node.stop):
             while not node.wait(period):
                 refresh_map(node, app, timeout)
-                publish(app.release_held(time.time_ns()))
-                flags = app.localizer.check_timeouts(time.time_ns())
+                if app.needs_whole_map():
+                    fetch_whole_map(node, app, timeout)
+                now = time.time_ns()
+                publish(app.release_held(now))
+                flags = app.localizer.check_timeouts(now)
                 node.health.metric("odometry_timeout", 1.0 if "odometry_timeout" in flags else 0.0)
+                if writer is not None:
+                    failures = writer.failures
+                    if writer.maybe_write(app.checkpoint(now, config.vehicle_id), now):
+                        node.health.count("checkpoints_written")
+                    elif writer.failures > failures:
+                        node.health.drop("checkpoint_write_failed")
+                        node.health.error(writer.last_error)
+                st = app.localizer.stats
+                node.health.metric("relocalized", float(st.relocalized))
+                node.health.metric("relocalization_rejected", float(st.verify_failed))
+                node.health.metric("resumed", float(st.resumed))
     return 0
 
 
