@@ -17,6 +17,7 @@ from services.evaluation import cv
 from services.evaluation.cli import cli as eval_cli
 from services.evaluation.pipeline import run_features
 from services.localizer.core import LocalizerConfig
+from services.localizer.mapaided import MapAidedParams
 from services.mapper.build import BuildParams
 from services.scoring.replay import ExtractorChoice
 
@@ -126,14 +127,15 @@ def test_summary_reports_the_worst_split() -> None:
 @pytest.mark.timeout(900)  # 16 localisations: ~30 s on a quiet 2-core machine
 def test_cv_on_shortened_splits_meets_the_targets_that_hold(
         runs: dict[int, cv.RunData]) -> None:
-    results = cv.run_cv(runs, LocalizerConfig(geometry=default_geometry()), BuildParams(),
-                        duration_s=CI_DURATION_S)
+    cfg = LocalizerConfig(geometry=default_geometry(),
+                          map_aided=MapAidedParams(backend="map_aided"))
+    results = cv.run_cv(runs, cfg, BuildParams(), duration_s=CI_DURATION_S)
     c = cv.summarize(results)
     assert len(c["splits"]) == 16
     assert {s["kind"] for s in c["splits"]} == {"pair", "holdout", "region"}
     inside = [s for s in c["splits"] if s["kind"] in ("pair", "holdout")]
     region = [s for s in c["splits"] if s["kind"] == "region"]
-    # floors (at most 2x what was measured when written with the map-aided default;
+    # floors (at most 2x what was measured when written with the map-aided backend;
     # the paper's filter, --set backend=map, measured in brackets, fails them): the [4/8]
     # targets that do not hold yet are named with their numbers in docs/localizer.md
     # "On data it has not seen"

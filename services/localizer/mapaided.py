@@ -1,5 +1,6 @@
 """Map-aided localization: the map's landmarks with their errors in the state, and
-map-aided SLAM where the map ends (the default backend of the localizer).
+map-aided SLAM where the map ends (``backend = "map_aided"``; the default stays the
+paper's filter until the full test suite and the scenario suite have run with it).
 
 Why (measured on the ACFR runs, docs/localizer.md "On data it has not seen"): the error
 of a map landmark as the laser sees it (the map's own error plus where the extractor puts
@@ -56,7 +57,7 @@ PASS_GAP_M = 10.0
 class MapAidedParams:
     """The map-aided backend's keys (``natnav localizer --help``)."""
 
-    backend: str = param("map_aided", "", "filter backend: map_aided (map landmarks' errors "
+    backend: str = param("map", "", "filter backend: map_aided (map landmarks' errors "
                          "in the state, SLAM past the map's edge) or map (the paper's 3-state "
                          "EKF against a fixed map); --slam / slam=true overrides both",
                          choices=("map_aided", "map"))
