@@ -5,10 +5,12 @@ Usage::
     .venv/bin/python bench/protocol.py          # table
     .venv/bin/python bench/protocol.py --json   # one JSON object
 
-Figures (best of ``--repeat`` rounds, each the mean over a batch, time.perf_counter):
+Figures (best of ``--repeat`` rounds, each the mean over a batch, in this thread's CPU
+time ``time.thread_time``: the cost on one core, whatever else the shared machine runs):
 
 - ``scan_roundtrip_us``: protocol.messages encode + decode of a 361-beam LaserScan
-  (target <= 20 us).
+  (target <= 15 us); ``scan_roundtrip_us_wall`` the same on the wall clock
+  (``time.perf_counter``, counts the time other processes take the core).
 - ``lms_parse_mb_per_s``: LmsStreamParser throughput on a stream of real ACFR scans
   encoded as 732-byte telegrams, fed in 4096-byte reads; ``lms_parse_noisy_mb_per_s``
   the same with garbage bursts and corrupted telegrams mixed in. The sensor produces
@@ -42,14 +44,19 @@ from protocol.paths import DATA_DIR  # noqa: E402
 from protocol.vehicle import default_profile  # noqa: E402
 
 
-def best_us(fn: Callable[[], object], *, batch: int, repeat: int) -> float:
-    """Return the best over ``repeat`` rounds of the mean time of ``fn`` in a batch, us."""
+def best_us(fn: Callable[[], object], *, batch: int, repeat: int,
+            clock: Callable[[], float] = time.thread_time) -> float:
+    """Return the best over ``repeat`` rounds of the mean time of ``fn`` in a batch, us.
+
+    The default clock is this thread's CPU time: the cost on one core, not counting the
+    time the shared machine gives to other processes (``time.perf_counter`` for wall).
+    """
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(batch):
             fn()
-        best = min(best, (time.perf_counter() - t0) / batch)
+        best = min(best, (clock() - t0) / batch)
     return best * 1e6
 
 
@@ -59,7 +66,8 @@ def acfr_words() -> np.ndarray:
         return np.asarray(z["raw"], dtype=np.uint16)
 
 
-def bench_scan_roundtrip(words: np.ndarray, repeat: int) -> float | None:
+def bench_scan_roundtrip(words: np.ndarray, repeat: int,
+                         clock: Callable[[], float] = time.thread_time) -> float | None:
     """encode + decode of a 361-beam LaserScan; None if protocol.messages is missing."""
     try:
         from protocol.messages import Header, LaserScan, decode, encode
@@ -79,7 +87,7 @@ def bench_scan_roundtrip(words: np.ndarray, repeat: int) -> float | None:
     )
     out = decode(encode(msg), LaserScan)
     assert np.array_equal(out.ranges_m, ranges_m, equal_nan=True)
-    return best_us(lambda: decode(encode(msg), LaserScan), batch=2000, repeat=repeat)
+    return best_us(lambda: decode(encode(msg), LaserScan), batch=2000, repeat=repeat, clock=clock)
 
 
 def make_stream(words: np.ndarray, *, noisy: bool, seed: int = 0) -> bytes:
@@ -106,10 +114,10 @@ def bench_stream(stream: bytes, repeat: int, chunk: int = 4096) -> tuple[float, 
     found = 0
     for _ in range(repeat):
         parser = LmsStreamParser()
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         for c in chunks:
             parser.feed(c)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.thread_time() - t0)
         found = parser.stats.telegrams
     return len(stream) / best / 1e6, found
 
@@ -130,6 +138,7 @@ def run(repeat: int) -> dict[str, float | int | None]:
     noisy_mbps, noisy_found = bench_stream(noisy, repeat)
     return {
         "scan_roundtrip_us": bench_scan_roundtrip(words, repeat),
+        "scan_roundtrip_us_wall": bench_scan_roundtrip(words, repeat, time.perf_counter),
         "lms_parse_mb_per_s": clean_mbps,
         "lms_parse_noisy_mb_per_s": noisy_mbps,
         "lms_telegrams_per_s": clean_mbps * 1e6 / len(tel),
@@ -154,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(results))
         return 0
-    targets = {"scan_roundtrip_us": "<= 20", "lms_parse_mb_per_s": ">= 0.055 (75 Hz)"}
+    targets = {"scan_roundtrip_us": "<= 15", "lms_parse_mb_per_s": ">= 0.055 (75 Hz)"}
     print(f"{'figure':28s} {'value':>12s}  target")
     for k, v in results.items():
         shown = "n/a" if v is None else (f"{v:12.2f}" if isinstance(v, float) else f"{v:12d}")

@@ -15,6 +15,7 @@ byte length does not fit its shape, or a non-finite value where one is not allow
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, TypeVar
@@ -63,10 +64,16 @@ class Header:
 
 @dataclass(frozen=True)
 class _F:
-    """Wire description of one dataclass field."""
+    """Wire description of one dataclass field.
+
+    ``ok`` is a Python expression in ``v``, true when ``v`` is valid as it is on both sides
+    (its Python value is its wire value): the per-message codecs generated below inline
+    it and call ``enc``/``dec`` only when it is false. "" = always call them.
+    """
 
     enc: Callable[[Any], Any]
     dec: Callable[[Any, str], Any]
+    ok: str = ""
 
 
 def _dec_int(lo: int, hi: int) -> Callable[[Any, str], int]:
@@ -94,7 +101,7 @@ def _enc_int(lo: int, hi: int) -> Callable[[Any], int]:
 
 
 def _int(lo: int, hi: int) -> _F:
-    return _F(_enc_int(lo, hi), _dec_int(lo, hi))
+    return _F(_enc_int(lo, hi), _dec_int(lo, hi), f"type(v) is int and {lo} <= v <= {hi}")
 
 
 def _dec_float(finite: bool) -> Callable[[Any, str], float]:
@@ -157,7 +164,7 @@ def _opt(f: _F) -> _F:
     def dec(v: Any, name: str) -> Any:
         return None if v is None else f.dec(v, name)
 
-    return _F(enc, dec)
+    return _F(enc, dec, f"v is None or ({f.ok})" if f.ok else "")
 
 
 def _enum(*allowed: str) -> _F:
@@ -190,12 +197,17 @@ def _dict_of(value: _F) -> _F:
     return _F(enc, dec)
 
 
-def _has_bad(a: np.ndarray, nan_ok: bool) -> bool:
-    """True if ``a`` holds an inf (or, unless ``nan_ok``, a NaN)."""
-    if nan_ok:
-        return bool(np.isinf(a).any())
+def _not_finite(a: np.ndarray) -> bool:
+    """True if ``a`` holds a NaN or an inf."""
     # sum is NaN iff some element is NaN or inf (or infs of both signs): one pass.
     return not math.isfinite(float(np.add.reduce(a, axis=None, dtype=np.float64)))
+
+
+def _has_inf(a: np.ndarray, _isinf: Any = np.isinf, _count: Any = np.count_nonzero) -> bool:
+    """True if ``a`` holds an inf (NaN allowed)."""
+    # count_nonzero is a direct C loop; ndarray.any() goes through a Python-level
+    # reduction wrapper that costs ~2 us a call (a whole scan decode is ~7 us).
+    return _count(_isinf(a)) > 0
 
 
 def _array(dtype: str, tail: tuple[int, ...] = (), *, finite: bool = True, nan_ok: bool = False) -> _F:
@@ -208,19 +220,27 @@ def _array(dtype: str, tail: tuple[int, ...] = (), *, finite: bool = True, nan_o
     dt = np.dtype(dtype).newbyteorder("<")
     per_row = int(np.prod(tail)) if tail else 1
     row_bytes = dt.itemsize * per_row
-    is_float = dt.kind == "f"
+    ndim = 1 + len(tail)
+    bad: Callable[[np.ndarray], bool] | None = (
+        None if dt.kind != "f" else _has_inf if nan_ok else _not_finite)
+    frombuffer = np.frombuffer
 
     def enc(v: Any) -> bytes:
-        try:
-            a = np.asarray(v)
-        except Exception as exc:  # noqa: BLE001 - anything unconvertible is an encode error
-            raise EncodeError(f"not an array: {exc}") from exc
-        if a.ndim != 1 + len(tail) or tuple(a.shape[1:]) != tail:
-            raise EncodeError(f"array shape {a.shape} is not (n, {', '.join(map(str, tail))})")
-        if a.dtype.kind not in "fiub":
-            raise EncodeError(f"array dtype {a.dtype} is not numeric")
-        out = a.astype(dt, copy=False)
-        if is_float and _has_bad(out, nan_ok):
+        # fast path (a scan is encoded 75 times a second): already the wire dtype
+        if type(v) is np.ndarray and v.dtype is dt and v.ndim == ndim and (
+                not tail or v.shape[1:] == tail):
+            out = v
+        else:
+            try:
+                a = np.asarray(v)
+            except Exception as exc:  # noqa: BLE001 - anything unconvertible is an encode error
+                raise EncodeError(f"not an array: {exc}") from exc
+            if a.ndim != ndim or tuple(a.shape[1:]) != tail:
+                raise EncodeError(f"array shape {a.shape} is not (n, {', '.join(map(str, tail))})")
+            if a.dtype.kind not in "fiub":
+                raise EncodeError(f"array dtype {a.dtype} is not numeric")
+            out = a.astype(dt, copy=False)
+        if bad is not None and bad(out):
             raise EncodeError("array holds non-finite values")
         return out.tobytes()
 
@@ -229,10 +249,10 @@ def _array(dtype: str, tail: tuple[int, ...] = (), *, finite: bool = True, nan_o
             raise SchemaError(f"{name}: expected packed bytes, got {type(v).__name__}")
         if len(v) % row_bytes:
             raise ArraySizeError(f"{name}: {len(v)} bytes is not a multiple of {row_bytes}")
-        a = np.frombuffer(v, dtype=dt)
+        a = frombuffer(v, dt)  # positional: 0.2 us less than dtype=dt
         if tail:
             a = a.reshape((-1, *tail))
-        if is_float and _has_bad(a, nan_ok):
+        if bad is not None and bad(a):
             raise NonFiniteError(f"{name}: array holds non-finite values")
         return a
 
@@ -261,10 +281,10 @@ def _matrix(n: int) -> _F:
 _U32 = _int(0, 2**32 - 1)
 _I32 = _int(-(2**31), 2**31 - 1)
 _U64 = _int(0, _MAX_U64)
-_FLOAT = _F(_enc_float(True), _dec_float(True))
-_FLOAT_NAN = _F(_enc_float(False), _dec_float(False))
-_STR = _F(_enc_str, _dec_str)
-_BOOL = _F(_enc_bool, _dec_bool)
+_FLOAT = _F(_enc_float(True), _dec_float(True), "type(v) is float and isfinite(v)")
+_FLOAT_NAN = _F(_enc_float(False), _dec_float(False), "type(v) is float")
+_STR = _F(_enc_str, _dec_str, "type(v) is str")
+_BOOL = _F(_enc_bool, _dec_bool, "type(v) is bool")
 
 
 # --------------------------------------------------------------------------- messages
@@ -697,35 +717,135 @@ _DECODERS: dict[type[Message], tuple[tuple[str, Callable[[Any, str], Any], str],
 _KEYSETS: dict[type[Message], frozenset[str]] = {
     cls: frozenset((*_RESERVED, *names)) for cls, names in _FIELD_NAMES.items()
 }
+_MAX_U32 = 2**32 - 1
+_HEADER_OK = (
+    "type(stamp) is int and type(seq) is int and type(source) is str and type(valid) is bool"
+    f" and 0 <= stamp <= {_MAX_U64} and 0 <= seq <= {_MAX_U32}"
+)
+
+
+# ------------------------------------------------------------------ generated codecs
+# A scan is encoded and decoded 75 times a second on each hop: the generic loop over a
+# message's WIRE table spent two thirds of the round trip in interpreter dispatch. Each
+# message type gets straight-line functions generated from its WIRE table (as
+# dataclasses generates __init__): a field whose codec has an ``ok`` expression is
+# checked inline and its enc/dec is only called when the check fails (which converts it
+# or raises); array fields always call theirs. WIRE stays the one description of a
+# message.
+
+
+def _gen_codecs(cls: type[Message]) -> tuple[Callable[[Message], dict[str, Any]],
+                                             Callable[[dict[str, Any]], Message]]:
+    """Return (fields_to_wire, wire_to_message) generated for ``cls``.
+
+    ``fields_to_wire(msg)`` is the wire map of ``msg`` (header included; EncodeError on a
+    bad field, without the field's name: :func:`encode` relabels). ``wire_to_message(obj)``
+    builds the message from a wire map whose key set was checked (DecodeError on a bad
+    field, with its name).
+    """
+    names = _FIELD_NAMES[cls]
+    env: dict[str, Any] = {
+        "isfinite": math.isfinite, "new": object.__new__, "cls": cls, "Header": Header,
+        "enc_header": _enc_header_slow, "dec_header": _dec_header_slow,
+        "EncodeError": EncodeError, "ArraySizeError": ArraySizeError, "SchemaError": SchemaError,
+    }
+    enc = ["def fields_to_wire(msg):", "    d = msg.__dict__", "    h = msg.header",
+           "    stamp, seq, source, valid = h.stamp_ns, h.seq, h.source, h.valid",
+           f"    hw = [stamp, seq, source, valid] if {_HEADER_OK} else enc_header(h)"]
+    dec = ["def wire_to_message(obj):", "    h = obj['h']",
+           "    if type(h) is not list or len(h) != 4:",
+           f"        raise SchemaError('{cls.KIND}: header must be [stamp_ns, seq, source, valid]')",
+           "    stamp, seq, source, valid = h",
+           f"    if not ({_HEADER_OK}):",
+           "        stamp, seq, source, valid = dec_header(h)",
+           "    header = new(Header)",
+           "    hd = header.__dict__",
+           "    hd['stamp_ns'] = stamp",
+           "    hd['seq'] = seq",
+           "    hd['source'] = source",
+           "    hd['valid'] = valid",
+           # Every field is validated before it is stored: fill the frozen instance
+           # without its __init__ (a third of the decode time of a scan).
+           "    msg = new(cls)",
+           "    md = msg.__dict__",
+           "    md['header'] = header"]
+    for group in cls.SAME_LENGTH:
+        enc += [f"    if {' or '.join(f'len(d[{n!r}]) != len(d[{group[0]!r}])' for n in group[1:])}:",
+                f"        lengths = {{n: len(d[n]) for n in {group!r}}}",
+                f"        raise EncodeError(f'{cls.KIND}: arrays differ in length: {{lengths}}')"]
+    enc.append(f"    out = {{'v': {SCHEMA_VERSION}, 'k': {cls.KIND!r}, 'h': hw}}")
+    for i, n in enumerate(names):
+        f = cls.WIRE[n]
+        env[f"e{i}"], env[f"d{i}"] = f.enc, f.dec
+        enc.append(f"    v = d[{n!r}]")
+        dec.append(f"    v = obj[{n!r}]")
+        if f.ok:
+            enc.append(f"    out[{n!r}] = v if {f.ok} else e{i}(v)")
+            dec.append(f"    md[{n!r}] = v if {f.ok} else d{i}(v, {cls.KIND + '.' + n!r})")
+        else:
+            enc.append(f"    out[{n!r}] = e{i}(v)")
+            dec.append(f"    md[{n!r}] = d{i}(v, {cls.KIND + '.' + n!r})")
+    for group in cls.SAME_LENGTH:
+        dec += [f"    if {' or '.join(f'len(md[{n!r}]) != len(md[{group[0]!r}])' for n in group[1:])}:",
+                f"        raise ArraySizeError({f'{cls.KIND}: arrays {group} differ in length'!r})"]
+    enc.append("    return out")
+    dec += ["    msg._check()", "    return msg"]
+    exec("\n".join(enc) + "\n\n" + "\n".join(dec), env)  # noqa: S102 - source built above
+    return env["fields_to_wire"], env["wire_to_message"]
+
+
+def _enc_header_slow(h: Header) -> list[Any]:
+    """Wire form of a header that failed the fast check: converts or raises EncodeError."""
+    return [_U64.enc(h.stamp_ns), _U32.enc(h.seq), _enc_str(h.source), _enc_bool(h.valid)]
+
+
+def _dec_header_slow(h: list[Any]) -> tuple[int, int, str, bool]:
+    """Fields of a wire header that failed the fast check: raises the DecodeError."""
+    return (_U64.dec(h[0], "header.stamp_ns"), _U32.dec(h[1], "header.seq"),
+            _dec_str(h[2], "header.source"), _dec_bool(h[3], "header.valid"))
+
+
+_CODECS = {cls: _gen_codecs(cls) for cls in MESSAGE_TYPES.values()}
+_PACKERS = threading.local()  # a Packer per thread: 0.6 us less than msgpack.packb
+
+
+def _label_encode_error(msg: Message) -> EncodeError:
+    """The EncodeError of ``msg``'s first bad field, named (the slow path of errors)."""
+    cls = type(msg)
+    checks: list[tuple[str, Callable[[Any], Any], Any]] = [
+        ("header", _enc_header_slow, msg.header),
+        *((name, cls.WIRE[name].enc, getattr(msg, name)) for name in _FIELD_NAMES[cls]),
+    ]
+    for name, enc, value in checks:
+        try:
+            enc(value)
+        except EncodeError as exc:
+            return EncodeError(f"{cls.KIND}.{name}: {exc}")
+    return EncodeError(f"{cls.KIND}: invalid message")
 
 
 def encode(msg: Message) -> bytes:
     """Encode ``msg`` to msgpack bytes. Raises EncodeError for any invalid field."""
-    cls = type(msg)
-    if cls not in _FIELD_NAMES:
-        raise EncodeError(f"not a natnav message: {cls.__name__}")
-    h = msg.header
+    codec = _CODECS.get(type(msg))
+    if codec is None:
+        raise EncodeError(f"not a natnav message: {type(msg).__name__}")
     try:
-        out: dict[str, Any] = {
-            "v": SCHEMA_VERSION,
-            "k": cls.KIND,
-            "h": [_U64.enc(h.stamp_ns), _U32.enc(h.seq), _enc_str(h.source), _enc_bool(h.valid)],
-        }
-        for group in cls.SAME_LENGTH:
-            lengths = {n: len(getattr(msg, n)) for n in group}
-            if len(set(lengths.values())) > 1:
-                raise EncodeError(f"{cls.KIND}: arrays differ in length: {lengths}")
-        wire = cls.WIRE
-        for name in _FIELD_NAMES[cls]:
-            try:
-                out[name] = wire[name].enc(getattr(msg, name))
-            except EncodeError as exc:
-                raise EncodeError(f"{cls.KIND}.{name}: {exc}") from exc
-        packed: bytes = msgpack.packb(out, use_bin_type=True)
-    except (TypeError, ValueError, OverflowError) as exc:
-        if isinstance(exc, EncodeError):
+        out = codec[0](msg)
+    except EncodeError as exc:
+        if str(exc).startswith(f"{msg.KIND}:"):  # already says what (arrays' lengths)
             raise
-        raise EncodeError(f"{cls.KIND}: {exc}") from exc
+        raise _label_encode_error(msg) from exc
+    except (TypeError, ValueError, OverflowError) as exc:  # e.g. len() of a non-array
+        raise EncodeError(f"{msg.KIND}: {exc}") from exc
+    try:
+        packer = _PACKERS.packer
+    except AttributeError:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    try:
+        packed: bytes = packer.pack(out)
+    except (TypeError, ValueError, OverflowError) as exc:
+        _PACKERS.packer = msgpack.Packer(use_bin_type=True)  # its buffer may hold a part
+        raise EncodeError(f"{msg.KIND}: {exc}") from exc
     return packed
 
 
@@ -742,9 +862,7 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | None = None) 
     if len(data) > MAX_MESSAGE_BYTES:
         raise DecodeError(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
     try:
-        obj = msgpack.unpackb(
-            data, raw=False, use_list=True, strict_map_key=True
-        )
+        obj = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True)
     except Exception as exc:  # noqa: BLE001 - msgpack raises many types; all are bad bytes
         raise DecodeError(f"not valid msgpack: {exc}") from exc
     if type(obj) is not dict:
@@ -762,23 +880,4 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | None = None) 
         missing = sorted(_KEYSETS[cls] - obj.keys())
         extra = sorted(str(k) for k in obj.keys() - _KEYSETS[cls])
         raise SchemaError(f"{cls.KIND}: missing fields {missing}, unexpected fields {extra}")
-    h = obj["h"]
-    if type(h) is not list or len(h) != 4:
-        raise SchemaError(f"{cls.KIND}: header must be [stamp_ns, seq, source, valid]")
-    header = Header(
-        _U64.dec(h[0], "header.stamp_ns"),
-        _U32.dec(h[1], "header.seq"),
-        _dec_str(h[2], "header.source"),
-        _dec_bool(h[3], "header.valid"),
-    )
-    kwargs = {name: dec(obj[name], label) for name, dec, label in _DECODERS[cls]}
-    for group in cls.SAME_LENGTH:
-        lengths = {len(kwargs[n]) for n in group}
-        if len(lengths) > 1:
-            raise ArraySizeError(f"{cls.KIND}: arrays {group} differ in length")
-    # Every field was validated above: fill the frozen instance without re-running
-    # __init__ (a third of the decode time of a scan).
-    msg = object.__new__(cls)
-    msg.__dict__.update(kwargs, header=header)
-    msg._check()
-    return msg  # type: ignore[return-value]
+    return _CODECS[cls][1](obj)  # type: ignore[return-value]
