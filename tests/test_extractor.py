@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from services.extractor import NORMALISED_DEFAULTS, CssParams, ExtractorError, extract
@@ -185,16 +185,43 @@ def polylines(draw: st.DrawFn) -> World:
 #: segments), where end effects can come and go between scales; at 2 sigma they cannot.
 P_CAUSAL = P.with_(end_margin_sigma=2.0)
 
+#: hypothesis' counterexample to the old form of the test below (FLAKES.md): a corner
+#: 0.26 m from the far end of a 10.1 m segment; extrema per scale [1, 0, 1, 0, 0, 0, 0, 0].
+NEAR_END_CORNER = World(np.array([[4.0, -8.0, 13.75, -6.328125], [13.75, -6.328125, 14.0, -5.328125],
+                                  [14.0, -5.328125, 9.75, -4.203125]]))
 
+
+@example(NEAR_END_CORNER)
 @settings(max_examples=150, deadline=None)
 @given(polylines())
-def test_number_of_extrema_never_grows_with_sigma(world: World) -> None:
+def test_no_extremum_appears_going_coarser(world: World) -> None:
+    """Causality of the scale space (Section 2.1, what A5's tracking relies on): going
+    one scale coarser no |kappa| extremum is created, so every extremum at scale j+1 has
+    one at scale j within the tracking gate (max(2, track_gate_sigma x sigma_{j+1})
+    samples).
+
+    The old form, "the number of extrema never grows with sigma", was wrong, not the
+    code: it counted extrema outside the end margin, a window that moves with sigma
+    while the extrema move too. Near an end the point-reflected extension has the
+    opposite curvature sign, so a corner's peak drifts away from the end as sigma grows
+    (NEAR_END_CORNER: 0.26 m from the end at sigma 0.10-0.12, 0.34 m at 0.15) and the
+    ceil() of the margin in samples grows in steps: the corner is in at sigma 0.10, out
+    at 0.12 (3 samples from the end, margin 4), in again at 0.15 (4 samples, margin 4).
+    Extrema at j+1 are taken outside its end margin (2 sigma: no end effect there);
+    their partners at j anywhere but the 2 end samples the 5-point rule cannot judge."""
     a = lms_angles(0.5)
-    res = extract(raycast(world, (0.0, 0.0, 0.0), a), a, P_CAUSAL, want_scale_space=True)
-    assert res.scale_space is not None
-    for ss in res.scale_space:
-        counts = [len(s) for s in ss.s_at_scale]
-        assert all(counts[j + 1] <= counts[j] for j in range(len(counts) - 1)), counts
+    r = raycast(world, (0.0, 0.0, 0.0), a)
+    coarse = extract(r, a, P_CAUSAL, want_scale_space=True).scale_space
+    finer = extract(r, a, P_CAUSAL.with_(end_margin_sigma=0.0), want_scale_space=True).scale_space
+    assert coarse is not None and finer is not None
+    h = P_CAUSAL.resample_step_m
+    for cs, fs in zip(coarse, finer, strict=True):
+        for j in range(len(cs.sigmas) - 1):
+            gate = max(2.0, P_CAUSAL.track_gate_sigma * cs.sigmas[j + 1] / h)
+            below = np.asarray(fs.s_at_scale[j]) * fs.length_m / h
+            for pos in np.asarray(cs.s_at_scale[j + 1]) * cs.length_m / h:
+                assert below.size and np.abs(below - pos).min() <= gate + 1e-6, (
+                    j, pos * h, below * h, [len(x) for x in cs.s_at_scale])
 
 
 #: (params, scans) compared with the oracle: it is slow (closed-form convolutions on a
