@@ -10,7 +10,7 @@ from typing import Any
 
 from protocol.errors import UsageError
 from protocol.vehicle import add_vehicle_profile_argument
-from services.demo.run import Demo, DemoInterrupted, DemoOptions
+from services.demo.run import Demo, DemoInterrupted, DemoOptions, failure
 from services.extractor.params import ExtractorParams
 from services.gateway.params import GatewayParams
 from services.localizer.params import LocalizerParams
@@ -59,9 +59,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
                    help="output folder: figures, map, result.json, logs/ (default out/demo)")
     p.add_argument("--clock", default="realtime", metavar="CLOCK",
-                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim paces N times "
-                        "faster, but the services stamp with the host clock, so the "
-                        "localization does not follow: shorten with --duration instead)")
+                   help="hw_sim clock: realtime (default) or scaled:N (hw_sim and the stack "
+                        "run N times faster: the devices carry simulated time and the gateway "
+                        "stamps on it)")
     p.add_argument("--duration", dest="duration_s", type=float, metavar="S",
                    help="cut each run to its first S seconds")
     p.add_argument("--laser-rate", dest="laser_rate_hz", type=float, choices=(5.0, 37.5, 75.0),
@@ -118,7 +118,8 @@ def _sets(service: str, items: list[str], origin: str) -> dict[str, Any]:
 
 @entry_point("demo")
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, 130 Ctrl-C)."""
+    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed or diverged
+    (:func:`~services.demo.run.failure`), 2 bad arguments, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)
     if args.clock != "realtime" and not args.clock.startswith("scaled:"):
         print("natnav demo: --clock must be realtime or scaled:N", file=sys.stderr)
@@ -155,4 +156,8 @@ def cli(argv: list[str]) -> int:
         for f in result.get("figures", []):
             print(f"figure: {f}")
         print(f"result: {Path(opts.out) / 'result.json'}")
+    why = failure(result)
+    if why:
+        print(f"natnav demo: {why}", file=sys.stderr)
+        return 1
     return 0

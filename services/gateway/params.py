@@ -13,8 +13,11 @@ from typing import Literal
 from protocol.errors import BadValueError
 from services.runtime.params import nested, param, vehicle_profile_param
 
-TimestampMode = Literal["auto", "interface", "host"]
+TimestampMode = Literal["auto", "adapter", "interface", "host"]
+CanClockMode = Literal["auto", "adapter", "counter", "host"]
+LaserClockMode = Literal["auto", "sweep", "host"]
 LaserTransport = Literal["serial", "udp"]
+TimeBase = Literal["host", "device"]
 
 
 class GatewayConfigError(BadValueError):
@@ -37,11 +40,22 @@ class CanParams:
         500000, "bit/s", "bus bit rate; slcan sets it on the adapter (10k..1M), socketcan "
         "ignores it (set with `ip link set can0 type can bitrate 500000`)", gt=0)
     timestamps: TimestampMode = param(
-        "auto", "", "what python-can's Message.timestamp is taken for: auto = the interface "
-        "time on socketcan (kernel receive time, SO_TIMESTAMPNS) and the vendor drivers, host "
-        "time on slcan and virtual (python-can stamps those when it parses the frame); "
-        "interface = always the hardware stamp (hw_stamp_ns); host = never (hw_stamp_ns "
-        "none, header.stamp_ns the host receive time)")
+        "auto", "", "what python-can's Message.timestamp is taken for: auto = adapter on "
+        "slcan, interface on socketcan and the vendor drivers, host on virtual; adapter = "
+        "the adapter's own clock (on slcan the gateway turns the Lawicel timestamp option "
+        "on: Z1, milliseconds modulo one minute); interface = a kernel or hardware receive "
+        "time on the host clock (socketcan: SO_TIMESTAMPNS), kept as hw_stamp_ns; host = "
+        "nothing usable (python-can stamps with time.time())")
+    clock: CanClockMode = param(
+        "auto", "", "the frames' local clock, tracked against their host stamps (offset and "
+        "skew on the lower envelope: late frames do not move it): auto = adapter when the "
+        "adapter stamps, else counter; adapter = its timestamps; counter = the logger's "
+        "sample clock (the rolling counter unwrapped into a sample number times "
+        "sample_period_s; the two frames of a sample share it); host = the host stamps "
+        "themselves (no dejittering)")
+    sample_period_s: float = param(
+        0.0, "s", "sample period of the counter clock; 0 = the vehicle profile's "
+        "wheel_encoder.sample_period_s (0.025 s on the ute)", ge=0.0)
     tty_baudrate: int = param(115200, "bit/s", "slcan only: baud rate of the serial line to "
                               "the adapter", gt=0)
     sleep_after_open_s: float = param(
@@ -55,10 +69,9 @@ class CanParams:
     steer_max_age_s: float = param(0.25, "s", "largest age of the steering value behind a "
                                    "valid odometry message (0.25 s = 10 frames)", gt=0.0)
     pair_window_s: float = param(
-        0.01, "s", "largest time between the WheelEncoder and SteeringLvdt frames of one "
-        "logger sample (either order); an encoder frame whose steering never comes goes out "
-        "with the latest steering at the next encoder frame. Keep it under half the frame "
-        "period (25 ms on the ute)", ge=0.0)
+        0.01, "s", "deprecated and ignored: the WheelEncoder and SteeringLvdt frames of one "
+        "logger sample are paired by their rolling counter (equal for the two frames of a "
+        "sample), at any rate", ge=0.0)
     silence_s: float = param(1.0, "s", "health turns degraded when no CAN frame arrived for "
                              "this long; 0 = never", ge=0.0)
 
@@ -77,12 +90,23 @@ class LaserParams:
     udp_host: str = param("127.0.0.1", "", "udp: address to bind (loopback unless the laser "
                           "is on another host)")
     udp_port: int = param(2112, "", "udp: port to bind", ge=0, le=65535)
-    scan_rate_hz: float = param(0.0, "Hz", "nominal scan rate written into each scan; 0 = "
-                                "the vehicle profile's (4.67 Hz on the ute)", ge=0.0)
+    scan_rate_hz: float = param(
+        0.0, "Hz", "nominal scan rate (telegram to telegram); 0 = the vehicle profile's "
+        "(4.67 Hz on the ute). Checked against the first telegrams: when they come at another "
+        "rate (the scanner is in another mode), the measured one is used", ge=0.0)
+    sweep_to_send_s: float = param(
+        0.0, "s", "time from the end of a sweep to the first byte of its telegram (the "
+        "scanner's output latency)", ge=0.0)
+    clock: LaserClockMode = param(
+        "auto", "", "the scans' time: auto = the end of each sweep (the receive time of the "
+        "telegram's last byte minus its bytes at the baud on serial and sweep_to_send_s), "
+        "dejittered on the scanner's sweep line (numbered sweeps at the nominal period, offset "
+        "and skew tracked), or for a UDP datagram in the stamped carriage the sender's stamp "
+        "(tracked); sweep = the same, ignoring a datagram's stamp; host = the raw end-of-sweep "
+        "estimate, not dejittered. Then the profile's laser.time_offset_s (laser-to-odometry "
+        "offset) is added")
     stamp_offset_s: float = param(
-        0.0, "s", "subtracted from the host receive time to give header.stamp_ns "
-        "(transmission plus scan time of a telegram, e.g. 0.19 s for 732 bytes at 38400 "
-        "baud; 0 when the sender stamps at the end of the scan)")
+        0.0, "s", "a further constant subtracted from every scan stamp", ge=0.0)
     silence_s: float = param(2.0, "s", "health turns degraded when no laser data arrived for "
                              "this long; 0 = never", ge=0.0)
 
@@ -107,6 +131,14 @@ class GatewayParams:
         "angles, codes, masked beams)")
     dbc: str = param("", "path", "DBC file of the vehicle's CAN frames; empty = the shipped "
                      "protocol/can/vehicle.dbc")
+    time_base: TimeBase = param(
+        "host", "", "the clock of every stamp published (header.stamp_ns; rx_stamp_ns is "
+        "always the host receive time): host = the host clock, each sample's time estimated "
+        "from its device's clock (tracked for offset and skew: a late arrival keeps its "
+        "stamp), for a vehicle; device = the CAN device's clock (adapter timestamps or the "
+        "sample counter) with its zero at the host time of the start, the laser's times "
+        "mapped onto it, for a simulator paced faster or slower than real time (natnav demo "
+        "--clock scaled:N)")
     can: CanParams = nested(CanParams, "can.", "the CAN link")
     laser: LaserParams = nested(LaserParams, "laser.", "the laser link")
     reconnect: ReconnectParams = nested(ReconnectParams, "reconnect.", "link reconnection")
