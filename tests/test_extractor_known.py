@@ -115,10 +115,15 @@ CORNER_CASES = [(t, cx) for t in (20, 30, 45, 60, 90, 120, 150) for cx in (False
 #: median and 90th percentile of the error of detected corners, cm.
 CORNER_MEASURED_CM: dict[tuple[int, bool], tuple[float, float]] = {}
 
-#: scale-normalised peak curvature of a sharp corner turning tau: kappa(s) ~ tau g(s, sigma)
-#: so sigma |kappa| = tau / sqrt(2 pi) = 0.399 tau (rad), at every scale.
 def corner_kappa_sigma(turn_deg: float) -> float:
-    return math.radians(turn_deg) / math.sqrt(2.0 * math.pi)
+    """sigma |kappa| at the vertex of a sharp corner turning tau after Gaussian smoothing
+    of x(s), y(s) (arc length s, unit legs u1, u2), at every scale: C'(0) = (u1 + u2) /
+    2, C''(0) = (u2 - u1) g(0), so kappa = |C' x C''| / |C'|^3 = sin(tau) g(0) /
+    cos^3(tau / 2) and sigma |kappa| = 2 tan(tau / 2) / (cos(tau / 2) sqrt(2 pi)); its
+    small-angle limit is tau / sqrt(2 pi) = 0.399 tau (1.27x that at 60 deg, 3.3x at
+    120 deg). The floor 0.40 is reached at tau = 49.4 deg."""
+    t = math.radians(turn_deg)
+    return 2.0 * math.tan(t / 2.0) / (math.cos(t / 2.0) * math.sqrt(2.0 * math.pi))
 
 
 def corner_table(params: CssParams, noise_m: float, n: int = 60) -> list[tuple[int, bool, float, float, float]]:
@@ -142,10 +147,11 @@ def print_corner_table(rows: list[tuple[int, bool, float, float, float]], title:
 
 @pytest.mark.parametrize("noise_m", [0.01, 0.03])
 def test_corner_detection_and_localisation_per_angle(noise_m: float) -> None:
-    """Detection follows the identification floor: a corner whose sigma |kappa| (0.399
-    tau) is >= 1.15 x min_kappa_sigma is found in >= 95 % of the scans (measured 100 %
-    except 150 deg from inside: 90 %, where one leg is short, floor 80 % there), one
-    <= 0.85 x the floor in <= 5 % (measured 0-3 %). Localisation of detected corners:
+    """Detection follows the identification floor: a corner whose sigma |kappa|
+    (corner_kappa_sigma: 60 deg and up) is >= 1.15 x min_kappa_sigma is found in >= 95 %
+    of the scans (measured 100 %), one <= 0.85 x the floor (30 deg and below) in <= 5 %
+    (measured 0 %); 45 deg (0.36, 0.89 x the floor) is reported, not bounded (0 % at 1
+    cm noise, 33 % at 3 cm: the noise's own curvature). Localisation of detected corners:
     median and p90 within 2x the measured values (CORNER_BOUNDS_CM)."""
     rows = corner_table(P, noise_m)
     print_corner_table(rows, f"corners, {noise_m * 100:.0f} cm range noise, defaults")

@@ -19,23 +19,21 @@ import pytest
 from services.extractor import CssParams, DominantPoint, extract
 from services.extractor.refine import covariance_one
 from services.extractor.synth import World, car_park, raycast
-from tests.test_extractor_known import A05, DA, P, corner_world, double_corner, nearest_corner_error
+from tests.test_extractor_known import (
+    A05,
+    DA,
+    P,
+    corner_kappa_sigma,
+    corner_world,
+    double_corner,
+    nearest_corner_error,
+)
 
 Impl = Literal["numpy", "compiled"]
 IMPLS: tuple[Impl, Impl] = ("numpy", "compiled")
 
 
 # --- A4: curvature of a smoothed corner -------------------------------------------------
-def smoothed_corner_kappa_sigma(turn_deg: float) -> float:
-    """sigma |kappa| at the vertex of a sharp corner turning tau after Gaussian smoothing
-    of x(s), y(s) (arc length s, unit legs u1, u2): C'(0) = (u1 + u2) / 2, C''(0) =
-    (u2 - u1) g(0), so kappa = |C' x C''| / |C'|^3 = sin(tau) g(0) / cos^3(tau / 2) and
-    sigma |kappa| = 2 tan(tau / 2) / (cos(tau / 2) sqrt(2 pi)), at every scale (the
-    small-angle limit is tau / sqrt(2 pi))."""
-    t = math.radians(turn_deg)
-    return 2.0 * math.tan(t / 2.0) / (math.cos(t / 2.0) * math.sqrt(2.0 * math.pi))
-
-
 #: sigma_min 0.3 m: 4 resampling steps, so the sampled kernels are the Gaussian's.
 P_KAPPA = P.with_(sigma_min=0.3, sigma_tr=0.3, min_kappa_sigma=0.1, refine_corners=False)
 
@@ -43,7 +41,7 @@ P_KAPPA = P.with_(sigma_min=0.3, sigma_tr=0.3, min_kappa_sigma=0.1, refine_corne
 @pytest.mark.parametrize("impl", IMPLS)
 def test_kappa_of_a_corner_is_the_smoothed_corners(impl: Impl) -> None:
     """kappa_abs (at sigma_min) of noiseless corners turning 30-60 deg at 3-6 m equals
-    smoothed_corner_kappa_sigma / sigma_min within 5 % (measured: -2.8 %..+0.4 %; the
+    corner_kappa_sigma / sigma_min within 5 % (measured: -2.8 %..+0.4 %; the
     polygon of the beams cuts the vertex by up to a beam spacing, and the nearest
     resampled sample is up to half a step from it). Kills: curvature doubled, x 1.1, or
     the wrong power of the speed, in either implementation."""
@@ -60,7 +58,7 @@ def test_kappa_of_a_corner_is_the_smoothed_corners(impl: Impl) -> None:
                        if q.kind == "corner"]
                 assert pts, (turn, dist)
                 k = max(q.kappa_abs for q in pts) * P_KAPPA.sigma_min
-                worst = max(worst, abs(k / smoothed_corner_kappa_sigma(turn) - 1.0))
+                worst = max(worst, abs(k / corner_kappa_sigma(turn) - 1.0))
     assert worst <= 0.05, worst
 
 
