@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from hw_sim.checks import min_clearance_m, visible_corners
 from hw_sim.errors import ScenarioError
 from hw_sim.raycast import cast_rays
-from hw_sim.scenario import LaserSpec, SteeringSpec, load_scenario, scenario_from_dict
+from hw_sim.scenario import EncoderSpec, LaserSpec, SteeringSpec, load_scenario, scenario_from_dict
 from hw_sim.sensors import laser_scan, steer_from_counts, steering_counts, words_to_ranges
 from hw_sim.sim import Run, simulate
 from hw_sim.vehicle import DriveProfile, integrate
@@ -259,7 +259,10 @@ def test_run_is_deterministic_for_a_seed_and_changes_with_it(tmp_path: Path) -> 
 
 
 def test_odometry_counts_decode_through_the_dbc() -> None:
-    sc = dataclasses.replace(load_scenario("paper_trial"), duration_s=10.0)
+    # the model's own small noise (the format's defaults), not the calibrated sensor block:
+    # this checks the counts and the DBC, the noise models have their own tests
+    sc = dataclasses.replace(load_scenario("paper_trial"), duration_s=10.0,
+                             encoder=EncoderSpec(), steering=SteeringSpec())
     run = simulate(sc)
     prof = load_profile("acfr_ute")
     parser = CanParser()

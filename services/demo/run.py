@@ -239,6 +239,9 @@ class Demo:
                             for p in phases}
         result["instances"] = instances
         result["targets"] = targets_met(sc)
+        ok, line = paper_verdict(float(sc.peak_pos_m), float(sc.peak_heading_deg))
+        result["paper"] = {"ok": ok, "line": line, "peak_pos_m": PAPER_PEAK_POS_M,
+                           "peak_heading_deg": PAPER_PEAK_HEADING_DEG}
         if o.figures:
             result["figures"] = [str(p) for p in files if p.suffix == ".png"]
         table = format_table(sc, title=f"natnav demo: localization run ({run_title})")
@@ -270,8 +273,10 @@ class Demo:
             seed = base + LOCALIZATION_SEED_OFFSET
         return stack.SimOptions(scenario=o.scenario, seed=seed, clock=o.clock, can=self.can,
                                 duration_s=o.duration_s, laser_rate_hz=rate,
+                                phase="mapping" if mapping else "localization",
                                 vehicle_profile=o.vehicle_profile,
-                                laser_baud=laser_baud(o.laser_rate_hz))
+                                laser_baud=laser_baud(rate if rate is not None
+                                                      else _scenario_laser_rate(o.scenario)))
 
     def _vehicle_profile(self) -> str:
         """The vehicle of the run: ``--vehicle-profile``, else the scenario's (the
@@ -304,7 +309,7 @@ class Demo:
             return None
         from hw_sim.scenario import load_scenario
 
-        return load_scenario(self.opts.scenario).world
+        return load_scenario(self.opts.scenario, phase="localization").active_world
 
     def _mapping_poses(self, data: LiveRun) -> Truth:
         """Poses of the laser point behind the mapping run's landmarks.
@@ -392,8 +397,12 @@ class Demo:
         if sim_log.exists():
             sim_log.unlink()
         extra = _service_extra(o, self._vehicle_profile())
+        # the start pose of this run is known: no checkpoint of an earlier run may win
+        checkpoint = self.out / "localizer.ckpt"
+        checkpoint.unlink(missing_ok=True)
         core_specs = [s for s in stack.stack_services(stack.StackOptions(
-            stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose, extra=extra))
+            stack.SimDevices("slcan", ""), map_path=map_path, initial_pose=start_pose,
+            checkpoint_path=checkpoint, extra=extra))
             if s.name != "gateway"]
         core = self._launcher(core_specs, "core")
         core.start()
@@ -540,10 +549,11 @@ def stamp_error_ms(err_ns: np.ndarray) -> dict[str, float]:
 
 def failure(result: dict[str, Any]) -> str:
     """One line saying why a finished demo failed ("" when it did not): the localizer
-    was ``lost`` for more than :data:`LOST_SHARE_MAX` of the localization run."""
+    was ``lost`` (or ``relocalizing``) for more than :data:`LOST_SHARE_MAX` of the
+    localization run."""
     status = result.get("status_s") or {}
     total = sum(float(v) for v in status.values())
-    lost = float(status.get("lost", 0.0))
+    lost = float(status.get("lost", 0.0)) + float(status.get("relocalizing", 0.0))
     if total <= 0.0 or lost <= LOST_SHARE_MAX * total:
         return ""
     rms = result.get("rms_pos_m")
@@ -653,7 +663,8 @@ def _service_extra(o: DemoOptions, vehicle_profile: str) -> dict[str, dict[str, 
 
 
 def laser_baud(rate_hz: float | None) -> int:
-    """Serial baud of the simulated LMS at a scan rate (None: the scenario's, <= 5 Hz)."""
+    """Serial baud of the simulated LMS at a scan rate (None: 5 Hz or less): the LMS200's
+    500 kbaud above 5 Hz (the 18.75-75 Hz modes of the shipped lms_* scenarios too)."""
     return stack.FAST_LASER_BAUD if rate_hz is not None and rate_hz > 5.0 else stack.LASER_BAUD
 
 
@@ -689,6 +700,31 @@ def _pct(v: Any) -> str:
     return f"{v * 100:.1f} %" if isinstance(v, float) and math.isfinite(v) else "n/a"
 
 
+#: The paper's result (Madhavan & Durrant-Whyte 2004): peak errors under these.
+PAPER_PEAK_POS_M = 0.25
+PAPER_PEAK_HEADING_DEG = 2.0
+
+
+def paper_verdict(peak_pos_m: float, peak_heading_deg: float) -> tuple[bool, str]:
+    """``(ok, one line)``: is the scored run within the paper's figure (peak position
+    error < 25 cm and peak heading error < 2 deg)? A run that could not be scored
+    (NaN) is not."""
+    pos = f"peak position error {_cm(peak_pos_m)}"
+    head = (f"peak heading error {peak_heading_deg:.2f} deg" if math.isfinite(peak_heading_deg)
+            else "peak heading error n/a")
+    if not (math.isfinite(peak_pos_m) and math.isfinite(peak_heading_deg)):
+        return False, f"FAILED: the localization run could not be scored ({pos}, {head})"
+    bad = []
+    if peak_pos_m >= PAPER_PEAK_POS_M:
+        bad.append(f"{pos} >= {PAPER_PEAK_POS_M * 100:.0f} cm")
+    if peak_heading_deg >= PAPER_PEAK_HEADING_DEG:
+        bad.append(f"{head} >= {PAPER_PEAK_HEADING_DEG:g} deg")
+    if bad:
+        return False, f"FAILED: worse than the paper's figure: {'; '.join(bad)}"
+    return True, (f"ok: within the paper's figure ({pos} < {PAPER_PEAK_POS_M * 100:.0f} cm, "
+                  f"{head} < {PAPER_PEAK_HEADING_DEG:g} deg)")
+
+
 def targets_met(s: ScoreView) -> dict[str, bool]:
     """The issue's targets on the default scenario, each True when reached."""
     def ok(v: float, fn: Callable[[float], bool]) -> bool:
@@ -705,6 +741,13 @@ def _scenario_seed(scenario: str | None) -> int:
     from hw_sim.scenario import load_scenario
 
     return int(load_scenario(scenario).seed)
+
+
+def _scenario_laser_rate(scenario: str | None) -> float:
+    """The scan rate the scenario's ``[laser]`` sets, Hz."""
+    from hw_sim.scenario import load_scenario
+
+    return float(load_scenario(scenario).laser.rate_hz)
 
 
 def _describe_source(s: stack.SimOptions) -> str:

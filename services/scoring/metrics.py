@@ -45,7 +45,9 @@ MOVING_MIN_SPEED_MPS = 0.5
 #: Association gate of the recomputed innovations (chi-square, 2 dof).
 INNOVATION_GATE_P = 0.99
 NS_PER_S = 1e9
-STATUSES = ("tracking", "dead_reckoning", "lost")
+STATUSES = ("tracking", "dead_reckoning", "lost", "relocalizing")
+#: Statuses that claim the pose is not known (lost, or searching the map for it).
+LOST_STATUSES = ("lost", "relocalizing")
 
 
 def chi2_quantile(p: float, dof: float) -> float:
@@ -64,7 +66,7 @@ class Track:
 
     Attributes:
         stamp_ns: (K,) int64. pose: (K, 3) x_m, y_m, phi_rad. cov: (K, 3, 3).
-        status: (K,) str (``tracking``, ``dead_reckoning``, ``lost``).
+        status: (K,) str (``tracking``, ``dead_reckoning``, ``lost``, ``relocalizing``).
         updated: (K,) bool, True for poses right after a landmark update (a scan).
         nis: (K,) float, the mean over the update's matched landmarks of each one's
             2-dof NIS (as ``Pose.nis``), NaN when no landmark matched.
@@ -525,9 +527,12 @@ METRICS: tuple[Metric, ...] = (
            "until the next pose"),
     Metric("dead_reckoning_s", "s", "", "time in status dead_reckoning, the same way"),
     Metric("lost_s", "s", "0", "time in status lost, the same way (seconds lost)"),
+    Metric("relocalizing_s", "s", "", "time in status relocalizing (lost, searching the "
+           "map for its pose or checking one found), the same way"),
     Metric("truly_lost", "", "", f"samples truly lost: position error > {LOST_ERROR_M} m "
            f"or > {LOST_SIGMAS:g} sigma (position NEES > {LOST_SIGMAS ** 2:g})"),
-    Metric("lost_claimed", "", "", "samples whose status (the last pose's) is lost"),
+    Metric("lost_claimed", "", "", "samples whose status (the last pose's) is lost or "
+           "relocalizing"),
     Metric("lost_precision", "share", "1", "truly lost among the claimed lost (1 when "
            "none is claimed)"),
     Metric("lost_recall", "share", "1", "claimed lost among the truly lost (1 when none "
@@ -670,7 +675,7 @@ def _ratio(a: float, b: float) -> float:
 
 def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = False,
           moving_min_speed_mps: float = MOVING_MIN_SPEED_MPS,
-          innovations_of: bool = True) -> Score:
+          innovations_of: bool = True, truth_sigma: bool = False) -> Score:
     """Score a run: every metric of :data:`METRICS`.
 
     Args:
@@ -682,6 +687,9 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
         moving_min_speed_mps: truth speed of "while moving" for the heading.
         innovations_of: recompute the innovations when the record has observations
             and a map.
+        truth_sigma: add the truth's own variance (``Truth.sigma_m``, on x and y) to the
+            estimate's covariance before the 2-sigma shares and the NEES: the honest
+            consistency test against a reference that is itself metres off (non-RTK GPS).
     """
     track, truth = record.track, record.truth
     v: dict[str, float] = {}
@@ -704,6 +712,15 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
         est[:, 2] = truth.phi_rad[errors.index] + errors.err[:, 2]
         est_t, cov_t = fit.apply(np.nan_to_num(est), errors.cov)
         errors = _errors(errors.stamp_ns, errors.index, est_t, cov_t, truth, errors.status)
+    if truth_sigma and len(errors):
+        est = errors.err.copy()
+        est[:, :2] += truth.xy_m[errors.index]
+        est[:, 2] += truth.phi_rad[errors.index]
+        cov = errors.cov.copy()
+        s2 = np.square(np.nan_to_num(truth.sigma_m[errors.index]))
+        cov[:, 0, 0] += s2
+        cov[:, 1, 1] += s2
+        errors = _errors(errors.stamp_ns, errors.index, est, cov, truth, errors.status)
     e = errors.err
     pos = np.hypot(e[:, 0], e[:, 1])
     hdg = np.degrees(np.abs(e[:, 2]))
@@ -759,7 +776,7 @@ def score(record: RunRecord, *, mask: np.ndarray | None = None, rigid: bool = Fa
     for s in STATUSES:
         v[f"{s}_s"] = status_s[s]
     truly = (pos > LOST_ERROR_M) | (errors.nees_pos > LOST_SIGMAS**2)
-    claimed = errors.status == "lost"
+    claimed = np.isin(errors.status, LOST_STATUSES)
     tp = float(np.sum(truly & claimed))
     v["truly_lost"] = float(truly.sum())
     v["lost_claimed"] = float(claimed.sum())
