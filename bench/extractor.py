@@ -27,9 +27,10 @@ Keys of the JSON object (``--json``):
 ``--stages-only`` prints only the stage tables (short: for ``valgrind --tool=callgrind``).
 ``--sweep`` prints instead the table of docs/extractor.md comparing sigma in metres of
 arc length with the paper's normalised path length on run 1 (and the defaults on run 2);
-``--sweep-choices`` the sweep of min sigma|kappa|, the segment-break rule and the k-of-n
-persistence on runs 1-2 (repeatability and localization both ways, the live service's
-persistence).
+``--sweep-choices [LABEL ...]`` the sweep of min sigma|kappa|, the segment-break rule and
+the k-of-n persistence on runs 1-2 (repeatability and localization both ways, the live
+service's persistence); with ``--suite [--duration S] [--scenarios NAME ...]`` the same
+settings on the scenario suite of ``natnav bench suite`` (worst scenario).
 """
 
 from __future__ import annotations
@@ -265,64 +266,26 @@ CHOICE_SWEEP: list[tuple[str, dict[str, Any]]] = [
 ]
 
 
-def live_features(run: Any, p: CssParams) -> list[Any]:
-    """The landmarks the extractor SERVICE publishes for every scan of a logged run (its
-    persistence, motion from its own odometry integration), as ScanFeatures."""
-    from protocol.messages import Header, LaserScan, Odometry
-    from services.extractor.features import KIND_CORNER, KIND_POINT, ScanFeatures
-    from services.extractor.service import ExtractorService
-
-    svc = ExtractorService(p)
-    ev = sorted([(int(t), 0, i) for i, t in enumerate(run.ute.stamp_ns)]
-                + [(int(t), 1, i) for i, t in enumerate(run.laser.stamp_ns)])
-    out: list[Any] = [None] * len(run.laser.stamp_ns)
-    for t, kind, i in ev:
-        if kind == 0:
-            svc.on_odometry(Odometry(Header(t, i, "bench"), float(run.ute.speed_mps[i]), float(run.ute.steer_rad[i])))
-            continue
-        scan = LaserScan(Header(t, i, "bench"), -math.pi / 2, math.pi / 360, 80.0,
-                         run.laser.range_m[i].astype(np.float32), run.laser.intensity[i].astype(np.uint8))
-        msg, _ = svc.on_scan(scan)
-        if msg is None:
-            out[i] = ScanFeatures(np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64))
-            continue
-        kinds = np.where(msg.kind == 1, KIND_POINT, KIND_CORNER).astype(np.int64)
-        out[i] = ScanFeatures(msg.range_m.astype(float), msg.bearing_rad.astype(float), kinds)
-    return out
-
-
-def localization(map_run: Any, map_feats: list[Any], target: Any, feats: list[Any]) -> dict[str, Any]:
-    """``natnav eval``'s pipeline with given features: map from one run, localise the other."""
-    from protocol.vehicle import default_geometry
-    from services.evaluation.cli import (
-        DEFAULT_BEARING_STD_DEG,
-        DEFAULT_CLUSTER_RADIUS_M,
-        DEFAULT_GATE_PROBABILITY,
-        DEFAULT_LOST_MATCH_RATIO,
-        DEFAULT_MIN_SIGHTINGS,
-        DEFAULT_RANGE_STD_M,
-        DEFAULT_SPEED_SCALE_STD,
-        DEFAULT_SPEED_STD_MPS,
-        DEFAULT_STEER_STD_DEG,
-    )
-    from services.evaluation.pipeline import localize_run, score
-    from services.localizer.core import LocalizerConfig
-    from services.localizer.model import ObservationNoise, ProcessNoise
+def localization(map_run: Any, target: Any, p: CssParams) -> dict[str, Any]:
+    """``natnav eval acfr``'s pipeline with its own defaults (the deployed localizer and
+    eval's lost-match ratio, ``BuildParams()``, the ute's profile) and the extractor
+    SERVICE at parameters ``p`` (its persistence and odometry motion, as live): map from
+    ``map_run``, localise ``target``."""
+    from protocol.vehicle import load_profile
+    from services.evaluation.cli import _parser, localizer_config
+    from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
     from services.mapper.build import BuildParams
     from services.mapper.survey import map_from_runs
+    from services.scoring.metrics import score
+    from services.scoring.replay import ExtractorChoice
 
-    geom = default_geometry()
-    build = BuildParams(cluster_radius_m=DEFAULT_CLUSTER_RADIUS_M, min_sightings=DEFAULT_MIN_SIGHTINGS,
-                        cov_of_mean=False)
-    lms = map_from_runs([(map_run, map_feats)], geom, build)
-    cfg = LocalizerConfig(
-        geometry=geom,
-        process_noise=ProcessNoise(DEFAULT_SPEED_STD_MPS, DEFAULT_SPEED_SCALE_STD, math.radians(DEFAULT_STEER_STD_DEG)),
-        observation_noise=ObservationNoise(DEFAULT_RANGE_STD_M, math.radians(DEFAULT_BEARING_STD_DEG)),
-        gate_probability=DEFAULT_GATE_PROBABILITY,
-        lost_match_ratio=DEFAULT_LOST_MATCH_RATIO["css"],
-    )
-    res = score(target, localize_run(target, lms.to_view(), feats, cfg), geom)
+    args = _parser().parse_args(["acfr"])
+    geom = load_profile(args.vehicle_profile).geometry
+    cfg = localizer_config(args, "css", geom)
+    ex = ExtractorChoice("css", persistence=True, params=p)
+    lms = map_from_runs([(map_run, for_mapping(run_features(map_run, ex)))], geom, BuildParams())
+    done = localize_run(target, lms.to_view(), run_features(target, ex), cfg)
+    res = score_run(done, score(done.record))
     res["map_landmarks"] = len(lms)
     return res
 
@@ -342,14 +305,58 @@ def sweep_choices(labels: list[str] | None = None) -> None:
         p = CssParams().with_(**changes)
         ra = {n: run_repeatability(posed[n], p) for n in runs}
         rc = {n: run_repeatability(posed[n], p, kinds=("corner",)) for n in runs}
-        feats = {n: live_features(runs[n], p) for n in runs}
-        l21 = localization(runs[1], feats[1], runs[2], feats[2])
-        l12 = localization(runs[2], feats[2], runs[1], feats[1])
+        l21 = localization(runs[1], runs[2], p)
+        l12 = localization(runs[2], runs[1], p)
         worst = max(float(l21["max_pos_m"]), float(l12["max_pos_m"]))
         print(f"| {label} | {ra[1].value:.3f} / {ra[2].value:.3f} "
               f"| {rc[1].value:.3f} / {rc[2].value:.3f} ({rc[1].n_reobservable}, {rc[2].n_reobservable}) "
               f"| {l21['rms_pos_m']:.3f} / {l21['max_pos_m']:.3f} | {l12['rms_pos_m']:.3f} / {l12['max_pos_m']:.3f} "
               f"| {worst:.3f} |", flush=True)
+
+
+def sweep_choices_suite(labels: list[str] | None = None, duration_s: float | None = None,
+                        scenarios: list[str] | None = None) -> None:
+    """The same settings on the scenario suite (``natnav bench suite``: map from a mapping
+    run with ground truth, localise a second run in the changed world, the live
+    extractor's persistence): per setting the worst scenario's peak and RMS, the worst
+    peak while landmarks are in view, the mean landmarks matched per scan, and how many
+    scenarios miss a threshold of the suite. Prints a markdown table."""
+    from hw_sim.scenario import load_scenario
+    from hw_sim.sim import vehicle_geometry
+    from protocol.vehicle import load_profile
+    from services.scoring.replay import ExtractorChoice
+    from services.suite.core import SUITE, run_scenario
+
+    names = list(scenarios or SUITE)
+    print(f"suite: {len(names)} scenarios" + (f", first {duration_s:g} s" if duration_s else ""), file=sys.stderr)
+    print("| setting | worst peak cm (scenario) | median peak cm | worst peak in view cm | median peak in view cm "
+          "| median RMS cm | matched/scan (mean) | scenarios missing a threshold |")
+    print("|---|---|---|---|---|---|---|---|")
+    for label, changes in CHOICE_SWEEP:
+        if labels and label not in labels:
+            continue
+        p = CssParams().with_(**changes)
+        rows = []
+        for name in names:
+            sc = load_scenario(name)
+            geom = vehicle_geometry(load_profile(sc.profile), sc.encoder_wheel)
+            rows.append(run_scenario(name, duration_s, extractor=ExtractorChoice(
+                "css", persistence=True, params=p, geometry=geom)))
+        peak = max(rows, key=lambda r: r.values["max_pos_m"])
+        view = [r.values["max_pos_in_view_m"] for r in rows if math.isfinite(r.values["max_pos_in_view_m"])]
+
+        def med(key: str, rows: list[Any] = rows) -> float:
+            return float(np.median([r.values[key] for r in rows])) * 100
+
+        matched = float(np.mean([r.values["matched_per_scan"] for r in rows]))
+        misses = sum(bool(r.misses) for r in rows)
+        print(f"| {label} | {peak.values['max_pos_m'] * 100:.1f} ({peak.name}) | {med('max_pos_m'):.1f} "
+              f"| {max(view, default=math.nan) * 100:.1f} | {float(np.median(view)) * 100 if view else math.nan:.1f} "
+              f"| {med('rms_pos_m'):.1f} | {matched:.2f} | {misses} of {len(rows)} |", flush=True)
+        for r in rows:
+            print(f"  {label} | {r.name}: peak {r.values['max_pos_m'] * 100:.1f} cm, in view "
+                  f"{r.values['max_pos_in_view_m'] * 100:.1f} cm, matched {r.values['matched_per_scan']:.2f}, "
+                  f"misses {', '.join(r.misses) or '-'}", file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -358,6 +365,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5, help="timed batches (best is kept)")
     ap.add_argument("--sweep", action="store_true", help="print the sigma-unit comparison table")
     ap.add_argument("--stages-only", action="store_true", help="only the stage tables (for callgrind)")
+    ap.add_argument("--suite", action="store_true",
+                    help="with --sweep-choices: on the scenario suite (natnav bench suite) instead of ACFR")
+    ap.add_argument("--duration", type=float, default=None, metavar="S",
+                    help="with --suite: cut every scenario's runs to their first S seconds")
+    ap.add_argument("--scenarios", nargs="+", default=None, metavar="NAME",
+                    help="with --suite: these scenarios (default: the whole suite)")
     ap.add_argument("--sweep-choices", nargs="*", metavar="LABEL", default=None,
                     help="print the sweep of min sigma|kappa|, segment breaks and persistence on runs 1-2 "
                          "(optionally only the settings with these labels)")
@@ -366,7 +379,10 @@ def main(argv: list[str] | None = None) -> int:
         sweep()
         return 0
     if args.sweep_choices is not None:
-        sweep_choices(args.sweep_choices or None)
+        if args.suite:
+            sweep_choices_suite(args.sweep_choices or None, args.duration, args.scenarios)
+        else:
+            sweep_choices(args.sweep_choices or None)
         return 0
     res = measure(max(1, args.repeats), args.stages_only)
     if args.json:
