@@ -12,7 +12,7 @@ Asserted here (not in a timed unit test): mean < 10 ms and p99 < 50 ms per scan 
 every park (the target of issue [8/8]); exit status 1 when a target fails.
 
     python bench/slam.py                    # 2 km loop, and the 4 km / 2 laps park
-    python bench/slam.py --parks 2:1 --json
+    python bench/slam.py --parks 2:1 --seeds 1 --json
 """
 
 from __future__ import annotations
@@ -77,15 +77,17 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--parks", nargs="+", default=["2:1", "4:2"],
                     help="KM:LAPS of each park (default: 2 km in one lap, 4 km in two)")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3],
+                    help="park seeds (each park is run with each; the worst is reported)")
     ap.add_argument("--backend", default="isam2", choices=("isam2", "ekf"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     rows = []
     for spec in args.parks:
         km, laps = spec.split(":")
-        rows.append(one(float(km), int(laps), args.seed, args.backend))
-        print(f"done {spec}", file=sys.stderr, flush=True)
+        for seed in args.seeds:
+            rows.append(one(float(km), int(laps), seed, args.backend))
+            print(f"done {spec} seed {seed}: {rows[-1]}", file=sys.stderr, flush=True)
     failed = [r["park"] for r in rows
               if not (float(r["scan_ms_mean"]) < MEAN_MS and float(r["scan_ms_p99"]) < P99_MS)]
     if args.json:

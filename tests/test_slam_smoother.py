@@ -1,5 +1,6 @@
 """The iSAM2 smoothing backend: pre-integration equals the EKF's prediction, landmark
-management (tentative, confirmed, pruned) and SLAM-mode status."""
+management (tentative, confirmed, pruned), SLAM-mode status, and loop closure on a
+simulated park of 2 km with more than 1,000 trunks and poles."""
 
 from __future__ import annotations
 
@@ -8,9 +9,11 @@ import math
 import numpy as np
 import pytest
 
+from hw_sim.park import ParkParams, generate
 from protocol.kinematics import laser_euler_step
 from protocol.pose2d import wrap_angle
 from protocol.vehicle import load_profile
+from services.evaluation.slam import SlamOptions, run, summary
 from services.localizer.core import LandmarksInput, Localizer, LocalizerConfig, OdometryInput
 from services.localizer.ekf import predict
 from services.localizer.smoother import SmootherParams, SmootherSlam, _compose, _Preint
@@ -125,3 +128,26 @@ def test_lost_means_drift_since_the_last_match_not_unmatched_detections() -> Non
     first = reasons.index("motion_std")
     assert first > 5  # not at once: the std has to grow first
     assert be.motion_std_since_match_m() > 1.0
+
+
+@pytest.mark.slow
+def test_loop_closure_on_a_2km_park_with_1000_landmarks() -> None:
+    """2 km loop, > 1,000 trunks/poles, realistic detection noise (radius-dependent,
+    view-dependent centre offsets, misses, occlusion, spurious), odometry with scale,
+    gain and bias errors: the final error after the loop closes is under 1 m, the truth
+    is within 2 sigma >= 90 % of the time. Measured (seed 1): final 0.04 m, within 2 sigma 100 %,
+    mean NEES 0.65 (docs/slam.md; other seeds: bench/slam.py)."""
+    park = generate(ParkParams(seed=1, loop_length_m=2000.0, laps=1))
+    assert len(park.trees_xy_m) >= 1000 and park.route_length_m >= 2000.0
+    start = park.data.meta["initial_pose"]
+    assert isinstance(start, list)
+    opt = SlamOptions(config=LocalizerConfig(geometry=UTE, initial_pose=(
+        start[0], start[1], math.radians(start[2]))), start_in_truth_frame=True)
+    res = run(park.data, opt)
+    s = summary(park.data, opt, res)
+    print("loop 2 km:", {k: s[k] for k in ("landmarks", "loop_closures", "scan_cpu_ms_mean")},
+          s["truth"])
+    assert s["loop_closures"] >= 1
+    assert s["landmarks"] >= 0.6 * len(park.trees_xy_m)  # measured 0.73 (972 of 1,327)
+    assert s["truth"]["final_pos_m"] < 1.0
+    assert s["truth"]["within_2sigma_xy"] >= 0.9

@@ -204,7 +204,7 @@ def summary(data: SlamData, options: SlamOptions, result: SlamRun) -> dict[str, 
     out["final_pos_m"] = final_error_m(scored)
     be = result.backend
     out["landmarks"] = int(getattr(be, "n_landmarks", 0))
-    for name in ("n_tentative", "confirmed", "pruned", "keyframes", "loop_closures",
+    for name in ("n_tentative", "confirmed", "pruned", "duplicates", "keyframes", "loop_closures",
                  "post_fit_rejected", "joint_queries"):
         if hasattr(be, name):
             out[name.removeprefix("n_")] = int(getattr(be, name))

@@ -244,6 +244,7 @@ class SmootherSlam:
         self.joint_queries = 0
         self.loop_votes = 0
         self.loop_votes_ambiguous = 0
+        self.duplicates = 0
         self._vote_gate = float(chdtri(2, 1.0 - self.params.loop_vote_probability))
         self.last_error = ""
         self._post_gate = float(chdtri(2, 1.0 - self.params.post_fit_probability))
@@ -288,6 +289,7 @@ class SmootherSlam:
         self._lm_hits: list[int] = []
         self._lm_misses: list[int] = []
         self._lm_last_kf: list[int] = []
+        self._lm_first_kf: list[int] = []
         self._lm_alive: list[bool] = []
         self._lm_fixed: list[bool] = []
         self._lm_factors: list[list[int]] = []
@@ -322,6 +324,7 @@ class SmootherSlam:
         self._lm_hits.append(0)
         self._lm_misses.append(0)
         self._lm_last_kf.append(self._k)
+        self._lm_first_kf.append(self._k)
         self._lm_alive.append(True)
         self._lm_fixed.append(fixed)
         self._lm_factors.append([])
@@ -473,9 +476,15 @@ class SmootherSlam:
         cand = self._candidates(x_pred[:2], radius)
         self._refresh(cand)
         q, zp, old = self._nis(x_pred, Jp, Jd, z, R, cand)
-        assoc = associate(q, params.gate)
-        if old.size:
-            assoc = self._loop_vote(x_pred, z, cand, old, q, assoc)
+        dups: list[tuple[int, int]] = []
+        votes = self.loop_votes
+        if old.size:  # old landmarks: only through the joint vote, never one by one
+            q_local = q.copy()
+            q_local[:, old] = np.inf
+            assoc = associate(q_local, params.gate)
+            assoc, dups = self._loop_vote(x_pred, z, cand, old, q, assoc)
+        else:
+            assoc = associate(q, params.gate)
         out.unmatched = len(assoc.unmatched)
         out.ambiguous = len(assoc.ambiguous)
         out.conflicts = len(assoc.conflicts)
@@ -504,6 +513,9 @@ class SmootherSlam:
         confirmed = self._tentatives(stamp_ns, k, x_pred, z, R, assoc.unmatched, g, v,
                                      factor_lm)
         out.added = confirmed
+        for young, old_slot in dups:
+            self._retire_duplicate(young, old_slot)
+        loop = loop or self.loop_votes > votes  # old landmarks matched again
         result = self._isam.update(g, v)
         if loop:
             self.loop_closures += 1
@@ -651,60 +663,98 @@ class SmootherSlam:
         return np.asarray(np.where(ok, q, np.inf)), zp, oi
 
     def _loop_vote(self, x_pred: np.ndarray, z: np.ndarray, cand: np.ndarray,
-                   old: np.ndarray, q: np.ndarray, assoc: Association) -> Association:
-        """Joint compatibility for a closing loop: after a long loop the vehicle may be
-        metres off the old landmarks, and one observation alone gates with several of
-        them (ambiguous). Every pairing of a not-yet-matched observation with an old
-        candidate within the gate proposes one common shift of the scan; the shift that
-        puts the most observations (each on a distinct old landmark, within
-        ``loop_vote_tolerance_m``) is taken when it has at least ``loop_vote_min`` of
-        them and no other shift comes close (``loop_vote_margin`` fewer); those pairs
-        join the matches. The smoothed estimate's chi-square test checks them after."""
+                   old: np.ndarray, q: np.ndarray, assoc: Association
+                   ) -> tuple[Association, list[tuple[int, int]]]:
+        """Joint compatibility for a closing loop; the only way an old landmark (not
+        matched within ``local_window_keyframes``) is matched again.
+
+        After a long loop the vehicle may be metres off the old landmarks: one
+        observation alone gates with several of them, or with the wrong one. Every
+        pairing of an eligible observation (unmatched, or matched to a *young* landmark:
+        one confirmed within ``loop_gap_keyframes``, maybe a duplicate of an old one)
+        with an old candidate inside the joint-marginal gate proposes a shift of the
+        scan; the shift is refined to a rigid motion (rotation and translation) on the
+        observations it brings within ``3 * loop_vote_tolerance_m`` of an old landmark,
+        and its support is the number of observations then within
+        ``loop_vote_tolerance_m`` of distinct old landmarks. The best is taken when its
+        support is at least ``loop_vote_min`` and every rival (a motion that puts the
+        vehicle more than ``2 * loop_vote_tolerance_m`` elsewhere) has at least
+        ``loop_vote_margin`` fewer. Its pairs join the matches; a young landmark that
+        one of them had matched is a duplicate of the old one (returned as
+        ``(young_slot, old_slot)``, retired by the caller). The smoothed estimate's chi-square test checks
+        the pairs after the update.
+        """
         p = self.params
+        young_of = {m: int(cand[c]) for m, c, _ in assoc.pairs
+                    if self._lm_first_kf[int(cand[c])] > self._k - p.loop_gap_keyframes
+                    and not self._lm_fixed[int(cand[c])]}
         taken = {m for m, _, _ in assoc.pairs}
-        free = [m for m in range(z.shape[0]) if m not in taken]
-        if len(free) < p.loop_vote_min:
-            return assoc
-        a = x_pred[2] + z[free, 1]
-        w = np.column_stack([x_pred[0] + z[free, 0] * np.cos(a),
-                             x_pred[1] + z[free, 0] * np.sin(a)])
-        lxy = self._lm_xy[cand[old]]
-        gated = np.isfinite(q[np.array(free)][:, old]) & (q[np.array(free)][:, old] <= self._vote_gate)
-        hyp = [lxy[j] - w[i] for i, j in zip(*np.nonzero(gated), strict=True)]
-        if not hyp:
-            return assoc
+        elig = np.array([m for m in range(z.shape[0]) if m not in taken or m in young_of],
+                        dtype=np.int64)
+        if len(elig) < p.loop_vote_min:
+            return assoc, []
+        a = x_pred[2] + z[elig, 1]
+        w = np.column_stack([x_pred[0] + z[elig, 0] * np.cos(a),
+                             x_pred[1] + z[elig, 0] * np.sin(a)])  # (E, 2)
+        lxy = self._lm_xy[cand[old]]  # (O, 2)
+        qe = q[elig][:, old]
+        hi, hj = np.nonzero(np.isfinite(qe) & (qe <= self._vote_gate))
+        if not hi.size:
+            return assoc, []
         tol = p.loop_vote_tolerance_m
-        best: list[tuple[int, int]] = []
-        best_t = np.zeros(2)
-        counts = []
-        for t in hyp:
-            d = np.hypot((w + t)[:, None, 0] - lxy[None, :, 0], (w + t)[:, None, 1] - lxy[None, :, 1])
-            j = np.argmin(d, axis=1)
-            ok = d[np.arange(len(w)), j] <= tol
-            pairs: dict[int, tuple[int, float]] = {}
-            for i in np.flatnonzero(ok).tolist():
-                jj = int(j[i])
-                if jj not in pairs or d[i, jj] < pairs[jj][1]:
-                    pairs[jj] = (i, float(d[i, jj]))
-            counts.append(len(pairs))
-            if len(pairs) > len(best):
-                best = [(i, jj) for jj, (i, _) in pairs.items()]
-                best_t = t
-        if len(best) < p.loop_vote_min:
-            return assoc
-        rival = max((c for c, t in zip(counts, hyp, strict=True)
-                     if float(np.hypot(*(t - best_t))) > 2.0 * tol), default=0)
-        if rival > len(best) - p.loop_vote_margin:
+        T = lxy[hj] - w[hi]  # (H, 2) translations
+        # coarse inliers of each translation, then a rigid fit on them
+        D = np.hypot(w[None, :, None, 0] + T[:, None, None, 0] - lxy[None, None, :, 0],
+                     w[None, :, None, 1] + T[:, None, None, 1] - lxy[None, None, :, 1])
+        jn = np.argmin(D, axis=2)  # (H, E)
+        dn = np.take_along_axis(D, jn[:, :, None], axis=2)[:, :, 0]
+        wt = (dn <= 3.0 * tol).astype(float)  # (H, E)
+        tgt = lxy[jn]  # (H, E, 2)
+        n = np.maximum(wt.sum(axis=1), 1.0)
+        cw = (wt[:, :, None] * w[None]).sum(axis=1) / n[:, None]  # (H, 2)
+        ct = (wt[:, :, None] * tgt).sum(axis=1) / n[:, None]
+        u = w[None] - cw[:, None]
+        v = tgt - ct[:, None]
+        th = np.arctan2((wt * (u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0])).sum(axis=1),
+                        (wt * (u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1])).sum(axis=1))
+        th = np.where(wt.sum(axis=1) >= 2, th, 0.0)
+        c, sn = np.cos(th), np.sin(th)
+        wx = c[:, None] * u[..., 0] - sn[:, None] * u[..., 1] + ct[:, None, 0]  # (H, E)
+        wy = sn[:, None] * u[..., 0] + c[:, None] * u[..., 1] + ct[:, None, 1]
+        D2 = np.hypot(wx[:, :, None] - lxy[None, None, :, 0], wy[:, :, None] - lxy[None, None, :, 1])
+        # the vehicle under each motion (for telling rivals apart)
+        vu = x_pred[:2][None] - cw
+        vx = c * vu[:, 0] - sn * vu[:, 1] + ct[:, 0]
+        vy = sn * vu[:, 0] + c * vu[:, 1] + ct[:, 1]
+        support = np.zeros(len(T), dtype=np.int64)
+        pairs_of: list[list[tuple[int, int]]] = []
+        for h in range(len(T)):
+            jj = np.argmin(D2[h], axis=1)
+            ok = D2[h, np.arange(len(elig)), jj] <= tol
+            best_for: dict[int, tuple[int, float]] = {}
+            for e in np.flatnonzero(ok).tolist():
+                o, dist = int(jj[e]), float(D2[h, e, jj[e]])
+                if o not in best_for or dist < best_for[o][1]:
+                    best_for[o] = (e, dist)
+            pairs_of.append([(e, o) for o, (e, _) in best_for.items()])
+            support[h] = len(best_for)
+        b = int(np.argmax(support))
+        if support[b] < p.loop_vote_min:
+            return assoc, []
+        far = np.hypot(vx - vx[b], vy - vy[b]) > 2.0 * tol
+        rival = int(support[far].max()) if far.any() else 0
+        if rival > support[b] - p.loop_vote_margin:
             self.loop_votes_ambiguous += 1
-            return assoc
+            return assoc, []
         self.loop_votes += 1
-        used_obs = {free[i] for i, _ in best}
-        pairs_out = list(assoc.pairs) + [(free[i], int(old[jj]), float(q[free[i], old[jj]]))
-                                         for i, jj in best]
+        chosen = {int(elig[e]): int(old[o]) for e, o in pairs_of[b]}
+        dups = [(young_of[m], int(cand[c])) for m, c in chosen.items() if m in young_of]
+        kept = [(m, c, qq) for m, c, qq in assoc.pairs if m not in chosen]
+        new = [(m, c, float(q[m, c])) for m, c in chosen.items()]
         return Association(
-            sorted(pairs_out), [m for m in assoc.unmatched if m not in used_obs],
-            [m for m in assoc.ambiguous if m not in used_obs],
-            [m for m in assoc.conflicts if m not in used_obs])
+            sorted(kept + new), [m for m in assoc.unmatched if m not in chosen],
+            [m for m in assoc.ambiguous if m not in chosen],
+            [m for m in assoc.conflicts if m not in chosen]), dups
 
     def _pre_in(self, rows: np.ndarray) -> np.ndarray:
         """(L, 3, 3) covariance of the odometry since the last keyframe, moved into the
@@ -848,6 +898,16 @@ class SmootherSlam:
                 self.confirmed += 1
                 added += 1
         return added
+
+    def _retire_duplicate(self, young: int, old: int) -> None:
+        """A young landmark found to be an old one (a duplicate made before the loop
+        closed) goes out of use: later observations go to the old one. Its factors stay
+        (they tie it to the poses that saw it, consistently); tying it to the old
+        landmark instead would put the whole loop's error into one stiff factor, on
+        which iSAM2's Gauss-Newton step diverges."""
+        self._lm_alive[young] = False
+        self._lm_hits[old] += self._lm_hits[young]
+        self.duplicates += 1
 
     def _next_id(self) -> int:
         return 1_000_000 + self.confirmed
