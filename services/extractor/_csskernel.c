@@ -22,7 +22,7 @@
 /* fparams layout (float64), set by services/extractor/compiled.py */
 enum {
     F_MIN_RANGE, F_MAX_RANGE, F_SEG_ABS, F_SEG_REL, F_SMALL_EXTENT, F_H, F_MIN_KS,
-    F_FLOOR, F_GATE, F_FIT_ARC, F_MIN_CROSS, F_RANGE_NOISE, F_BEARING_NOISE, F_LOC_STD, F_N_F
+    F_FLOOR, F_GATE, F_FIT_ARC, F_MIN_CROSS, F_RANGE_NOISE, F_BEARING_NOISE, F_LOC_STD, F_SHAPE_SHARE, F_N_F
 };
 /* iparams layout (int64) */
 enum {
@@ -140,7 +140,7 @@ static void refine_one(const double *x, const double *y, const double *cum, Py_s
 
 /* poles.circle_centre; th are the bearings, r the ranges (increasing bearing) */
 static void circle_centre(const double *r, const double *th, Py_ssize_t n, double spacing, double *rng,
-                          double *brg) {
+                          double *brg, double *radius) {
     double psi = 0.5 * (th[0] + th[n - 1]);
     double alpha = 0.5 * (th[n - 1] - th[0] + spacing);
     double ca = cos(alpha), ca2 = ca * ca, total = 0.0;
@@ -150,6 +150,7 @@ static void circle_centre(const double *r, const double *th, Py_ssize_t n, doubl
     }
     *rng = total / (double)n;
     *brg = psi;
+    *radius = *rng * sin(alpha);
 }
 
 /* A3/A4 for every curve segment and scale: |kappa| (T, S) from the padded x, y (see
@@ -535,7 +536,7 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
         }
         if (!free_) continue;
         Py_ssize_t n = en - st;
-        double rng, brg, spacing;
+        double rng, brg, spacing, radius;
         double th0 = angles[b0 - 1], th_first = angles[b0], th_last = angles[b1], th1 = angles[b1 + 1];
         if (th1 < th0) {
             double *rr = malloc((size_t)n * sizeof(double)), *bb = malloc((size_t)n * sizeof(double));
@@ -545,14 +546,16 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
                 bb[i] = b[en - 1 - i];
             }
             spacing = 0.5 * (th_last - th1 + th0 - th_first);
-            circle_centre(rr, bb, n, spacing, &rng, &brg);
+            circle_centre(rr, bb, n, spacing, &rng, &brg, &radius);
             free(rr);
             free(bb);
         } else {
             spacing = 0.5 * (th_first - th0 + th1 - th_last);
-            circle_centre(r + st, b + st, n, spacing, &rng, &brg);
+            circle_centre(r + st, b + st, n, spacing, &rng, &brg, &radius);
         }
-        if (push_point(&corners, rng * cos(brg), rng * sin(brg), rng, brg, rng * spacing / sqrt(12.0), NAN, 0.0,
+        /* poles.trunk_extra_std_m: beam-grid quantisation and the shape term */
+        double qz = rng * spacing / sqrt(12.0), shp = fp[F_SHAPE_SHARE] * (radius > 0.0 ? radius : 0.0);
+        if (push_point(&corners, rng * cos(brg), rng * sin(brg), rng, brg, sqrt(qz * qz + shp * shp), NAN, 0.0,
                        (double)k, 1.0, 0.5, fp))
             goto nomem;
     }

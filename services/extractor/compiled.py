@@ -20,6 +20,7 @@ from services.extractor import css
 from services.extractor.errors import ExtractorError
 from services.extractor.kernels import derivative_bank
 from services.extractor.params import CssParams
+from services.extractor.poles import SHAPE_SHARE
 from services.extractor.refine import MIN_CORNER_ANGLE_RAD
 from services.extractor.types import DominantPoint, ExtractionResult, Kind
 
@@ -66,7 +67,8 @@ def _pack(p: CssParams, stop_after: int = 0) -> Packed:
     f = np.array(
         [p.min_range_m, p.max_range_m, p.seg_abs_m, p.seg_rel, p.small_extent_m, p.resample_step_m,
          p.min_kappa_sigma, p.extremum_floor, p.track_gate_sigma, p.corner_fit_arc_m,
-         math.sin(MIN_CORNER_ANGLE_RAD), p.range_noise_m, p.bearing_noise_rad, p.loc_std_per_sigma],
+         math.sin(MIN_CORNER_ANGLE_RAD), p.range_noise_m, p.bearing_noise_rad, p.loc_std_per_sigma,
+         SHAPE_SHARE],
         dtype=np.float64,
     )
     i = np.array(

@@ -65,23 +65,28 @@ DEFAULT_BEAM_SPACING_RAD = math.radians(0.5)
 SHAPE_SHARE = 0.15
 
 
+def trunk_extra_std_m(range_m: np.ndarray | float, radius_m: np.ndarray | float,
+                      spacing_rad: float, shape_share: float = SHAPE_SHARE) -> np.ndarray:
+    """Isotropic std (m) of a trunk or pole centre beyond the beam's range/bearing noise,
+    the model of :func:`circle_centre`'s errors: the beam-grid quantisation (the edges
+    lie uniformly within a beam spacing ``Delta``: ``D Delta / sqrt(12)`` at range D,
+    along and across the beam) and the shape term ``shape_share * R`` (a trunk's centre,
+    as a detector finds it, moves with the view by a share of its radius R)."""
+    d = np.asarray(range_m, dtype=float)
+    rad = np.maximum(np.asarray(radius_m, dtype=float), 0.0)
+    return np.asarray(np.hypot(d * spacing_rad / math.sqrt(12.0), shape_share * rad))
+
+
 def trunk_cov_rb(range_m: np.ndarray, radius_m: np.ndarray, range_noise_m: float,
                  bearing_noise_rad: float, spacing_rad: float = DEFAULT_BEAM_SPACING_RAD,
                  shape_share: float = SHAPE_SHARE) -> np.ndarray:
     """(M, 2, 2) range/bearing covariance of trunk or pole centres at ``range_m`` (M,)
-    with radius ``radius_m`` (M,), the model of :func:`circle_centre`'s errors:
-
-    - range: the beam's range noise, the radius error from the half-angle quantisation
-      (``alpha`` uniform within a beam spacing: ``D Delta / sqrt(12)``, which moves the
-      centre as much along the beam) and the shape term ``shape_share * R``;
-    - bearing: the beam's bearing noise, the edge quantisation of the midpoint of the
-      first and last hit (``Delta / sqrt(24)``) and the shape term over the range.
-    """
+    with radius ``radius_m`` (M,): the beam's range and bearing noise plus
+    :func:`trunk_extra_std_m` along the beam (range) and across it (bearing, over the
+    range). The same model as the extractor's ``cov_xy`` of its poles (in polar form)."""
     r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
-    rad = np.maximum(np.asarray(radius_m, dtype=float), 0.0)
-    var_r = range_noise_m**2 + (r * spacing_rad) ** 2 / 12.0 + (shape_share * rad) ** 2
-    var_b = (bearing_noise_rad**2 + spacing_rad**2 / 24.0 + (shape_share * rad / r) ** 2)
+    e2 = np.square(trunk_extra_std_m(r, radius_m, spacing_rad, shape_share))
     out = np.zeros((r.shape[0], 2, 2))
-    out[:, 0, 0] = var_r
-    out[:, 1, 1] = var_b
+    out[:, 0, 0] = range_noise_m**2 + e2
+    out[:, 1, 1] = bearing_noise_rad**2 + e2 / (r * r)
     return out

@@ -117,8 +117,11 @@ class SmootherParams:
             compatibility of a closing loop (see ``_loop_vote``): fewest observations
             one shift must place on distinct old landmarks, by how many it must beat
             any other shift, and how close each must land (m).
-        loop_vote_probability: chi-square (2 dof) probability of the joint-marginal
-            gate inside which an old landmark may propose a shift.
+        loop_vote_probability: chi-square (2 dof) probability of the gate inside which
+            an old landmark may propose a shift.
+        exact_loop_gate: that gate from the exact joint marginal of the pose and the
+            old landmarks (a Bayes-tree query, ~50-100 ms on a 2 km graph) instead of a
+            bound from their marginals (no query; the vote does the real test).
     """
 
     confirm_sightings: int = 3
@@ -143,6 +146,7 @@ class SmootherParams:
     loop_vote_margin: int = 2
     loop_vote_tolerance_m: float = 0.6
     loop_vote_probability: float = 0.999
+    exact_loop_gate: bool = False
 
 
 def _x(k: int) -> int:
@@ -536,6 +540,7 @@ class SmootherSlam:
         out.unmatched += len(bad)
         for o in used:
             self._lm_obs_cov[o.slot] = self._obs_world_cov(z[o.m], R[o.m])
+            self._lm_cov[o.slot] = self._lm_obs_cov[o.slot] + self._kf_cov[:2, :2]
             self._lm_hits[o.slot] += 1
             self._lm_misses[o.slot] = 0
             self._lm_last_kf[o.slot] = k
@@ -651,7 +656,9 @@ class SmootherSlam:
             near = self._near_observations(x_pred, z, lxy[old])
             oi = old[near]
             if oi.size:
-                S[oi] = self._joint_S(Jp, Jd, cand[oi], Hv[oi], Hl[oi], HvT[oi])
+                S[oi] = (self._joint_S(Jp, Jd, cand[oi], Hv[oi], Hl[oi], HvT[oi])
+                         if self.params.exact_loop_gate
+                         else self._bound_S(Jp, Jd, cand[oi], Hv[oi], Hl[oi], HvT[oi]))
         St = S[None, :, :, :] + R[:, None, :, :]
         y0 = z[:, None, 0] - zp[None, :, 0]
         y1 = wrap_angles(z[:, None, 1] - zp[None, :, 1])
@@ -782,6 +789,17 @@ class SmootherSlam:
         d = np.hypot(lxy[:, None, 0] - wx[None, :], lxy[:, None, 1] - wy[None, :])
         return np.asarray(np.any(d <= reach, axis=1))
 
+    def _bound_S(self, Jp: np.ndarray, Jd: np.ndarray, slots: np.ndarray, Hv: np.ndarray,
+                 Hl: np.ndarray, HvT: np.ndarray) -> np.ndarray:
+        """(C, 2, 2) an upper bound of the innovation covariance (without R) that needs
+        no solver query: ``2 (Hv P Hv^T + Hl L Hl^T)`` with the pose's marginal P and
+        each landmark's last absolute covariance L (``(a+b)(a+b)^T <= 2 (a a^T + b b^T)``
+        whatever their correlation)."""
+        Ppred = Jp @ self._kf_cov @ Jp.T + Jd @ self._pre.P @ Jd.T
+        Pll = self._lm_cov[slots]
+        return 2.0 * np.asarray(np.einsum("cij,jk,ckl->cil", Hv, Ppred, HvT)
+                                + np.einsum("cij,cjk,clk->cil", Hl, Pll, Hl))
+
     def _joint_S(self, Jp: np.ndarray, Jd: np.ndarray, slots: np.ndarray, Hv: np.ndarray,
                  Hl: np.ndarray, HvT: np.ndarray) -> np.ndarray:
         """(C, 2, 2) innovation covariance (without R) from the joint marginal of the
@@ -888,6 +906,7 @@ class SmootherSlam:
             best.last_seen_ns = stamp_ns
             if len(best.sightings) >= p.confirm_sightings:
                 slot = self._new_slot(self._next_id(), best.xy, cw, fixed=False)
+                self._lm_cov[slot] = cw + self._kf_cov[:2, :2]  # absolute (pose + sighting)
                 v.insert(_l(slot), gtsam.Point2(*best.xy))
                 for kk, zz, RR in best.sightings:
                     g.add(self._obs_factor(kk, slot, zz, RR))
