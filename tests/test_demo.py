@@ -5,6 +5,7 @@ The end-to-end runs (separate processes over Zenoh) are in tests/test_stack.py.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from pathlib import Path
@@ -313,6 +314,29 @@ def test_service_sets_parse_per_service() -> None:
         _service_sets(["router.x=1"])
 
 
+def test_paper_verdict_fails_at_the_papers_figure_and_on_no_score() -> None:
+    from services.demo.run import paper_verdict
+
+    ok, line = paper_verdict(0.081, 0.9)
+    assert ok and line.startswith("ok: within the paper's figure") and "8.1 cm" in line
+    for pos, head, what in ((0.25, 0.5, "peak position error 25.0 cm >= 25 cm"),
+                            (0.1, 2.0, "peak heading error 2.00 deg >= 2 deg"),
+                            (1.46, 8.5, "146.0 cm >= 25 cm; peak heading error 8.50 deg")):
+        ok, line = paper_verdict(pos, head)
+        assert not ok and line.startswith("FAILED: worse than the paper's figure") and what in line
+    ok, line = paper_verdict(math.nan, math.nan)
+    assert not ok and "could not be scored" in line
+
+
+def test_demo_gives_the_localizer_a_known_start_and_a_checkpoint(tmp_path: Path) -> None:
+    specs = stack.stack_services(stack.StackOptions(
+        stack.SimDevices("slcan", "/dev/pts/9"), map_path=tmp_path / "m.sqlite",
+        initial_pose=(1.0, 2.0, 0.5), checkpoint_path=tmp_path / "localizer.ckpt"))
+    loc = next(s for s in specs if s.name == "localizer")
+    assert loc.overrides["initial_pose_known"] is True
+    assert loc.overrides["checkpoint_path"] == str(tmp_path / "localizer.ckpt")
+
+
 def test_a_diverged_run_is_a_failure() -> None:
     from services.demo.run import LOST_SHARE_MAX, failure
 
@@ -325,3 +349,35 @@ def test_a_diverged_run_is_a_failure() -> None:
     edge = {"status_s": {"tracking": 100.0 * (1 - LOST_SHARE_MAX), "lost": 100.0 * LOST_SHARE_MAX}}
     assert failure(edge) == ""
     assert failure({}) == ""
+
+
+def test_the_laser_line_baud_is_the_scan_rate_s_for_hw_sim_and_the_gateway() -> None:
+    """A scenario at 75 Hz without --laser-rate runs on the 500 kbaud line in both phases,
+    and the gateway, which dates a serial scan by its bytes at the baud, is told the same
+    (at 38,400 baud a 181-value telegram takes ~96 ms: 13 scans/s at most)."""
+    from services.demo.run import Demo, DemoOptions, _service_extra
+
+    for opts, want in ((DemoOptions(scenario="lms_180_1deg_75hz"), stack.FAST_LASER_BAUD),
+                       (DemoOptions(scenario="paper_trial"), stack.LASER_BAUD),
+                       (DemoOptions(scenario="paper_trial", laser_rate_hz=37.5),
+                        stack.FAST_LASER_BAUD)):
+        demo = Demo(opts, log=io.StringIO())
+        for mapping in (True, False):
+            assert demo._sim_options(mapping=mapping).laser_baud == want, (opts, mapping)
+        assert _service_extra(opts, "acfr_ute")["gateway"]["laser.baud"] == want, opts
+
+
+def test_the_verdict_line_joins_both_failures_and_no_fail_keeps_it() -> None:
+    from services.demo.cli import _verdict
+
+    good = {"paper": {"ok": True, "line": "ok: within the paper's figure (x)"},
+            "status_s": {"tracking": 100.0}}
+    assert _verdict(good, True) == ("natnav demo: ok: within the paper's figure (x)", False)
+    bad = {"paper": {"ok": False, "line": "FAILED: worse than the paper's figure: p"},
+           "status_s": {"tracking": 10.0, "relocalizing": 90.0}, "rms_pos_m": 3.0}
+    line, fails = _verdict(bad, True)
+    assert fails and line.startswith("natnav demo: FAILED: worse than the paper's figure: p; "
+                                     "the localization diverged")
+    assert line.endswith("exit 1 (--no-fail to exit 0)")
+    line, fails = _verdict(bad, False)
+    assert not fails and line.endswith("(--no-fail: exit 0)")

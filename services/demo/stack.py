@@ -113,6 +113,7 @@ class SimOptions:
         laser: ``pty`` (serial pseudo-terminal) or ``udp:PORT``.
         laser_baud: the serial baud hw_sim models on the pty, bit/s.
         truth: publish ground truth over Zenoh.
+        phase: ``mapping`` or ``localization`` (the scenario's ``[world.changes]``).
         vehicle_profile: vehicle profile name or path (None: the scenario's).
     """
 
@@ -127,6 +128,7 @@ class SimOptions:
     laser: str = "pty"
     laser_baud: int = LASER_BAUD
     truth: bool = True
+    phase: str = "mapping"
     vehicle_profile: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
@@ -148,6 +150,8 @@ class SimOptions:
             a += ["--duration", repr(float(self.duration_s))]
         if self.laser_rate_hz is not None:
             a += ["--laser-rate", f"{self.laser_rate_hz:g}"]
+        if self.dataset is None and self.phase != "mapping":
+            a += ["--phase", self.phase]
         return a
 
 
@@ -228,7 +232,10 @@ class StackOptions:
         devices: hw_sim's devices (the gateway opens them).
         map_path: SQLite map for the map service (None: mapping run, no localizer).
         initial_pose: ``(x_m, y_m, phi_rad)`` of the laser point at the start.
-        initial_std: ``(x_m, y_m, phi_deg)`` 1-sigma of the initial pose.
+        initial_std: ``(x_m, y_m, phi_deg)`` 1-sigma of the initial pose (known: the
+            run starts there).
+        checkpoint_path: the localizer's checkpoint file (None: none); a restarted
+            localizer resumes from it.
         health_period_s: health publication period of every service, s.
         extra: service name -> extra ``key = value`` overrides.
     """
@@ -237,6 +244,7 @@ class StackOptions:
     map_path: Path | None = None
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_std: tuple[float, float, float] = (0.1, 0.1, 2.0)
+    checkpoint_path: Path | None = None
     health_period_s: float = 0.5
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -270,6 +278,8 @@ def stack_services(opts: StackOptions) -> list[ServiceSpec]:
             **common,  # every other key: the deployed filter's default
             "initial_pose": [float(x), float(y), math.degrees(phi)],  # m, m, deg
             "initial_std": [float(sx), float(sy), float(sphi_deg)],
+            "initial_pose_known": True,
+            **({"checkpoint_path": str(opts.checkpoint_path)} if opts.checkpoint_path else {}),
             **opts.extra.get("localizer", {})}))
     return specs
 
