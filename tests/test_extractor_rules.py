@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from services.extractor import CssParams, DominantPoint, extract
+from services.extractor.poles import circle_centre, trunk_extra_std_m
 from services.extractor.refine import covariance_one
 from services.extractor.synth import World, car_park, raycast
 from tests.test_extractor_known import (
@@ -141,9 +142,10 @@ def _one(impl: Impl, r: np.ndarray, a: np.ndarray, p: CssParams, kind: str) -> D
 @pytest.mark.parametrize("impl", IMPLS)
 def test_covariances_are_the_documented_sums(impl: Impl) -> None:
     """A corner's covariance is the polar range/bearing noise through the Jacobian plus
-    (loc_std_per_sigma x sigma_min)^2 I; a pole's the polar noise plus (D Delta /
-    sqrt(12))^2 I (the beam spacing's uniform lateral error). Exact (1e-12 m^2). Kills:
-    the localisation term, the bearing term or the pole's spacing term dropped."""
+    (loc_std_per_sigma x sigma_min)^2 I; a pole's the polar noise plus
+    trunk_extra_std_m^2 I ((D Delta / sqrt(12))^2, the beam spacing's uniform error, plus
+    (0.15 R)^2, the shape term). Exact (1e-12 m^2). Kills: the localisation term, the
+    bearing term or the pole's extra term dropped."""
     world = corner_world(90, convex=True)
     pose = (8.0, 0.5, math.pi)
     r = raycast(world, pose, A05)
@@ -160,7 +162,9 @@ def test_covariances_are_the_documented_sums(impl: Impl) -> None:
     ranges = np.full(A05.size, np.nan)
     ranges[180:183] = [10.0, 9.95, 10.0]
     q = _one(impl, ranges, A05, P, "point")
-    extra = q.range_m * DA / math.sqrt(12.0)
+    _, _, radius = circle_centre(ranges[180:183].tolist(), A05[180:183].tolist(), DA)
+    extra = float(trunk_extra_std_m(q.range_m, radius, DA))
+    assert extra > q.range_m * DA / math.sqrt(12.0)  # the spacing term and the shape term
     assert np.allclose(q.cov_xy, covariance_one(q.range_m, q.bearing_rad, extra, P), rtol=0.0, atol=1e-12)
 
 
