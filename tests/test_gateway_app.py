@@ -85,3 +85,29 @@ def test_bad_frames_become_health_drops(gateway) -> None:  # type: ignore[no-unt
     assert drops["bad_dlc"] == 1 and drops["bad_framing"] == 1 and drops["bad_checksum"] == 1
     assert odom == []
     assert gw.health.latest(time.monotonic_ns(), time.time_ns()).status == "degraded"
+
+
+def test_telegrams_of_an_unknown_layout_name_their_drop_in_health_and_in_the_demo(
+        gateway) -> None:  # type: ignore[no-untyped-def]
+    """Telegrams come, no scan does: the gateway's health says why in one line (the drop
+    reason, its count and what the telegram had), and ``natnav demo`` stops with it."""
+    from services.demo.run import no_scans_reason  # noqa: PLC0415 - the demo's side
+
+    gw, _odom, scans, udp_port = gateway
+    assert wait_until(lambda: all(link.status.up for link in gw.links))
+    assert gw.laser_stall() == ""  # nothing came in yet: nothing to say
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as utx:
+        for _ in range(5):
+            utx.sendto(encode_measured_values(np.full(250, 700, np.uint16)),
+                       ("127.0.0.1", udp_port))
+        assert wait_until(lambda: gw.health.drops().get("beam_count", 0) == 5)
+    assert scans == []
+    gw.update_health()
+    line = gw.health.latest(time.monotonic_ns(), time.time_ns()).last_error
+    assert line.startswith("gateway dropped 5 laser telegrams: beam_count (telegram of 250 "
+                           "values: no LMS2xx layout"), line
+
+    class _Col:  # what the demo's collector holds: the services' latest health
+        health = {"gateway": gw.health.latest(time.monotonic_ns(), time.time_ns())}
+
+    assert no_scans_reason(_Col(), 10.0) == line  # type: ignore[arg-type]

@@ -1,4 +1,5 @@
-"""The shortened paper trial through the HIL path: pose accuracy within the paper's bounds.
+"""The shortened paper trial through the HIL path: pose accuracy within the paper's bounds,
+also with a late sender.
 
 hw_sim plays the paper's trial, cut to its first seconds (:mod:`tests.hil.trial`), at
 real time: its CAN frames through the transport under test (python-can socketcan on
@@ -8,11 +9,19 @@ reader threads and the sender do not share an interpreter lock) decodes them. It
 localizer core in-process, in stamp order, with a map built from an offline mapping
 run of the same scenario (another noise seed). The QEMU guest cannot run the stack's
 separate Zenoh services in real time (docs/hil.md), so the cores run after the live
-run, on exactly the messages the gateway published with its own host stamps.
+run, on exactly the messages the gateway published with its own stamps.
+
+The gateway stamps on device time (docs/gateway.md "Time stamps": the slcan adapter's
+Lawicel timestamps or the CAN sample counter, the UDP carriage's send stamp), so a late
+sender or a stalled reader does not move the stamps. The trial is played twice: as it
+is, and with hw_sim's sender stopping 300 ms every 5 s (``natnav sim --stall 0.3/5``,
+what fell due meanwhile goes out late, at once).
 
 Asserted: every CAN frame and every telegram sent was decoded (zero loss), and the
 localizer's peak position error < 25 cm and peak heading error < 2 degrees against
-hw_sim's truth of the live run (the paper's figures, as the [5/7] end-to-end test).
+hw_sim's truth of the live run (the paper's figures, as the [5/7] end-to-end test), on
+both runs; the late sender's odometry stamps stay on the samples' times and its peak
+position error equals the clean run's within the run-to-run noise.
 """
 
 from __future__ import annotations
@@ -29,12 +38,13 @@ import numpy as np
 import pytest
 
 from hw_sim.clock import ClockMode, Pacer
-from hw_sim.player import play
+from hw_sim.player import Stall, play
 from hw_sim.sim import Run, simulate
 from hw_sim.transports.base import SinkStats
 from hw_sim.transports.laser_link import UdpLaserSink
 from protocol.messages import LaserScan, Odometry
 from services.gateway.app import Gateway
+from services.localizer.mapview import MapView
 from services.runtime.health import HealthState
 from tests.hil import trial
 from tests.hil.ledger import Ledger, LedgerEntry
@@ -46,16 +56,16 @@ pytestmark = pytest.mark.hil
 
 #: How long the gateway may take to open its links, seconds.
 CONNECT_TIMEOUT_S = 30.0
-#: A live run is a valid trial when hw_sim's sender never left the bus silent longer
-#: than this, seconds: half the localizer's odometry timeout (0.5 s), after which the
-#: stack rightly treats the silence as an outage and drops the motion of the gap (a
-#: 0.5 s stall of the sender on a loaded host gave a 1.9 m error). A shorter stall is
-#: harmless: the frames of the stall go out late, are stamped late, and the truth is
-#: scored on the same real-time line (``base + t_sim``).
-MAX_SEND_GAP_S = 0.25
-#: Live runs tried until one is valid; the test fails if none is, and the ledger
-#: records the attempts.
-MAX_ATTEMPTS = 3
+#: The late sender of issue [3/8]: hw_sim stops 300 ms every 5 s of simulated time.
+LATE_SENDER = Stall(stall_s=0.3, every_s=5.0)
+#: The late sender's peak position error may differ from the clean run's by this much,
+#: m: twice the largest run-to-run difference measured between clean runs (slcan on the
+#: host, 5 pairs of runs: peaks 1.98 to 2.87 cm, late-sender runs 1.98 to 2.87 cm too).
+LATE_SENDER_PEAK_TOL_M = 0.018
+#: p99 of |odometry stamp - the sample's time on the sender's real-time line| with the
+#: late sender, s: twice the measured 1.0 ms (slcan adapter timestamps, 1 ms ticks). With
+#: host receive stamps the 300 ms stalls put it at about 250 ms.
+LATE_SENDER_STAMP_P99_S = 0.002
 
 
 class _CountingSink:
@@ -200,9 +210,11 @@ def _gateway_child(cfg: dict[str, object], conn: Connection, settle_timeout_s: f
     conn.close()
 
 
-def _live_run(link: CanLink, run: Run, port: int, settle_timeout_s: float) -> _Live:
+def _live_run(link: CanLink, run: Run, port: int, settle_timeout_s: float,
+              stall: Stall | None = None) -> _Live:
     """Play ``run`` at real time through ``link`` (CAN) and UDP ``port`` (laser) into a
-    fresh gateway (a forked process), and collect what it publishes."""
+    fresh gateway (a forked process), and collect what it publishes; with ``stall``,
+    hw_sim's sender stops that long every so often (a late sender)."""
     cfg = gateway_config(*link.gateway_side())
     cfg.update({"laser.enabled": True, "laser.transport": "udp", "laser.udp_port": port})
     ctx = multiprocessing.get_context("fork")
@@ -216,7 +228,8 @@ def _live_run(link: CanLink, run: Run, port: int, settle_timeout_s: float) -> _L
         assert conn.poll(CONNECT_TIMEOUT_S * 2), "the gateway process never reported"
         assert conn.recv() == "ready", "gateway never opened its links"
         assert _wait(link.ready, CONNECT_TIMEOUT_S), "link never ready"
-        stats = play(run, Pacer(ClockMode.parse("realtime")), can=can, laser=laser)
+        stats = play(run, Pacer(ClockMode.parse("realtime")), can=can, laser=laser,
+                     stall=stall)
         conn.send((can.stats.sent, laser.stats.sent))
         assert conn.poll(settle_timeout_s + CONNECT_TIMEOUT_S), "the gateway never finished"
         odometry, scans, decoded, drops = conn.recv()
@@ -232,57 +245,70 @@ def _live_run(link: CanLink, run: Run, port: int, settle_timeout_s: float) -> _L
     return _Live(can, laser, got, int(decoded), dict(drops), stats.wall_s)
 
 
+def _trial(live: _Live, run: Run, view: MapView, n_frames: int, n_scans: int,
+           ) -> tuple[trial.TrialScore, dict[str, float]]:
+    """Zero loss, then the localizer's score of one live run and what the ledger keeps
+    of it (errors, longest send gap, odometry stamp error)."""
+    assert (live.can.stats.sent, live.can.stats.dropped) == (n_frames, 0)
+    assert live.decoded == live.can.stats.sent
+    assert sum(live.drops.values()) == 0, live.drops
+    assert (live.laser.stats.sent, live.laser.stats.dropped) == (n_scans, 0)
+    assert len(live.got.odometry) == n_frames // 2
+    assert len(live.got.scans) == n_scans
+    # The truth of CAN sample k: the simulator's pose at its simulated time t_k, at
+    # host time base + t_k (the sender's real-time line).
+    truth_ns = live.base_ns(run) + run.can_t_ns[0::2]
+    assert len(truth_ns) == len(run.odom_pose)
+    odo_ns = np.array([m.header.stamp_ns for m in live.got.odometry], dtype=np.int64)
+    err_s = np.abs(odo_ns - truth_ns) / 1e9
+    x0 = (float(run.odom_pose[0, 0]), float(run.odom_pose[0, 1]), float(run.odom_pose[0, 2]))
+    poses = trial.localize(live.got.odometry, live.got.scans, view, x0)
+    result = trial.score(poses, truth_ns, run.odom_pose)
+    delay_p99_s, delay_max_s = live.stamp_delay_s()
+    kept = {
+        "send_gap_s": round(live.send_gap_s(), 4),
+        "odometry_delay_p99_s": round(delay_p99_s, 4),
+        "odometry_delay_max_s": round(delay_max_s, 4),
+        "stamp_error_p99_s": round(float(np.percentile(err_s, 99)), 5),
+        "stamp_error_max_s": round(float(err_s.max()), 5),
+        "peak_pos_m": round(result.peak_pos_m, 4),
+        "rms_pos_m": round(result.rms_pos_m, 4),
+        "peak_heading_deg": round(result.peak_heading_deg, 3),
+        "rms_heading_deg": round(result.rms_heading_deg, 3),
+        "matched_per_update": round(result.matched_per_update, 2),
+    }  # fmt: skip
+    assert result.samples >= 0.9 * len(truth_ns)
+    assert result.updates >= 0.9 * n_scans
+    return result, kept
+
+
 def test_shortened_trial_pose_accuracy(
     transport: str, link: CanLink, profile: Profile, ledger: Ledger,
     free_port: Callable[[], int],
 ) -> None:  # fmt: skip
     """The paper's trial, shortened, live through the gateway: zero loss, and the
-    localizer's peak errors within the paper's 25 cm and 2 degrees."""
+    localizer's peak errors within the paper's 25 cm and 2 degrees; again with a sender
+    that stops 300 ms every 5 s: its stamps stay on the samples' times and the peak
+    position error is the clean run's within noise."""
     scenario = trial.trial_scenario()
     view = trial.mapping_view(scenario)
     run = simulate(scenario)
     assert len(view.xy_m) >= 5, "the mapping run gave too few landmarks"
     n_frames, n_scans = len(run.can_id), len(run.scan_t_s)
 
-    gaps_s: list[float] = []
-    for _ in range(MAX_ATTEMPTS):
-        live = _live_run(link, run, free_port(), profile.settle_timeout_s)
-        # Zero loss on every attempt, valid or not.
-        assert (live.can.stats.sent, live.can.stats.dropped) == (n_frames, 0)
-        assert live.decoded == live.can.stats.sent
-        assert sum(live.drops.values()) == 0, live.drops
-        assert (live.laser.stats.sent, live.laser.stats.dropped) == (n_scans, 0)
-        assert len(live.got.odometry) == n_frames // 2
-        assert len(live.got.scans) == n_scans
-        gaps_s.append(live.send_gap_s())
-        if gaps_s[-1] <= MAX_SEND_GAP_S:
-            break
+    live = _live_run(link, run, free_port(), profile.settle_timeout_s)
     entry = LedgerEntry("trial", transport, live.can.stats.sent, live.decoded,
                         rate_hz=live.can.stats.sent / live.wall_s if live.wall_s > 0 else None)
     ledger.record(entry)
-    delay_p99_s, delay_max_s = live.stamp_delay_s()
-    entry.trial = {"attempts": len(gaps_s), "send_gap_s": round(gaps_s[-1], 4),
-                   "odometry_delay_p99_s": round(delay_p99_s, 4),
-                   "odometry_delay_max_s": round(delay_max_s, 4)}
-    assert gaps_s[-1] <= MAX_SEND_GAP_S, (
-        f"hw_sim's sender stalled in every attempt: longest silences {gaps_s} s"
-    )
+    clean, entry.trial = _trial(live, run, view, n_frames, n_scans)
+    assert clean.peak_pos_m < trial.PEAK_POS_LIMIT_M, entry.trial
+    assert clean.peak_heading_deg < trial.PEAK_HEADING_LIMIT_DEG, entry.trial
 
-    # The truth of CAN sample k: the simulator's pose at its simulated time t_k, at
-    # host time base + t_k (the sender's real-time line).
-    truth_ns = live.base_ns(run) + run.can_t_ns[0::2]
-    assert len(truth_ns) == len(run.odom_pose)
-    x0 = (float(run.odom_pose[0, 0]), float(run.odom_pose[0, 1]), float(run.odom_pose[0, 2]))
-    poses = trial.localize(live.got.odometry, live.got.scans, view, x0)
-    result = trial.score(poses, truth_ns, run.odom_pose)
-    entry.trial.update({
-        "peak_pos_m": round(result.peak_pos_m, 4),
-        "rms_pos_m": round(result.rms_pos_m, 4),
-        "peak_heading_deg": round(result.peak_heading_deg, 3),
-        "rms_heading_deg": round(result.rms_heading_deg, 3),
-        "matched_per_update": round(result.matched_per_update, 2),
-    })  # fmt: skip
-    assert result.samples >= 0.9 * len(truth_ns)
-    assert result.updates >= 0.9 * n_scans
-    assert result.peak_pos_m < trial.PEAK_POS_LIMIT_M, entry.trial
-    assert result.peak_heading_deg < trial.PEAK_HEADING_LIMIT_DEG, entry.trial
+    late_live = _live_run(link, run, free_port(), profile.settle_timeout_s, stall=LATE_SENDER)
+    late, kept = _trial(late_live, run, view, n_frames, n_scans)
+    entry.trial.update({f"late_sender_{k}": v for k, v in kept.items()})
+    assert kept["send_gap_s"] >= LATE_SENDER.stall_s, entry.trial  # it did stall
+    assert kept["stamp_error_p99_s"] <= LATE_SENDER_STAMP_P99_S, entry.trial
+    assert late.peak_pos_m < trial.PEAK_POS_LIMIT_M, entry.trial
+    assert late.peak_heading_deg < trial.PEAK_HEADING_LIMIT_DEG, entry.trial
+    assert abs(late.peak_pos_m - clean.peak_pos_m) <= LATE_SENDER_PEAK_TOL_M, entry.trial
