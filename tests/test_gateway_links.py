@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -250,3 +251,25 @@ def test_slcan_adapter_timestamps_are_turned_on_and_read() -> None:
     finally:
         link.stop()
         adapter.close()
+
+
+def test_udp_receive_time_is_the_kernels_not_the_readers(free_port: Callable[[], int]) -> None:
+    """A datagram read 300 ms after it came keeps the time it came (SO_TIMESTAMPNS), so
+    a reader thread that wakes up late does not make the laser late."""
+    port = free_port()
+    got: list[tuple[bytes, int]] = []
+    link = UdpLink(host="127.0.0.1", port=port, on_datagram=lambda d, t: got.append((d, t)),
+                   backoff=_fast())
+    link._open()  # no reader thread: read by hand, late
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            sent_ns = time.time_ns()
+            tx.sendto(b"x" * 10, ("127.0.0.1", port))
+            time.sleep(0.3)
+            link._read()
+        read_ns = time.time_ns()
+        assert [d for d, _ in got] == [b"x" * 10]
+        rx_ns = got[0][1]
+        assert sent_ns <= rx_ns < sent_ns + 100_000_000 < read_ns, (rx_ns - sent_ns) / 1e6
+    finally:
+        link._close()

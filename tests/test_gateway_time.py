@@ -246,3 +246,55 @@ def test_a_4x_simulator_puts_laser_and_odometry_on_one_clock() -> None:
     e = np.abs(np.array(errs[30:])) / 1e6
     assert e.max() < 3.0, e.max()
     assert tb.scale() == pytest.approx(4.0, rel=1e-3)
+
+
+def _stamp_errors_ms(frames: list[tuple[int, bytes, int, int, int]], true: np.ndarray
+                     ) -> tuple[CanIngest, np.ndarray, np.ndarray]:
+    """(ingest, sample numbers, |stamp - true| ms) of frames through a counter clock."""
+    ingest = CanIngest(PROFILE, clock="counter")
+    odo = _odometry(ingest, frames)
+    k = np.array([o.encoder_ticks for o in odo])
+    return ingest, k, np.abs(np.array([o.header.stamp_ns for o in odo]) - true[k]) / 1e6
+
+
+def test_a_sender_that_falls_behind_or_pauses_loses_no_counter_period() -> None:
+    """A loaded simulator: it falls 1.5 s behind over 10 s without a silence (the QEMU
+    guest's hw_sim, measured), then pauses 1 s (2.5 counter periods) and sends what fell
+    due at once. No sample was lost, so none is renumbered, and the stamps stay on the
+    sample clock: measured max 1.7 ms while the line holds (the first 10 s, and after
+    the catch-up), 19 ms while 1.5-2.5 s behind (the tracker's 1,000 ppm bound on skew);
+    raw arrivals up to 2.5 s late. Before, the lateness was taken for lost counter
+    periods and a 1 % skew: stamps 400-700 ms off (the guest's trial)."""
+    rng = np.random.default_rng(3)
+    frames, true, _ = _frames(1200, rng, jitter_s=0.002)
+    late = np.zeros(1200, dtype=np.int64)
+    late[:400] = np.round(np.linspace(0.0, 1.5e9, 400))  # falls behind: 15 % slow
+    late[400:] = int(1.5e9)
+    late[600:] = int(2.5e9) - np.minimum(np.arange(600) * PERIOD_NS, int(2.5e9))  # pause, catch up
+    prev = 0
+    fed = []
+    for i, d, rx, dev, k in frames:
+        prev = max(prev + 1, rx + int(late[k]) if k < 600 else max(rx + int(late[k]),
+                                                                     int(true[600]) + int(2.5e9)))
+        fed.append((i, d, prev, dev, k))
+    ingest, k, err = _stamp_errors_ms(fed, true)
+    raw = np.array([f[2] for f in fed]) - true[np.array([f[4] for f in fed])]
+    assert raw.max() > 2.4e9
+    assert ingest.renumbered == 0
+    on_line = (k < 400) | (k >= 700)
+    assert err[on_line].max() < 3.4, err[on_line].max()
+    assert err.max() < 40.0, err.max()
+
+
+def test_a_lost_counter_period_is_renumbered() -> None:
+    """16 samples (one whole period of the 4-bit counter, 400 ms) lost on the bus: the
+    counter cannot show it, the silence and the regular lateness after it do; the sample
+    number moves on by 16 (measured: stamps within 1.1 ms after the loss)."""
+    rng = np.random.default_rng(4)
+    frames, true, _ = _frames(1200, rng, jitter_s=0.002)
+    lost = set(range(500, 516))
+    kept = [f for f in frames if f[4] not in lost]
+    ingest, k, err = _stamp_errors_ms(kept, true)
+    assert ingest.renumbered == 1
+    assert set(k.tolist()) == set(range(1200)) - lost
+    assert err[k >= 530].max() < 2.5, err[k >= 530].max()

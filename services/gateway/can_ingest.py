@@ -73,8 +73,8 @@ CAN_CLOCKS = ("adapter", "counter", "host")
 ADAPTER_WRAP_NS = 60_000_000_000
 #: The adapter counts whole milliseconds: a frame came in the middle of its one, ns.
 ADAPTER_HALF_TICK_NS = 500_000
-#: Encoder frames at the regular period but late by half a counter period that show a
-#: whole counter period of samples was lost (``counter`` clock).
+#: Encoder frames at the regular period, after a silence, late by half a counter period,
+#: that show whole counter periods of samples were lost (``counter`` clock).
 BEHIND_FRAMES = 3
 
 _REASON_OF: tuple[tuple[type[ProtocolError], str], ...] = (
@@ -166,6 +166,8 @@ class CanIngest:
         self._adapter = WrappingClock(ADAPTER_WRAP_NS)
         self._sample: tuple[int, int, int] | None = None  # (counter, sample number, obs)
         self._behind: deque[bool] = deque(maxlen=BEHIND_FRAMES)
+        self._gap_cycles = 0  # whole counter periods the last silence could hold
+        self._last_encoder_obs_ns: int | None = None
         self.renumbered = 0
         self.clock_fallbacks = 0
         self.lost_frames = 0
@@ -335,35 +337,59 @@ class CanIngest:
 
         The sample number follows the rolling counter (both frames of a sample share
         it; a skip of m counts m samples). Losses of a whole counter period are invisible
-        in it: when the last :data:`BEHIND_FRAMES` encoder frames came at the regular
-        period but more than half a counter period late on the line, the number moves
-        on by the whole periods missed.
+        in it, but not in the arrivals: nothing came for longer than the counter's
+        advance explains. After such a silence, when the next :data:`BEHIND_FRAMES`
+        encoder frames come at the regular period and more than half a counter period
+        late on the line, the number moves on by the whole periods missed (at most those
+        the silence can hold). A sender that paused and then sends what fell due at once
+        (a burst) lost nothing, and neither did one that falls behind without a silence
+        (a loaded simulator): neither is renumbered.
         """
         c = frame.counter
         if self._sample is None:
             self._sample = (c, 0, obs_ns)
             return 0
         c0, k0, t0 = self._sample
-        k = k0 + (c - c0) % self._modulo
+        d = (c - c0) % self._modulo
+        k = k0 + d
+        rate = 1.0 + self.timebase.reference.skew
+        cycle_ns = self._modulo * self.sample_period_ns * rate
+        silence_ns = obs_ns - t0 - d * self.sample_period_ns * rate
+        if silence_ns > cycle_ns / 2:
+            self._gap_cycles = round(silence_ns / cycle_ns)
+            self._behind.clear()
         if frame.name == ENCODER_FRAME:
-            k += self._periods_missed(k, obs_ns, t0)
+            k += self._periods_missed(k, obs_ns)
+            self._last_encoder_obs_ns = obs_ns
         self._sample = (c, k, obs_ns)
         return k * self.sample_period_ns
 
-    def _periods_missed(self, k: int, obs_ns: int, prev_obs_ns: int) -> int:
+    def _periods_missed(self, k: int, obs_ns: int) -> int:
         f = self.timebase.reference.fit
-        if f is None:
+        last = self._last_encoder_obs_ns
+        if f is None or self._gap_cycles == 0 or last is None:
             return 0
-        period = self.sample_period_ns
-        late = obs_ns - f.at(k * period)
+        period = self.sample_period_ns * (1.0 + f.skew)
+        interval = obs_ns - last
+        if interval > 1.25 * period:
+            return 0  # the frame after the silence itself: not a judge of the rate
+        late = obs_ns - f.at(k * self.sample_period_ns)
         cycle = self._modulo * period
-        regular = abs(obs_ns - prev_obs_ns - period) < period // 4
-        self._behind.append(regular and late > cycle // 2)
-        if len(self._behind) < BEHIND_FRAMES or not all(self._behind):
+        if interval < 0.75 * period or late <= cycle / 2:
+            # a burst (the sender catching up) or back on the line: nothing was lost
+            self._gap_cycles = 0
+            self._behind.clear()
             return 0
+        self._behind.append(True)
+        if len(self._behind) < BEHIND_FRAMES:
+            return 0
+        m = min(self._gap_cycles, round(late / cycle))
         self._behind.clear()
+        self._gap_cycles = 0
+        if m <= 0:
+            return 0
         self.renumbered += 1
-        return self._modulo * round(late / cycle)
+        return self._modulo * m
 
     # ------------------------------------------------------------------ drops
     def _skipped_frame(

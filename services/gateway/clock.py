@@ -57,23 +57,29 @@ class ClockParams:
         window_ns: local time span of the points the line is fitted to.
         bucket_ns: the minimum of each bucket of local time is kept.
         min_span_ns: the skew is fitted once the points span this much; before, it is
-            ``prior_skew``.
+            ``prior_skew`` (a skew from a few seconds of arrivals is mostly their lateness:
+            100 ppm is 1 ms in 10 s).
         max_skew: largest |skew| accepted (clamped beyond; never below -0.99, the local
-            clock must advance); 1e-2 = 1 %, a real device. A simulator paced N times
-            faster than real time has skew 1/N - 1 against the host.
+            clock must advance); 1e-3 = 1,000 ppm: a device's crystal is within 100-200
+            ppm, and a sender that falls behind more and more (a loaded simulator) must
+            show as late arrivals, not be taken for a slow clock. A nominal period that
+            is not the device's (an LMS sweep, 0.14 % on the ACFR ute) needs more, and
+            a simulator paced N times faster than real time has skew 1/N - 1.
         prior_skew: skew before enough span (0: the local clock runs at host rate).
         late_ns: an arrival later than the line by more than this is counted late.
         early_ns: a point earlier than the line by more than this is not used (see
-            the module doc).
+            the module doc), once the points span ``early_after_ns`` (before, an early
+            point lowers the line: a late first arrival is not an error).
     """
 
     window_ns: int = 60_000_000_000
     bucket_ns: int = 100_000_000
-    min_span_ns: int = 2_000_000_000
-    max_skew: float = 0.01
+    min_span_ns: int = 10_000_000_000
+    max_skew: float = 1e-3
     prior_skew: float = 0.0
     late_ns: int = 20_000_000
     early_ns: int = 20_000_000
+    early_after_ns: int = 2_000_000_000
 
     def __post_init__(self) -> None:
         if not (self.window_ns > 0 and 0 < self.bucket_ns <= self.window_ns):
@@ -83,8 +89,8 @@ class ClockParams:
         if not (0.0 <= self.max_skew and abs(self.prior_skew) <= self.max_skew
                 and self.prior_skew > -1.0):
             raise ValueError("need 0 <= |prior_skew| <= max_skew and prior_skew > -1")
-        if self.late_ns <= 0 or self.early_ns <= 0:
-            raise ValueError("late_ns and early_ns must be > 0")
+        if self.late_ns <= 0 or self.early_ns <= 0 or self.early_after_ns < 0:
+            raise ValueError("late_ns and early_ns must be > 0, early_after_ns >= 0")
 
 
 @dataclass(frozen=True)
@@ -186,7 +192,7 @@ class ClockTracker:
     def update(self, local_ns: int, obs_ns: int) -> int:
         """Add one input; return its stamp on the observation clock, ns.
 
-        Once the points span ``min_span_ns``, an input earlier than the line by more
+        Once the points span ``early_after_ns``, an input earlier than the line by more
         than ``early_ns`` is not used for the fit (counted ``early``); after
         :data:`EARLY_RESET` in a row the tracker restarts. (Before, an early point simply
         lowers the line: a late first arrival is not an error.)
@@ -199,9 +205,9 @@ class ClockTracker:
                                    or local_ns > newest + p.window_ns):
             self.reset()
         f = self.fit
-        if f is not None and self.span_ns() >= p.min_span_ns:
+        if f is not None:
             resid = obs_ns - f.at(local_ns)
-            if resid < -p.early_ns:
+            if resid < -p.early_ns and self.span_ns() >= p.early_after_ns:
                 self.stats.early += 1
                 self._early_run += 1
                 if self._early_run < EARLY_RESET:
@@ -331,7 +337,8 @@ class Timebase:
 
     #: Reference tracker of ``device`` mode: any speed-up, skew fitted after 0.2 s.
     DEVICE_PARAMS = ClockParams(window_ns=20_000_000_000, bucket_ns=20_000_000,
-                                min_span_ns=200_000_000, max_skew=100.0)
+                                min_span_ns=200_000_000, early_after_ns=200_000_000,
+                                max_skew=100.0)
 
     def __init__(self, mode: str = "host", params: ClockParams | None = None) -> None:
         if mode not in TIME_BASES:

@@ -44,6 +44,10 @@ BEHIND_SAMPLES = 3
 PERIOD_CHECK_SAMPLES = 16
 #: Relative difference between the measured and the nominal period that replaces it.
 PERIOD_TOLERANCE = 0.05
+#: The sweep line's skew is the nominal period's error (the scanner's own clock, 0.14 %
+#: on the ACFR ute), fitted after this span of sweeps, ns, within this fraction.
+SKEW_SPAN_NS = 2_000_000_000
+MAX_PERIOD_ERROR = 0.01
 #: The LMS2xx mirror turns at 75 Hz: every telegram period is a multiple of its sweep.
 LMS_SWEEP_NS = 13_333_333
 
@@ -83,7 +87,8 @@ class SweepClock:
         self.baud = baud
         self.sweep_to_send_ns = sweep_to_send_ns
         half = max(1, period_ns // 2)
-        self.tracker = ClockTracker(params or ClockParams(late_ns=half, early_ns=half))
+        self.tracker = ClockTracker(params or ClockParams(
+            late_ns=half, early_ns=half, min_span_ns=SKEW_SPAN_NS, max_skew=MAX_PERIOD_ERROR))
         self._k: int | None = None
         self._last_raw = 0
         self._behind: deque[bool] = deque(maxlen=BEHIND_SAMPLES)

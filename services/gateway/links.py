@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import struct
+import sys
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -414,8 +416,29 @@ class SerialLink(Link):
         self.on_down_cb()
 
 
+#: Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS): the kernel's receive time of each datagram
+#: as a ``struct timespec`` in the ancillary data (Python's socket module lacks the name).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+#: Ancillary buffer of one timespec (two 64-bit fields).
+_TIMESPEC = struct.Struct("@qq")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def kernel_stamp_ns(ancillary: Sequence[tuple[int, int, bytes]]) -> int | None:
+    """The kernel receive time in the ancillary data of ``recvmsg``, ns, or None."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return None
+
+
 class UdpLink(Link):
     """A UDP socket bound to ``host:port``, one LMS telegram per datagram.
+
+    On Linux each datagram's receive time is the kernel's (``SO_TIMESTAMPNS``), so a
+    reader thread that wakes up late does not make the datagram late; elsewhere it is
+    the time ``recv`` returned.
 
     Args:
         host: address to bind (``127.0.0.1``; never a public address in tests).
@@ -437,11 +460,15 @@ class UdpLink(Link):
         self.port = port
         self.on_datagram = on_datagram
         self._sock: socket.socket | None = None
+        self._kernel_stamps = False
 
     def _open(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            self._kernel_stamps = sys.platform.startswith("linux")
+            if self._kernel_stamps:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             sock.bind((self.host, self.port))
             sock.settimeout(POLL_S)
         except OSError:
@@ -452,10 +479,15 @@ class UdpLink(Link):
     def _read(self) -> None:
         assert self._sock is not None
         try:
-            data = self._sock.recv(65535)
+            if self._kernel_stamps:
+                data, ancillary, _, _ = self._sock.recvmsg(65535, _ANCILLARY_BYTES)
+            else:
+                data, ancillary = self._sock.recv(65535), []
         except TimeoutError:
             return
-        rx_ns = time.time_ns()
+        now_ns = time.time_ns()
+        kernel_ns = kernel_stamp_ns(ancillary)
+        rx_ns = now_ns if kernel_ns is None else min(kernel_ns, now_ns)
         self._deliver(lambda: self.on_datagram(data, rx_ns))
 
     def _close(self) -> None:

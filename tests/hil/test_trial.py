@@ -261,6 +261,8 @@ def _trial(live: _Live, run: Run, view: MapView, n_frames: int, n_scans: int,
     assert len(truth_ns) == len(run.odom_pose)
     odo_ns = np.array([m.header.stamp_ns for m in live.got.odometry], dtype=np.int64)
     err_s = np.abs(odo_ns - truth_ns) / 1e9
+    scan_ns = np.array([m.header.stamp_ns for m in live.got.scans], dtype=np.int64)
+    scan_err_s = np.abs(scan_ns - (live.base_ns(run) + run.scan_t_ns)) / 1e9
     x0 = (float(run.odom_pose[0, 0]), float(run.odom_pose[0, 1]), float(run.odom_pose[0, 2]))
     poses = trial.localize(live.got.odometry, live.got.scans, view, x0)
     result = trial.score(poses, truth_ns, run.odom_pose)
@@ -271,6 +273,8 @@ def _trial(live: _Live, run: Run, view: MapView, n_frames: int, n_scans: int,
         "odometry_delay_max_s": round(delay_max_s, 4),
         "stamp_error_p99_s": round(float(np.percentile(err_s, 99)), 5),
         "stamp_error_max_s": round(float(err_s.max()), 5),
+        "scan_stamp_error_p99_s": round(float(np.percentile(scan_err_s, 99)), 5),
+        "scan_stamp_error_max_s": round(float(scan_err_s.max()), 5),
         "peak_pos_m": round(result.peak_pos_m, 4),
         "rms_pos_m": round(result.rms_pos_m, 4),
         "peak_heading_deg": round(result.peak_heading_deg, 3),
