@@ -131,17 +131,22 @@ def play(
             if not pacer.wait_until(t_ns) or not pacer.pause(stall.stall_s):
                 stats.stopped = True
                 break
+        # the bytes are made before the event is due, so that making them (a telegram
+        # of 361 values) does not make the send late
+        payload = (run.can_data[idx].tobytes() if stream == Stream.CAN and can is not None
+                   else encode_measured_values(run.range_words[idx])
+                   if stream == Stream.SCAN and laser is not None else b"")
         if not pacer.wait_until(t_ns):
             stats.stopped = True
             break
         device_ns = t_ns - t_first
         if stream == Stream.CAN:
             if can is not None:
-                can.send(can_ids[idx], run.can_data[idx].tobytes(), t_ns=device_ns)
+                can.send(can_ids[idx], payload, t_ns=device_ns)
             stats.can_frames += 1
         elif stream == Stream.SCAN:
             if laser is not None:
-                laser.send(encode_measured_values(run.range_words[idx]), t_ns=device_ns)
+                laser.send(payload, t_ns=device_ns)
             stats.scans += 1
         else:
             if truth is not None:
