@@ -21,6 +21,7 @@ import argparse
 import json
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -63,9 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="natnav-live-offline-") as tmp:
         out = args.out or Path(tmp)
+        t0 = time.monotonic()
         live = Demo(DemoOptions(dataset=str(args.data), map_run=args.map_run, run=args.run,
                                 out=out, clock=args.clock, duration_s=args.duration,
                                 figures=False), log=sys.stderr).run()
+        wall_s = time.monotonic() - t0
         with MapStore(Path(live["map"]["path"]), readonly=True) as store:
             demo_map = store.all()
     until = None if args.duration is None else int(args.duration * 1e9)
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     lost = float((live.get("status_s") or {}).get("lost", 0.0))
     summary: dict[str, Any] = {
         "clock": args.clock, "map_run": args.map_run, "run": args.run,
-        "duration_s": args.duration, "wall_s": live.get("wall_s"),
+        "duration_s": args.duration, "demo_wall_s": round(wall_s, 1),
         "map_landmarks": {"live": len(demo_map), "eval": len(eval_map)},
         "lost_s": {"live": lost, "offline_same_map": same_map["lost_s"],
                    "offline_eval_map": own_map["lost_s"]},
@@ -99,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summary))
         return 0
     span = "whole runs" if args.duration is None else f"first {args.duration:g} s"
-    print(f"ACFR map run {args.map_run} -> run {args.run}, {span}, live clock {args.clock}")
+    print(f"ACFR map run {args.map_run} -> run {args.run}, {span}, live clock {args.clock} "
+          f"(natnav demo took {wall_s:.0f} s)")
     print(f"{'':16} {'live (demo)':>12} {'offline, same map':>18} {'offline, eval map':>18}")
     for key, _, label, scale, unit in ROWS:
         vals = [summary[c][key] for c in ("live", "offline_same_map", "offline_eval_map")]

@@ -31,6 +31,11 @@ class Profile:
         burst_rate_hz: frames/s of the burst scenario.
         burst_duration_s: its length, seconds.
         settle_timeout_s: how long a test waits for the last frame to arrive.
+        trial_noise_m: run-to-run spread of the shortened trial's peak position error
+            here (the late-sender test compares its peak with the clean run's within
+            twice it), m; None where it was measured larger than the paper's 25 cm
+            bound leaves room for (the QEMU guest, whose sender itself falls up to 1.5 s
+            behind: clean peaks 4 to 25 cm), and only that bound applies.
     """
 
     nominal_rate_hz: float
@@ -38,6 +43,7 @@ class Profile:
     burst_rate_hz: float
     burst_duration_s: float
     settle_timeout_s: float
+    trial_noise_m: float | None = None
 
     @property
     def nominal_frames(self) -> int:
@@ -51,14 +57,16 @@ class Profile:
 
 
 #: Real SocketCAN on a host kernel with vcan: the issue's figures.
-NATIVE_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 3.0, FULL_LOAD_RATE_HZ, FULL_LOAD_DURATION_S, 30.0)
+NATIVE_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 3.0, FULL_LOAD_RATE_HZ, FULL_LOAD_DURATION_S, 30.0,
+                           trial_noise_m=0.009)
 #: Real SocketCAN inside the QEMU guest (software CPU): same nominal rate, shorter, and
 #: a burst at two thirds of the 600 frames/s the gateway sustains there with zero loss
 #: (``natnav hil --rates``), so a loaded CI machine still has margin.
 GUEST_SOCKETCAN = Profile(NOMINAL_RATE_HZ, 2.0, 400.0, 3.0, 60.0)
 #: slcan over a pty on the host: python-can's slcan reads byte by byte, which caps it
 #: (2,400 frames/s sustained through the gateway, ``natnav hil --rates --transport slcan``).
-HOST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 2000.0, 2.0, 30.0)
+#: Its trial: clean peaks 1.98 to 2.87 cm over 5 runs (slcan adapter timestamps).
+HOST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 2000.0, 2.0, 30.0, trial_noise_m=0.009)
 #: slcan over a pty inside the guest.
 GUEST_SLCAN = Profile(NOMINAL_RATE_HZ, 2.0, 100.0, 2.0, 60.0)
 

@@ -58,14 +58,12 @@ pytestmark = pytest.mark.hil
 CONNECT_TIMEOUT_S = 30.0
 #: The late sender of issue [3/8]: hw_sim stops 300 ms every 5 s of simulated time.
 LATE_SENDER = Stall(stall_s=0.3, every_s=5.0)
-#: The late sender's peak position error may differ from the clean run's by this much,
-#: m: twice the largest run-to-run difference measured between clean runs (slcan on the
-#: host, 5 pairs of runs: peaks 1.98 to 2.87 cm, late-sender runs 1.98 to 2.87 cm too).
-LATE_SENDER_PEAK_TOL_M = 0.018
 #: p99 of |odometry stamp - the sample's time on the sender's real-time line| with the
-#: late sender, s: twice the measured 1.0 ms (slcan adapter timestamps, 1 ms ticks). With
-#: host receive stamps the 300 ms stalls put it at about 250 ms.
-LATE_SENDER_STAMP_P99_S = 0.002
+#: late sender, s: twice the largest measured, 9.5 ms in the QEMU guest (whose sender is
+#: itself late at the start, and a causal tracker stamps those frames on the first
+#: arrivals; 1.0 ms with slcan adapter timestamps on the host). With host receive stamps
+#: the 300 ms stalls put it at about 250 ms.
+LATE_SENDER_STAMP_P99_S = 0.019
 
 
 class _CountingSink:
@@ -315,4 +313,5 @@ def test_shortened_trial_pose_accuracy(
     assert kept["stamp_error_p99_s"] <= LATE_SENDER_STAMP_P99_S, entry.trial
     assert late.peak_pos_m < trial.PEAK_POS_LIMIT_M, entry.trial
     assert late.peak_heading_deg < trial.PEAK_HEADING_LIMIT_DEG, entry.trial
-    assert abs(late.peak_pos_m - clean.peak_pos_m) <= LATE_SENDER_PEAK_TOL_M, entry.trial
+    if profile.trial_noise_m is not None:  # unchanged within twice the measured noise
+        assert abs(late.peak_pos_m - clean.peak_pos_m) <= 2 * profile.trial_noise_m, entry.trial
