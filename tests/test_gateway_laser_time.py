@@ -103,3 +103,22 @@ def test_transmission_time_and_arguments() -> None:
         SweepClock(0, 38400)
     with pytest.raises(ValueError):
         SweepClock(200_000_000, -1)
+
+
+def test_a_sender_that_falls_behind_skips_no_sweep() -> None:
+    """A loaded simulator at 37.5 Hz, 5 s in (after the nominal period was checked),
+    falls 1.5 s behind over 20 s without a silence, then keeps up: every sweep arrived, so none is renumbered (before, the lateness was
+    taken for skipped sweeps and the stamps jumped by whole sweeps). The stamps drift by
+    no more than the sweep line's skew bound allows (1 %, the nominal period's possible
+    error: measured 61 ms per 200 sweeps, 627 ms after 60 s; raw arrivals 1.5 s late)."""
+    true, rx = _arrivals(37.5, 60.0, 0.002, 500_000, 5)
+    n = len(true)
+    start, ramp = int(5 * 37.5), int(20 * 37.5)
+    lag = np.zeros(n, dtype=np.int64)
+    lag[start:start + ramp] = np.round(np.linspace(0.0, 1.5e9, ramp))
+    lag[start + ramp:] = int(1.5e9)
+    clock = SweepClock(int(1e9 / 37.5), 500_000)
+    err = np.abs(_errors_ms(clock, true, rx + lag))
+    assert clock.renumbered == 0
+    assert err[:start].max() < 3.3, err[:start].max()
+    assert err.max() < 1300.0, err.max()  # < the 1.5 s of lag, 2x the measured 627 ms

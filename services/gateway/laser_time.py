@@ -16,9 +16,10 @@ not move it.
 
 Numbering: each telegram is the next sweep; after a gap in the data the parser saw
 (a bad CRC, a truncated telegram, a reopened port) the number of sweeps missed is taken
-from the time since the last one; when the last :data:`BEHIND_SAMPLES` telegrams came at
-the regular period but more than half a period after the line (sweeps the scanner
-skipped silently; a stalled reader instead delivers a burst, then catches up), the
+from the time since the last one; when, after a silence of more than a sweep, the next
+:data:`BEHIND_SAMPLES` telegrams came at the regular period but more than half a period
+after the line (sweeps the scanner skipped silently; a stalled reader instead delivers a
+burst, then catches up, and a sender that falls behind does so without a silence), the
 numbering moves on by the sweeps missed, and a telegram more than half a period before
 the line (a sweep counted twice) is numbered back (``renumbered``).
 
@@ -93,6 +94,7 @@ class SweepClock:
         self._last_raw = 0
         self._behind: deque[bool] = deque(maxlen=BEHIND_SAMPLES)
         self._gap_next = False
+        self._silence = False  # a silence of more than a sweep since the line was met
         self._intervals: list[int] = []
         self._period_checked = False
         self.renumbered = 0
@@ -124,11 +126,22 @@ class SweepClock:
             k = 0
         k = self._renumber_if_early(k, raw)
         stamp = self.tracker.update(k * self.period_ns, raw)
-        regular = self._k is not None and abs(raw - self._last_raw - self.period_ns) \
-            < self.period_ns // 4
+        interval = raw - self._last_raw if self._k is not None else self.period_ns
+        regular = abs(interval - self.period_ns) < self.period_ns // 4
         late = raw - stamp
-        self._behind.append(regular and late > self.period_ns // 2)
+        if interval > 1.5 * self.period_ns:
+            self._silence = True  # nothing came for more than a sweep: skipped ones?
+            self._behind.clear()
+        elif self._silence and regular and late > self.period_ns // 2:
+            self._behind.append(True)
+        elif regular or interval < 0.75 * self.period_ns:
+            # on the line again, or a burst (a late reader or sender catching up): no
+            # sweep was skipped; a sender that falls behind without a silence is late,
+            # not skipping sweeps
+            self._silence = False
+            self._behind.clear()
         if len(self._behind) == BEHIND_SAMPLES and all(self._behind):
+            self._silence = False
             # the scanner skipped sweeps we counted as consecutive: number on from here
             k += round(late / self.period_ns)
             self.renumbered += 1
