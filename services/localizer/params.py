@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from services.localizer.mapcache import CacheParams
+from services.localizer.relocalize import RelocParams
 from services.localizer.types import LocalizerConfig
 from services.runtime.params import nested, param, vehicle_profile_param
 
@@ -29,5 +30,22 @@ class LocalizerParams:
                                        "to a region query", gt=0.0)
     map_poll_period_s: float = param(0.1, "s", "how often the node checks whether a new map "
                                      "region is due (and the odometry timeout)", gt=0.0)
+    initial_pose_known: bool = param(
+        False, "", "initial_pose is the vehicle's real start pose (e.g. surveyed, or DGPS); "
+        "false: there is no known pose, the localizer starts lost and relocalizes from the "
+        "map (relocalize). A fresh checkpoint always wins over initial_pose")
+    relocalize: bool = param(True, "", "search the whole map for the pose while lost or "
+                             "without a trusted pose (status relocalizing; not with slam)")
+    checkpoint_path: str = param(
+        "", "path", "file the state (pose, covariance, status, map version) is checkpointed "
+        "to and resumed from at start; \"\" = no checkpoint. An existing one that is too old, "
+        "torn or of another vehicle starts the localizer lost (never from initial_pose: the "
+        "vehicle has moved since)")
+    checkpoint_period_s: float = param(0.5, "s", "at most one checkpoint write per this "
+                                       "period", gt=0.0)
+    checkpoint_max_age_s: float = param(30.0, "s", "a checkpoint older than this (wall "
+                                        "clock), or a restart gap longer than this (sensor "
+                                        "clock), is not resumed from", gt=0.0)
     cache: CacheParams = nested(CacheParams, "map_", "the map region cache")
+    reloc: RelocParams = nested(RelocParams, "reloc_", "the global relocalization search")
     filter: LocalizerConfig = nested(LocalizerConfig, "", "the EKF (keys without prefix)")
