@@ -265,11 +265,12 @@ def test_udp_receive_time_is_the_kernels_not_the_readers(free_port: Callable[[],
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             sent_ns = time.time_ns()
             tx.sendto(b"x" * 10, ("127.0.0.1", port))
+            after_send_ns = time.time_ns()  # on loopback the datagram is in by now
             time.sleep(0.3)
+            read_from_ns = time.time_ns()
             link._read()
-        read_ns = time.time_ns()
         assert [d for d, _ in got] == [b"x" * 10]
         rx_ns = got[0][1]
-        assert sent_ns <= rx_ns < sent_ns + 100_000_000 < read_ns, (rx_ns - sent_ns) / 1e6
+        assert sent_ns <= rx_ns <= after_send_ns < read_from_ns, (rx_ns - sent_ns) / 1e6
     finally:
         link._close()
