@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -50,6 +50,9 @@ class PosedScan:
     Attributes:
         stamp_ns: scan time; pose: (3,) laser pose ``[x_m, y_m, phi_rad]``;
         range_m: (M,); bearing_rad: (M,); kind: (M,) int feature types.
+        view_range_m, view_bearing_rad: (B,) the raw scan (NaN = no return), for the
+            occlusion test of the landmarks' visibility (None: not known; a landmark in
+            range and field of view then counts as in view).
     """
 
     stamp_ns: int
@@ -57,6 +60,14 @@ class PosedScan:
     range_m: np.ndarray
     bearing_rad: np.ndarray
     kind: np.ndarray
+    view_range_m: np.ndarray | None = None
+    view_bearing_rad: np.ndarray | None = None
+
+    def shifted(self, offset_m: np.ndarray) -> PosedScan:
+        """The same scan with its pose translated by ``offset_m`` (2,) (alignment)."""
+        pose = np.asarray(self.pose, dtype=float).copy()
+        pose[:2] += np.asarray(offset_m, dtype=float)
+        return replace(self, pose=pose)
 
 
 def cluster(xy_m: np.ndarray, radius_m: float, refine_passes: int = 2) -> np.ndarray:

@@ -22,7 +22,8 @@ from protocol.vehicle import VehicleGeometry
 from services.extractor.features import ScanFeatures
 from services.localizer.ekf import position_update
 from services.localizer.model import ProcessNoise
-from services.mapper.build import BuildParams, PosedScan, build_map
+from services.mapper.build import BuildParams, PosedScan
+from services.mapper.merge import map_from_posed_runs
 from services.mapper.store import Landmarks
 
 NS_PER_S = 1e9
@@ -103,15 +104,23 @@ def reference_poses(
     return out
 
 
+def located_scans(run: AcfrRun, feats: list[ScanFeatures], geom: VehicleGeometry,
+                  poses: np.ndarray | None = None) -> list[PosedScan]:
+    """The run's scans at their reference (GPS + odometry) poses, or at ``poses`` (S, 3),
+    with the raw scan for the visibility test."""
+    if poses is None:
+        poses = reference_poses(run, geom, run.laser.stamp_ns)
+    return [PosedScan(int(run.laser.stamp_ns[k]), poses[k], f.range_m, f.bearing_rad, f.kind,
+                      run.laser.range_m[k], run.laser.bearing_rad)
+            for k, f in enumerate(feats)]
+
+
 def map_from_runs(
     runs: list[tuple[AcfrRun, list[ScanFeatures]]], geom: VehicleGeometry,
     params: BuildParams | None = None,
 ) -> Landmarks:
-    """Map from the features of runs located by their GPS (reference poses)."""
-    scans: list[PosedScan] = []
-    for run, feats in runs:
-        poses = reference_poses(run, geom, run.laser.stamp_ns)
-        for k, f in enumerate(feats):
-            scans.append(PosedScan(int(run.laser.stamp_ns[k]), poses[k], f.range_m,
-                                   f.bearing_rad, f.kind))
-    return build_map(scans, params)
+    """Map from the features of runs located by their GPS (reference poses): each run
+    mapped alone, aligned to the first and fused (:mod:`services.mapper.merge`), with
+    every landmark's in-view / seen counts and existence probability."""
+    return map_from_posed_runs([located_scans(run, feats, geom) for run, feats in runs], params,
+                               names=[f"run {run.number}" for run, _ in runs])

@@ -1,0 +1,163 @@
+"""Was a landmark in view, was it seen, and is it still there (pure: arrays in, counts out).
+
+For one run (scans at known poses, in the map frame) and a set of landmarks:
+
+- **in view** in a scan: within ``view_range_m`` of the laser, inside the scan's field of
+  view (less ``fov_margin_deg``), and not hidden: the scan's own return nearest its
+  bearing is not shorter than the landmark by more than ``occlusion_margin_m`` (no raw
+  scan: not checked). A scan that saw it counts as in view too.
+- **seen** in a scan: a sighting of that scan lies within ``assoc_radius_m`` of it, and
+  it is that sighting's nearest landmark.
+- **passes**: the in-view scans of a landmark split where it was out of view for at
+  least ``pass_gap_s``. A pass is judged when the landmark was in view in at least
+  ``min_pass_scans`` scans or seen in it.
+- **detection**: an existing landmark in view at range r is seen in one scan with
+  probability ``q(r) = detect_near * exp(-r / detect_range_m)`` (measured on the ACFR
+  runs with CSS features, per scan: 0.27-0.71 below 5 m, 0.13-0.19 at 5-10 m,
+  0.05-0.08 at 10-15 m, <= 0.015 beyond 15 m).
+- **existence**: per judged pass, the detection probability is
+  ``pd = min(max_detect, 1 - prod(1 - q(r_k)))`` over its in-view scans; a pass with a sighting adds
+  ``log(pd / false_alarm)`` to the landmark's log-likelihood ratio, a pass without one
+  ``log((1 - pd) / (1 - false_alarm))``. ``exist_prob = sigmoid(logit(prior) + sum llr)``:
+  a car corner that left (in view on later passes, never seen) falls, a pole seen on
+  every pass rises. Per-run ratios add up over runs (passes are independent evidence,
+  the scans of one pass are not: a standstill is one pass).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from protocol.pose2d import polar_to_world, to_local
+from services.runtime.params import param
+
+NS_PER_S = 1e9
+
+
+@dataclass(frozen=True)
+class ExistParams:
+    """Visibility and existence parameters (see the module's docstring)."""
+
+    view_range_m: float = param(15.0, "m", "a landmark farther than this from the laser is not "
+                                "counted as in view", gt=0.0)
+    fov_margin_deg: float = param(5.0, "deg", "a landmark this close to the edge of the scan's "
+                                  "field of view is not counted as in view", ge=0.0)
+    occlusion_margin_m: float = param(0.5, "m", "a landmark is hidden when the scan's return at "
+                                      "its bearing is shorter by more than this", gt=0.0)
+    assoc_radius_m: float = param(0.6, "m", "a sighting within this of a landmark is a sighting "
+                                  "of it", gt=0.0)
+    pass_gap_s: float = param(10.0, "s", "out of view this long ends a pass", gt=0.0)
+    min_pass_scans: int = param(3, "", "a pass with fewer in-view scans and no sighting is not "
+                                "judged", ge=1)
+    detect_near: float = param(0.5, "", "probability that an existing landmark in view right "
+                               "at the laser is seen in one scan", gt=0.0, lt=1.0)
+    detect_range_m: float = param(5.0, "m", "range over which that probability falls by a "
+                                  "factor e", gt=0.0)
+    max_detect: float = param(0.95, "", "cap of the detection probability of a pass", gt=0.0,
+                              lt=1.0)
+    false_alarm: float = param(0.05, "", "probability that a pass 'sees' a landmark that is not "
+                               "there (clutter)", gt=0.0, lt=1.0)
+    prior: float = param(0.5, "", "existence probability before any pass", gt=0.0, lt=1.0)
+
+
+@dataclass(frozen=True)
+class RunCounts:
+    """Counts of N landmarks in one run (each (N,) int64, ``llr`` (N,) float)."""
+
+    in_view: np.ndarray
+    seen: np.ndarray
+    passes_in_view: np.ndarray
+    passes_seen: np.ndarray
+    llr: np.ndarray
+
+
+def _fov(bearings: np.ndarray | None) -> tuple[float, float]:
+    if bearings is None or len(bearings) == 0:
+        return -math.pi / 2, math.pi / 2
+    return float(np.nanmin(bearings)), float(np.nanmax(bearings))
+
+
+def view_and_seen(scans: Sequence, xy_m: np.ndarray, params: ExistParams | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, N) in-view (bool), seen (bool) and detection-probability (float, 0 out of
+    view) matrices of landmarks ``xy_m`` (N, 2) in ``scans``
+    (:class:`~services.mapper.build.PosedScan`, map frame)."""
+    p = params or ExistParams()
+    xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
+    n, s = xy.shape[0], len(scans)
+    view = np.zeros((s, n), dtype=bool)
+    seen = np.zeros((s, n), dtype=bool)
+    q = np.zeros((s, n))
+    if n == 0 or s == 0:
+        return view, seen, q
+    tree = cKDTree(xy)
+    margin = math.radians(p.fov_margin_deg)
+    for k, sc in enumerate(scans):
+        pose = np.asarray(sc.pose, dtype=float)
+        near = tree.query_ball_point(pose[:2], p.view_range_m)
+        r = np.asarray(sc.range_m, dtype=float)
+        ok = np.isfinite(r)
+        if ok.any():
+            d, j = tree.query(polar_to_world(pose, r[ok], np.asarray(sc.bearing_rad)[ok]), k=1,
+                              distance_upper_bound=p.assoc_radius_m)
+            seen[k, j[np.isfinite(d)]] = True
+        if not near:
+            continue
+        idx = np.asarray(near, dtype=np.int64)
+        loc = to_local(pose, xy[idx])
+        rng = np.hypot(loc[:, 0], loc[:, 1])
+        brg = np.arctan2(loc[:, 1], loc[:, 0])
+        lo, hi = _fov(sc.view_bearing_rad)
+        vis = (brg >= lo + margin) & (brg <= hi - margin)
+        if sc.view_range_m is not None and sc.view_bearing_rad is not None:
+            vb = np.asarray(sc.view_bearing_rad, dtype=float)
+            vr = np.asarray(sc.view_range_m, dtype=float)
+            beam = np.clip(np.searchsorted(vb, brg), 1, len(vb) - 1)
+            beam = np.where(np.abs(vb[beam - 1] - brg) < np.abs(vb[beam] - brg), beam - 1, beam)
+            ret = vr[beam]
+            vis &= ~(np.isfinite(ret) & (ret < rng - p.occlusion_margin_m))
+        view[k, idx[vis]] = True
+        q[k, idx] = p.detect_near * np.exp(-rng / p.detect_range_m)
+    view |= seen
+    far = p.detect_near * math.exp(-p.view_range_m / p.detect_range_m)  # seen beyond range
+    q = np.where(view, np.maximum(q, far), 0.0)
+    return view, seen, q
+
+
+def run_counts(view: np.ndarray, seen: np.ndarray, detect: np.ndarray, stamps_ns: np.ndarray,
+               params: ExistParams | None = None) -> RunCounts:
+    """Per-landmark counts and existence log-likelihood ratios from the (S, N) matrices of
+    :func:`view_and_seen`."""
+    p = params or ExistParams()
+    n = view.shape[1]
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    out = RunCounts(view.sum(axis=0).astype(np.int64), seen.sum(axis=0).astype(np.int64),
+                    np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n))
+    gap_ns = p.pass_gap_s * NS_PER_S
+    for j in np.flatnonzero(out.in_view):
+        rows = np.flatnonzero(view[:, j])
+        cuts = np.flatnonzero(np.diff(t[rows]) >= gap_ns) + 1
+        for grp in np.split(rows, cuts):
+            k = int(seen[grp, j].sum())
+            if len(grp) < p.min_pass_scans and k == 0:
+                continue
+            pd = min(p.max_detect, 1.0 - float(np.prod(1.0 - detect[grp, j])))
+            out.passes_in_view[j] += 1
+            if k:
+                out.passes_seen[j] += 1
+                out.llr[j] += math.log(pd / p.false_alarm)
+            else:
+                out.llr[j] += math.log((1.0 - pd) / (1.0 - p.false_alarm))
+    return out
+
+
+def exist_prob(llr: np.ndarray, params: ExistParams | None = None) -> np.ndarray:
+    """(N,) existence probability from the summed log-likelihood ratios (N,)."""
+    p = params or ExistParams()
+    z = math.log(p.prior / (1.0 - p.prior)) + np.asarray(llr, dtype=float)
+    return np.asarray(1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0))))
