@@ -281,6 +281,9 @@ class Message:
     WIRE: ClassVar[dict[str, _F]] = {}
     #: groups of array fields that must share their leading length.
     SAME_LENGTH: ClassVar[tuple[tuple[str, ...], ...]] = ()
+    #: fields added after a message kind first shipped: name -> the value an older sender
+    #: (or recording) that lacks it means, from the other decoded fields. Always encoded.
+    OPTIONAL: ClassVar[dict[str, Callable[[dict[str, Any]], Any]]] = {}
 
     header: Header
 
@@ -620,6 +623,9 @@ class MapReply(Message):
         cov_xy: (M, 2, 2) float64 position covariance, m^2.
         kind: (M,) uint8, LANDMARK_CORNER or LANDMARK_POINT.
         sightings: (M,) int32 number of sightings behind each landmark.
+        exist_prob: (M,) float32 in [0, 1], probability that the landmark is still there
+            (seen on the passes it was in view on; 1 = no evidence against it). Optional
+            on the wire: an older sender's reply means 1 for every landmark.
     """
 
     KIND: ClassVar[str] = "map_reply"
@@ -631,10 +637,14 @@ class MapReply(Message):
         "cov_xy": _array("f8", (2, 2)),
         "kind": _array("u1"),
         "sightings": _array("i4"),
+        "exist_prob": _array("f4"),
     }
     SAME_LENGTH: ClassVar[tuple[tuple[str, ...], ...]] = (
-        ("ids", "x_m", "y_m", "cov_xy", "kind", "sightings"),
+        ("ids", "x_m", "y_m", "cov_xy", "kind", "sightings", "exist_prob"),
     )
+    OPTIONAL: ClassVar[dict[str, Callable[[dict[str, Any]], Any]]] = {
+        "exist_prob": lambda f: np.ones(len(f["ids"]), dtype=np.float32),
+    }
 
     map_version: int
     ids: np.ndarray
@@ -643,9 +653,81 @@ class MapReply(Message):
     cov_xy: np.ndarray
     kind: np.ndarray
     sightings: np.ndarray
+    exist_prob: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+
+    def __post_init__(self) -> None:
+        if len(self.exist_prob) == 0 and len(self.ids):  # built without: no evidence against
+            object.__setattr__(self, "exist_prob", np.ones(len(self.ids), dtype=np.float32))
+
+    def _check(self) -> None:
+        if len(self.exist_prob) and (float(self.exist_prob.min()) < 0.0
+                                     or float(self.exist_prob.max()) > 1.0):
+            raise SchemaError("exist_prob must be in [0, 1]")
 
     def __len__(self) -> int:
         return len(self.ids)
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkOffer(Message):
+    """Provisional landmarks a localizer found past the map's edge (map-aided SLAM),
+    offered to the map service; it keeps them once seen on two passes.
+
+    Cumulative: a later offer of the same ``(session, track_ids[i])`` replaces the earlier
+    one, so re-sending is harmless. Arrays have length M.
+
+    Attributes:
+        session: one localizer run (passes of different sessions add up; re-using a
+            session's name across runs would count their passes once).
+        map_version: version of the map the localizer was using (the frame).
+        track_ids: (M,) int64 the localizer's id of each landmark, stable in the session.
+        x_m, y_m: (M,) float64 world position, m. cov_xy: (M, 2, 2) float64 marginal
+            position covariance, m^2.
+        kind: (M,) uint8 kind (LANDMARK_CORNER, LANDMARK_POINT, ...).
+        sightings: (M,) int32 observations of it in this session.
+        passes: (M,) int32 separate visits of this session in which it was observed.
+        first_seen_ns, last_seen_ns: (M,) uint64 stamps of its first / last observation.
+    """
+
+    KIND: ClassVar[str] = "landmark_offer"
+    WIRE: ClassVar[dict[str, _F]] = {
+        "session": _STR,
+        "map_version": _U64,
+        "track_ids": _array("i8"),
+        "x_m": _array("f8"),
+        "y_m": _array("f8"),
+        "cov_xy": _array("f8", (2, 2)),
+        "kind": _array("u1"),
+        "sightings": _array("i4"),
+        "passes": _array("i4"),
+        "first_seen_ns": _array("u8"),
+        "last_seen_ns": _array("u8"),
+    }
+    SAME_LENGTH: ClassVar[tuple[tuple[str, ...], ...]] = (
+        ("track_ids", "x_m", "y_m", "cov_xy", "kind", "sightings", "passes", "first_seen_ns",
+         "last_seen_ns"),
+    )
+
+    session: str
+    map_version: int
+    track_ids: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    cov_xy: np.ndarray
+    kind: np.ndarray
+    sightings: np.ndarray
+    passes: np.ndarray
+    first_seen_ns: np.ndarray
+    last_seen_ns: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+    def _check(self) -> None:
+        if not self.session:
+            raise SchemaError("session must not be empty")
+        if len(self.passes) and (int(self.passes.min()) < 0 or int(self.sightings.min()) < 0):
+            raise SchemaError("passes and sightings must be >= 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -681,7 +763,7 @@ class Ack(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
     for cls in (Odometry, LaserScan, Landmarks, ScaleSpace, Pose, GroundTruth, Health,
-                MapQuery, MapReply, SetPose, Ack)
+                MapQuery, MapReply, LandmarkOffer, SetPose, Ack)
 }
 
 _RESERVED = ("v", "k", "h")
@@ -758,10 +840,13 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | None = None) 
         raise SchemaError(f"unknown message kind {kind!r}")
     if expect is not None and cls is not expect:
         raise SchemaError(f"expected {expect.KIND!r}, got {cls.KIND!r}")
+    absent: frozenset[str] = frozenset()
     if obj.keys() != _KEYSETS[cls]:
         missing = sorted(_KEYSETS[cls] - obj.keys())
         extra = sorted(str(k) for k in obj.keys() - _KEYSETS[cls])
-        raise SchemaError(f"{cls.KIND}: missing fields {missing}, unexpected fields {extra}")
+        if extra or not set(missing) <= cls.OPTIONAL.keys():
+            raise SchemaError(f"{cls.KIND}: missing fields {missing}, unexpected fields {extra}")
+        absent = frozenset(missing)
     h = obj["h"]
     if type(h) is not list or len(h) != 4:
         raise SchemaError(f"{cls.KIND}: header must be [stamp_ns, seq, source, valid]")
@@ -771,7 +856,13 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | None = None) 
         _dec_str(h[2], "header.source"),
         _dec_bool(h[3], "header.valid"),
     )
-    kwargs = {name: dec(obj[name], label) for name, dec, label in _DECODERS[cls]}
+    if absent:
+        kwargs = {name: dec(obj[name], label) for name, dec, label in _DECODERS[cls]
+                  if name not in absent}
+        for name in absent:
+            kwargs[name] = cls.OPTIONAL[name](kwargs)
+    else:
+        kwargs = {name: dec(obj[name], label) for name, dec, label in _DECODERS[cls]}
     for group in cls.SAME_LENGTH:
         lengths = {len(kwargs[n]) for n in group}
         if len(lengths) > 1:

@@ -71,6 +71,9 @@ STREAMS: dict[str, Stream] = {
                description="region or whole-map queries to the map service"),
         Stream("map_update", "natnav/{vehicle}/map/update", "map_reply", 0.0, True,
                description="whole map, published by the map service at start and on each new version"),
+        Stream("map_offer", "natnav/{vehicle}/map/offer", "landmark_offer", 0.0, True,
+               description="provisional landmarks past the map's edge, offered by the localizer "
+               "to the map service"),
         Stream("set_pose", "natnav/{vehicle}/localizer/set_pose", "set_pose", 0.0, False,
                kind=StreamKind.QUERYABLE, reply="ack",
                description="(re)initialise the localizer's pose with covariance"),

@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "extractor": ("services.extractor.node", "run the CSS landmark extractor service"),
     "localizer": ("services.localizer.node", "run the EKF localizer service"),
     "mapper": ("services.mapper.node", "run the map service (Zenoh queryable)"),
-    "map": ("services.mapper.cli", "build or inspect a landmark map (natnav map build ...)"),
+    "map": ("services.evaluation.mapcmd", "build, merge or inspect a landmark map (natnav map build ...)"),
     "css-plot": ("services.extractor.plot", "draw the scale-space map and dominant points of a scan"),
     "eval": ("services.evaluation.cli", "score localization on real data (natnav eval acfr ...)"),
     "sim": ("hw_sim.cli", "run the simulated vehicle (hw_sim) on the real wire protocols"),

@@ -260,7 +260,13 @@ SAMPLES: dict[str, Callable[[], m.Message]] = {
     "map_reply": lambda: m.MapReply(
         _h(), map_version=2, ids=np.arange(3, dtype=np.int64), x_m=np.ones(3),
         y_m=np.zeros(3), cov_xy=np.tile(np.eye(2), (3, 1, 1)), kind=np.ones(3, np.uint8),
-        sightings=np.full(3, 4, np.int32)),
+        sightings=np.full(3, 4, np.int32), exist_prob=np.full(3, 0.5, np.float32)),
+    "landmark_offer": lambda: m.LandmarkOffer(
+        _h(), session="s1", map_version=2, track_ids=np.arange(3, dtype=np.int64),
+        x_m=np.ones(3), y_m=np.zeros(3), cov_xy=np.tile(np.eye(2), (3, 1, 1)),
+        kind=np.ones(3, np.uint8), sightings=np.full(3, 4, np.int32),
+        passes=np.full(3, 1, np.int32), first_seen_ns=np.zeros(3, np.uint64),
+        last_seen_ns=np.ones(3, np.uint64)),
     "set_pose": lambda: m.SetPose(_h(), x_m=0.0, y_m=0.0, phi_rad=1.0, cov=np.eye(3)),
     "ack": lambda: m.Ack(_h(), ok=True, message="done"),
 }

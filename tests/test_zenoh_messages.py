@@ -74,7 +74,16 @@ def _sample(cls: type[Message]) -> Message:
         return m.MapReply(_h("mapper"), map_version=2, ids=np.arange(k, dtype=np.int64),
                           x_m=RNG.normal(size=k), y_m=RNG.normal(size=k),
                           cov_xy=np.tile(np.eye(2) * 0.04, (k, 1, 1)),
-                          kind=np.zeros(k, np.uint8), sightings=np.full(k, 5, np.int32))
+                          kind=np.zeros(k, np.uint8), sightings=np.full(k, 5, np.int32),
+                          exist_prob=np.full(k, 0.75, np.float32))
+    if cls is m.LandmarkOffer:
+        return m.LandmarkOffer(_h("localizer"), session="localizer-a", map_version=2,
+                               track_ids=np.arange(k, dtype=np.int64), x_m=RNG.normal(size=k),
+                               y_m=RNG.normal(size=k), cov_xy=np.tile(np.eye(2) * 0.04, (k, 1, 1)),
+                               kind=np.ones(k, np.uint8), sightings=np.full(k, 5, np.int32),
+                               passes=np.full(k, 1, np.int32),
+                               first_seen_ns=np.arange(k, dtype=np.uint64),
+                               last_seen_ns=np.arange(k, dtype=np.uint64) + 10)
     if cls is m.SetPose:
         return m.SetPose(_h("cli"), x_m=0.0, y_m=1.0, phi_rad=0.5, cov=np.diag([1.0, 1.0, 0.1]))
     if cls is m.Ack:

@@ -53,6 +53,12 @@ class MergeParams:
                                    "be aligned", gt=0.0)
     match_radius_m: float = param(0.6, "m", "an aligned run landmark this close to a map "
                                   "landmark is the same landmark", gt=0.0)
+    run_correlation: float = param(
+        0.75, "", "correlation of two runs' errors of one landmark (the extractor's viewpoint "
+        "bias, the same lanes): the fused covariance is the independent one times "
+        "1 + (n - 1) * this. Measured on the ACFR runs: between-run differences scatter by "
+        "0.48 of what independent per-run covariances predict (d^2 normalised, 2 dof)",
+        ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)
@@ -172,9 +178,12 @@ def align(base: Landmarks, run: Landmarks, params: MergeParams | None = None) ->
     return Offset(d, cov, n_in, True)
 
 
-def fuse(rows: Sequence[HistoryRow]) -> tuple[np.ndarray, np.ndarray]:
+def fuse(rows: Sequence[HistoryRow], run_correlation: float = MergeParams.run_correlation
+         ) -> tuple[np.ndarray, np.ndarray]:
     """Fused position (2,) and covariance (2, 2) of a landmark from its per-run rows
-    with sightings (information-weighted; inflated by their disagreement)."""
+    with sightings: the information-weighted mean; its covariance the independent one
+    times ``1 + (n - 1) run_correlation`` (n runs with errors correlated that much), then
+    inflated by their disagreement (Birge ratio, when > 1)."""
     est = [r for r in rows if r.sightings > 0]
     if not est:
         raise ValueError("no per-run estimate to fuse")
@@ -184,6 +193,7 @@ def fuse(rows: Sequence[HistoryRow]) -> tuple[np.ndarray, np.ndarray]:
     x = np.array([r.xy_m for r in est])
     cov = np.linalg.inv(W.sum(axis=0))
     mean = cov @ np.einsum("nij,nj->i", W, x)
+    cov = cov * (1.0 + (len(est) - 1) * run_correlation)
     r = x - mean
     birge = float(np.einsum("ni,nij,nj->", r, W, r)) / (2 * (len(est) - 1))
     if birge > 1.0:
@@ -191,7 +201,8 @@ def fuse(rows: Sequence[HistoryRow]) -> tuple[np.ndarray, np.ndarray]:
     return mean, 0.5 * (cov + cov.T)
 
 
-def _totals(state: MapState, ids: np.ndarray, exist: ExistParams) -> Landmarks:
+def _totals(state: MapState, ids: np.ndarray, exist: ExistParams, params: MergeParams
+            ) -> Landmarks:
     """The rows of ``ids`` recomputed from their history (position, counts, existence)."""
     lms = state.landmarks
     pos = {int(i): k for k, i in enumerate(lms.ids)}
@@ -206,7 +217,7 @@ def _totals(state: MapState, ids: np.ndarray, exist: ExistParams) -> Landmarks:
         if not rows:
             continue
         if any(r.sightings > 0 for r in rows):
-            xy[k], cov[k] = fuse(rows)
+            xy[k], cov[k] = fuse(rows, params.run_correlation)
         for n in ("sightings", "in_view", "seen", "passes_in_view", "passes_seen"):
             cnt[n][k] = sum(getattr(r, n) for r in rows)
         cnt["runs"][k] = sum(1 for r in rows if r.sightings > 0)
@@ -289,7 +300,7 @@ def merge_run(state: MapState, scans: Sequence[PosedScan], name: str, source: st
     touched = np.array(sorted(state.history), dtype=np.int64)
     touched = touched[np.isin(touched, state.landmarks.ids)]
     if len(touched):
-        upd = _totals(state, touched, ex)
+        upd = _totals(state, touched, ex, p)
         pos = {int(i): k for k, i in enumerate(state.landmarks.ids)}
         rows = np.array([pos[int(i)] for i in upd.ids])
         merged = {n: getattr(state.landmarks, n).copy() for n in
@@ -395,14 +406,14 @@ def _llr_of(p: float, exist: ExistParams | None = None) -> float:
     return math.log(p / (1 - p)) - math.log(e.prior / (1 - e.prior))
 
 
-def save_merge(store: MapStore, state: MapState, report: MergeReport, keep_scans: bool = True
-               ) -> int:
-    """Write one :func:`merge_run` of a state loaded from ``store``; the new version."""
-    rid = report.run.run_id
-    lms = state.landmarks
-    changed = lms.take(np.isin(lms.ids, report.changed_ids))
-    rows = [r for i in report.changed_ids for r in state.history.get(int(i), [])]
-    blob = scans_to_bytes(state.scans[rid]) if keep_scans and rid in state.scans else None
-    version = store.commit_merge(changed, report.run, rows, blob)
+def save_state(store: MapStore, state: MapState, keep_scans: bool = True) -> int:
+    """Write ``state`` (loaded from ``store``, or new for an empty one) back: every
+    landmark and history row, and the runs the store does not have yet (with their scans
+    when ``keep_scans``); returns the new version, also set on ``state``."""
+    first_new = store.next_run_id()
+    runs = [(r, scans_to_bytes(state.scans[r.run_id]) if keep_scans and r.run_id in state.scans
+             else None) for r in state.runs if r.run_id >= first_new]
+    rows = [r for hs in state.history.values() for r in hs]
+    version = store.commit(state.landmarks, runs, rows)
     state.version = version
     return version

@@ -1,9 +1,14 @@
 """``natnav mapper``: the map service, a Zenoh queryable over a landmark map file.
 
-Answers ``map_query`` (stream registry) with a ``map_reply``: the landmarks within a
-disc (centre, radius) or the whole map, with the map version. Publishes the whole map
-on ``map_update`` at start and whenever the file's version changes (e.g. after
-``natnav map build`` wrote to it).
+Answers ``map_query`` (stream registry) with a ``map_reply``: the confirmed landmarks
+within a disc (centre, radius) or the whole map, with the map version and each one's
+existence probability. Publishes the whole map on ``map_update`` at start and whenever
+the file's version changes (e.g. after ``natnav map build`` or ``natnav map merge``
+wrote to it, or an offered landmark was kept).
+
+With ``accept_offers`` it subscribes to ``map_offer``: provisional landmarks a localizer
+found past the map's edge; they are kept in the file and served once seen on
+``offer_promote_passes`` passes (:mod:`services.mapper.offers`).
 
 Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
 :class:`MapperParams` (``natnav mapper --help``); ``natnav mapper MAP.sqlite`` sets
@@ -12,6 +17,7 @@ Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,13 +26,14 @@ from typing import Any
 import numpy as np
 
 from protocol.errors import BadFileError
-from protocol.messages import Header, MapQuery, MapReply
+from protocol.messages import Header, LandmarkOffer, MapQuery, MapReply
+from services.mapper.offers import OfferParams, OfferResult, apply_offer
 from services.mapper.store import Landmarks, MapStore
 from services.runtime.command import entry_point, service_args
 from services.runtime.config import ArgumentParser, Config
 from services.runtime.node import Node
 from services.runtime.params import defaults as schema_defaults
-from services.runtime.params import param
+from services.runtime.params import nested, param
 from services.runtime.shutdown import shutdown_signals
 
 SERVICE = "mapper"
@@ -42,6 +49,10 @@ class MapperParams:
                                   "(a new version is published on map_update)", gt=0.0)
     publish_on_start: bool = param(True, "", "publish the whole map on map_update once at "
                                    "start")
+    accept_offers: bool = param(True, "", "keep the provisional landmarks localizers offer on "
+                                "map_offer (opens the map file writable; a read-only file is "
+                                "served without)")
+    offer: OfferParams = nested(OfferParams, "offer_", "offered landmarks")
 
 
 def defaults() -> dict[str, Any]:
@@ -60,16 +71,23 @@ def to_reply(lms: Landmarks, version: int, stamp_ns: int = 0) -> MapReply:
         cov_xy=lms.cov_m2.astype(np.float64),
         kind=np.clip(lms.kind, 0, 255).astype(np.uint8),
         sightings=np.clip(lms.sightings, 0, 2**31 - 1).astype(np.int32),
+        exist_prob=np.clip(lms.exist_prob, 0.0, 1.0).astype(np.float32),
     )
 
 
 class MapService:
     """The service's behaviour over an open store (thread-safe)."""
 
-    def __init__(self, store: MapStore) -> None:
+    def __init__(self, store: MapStore, offer: OfferParams | None = None) -> None:
         self.store = store
+        self.offer_params = offer or OfferParams()
         self._lock = threading.Lock()
         self.published_version = -1
+
+    def offer(self, msg: LandmarkOffer) -> OfferResult:
+        """Keep a localizer's offered landmarks (the store must be writable)."""
+        with self._lock:
+            return apply_offer(self.store, msg, self.offer_params)
 
     def answer(self, q: MapQuery) -> MapReply:
         """Reply to a region or whole-map query."""
@@ -101,6 +119,25 @@ def attach(node: Node, service: MapService) -> None:
     node.queryable("map_query", handler, MapQuery)
 
 
+def attach_offers(node: Node, service: MapService) -> None:
+    """Subscribe to ``map_offer`` (the store must be writable)."""
+
+    def on_offer(msg: LandmarkOffer) -> None:
+        try:
+            res = service.offer(msg)
+        except (ValueError, np.linalg.LinAlgError) as exc:  # a bad offer: counted, not fatal
+            node.health.drop("offer_rejected")
+            node.health.error(f"offer from {msg.session!r} rejected: {exc}")
+            return
+        node.health.count("offers")
+        node.health.count("offered_landmarks", len(msg))
+        if res.promoted:
+            node.health.count("landmarks_kept", len(res.promoted))
+        node.health.metric("provisional_landmarks", float(service.store.count(provisional=True)))
+
+    node.subscribe("map_offer", on_offer, LandmarkOffer, min_rate_hz=0.0)
+
+
 def main(config: Config) -> int:
     """Run the map service until SIGINT/SIGTERM; 0 on a clean stop.
 
@@ -112,9 +149,16 @@ def main(config: Config) -> int:
         raise BadFileError(f"map_path {path!r} does not exist" if path else
                            "no map file: give natnav mapper MAP.sqlite or --set map_path=...",
                            key="map_path", where=config.source("map_path"))
-    with MapStore(path, readonly=True) as store, Node(SERVICE, config) as node:
-        service = MapService(store)
+    params: MapperParams = config.build(MapperParams)
+    writable = params.accept_offers and os.access(path, os.W_OK) and \
+        os.access(Path(path).parent, os.W_OK)
+    with MapStore(path, readonly=not writable) as store, Node(SERVICE, config) as node:
+        service = MapService(store, params.offer)
         attach(node, service)
+        if writable:
+            attach_offers(node, service)
+        elif params.accept_offers:
+            node.health.error(f"map file {path} is read-only: offered landmarks are not kept")
         pub = node.publisher("map_update")
         if not config.get_bool("publish_on_start"):
             service.published_version = store.version

@@ -408,25 +408,28 @@ class MapStore:
             self._write_rows(lms, self.version)
         return self.version
 
-    def commit_merge(self, lms: Landmarks, run: RunRecord | None,
-                     history: list[HistoryRow], scans: bytes | None = None,
-                     delete_ids: np.ndarray | None = None) -> int:
-        """One merge in one transaction: the changed landmarks, the run's row (its
-        ``added_version`` is filled here; its ``run_id`` must be :meth:`next_run_id`), the
-        history rows and an optional scans blob; returns the new version."""
+    def commit(self, lms: Landmarks, runs: list[tuple[RunRecord, bytes | None]],
+               history: list[HistoryRow], delete_ids: np.ndarray | None = None,
+               bump: bool = True) -> int:
+        """One merge (or a whole build) in one transaction: the changed landmarks, the new
+        runs (each with an optional scans blob; ``added_version`` is set here; run ids must
+        follow :meth:`next_run_id`), the history rows of the changed landmarks; returns the
+        new version. ``bump`` False: the served map does not change (provisional landmarks
+        only), the version stays."""
         with self._db:
-            self._bump_version()
+            if bump:
+                self._bump_version()
             version = self.version
-            if run is not None:
-                run_id = self.next_run_id()
-                if run.run_id != run_id:
-                    raise ValueError(f"run id {run.run_id} is not the next one ({run_id})")
+            next_id = self.next_run_id()
+            for k, (run, blob) in enumerate(runs):
+                if run.run_id != next_id + k:
+                    raise ValueError(f"run id {run.run_id} is not the next one ({next_id + k})")
                 c = run.offset_cov_m2
                 self._db.execute(
                     "INSERT INTO runs VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
-                    (run_id, run.name, run.source, version, float(run.offset_m[0]),
+                    (run.run_id, run.name, run.source, version, float(run.offset_m[0]),
                      float(run.offset_m[1]), float(c[0, 0]), float(c[0, 1]), float(c[1, 1]),
-                     int(run.matched), int(run.added), scans))
+                     int(run.matched), int(run.added), blob))
             if delete_ids is not None and len(delete_ids):
                 d = [(int(i),) for i in np.asarray(delete_ids).reshape(-1)]
                 self._db.executemany("DELETE FROM landmarks WHERE id = ?", d)
@@ -441,13 +444,19 @@ class MapStore:
                   h.passes_seen, float(h.llr)) for h in history])
         return version
 
-    def record_offer(self, session: str, track_id: int, landmark_id: int, passes: int,
-                     sightings: int, map_version: int, last_seen_ns: int) -> None:
-        """Remember the latest offer of one (session, track) (no version change)."""
+    def record_offers(self, rows: list[tuple[str, int, int, int, int, int, int]]) -> None:
+        """Remember the latest offer of each (session, track_id, landmark_id, passes,
+        sightings, map_version, last_seen_ns) (no version change)."""
         with self._db:
-            self._db.execute("INSERT OR REPLACE INTO offers VALUES (?,?,?,?,?,?,?)",
-                             (session, int(track_id), int(landmark_id), int(passes),
-                              int(sightings), int(map_version), int(last_seen_ns)))
+            self._db.executemany("INSERT OR REPLACE INTO offers VALUES (?,?,?,?,?,?,?)", rows)
+
+    def session_run_id(self, session: str) -> int | None:
+        """The run id of a localizer session's offers, or None before its first one."""
+        if not self._has_2:
+            return None
+        row = self._db.execute("SELECT run_id FROM runs WHERE source = 'offer' AND name = ?",
+                               (session,)).fetchone()
+        return None if row is None else int(row[0])
 
     def delete(self, ids: np.ndarray) -> int:
         """Delete landmarks by id; returns the new version."""
@@ -577,11 +586,12 @@ class MapStore:
                                   int(r[10]), int(r[11]), int(r[12]), float(r[13])))
         return out
 
-    def offers(self, landmark_id: int | None = None) -> list[tuple[str, int, int, int]]:
-        """``(session, track_id, landmark_id, passes)`` of the offers kept."""
+    def offers(self, session: str | None = None) -> dict[tuple[str, int], tuple[int, int]]:
+        """``(session, track_id) -> (landmark_id, passes)`` of the offers kept (of one
+        session, or all)."""
         if not self._has_2:
-            return []
-        where = "" if landmark_id is None else " WHERE landmark_id = ?"
-        args = () if landmark_id is None else (int(landmark_id),)
-        return [(str(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in self._db.execute(
-            f"SELECT session, track_id, landmark_id, passes FROM offers{where}", args)]
+            return {}
+        where = "" if session is None else " WHERE session = ?"
+        args = () if session is None else (session,)
+        return {(str(r[0]), int(r[1])): (int(r[2]), int(r[3])) for r in self._db.execute(
+            f"SELECT session, track_id, landmark_id, passes FROM offers{where}", args)}

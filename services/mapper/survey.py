@@ -106,13 +106,14 @@ def reference_poses(
 
 def located_scans(run: AcfrRun, feats: list[ScanFeatures], geom: VehicleGeometry,
                   poses: np.ndarray | None = None) -> list[PosedScan]:
-    """The run's scans at their reference (GPS + odometry) poses, or at ``poses`` (S, 3),
-    with the raw scan for the visibility test."""
+    """The run's scans at their reference (GPS + odometry) poses, or at ``poses`` (S, 3)
+    (a scan whose pose is not finite is left out), with the raw scan for the visibility
+    test."""
     if poses is None:
         poses = reference_poses(run, geom, run.laser.stamp_ns)
     return [PosedScan(int(run.laser.stamp_ns[k]), poses[k], f.range_m, f.bearing_rad, f.kind,
                       run.laser.range_m[k], run.laser.bearing_rad)
-            for k, f in enumerate(feats)]
+            for k, f in enumerate(feats) if np.isfinite(poses[k]).all()]
 
 
 def map_from_runs(
