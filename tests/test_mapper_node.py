@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.messages import Header, MapQuery, MapReply, decode, encode
+from protocol.messages import Header, LandmarkOffer, MapQuery, MapReply, decode, encode
 from protocol.paths import INSTALL_ROOT
 from protocol.streams import key_for
 from services.mapper.node import MapService, attach, defaults
@@ -32,6 +32,53 @@ XY = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 30.0]])
 def make_map(path: Path) -> None:
     with MapStore(path) as store:
         store.upsert(Landmarks.make(XY, sightings=np.array([3, 4, 5])))
+
+
+def offer(session: str, xy: list[list[float]], passes: int, std_m: float = 0.05,
+          tracks: list[int] | None = None) -> LandmarkOffer:
+    n = len(xy)
+    a = np.array(xy, dtype=float)
+    return LandmarkOffer(
+        Header(stamp_ns=5, seq=0, source="localizer"), session=session, map_version=2,
+        track_ids=np.array(tracks or list(range(n)), dtype=np.int64), x_m=a[:, 0], y_m=a[:, 1],
+        cov_xy=np.tile(np.eye(2) * std_m**2, (n, 1, 1)), kind=np.zeros(n, np.uint8),
+        sightings=np.full(n, 6, np.int32), passes=np.full(n, passes, np.int32),
+        first_seen_ns=np.full(n, 10, np.uint64), last_seen_ns=np.full(n, 20, np.uint64))
+
+
+def test_offered_landmarks_are_kept_after_two_passes(tmp_path: Path) -> None:
+    path = tmp_path / "map.sqlite"
+    make_map(path)
+    with MapStore(path) as store:
+        service = MapService(store)
+        # session a: one pass -> provisional, not served, version unchanged
+        r = service.offer(offer("a", [[50.0, 50.0], [10.02, 0.01]], passes=1))
+        assert (r.new, r.known, r.promoted, r.version) == (1, 1, [], 1)
+        assert store.count() == 3 and store.count(provisional=True) == 1
+        # re-sending the same session's offer does not add passes
+        r = service.offer(offer("a", [[50.01, 50.0]], passes=1))
+        assert (r.new, r.updated, r.promoted) == (0, 1, [])
+        # another session sees it again (a second pass): kept, new version, served
+        r = service.offer(offer("b", [[50.03, 49.98]], passes=1, tracks=[7]))
+        assert r.promoted and r.version == 2 and store.count() == 4
+        kept = store.query_radius(50.0, 50.0, 1.0)
+        assert len(kept) == 1 and kept.status[0] == 0 and kept.passes_seen[0] == 2
+        # the fused estimate of the two sessions, and a covariance no smaller than honest
+        assert abs(kept.xy_m[0, 0] - 50.02) < 0.011
+        assert kept.cov_m2[0, 0, 0] >= 0.05**2 / 2
+        # one session with two passes of its own is enough; far from everything: new
+        r = service.offer(offer("c", [[80.0, 80.0]], passes=2))
+        assert r.new == 1 and r.promoted and store.count() == 5
+        # outside the gate (10 cm std, 0.5 m away): not the same landmark
+        r = service.offer(offer("d", [[80.5, 80.0]], passes=1, std_m=0.1))
+        assert r.new == 1 and not r.promoted
+        # a row that is not a covariance is skipped, the rest kept
+        bad = offer("e", [[90.0, 90.0]], passes=2)
+        bad.cov_xy[0] = np.array([[0.01, 0.02], [0.02, 0.01]])
+        assert service.offer(bad).new == 0
+        assert {k[0] for k in store.offers()} == {"a", "b", "c", "d"}
+        runs = [r for r in store.runs() if r.source == "offer"]
+        assert [r.name for r in runs] == ["a", "b", "c", "d", "e"]
 
 
 def ask(session, vid: str, q: MapQuery) -> MapReply:  # type: ignore[no-untyped-def]
@@ -117,6 +164,21 @@ def test_subprocess_publishes_updates_and_stops_on_sigint(
             with lock:
                 v2 = [m for m in got if m.map_version == 2]
             assert v2 and len(v2[0]) == 4
+            # two localizer sessions offer one provisional landmark, one pass each: kept
+            pub = session.declare_publisher(key_for("map_offer", vid))
+            for k, sess in enumerate(("run-a", "run-b")):
+                pub.put(encode(offer(sess, [[20.0, 20.0 + 0.02 * k]], passes=1)))
+                time.sleep(0.5)
+            while time.monotonic() < deadline:
+                with lock:
+                    if any(m.map_version == 3 for m in got):
+                        break
+                time.sleep(0.05)
+            with lock:
+                v3 = [m for m in got if m.map_version == 3]
+            assert v3 and len(v3[0]) == 5
+            k = int(np.flatnonzero(v3[0].x_m > 19.0)[0])
+            assert abs(v3[0].y_m[k] - 20.01) < 0.011 and 0.9 < v3[0].exist_prob[k] <= 1.0
         finally:
             stopped = stop_process(proc)
             sub.undeclare()

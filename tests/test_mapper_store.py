@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.mapper.store import Landmarks, MapStore
+from protocol.errors import BadFileError
+from services.mapper.store import CONFIRMED, PROVISIONAL, Landmarks, MapStore
 
 
 def test_sqlite_has_rtree() -> None:
@@ -71,3 +72,102 @@ def test_view_for_the_localizer() -> None:
     v = lms.to_view(version=7)
     assert len(v) == 10 and v.version == 7
     np.testing.assert_array_equal(v.ids, lms.ids)
+
+
+#: The schema-1 tables exactly as natnav wrote them before map schema 2.
+SCHEMA_1 = """
+CREATE TABLE landmarks (
+    id INTEGER PRIMARY KEY,
+    x_m REAL NOT NULL, y_m REAL NOT NULL,
+    cxx_m2 REAL NOT NULL, cxy_m2 REAL NOT NULL, cyy_m2 REAL NOT NULL,
+    kind INTEGER NOT NULL DEFAULT 0,
+    sightings INTEGER NOT NULL DEFAULT 0,
+    last_seen_ns INTEGER NOT NULL DEFAULT 0
+);
+CREATE VIRTUAL TABLE landmarks_rtree USING rtree(id, min_x, max_x, min_y, max_y);
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+INSERT INTO meta(key, value) VALUES ('version', '4');
+INSERT INTO meta(key, value) VALUES ('source', 'old build');
+INSERT INTO landmarks VALUES (1, 1.0, 2.0, 0.01, 0.0, 0.02, 1, 30, 99);
+INSERT INTO landmarks VALUES (2, 5.0, 6.0, 0.03, 0.001, 0.04, 0, 7, 98);
+INSERT INTO landmarks_rtree VALUES (1, 1.0, 1.0, 2.0, 2.0);
+INSERT INTO landmarks_rtree VALUES (2, 5.0, 5.0, 6.0, 6.0);
+"""
+
+
+def old_map(path: Path) -> Path:
+    db = sqlite3.connect(path)
+    db.executescript(SCHEMA_1)
+    db.commit()
+    db.close()
+    return path
+
+
+def test_a_schema_1_map_reads_read_only_and_migrates_on_write(tmp_path: Path) -> None:
+    path = old_map(tmp_path / "old.sqlite")
+    with MapStore(path, readonly=True) as ro:  # read as schema 2, file untouched
+        assert ro.schema == 1 and ro.version == 4 and ro.count() == 2
+        lms = ro.all()
+        assert lms.kind.tolist() == [1, 0] and lms.sightings.tolist() == [30, 7]
+        assert lms.exist_prob.tolist() == [1.0, 1.0] and lms.status.tolist() == [0, 0]
+        assert ro.runs() == [] and ro.history() == [] and ro.count(provisional=True) == 0
+        assert ro.query_radius(1.0, 2.0, 0.5).ids.tolist() == [1]
+    with MapStore(path) as rw:  # migrated in place, nothing lost
+        assert rw.schema == 2 and rw.version == 4 and rw.meta()["source"] == "old build"
+        got = rw.all()
+        np.testing.assert_allclose(got.cov_m2[1], [[0.03, 0.001], [0.001, 0.04]])
+        assert got.exist_prob.tolist() == [1.0, 1.0] and got.runs.tolist() == [1, 1]
+        assert rw.next_run_id() == 1
+    with MapStore(path, readonly=True) as ro:
+        assert ro.schema == 2 and ro.count() == 2
+
+
+def test_bad_map_files_are_one_clear_error(tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.sqlite"
+    garbage.write_bytes(b"this is not a database at all" * 100)
+    other = tmp_path / "other.sqlite"
+    db = sqlite3.connect(other)
+    db.execute("CREATE TABLE t (x)")
+    db.commit()
+    db.close()
+    newer = old_map(tmp_path / "newer.sqlite")
+    db = sqlite3.connect(newer)
+    db.execute("INSERT INTO meta VALUES ('schema', '9')")
+    db.commit()
+    db.close()
+    nan = old_map(tmp_path / "nan.sqlite")
+    db = sqlite3.connect(nan)
+    db.execute("UPDATE landmarks SET cxx_m2 = -1 WHERE id = 2")
+    db.commit()
+    db.close()
+    cases = [
+        (tmp_path / "missing.sqlite", True, "no such map file"),
+        (garbage, True, "not a natnav map file"),
+        (garbage, False, "not a natnav map file"),
+        (other, True, "no table landmarks"),
+        (other, False, "refusing to write"),
+        (newer, True, "newer than this natnav"),
+        (tmp_path / "no" / "dir" / "m.sqlite", False, "no folder"),
+    ]
+    for path, ro, text in cases:
+        with pytest.raises(BadFileError) as exc:
+            MapStore(path, readonly=ro)
+        assert text in str(exc.value) and str(path) in str(exc.value), (path, ro, exc.value)
+        assert "\n" not in str(exc.value)
+    with MapStore(nan, readonly=True) as store, pytest.raises(BadFileError) as exc:
+        store.all()
+    assert "landmark 2" in str(exc.value) and "positive definite" in str(exc.value)
+
+
+def test_provisional_landmarks_are_not_served(tmp_path: Path) -> None:
+    with MapStore(tmp_path / "m.sqlite") as store:
+        store.upsert(Landmarks.make(np.array([[0.0, 0.0], [1.0, 1.0]]),
+                                    status=np.array([CONFIRMED, PROVISIONAL])))
+        assert store.count() == 1 and store.count(provisional=True) == 1
+        assert store.count(provisional=None) == 2
+        assert store.all().ids.tolist() == [1] and store.all(provisional=True).ids.tolist() == [2]
+        assert store.query_radius(0.5, 0.5, 2.0).ids.tolist() == [1]
+        assert store.bounds() == (0.0, 0.0, 0.0, 0.0)
+        view = store.all().to_view(3)
+        assert view.kind is not None and view.exist_prob is not None
+        assert view.exist_prob.tolist() == [1.0]

@@ -17,17 +17,22 @@ class MapView:
         cov_m2: (N, 2, 2) position covariances, or None for an exact map.
         ids: (N,) int64 landmark ids.
         version: map version this view was taken from (0 if unknown).
+        kind: (N,) int64 the map's kind codes (0 corner, 1 pole / point, ...), or None.
+        exist_prob: (N,) float in [0, 1], probability that each landmark is there, or
+            None (unknown: all 1).
     """
 
     xy_m: np.ndarray
     cov_m2: np.ndarray | None
     ids: np.ndarray
     version: int = 0
+    kind: np.ndarray | None = None
+    exist_prob: np.ndarray | None = None
 
     @staticmethod
     def from_arrays(
         xy_m: np.ndarray, cov_m2: np.ndarray | None = None, ids: np.ndarray | None = None,
-        version: int = 0,
+        version: int = 0, kind: np.ndarray | None = None, exist_prob: np.ndarray | None = None,
     ) -> MapView:
         """Build a view, checking shapes; ids default to 0..N-1."""
         xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
@@ -36,7 +41,9 @@ class MapView:
         idv = np.arange(n, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
         if idv.shape != (n,):
             raise ValueError(f"ids must have shape ({n},), got {idv.shape}")
-        return MapView(xy, cov, idv, version)
+        kv = None if kind is None else np.asarray(kind, dtype=np.int64).reshape(n)
+        ev = None if exist_prob is None else np.asarray(exist_prob, dtype=float).reshape(n)
+        return MapView(xy, cov, idv, version, kv, ev)
 
     @staticmethod
     def empty() -> MapView:

@@ -86,7 +86,8 @@ def rb_covariance(msg: Landmarks) -> np.ndarray:
 def view_from_reply(reply: MapReply) -> MapView:
     """A map view of a ``MapReply``."""
     return MapView.from_arrays(np.column_stack([reply.x_m, reply.y_m]), reply.cov_xy,
-                               reply.ids, int(reply.map_version))
+                               reply.ids, int(reply.map_version), kind=reply.kind,
+                               exist_prob=reply.exist_prob)
 
 
 def to_pose_msg(e: PoseEstimate, rx_stamp_ns: int) -> Pose:

@@ -18,10 +18,12 @@ For one run (scans at known poses, in the map frame) and a set of landmarks:
 - **existence**: per judged pass, the detection probability is
   ``pd = min(max_detect, 1 - prod(1 - q(r_k)))`` over its in-view scans; a pass with a sighting adds
   ``log(pd / false_alarm)`` to the landmark's log-likelihood ratio, a pass without one
-  ``log((1 - pd) / (1 - false_alarm))``. ``exist_prob = sigmoid(logit(prior) + sum llr)``:
-  a car corner that left (in view on later passes, never seen) falls, a pole seen on
-  every pass rises. Per-run ratios add up over runs (passes are independent evidence,
-  the scans of one pass are not: a standstill is one pass).
+  ``log((1 - pd) / (1 - false_alarm))``. Within a run the ratios add up (passes are
+  independent evidence, the scans of one pass are not: a standstill is one pass). Between
+  runs the world changes: before each later run's evidence, ``p <- p * persist_between_runs
+  + (1 - p) * arrive_between_runs`` (:func:`exist_over_runs`). A car corner that left (in
+  view on later passes, never seen) falls, a pole seen on every pass rises, a car that
+  parked after the first run rises with the runs that see it.
 """
 
 from __future__ import annotations
@@ -63,6 +65,10 @@ class ExistParams:
     false_alarm: float = param(0.05, "", "probability that a pass 'sees' a landmark that is not "
                                "there (clutter)", gt=0.0, lt=1.0)
     prior: float = param(0.5, "", "existence probability before any pass", gt=0.0, lt=1.0)
+    persist_between_runs: float = param(0.9, "", "probability that a landmark there in one run "
+                                        "is still there in the next", gt=0.0, le=1.0)
+    arrive_between_runs: float = param(0.05, "", "probability that a landmark not there in one "
+                                       "run is there in the next", ge=0.0, lt=1.0)
 
 
 @dataclass(frozen=True)
@@ -161,3 +167,17 @@ def exist_prob(llr: np.ndarray, params: ExistParams | None = None) -> np.ndarray
     p = params or ExistParams()
     z = math.log(p.prior / (1.0 - p.prior)) + np.asarray(llr, dtype=float)
     return np.asarray(1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0))))
+
+
+def exist_over_runs(llr_by_run: Sequence[float], params: ExistParams | None = None) -> float:
+    """Existence probability after runs (in order) with these log-likelihood ratios, the
+    world allowed to change between runs (see the module's docstring)."""
+    p = params or ExistParams()
+    prob = p.prior
+    for k, llr in enumerate(llr_by_run):
+        if k:
+            prob = prob * p.persist_between_runs + (1.0 - prob) * p.arrive_between_runs
+        z = math.log(prob / (1.0 - prob)) + float(llr)
+        prob = 1.0 / (1.0 + math.exp(-min(max(z, -50.0), 50.0)))
+        prob = min(max(prob, 1e-12), 1.0 - 1e-12)
+    return prob

@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from services.mapper.build import BuildParams, PosedScan, build_map
-from services.mapper.existence import ExistParams, exist_prob, run_counts, view_and_seen
+from services.mapper.existence import ExistParams, exist_over_runs, run_counts, view_and_seen
 from services.mapper.store import CONFIRMED, HistoryRow, Landmarks, MapStore, RunRecord
 from services.runtime.params import param
 
@@ -211,7 +211,7 @@ def _totals(state: MapState, ids: np.ndarray, exist: ExistParams, params: MergeP
     xy, cov = sub.xy_m.copy(), sub.cov_m2.copy()
     cnt = {n: getattr(sub, n).copy() for n in ("sightings", "in_view", "seen", "passes_in_view",
                                                 "passes_seen", "runs")}
-    llr = np.zeros(len(idx))
+    p_exist = sub.exist_prob.copy()
     for k, i in enumerate(ids):
         rows = state.history.get(int(i), [])
         if not rows:
@@ -221,10 +221,9 @@ def _totals(state: MapState, ids: np.ndarray, exist: ExistParams, params: MergeP
         for n in ("sightings", "in_view", "seen", "passes_in_view", "passes_seen"):
             cnt[n][k] = sum(getattr(r, n) for r in rows)
         cnt["runs"][k] = sum(1 for r in rows if r.sightings > 0)
-        llr[k] = sum(r.llr for r in rows)
-    has_rows = np.array([bool(state.history.get(int(i))) for i in ids])
-    p = np.where(has_rows, exist_prob(llr, exist), sub.exist_prob)
-    return sub.replace(xy_m=xy, cov_m2=cov, exist_prob=p, **cnt)
+        p_exist[k] = exist_over_runs([r.llr for r in sorted(rows, key=lambda r: r.run_id)],
+                                     exist)
+    return sub.replace(xy_m=xy, cov_m2=cov, exist_prob=p_exist, **cnt)
 
 
 def _counts_rows(state: MapState, run_id: int, scans: Sequence[PosedScan], ids: np.ndarray,

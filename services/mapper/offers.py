@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.messages import LandmarkOffer
-from services.mapper.existence import ExistParams, exist_prob
+from services.mapper.existence import ExistParams, exist_over_runs
 from services.mapper.merge import CHI2_2DOF_99, fuse
 from services.mapper.store import CONFIRMED, PROVISIONAL, HistoryRow, Landmarks, MapStore, RunRecord
 from services.runtime.params import param
@@ -150,7 +150,8 @@ def apply_offer(store: MapStore, offer: LandmarkOffer, params: OfferParams | Non
             sightings=np.array([sum(r.sightings for r in hs)]),
             seen=np.array([sum(r.seen for r in hs)]),
             passes_in_view=np.array([total_passes]), passes_seen=np.array([total_passes]),
-            exist_prob=exist_prob(np.array([sum(r.llr for r in hs)]), ex),
+            exist_prob=np.array([exist_over_runs(
+                [r.llr for r in sorted(hs, key=lambda r: r.run_id)], ex)]),
             status=np.array([status]), runs=np.array([len(hs)]),
             last_seen_ns=np.array([max(int(pool.last_seen_ns[k]),
                                        max(o[6] for o in offers if o[2] == lid))])))

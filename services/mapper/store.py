@@ -46,8 +46,9 @@ SCHEMA = 2
 CONFIRMED = 0
 #: ``status`` of an offered landmark not yet seen on enough passes (not served).
 PROVISIONAL = 1
-#: Kind names (the wire's codes, :mod:`protocol.messages`; 2 = occluding segment end).
-KIND_NAMES = {0: "corner", 1: "pole", 2: "segment_end"}
+#: Kind names (the wire's codes, :mod:`protocol.messages`: a corner, a point = pole or trunk
+#: centre; 2 = occluding segment end).
+KIND_NAMES = {0: "corner", 1: "point", 2: "segment_end"}
 
 _BASE = """
 CREATE TABLE IF NOT EXISTS landmarks (
@@ -155,8 +156,9 @@ class Landmarks:
         return int(self.ids.shape[0])
 
     def to_view(self, version: int = 0) -> MapView:
-        """The localizer's array view of these landmarks."""
-        return MapView.from_arrays(self.xy_m, self.cov_m2, self.ids, version)
+        """The localizer's array view of these landmarks (with kind and existence)."""
+        return MapView.from_arrays(self.xy_m, self.cov_m2, self.ids, version, kind=self.kind,
+                                   exist_prob=self.exist_prob)
 
     def take(self, index: np.ndarray) -> Landmarks:
         """The rows at ``index`` (an int index array or a bool mask)."""
