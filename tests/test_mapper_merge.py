@@ -148,12 +148,31 @@ def test_a_hidden_landmark_is_not_in_view() -> None:
     scans = [PosedScan(k * 200_000_000, pose, np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
                        ranges, bearings) for k in range(5)]
     xy = np.array([[8.0, 0.0], [8.0, 3.0], [30.0, 0.0]])  # behind it, beside it, too far
-    view, seen, q = view_and_seen(scans, xy)
-    assert view[:, 0].sum() == 0 and view[:, 1].all() and view[:, 2].sum() == 0
-    assert not seen.any() and np.all(q[:, 1] > 0) and np.all(q[:, 0] == 0)
+    vis = view_and_seen(scans, xy)
+    assert vis.view[:, 0].sum() == 0 and vis.view[:, 1].all() and vis.view[:, 2].sum() == 0
+    assert not vis.seen.any() and np.all(vis.detect[:, 1] > 0) and np.all(vis.detect[:, 0] == 0)
     # one pass of 5 scans in view without a sighting: evidence against existence
-    c = run_counts(view, seen, q, np.array([s.stamp_ns for s in scans]))
+    c = run_counts(vis, np.array([s.stamp_ns for s in scans]))
     assert c.passes_in_view.tolist() == [0, 1, 0] and c.llr[1] < 0 and c.llr[0] == 0
+
+
+def test_a_corner_is_in_view_only_from_the_sides_it_was_seen_from() -> None:
+    corner = np.array([[0.0, 0.0]])
+    south = [PosedScan(k * 200_000_000, np.array([0.0, -6.0, math.pi / 2]), np.array([6.0]),
+                       np.array([0.0]), np.array([0])) for k in range(5)]
+    north = [PosedScan(10**10 + k * 200_000_000, np.array([0.0, 6.0, -math.pi / 2]),
+                       np.zeros(0), np.zeros(0), np.zeros(0, np.int64)) for k in range(5)]
+    vis = view_and_seen(south + north, corner)
+    assert vis.seen[:5, 0].all() and not vis.view[5:, 0].any()  # the far side: no evidence
+    c = run_counts(vis, np.array([s.stamp_ns for s in south + north]))
+    assert c.passes_in_view[0] == 1 and c.passes_seen[0] == 1 and c.llr[0] > 0
+    # from the south again without a sighting: that is a miss
+    again = [PosedScan(2 * 10**10 + k * 200_000_000, np.array([0.5, -6.0, math.pi / 2]),
+                       np.zeros(0), np.zeros(0), np.zeros(0, np.int64)) for k in range(5)]
+    vis2 = view_and_seen(again, corner, seen_dirs=vis.seen_dirs)
+    assert vis2.view.all() and not vis2.seen.any()
+    # nothing known of its sides (an older map): every side counts
+    assert view_and_seen(north, corner).view.all()
 
 
 def test_existence_over_runs() -> None:

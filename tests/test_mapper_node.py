@@ -156,27 +156,28 @@ def test_subprocess_publishes_updates_and_stops_on_sigint(
             assert reply is not None and len(reply) == 3
             with MapStore(path) as rw:
                 rw.upsert(Landmarks.make(np.array([[7.0, 7.0]]), ids=np.array([11])))
-            while time.monotonic() < deadline:
-                with lock:
-                    if any(m.map_version == 2 for m in got):
-                        break
-                time.sleep(0.05)
-            with lock:
-                v2 = [m for m in got if m.map_version == 2]
-            assert v2 and len(v2[0]) == 4
-            # two localizer sessions offer one provisional landmark, one pass each: kept
+
+            def published(version: int, resend: Callable[[], None] = lambda: None) -> MapReply:
+                while time.monotonic() < deadline:
+                    with lock:
+                        hit = [m for m in got if m.map_version == version]
+                    if hit:
+                        return hit[0]
+                    resend()
+                    time.sleep(0.1)
+                raise AssertionError(f"no map_update of version {version}")
+
+            assert len(published(2)) == 4
+            # two localizer sessions offer one provisional landmark, one pass each: kept.
+            # Offers are cumulative, so sending them again (as a localizer does) is harmless
             pub = session.declare_publisher(key_for("map_offer", vid))
-            for k, sess in enumerate(("run-a", "run-b")):
-                pub.put(encode(offer(sess, [[20.0, 20.0 + 0.02 * k]], passes=1)))
-                time.sleep(0.5)
-            while time.monotonic() < deadline:
-                with lock:
-                    if any(m.map_version == 3 for m in got):
-                        break
-                time.sleep(0.05)
-            with lock:
-                v3 = [m for m in got if m.map_version == 3]
-            assert v3 and len(v3[0]) == 5
+
+            def send() -> None:
+                for k, sess in enumerate(("run-a", "run-b")):
+                    pub.put(encode(offer(sess, [[20.0, 20.0 + 0.02 * k]], passes=1)))
+
+            v3 = [published(3, send)]
+            assert len(v3[0]) == 5
             k = int(np.flatnonzero(v3[0].x_m > 19.0)[0])
             assert abs(v3[0].y_m[k] - 20.01) < 0.011 and 0.9 < v3[0].exist_prob[k] <= 1.0
         finally:

@@ -3,9 +3,13 @@
 For one run (scans at known poses, in the map frame) and a set of landmarks:
 
 - **in view** in a scan: within ``view_range_m`` of the laser, inside the scan's field of
-  view (less ``fov_margin_deg``), and not hidden: the scan's own return nearest its
-  bearing is not shorter than the landmark by more than ``occlusion_margin_m`` (no raw
-  scan: not checked). A scan that saw it counts as in view too.
+  view (less ``fov_margin_deg``), not hidden (the scan's own return nearest its bearing
+  is not shorter than the landmark by more than ``occlusion_margin_m``; no raw scan: not
+  checked), and looked at from a side it has been seen from: a car corner is a corner
+  only from the quadrant facing it, so passes on its other sides are no evidence. The
+  sides are :data:`SECTORS` sectors of the direction from the landmark to the laser (a
+  bit mask per landmark, ``seen_dirs``); a direction within ``view_sectors`` sectors of
+  a seen one counts. A scan that saw it counts as in view too.
 - **seen** in a scan: a sighting of that scan lies within ``assoc_radius_m`` of it, and
   it is that sighting's nearest landmark.
 - **passes**: the in-view scans of a landmark split where it was out of view for at
@@ -39,6 +43,8 @@ from protocol.pose2d import polar_to_world, to_local
 from services.runtime.params import param
 
 NS_PER_S = 1e9
+#: Sectors of the viewing-direction mask (22.5 deg each).
+SECTORS = 16
 
 
 @dataclass(frozen=True)
@@ -51,6 +57,9 @@ class ExistParams:
                                   "field of view is not counted as in view", ge=0.0)
     occlusion_margin_m: float = param(0.5, "m", "a landmark is hidden when the scan's return at "
                                       "its bearing is shorter by more than this", gt=0.0)
+    view_sectors: int = param(2, "", "a landmark looked at from within this many 22.5 deg "
+                              "sectors of a direction it was seen from is in view", ge=0,
+                              le=SECTORS // 2)
     assoc_radius_m: float = param(0.6, "m", "a sighting within this of a landmark is a sighting "
                                   "of it", gt=0.0)
     pass_gap_s: float = param(10.0, "s", "out of view this long ends a pass", gt=0.0)
@@ -88,19 +97,46 @@ def _fov(bearings: np.ndarray | None) -> tuple[float, float]:
     return float(np.nanmin(bearings)), float(np.nanmax(bearings))
 
 
-def view_and_seen(scans: Sequence, xy_m: np.ndarray, params: ExistParams | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(S, N) in-view (bool), seen (bool) and detection-probability (float, 0 out of
-    view) matrices of landmarks ``xy_m`` (N, 2) in ``scans``
-    (:class:`~services.mapper.build.PosedScan`, map frame)."""
+@dataclass(frozen=True)
+class Visibility:
+    """Landmarks (N) in scans (S): ``view``, ``seen`` (S, N) bool, ``detect`` (S, N)
+    per-scan detection probability (0 out of view), ``seen_dirs`` (N,) int64 sector mask
+    of the directions it was seen from (these scans' and the given ones)."""
+
+    view: np.ndarray
+    seen: np.ndarray
+    detect: np.ndarray
+    seen_dirs: np.ndarray
+
+
+def sectors(angle_rad: np.ndarray) -> np.ndarray:
+    """Sector index (0..SECTORS-1) of world-frame directions (any shape)."""
+    a = np.mod(np.asarray(angle_rad, dtype=float), 2 * math.pi)
+    return np.minimum((a / (2 * math.pi / SECTORS)).astype(np.int64), SECTORS - 1)
+
+
+def _near_mask(mask: np.ndarray, sector: np.ndarray, spread: int) -> np.ndarray:
+    """Whether ``sector`` (S, N) is within ``spread`` sectors of a bit of ``mask`` (N,)."""
+    ok = np.zeros(sector.shape, dtype=bool)
+    for d in range(-spread, spread + 1):
+        ok |= ((mask[None, :] >> ((sector + d) % SECTORS)) & 1).astype(bool)
+    return ok
+
+
+def view_and_seen(scans: Sequence, xy_m: np.ndarray, params: ExistParams | None = None,
+                  seen_dirs: np.ndarray | None = None) -> Visibility:
+    """Visibility of landmarks ``xy_m`` (N, 2) in ``scans``
+    (:class:`~services.mapper.build.PosedScan`, map frame); ``seen_dirs`` (N,) the sector
+    masks already known (0 = none)."""
     p = params or ExistParams()
     xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
     n, s = xy.shape[0], len(scans)
     view = np.zeros((s, n), dtype=bool)
     seen = np.zeros((s, n), dtype=bool)
     q = np.zeros((s, n))
+    known = np.zeros(n, np.int64) if seen_dirs is None else np.asarray(seen_dirs, np.int64)
     if n == 0 or s == 0:
-        return view, seen, q
+        return Visibility(view, seen, q, known.copy())
     tree = cKDTree(xy)
     margin = math.radians(p.fov_margin_deg)
     for k, sc in enumerate(scans):
@@ -129,17 +165,25 @@ def view_and_seen(scans: Sequence, xy_m: np.ndarray, params: ExistParams | None 
             vis &= ~(np.isfinite(ret) & (ret < rng - p.occlusion_margin_m))
         view[k, idx[vis]] = True
         q[k, idx] = p.detect_near * np.exp(-rng / p.detect_range_m)
-    view |= seen
+    poses = np.array([np.asarray(sc.pose, dtype=float)[:2] for sc in scans])
+    sector = sectors(np.arctan2(poses[:, None, 1] - xy[None, :, 1],
+                                poses[:, None, 0] - xy[None, :, 0]))
+    mask = known.copy()
+    for j in range(n):
+        for sec in np.unique(sector[seen[:, j], j]):
+            mask[j] |= 1 << int(sec)
+    side_ok = _near_mask(mask, sector, p.view_sectors) | (mask == 0)[None, :]
+    view = (view & side_ok) | seen
     far = p.detect_near * math.exp(-p.view_range_m / p.detect_range_m)  # seen beyond range
     q = np.where(view, np.maximum(q, far), 0.0)
-    return view, seen, q
+    return Visibility(view, seen, q, mask)
 
 
-def run_counts(view: np.ndarray, seen: np.ndarray, detect: np.ndarray, stamps_ns: np.ndarray,
-               params: ExistParams | None = None) -> RunCounts:
-    """Per-landmark counts and existence log-likelihood ratios from the (S, N) matrices of
-    :func:`view_and_seen`."""
+def run_counts(vis: Visibility, stamps_ns: np.ndarray, params: ExistParams | None = None
+               ) -> RunCounts:
+    """Per-landmark counts and existence log-likelihood ratios from :func:`view_and_seen`."""
     p = params or ExistParams()
+    view, seen, detect = vis.view, vis.seen, vis.detect
     n = view.shape[1]
     t = np.asarray(stamps_ns, dtype=np.int64)
     out = RunCounts(view.sum(axis=0).astype(np.int64), seen.sum(axis=0).astype(np.int64),

@@ -236,9 +236,12 @@ def _counts_rows(state: MapState, run_id: int, scans: Sequence[PosedScan], ids: 
         return []
     lms = state.landmarks
     pos = {int(i): k for k, i in enumerate(lms.ids)}
-    xy = lms.xy_m[[pos[int(i)] for i in ids]]
-    view, seen, detect = view_and_seen(scans, xy, exist)
-    c = run_counts(view, seen, detect, np.array([s.stamp_ns for s in scans]), exist)
+    rows = np.array([pos[int(i)] for i in ids], dtype=np.int64)
+    vis = view_and_seen(scans, lms.xy_m[rows], exist, lms.seen_dirs[rows])
+    c = run_counts(vis, np.array([s.stamp_ns for s in scans]), exist)
+    dirs = lms.seen_dirs.copy()
+    dirs[rows] = vis.seen_dirs
+    state.landmarks = lms.replace(seen_dirs=dirs)
     out = []
     for k, i in enumerate(ids):
         i = int(i)

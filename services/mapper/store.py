@@ -75,6 +75,7 @@ _NEW_COLUMNS: dict[str, tuple[str, float]] = {
     "runs": ("INTEGER NOT NULL DEFAULT 1", 1),
     "created_version": ("INTEGER NOT NULL DEFAULT 0", 0),
     "updated_version": ("INTEGER NOT NULL DEFAULT 0", 0),
+    "seen_dirs": ("INTEGER NOT NULL DEFAULT 0", 0),
 }
 _TABLES_2 = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -123,7 +124,9 @@ class Landmarks:
         exist_prob: (N,) float probability that the landmark is there (1 = no evidence
         against it); status: (N,) int64 :data:`CONFIRMED` / :data:`PROVISIONAL`;
         runs: (N,) int64 runs that saw it; created_version, updated_version: (N,) int64
-        map versions of its creation and of its last change (0 = unknown).
+        map versions of its creation and of its last change (0 = unknown);
+        seen_dirs: (N,) int64 bit mask of the 22.5 deg sectors of the directions it was
+        seen from (:mod:`services.mapper.existence`; 0 = unknown).
     """
 
     ids: np.ndarray
@@ -141,11 +144,12 @@ class Landmarks:
     runs: np.ndarray = None  # type: ignore[assignment]
     created_version: np.ndarray = None  # type: ignore[assignment]
     updated_version: np.ndarray = None  # type: ignore[assignment]
+    seen_dirs: np.ndarray = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         n = int(np.asarray(self.ids).shape[0])
         for name in ("in_view", "seen", "passes_in_view", "passes_seen", "created_version",
-                     "updated_version"):
+                     "updated_version", "seen_dirs"):
             object.__setattr__(self, name, _int_default(n, getattr(self, name)))
         object.__setattr__(self, "status", _int_default(n, self.status, CONFIRMED))
         object.__setattr__(self, "runs", _int_default(n, self.runs, 1))
@@ -270,7 +274,7 @@ def _rows_to_landmarks(rows: list[tuple], where: str) -> Landmarks:
         passes_seen=ints["passes_seen"], exist_prob=np.clip(a[:, _COLUMNS.index("exist_prob")],
                                                             0.0, 1.0),
         status=ints["status"], runs=ints["runs"], created_version=ints["created_version"],
-        updated_version=ints["updated_version"],
+        updated_version=ints["updated_version"], seen_dirs=ints["seen_dirs"],
     )
 
 
@@ -327,8 +331,8 @@ class MapStore:
         if schema > SCHEMA:
             raise BadFileError(f"map schema {schema} is newer than this natnav ({SCHEMA}): "
                                "upgrade natnav", where=self.path)
-        if not self.readonly and schema < SCHEMA:
-            self._migrate()
+        if not self.readonly:
+            self._migrate()  # idempotent: only what is missing
         self._cols = {str(r[1]) for r in self._db.execute("PRAGMA table_info(landmarks)")}
         self._has_2 = "runs" in {str(r[0]) for r in self._db.execute(
             "SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -351,7 +355,8 @@ class MapStore:
 
     def _migrate(self) -> None:
         """Schema 1 -> 2 in one transaction: the new columns with their defaults (an old
-        landmark: no counts, existence 1, confirmed, one run) and the new tables."""
+        landmark: no counts, existence 1, confirmed, one run) and the new tables; a no-op
+        on a complete schema-2 file."""
         cols = {str(r[1]) for r in self._db.execute("PRAGMA table_info(landmarks)")}
         with self._db:
             for name, (decl, _) in _NEW_COLUMNS.items():
@@ -386,11 +391,11 @@ class MapStore:
         rows = [
             (int(i), float(p[0]), float(p[1]), float(c[0, 0]), float(c[0, 1]), float(c[1, 1]),
              int(k), int(s), int(t), int(iv), int(se), int(piv), int(ps), float(ep), int(st),
-             int(ru), int(cv), version)
-            for i, p, c, k, s, t, iv, se, piv, ps, ep, st, ru, cv in zip(
+             int(ru), int(cv), version, int(sd))
+            for i, p, c, k, s, t, iv, se, piv, ps, ep, st, ru, cv, sd in zip(
                 lms.ids, lms.xy_m, lms.cov_m2, lms.kind, lms.sightings, lms.last_seen_ns,
                 lms.in_view, lms.seen, lms.passes_in_view, lms.passes_seen, lms.exist_prob,
-                lms.status, lms.runs, created, strict=True)
+                lms.status, lms.runs, created, lms.seen_dirs, strict=True)
         ]
         marks = ",".join("?" * len(_COLUMNS))
         self._db.executemany(
