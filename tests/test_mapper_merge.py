@@ -187,17 +187,22 @@ def test_existence_over_runs() -> None:
     assert exist_over_runs([missed, seen], p) > exist_over_runs([seen, missed], p)
 
 
-def test_fuse_weights_by_covariance_and_inflates_on_disagreement() -> None:
-    def row(xy: list[float], std: float, run: int) -> HistoryRow:
-        return HistoryRow(1, run, 0, np.array(xy), np.eye(2) * std**2, 10, 0, 10, 1, 1, 0.0)
+def test_fuse_weights_by_passes_and_inflates_on_disagreement() -> None:
+    def row(xy: list[float], std: float, run: int, passes: int = 1) -> HistoryRow:
+        return HistoryRow(1, run, 0, np.array(xy), np.eye(2) * std**2, 10, 0, 10, passes,
+                          passes, 0.0)
 
-    mean, cov = fuse([row([0.0, 0.0], 0.05, 1), row([0.1, 0.0], 0.10, 2)], run_correlation=0.0)
-    assert mean[0] == pytest.approx(0.1 * 0.05**2 / (0.05**2 + 0.10**2))
-    assert cov[0, 0] == pytest.approx(1 / (1 / 0.05**2 + 1 / 0.10**2))
+    # a run seen on 3 passes counts 3 times one seen on 1, whatever its spread
+    mean, cov = fuse([row([0.0, 0.0], 0.10, 1, passes=3), row([0.02, 0.0], 0.02, 2)],
+                     run_correlation=0.0)
+    assert mean[0] == pytest.approx(0.005)
+    assert cov[0, 0] == pytest.approx((0.75 * 0.10**2 + 0.25 * 0.02**2) / 2)
     _, cov_c = fuse([row([0.0, 0.0], 0.05, 1), row([0.01, 0.0], 0.05, 2)], run_correlation=0.75)
     assert cov_c[0, 0] == pytest.approx(0.05**2 / 2 * 1.75)
     _, cov_far = fuse([row([0.0, 0.0], 0.05, 1), row([1.0, 0.0], 0.05, 2)], run_correlation=0.0)
     assert cov_far[0, 0] > 0.05**2  # 1 m apart with 5 cm each: honest, not 3.5 cm
+    with pytest.raises(ValueError):
+        fuse([HistoryRow(1, 1, 0, np.zeros(2), np.eye(2), 0, 5, 0, 1, 0, -1.0)])
 
 
 def test_merge_through_the_store_equals_in_memory(two_runs: tuple, tmp_path: Path) -> None:

@@ -181,21 +181,32 @@ def align(base: Landmarks, run: Landmarks, params: MergeParams | None = None) ->
 def fuse(rows: Sequence[HistoryRow], run_correlation: float = MergeParams.run_correlation
          ) -> tuple[np.ndarray, np.ndarray]:
     """Fused position (2,) and covariance (2, 2) of a landmark from its per-run rows
-    with sightings: the information-weighted mean; its covariance the independent one
-    times ``1 + (n - 1) run_correlation`` (n runs with errors correlated that much), then
-    inflated by their disagreement (Birge ratio, when > 1)."""
+    with sightings.
+
+    The mean weights each run by the passes it saw the landmark on (at least 1): a run's
+    error of a landmark is mostly the extractor's viewpoint bias, which averages out
+    over the sides and ranges it was seen from, not over the scans of one pass, and a
+    run that saw it from few viewpoints has a small spread for that very reason (so
+    inverse-spread weights would trust the least representative run most: measured on
+    the ACFR holdout stretches, 4.5 -> 9.6 cm median distance to where the held-out
+    stretch sees the landmarks). The covariance is the same-weighted mean of the runs'
+    covariances times ``(1 + (n - 1) run_correlation) / n`` (n runs with errors that
+    correlated), inflated by their disagreement (Birge ratio, when > 1).
+    """
     est = [r for r in rows if r.sightings > 0]
     if not est:
         raise ValueError("no per-run estimate to fuse")
     if len(est) == 1:
         return est[0].xy_m.copy(), est[0].cov_m2.copy()
-    W = np.linalg.inv(np.array([r.cov_m2 for r in est]))
+    n = len(est)
+    w = np.array([float(max(r.passes_seen, 1)) for r in est])
+    w = w / w.sum()
     x = np.array([r.xy_m for r in est])
-    cov = np.linalg.inv(W.sum(axis=0))
-    mean = cov @ np.einsum("nij,nj->i", W, x)
-    cov = cov * (1.0 + (len(est) - 1) * run_correlation)
+    P = np.array([r.cov_m2 for r in est])
+    mean = (w[:, None] * x).sum(axis=0)
+    cov = (w[:, None, None] * P).sum(axis=0) * (1.0 + (n - 1) * run_correlation) / n
     r = x - mean
-    birge = float(np.einsum("ni,nij,nj->", r, W, r)) / (2 * (len(est) - 1))
+    birge = float(np.einsum("ni,nij,nj->", r, np.linalg.inv(P), r)) / (2 * (n - 1))
     if birge > 1.0:
         cov = cov * birge
     return mean, 0.5 * (cov + cov.T)
