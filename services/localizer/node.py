@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -152,6 +153,11 @@ class LocalizerApp:
         with self._lock:
             return self._out(self.localizer.set_pose_now(inp), 0)
 
+    def release_held(self, now_ns: int) -> list[Pose]:
+        """Scans held for their odometry longer than the core's ``scan_hold_s``."""
+        with self._lock:
+            return self._out(self.localizer.release_held(now_ns), 0)
+
     def map_due(self) -> tuple[float, float, float] | None:
         """The region query to make now, if any."""
         with self._lock:
@@ -172,10 +178,12 @@ class LocalizerApp:
             return True
 
 
-def attach(node: Node, app: LocalizerApp) -> None:
-    """Wire the app into a started node: subscriptions, the pose publisher, set_pose."""
+def attach(node: Node, app: LocalizerApp) -> Callable[[list[Pose]], None]:
+    """Wire the app into a started node: subscriptions, the pose publisher, set_pose.
+    Returns the function that publishes poses (and updates health)."""
     pub = node.publisher("pose")
     dropped = [0]
+    held = [0]
 
     def publish(poses: list[Pose]) -> None:
         for p in poses:
@@ -185,6 +193,11 @@ def attach(node: Node, app: LocalizerApp) -> None:
         if st.dropped_late > dropped[0]:
             node.health.drop("late_input", st.dropped_late - dropped[0])
             dropped[0] = st.dropped_late
+        if st.held_released > held[0]:
+            node.health.count("scans_released_unheld", st.held_released - held[0])
+            held[0] = st.held_released
+        node.health.metric("reorder_window_ms", app.localizer.reorder_window_ns() / 1e6)
+        node.health.metric("late_compensated", float(st.late_compensated))
         if poses:
             last = poses[-1]
             node.health.metric("status", STATUS_CODE.get(last.status, 2.0))
@@ -219,6 +232,7 @@ def attach(node: Node, app: LocalizerApp) -> None:
     node.queryable("set_pose", on_set_pose, SetPose)
     # ROS 2 (config ros2 = true): RViz's /initialpose, checked, into the same handler.
     node.subscribe_ros2_set_pose(on_set_pose)
+    return publish
 
 
 def refresh_map(node: Node, app: LocalizerApp, timeout_s: float) -> bool:
@@ -255,10 +269,11 @@ def main(config: Config) -> int:
     period = params.map_poll_period_s
     timeout = params.map_query_timeout_s
     with Node(SERVICE, config) as node:
-        attach(node, app)
+        publish = attach(node, app)
         with shutdown_signals(node.stop):
             while not node.wait(period):
                 refresh_map(node, app, timeout)
+                publish(app.release_held(time.time_ns()))
                 flags = app.localizer.check_timeouts(time.time_ns())
                 node.health.metric("odometry_timeout", 1.0 if "odometry_timeout" in flags else 0.0)
     return 0

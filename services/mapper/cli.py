@@ -48,8 +48,9 @@ Progress = Callable[[str], None]
 def _build_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--features", choices=FEATURE_CHOICES, default="auto",
                    help="feature extractor (auto: css)")
-    p.add_argument("--cluster-radius", type=float, default=0.6, help="m")
-    p.add_argument("--min-sightings", type=int, default=3)
+    p.add_argument("--cluster-radius", type=float, default=BuildParams.cluster_radius_m,
+                   help="m")
+    p.add_argument("--min-sightings", type=int, default=BuildParams.min_sightings)
     p.add_argument("--no-scans", action="store_true",
                    help="do not keep the runs' posed scans in the map (smaller file; landmarks "
                         "found by later runs are then not judged on these runs' passes)")
@@ -106,8 +107,7 @@ def _build_params(args: argparse.Namespace) -> BuildParams:
         raise UsageError(f"--cluster-radius must be > 0, got {args.cluster_radius}")
     if args.min_sightings < 1:
         raise UsageError(f"--min-sightings must be >= 1, got {args.min_sightings}")
-    return BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings,
-                       cov_of_mean=False)
+    return BuildParams(cluster_radius_m=args.cluster_radius, min_sightings=args.min_sightings)
 
 
 def _located(args: argparse.Namespace, numbers: list[int], progress: Progress,
