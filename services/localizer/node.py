@@ -2,7 +2,10 @@
 
 Subscribes to ``odometry`` and ``landmarks`` (stream registry) and ``map_update``;
 publishes ``pose`` after every odometry sample and after every landmark update, with
-its covariance, status, NIS and matched / rejected counts; serves ``set_pose``. The
+its covariance, status, NIS and matched / rejected counts; serves ``set_pose``. A
+backend that builds provisional landmarks past the map's edge has them offered to the
+map service on ``map_offer`` (:mod:`services.localizer.offering`: changed ones at most
+once a second, all at shutdown). The
 map comes from the map service: a region ahead of the vehicle is asked for with
 ``map_query`` and cached; a new region is asked for when the vehicle nears its edge,
 and at once when a reply or a ``map_update`` carries a new map version.
@@ -17,6 +20,7 @@ Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -25,7 +29,17 @@ from typing import Any
 
 import numpy as np
 
-from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
+from protocol.messages import (
+    Ack,
+    Header,
+    LandmarkOffer,
+    Landmarks,
+    MapQuery,
+    MapReply,
+    Odometry,
+    Pose,
+    SetPose,
+)
 from protocol.vehicle import load_profile
 from services.localizer.core import (
     LandmarksInput,
@@ -37,6 +51,7 @@ from services.localizer.core import (
 )
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
+from services.localizer.offering import OfferTracker
 from services.localizer.params import LocalizerParams
 from services.localizer.slam import SlamFilter
 from services.runtime.command import entry_point, service_args
@@ -111,15 +126,18 @@ class LocalizerApp:
     """
 
     def __init__(self, config: LocalizerConfig, *, slam: bool = False,
-                 cache: CacheParams | None = None, use_landmark_cov: bool = False) -> None:
+                 cache: CacheParams | None = None, use_landmark_cov: bool = False,
+                 session: str = "localizer") -> None:
         self.cache = MapCache(cache)
         backend = None
         if slam:
             backend = SlamFilter(np.array(config.initial_pose), np.diag(config.initial_cov))
         self.localizer = Localizer(config, map_provider=self.cache.provider, backend=backend)
         self.use_landmark_cov = use_landmark_cov
+        self.offers = OfferTracker(session, SERVICE)
         self._lock = threading.Lock()
         self._pose = np.array(config.initial_pose, dtype=float)
+        self._stamp_ns = 0
 
     def pose(self) -> np.ndarray:
         """(3,) latest pose estimate."""
@@ -129,7 +147,14 @@ class LocalizerApp:
     def _out(self, est: list[PoseEstimate], rx_ns: int) -> list[Pose]:
         if est:
             self._pose = est[-1].pose.copy()
+            self._stamp_ns = max(self._stamp_ns, int(est[-1].stamp_ns))
         return [to_pose_msg(e, rx_ns) for e in est]
+
+    def offer_due(self, final: bool = False) -> LandmarkOffer | None:
+        """The provisional landmarks to offer the map service now, if any."""
+        with self._lock:
+            return self.offers.due(self.localizer.filter, self._stamp_ns, self.cache.version,
+                                   final)
 
     def on_odometry(self, msg: Odometry, now_ns: int) -> list[Pose]:
         """An odometry message (rear-left encoder wheel speed and steering)."""
@@ -265,17 +290,29 @@ def main(config: Config) -> int:
     """
     params = localizer_params(config)
     app = LocalizerApp(params.filter, slam=params.slam, cache=params.cache,
-                       use_landmark_cov=params.use_landmark_cov)
+                       use_landmark_cov=params.use_landmark_cov,
+                       session=f"{SERVICE}-{os.getpid()}-{time.time_ns()}")
     period = params.map_poll_period_s
     timeout = params.map_query_timeout_s
     with Node(SERVICE, config) as node:
         publish = attach(node, app)
+        offers = node.publisher("map_offer")
+
+        def offer(final: bool = False) -> None:
+            msg = app.offer_due(final)
+            if msg is not None:
+                offers.put(msg)
+                node.health.count("offers")
+                node.health.metric("offered_landmarks", float(len(msg)))
+
         with shutdown_signals(node.stop):
             while not node.wait(period):
                 refresh_map(node, app, timeout)
                 publish(app.release_held(time.time_ns()))
                 flags = app.localizer.check_timeouts(time.time_ns())
                 node.health.metric("odometry_timeout", 1.0 if "odometry_timeout" in flags else 0.0)
+                offer()
+        offer(final=True)
     return 0
 
 
