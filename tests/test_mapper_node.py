@@ -158,13 +158,16 @@ def test_subprocess_publishes_updates_and_stops_on_sigint(
                 rw.upsert(Landmarks.make(np.array([[7.0, 7.0]]), ids=np.array([11])))
 
             def published(version: int, resend: Callable[[], None] = lambda: None) -> MapReply:
-                while time.monotonic() < deadline:
+                last = -1.0
+                while time.monotonic() < deadline + 20.0:
                     with lock:
                         hit = [m for m in got if m.map_version == version]
                     if hit:
                         return hit[0]
-                    resend()
-                    time.sleep(0.1)
+                    if time.monotonic() - last >= 1.0:  # as a localizer: at most 1 Hz
+                        resend()
+                        last = time.monotonic()
+                    time.sleep(0.05)
                 raise AssertionError(f"no map_update of version {version}")
 
             assert len(published(2)) == 4

@@ -18,6 +18,7 @@ Config keys (besides the runtime's common ones; docs/runtime.md for the layers):
 from __future__ import annotations
 
 import os
+import sqlite3
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -125,7 +126,7 @@ def attach_offers(node: Node, service: MapService) -> None:
     def on_offer(msg: LandmarkOffer) -> None:
         try:
             res = service.offer(msg)
-        except (ValueError, np.linalg.LinAlgError) as exc:  # a bad offer: counted, not fatal
+        except (ValueError, np.linalg.LinAlgError, sqlite3.Error) as exc:  # counted, not fatal
             node.health.drop("offer_rejected")
             node.health.error(f"offer from {msg.session!r} rejected: {exc}")
             return

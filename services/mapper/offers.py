@@ -156,6 +156,5 @@ def apply_offer(store: MapStore, offer: LandmarkOffer, params: OfferParams | Non
             last_seen_ns=np.array([max(int(pool.last_seen_ns[k]),
                                        max(o[6] for o in offers if o[2] == lid))])))
     lms = Landmarks.concat(changed)
-    version = store.commit(lms, new_runs, rows, bump=bool(promoted))
-    store.record_offers(offers)
+    version = store.commit(lms, new_runs, rows, bump=bool(promoted), offers=offers)
     return OfferResult(n_new, n_upd, n_known, promoted, version)

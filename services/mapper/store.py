@@ -417,12 +417,15 @@ class MapStore:
 
     def commit(self, lms: Landmarks, runs: list[tuple[RunRecord, bytes | None]],
                history: list[HistoryRow], delete_ids: np.ndarray | None = None,
-               bump: bool = True) -> int:
+               bump: bool = True,
+               offers: list[tuple[str, int, int, int, int, int, int]] | None = None) -> int:
         """One merge (or a whole build) in one transaction: the changed landmarks, the new
         runs (each with an optional scans blob; ``added_version`` is set here; run ids must
         follow :meth:`next_run_id`), the history rows of the changed landmarks; returns the
         new version. ``bump`` False: the served map does not change (provisional landmarks
-        only), the version stays."""
+        only), the version stays. ``offers``: the latest offer of each (session,
+        track_id, landmark_id, passes, sightings, map_version, last_seen_ns), same
+        transaction."""
         with self._db:
             if bump:
                 self._bump_version()
@@ -449,13 +452,10 @@ class MapStore:
                   float(h.xy_m[1]), float(h.cov_m2[0, 0]), float(h.cov_m2[0, 1]),
                   float(h.cov_m2[1, 1]), h.sightings, h.in_view, h.seen, h.passes_in_view,
                   h.passes_seen, float(h.llr)) for h in history])
+            if offers:
+                self._db.executemany("INSERT OR REPLACE INTO offers VALUES (?,?,?,?,?,?,?)",
+                                     offers)
         return version
-
-    def record_offers(self, rows: list[tuple[str, int, int, int, int, int, int]]) -> None:
-        """Remember the latest offer of each (session, track_id, landmark_id, passes,
-        sightings, map_version, last_seen_ns) (no version change)."""
-        with self._db:
-            self._db.executemany("INSERT OR REPLACE INTO offers VALUES (?,?,?,?,?,?,?)", rows)
 
     def session_run_id(self, session: str) -> int | None:
         """The run id of a localizer session's offers, or None before its first one."""
