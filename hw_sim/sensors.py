@@ -54,9 +54,10 @@ def laser_scan(
     r = true_r.copy()
     n = len(r)
     if spec.mixed_pixel_prob > 0.0 and n > 1:
-        # A beam straddling a range discontinuity returns a blend of both surfaces.
+        # A beam straddling an occluding edge (two different surfaces, a range jump)
+        # returns a blend of both; a surface seen at grazing incidence is no edge.
         a, b = r[:-1], r[1:]
-        both = np.isfinite(a) & np.isfinite(b)
+        both = np.isfinite(a) & np.isfinite(b) & (hit[:-1] != hit[1:])
         with np.errstate(invalid="ignore"):
             edge = both & (np.abs(a - b) > spec.mixed_pixel_jump_m)
         pick = edge & (rng.random(n - 1) < spec.mixed_pixel_prob)
@@ -89,6 +90,25 @@ def words_to_ranges(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ranges.astype(np.float32), (w >> np.uint16(RANGE_BITS)).astype(np.uint8)
 
 
+def gauss_markov(
+    n: int, std: float, tau_s: float, dt_s: float, rng: np.random.Generator
+) -> np.ndarray:
+    """(n,) first-order Gauss-Markov process sampled every ``dt_s``: stationary std
+    ``std``, correlation time ``tau_s`` (``exp(-lag / tau)``), started in its stationary
+    distribution; ``tau_s = 0`` gives independent samples."""
+    w = rng.normal(0.0, std, n)
+    if tau_s <= 0.0 or n == 0:
+        return w
+    rho = float(np.exp(-dt_s / tau_s))
+    w[1:] *= np.sqrt(1.0 - rho * rho)
+    # a plain recursion (a few ms for a run): scipy.signal costs seconds to import, and
+    # hw_sim runs inside the emulated HIL guest
+    out = w.tolist()
+    for k in range(1, n):
+        out[k] += rho * out[k - 1]
+    return np.asarray(out)
+
+
 def encoder_ticks(
     wheel_travel_m: np.ndarray,
     spec: EncoderSpec,
@@ -100,7 +120,8 @@ def encoder_ticks(
 
     Args:
         wheel_travel_m: (M,) true travel of the encoder wheel from sample k to k+1, m.
-        spec: noise (white speed noise, mean slip fraction, slip jitter).
+        spec: errors (scale error, white speed noise, mean slip fraction, slip as a
+            Gauss-Markov process of std ``slip_std`` and time ``slip_tau_s``).
         profile: ``ticks_per_m`` and the speed-count calibration.
         dt_s: sample period, s.
 
@@ -111,9 +132,10 @@ def encoder_ticks(
         ``sample_period_s`` when the CAN rate differs from it.
     """
     m = len(wheel_travel_m)
-    slip = spec.slip_fraction + (rng.normal(0.0, spec.slip_std, m) if spec.slip_std > 0 else 0.0)
+    jitter = gauss_markov(m, spec.slip_std, spec.slip_tau_s, dt_s, rng) if spec.slip_std > 0 else 0.0
+    slip = spec.slip_fraction + jitter
     noise = rng.normal(0.0, spec.speed_noise_mps, m) * dt_s if spec.speed_noise_mps > 0 else 0.0
-    measured = wheel_travel_m * (1.0 - slip) + noise
+    measured = wheel_travel_m * (1.0 + spec.scale_error) * (1.0 - slip) + noise
     cum = np.concatenate([[0.0], np.cumsum(measured)])
     ticks_all = np.floor(cum * profile.ticks_per_m).astype(np.int64)
     delta = np.diff(ticks_all)
@@ -123,13 +145,18 @@ def encoder_ticks(
 
 
 def steering_counts(
-    steer_rad: np.ndarray, spec: SteeringSpec, profile: VehicleProfile, rng: np.random.Generator
+    steer_rad: np.ndarray, spec: SteeringSpec, profile: VehicleProfile, rng: np.random.Generator,
+    dt_s: float = 0.025,
 ) -> np.ndarray:
-    """(M,) int64 raw LVDT counts for true steering angles (bias + white noise, then the
-    profile's inverse calibration, rounded and clipped to the A/D range)."""
-    noisy = steer_rad + spec.bias_rad
+    """(M,) int64 raw LVDT counts for true steering angles sampled every ``dt_s`` (the
+    reading model of :class:`SteeringSpec`: bias, gain, quadratic and cubic errors,
+    Gauss-Markov drift and white noise; then the profile's inverse calibration, rounded
+    and clipped to the A/D range)."""
+    noisy = spec.reading_rad(steer_rad)
     if spec.noise_rad > 0:
         noisy = noisy + rng.normal(0.0, spec.noise_rad, len(steer_rad))
+    if spec.drift_std_rad > 0:
+        noisy = noisy + gauss_markov(len(steer_rad), spec.drift_std_rad, spec.drift_tau_s, dt_s, rng)
     raw = np.round(profile.steer_raw_from_rad(np.asarray(noisy, dtype=np.float64)))
     return np.clip(raw, 0, profile.steer_raw_max_counts).astype(np.int64)
 
