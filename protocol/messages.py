@@ -302,7 +302,7 @@ class Message:
     #: groups of array fields that must share their leading length.
     SAME_LENGTH: ClassVar[tuple[tuple[str, ...], ...]] = ()
     #: fields added after a message kind first shipped: name -> the value an older sender
-    #: (or recording) that lacks it means, from the other decoded fields. Always encoded.
+    #: (or recording) that lacks it means, from the other (raw wire) fields. Always encoded.
     OPTIONAL: ClassVar[dict[str, Callable[[dict[str, Any]], Any]]] = {}
 
     header: Header
@@ -663,7 +663,8 @@ class MapReply(Message):
         ("ids", "x_m", "y_m", "cov_xy", "kind", "sightings", "exist_prob"),
     )
     OPTIONAL: ClassVar[dict[str, Callable[[dict[str, Any]], Any]]] = {
-        "exist_prob": lambda f: np.ones(len(f["ids"]), dtype=np.float32),
+        "exist_prob": lambda w: np.ones(len(w["ids"]) // 8 if type(w.get("ids")) is bytes
+                                        else 0, dtype=np.float32),
     }
 
     map_version: int
@@ -958,41 +959,11 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | None = None) 
         raise SchemaError(f"unknown message kind {kind!r}")
     if expect is not None and cls is not expect:
         raise SchemaError(f"expected {expect.KIND!r}, got {cls.KIND!r}")
-    absent: frozenset[str] = frozenset()
     if obj.keys() != _KEYSETS[cls]:
         missing = sorted(_KEYSETS[cls] - obj.keys())
         extra = sorted(str(k) for k in obj.keys() - _KEYSETS[cls])
-<<<<<<< HEAD
         if extra or not set(missing) <= cls.OPTIONAL.keys():
             raise SchemaError(f"{cls.KIND}: missing fields {missing}, unexpected fields {extra}")
-        absent = frozenset(missing)
-    h = obj["h"]
-    if type(h) is not list or len(h) != 4:
-        raise SchemaError(f"{cls.KIND}: header must be [stamp_ns, seq, source, valid]")
-    header = Header(
-        _U64.dec(h[0], "header.stamp_ns"),
-        _U32.dec(h[1], "header.seq"),
-        _dec_str(h[2], "header.source"),
-        _dec_bool(h[3], "header.valid"),
-    )
-    if absent:
-        kwargs = {name: dec(obj[name], label) for name, dec, label in _DECODERS[cls]
-                  if name not in absent}
-        for name in absent:
-            kwargs[name] = cls.OPTIONAL[name](kwargs)
-    else:
-        kwargs = {name: dec(obj[name], label) for name, dec, label in _DECODERS[cls]}
-    for group in cls.SAME_LENGTH:
-        lengths = {len(kwargs[n]) for n in group}
-        if len(lengths) > 1:
-            raise ArraySizeError(f"{cls.KIND}: arrays {group} differ in length")
-    # Every field was validated above: fill the frozen instance without re-running
-    # __init__ (a third of the decode time of a scan).
-    msg = object.__new__(cls)
-    msg.__dict__.update(kwargs, header=header)
-    msg._check()
-    return msg  # type: ignore[return-value]
-=======
-        raise SchemaError(f"{cls.KIND}: missing fields {missing}, unexpected fields {extra}")
+        for name in missing:  # an older sender: what its absence means, on the wire
+            obj[name] = cls.WIRE[name].enc(cls.OPTIONAL[name](obj))
     return _CODECS[cls][1](obj)  # type: ignore[return-value]
->>>>>>> main
