@@ -171,3 +171,22 @@ def test_provisional_landmarks_are_not_served(tmp_path: Path) -> None:
         view = store.all().to_view(3)
         assert view.kind is not None and view.exist_prob is not None
         assert view.exist_prob.tolist() == [1.0]
+
+
+def test_a_map_reply_without_exist_prob_decodes_as_no_evidence_against() -> None:
+    import msgpack
+
+    from protocol.errors import SchemaError as WireSchemaError
+    from protocol.messages import Header, MapReply, decode, encode
+
+    r = MapReply(Header(1, 0, "mapper"), 3, np.array([4, 5]), np.zeros(2), np.ones(2),
+                 np.tile(np.eye(2), (2, 1, 1)), np.zeros(2, np.uint8), np.full(2, 3, np.int32),
+                 exist_prob=np.array([0.2, 0.9], np.float32))
+    np.testing.assert_allclose(decode(encode(r)).exist_prob, [0.2, 0.9], rtol=1e-6)
+    old = msgpack.unpackb(encode(r))
+    del old["exist_prob"]  # what a map service before schema 2 sends
+    got = decode(msgpack.packb(old, use_bin_type=True), MapReply)
+    assert got.exist_prob.tolist() == [1.0, 1.0] and got.ids.tolist() == [4, 5]
+    del old["sightings"]  # a required field is still required
+    with pytest.raises(WireSchemaError):
+        decode(msgpack.packb(old, use_bin_type=True))
