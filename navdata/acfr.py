@@ -15,6 +15,7 @@ ACFR ute), not from numbers here.
 from __future__ import annotations
 
 import math
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,9 +63,12 @@ def read_csv(path: Path, columns: Sequence[str]) -> dict[str, FloatArray]:
     Raises:
         AcfrDataError: the file or one of ``columns`` is missing.
     """
-    if not path.is_file():
-        raise AcfrDataError(f"missing dataset file {path}")
-    data: Any = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
+    _require(path)
+    try:
+        data: Any = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise AcfrDataError(f"not a CSV log: {' '.join(str(exc).split())}", where=str(path)) \
+            from None
     names = data.dtype.names or ()
     missing = [c for c in columns if c not in names]
     if missing:
@@ -78,13 +82,40 @@ def read_npz(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
     Raises:
         AcfrDataError: the file or one of the arrays is missing.
     """
-    if not path.is_file():
-        raise AcfrDataError(f"missing dataset file {path}")
-    with np.load(path) as z:
-        if any(n not in z for n in names):
-            listed = " and ".join(names) if len(names) < 3 else ", ".join(names)
-            raise AcfrDataError(f"{path}: needs arrays {listed}")
-        return {n: np.asarray(z[n]) for n in names}
+    _require(path)
+    try:
+        with np.load(path) as z:
+            if any(n not in z for n in names):
+                listed = " and ".join(names) if len(names) < 3 else ", ".join(names)
+                raise AcfrDataError(f"{path}: needs arrays {listed}")
+            return {n: np.asarray(z[n]) for n in names}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, AcfrDataError):
+            raise
+        raise AcfrDataError(f"not an .npz laser log: {' '.join(str(exc).split())}",
+                            where=str(path)) from None
+
+
+def _require(path: Path) -> None:
+    """A dataset file must exist (its folder named when the folder itself is missing)."""
+    if path.is_file():
+        return
+    if not path.parent.is_dir():
+        raise AcfrDataError("no such dataset folder", where=str(path.parent))
+    raise AcfrDataError(f"missing dataset file {path}")
+
+
+def check_runs(data_dir: str | Path, numbers: Sequence[int]) -> None:
+    """Check that ``data_dir`` holds the files of every run in ``numbers`` (before any
+    long work starts).
+
+    Raises:
+        AcfrDataError: the folder or a file is missing.
+    """
+    for n in numbers:
+        files = run_files(data_dir, n)
+        for path in (files.ute, files.laser, files.gps):
+            _require(path)
 
 
 def clock_zero_ms(*stamps_ms: np.ndarray) -> int:

@@ -280,7 +280,7 @@ def test_eval_takes_the_localizer_keys_and_checks_them_before_reading_data(
     assert capsys.readouterr().err == ("natnav eval: unknown localizer config key 'range_std', "
                                        "did you mean 'range_std_m'? (--set)\n")
     assert natnav(["eval", "acfr", "--quiet", "--data", "/nonexistent"]) == 2
-    assert capsys.readouterr().err.startswith("natnav eval: missing dataset file /nonexistent/")
+    assert capsys.readouterr().err == "natnav eval: no such dataset folder (/nonexistent)\n"
     from services.evaluation.cli import _parser, localizer_config
 
     args = _parser().parse_args(["acfr", "--set", "late_tolerance_s=0", "--range-std", "0.05"])

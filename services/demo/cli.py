@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import UsageError
+from protocol.errors import NatnavError, UsageError
 from protocol.vehicle import add_vehicle_profile_argument
 from services.demo.run import Demo, DemoInterrupted, DemoOptions
 from services.extractor.params import ExtractorParams
@@ -141,6 +141,8 @@ def cli(argv: list[str]) -> int:
     except DemoInterrupted:
         print("natnav demo: interrupted; every process stopped", file=sys.stderr)
         return 130
+    except NatnavError:
+        raise  # bad input: entry_point's one line, status 2
     except (RuntimeError, OSError, ValueError) as exc:
         if demo.stop.is_set():
             print("natnav demo: interrupted; every process stopped", file=sys.stderr)

@@ -33,6 +33,7 @@ from typing import IO, TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from protocol.errors import NatnavError
 from protocol.pose2d import wrap_angles
 from protocol.streams import DEFAULT_VEHICLE_ID
 from protocol.vehicle import DEFAULT_PROFILE, VehicleGeometry, default_geometry, load_profile
@@ -75,6 +76,17 @@ LOCALIZATION_SEED_OFFSET = 1
 
 class DemoInterrupted(Exception):
     """Ctrl-C / SIGTERM during the demo."""
+
+
+class ServiceBadInput(NatnavError):
+    """A service of the demo stopped on bad input (exit status 2): it is not restarted,
+    the demo stops with the service's own line."""
+
+    @staticmethod
+    def of(service: str, line: str) -> ServiceBadInput:
+        """From the service's ``natnav CMD: what (where)`` line."""
+        _, sep, rest = line.partition(": ")
+        return ServiceBadInput(f"{service} stopped on bad input: {rest if sep else line}")
 
 
 @dataclass(frozen=True)
@@ -159,8 +171,23 @@ class Demo:
             la.stop()
         self._launchers.clear()
 
+    def _check_inputs(self) -> None:
+        """Read every input file and folder once before anything starts, so a bad one is
+        one line (status 2) and not a stack that comes up and fails."""
+        o = self.opts
+        if o.dataset is not None:
+            from navdata.acfr import check_runs
+            check_runs(o.dataset, sorted({o.run} if o.map_path is not None else {o.map_run, o.run}))
+        elif o.scenario is not None:
+            from hw_sim.scenario import load_scenario
+            load_scenario(o.scenario)
+        if o.map_path is not None:
+            with MapStore(o.map_path, readonly=True) as store:
+                store.count()
+
     def _run(self) -> dict[str, Any]:
         o = self.opts
+        self._check_inputs()
         laser = "a serial pty" if self.can == "slcan" else "UDP"
         self.say(f"natnav demo: router {self.endpoint}, CAN over {self.can}, laser over {laser}, "
                  f"clock {o.clock}, output {self.out}/ (logs in {self.logs}/)")
@@ -452,6 +479,9 @@ class Demo:
             for p in la.processes:
                 if p.popen is not None:
                     self._pids.setdefault(p.name, set()).add(p.popen.pid)
+            bad = la.bad_input()
+            if bad is not None:
+                raise ServiceBadInput.of(bad.name, bad.error)
 
     def _check_stop(self) -> None:
         if self.stop.is_set():

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navdata.acfr import load_run
+from navdata.acfr import check_runs, load_run
 from protocol.paths import DATA_DIR
 from protocol.vehicle import VehicleGeometry, add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import for_mapping, localize_run, run_features, score_run
@@ -152,10 +152,11 @@ def cli(argv: list[str]) -> int:
         return 2
     persistence = (DEFAULT_PERSISTENCE and feature_name == "css") if args.persistence is None else args.persistence
     extractor = ExtractorChoice(feature_name, persistence=persistence)
-    progress(f"features: {feature_name}" + (" with persistence" if persistence else ""))
     geom = load_profile(args.vehicle_profile).geometry
     cfg = localizer_config(args, feature_name, geom)  # checked before any data is read
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
+    check_runs(args.data, [*map_runs, args.run])
+    progress(f"features: {feature_name}" + (" with persistence" if persistence else ""))
     runs = []
     for n in map_runs:
         run = load_run(args.data, n)

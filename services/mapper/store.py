@@ -17,6 +17,7 @@ from types import TracebackType
 
 import numpy as np
 
+from protocol.errors import BadFileError
 from services.localizer.mapview import MapView
 
 _SCHEMA = """
@@ -105,13 +106,28 @@ class MapStore:
 
     def __init__(self, path: str | Path, readonly: bool = False) -> None:
         self.path = str(path)
-        if readonly:
-            self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True,
-                                       check_same_thread=False)
-        else:
-            self._db = sqlite3.connect(self.path, check_same_thread=False)
-            self._db.executescript(_SCHEMA)
-            self._db.commit()
+        try:
+            if readonly:
+                if self.path != ":memory:" and not Path(self.path).is_file():
+                    raise BadFileError("no such map file", where=self.path)
+                self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True,
+                                           check_same_thread=False)
+            else:
+                self._db = sqlite3.connect(self.path, check_same_thread=False)
+                self._db.executescript(_SCHEMA)
+                self._db.commit()
+            tables = {r[0] for r in self._db.execute(
+                "SELECT name FROM sqlite_master WHERE type IN ('table', 'view')")}
+            check = self._db.execute("PRAGMA quick_check(1)").fetchone()  # torn pages
+            if check is not None and check[0] != "ok":
+                raise sqlite3.DatabaseError(str(check[0]))
+        except sqlite3.DatabaseError as exc:  # "file is not a database", malformed, ...
+            raise BadFileError(f"not a natnav map file ({exc})", where=self.path) from None
+        missing = {"landmarks", "landmarks_rtree", "meta"} - tables
+        if missing:
+            self._db.close()
+            raise BadFileError(f"not a natnav map file (no table {sorted(missing)[0]})",
+                               where=self.path)
 
     def close(self) -> None:
         """Close the database."""

@@ -28,7 +28,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from protocol import messages as pm
-from protocol.errors import DecodeError, EncodeError
+from protocol.errors import DataError, DecodeError, EncodeError
 from protocol.ros2.convert import TwistModel, present
 from services.recorder import channels as ch
 from services.recorder import ros2bag
@@ -310,9 +310,23 @@ def _records(data: bytes) -> Iterator[object]:
 
 
 def read_recording(path: Path | str) -> Recording:
-    """Read every complete record of an MCAP recording (finished or cut short)."""
-    data = Path(path).read_bytes()
-    end, finished = complete_prefix(data)
+    """Read every complete record of an MCAP recording (finished or cut short).
+
+    Raises:
+        DataError: no such file, unreadable, or not an MCAP file (bad magic).
+    """
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise DataError("no such recording", where=str(path)) from None
+    except OSError as exc:
+        raise DataError(f"cannot read the recording: {exc.strerror or exc}", where=str(path)) \
+            from None
+    try:
+        end, finished = complete_prefix(data)
+    except McapError as exc:
+        what = "an empty file" if not data else str(exc)
+        raise DataError(f"not a natnav recording: {what}", where=str(path)) from None
     rec = Recording(finished=finished, readable_bytes=end, total_bytes=len(data))
     chans: dict[int, Channel] = {}
 

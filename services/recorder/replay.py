@@ -152,8 +152,9 @@ def cli(argv: list[str]) -> int:
         sys.stderr.write(f"natnav replay: {ns.recording} was not closed (recorder killed?); "
                          f"replaying its {len(rec.raw())} readable raw messages\n")
     if not items:
-        sys.stderr.write("natnav replay: nothing to publish\n")
-        return 1
+        chosen = f" of the streams {', '.join(names)}" if names else ""
+        raise DataError(f"nothing to publish: no raw message{chosen} in the recording",
+                        where=str(ns.recording))
     sent = 0
     passes = 0
     with Node(SERVICE, config) as node:

@@ -39,6 +39,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from protocol.errors import DataError
 from services.runtime.command import entry_point
 from services.runtime.config import ArgumentParser
 
@@ -313,6 +314,9 @@ def cli(argv: list[str]) -> int:
     except ValueError as exc:
         sys.stderr.write(f"natnav certs: {exc}\n")
         return 2
+    except OSError as exc:
+        raise DataError(f"cannot write the certificates: {exc.strerror or exc}",
+                        where=str(exc.filename or args.out)) from None
     for role, path in paths.items():
         sys.stdout.write(f"{role:>24}  {path}\n")
     sys.stdout.write("Keep ca-key.pem off the vehicle; give each client only its own key.\n")

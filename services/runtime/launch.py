@@ -8,7 +8,10 @@ waits until it accepts connections; every service gets ``NATNAV_CONNECT=<endpoin
 A service that dies is restarted according to its policy with exponential backoff
 (``backoff_initial_s`` doubling up to ``backoff_max_s``; a run longer than
 ``backoff_reset_s`` resets it), and the launcher says so on stderr with the exit code
-or signal. Ctrl-C / SIGTERM stops everything: SIGINT to each service, SIGTERM after
+or signal. A service that exits with status 2 (:data:`EXIT_BAD_INPUT`: a bad config,
+file or endpoint, which a restart cannot mend) is never restarted: the launcher
+prints its one line (``natnav SVC: what is wrong (where)``), stops every service and
+exits 2 itself. Ctrl-C / SIGTERM stops everything: SIGINT to each service, SIGTERM after
 ``stop_timeout_s``, SIGKILL after :data:`KILL_AFTER_S` more (the router last); a second
 Ctrl-C kills at once.
 
@@ -34,7 +37,7 @@ from types import TracebackType
 from typing import IO, Any
 
 from protocol.paths import INSTALL_ROOT, checkout_root
-from services.runtime.command import entry_point
+from services.runtime.command import EXIT_BAD_INPUT, entry_point
 from services.runtime.config import ArgumentParser, parse_value
 from services.runtime.params import format_value
 from services.runtime.profile import (
@@ -54,6 +57,8 @@ ROUTER_READY_TIMEOUT_S = 10.0
 ALIVE_TIMEOUT_S = 30.0
 #: Main-loop poll period, s.
 POLL_S = 0.05
+#: How much of the end of a service's output is searched for its one-line error, bytes.
+TAIL_BYTES = 16384
 
 
 #: prctl option: signal the child when its parent thread dies (linux/prctl.h).
@@ -71,6 +76,39 @@ def describe_exit(returncode: int) -> str:
     if returncode < 0:
         return f"killed by signal {-returncode} ({signal_name(-returncode)})"
     return f"exited with code {returncode}"
+
+
+def error_line(output: bytes) -> str:
+    """The last ``natnav CMD: ...`` line of a service's output ("" when there is none):
+    the one line a command prints when it stops on bad input."""
+    for raw in reversed(output.splitlines()):
+        line = raw.decode("utf-8", "replace").strip()
+        if line.startswith("natnav "):
+            return line
+    return ""
+
+
+class _Tail:
+    """Copies a child's stderr pipe to ``sink`` line by line, keeping the last lines."""
+
+    def __init__(self, pipe: IO[bytes], sink: IO[bytes]) -> None:
+        self.data = b""
+        self._pipe = pipe
+        self._sink = sink
+        self._thread = threading.Thread(target=self._pump, daemon=True, name="launch-tail")
+        self._thread.start()
+
+    def _pump(self) -> None:
+        for line in iter(self._pipe.readline, b""):
+            self.data = (self.data + line)[-TAIL_BYTES:]
+            with contextlib.suppress(OSError, ValueError):
+                self._sink.write(line)
+                self._sink.flush()
+        self._pipe.close()
+
+    def join(self, timeout_s: float = 1.0) -> bytes:
+        self._thread.join(timeout_s)
+        return self.data
 
 
 def _tcp_address(endpoint: str) -> tuple[str, int] | None:
@@ -141,6 +179,10 @@ class ServiceProcess:
         self.next_start = 0.0
         self.last_exit = ""
         self.last_returncode: int | None = None
+        #: the service's own line when it stopped on bad input (exit status 2), else "".
+        self.error = ""
+        self._log_start = 0
+        self._tail: _Tail | None = None
 
     @property
     def name(self) -> str:
@@ -155,13 +197,33 @@ class ServiceProcess:
     def spawn(self, now: float) -> None:
         """Start the process (own process group)."""
         out = self.log if self.log is not None else None
+        if out is not None:
+            out.flush()
+            self._log_start = out.tell()
         self.popen = subprocess.Popen(
             self.argv, env=self.env, stdin=subprocess.DEVNULL, stdout=out,
-            stderr=subprocess.STDOUT if out is not None else None, process_group=0,
+            stderr=subprocess.STDOUT if out is not None else subprocess.PIPE, process_group=0,
             preexec_fn=_die_with_parent if self.die_with_parent else None,
         )
+        self._tail = None
+        if out is None and self.popen.stderr is not None:  # shown as before, tail kept
+            self._tail = _Tail(self.popen.stderr, sys.stderr.buffer)
         self.state = "running"
         self.started_at = now
+
+    def output_tail(self) -> bytes:
+        """The end of what the last run wrote (log file or stderr), after it exited."""
+        if self._tail is not None:
+            return self._tail.join()
+        if self.log is None or self.log.closed:
+            return b""
+        self.log.flush()
+        try:
+            with open(self.log.name, "rb") as f:
+                f.seek(max(self._log_start, f.seek(0, os.SEEK_END) - TAIL_BYTES))
+                return f.read()
+        except OSError:
+            return b""
 
     def signal(self, signum: int) -> None:
         """Send ``signum`` to the process group of the running process."""
@@ -349,7 +411,11 @@ class Launcher:
                     p.failures = 0
                 restart = p.spec.restart == "always" or (p.spec.restart == "on-failure" and rc != 0)
                 what = f"{p.name} (pid {p.popen.pid}) {p.last_exit} after {ran_s:.1f} s"
-                if restart and not self._stopped:
+                if rc == EXIT_BAD_INPUT:
+                    p.error = error_line(p.output_tail()) or f"natnav {p.name}: {p.last_exit}"
+                    p.state = "failed"
+                    events.append(f"{what}: bad input, not restarted: {p.error}")
+                elif restart and not self._stopped:
                     delay = min(p.spec.backoff_max_s, p.spec.backoff_initial_s * 2.0 ** p.failures)
                     p.failures += 1
                     p.state = "backoff"
@@ -395,6 +461,8 @@ class Launcher:
         with open_session("client", connect=[self.endpoint]) as session:
             while time.monotonic() < deadline and not (cancel is not None and cancel.is_set()):
                 self.poll()
+                if self.bad_input() is not None:
+                    return False
                 alive = {v.service for v in collect(session, self.vehicle_id, 0.2) if v.alive}
                 if wanted <= alive:
                     return True
@@ -409,6 +477,10 @@ class Launcher:
         with open_session("client", connect=[self.endpoint]) as session:
             views = collect(session, self.vehicle_id, wait_s)
         return format_table(views)
+
+    def bad_input(self) -> ServiceProcess | None:
+        """The first service that stopped on bad input (exit status 2), or None."""
+        return next((p for p in self.processes if p.error), None)
 
     def running(self) -> bool:
         """True while some service is running or waiting to restart."""
@@ -475,7 +547,9 @@ class Launcher:
 
         ``show_health``: once every service is alive, print the status table (liveliness
         and health of each service) on stdout. Exit code 0, or 1 when a service ended
-        ``failed`` (or, with ``show_health``, did not come up within ALIVE_TIMEOUT_S).
+        ``failed`` (or, with ``show_health``, did not come up within ALIVE_TIMEOUT_S), or
+        2 when a service stopped on bad input: then everything is stopped at once and
+        that service's line is the launcher's last line.
         """
         stop = threading.Event()
         not_up = False
@@ -485,10 +559,10 @@ class Launcher:
             if show_health:
                 if self.wait_alive(timeout_s=ALIVE_TIMEOUT_S, cancel=stop):
                     self.say("every service is alive")
-                elif not stop.is_set():
+                elif not stop.is_set() and self.bad_input() is None:
                     not_up = True
                     self.say(f"not every service came up within {ALIVE_TIMEOUT_S:.0f} s")
-                if not stop.is_set():
+                if not stop.is_set() and self.bad_input() is None:
                     sys.stdout.write(self.health_table() + "\n")
                     sys.stdout.flush()
             deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -496,6 +570,8 @@ class Launcher:
             while not stop.wait(POLL_S):
                 if self.poll():
                     self.say(self.status_line())
+                if self.bad_input() is not None:
+                    break
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     break
@@ -510,6 +586,11 @@ class Launcher:
         failed = [p.name for p in self.processes if p.state == "failed"]
         self.say("stopped: " + ", ".join(f"{n} {describe_exit(c) if c is not None else 'never ran'}"
                                         for n, c in codes.items()))
+        bad = self.bad_input()
+        if bad is not None:
+            self.out.write(bad.error + "\n")
+            self.out.flush()
+            return EXIT_BAD_INPUT
         return 1 if failed or not_up else 0
 
 

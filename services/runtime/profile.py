@@ -132,8 +132,9 @@ def load_profile(name_or_path: str | Path) -> Profile:
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ProfileError(f"cannot read launch profile {path}: {exc}") from exc
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        what = "not UTF-8 text" if isinstance(exc, UnicodeDecodeError) else str(exc)
+        raise ProfileError(f"cannot read launch profile {path}: {what}") from None
     return parse_profile(doc, name=path.stem, path=path)
 
 

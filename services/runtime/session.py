@@ -8,6 +8,7 @@ tracked so that tests can check that none is left open (:func:`open_session_coun
 from __future__ import annotations
 
 import json
+import re
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,6 +30,31 @@ class SessionError(NatnavError, RuntimeError):
     """A Zenoh session could not be configured or opened."""
 
 
+#: Zenoh's errors end with the Rust source location: `` at /root/.cargo/.../lib.rs:1484.``
+_RUST_AT = re.compile(r"\s+at\s+/\S+\.rs:\d+\.?")
+#: serde's form: ``JSON error: Message { msg: "...", location: Some(Location { line: 1, column: 9 }) }``
+_SERDE = re.compile(r'msg:\s*"(?P<msg>.*)",\s*location:\s*Some\(Location\s*\{\s*line:\s*'
+                    r"(?P<line>\d+),\s*column:\s*(?P<col>\d+)")
+#: pest's (JSON5 syntax) form: ``--> 1:41 | ... = expected array, ...``
+_PEST = re.compile(r"-->\s*(?P<line>\d+):(?P<col>\d+).*?=\s*(?P<msg>[^\n]*)", re.S)
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """Zenoh's error as one short line: the Rust source locations dropped, a JSON5
+    syntax or schema error as ``line L col C: what``.
+
+    >>> zenoh_error_text(Exception("Empty config file at /x/lib.rs:1475."))
+    'Empty config file'
+    """
+    text = _RUST_AT.sub("", str(exc))
+    for form in (_SERDE, _PEST):
+        m = form.search(text)
+        if m:
+            msg = " ".join(m.group("msg").replace('\\"', '"').split()).rstrip(".")
+            return f"line {m.group('line')} col {m.group('col')}: {msg}"
+    return " ".join(text.split()).rstrip(".")
+
+
 def make_zenoh_config(
     config_path: str | Path | None = None,
     *,
@@ -41,11 +67,12 @@ def make_zenoh_config(
     try:
         conf = zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises ZError for unreadable / invalid files
-        raise SessionError(f"cannot load Zenoh config {path}: {exc}") from exc
+        raise SessionError(f"zenoh_config: not a valid Zenoh JSON5 config: {zenoh_error_text(exc)}",
+                           key="zenoh_config", where=str(path)) from None
     overrides: list[tuple[str, Any]] = [("scouting/multicast/enabled", False)]
     if mode is not None:
         if mode not in MODES:
-            raise SessionError(f"Zenoh mode {mode!r} is not one of {MODES}")
+            raise SessionError(f"Zenoh mode {mode!r} is not one of {MODES}", where=str(path))
         overrides.append(("mode", mode))
     if connect:
         overrides.append(("connect/endpoints", list(connect)))
@@ -55,7 +82,8 @@ def make_zenoh_config(
         try:
             conf.insert_json5(key, json.dumps(value))
         except Exception as exc:
-            raise SessionError(f"Zenoh config {path}: cannot set {key} = {value!r}: {exc}") from exc
+            raise SessionError(f"cannot set Zenoh {key} = {value!r}: {zenoh_error_text(exc)}",
+                               where=str(path)) from None
     return conf
 
 
@@ -86,11 +114,43 @@ def open_session(
     try:
         session = zenoh.open(conf)
     except Exception as exc:
-        where = f" (connect {list(connect)}, listen {list(listen)})" if connect or listen else ""
-        raise SessionError(f"cannot open Zenoh session{where}: {exc}") from exc
+        raise SessionError(_open_failure(conf, exc), where=_where(config_path, connect, listen)) \
+            from None
     with _lock:
         _sessions.append(session)
     return session
+
+
+def _where(config_path: str | Path | None, connect: Sequence[str],
+           listen: Sequence[str]) -> str:
+    path = resolve_zenoh_config(config_path or DEFAULT_ZENOH_CONFIG)
+    parts = [path.name]
+    if connect:
+        parts.append("connect " + " ".join(connect))
+    if listen:
+        parts.append("listen " + " ".join(listen))
+    return ", ".join(parts)
+
+
+def _conf_value(conf: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # a key this zenoh does not have: say nothing about it
+        return None
+
+
+def _open_failure(conf: zenoh.Config, exc: BaseException) -> str:
+    """What went wrong opening a session, in words a user acts on."""
+    text = zenoh_error_text(exc)
+    if "Unable to connect" in text or "Timeout" in text:
+        endpoints = _conf_value(conf, "connect/endpoints") or []
+        timeout_ms = _conf_value(conf, "connect/timeout_ms")
+        within = f" within {timeout_ms / 1000:g} s" if isinstance(timeout_ms, int | float) else ""
+        return (f"no Zenoh router or peer answered at {' '.join(map(str, endpoints)) or '?'}"
+                f"{within} (is the router running? connect/timeout_ms sets the wait)")
+    if "Address already in use" in text or "Can not create a new TCP listener" in text:
+        return f"cannot listen: {text}"
+    return f"cannot open a Zenoh session: {text}"
 
 
 def session_from_config(config: Config, *, mode: str | None = None) -> zenoh.Session:
