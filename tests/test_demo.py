@@ -294,6 +294,7 @@ def test_systemd_units_one_per_service_with_restart_policies() -> None:
         assert svc["ExecStart"].startswith(f"/opt/natnav/.venv/bin/natnav {name} ")
         assert svc["Restart"] == ("always" if name == "router" else "on-failure")
         assert float(svc["RestartSec"]) > 0 and svc["KillSignal"] == "SIGINT"
+        assert svc["RestartPreventExitStatus"] == "2"  # bad input: a restart cannot mend it
         assert cp["Install"]["WantedBy"] == "natnav.target"
         if name != "router":
             assert "natnav-router.service" in cp["Unit"]["Requires"]
