@@ -108,6 +108,26 @@ def format_table(views: list[ServiceView]) -> str:
                      for r in rows)
 
 
+def refusal_lines(views: list[ServiceView]) -> list[str]:
+    """One line per node that refused something (the router: TLS handshakes refused,
+    operations denied by access control; its drops ``refused_tls``, ``denied_*``)."""
+    out = []
+    for v in views:
+        if v.health is None:
+            continue
+        tls = v.health.drops.get("refused_tls", 0)
+        denied = {k[len("denied_"):]: n for k, n in v.health.drops.items() if k.startswith("denied_")}
+        if not tls and not denied:
+            continue
+        parts = [f"{tls} TLS handshakes refused"] if tls else []
+        if denied:
+            parts.append(f"{sum(denied.values())} operations denied ("
+                         + ", ".join(f"{op} {n}" for op, n in sorted(denied.items())) + ")")
+        last = f"; last: {v.health.last_error}" if v.health.last_error else ""
+        out.append(f"{v.service}/{v.instance}: {', '.join(parts)}{last}")
+    return out
+
+
 def to_json(views: list[ServiceView], vehicle_id: str) -> dict[str, Any]:
     """JSON-ready object of ``views``."""
     return {
@@ -145,4 +165,6 @@ def cli(argv: list[str]) -> int:
     else:
         alive = sum(v.alive for v in views)
         sys.stdout.write(f"vehicle {args.vehicle_id}: {alive} alive\n{format_table(views)}\n")
+        for line in refusal_lines(views):
+            sys.stdout.write(f"refusals at {line}\n")
     return 0 if any(v.alive for v in views) else 1
