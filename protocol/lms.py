@@ -411,11 +411,15 @@ class LmsStreamStats:
         bytes_in: bytes fed.
         telegrams: measured-values telegrams delivered.
         telegram_bytes: bytes of the delivered telegrams.
-        crc_errors: candidate telegrams whose CRC did not match.
-        framing_errors: candidates with an impossible header (host or response bit
-            clear, LEN too short, 0xB0 count disagreeing with LEN) or with a good CRC
-            but a bad 0xB0 body (reserved unit).
-        oversize: candidates whose LEN exceeds :data:`MAX_LEN`.
+        crc_errors: measured-values telegrams (a consistent 0xB0 header: host and
+            response bits, LEN = 4 + 2 x count) whose CRC did not match: a telegram lost.
+        framing_errors: candidates with a good CRC but a bad 0xB0 body (reserved unit).
+        false_stx: 0x02 bytes that began no telegram: an impossible header (host or
+            response bit clear, LEN too short or beyond :data:`MAX_LEN`, a 0xB0 count
+            disagreeing with LEN) or a bad CRC behind a header that is not a
+            measured-values one. Garbage, not telegrams: a flood of noise holds one
+            0x02 in 256 bytes.
+        oversize: those of ``false_stx`` whose LEN exceeds :data:`MAX_LEN`.
         other_telegrams: CRC-valid telegrams of another command (skipped whole).
         other_bytes: bytes of those.
         garbage_bytes: bytes dropped while searching for a telegram.
@@ -426,14 +430,17 @@ class LmsStreamStats:
     telegram_bytes: int = 0
     crc_errors: int = 0
     framing_errors: int = 0
+    false_stx: int = 0
     oversize: int = 0
     other_telegrams: int = 0
     other_bytes: int = 0
     garbage_bytes: int = 0
 
     def errors_by_kind(self) -> dict[str, int]:
-        """Return the error counts keyed ``crc``, ``framing``, ``oversize``."""
-        return {"crc": self.crc_errors, "framing": self.framing_errors, "oversize": self.oversize}
+        """Return the error counts keyed ``crc``, ``framing``, ``false_stx`` (disjoint;
+        ``oversize`` is part of ``false_stx``)."""
+        return {"crc": self.crc_errors, "framing": self.framing_errors,
+                "false_stx": self.false_stx}
 
 
 @dataclass
@@ -445,7 +452,9 @@ class LmsStreamParser:
     ``MIN_LEN <= LEN <= MAX_LEN``, and for command 0xB0 the value count against LEN); a
     failed check or a bad CRC drops that STX byte only and the search restarts at the
     next byte, so a telegram hidden behind a false STX is still
-    found. The pending buffer never holds more than ``MAX_TELEGRAM_BYTES - 1`` bytes
+    found. A failed header, or a bad CRC behind a header that is not a measured-values
+    one, is a ``false_stx`` (garbage); only a measured-values header with a bad CRC
+    counts as a lost telegram (``crc_errors``). The pending buffer never holds more than ``MAX_TELEGRAM_BYTES - 1`` bytes
     between calls.
     """
 
@@ -492,6 +501,7 @@ class LmsStreamParser:
             length = data[pos + 2] | (data[pos + 3] << 8)
             if length > MAX_LEN:
                 st.oversize += 1
+                st.false_stx += 1
                 st.garbage_bytes += 1
                 pos += 1
                 continue
@@ -504,7 +514,7 @@ class LmsStreamParser:
                 count = (data[pos + 5] | (data[pos + 6] << 8)) & _COUNT_MASK
                 bad_header = length != 4 + 2 * count
             if bad_header:
-                st.framing_errors += 1
+                st.false_stx += 1
                 st.garbage_bytes += 1
                 pos += 1
                 continue
@@ -514,7 +524,10 @@ class LmsStreamParser:
             body_end = pos + HEADER_BYTES + length
             got = data[body_end] | (data[body_end + 1] << 8)
             if got != crc16(memoryview(data)[pos:body_end]):
-                st.crc_errors += 1
+                if cmd == CMD_MEASURED_VALUES:
+                    st.crc_errors += 1  # a scan's telegram, corrupted or cut short
+                else:
+                    st.false_stx += 1
                 st.garbage_bytes += 1
                 pos += 1
                 continue

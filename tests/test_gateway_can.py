@@ -159,10 +159,12 @@ def test_bad_frames_are_counted_and_dropped(reason: str, corrupt) -> None:
     ]
     ingest = CanIngest(PROFILE)
     odom, drops = _feed_all(ingest, frames)
-    # The frame after each dropped one shows a counter gap: it is used, and the gap is
-    # reported as one lost frame.
-    assert drops == {reason: len(bad), "lost_frames": len(bad)}
-    assert ingest.drops[reason] == len(bad) and ingest.lost_frames == len(bad)
+    # The frame after each dropped one shows a counter gap: it is used. A corrupted
+    # frame (checksum, DLC) is counted once, as what it is; a frame replaced by one of
+    # another id never arrived: the gap is one lost frame.
+    lost = len(bad) if reason == "unknown_id" else 0
+    assert drops == {reason: len(bad), **({"lost_frames": lost} if lost else {})}
+    assert ingest.drops[reason] == len(bad) and ingest.lost_frames == lost
     assert len(odom) == len(speed) - len(bad)
     assert all(math.isfinite(o.wheel_speed_mps) for o in odom)
 
@@ -217,8 +219,9 @@ def test_validity_drops_after_bad_frames_and_recovers() -> None:
 def test_extended_and_remote_frames_are_dropped() -> None:
     ingest = CanIngest(PROFILE)
     i, d = CanPacker().encode_steering(2022)
-    assert ingest.feed(i, d, None, 0, is_extended_id=True).drops == {"bad_frame": 1}
-    assert ingest.feed(i, b"", None, 0, is_remote_frame=True).drops == {"bad_frame": 1}
+    assert ingest.feed(i, d, None, 0, is_extended_id=True).drops == {"extended_id": 1}
+    assert ingest.feed(i, b"", None, 0, is_remote_frame=True).drops == {"remote_frame": 1}
+    assert ingest.foreign_frames == 2
 
 
 def test_filters_name_exactly_the_dbc_frames() -> None:

@@ -118,7 +118,9 @@ def test_garbage_stream_gives_no_scans_and_counts(acfr_words: np.ndarray) -> Non
     for k in range(0, len(junk), 512):
         assert ingest.feed(junk[k : k + 512].tobytes(), k).messages == []
     assert ingest.parser.stats.garbage_bytes > 10_000
-    assert sum(ingest.drops.values()) > 0
+    # every false STX is garbage, none a dropped telegram
+    assert ingest.parser.stats.false_stx >= 400 - 2
+    assert sum(ingest.drops.values()) == 0, ingest.drops
     # The stream recovers at once when real telegrams follow.
     assert len(ingest.feed(encode_measured_values(acfr_words[0]) * 2, 1).messages) >= 1
 

@@ -247,7 +247,7 @@ def test_clean_stream_any_chunking(acfr_raw: np.ndarray, chunk: int) -> None:
     assert len(out) == 12
     assert all(np.array_equal(t.words, acfr_raw[k]) for k, t in enumerate(out))
     assert p.stats.telegrams == 12 and p.stats.garbage_bytes == 0
-    assert p.stats.crc_errors == p.stats.framing_errors == p.stats.oversize == 0
+    assert p.stats.crc_errors == p.stats.framing_errors == p.stats.false_stx == 0
     assert p.pending_bytes == 0
 
 
@@ -266,7 +266,7 @@ def test_garbage_partial_and_bad_crc_resynchronise(acfr_raw: np.ndarray) -> None
     expect = [acfr_raw[k] for k in (0, 1, 3, 4, 5)]
     assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, expect, strict=True))
     assert p.stats.crc_errors >= 2  # the truncated copy and the corrupted telegram
-    assert p.stats.oversize >= 1  # LEN 0x7FFF
+    assert p.stats.oversize >= 1 and p.stats.false_stx >= 3  # LEN 0x7FFF; the noise's STXs
     assert p.stats.garbage_bytes >= 2 * len(garbage) + 300 + len(corrupted)
     assert _accounted(p) == len(stream) == p.stats.bytes_in
 
@@ -277,10 +277,11 @@ def test_telegram_behind_a_false_stx_with_plausible_header(acfr_raw: np.ndarray)
     p = LmsStreamParser()
     out = p.feed(fake + tel)
     assert len(out) == 1 and np.array_equal(out[0].words, acfr_raw[0])
-    # two false candidates: the fake STX (fails its CRC), and the 0x02 high byte of its
-    # LEN 0x02D6 (address 0xB0, command 0x01: no response bit, rejected at the header)
+    # two false candidates: the fake STX (a measured-values header failing its CRC: a
+    # telegram cut short), and the 0x02 high byte of its LEN 0x02D6 (address 0xB0,
+    # command 0x01: no response bit, rejected at the header: garbage)
     assert p.stats.crc_errors == 1
-    assert p.stats.framing_errors == 1
+    assert p.stats.false_stx == 1 and p.stats.framing_errors == 0
     assert p.stats.garbage_bytes == len(fake)
 
 
@@ -298,7 +299,7 @@ def test_host_bit_check_can_be_disabled() -> None:
     tel = encode_measured_values(np.array([5, 6], np.uint16), address=0x00)
     p = LmsStreamParser()
     assert p.feed(tel) == []
-    assert p.stats.framing_errors == 2  # the real STX, and the count word's 0x02 byte
+    assert p.stats.false_stx == 2  # the real STX, and the count word's 0x02 byte
     assert len(LmsStreamParser(require_host_bit=False).feed(tel)) == 1
 
 
@@ -310,7 +311,24 @@ def test_request_telegrams_are_not_waited_for(acfr_raw: np.ndarray) -> None:
     p = LmsStreamParser()
     out = p.feed(request_like + tel)
     assert len(out) == 1 and p.pending_bytes == 0
-    assert p.stats.framing_errors == 1 and p.stats.crc_errors == 0
+    assert p.stats.false_stx == 1 and p.stats.crc_errors == 0
+
+
+def test_a_stray_stx_is_garbage_not_a_telegram() -> None:
+    """Noise holds one 0x02 in 256 bytes: each is a false STX (garbage), never a lost
+    telegram; a real telegram in the noise is still found."""
+    rng = np.random.default_rng(7)
+    noise = rng.integers(0, 256, 2_000_000, dtype=np.uint8).tobytes()
+    tel = encode_measured_values(np.arange(361, dtype=np.uint16))
+    p = LmsStreamParser()
+    out = p.feed(noise[:1_000_000] + tel + noise[1_000_000:])
+    assert len(out) == 1
+    stx = noise.count(b"\x02")
+    assert stx > 7000
+    lost = p.stats.crc_errors + p.stats.framing_errors
+    assert lost == 0, p.stats  # no stray STX counted as a telegram
+    # each is one false STX (a few at the very end may still wait in the pending buffer)
+    assert stx - 3 <= p.stats.false_stx <= stx, p.stats
 
 
 def test_buffer_stays_bounded_on_noise() -> None:

@@ -313,7 +313,8 @@ class Gateway:
             self._set_counts("laser", {
                 "bytes_in": ps.bytes_in, "garbage_bytes": ps.garbage_bytes,
                 "telegrams": self.laser.telegrams_in, "scans_out": self.laser.scans_out,
-                "other_telegrams": ps.other_telegrams, "reconnects": st.reconnects,
+                "other_telegrams": ps.other_telegrams, "false_stx": ps.false_stx,
+                "reconnects": st.reconnects,
                 "link_failures": st.failures, "callback_errors": st.callback_errors,
             })
             problems += self._link_problems(st, self.params.laser.silence_s, now)

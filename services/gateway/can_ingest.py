@@ -30,12 +30,19 @@ and rad through the vehicle profile.
 hysteresis and the steering value is at most ``steer_max_age_ns`` older than the
 encoder frame.
 
-Drop reasons (one count per dropped frame): ``unknown_id``, ``bad_dlc``,
-``bad_checksum``, ``stale_counter`` (the rolling counter repeated: an old frame),
-``bad_frame`` (an extended-id or remote frame, or one cantools cannot decode). A
-counter that skipped ahead means frames were lost on the bus before an intact one: the
-frame is used, the gap is reported as ``lost_frames`` (one per missing frame), and the
-parser's hysteresis counts it as a bad frame.
+Drop reasons (one count per dropped frame): ``unknown_id`` (a standard id not in the
+DBC), ``extended_id`` (a 29-bit id: the vehicle has none), ``remote_frame``,
+``bad_dlc``, ``bad_checksum``, ``stale_counter`` (the rolling counter repeated: an old
+frame), ``bad_frame`` (one cantools cannot decode). A counter that skipped ahead means
+frames were lost on the bus before an intact one: the frame is used, the gap is
+reported as ``lost_frames`` (one per missing frame), and the parser's hysteresis counts
+it as a bad frame. A frame already dropped (checksum, DLC) is not lost a second time:
+a single corrupted frame is one ``bad_checksum``, not also one ``lost_frames``.
+
+**Foreign traffic.** Frames not of the vehicle (``unknown_id``, ``extended_id``,
+``remote_frame``) are counted in :attr:`CanIngest.foreign_frames`, by id in
+:attr:`CanIngest.foreign_ids` (the first :data:`MAX_FOREIGN_IDS` ids seen), so a
+flooded or misconfigured bus is visible; the gateway warns above a configured rate.
 """
 
 from __future__ import annotations
@@ -66,7 +73,12 @@ STEERING_FRAME = "SteeringLvdt"
 #: (10 frame periods at 40 Hz).
 STEER_MAX_AGE_NS = 250_000_000
 #: Drop reasons this core reports, in the order of the checks.
-DROP_REASONS = ("bad_frame", "unknown_id", "bad_dlc", "bad_checksum", "stale_counter")
+DROP_REASONS = ("bad_frame", "unknown_id", "extended_id", "remote_frame", "bad_dlc",
+                "bad_checksum", "stale_counter")
+#: Drop reasons of frames that are not the vehicle's (foreign traffic).
+FOREIGN_REASONS = ("unknown_id", "extended_id", "remote_frame")
+#: Foreign ids tallied one by one (the rest only in the total).
+MAX_FOREIGN_IDS = 64
 #: Local clocks of the CAN frames (see the module doc).
 CAN_CLOCKS = ("adapter", "counter", "host")
 #: The slcan adapter's timestamps wrap at one minute, ns.
@@ -122,6 +134,8 @@ class CanIngest:
         odometry_out: odometry messages produced.
         lost_frames: frames missing on the bus, from counter gaps.
         steer_unpaired: odometry sent with the previous sample's steering.
+        foreign_frames: frames not of the vehicle (unknown id, extended id, remote).
+        foreign_ids: ``(id, extended)`` -> frames, for the first MAX_FOREIGN_IDS ids.
         renumbered: whole counter periods of samples found missing (``counter`` clock).
         clock_fallbacks: 1 once an ``adapter`` clock fell back to ``counter`` (frames
             without an adapter time: the adapter has no timestamp option).
@@ -177,6 +191,9 @@ class CanIngest:
         self.frames_ok = 0
         self.odometry_out = 0
         self.drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        self.foreign_frames = 0
+        self.foreign_ids: dict[tuple[int, bool], int] = {}
+        self._dropped_since_good: dict[str, int] = {}
 
     def frame_ids(self) -> list[int]:
         """Sorted arbitration ids of the vehicle's frames (for kernel filters)."""
@@ -221,10 +238,19 @@ class CanIngest:
         self.frames_in += 1
         out: IngestResult[Odometry] = IngestResult()
         if is_extended_id or is_remote_frame:
-            kind = "extended-id" if is_extended_id else "remote"
-            self._drop(out, "bad_frame", f"{kind} frame 0x{arbitration_id:X}")
+            if is_extended_id:
+                self._foreign(out, "extended_id", arbitration_id, True,
+                              f"extended-id frame 0x{arbitration_id:08X}")
+            else:
+                self._foreign(out, "remote_frame", arbitration_id, False,
+                              f"remote frame 0x{arbitration_id:X}")
+            return out
+        if arbitration_id not in self._specs:
+            self._foreign(out, "unknown_id", arbitration_id, False,
+                          f"frame 0x{arbitration_id:03X} is not in the vehicle DBC")
             return out
         obs_ns = best_stamp_ns(hw_stamp_ns, rx_stamp_ns)
+        name = self._specs[arbitration_id].name
         try:
             frame = self.parser.parse(arbitration_id, data, obs_ns)
         except CounterError as e:
@@ -232,13 +258,19 @@ class CanIngest:
             if skipped is None:
                 self._drop(out, "stale_counter", str(e))
                 return out
-            frame, lost = skipped
-            self.lost_frames += lost
-            out.drop("lost_frames", f"{e}: {lost} frame(s) lost before this one", lost)
+            frame, gap = skipped
+            # frames of this id already dropped (checksum, DLC) are in the gap: not lost
+            lost = max(0, gap - self._dropped_since_good.get(name, 0))
+            if lost:
+                self.lost_frames += lost
+                out.drop("lost_frames", f"{e}: {lost} frame(s) lost before this one", lost)
         except ProtocolError as e:
             reason = next((r for cls, r in _REASON_OF if isinstance(e, cls)), "bad_frame")
             self._drop(out, reason, str(e))
+            if reason in ("bad_dlc", "bad_checksum"):
+                self._dropped_since_good[name] = self._dropped_since_good.get(name, 0) + 1
             return out
+        self._dropped_since_good[frame.name] = 0
         self._last_counter[frame.name] = frame.counter
         self.frames_ok += 1
         stamp_ns, device_stamp_ns = self._stamp(frame, obs_ns, device_ns)
@@ -387,6 +419,19 @@ class CanIngest:
         lost = (counter - last - 1) % spec.counter_modulo
         values = {k: int(v) for k, v in raw.items() if k not in (COUNTER_SIGNAL, CHECKSUM_SIGNAL)}
         return ParsedFrame(spec.name, values, counter), lost
+
+    def _foreign(self, out: IngestResult[Odometry], reason: str, arbitration_id: int,
+                 extended: bool, error: str) -> None:
+        self.foreign_frames += 1
+        key = (arbitration_id, extended)
+        if key in self.foreign_ids or len(self.foreign_ids) < MAX_FOREIGN_IDS:
+            self.foreign_ids[key] = self.foreign_ids.get(key, 0) + 1
+        self._drop(out, reason, error)
+
+    def top_foreign_ids(self, n: int = 3) -> str:
+        """The ``n`` most frequent foreign ids, e.g. ``0x123 x900, 0x1ABCDEF0 (ext) x40``."""
+        top = sorted(self.foreign_ids.items(), key=lambda kv: -kv[1])[:n]
+        return ", ".join(f"0x{i:X}{' (ext)' if ext else ''} x{c}" for (i, ext), c in top)
 
     def _drop(self, out: IngestResult[Odometry], reason: str, error: str) -> None:
         self.drops[reason] = self.drops.get(reason, 0) + 1

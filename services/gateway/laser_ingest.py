@@ -32,12 +32,18 @@ beams, and ranges shorter than ``range_min_m``.
 Then the vehicle's laser-to-odometry offset (``time_offset_ns``, from the profile) is
 added. ``rx_stamp_ns`` is the host receive time of the telegram's last byte.
 
-Drop reasons: ``bad_crc`` (CRC mismatch; a truncated telegram followed by the next one
-also ends here, the parser cannot tell the two apart), ``bad_framing`` (impossible
-header or body), ``oversize`` (LEN beyond the LMS limit), ``truncated`` (a partial
+Drop reasons: ``bad_crc`` (a measured-values telegram whose CRC does not match; a
+truncated telegram followed by the next one also ends here, the parser cannot tell the
+two apart), ``bad_framing`` (a good CRC around an impossible body; a datagram that is no
+telegram), ``truncated`` (a partial
 telegram discarded by :meth:`LaserIngest.reset`, e.g. when the port closed mid-telegram),
 ``beam_count`` (a value count that no LMS2xx layout has), ``partial_scan`` (interlaced
 mode, not supported). Each drop's text says what was seen (``last_error``).
+
+A 0x02 byte in noise that begins no telegram (an impossible header, or a bad CRC behind
+a header that is not a measured-values one) is garbage, not a dropped telegram: the
+parser counts it in ``false_stx`` (health ``laser_false_stx``) and its bytes in
+``garbage_bytes``.
 """
 
 from __future__ import annotations
@@ -63,11 +69,9 @@ from services.gateway.ingest import IngestResult
 from services.gateway.laser_time import SweepClock
 
 #: Parser stats field -> drop reason.
-_STAT_REASONS = (("crc_errors", "bad_crc"), ("framing_errors", "bad_framing"),
-                 ("oversize", "oversize"))
+_STAT_REASONS = (("crc_errors", "bad_crc"), ("framing_errors", "bad_framing"))
 #: Drop reasons this core reports.
-DROP_REASONS = ("bad_crc", "bad_framing", "oversize", "truncated", "beam_count",
-                "partial_scan")
+DROP_REASONS = ("bad_crc", "bad_framing", "truncated", "beam_count", "partial_scan")
 #: Time of the scans (see the module doc).
 LASER_CLOCKS = ("auto", "sweep", "host")
 _KNOWN_COUNTS = ", ".join(str(n) for n in sorted(LAYOUTS))
