@@ -85,3 +85,49 @@ def test_bad_frames_become_health_drops(gateway) -> None:  # type: ignore[no-unt
     assert drops["bad_dlc"] == 1 and drops["bad_framing"] == 1 and drops["bad_checksum"] == 1
     assert odom == []
     assert gw.health.latest(time.monotonic_ns(), time.time_ns()).status == "degraded"
+
+
+def test_every_frame_is_counted_and_foreign_traffic_warns(gateway) -> None:  # type: ignore[no-untyped-def]
+    """No kernel filters by default: unknown ids, extended and remote frames reach the
+    gateway and are counted; above can.foreign_warn_fps (20) health says so ([5/8] 5)."""
+    gw, odom, _, _ = gateway
+    assert wait_until(lambda: all(link.status.up for link in gw.links))
+    assert gw.can_link.can_filters == []  # type: ignore[union-attr]
+    packer = CanPacker()
+    t0 = time.time_ns()
+    assert gw.update_health(t0) == "ok"
+    foreign = ([can.Message(arbitration_id=0x321, data=bytes(8), is_extended_id=False)] * 30
+               + [can.Message(arbitration_id=0x1ABCDEF0, data=bytes(4), is_extended_id=True)] * 20
+               + [can.Message(arbitration_id=0x200, is_remote_frame=True, is_extended_id=False)] * 10)
+    with can.Bus(interface="virtual", channel="gw-app-test") as tx:
+        for m in foreign:
+            tx.send(m)
+        for k in range(5):
+            for arb_id, data in (packer.encode_steering(2022),
+                                 packer.encode_wheel_encoder(k * 50, 50)):
+                tx.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+        assert wait_until(lambda: gw.can.frames_in == 70)  # type: ignore[union-attr]
+    drops = gw.health.drops()
+    assert (drops["unknown_id"], drops["extended_id"], drops["remote_frame"]) == (30, 20, 10)
+    assert len(odom) == 5  # the vehicle's frames still make odometry
+    # 60 foreign frames within one second of health time: 60 frames/s > 20
+    assert gw.update_health(t0 + 1_000_000_000) == "degraded"
+    h = gw.health.latest(time.monotonic_ns(), t0)
+    assert h.metrics["can_foreign_fps"] == pytest.approx(60.0)
+    assert h.metrics["can_bus_fps"] == pytest.approx(70.0)
+    assert h.counts["can_foreign_frames"] == 60
+    assert h.last_error.startswith("foreign CAN traffic 60 frames/s > 20 (top ids 0x321 x30, "
+                                   "0x1ABCDEF0 (ext) x20, 0x200 x10)"), h.last_error
+    # a quiet period after it: the rate falls, the warning ends (after the outage hold)
+    assert gw.update_health(t0 + 2_000_000_000) == "degraded"
+    assert gw.health.latest(time.monotonic_ns(), t0).metrics["can_foreign_fps"] == 0.0
+
+
+def test_kernel_filters_can_be_turned_on(free_port: Callable[[], int]) -> None:
+    cfg = load_config("gateway", DEFAULTS, [
+        "--set", "can.interface=virtual", "--set", "can.channel=gw-filters",
+        "--set", "laser.enabled=false", "--set", "can.kernel_filters=true"], environ={})
+    gw = Gateway(cfg, publish_odometry=lambda m: None, publish_scan=lambda m: None,
+                 health=HealthState("gateway", "test", time.monotonic_ns()))
+    assert gw.can_link is not None and gw.can is not None
+    assert {f["can_id"] for f in gw.can_link.can_filters} == set(gw.can.frame_ids())

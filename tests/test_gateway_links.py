@@ -250,3 +250,50 @@ def test_slcan_adapter_timestamps_are_turned_on_and_read() -> None:
     finally:
         link.stop()
         adapter.close()
+
+
+def test_an_overlong_slcan_line_is_cut_without_stalling(tmp_path: Path) -> None:
+    """20 kB without a CR (noise, another device on the tty) is cut at the Lawicel
+    maximum, counted once, and the frames behind it come at once ([5/8] item 5)."""
+    port = PtyPort(tmp_path / "slcan0")
+    sink = _Sink()
+    link = CanLink(interface="slcan", channel=str(port.path), bitrate=500000,
+                   can_filters=[], on_frame=sink, backoff=_fast(), timestamps="host",
+                   bus_kwargs={"sleep_after_open": 0.0})
+    packer = CanPacker()
+    try:
+        link.start()
+        assert wait_until(lambda: link.status.up)
+        i, d = packer.encode_steering(2022)
+        port.write(b"t1" + b"7" * 20_000)  # a line that never ends ...
+        port.write(b"\r" + slcan_line(i, d))  # ... until here
+        assert wait_until(lambda: len(sink) >= 1, 5.0)
+        assert link.overlong_lines == 1 and link.status.up and link.status.reconnects == 0
+        assert sink.items[0].data == d
+        # the bus reads the tty in chunks through the bounded splitter (python-can's own
+        # reader takes one byte per call: 250 ms for such a line; bench/faults.py times it)
+        assert link._bus.splitter.pending == 0
+    finally:
+        link.stop()
+        port.close()
+
+
+def test_slcan_line_splitter_bounds_its_buffer() -> None:
+    from protocol.can.slcan import MAX_LINE_CHARS, LineSplitter
+
+    s = LineSplitter()
+    good = slcan_line(0x123, bytes(range(8)))
+    assert s.feed(good) == [good.decode()]
+    # a long run is cut as soon as it passes the maximum, and stays cut to its end
+    for _ in range(100):
+        assert s.feed(b"x" * 997) == []
+        assert s.pending <= MAX_LINE_CHARS
+    assert s.overlong == 1
+    assert s.feed(b"x\r" + good + b"\a") == [good.decode(), "\a"]
+    assert s.overlong == 1 and s.skipped_bytes == 99_700 + 2
+    # a long line that ends within one read: one cut as well
+    assert s.feed(b"t" * 40 + b"\r" + good) == [good.decode()]
+    assert s.overlong == 2
+    # the longest Lawicel line passes
+    longest = b"T" + b"1" * 8 + b"8" + b"A" * 16 + b"FFFF" + b"\r"
+    assert len(longest) - 1 == MAX_LINE_CHARS and s.feed(longest) == [longest.decode()]

@@ -15,6 +15,7 @@ module: hw_sim's adapter encodes, the gateway decodes.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 #: The adapter's timestamp wraps at this many milliseconds.
@@ -96,3 +97,72 @@ def decode_frame(line: bytes | str) -> SlcanFrame:
         raise ValueError(f"bad length of {s!r} for DLC {dlc}")
     data = bytes.fromhex(body[:n_data]) if n_data else b""
     return SlcanFrame(fid, data, extended, remote, ts)
+
+
+#: The longest line a Lawicel adapter sends for classic CAN: ``T`` + 8 id digits + DLC
+#: + 16 data digits + 4 timestamp digits (its CR not counted).
+MAX_LINE_CHARS = 1 + 8 + 1 + 16 + 4
+#: Bytes that end a line: CR (a frame or an OK reply) and BEL (an error reply).
+TERMINATORS = b"\r\a"
+_TERMINATOR = re.compile(rb"[\r\a]")
+
+
+class LineSplitter:
+    """Bytes from an slcan adapter -> text lines (terminator included), at most
+    :data:`MAX_LINE_CHARS` long. Pure.
+
+    A run of bytes longer than that without a terminator is no Lawicel line (noise, a
+    wrong baud, another device on the tty): it is cut at once, counted in
+    :attr:`overlong` (one per run), and its bytes up to the next terminator are skipped,
+    so the buffer never grows past the maximum and a flood cannot stall the reader.
+
+    Attributes:
+        overlong: overlong runs cut so far.
+        skipped_bytes: bytes dropped with them.
+    """
+
+    def __init__(self, max_chars: int = MAX_LINE_CHARS) -> None:
+        self.max_chars = max_chars
+        self.overlong = 0
+        self.skipped_bytes = 0
+        self._buf = bytearray()
+        self._skipping = False
+
+    @property
+    def pending(self) -> int:
+        """Bytes held for a line not finished yet."""
+        return len(self._buf)
+
+    def clear(self) -> None:
+        """Forget a partial line (e.g. after a decode error or a reopen)."""
+        self._buf.clear()
+
+    def feed(self, data: bytes | bytearray) -> list[str]:
+        """The lines completed by ``data``, in order."""
+        out: list[str] = []
+        start = 0
+        n = len(data)
+        while start < n:
+            m = _TERMINATOR.search(data, start)
+            end = m.start() if m is not None else -1
+            stop = n if end < 0 else end + 1
+            if self._skipping:
+                self.skipped_bytes += stop - start
+                self._skipping = end < 0
+                start = stop
+                continue
+            self._buf += data[start:stop]
+            start = stop
+            if end >= 0:
+                if len(self._buf) - 1 <= self.max_chars:
+                    out.append(self._buf.decode("ascii", "replace"))
+                else:  # a long line ended within this read: cut, counted once
+                    self.overlong += 1
+                    self.skipped_bytes += len(self._buf)
+                self._buf.clear()
+            elif len(self._buf) > self.max_chars:
+                self.overlong += 1
+                self.skipped_bytes += len(self._buf)
+                self._buf.clear()
+                self._skipping = True
+        return out

@@ -154,6 +154,8 @@ class Gateway:
         self._stall_logged = False
         self._up_seen: dict[str, bool] = {}
         self._silent_seen: dict[str, bool] = {}
+        self._load_seen: tuple[int, int, int] | None = None
+        self._foreign_over = False
 
         self.timebase = Timebase(p.time_base)
         if p.can.enabled:
@@ -178,7 +180,7 @@ class Gateway:
                 interface=interface,
                 channel=p.can.channel,
                 bitrate=p.can.bitrate,
-                can_filters=self.can.can_filters(),
+                can_filters=self.can.can_filters() if p.can.kernel_filters else [],
                 on_frame=self.on_can_frame,
                 backoff=self._backoff(),
                 timestamps=timestamps,
@@ -300,9 +302,11 @@ class Gateway:
                 "odometry_out": self.can.odometry_out, "reconnects": st.reconnects,
                 "link_failures": st.failures, "error_frames": link.error_frames,
                 "bus_off": link.bus_off, "bad_lines": link.bad_lines,
+                "overlong_lines": link.overlong_lines, "foreign_frames": self.can.foreign_frames,
                 "callback_errors": st.callback_errors,
             })
             problems += self._link_problems(st, self.params.can.silence_s, now)
+            problems += self._bus_load(now)
             h.metric("can_valid", 1.0 if self.can.valid() else 0.0)
             self._set_counts("can", {"steer_unpaired": self.can.steer_unpaired,
                                      "renumbered": self.can.renumbered})
@@ -342,6 +346,37 @@ class Gateway:
             status = "ok"
         h.metric("links_down", float(sum(not link.status.up for link in self.links)))
         return status
+
+    def _bus_load(self, now_ns: int) -> list[str]:
+        """Bus load (every frame the interface delivered, error frames included) and
+        foreign traffic over the last health period, frames/s; a problem line when
+        foreign frames came faster than ``can.foreign_warn_fps``."""
+        assert self.can is not None and self.can_link is not None
+        frames = self.can.frames_in + self.can_link.error_frames
+        foreign = self.can.foreign_frames
+        last = self._load_seen
+        self._load_seen = (now_ns, frames, foreign)
+        if last is None or now_ns <= last[0]:
+            return []
+        dt = (now_ns - last[0]) / 1e9
+        load, foreign_fps = (frames - last[1]) / dt, (foreign - last[2]) / dt
+        self.health.metric("can_bus_fps", load)
+        self.health.metric("can_foreign_fps", foreign_fps)
+        limit = self.params.can.foreign_warn_fps
+        over = limit > 0 and foreign_fps > limit
+        if over != self._foreign_over:
+            self._foreign_over = over
+            if over:
+                log.warning("foreign CAN traffic: %.0f frames/s (> can.foreign_warn_fps %g; "
+                            "top ids %s)", foreign_fps, limit, self.can.top_foreign_ids())
+            else:
+                log.info("foreign CAN traffic back under %g frames/s", limit)
+        if not over:
+            return []
+        text = (f"foreign CAN traffic {foreign_fps:.0f} frames/s > {limit:g} "
+                f"(top ids {self.can.top_foreign_ids()})")
+        self.health.error(text)
+        return [text]
 
     def laser_stall(self) -> str:
         """One line saying why no scan came out although laser telegrams came in ("" when

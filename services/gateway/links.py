@@ -18,6 +18,7 @@ import socket
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -250,20 +251,22 @@ class CanLink(Link):
         self.error_frames = 0
         self.bus_off = 0
         self.bad_lines = 0
+        self._overlong_closed = 0
         self._bus: Any = None
 
     def _open(self) -> None:
         import can  # the only module of natnav's services that imports python-can
 
-        if self.interface == "slcan" and self.timestamps == "adapter":
-            self._bus = _timestamped_slcan(channel=self.channel, bitrate=self.bitrate,
-                                           can_filters=self.can_filters, **self.bus_kwargs)
+        if self.interface == "slcan":
+            self._bus = _slcan_bus(timestamped=self.timestamps == "adapter",
+                                   channel=self.channel, bitrate=self.bitrate,
+                                   can_filters=self.can_filters or None, **self.bus_kwargs)
             return
         self._bus = can.Bus(
             interface=self.interface,
             channel=self.channel,
             bitrate=self.bitrate,
-            can_filters=self.can_filters,
+            can_filters=self.can_filters or None,
             **self.bus_kwargs,
         )
 
@@ -314,40 +317,80 @@ class CanLink(Link):
     def _clear_line_buffer(self) -> bool:
         """Drop the partial text line an slcan bus holds (python-can keeps the bytes of
         a line it failed to decode and would fail on them again). False if unknown."""
+        splitter = getattr(self._bus, "splitter", None)
+        if splitter is not None:
+            splitter.clear()
+            return True
         buf = getattr(self._bus, "_buffer", None)
         if isinstance(buf, bytearray):
             buf.clear()
             return True
         return False
 
+    @property
+    def overlong_lines(self) -> int:
+        """slcan: runs of bytes longer than a Lawicel line, cut (0 on other interfaces)."""
+        splitter = getattr(self._bus, "splitter", None)
+        return self._overlong_closed + (splitter.overlong if splitter is not None else 0)
+
     def _close(self) -> None:
         bus, self._bus = self._bus, None
+        splitter = getattr(bus, "splitter", None)
+        if splitter is not None:  # the count survives a reopen
+            self._overlong_closed += splitter.overlong
         if bus is not None:
             with contextlib.suppress(Exception):  # the device may already be gone
                 bus.shutdown()
 
 
-def _timestamped_slcan(**kwargs: Any) -> Any:
-    """A python-can slcan bus with the Lawicel timestamp option on (``Z1``, sent while
-    the channel is closed, as the protocol requires) whose ``Message.timestamp`` is
-    the adapter's time in seconds (modulo 60 s), or -1 for a line without one.
+def _slcan_bus(*, timestamped: bool, **kwargs: Any) -> Any:
+    """A python-can slcan bus that reads its tty in chunks through
+    :class:`protocol.can.slcan.LineSplitter` (python-can's own reads one byte per call
+    and keeps any run of bytes without CR: a 20 kB noise line stalled odometry for
+    250 ms); an overlong run is cut at the Lawicel maximum, counted in
+    ``bus.splitter.overlong``.
 
-    python-can's own slcan bus ignores the 4 timestamp digits and stamps each frame
-    with ``time.time()``; the lines are decoded here by :mod:`protocol.can.slcan`.
+    ``timestamped``: the Lawicel timestamp option on (``Z1``, sent while the channel is
+    closed, as the protocol requires); ``Message.timestamp`` is then the adapter's time
+    in seconds (modulo 60 s), or -1 for a line without one (python-can's own slcan bus
+    ignores the 4 timestamp digits and stamps each frame with ``time.time()``; these
+    lines are decoded by :mod:`protocol.can.slcan`).
     """
     import can
+    import serial
+    from can.exceptions import error_check
     from can.interfaces.slcan import slcanBus
 
-    from protocol.can.slcan import decode_frame
+    from protocol.can.slcan import LineSplitter, decode_frame
 
-    class TimestampedSlcanBus(slcanBus):
+    class NatnavSlcanBus(slcanBus):
         def __init__(self, **kw: Any) -> None:
+            self.splitter = LineSplitter()
+            self._lines: deque[str] = deque()
             super().__init__(**kw)
-            self.close()
-            self._write("Z1")
-            self.open()
+            if timestamped:
+                self.close()
+                self._write("Z1")
+                self.open()
+
+        def _read(self, timeout: float | None) -> str | None:
+            if self._lines:
+                return self._lines.popleft()
+            expiry = serial.Timeout(timeout)
+            with error_check("Could not read from serial device"):
+                while True:
+                    port = self.serialPortOrig
+                    chunk = port.read(max(1, port.in_waiting))
+                    if chunk:
+                        self._lines.extend(self.splitter.feed(chunk))
+                        if self._lines:
+                            return self._lines.popleft()
+                    if expiry.expired():
+                        return None
 
         def _recv_internal(self, timeout: float | None) -> tuple[Any, bool]:
+            if not timestamped:
+                return super()._recv_internal(timeout)
             line = self._queue.get_nowait() if self._queue.qsize() else self._read(timeout)
             if not line or line[0] not in "tTrR":
                 return None, False  # a reply (CR, BEL, z) or nothing
@@ -357,7 +400,7 @@ def _timestamped_slcan(**kwargs: Any) -> Any:
                                is_remote_frame=f.remote, dlc=len(f.data), data=f.data,
                                timestamp=ts), False
 
-    return TimestampedSlcanBus(**kwargs)
+    return NatnavSlcanBus(**kwargs)
 
 
 # --------------------------------------------------------------------------- laser

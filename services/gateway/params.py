@@ -74,6 +74,16 @@ class CanParams:
         "sample), at any rate", ge=0.0)
     silence_s: float = param(1.0, "s", "health turns degraded when no CAN frame arrived for "
                              "this long; 0 = never", ge=0.0)
+    kernel_filters: bool = param(
+        False, "", "pass only the vehicle DBC's standard ids to the gateway (python-can "
+        "can_filters: kernel filters on socketcan, software ones elsewhere); off, every "
+        "frame the interface delivers is counted (unknown ids, extended and remote frames, "
+        "bus load), so a flooded or misconfigured bus is seen; on, foreign frames never "
+        "reach the gateway (less CPU on a busy shared bus, but they are not counted)")
+    foreign_warn_fps: float = param(
+        20.0, "frames/s", "health turns degraded and says so when frames not of the "
+        "vehicle (unknown ids, extended, remote) come faster than this over a health "
+        "period; 0 = never", ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -146,10 +146,12 @@ def test_bad_frames_counted_and_dropped(
     )
 
 
-def test_unknown_ids_ignored_by_filters(
+def test_unknown_ids_counted_and_never_decoded(
     transport: str, link: CanLink, gateway: GatewayReceiver, profile: Profile, ledger: Ledger
 ) -> None:
-    """Frames with ids outside the DBC never reach the gateway's parser."""
+    """Frames with ids outside the DBC reach the gateway (no kernel filters by default:
+    a flooded or misconfigured bus must be seen) and are each counted as unknown_id,
+    never decoded; the vehicle's frames between them decode as usual."""
     good = FrameSource().take(40)
     foreign_ids = (0x000, 0x111, 0x121, 0x210, 0x7FF)
     wire: list[tuple[int, bytes]] = []
@@ -157,18 +159,20 @@ def test_unknown_ids_ignored_by_filters(
         wire.append((foreign_ids[k % len(foreign_ids)], bytes(range(8))))
         wire.append((f.arbitration_id, f.data))
     result = send_paced(link, wire, profile.nominal_rate_hz * 4)
-    gateway.wait_for(lambda c: c.decoded >= len(good), profile.settle_timeout_s)
+    gateway.wait_for(lambda c: c.decoded >= len(good) and c.unexpected_id >= len(good),
+                     profile.settle_timeout_s)
     gateway.flush()
     counts = gateway.counts
     ledger.record(
         LedgerEntry(
             "unknown_ids", transport, len(good), counts.decoded,
-            bad_frames_sent=len(good), bad_frames_rejected=len(good) - counts.unexpected_id,
+            bad_frames_sent=len(good), bad_frames_rejected=counts.unexpected_id,
         )
     )  # fmt: skip
     assert result.sent == len(wire)
-    assert counts.unexpected_id == 0
-    assert gateway.gateway.can is not None and gateway.gateway.can.frames_in == len(good)
+    assert counts.unexpected_id == len(good)
+    assert gateway.gateway.can is not None and gateway.gateway.can.frames_in == len(wire)
+    assert gateway.gateway.can.foreign_frames == len(good)
     assert counts.rejected == 0
     assert counts.decoded == len(good)
     assert_odometry_matches_truth(counts, good)
