@@ -21,7 +21,7 @@ import sys
 import threading
 from collections.abc import Sequence
 from types import FrameType
-from typing import Any
+from typing import Any, cast
 
 from hw_sim.clock import ClockMode, Pacer
 from hw_sim.errors import HwSimError
@@ -65,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-sweep-to-send", type=float, default=0.0, metavar="S",
                    help="the scanner's delay from the end of a sweep to its first byte, s "
                    "(default 0, the gateway's laser.sweep_to_send_s)")
+    p.add_argument("--faults", default=None, metavar="PLAN",
+                   help="link faults on a schedule of simulated time, e.g. "
+                        "laser-cut@18+2,can-cut@23+2,can-foreign@28+5:2000,"
+                        "laser-garbage@34+2:5000 (KIND@START+DURATION[:RATE]; hw_sim/faults.py)")
     p.add_argument("--stall", default=None, metavar="S/EVERY",
                    help="a late sender: stop S seconds of wall time every EVERY seconds of "
                    "simulated time, e.g. 0.3/5 (device times are not affected)")
@@ -166,6 +170,15 @@ def _serve(args: argparse.Namespace, run: Run, clock: ClockMode) -> int:
         can_sink = open_can_sink(args.can)
         laser_sink = open_laser_sink(args.laser, baud=args.laser_baud,
                                      sweep_to_send_s=args.laser_sweep_to_send)
+        if args.faults:
+            from hw_sim.faults import FaultPlan, FaultyByteSink, FaultyCanSink
+
+            plan = FaultPlan.parse(args.faults)
+            _say(f"faults {plan.text()}")
+            if can_sink is not None:
+                can_sink = cast(CanSink, FaultyCanSink(can_sink, plan))
+            if laser_sink is not None:
+                laser_sink = cast(ByteSink, FaultyByteSink(laser_sink, plan))
         if args.truth == "zenoh":
             from hw_sim.transports.zenoh_truth import ZenohTruthSink
 

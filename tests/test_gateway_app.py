@@ -116,8 +116,9 @@ def test_every_frame_is_counted_and_foreign_traffic_warns(gateway) -> None:  # t
     assert h.metrics["can_foreign_fps"] == pytest.approx(60.0)
     assert h.metrics["can_bus_fps"] == pytest.approx(70.0)
     assert h.counts["can_foreign_frames"] == 60
-    assert h.last_error.startswith("foreign CAN traffic 60 frames/s > 20 (top ids 0x321 x30, "
-                                   "0x1ABCDEF0 (ext) x20, 0x200 x10)"), h.last_error
+    # (the links are silent at the health time given: those problems are named too)
+    assert ("foreign CAN traffic 60 frames/s > 20 (top ids 0x321 x30, 0x1ABCDEF0 (ext) x20, "
+            "0x200 x10)") in h.last_error, h.last_error
     # a quiet period after it: the rate falls, the warning ends (after the outage hold)
     assert gw.update_health(t0 + 2_000_000_000) == "degraded"
     assert gw.health.latest(time.monotonic_ns(), t0).metrics["can_foreign_fps"] == 0.0

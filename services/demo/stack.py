@@ -114,6 +114,7 @@ class SimOptions:
         laser_baud: the serial baud hw_sim models on the pty, bit/s.
         truth: publish ground truth over Zenoh.
         vehicle_profile: vehicle profile name or path (None: the scenario's).
+        faults: a link-fault plan for hw_sim (``natnav sim --faults``; bench/faults.py).
     """
 
     scenario: str | None = None
@@ -128,6 +129,7 @@ class SimOptions:
     laser_baud: int = LASER_BAUD
     truth: bool = True
     vehicle_profile: str | None = None
+    faults: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
@@ -148,6 +150,8 @@ class SimOptions:
             a += ["--duration", repr(float(self.duration_s))]
         if self.laser_rate_hz is not None:
             a += ["--laser-rate", f"{self.laser_rate_hz:g}"]
+        if self.faults:
+            a += ["--faults", self.faults]
         return a
 
 

@@ -337,6 +337,7 @@ class Gateway:
         self._report_link_errors()
         if problems:
             self._last_outage_ns = now
+            h.note("; ".join(problems))  # what natnav status shows while degraded
         hold_ns = int(ERROR_HOLD_PERIODS * self.health_period_s * 1e9)
         if problems or (self._last_outage_ns and now - self._last_outage_ns < hold_ns):
             h.set_status("degraded")
@@ -373,10 +374,8 @@ class Gateway:
                 log.info("foreign CAN traffic back under %g frames/s", limit)
         if not over:
             return []
-        text = (f"foreign CAN traffic {foreign_fps:.0f} frames/s > {limit:g} "
-                f"(top ids {self.can.top_foreign_ids()})")
-        self.health.error(text)
-        return [text]
+        return [f"foreign CAN traffic {foreign_fps:.0f} frames/s > {limit:g} "
+                f"(top ids {self.can.top_foreign_ids()})"]
 
     def laser_stall(self) -> str:
         """One line saying why no scan came out although laser telegrams came in ("" when

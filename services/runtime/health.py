@@ -86,6 +86,12 @@ class HealthState:
             self._last_error = text[:MAX_ERROR_CHARS]
             self._error_periods_left = ERROR_HOLD_PERIODS
 
+    def note(self, text: str) -> None:
+        """Make ``text`` the last error without changing the status (the caller sets it:
+        e.g. a link outage that already made the node ``degraded``)."""
+        with self._lock:
+            self._last_error = text[:MAX_ERROR_CHARS]
+
     def metric(self, name: str, value: float) -> None:
         """Set the latest value of metric ``name`` (NaN allowed, inf is not sent)."""
         with self._lock:
