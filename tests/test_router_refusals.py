@@ -19,6 +19,7 @@ import zenoh
 from protocol.paths import INSTALL_ROOT
 from services.runtime.certs import write_bundle
 from services.runtime.zenohlog import RateLimitedLog, Refusal, operation_name, parse_lines
+from tests.test_security import _config
 
 SECURE = INSTALL_ROOT / "deploy" / "zenoh" / "secure"
 ZID = "57a13259e02acdf0d040bf0918a19e08"
@@ -102,14 +103,6 @@ def test_the_log_is_rate_limited_per_kind() -> None:
                          f"natnav/ute1/pose from client {ZID[:8]})"]
     log.tick()
     assert len(lines) == 4
-
-
-def _config(path: Path, overrides: dict[str, Any]) -> zenoh.Config:
-    cfg = zenoh.Config.from_file(str(path))
-    for key, value in overrides.items():
-        cfg.insert_json5(key, json.dumps(value))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return cfg
 
 
 def _client(certs: Path, ca: Path, tls_port: int) -> zenoh.Config:
