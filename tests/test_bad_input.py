@@ -313,3 +313,19 @@ def test_the_kinds_of_bad_input_cover_every_service(files: Files) -> None:
         assert {f"{svc}-json5", f"{svc}-unreachable", f"{svc}-unknown-key"} <= ids
     for bad in ("empty", "random", "wrong_schema", "truncated"):
         assert {f"mapper-map-{bad}", f"map-info-{bad}"} <= ids
+
+
+def test_a_peer_alone_at_its_endpoint_says_so(caplog: pytest.LogCaptureFixture) -> None:
+    """A peer (exit_on_failure false: the services start before the router) opens even
+    when nothing answers; after its connect timeout it logs one warning, not silence."""
+    import logging
+    import time
+
+    from services.runtime import session as rt
+
+    caplog.set_level(logging.WARNING, logger="natnav.runtime")
+    closed = f"tcp/127.0.0.1:{_closed_port()}"
+    with rt.open_session("peer", connect=[closed]):
+        time.sleep(rt.ALONE_WARNING_S + 1.0)
+    lines = [r.getMessage() for r in caplog.records if r.name == "natnav.runtime"]
+    assert any(f"no Zenoh router or peer answered at {closed}" in m for m in lines), lines

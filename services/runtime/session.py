@@ -8,6 +8,7 @@ tracked so that tests can check that none is left open (:func:`open_session_coun
 from __future__ import annotations
 
 import json
+import logging
 import re
 import threading
 from collections.abc import Sequence
@@ -21,6 +22,10 @@ from services.runtime.config import DEFAULT_ZENOH_CONFIG, Config, resolve_zenoh_
 
 #: Zenoh modes a session may be opened in.
 MODES = ("peer", "client", "router")
+#: A peer alone this long after it opened (or after its connect timeout) says so, s.
+ALONE_WARNING_S = 2.0
+
+log = logging.getLogger("natnav.runtime")
 
 _lock = threading.Lock()
 _sessions: list[zenoh.Session] = []
@@ -118,7 +123,33 @@ def open_session(
             from None
     with _lock:
         _sessions.append(session)
+    if connect or _conf_value(conf, "connect/endpoints"):
+        _warn_if_alone(session, conf)
     return session
+
+
+def _warn_if_alone(session: zenoh.Session, conf: zenoh.Config) -> None:
+    """A peer (``connect/exit_on_failure: false``) opens even when nothing answers at its
+    connect endpoints, and Zenoh keeps retrying: say so once, after its connect timeout,
+    so a wrong endpoint is not silent."""
+    endpoints = _conf_value(conf, "connect/endpoints") or []
+    timeout_ms = _conf_value(conf, "connect/timeout_ms")
+    wait_s = max(float(timeout_ms) / 1000.0 if isinstance(timeout_ms, int | float) else 0.0,
+                 ALONE_WARNING_S)
+
+    def check() -> None:
+        try:
+            alone = not list(session.info.routers_zid()) and not list(session.info.peers_zid())
+        except Exception:  # noqa: BLE001 - closed meanwhile
+            return
+        if alone:
+            log.warning("no Zenoh router or peer answered at %s within %.3g s; Zenoh keeps "
+                        "retrying (connect/exit_on_failure: true makes this an error)",
+                        " ".join(map(str, endpoints)), wait_s)
+
+    t = threading.Timer(wait_s, check)
+    t.daemon = True
+    t.start()
 
 
 def _where(config_path: str | Path | None, connect: Sequence[str],
