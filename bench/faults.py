@@ -272,6 +272,8 @@ def _evidence(f: Fault, i: int, seen: Observed, t0: float, t1: float) -> str:
         if new:
             return (f"{f.target}: token {'lost, ' if gone else ''}new instance {new[0][2]} "
                     f"({new[0][3].split(':')[0]})")
+        if gone:
+            return f"{f.target}: liveliness token lost" + (", back" if i in seen.back else "")
         return ""
     words = {"laser-cut": "laser: no data", "can-cut": "can: no data",
              "can-foreign": "foreign CAN traffic"}
