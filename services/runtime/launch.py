@@ -91,7 +91,7 @@ def error_line(output: bytes) -> str:
 class _Tail:
     """Copies a child's stderr pipe to ``sink`` line by line, keeping the last lines."""
 
-    def __init__(self, pipe: IO[bytes], sink: IO[bytes]) -> None:
+    def __init__(self, pipe: IO[bytes], sink: IO[str]) -> None:
         self.data = b""
         self._pipe = pipe
         self._sink = sink
@@ -102,7 +102,7 @@ class _Tail:
         for line in iter(self._pipe.readline, b""):
             self.data = (self.data + line)[-TAIL_BYTES:]
             with contextlib.suppress(OSError, ValueError):
-                self._sink.write(line)
+                self._sink.write(line.decode("utf-8", "replace"))
                 self._sink.flush()
         self._pipe.close()
 
@@ -207,7 +207,7 @@ class ServiceProcess:
         )
         self._tail = None
         if out is None and self.popen.stderr is not None:  # shown as before, tail kept
-            self._tail = _Tail(self.popen.stderr, sys.stderr.buffer)
+            self._tail = _Tail(self.popen.stderr, sys.stderr)
         self.state = "running"
         self.started_at = now
 
