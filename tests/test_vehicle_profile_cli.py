@@ -67,9 +67,10 @@ def test_sim_simulates_the_vehicle_it_is_given(tmp_path: Path) -> None:
     for name, prof in (("left", load_profile("acfr_ute")), ("right", load_profile(right))):
         run = runs[name]
         want[name] = wheel_speed_mps(run.true_speed_mps, run.true_steer_rad, prof.geometry)
-        # same bound as tests/test_hw_sim_core.py (encoder noise and quantisation; measured
-        # 0.047 m/s on this run)
-        np.testing.assert_allclose(run.odom_wheel_speed_mps, want[name], atol=0.06)
+        # encoder noise, quantisation and the calibrated ACFR slip of figure_eight's sensor
+        # block (1.2 % std, Gauss-Markov): measured 0.110 (left) and 0.123 m/s (right) on
+        # this run; the wheels differ by up to 0.34 m/s, so the wrong wheel still fails
+        np.testing.assert_allclose(run.odom_wheel_speed_mps, want[name], atol=0.13)
     # the two wheels differ by up to 0.34 m/s here; the runs share their noise, so the
     # difference of the readings is the difference of the wheels (measured 0.035 m/s)
     diff = runs["right"].odom_wheel_speed_mps - runs["left"].odom_wheel_speed_mps

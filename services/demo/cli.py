@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="skip the PNG figures")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (progress stays on stderr)")
+    p.add_argument("--no-fail", dest="fail", action="store_false",
+                   help="exit 0 even when the scored run is worse than the paper's figure "
+                        "(peak error 25 cm, 2 deg); for exploring")
     return p
 
 
@@ -116,10 +119,26 @@ def _sets(service: str, items: list[str], origin: str) -> dict[str, Any]:
     return values
 
 
+def _verdict(result: dict[str, Any], fail: bool) -> tuple[str, bool]:
+    """The demo's last line and whether it exits 1: worse than the paper's figure
+    (``result["paper"]``) or diverged (:func:`~services.demo.run.failure`); with
+    ``fail`` False (``--no-fail``) the line still says so, the exit is 0."""
+    paper = result.get("paper", {"ok": False, "line": "FAILED: no score"})
+    problems = [] if paper["ok"] else [str(paper["line"]).removeprefix("FAILED: ")]
+    why = failure(result)
+    if why:
+        problems.append(why)
+    if not problems:
+        return f"natnav demo: {paper['line']}", False
+    tail = "; exit 1 (--no-fail to exit 0)" if fail else " (--no-fail: exit 0)"
+    return f"natnav demo: FAILED: {'; '.join(problems)}{tail}", fail
+
+
 @entry_point("demo")
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed or diverged
-    (:func:`~services.demo.run.failure`), 2 bad arguments, 130 Ctrl-C)."""
+    """Entry point of ``natnav demo``; returns the exit code (0 ok, 1 failed, diverged
+    (:func:`~services.demo.run.failure`) or worse than the paper's figure, unless
+    ``--no-fail``; 2 bad arguments, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)
     if args.clock != "realtime" and not args.clock.startswith("scaled:"):
         print("natnav demo: --clock must be realtime or scaled:N", file=sys.stderr)
@@ -150,16 +169,15 @@ def cli(argv: list[str]) -> int:
             return 130
         print(f"natnav demo: {exc}", file=sys.stderr)
         return 1
+    verdict, failed = _verdict(result, args.fail)
     if args.json:
         out = {k: v for k, v in result.items() if k != "table"}
-        print(json.dumps(out, default=str))
+        print(json.dumps(out, default=str), flush=True)
+        print(verdict, file=sys.stderr)
     else:
         print(result["table"])
         for f in result.get("figures", []):
             print(f"figure: {f}")
         print(f"result: {Path(opts.out) / 'result.json'}")
-    why = failure(result)
-    if why:
-        print(f"natnav demo: {why}", file=sys.stderr)
-        return 1
-    return 0
+        print(verdict)
+    return 1 if failed else 0
