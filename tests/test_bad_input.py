@@ -181,6 +181,8 @@ def cases(f: Files, trap: str, closed: str) -> list[Case]:
         Case("report-missing", ("report", str(f.dir / "none.mcap"), "-o", str(f.dir / "rep")),
              "no such file"),
         Case("hil-bad-choice", ("hil", "--transport", "no_such_bus"), "invalid choice"),
+        Case("calibrate-no-data", ("calibrate", "--data", str(f.dir / "none")), "not a folder"),
+        Case("bench-unknown", ("bench", "no_such_benchmark"), "unknown benchmark"),
         Case("certs-out-is-a-file", ("certs", "-o", str(f.unknown_toml)),
              "cannot write the certificates"),
         Case("launch-profile-unknown-key", ("launch", str(f.profile_unknown)),
