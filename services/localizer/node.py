@@ -2,7 +2,10 @@
 
 Subscribes to ``odometry`` and ``landmarks`` (stream registry) and ``map_update``;
 publishes ``pose`` after every odometry sample and after every landmark update, with
-its covariance, status, NIS and matched / rejected counts; serves ``set_pose``. The
+its covariance, status, NIS and matched / rejected counts; serves ``set_pose``. A
+backend that builds provisional landmarks past the map's edge has them offered to the
+map service on ``map_offer`` (:mod:`services.localizer.offering`: changed ones at most
+once a second, all at shutdown). The
 map comes from the map service: a region ahead of the vehicle is asked for with
 ``map_query`` and cached; a new region is asked for when the vehicle nears its edge,
 and at once when a reply or a ``map_update`` carries a new map version.
@@ -24,6 +27,7 @@ over the restart gap). Without a fresh checkpoint the localizer starts ``lost`` 
 from __future__ import annotations
 
 import math
+import os
 import sys
 import threading
 import time
@@ -34,7 +38,17 @@ from typing import Any
 
 import numpy as np
 
-from protocol.messages import Ack, Header, Landmarks, MapQuery, MapReply, Odometry, Pose, SetPose
+from protocol.messages import (
+    Ack,
+    Header,
+    LandmarkOffer,
+    Landmarks,
+    MapQuery,
+    MapReply,
+    Odometry,
+    Pose,
+    SetPose,
+)
 from protocol.vehicle import load_profile
 from services.localizer.checkpoint import Checkpoint
 from services.localizer.checkpoint_file import CheckpointWriter, load
@@ -48,6 +62,7 @@ from services.localizer.core import (
 )
 from services.localizer.mapcache import CacheParams, MapCache
 from services.localizer.mapview import MapView
+from services.localizer.offering import OfferTracker
 from services.localizer.params import LocalizerParams
 from services.localizer.relocalize import Relocalizer, RelocParams
 from services.localizer.slam import SlamFilter
@@ -100,7 +115,8 @@ def rb_covariance(msg: Landmarks) -> np.ndarray:
 def view_from_reply(reply: MapReply) -> MapView:
     """A map view of a ``MapReply``."""
     return MapView.from_arrays(np.column_stack([reply.x_m, reply.y_m]), reply.cov_xy,
-                               reply.ids, int(reply.map_version))
+                               reply.ids, int(reply.map_version), kind=reply.kind,
+                               exist_prob=reply.exist_prob)
 
 
 def to_pose_msg(e: PoseEstimate, rx_stamp_ns: int) -> Pose:
@@ -126,7 +142,7 @@ class LocalizerApp:
 
     def __init__(self, config: LocalizerConfig, *, slam: bool = False,
                  cache: CacheParams | None = None, use_landmark_cov: bool = False,
-                 reloc: RelocParams | None = None) -> None:
+                 reloc: RelocParams | None = None, session: str = "localizer") -> None:
         self.cache = MapCache(cache)
         backend = None
         if slam:
@@ -135,8 +151,10 @@ class LocalizerApp:
         self.localizer = Localizer(config, map_provider=self._provider, backend=backend,
                                    relocalizer=relocalizer)
         self.use_landmark_cov = use_landmark_cov
+        self.offers = OfferTracker(session, SERVICE)
         self._lock = threading.Lock()
         self._pose = np.array(config.initial_pose, dtype=float)
+        self._stamp_ns = 0
         self._global: MapView | None = None
 
     def _provider(self, pose: np.ndarray) -> MapView:
@@ -182,7 +200,14 @@ class LocalizerApp:
     def _out(self, est: list[PoseEstimate], rx_ns: int) -> list[Pose]:
         if est:
             self._pose = est[-1].pose.copy()
+            self._stamp_ns = max(self._stamp_ns, int(est[-1].stamp_ns))
         return [to_pose_msg(e, rx_ns) for e in est]
+
+    def offer_due(self, final: bool = False) -> LandmarkOffer | None:
+        """The provisional landmarks to offer the map service now, if any."""
+        with self._lock:
+            return self.offers.due(self.localizer.filter, self._stamp_ns, self.cache.version,
+                                   final)
 
     def on_odometry(self, msg: Odometry, now_ns: int) -> list[Pose]:
         """An odometry message (rear-left encoder wheel speed and steering)."""
@@ -360,7 +385,8 @@ def main(config: Config) -> int:
     params = localizer_params(config)
     app = LocalizerApp(params.filter, slam=params.slam, cache=params.cache,
                        use_landmark_cov=params.use_landmark_cov,
-                       reloc=params.reloc if params.relocalize else None)
+                       reloc=params.reloc if params.relocalize else None,
+                       session=f"{SERVICE}-{os.getpid()}-{time.time_ns()}")
     period = params.map_poll_period_s
     timeout = params.map_query_timeout_s
     start = start_from_checkpoint(app, params, config.vehicle_id, time.time_ns())
@@ -371,6 +397,15 @@ def main(config: Config) -> int:
               if params.checkpoint_path else None)
     with Node(SERVICE, config) as node:
         publish = attach(node, app)
+        offers = node.publisher("map_offer")
+
+        def offer(final: bool = False) -> None:
+            msg = app.offer_due(final)
+            if msg is not None:
+                offers.put(msg)
+                node.health.count("offers")
+                node.health.metric("offered_landmarks", float(len(msg)))
+
         with shutdown_signals(node.stop):
             while not node.wait(period):
                 refresh_map(node, app, timeout)
@@ -391,6 +426,8 @@ def main(config: Config) -> int:
                 node.health.metric("relocalized", float(st.relocalized))
                 node.health.metric("relocalization_rejected", float(st.verify_failed))
                 node.health.metric("resumed", float(st.resumed))
+                offer()
+        offer(final=True)
     return 0
 
 
