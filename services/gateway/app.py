@@ -336,7 +336,8 @@ class Gateway:
         self._report_link_errors()
         if problems:
             self._last_outage_ns = now
-            h.note("; ".join(problems))  # what natnav status shows while degraded
+            stall_text = self.laser_stall()  # the stall's own line stays first
+            h.note("; ".join([stall_text, *problems] if stall_text else problems))
         hold_ns = int(ERROR_HOLD_PERIODS * self.health_period_s * 1e9)
         if problems or (self._last_outage_ns and now - self._last_outage_ns < hold_ns):
             h.set_status("degraded")
