@@ -115,6 +115,7 @@ class SimOptions:
         truth: publish ground truth over Zenoh.
         phase: ``mapping`` or ``localization`` (the scenario's ``[world.changes]``).
         vehicle_profile: vehicle profile name or path (None: the scenario's).
+        faults: a link-fault plan for hw_sim (``natnav sim --faults``; bench/faults.py).
     """
 
     scenario: str | None = None
@@ -130,6 +131,7 @@ class SimOptions:
     truth: bool = True
     phase: str = "mapping"
     vehicle_profile: str | None = None
+    faults: str | None = None
 
     def argv(self, endpoint: str) -> list[str]:
         """``natnav sim`` arguments."""
@@ -152,6 +154,8 @@ class SimOptions:
             a += ["--laser-rate", f"{self.laser_rate_hz:g}"]
         if self.dataset is None and self.phase != "mapping":
             a += ["--phase", self.phase]
+        if self.faults:
+            a += ["--faults", self.faults]
         return a
 
 

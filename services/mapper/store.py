@@ -317,6 +317,9 @@ class MapStore:
     def _open(self) -> None:
         tables = {str(r[0]) for r in self._db.execute(
             "SELECT name FROM sqlite_master WHERE type IN ('table', 'view')")}
+        check = self._db.execute("PRAGMA quick_check(1)").fetchone()  # a torn file
+        if check is not None and check[0] != "ok":
+            raise sqlite3.DatabaseError(str(check[0]))
         if self.readonly:
             missing = {"landmarks", "landmarks_rtree", "meta"} - tables
             if missing:
