@@ -40,8 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.messages import LANDMARK_POINT as KIND_POINT
 from protocol.vehicle import VehicleGeometry
-from services.extractor.features import KIND_POINT
 from services.localizer.association import associate, nis_matrix
 from services.localizer.filters import Correction, MatchParams
 from services.localizer.mapview import MapIndex, MapView
