@@ -150,6 +150,10 @@ def main(config: Config) -> int:
         raise BadFileError(f"map_path {path!r} does not exist" if path else
                            "no map file: give natnav mapper MAP.sqlite or --set map_path=...",
                            key="map_path", where=config.source("map_path"))
+    if Path(path).is_file() and Path(path).stat().st_size == 0:
+        # an empty file is no map (a writable open would make it a new, empty one)
+        raise BadFileError("not a natnav map file (an empty file; build one with natnav map "
+                           "build)", key="map_path", where=path)
     params: MapperParams = config.build(MapperParams)
     writable = params.accept_offers and os.access(path, os.W_OK) and \
         os.access(Path(path).parent, os.W_OK)
