@@ -490,12 +490,17 @@ class Launcher:
         """Make a stop in progress skip its waits and SIGKILL what is left."""
         self._hurry.set()
 
-    def stop(self, timeout_s: float | None = None) -> dict[str, int | None]:
-        """Stop every service (router last): SIGINT, then SIGTERM, then SIGKILL.
+    def stop(self, timeout_s: float | None = None,
+             first: signal.Signals = signal.SIGINT) -> dict[str, int | None]:
+        """Stop every service (router last): ``first`` (SIGINT), then SIGTERM, then SIGKILL.
 
         Args:
-            timeout_s: SIGINT -> SIGTERM delay, s (default: each service's
+            timeout_s: first signal -> SIGTERM delay, s (default: each service's
                 ``stop_timeout_s``).
+            first: the first signal. Every natnav service stops the same way on SIGINT
+                and SIGTERM once running; SIGTERM also ends a service still importing
+                silently, where SIGINT would print a KeyboardInterrupt traceback (the
+                stop after another service's bad input comes that early).
 
         Returns:
             service name -> last return code (None if it never ran).
@@ -505,23 +510,24 @@ class Launcher:
             services = [p for p in self.processes if not (p.name == ROUTER_NAME and self.profile.router)]
             routers = [p for p in self.processes if p not in services]
             for group in (services, routers):
-                self._stop_group(group, timeout_s)
+                self._stop_group(group, timeout_s, first)
             for log in self._logs:
                 log.close()
         return {p.name: p.last_returncode for p in self.processes}
 
-    def _stop_group(self, group: list[ServiceProcess], timeout_s: float | None) -> None:
+    def _stop_group(self, group: list[ServiceProcess], timeout_s: float | None,
+                    first: signal.Signals = signal.SIGINT) -> None:
         for p in group:
             if p.state == "backoff":
                 p.state = "stopped"
         live = [p for p in group if p.state == "running" and p.popen is not None]
         grace = max((timeout_s if timeout_s is not None else p.spec.stop_timeout_s) for p in live) if live else 0.0
-        for signum, wait_s in ((signal.SIGINT, grace), (signal.SIGTERM, KILL_AFTER_S),
+        for signum, wait_s in ((first, grace), (signal.SIGTERM, KILL_AFTER_S),
                                (signal.SIGKILL, 5.0)):
             live = [p for p in live if p.popen is not None and p.popen.poll() is None]
             if not live:
                 break
-            if signum != signal.SIGINT:
+            if signum != first:
                 self.say(f"{signal_name(signum)} to {', '.join(p.name for p in live)}")
             for p in live:
                 p.signal(signum)
@@ -582,7 +588,7 @@ class Launcher:
                     self.say("no service left running")
                     break
             self.say("stopping")
-            codes = self.stop()
+            codes = self.stop(first=signal.SIGTERM if self.bad_input() is not None else signal.SIGINT)
         failed = [p.name for p in self.processes if p.state == "failed"]
         self.say("stopped: " + ", ".join(f"{n} {describe_exit(c) if c is not None else 'never ran'}"
                                         for n, c in codes.items()))
