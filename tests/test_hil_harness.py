@@ -190,7 +190,9 @@ def test_a_checkout_under_tmp_runs_its_python_in_the_guest(tmp_path: Path) -> No
     checkout and writes into the results folder."""
     checkout = tmp_path / "clone"
     (checkout / ".venv" / "bin").mkdir(parents=True)
-    (checkout / ".venv" / "bin" / "python").symlink_to(sys.executable)
+    # The base interpreter, as a real venv's python links to: sys.executable may itself lie
+    # under /tmp (the suite run from a clone there), which the guest does not share.
+    (checkout / ".venv" / "bin" / "python").symlink_to(os.path.realpath(sys.executable))
     (checkout / "marker").write_text("checkout\n")
     results = checkout / ".hil" / "runs" / "1"
     results.mkdir(parents=True)
