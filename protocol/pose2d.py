@@ -64,3 +64,16 @@ def polar_to_world(
     a = pose[2] + np.asarray(bearing_rad, dtype=float)
     r = np.asarray(range_m, dtype=float)
     return np.stack([pose[0] + r * np.cos(a), pose[1] + r * np.sin(a)], axis=1)
+
+
+def range_bearing_covariance(x_m: np.ndarray, y_m: np.ndarray, cov_xy: np.ndarray) -> np.ndarray:
+    """(M, 2, 2) range/bearing covariance of points at (x_m, y_m) (M,) with Cartesian
+    covariance ``cov_xy`` (M, 2, 2), same frame: ``J C J^T`` with ``J = d(r, b) / d(x, y)``."""
+    x = np.asarray(x_m, dtype=float)
+    y = np.asarray(y_m, dtype=float)
+    r2 = np.maximum(x * x + y * y, 1e-9)
+    r = np.sqrt(r2)
+    J = np.zeros((len(x), 2, 2))
+    J[:, 0, 0], J[:, 0, 1] = x / r, y / r
+    J[:, 1, 0], J[:, 1, 1] = -y / r2, x / r2
+    return np.asarray(np.einsum("mij,mjk,mlk->mil", J, np.asarray(cov_xy, dtype=float), J))

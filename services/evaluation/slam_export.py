@@ -16,18 +16,17 @@ import numpy as np
 
 from navdata.acfr import load_run
 from navdata.slamcsv import Scan, SlamData
+from protocol.pose2d import range_bearing_covariance
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 
 
 def rb_from_xy(range_m: np.ndarray, bearing_rad: np.ndarray, cov_xy: np.ndarray) -> np.ndarray:
     """(M, 2, 2) range/bearing covariance of points with laser-frame covariance ``cov_xy``
-    (M, 2, 2): ``J C J^T`` with ``J = d(r, b) / d(x, y)``."""
-    r = np.maximum(np.asarray(range_m, dtype=float), 1e-6)
-    c, s = np.cos(bearing_rad), np.sin(bearing_rad)
-    J = np.stack([np.stack([c, s], axis=-1), np.stack([-s / r, c / r], axis=-1)], axis=-2)
-    out: np.ndarray = J @ cov_xy @ J.transpose(0, 2, 1)
-    return out
+    (M, 2, 2) (:func:`protocol.pose2d.range_bearing_covariance` at their x, y)."""
+    r = np.asarray(range_m, dtype=float)
+    b = np.asarray(bearing_rad, dtype=float)
+    return range_bearing_covariance(r * np.cos(b), r * np.sin(b), cov_xy)
 
 
 def export_acfr(folder: Path, run: int, params: CssParams | None = None) -> SlamData:

@@ -49,6 +49,7 @@ from protocol.messages import (
     Pose,
     SetPose,
 )
+from protocol.pose2d import range_bearing_covariance
 from protocol.vehicle import load_profile
 from services.localizer.checkpoint import Checkpoint
 from services.localizer.checkpoint_file import CheckpointWriter, load
@@ -102,14 +103,7 @@ def localizer_config(config: Config) -> LocalizerConfig:
 
 def rb_covariance(msg: Landmarks) -> np.ndarray:
     """(M, 2, 2) range/bearing covariance from the laser-frame ``cov_xy`` of a scan."""
-    x = msg.x_m.astype(float)
-    y = msg.y_m.astype(float)
-    r2 = np.maximum(x * x + y * y, 1e-9)
-    r = np.sqrt(r2)
-    J = np.zeros((len(x), 2, 2))
-    J[:, 0, 0], J[:, 0, 1] = x / r, y / r
-    J[:, 1, 0], J[:, 1, 1] = -y / r2, x / r2
-    return np.asarray(np.einsum("mij,mjk,mlk->mil", J, msg.cov_xy.astype(float), J))
+    return range_bearing_covariance(msg.x_m, msg.y_m, msg.cov_xy)
 
 
 def view_from_reply(reply: MapReply) -> MapView:
