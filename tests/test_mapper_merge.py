@@ -112,10 +112,17 @@ def test_two_runs_give_a_better_map_than_one(two_runs: tuple) -> None:
     assert two.runs[k] == 2 and two.sightings[k] == (one.sightings[nearest(one, STAY[0])]
                                                     + pooled_offset.sightings[
                                                         nearest(pooled_offset, STAY[0])])
-    # fused covariance: smaller than one run's, not below the correlated-runs bound
+    # fused covariance: the spread of the pooled sightings, not a covariance of the mean:
+    # between the two runs' spreads plus their disagreement, never below the smaller one
     c1 = one.cov_m2[nearest(one, STAY[0])]
+    c2r = pooled_offset.cov_m2[nearest(pooled_offset, STAY[0])]
     c2 = two.cov_m2[k]
-    assert np.trace(c2) < np.trace(c1)
+    off = align(one, pooled_offset)
+    t1, t2 = np.trace(c1), np.trace(c2r) + np.trace(off.cov_m2)  # run 2's + its frame's
+    gap = one.xy_m[nearest(one, STAY[0])] - (pooled_offset.xy_m[nearest(pooled_offset, STAY[0])]
+                                              + off.offset_m)
+    # w1 w2 |gap|^2 <= |gap|^2 / 4: the disagreement term of the mixture
+    assert min(t1, t2) <= np.trace(c2) <= max(t1, t2) + float(gap @ gap) / 4 + 1e-12
 
 
 def test_existence_follows_what_stays_leaves_and_arrives(two_runs: tuple) -> None:
@@ -187,20 +194,29 @@ def test_existence_over_runs() -> None:
     assert exist_over_runs([missed, seen], p) > exist_over_runs([seen, missed], p)
 
 
-def test_fuse_weights_by_passes_and_inflates_on_disagreement() -> None:
-    def row(xy: list[float], std: float, run: int, passes: int = 1) -> HistoryRow:
-        return HistoryRow(1, run, 0, np.array(xy), np.eye(2) * std**2, 10, 0, 10, passes,
-                          passes, 0.0)
+def test_fuse_is_the_spread_of_the_pooled_sightings() -> None:
+    def row(xy: list[float], std: float, run: int, sightings: int = 10) -> HistoryRow:
+        return HistoryRow(1, run, 0, np.array(xy), np.eye(2) * std**2, sightings, 0, sightings,
+                          1, 1, 0.0)
 
-    # a run seen on 3 passes counts 3 times one seen on 1, whatever its spread
-    mean, cov = fuse([row([0.0, 0.0], 0.10, 1, passes=3), row([0.02, 0.0], 0.02, 2)],
-                     run_correlation=0.0)
-    assert mean[0] == pytest.approx(0.005)
-    assert cov[0, 0] == pytest.approx((0.75 * 0.10**2 + 0.25 * 0.02**2) / 2)
-    _, cov_c = fuse([row([0.0, 0.0], 0.05, 1), row([0.01, 0.0], 0.05, 2)], run_correlation=0.75)
-    assert cov_c[0, 0] == pytest.approx(0.05**2 / 2 * 1.75)
-    _, cov_far = fuse([row([0.0, 0.0], 0.05, 1), row([1.0, 0.0], 0.05, 2)], run_correlation=0.0)
-    assert cov_far[0, 0] > 0.05**2  # 1 m apart with 5 cm each: honest, not 3.5 cm
+    # sighting-weighted mean, mixture covariance: 30 sightings at 0 (10 cm), 10 at 2 cm (2 cm)
+    mean, cov = fuse([row([0.0, 0.0], 0.10, 1, 30), row([0.02, 0.0], 0.02, 2, 10)])
+    assert mean[0] == pytest.approx(0.005) and mean[1] == pytest.approx(0.0)
+    assert cov[0, 0] == pytest.approx(0.75 * (0.10**2 + 0.005**2) + 0.25 * (0.02**2 + 0.015**2))
+    assert cov[1, 1] == pytest.approx(0.75 * 0.10**2 + 0.25 * 0.02**2)
+    # the same as the spread of the pooled sightings themselves (population covariance)
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(0, 0.05, (40, 2)), rng.normal([0.1, 0.0], 0.03, (20, 2))
+    rows = [HistoryRow(1, k + 1, 0, g.mean(0), np.cov(g.T, bias=True), len(g), 0, len(g), 1, 1,
+                       0.0) for k, g in enumerate((a, b))]
+    mean, cov = fuse(rows)
+    pooled = np.vstack([a, b])
+    assert np.allclose(mean, pooled.mean(0)) and np.allclose(cov, np.cov(pooled.T, bias=True))
+    # two runs that agree claim no more precision than one: not a covariance of the mean
+    _, cov_same = fuse([row([0.0, 0.0], 0.05, 1), row([0.0, 0.0], 0.05, 2)])
+    assert cov_same[0, 0] == pytest.approx(0.05**2)
+    _, cov_far = fuse([row([0.0, 0.0], 0.05, 1), row([1.0, 0.0], 0.05, 2)])
+    assert cov_far[0, 0] == pytest.approx(0.05**2 + 0.5**2)  # 1 m apart: honest
     with pytest.raises(ValueError):
         fuse([HistoryRow(1, 1, 0, np.zeros(2), np.eye(2), 0, 5, 0, 1, 0, -1.0)])
 

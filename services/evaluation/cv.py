@@ -36,13 +36,20 @@ from scipy.spatial import Delaunay
 from navdata.acfr import AcfrRun, GpsLog, LaserLog, UteLog
 from protocol.pose2d import polar_to_world
 from protocol.vehicle import VehicleGeometry
-from services.evaluation.pipeline import Localized, gps_truth, localize_run, map_view
+from services.evaluation.pipeline import (
+    Localized,
+    for_mapping,
+    gps_truth,
+    localize_run,
+    map_view,
+)
 from services.extractor.features import ScanFeatures
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
-from services.mapper.build import BuildParams, PosedScan, build_map
+from services.mapper.build import BuildParams, PosedScan
+from services.mapper.merge import map_from_posed_runs
 from services.mapper.store import Landmarks
-from services.mapper.survey import reference_poses
+from services.mapper.survey import located_scans, reference_poses
 from services.scoring.metrics import Errors, Score, Truth, moving_mask, score
 
 Progress = Callable[[str], None]
@@ -167,34 +174,31 @@ def make_splits(data: dict[int, RunData], stretches: int = HOLDOUT_STRETCHES) ->
 
 def posed_scans(data: RunData, held_out_ns: tuple[int, int] | None = None,
                 region: Region | None = None) -> list[PosedScan]:
-    """The run's scans at their reference poses, for the map builder: scans inside
-    ``held_out_ns`` dropped, observations outside ``region`` (world position) dropped."""
+    """The run's scans at their reference poses with their raw scans, as ``natnav map
+    build`` locates them (:func:`services.mapper.survey.located_scans`): scans inside
+    ``held_out_ns`` dropped, observations outside ``region`` (world position) dropped.
+    A scan without (kept) observations stays: it is evidence for the landmarks' in-view
+    counts."""
     out: list[PosedScan] = []
-    stamps = data.run.laser.stamp_ns
-    for k, f in enumerate(data.feats):
-        t = int(stamps[k])
-        if f is None or len(f.range_m) == 0:
+    for s in located_scans(data.run, for_mapping(data.feats), None, data.scan_pose):
+        if held_out_ns is not None and held_out_ns[0] <= s.stamp_ns <= held_out_ns[1]:
             continue
-        if held_out_ns is not None and held_out_ns[0] <= t <= held_out_ns[1]:
-            continue
-        pose = data.scan_pose[k]
-        r, b, kind = np.asarray(f.range_m), np.asarray(f.bearing_rad), np.asarray(f.kind)
-        if region is not None:
-            keep = region.inside(polar_to_world(pose, r, b))
-            if not keep.any():
-                continue
-            r, b, kind = r[keep], b[keep], kind[keep]
-        out.append(PosedScan(t, pose, r, b, kind))
+        if region is not None and len(s.range_m):
+            keep = region.inside(polar_to_world(s.pose, s.range_m, s.bearing_rad))
+            s = replace(s, range_m=s.range_m[keep], bearing_rad=s.bearing_rad[keep],
+                        kind=s.kind[keep])
+        out.append(s)
     return out
 
 
 def split_map(split: Split, data: dict[int, RunData], params: BuildParams) -> Landmarks:
-    """The map of a split (see :class:`Split`)."""
-    scans: list[PosedScan] = []
-    for n in split.map_runs:
-        held = split.held_out_ns if n == split.run else None
-        scans += posed_scans(data[n], held, split.region)
-    return build_map(scans, params)
+    """The map of a split (see :class:`Split`), built as ``natnav map build --runs``
+    builds it (:func:`services.mapper.merge.map_from_posed_runs`): each map run mapped
+    alone, aligned to the first, fused, and every landmark counted in every run (its
+    existence probability)."""
+    runs = [posed_scans(data[n], split.held_out_ns if n == split.run else None, split.region)
+            for n in split.map_runs]
+    return map_from_posed_runs(runs, params, names=[f"run {n}" for n in split.map_runs])
 
 
 def in_map_mask(truth: Truth, map_xy_m: np.ndarray) -> np.ndarray:

@@ -9,9 +9,9 @@ pooling their sightings: each located run is first mapped alone
    with its covariance. GPS-located runs differ by a few centimetres of RTK bias each;
    pooled without alignment, one object becomes two blurred landmarks. The map's frame
    is its first run's.
-2. **fused** (:func:`fuse`): a matched landmark is the information-weighted mean of the
-   runs' own estimates (kept per run as history), its covariance the fused one inflated
-   by the runs' disagreement (Birge ratio, when > 1); an unmatched one is new.
+2. **fused** (:func:`fuse`): a matched landmark is what the map builder makes of the
+   union of the runs' sightings (their mean and spread), from the runs' own estimates
+   (kept per run as history); an unmatched one is new.
 3. **counted** (:mod:`services.mapper.existence`): every landmark's visibility in every
    run whose scans are known, so a car corner of run 1 that run 2 drove past without
    seeing loses existence, and one that only run 2 saw is judged on run 1's passes too.
@@ -53,12 +53,6 @@ class MergeParams:
                                    "be aligned", gt=0.0)
     match_radius_m: float = param(0.6, "m", "an aligned run landmark this close to a map "
                                   "landmark is the same landmark", gt=0.0)
-    run_correlation: float = param(
-        0.75, "", "correlation of two runs' errors of one landmark (the extractor's viewpoint "
-        "bias, the same lanes): the fused covariance is the independent one times "
-        "1 + (n - 1) * this. Measured on the ACFR runs: between-run differences scatter by "
-        "0.48 of what independent per-run covariances predict (d^2 normalised, 2 dof)",
-        ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)
@@ -178,42 +172,40 @@ def align(base: Landmarks, run: Landmarks, params: MergeParams | None = None) ->
     return Offset(d, cov, n_in, True)
 
 
-def fuse(rows: Sequence[HistoryRow], run_correlation: float = MergeParams.run_correlation
-         ) -> tuple[np.ndarray, np.ndarray]:
+def fuse(rows: Sequence[HistoryRow]) -> tuple[np.ndarray, np.ndarray]:
     """Fused position (2,) and covariance (2, 2) of a landmark from its per-run rows
-    with sightings.
+    with sightings: what :func:`~services.mapper.build.build_map` makes of the union
+    of the runs' (aligned) sightings.
 
-    The mean weights each run by the passes it saw the landmark on (at least 1): a run's
-    error of a landmark is mostly the extractor's viewpoint bias, which averages out
-    over the sides and ranges it was seen from, not over the scans of one pass, and a
-    run that saw it from few viewpoints has a small spread for that very reason (so
-    inverse-spread weights would trust the least representative run most: measured on
-    the ACFR holdout stretches, 4.5 -> 9.6 cm median distance to where the held-out
-    stretch sees the landmarks). The covariance is the same-weighted mean of the runs'
-    covariances times ``(1 + (n - 1) run_correlation) / n`` (n runs with errors that
-    correlated), inflated by their disagreement (Birge ratio, when > 1).
+    A one-run landmark is the mean of its sightings with their spread as covariance
+    (the scatter of ONE sighting about the map: the extractor's point moves with the
+    viewpoint, so that is what a later pass meets). A multi-run landmark keeps that
+    meaning: the sighting-weighted mean of the runs' means, and the mixture covariance
+    ``sum_i w_i (P_i + d_i d_i^T)`` (``d_i`` the run's mean minus the fused one), which
+    is exactly the spread of the pooled sightings. More runs make that spread better
+    known, never smaller than the runs' disagreement, and never a covariance of a mean:
+    a map of two runs claims no more precision per landmark than a map of one. Measured
+    on the six ACFR holdout stretches (``natnav eval acfr --cv``; docs/maps.md): the
+    earlier pass-weighted mean with a shrunk, Birge-inflated covariance of the mean
+    made the two-run map worse than the one-run map (run 1 part 2: max 34-44 vs 18-28
+    cm); inflated landmarks' wide gates took wrong matches.
     """
     est = [r for r in rows if r.sightings > 0]
     if not est:
         raise ValueError("no per-run estimate to fuse")
     if len(est) == 1:
         return est[0].xy_m.copy(), est[0].cov_m2.copy()
-    n = len(est)
-    w = np.array([float(max(r.passes_seen, 1)) for r in est])
+    w = np.array([float(r.sightings) for r in est])
     w = w / w.sum()
     x = np.array([r.xy_m for r in est])
     P = np.array([r.cov_m2 for r in est])
     mean = (w[:, None] * x).sum(axis=0)
-    cov = (w[:, None, None] * P).sum(axis=0) * (1.0 + (n - 1) * run_correlation) / n
-    r = x - mean
-    birge = float(np.einsum("ni,nij,nj->", r, np.linalg.inv(P), r)) / (2 * (n - 1))
-    if birge > 1.0:
-        cov = cov * birge
+    d = x - mean
+    cov = (w[:, None, None] * (P + d[:, :, None] * d[:, None, :])).sum(axis=0)
     return mean, 0.5 * (cov + cov.T)
 
 
-def _totals(state: MapState, ids: np.ndarray, exist: ExistParams, params: MergeParams
-            ) -> Landmarks:
+def _totals(state: MapState, ids: np.ndarray, exist: ExistParams) -> Landmarks:
     """The rows of ``ids`` recomputed from their history (position, counts, existence)."""
     lms = state.landmarks
     pos = {int(i): k for k, i in enumerate(lms.ids)}
@@ -228,7 +220,7 @@ def _totals(state: MapState, ids: np.ndarray, exist: ExistParams, params: MergeP
         if not rows:
             continue
         if any(r.sightings > 0 for r in rows):
-            xy[k], cov[k] = fuse(rows, params.run_correlation)
+            xy[k], cov[k] = fuse(rows)
         for n in ("sightings", "in_view", "seen", "passes_in_view", "passes_seen"):
             cnt[n][k] = sum(getattr(r, n) for r in rows)
         cnt["runs"][k] = sum(1 for r in rows if r.sightings > 0)
@@ -313,7 +305,7 @@ def merge_run(state: MapState, scans: Sequence[PosedScan], name: str, source: st
     touched = np.array(sorted(state.history), dtype=np.int64)
     touched = touched[np.isin(touched, state.landmarks.ids)]
     if len(touched):
-        upd = _totals(state, touched, ex, p)
+        upd = _totals(state, touched, ex)
         pos = {int(i): k for k, i in enumerate(state.landmarks.ids)}
         rows = np.array([pos[int(i)] for i in upd.ids])
         merged = {n: getattr(state.landmarks, n).copy() for n in

@@ -42,8 +42,6 @@ class OfferParams:
     match_radius_m: float = param(0.6, "m", "an offered landmark this close to a map or "
                                   "provisional landmark (and inside the 99 % gate) is that one",
                                   gt=0.0)
-    run_correlation: float = param(0.75, "", "correlation of two sessions' errors of one "
-                                   "landmark, for the fused covariance", ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)
@@ -140,7 +138,7 @@ def apply_offer(store: MapStore, offer: LandmarkOffer, params: OfferParams | Non
             if r.landmark_id == lid:
                 hist[r.run_id] = r
         hs = list(hist.values())
-        xy, cov = fuse(hs, p.run_correlation)
+        xy, cov = fuse(hs)
         total_passes = sum(r.passes_seen for r in hs)
         status = CONFIRMED if total_passes >= p.promote_passes else PROVISIONAL
         if status == CONFIRMED:

@@ -11,6 +11,7 @@ from it. The track-only parts of the ground truth (heading, side-slip) are in
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -104,14 +105,17 @@ def reference_poses(
     return out
 
 
-def located_scans(run: AcfrRun, feats: list[ScanFeatures], geom: VehicleGeometry,
+def located_scans(run: AcfrRun, feats: Sequence[ScanFeatures], geom: VehicleGeometry | None,
                   poses: np.ndarray | None = None) -> list[PosedScan]:
     """The run's scans at their reference (GPS + odometry) poses, or at ``poses`` (S, 3)
     (a scan whose pose is not finite is left out), with the raw scan for the visibility
-    test."""
+    test; ``geom`` is needed only for the reference poses."""
     if poses is None:
+        if geom is None:
+            raise ValueError("located_scans needs the vehicle geometry or the poses")
         poses = reference_poses(run, geom, run.laser.stamp_ns)
-    return [PosedScan(int(run.laser.stamp_ns[k]), poses[k], f.range_m, f.bearing_rad, f.kind,
+    return [PosedScan(int(run.laser.stamp_ns[k]), poses[k], np.asarray(f.range_m, dtype=float),
+                      np.asarray(f.bearing_rad, dtype=float), np.asarray(f.kind, dtype=np.int64),
                       run.laser.range_m[k], run.laser.bearing_rad)
             for k, f in enumerate(feats) if np.isfinite(poses[k]).all()]
 
