@@ -188,7 +188,8 @@ def test_existence_over_runs() -> None:
     missed = math.log((1 - p.max_detect) / (1 - p.false_alarm))
     assert exist_over_runs([], p) == p.prior
     assert exist_over_runs([seen], p) > 0.9
-    assert exist_over_runs([seen, missed, missed], p) < 0.05
+    assert exist_over_runs([seen, missed, missed], p) < 0.5  # one missed pass per run
+    assert exist_over_runs([seen, 2 * missed, 2 * missed], p) < 0.05  # two
     # evidence of one run: order within a run does not matter, across runs it does
     assert exist_over_runs([seen + missed], p) == pytest.approx(exist_over_runs([missed + seen]))
     assert exist_over_runs([missed, seen], p) > exist_over_runs([seen, missed], p)

@@ -20,7 +20,9 @@ For one run (scans at known poses, in the map frame) and a set of landmarks:
   runs with CSS features, per scan: 0.27-0.71 below 5 m, 0.13-0.19 at 5-10 m,
   0.05-0.08 at 10-15 m, <= 0.015 beyond 15 m).
 - **existence**: per judged pass, the detection probability is
-  ``pd = min(max_detect, 1 - prod(1 - q(r_k)))`` over its in-view scans; a pass with a sighting adds
+  ``pd = min(max_detect, 1 - prod(1 - q(r_k)))`` over its in-view scans (the cap is the
+  measured share of in-view passes on which a landmark that is there is seen); a pass
+  with a sighting adds
   ``log(pd / false_alarm)`` to the landmark's log-likelihood ratio, a pass without one
   ``log((1 - pd) / (1 - false_alarm))``. Within a run the ratios add up (passes are
   independent evidence, the scans of one pass are not: a standstill is one pass). Between
@@ -69,8 +71,12 @@ class ExistParams:
                                "at the laser is seen in one scan", gt=0.0, lt=1.0)
     detect_range_m: float = param(5.0, "m", "range over which that probability falls by a "
                                   "factor e", gt=0.0)
-    max_detect: float = param(0.95, "", "cap of the detection probability of a pass", gt=0.0,
-                              lt=1.0)
+    max_detect: float = param(
+        0.75, "", "cap of the detection probability of a pass: the share of its in-view "
+        "passes on which a landmark that is there is seen (ACFR runs 1-2, CSS features: "
+        "0.72-0.73 for the landmarks seen in both runs; detections within a pass, and "
+        "along one lane, are correlated, so the per-scan model saturates far above it)",
+        gt=0.0, lt=1.0)
     false_alarm: float = param(0.05, "", "probability that a pass 'sees' a landmark that is not "
                                "there (clutter)", gt=0.0, lt=1.0)
     prior: float = param(0.5, "", "existence probability before any pass", gt=0.0, lt=1.0)
