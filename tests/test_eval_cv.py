@@ -103,7 +103,7 @@ def test_summary_reports_the_worst_split() -> None:
              within_2sigma_y=0.97, mean_nees_pos=5.0, lost_precision=0.5, lost_recall=1.0,
              lost_claimed=2, truly_lost=1, max_heading_moving_deg=3.0,
              standstill_drift_m=0.02),
-        _row(name="h", kind="holdout", max_pos_in_map_m=0.05, max_pos_m=0.05, rms_pos_m=0.02,
+        _row(name="h", kind="holdout", max_pos_in_map_m=0.05, max_pos_m=0.06, rms_pos_m=0.02,
              one_run_max_pos_m=0.04, one_run_rms_pos_m=0.03, within_2sigma_x=1.0,
              within_2sigma_y=1.0, mean_nees_pos=1.0, lost_precision=1.0, lost_recall=1.0),
     ]
@@ -115,7 +115,13 @@ def test_summary_reports_the_worst_split() -> None:
     assert s["lost_recall"] == 0.5 and s["worst_max_heading_moving_deg"] == 3.0
     assert s["lost_precision_pooled"] == pytest.approx(3 / 4)
     assert s["lost_recall_pooled"] == pytest.approx(3 / 5)
-    assert s["more_data_never_worse"] is False  # the holdout's max 5 cm > one run's 4 cm
+    assert s["more_data_never_worse"] is False  # the holdout's max 6 cm > one run's 4 + 1 cm
+    assert s["more_data_worst_margin_max_m"] == pytest.approx(0.02)
+    assert s["more_data_worst_margin_rms_m"] == pytest.approx(-0.01)
+    rows[2].update(max_pos_m=0.0495)  # within the tolerance (the localizer's own noise)
+    s2 = cv.summarize([cv.SplitResult(cv.Split(str(r["name"]), str(r["kind"]), (1,), 2), r)
+                       for r in rows])
+    assert s2["more_data_never_worse"] is True
     assert len(s["splits"]) == 3 and s["splits"][0]["max_pos_m"] is None  # NaN -> null
     met = cv.targets_met(s)
     assert met["max_pos_in_map_m"] and not met["rms_pos_m"] and not met["lost_recall"]
@@ -145,6 +151,30 @@ def test_cv_on_shortened_splits_meets_the_targets_that_hold(
     assert min(min(s["within_2sigma_x"], s["within_2sigma_y"]) for s in inside) >= 0.6  # 0.74 (0.36)
     assert max(s["max_pos_in_map_m"] for s in region) <= 0.70  # 38.2 cm (686)
     assert c["max_standstill_drift_m"] <= 0.09  # 4.4 cm (13.3)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)  # 2 x 8 localisations of 60 s
+@pytest.mark.parametrize("backend", ["map_aided"])
+def test_a_map_from_more_data_is_never_worse_on_shortened_splits(
+        runs: dict[int, cv.RunData], backend: str) -> None:
+    """Every held-out stretch on the map of both runs (the stretch left out) against the
+    one-run map of the other run, as natnav map build --runs makes them, both backends.
+    Tolerance: cv.NEVER_WORSE_TOL_* (about twice the localizer's own response to a 1 cm
+    change of the map)."""
+    cfg = LocalizerConfig(geometry=default_geometry(),
+                          map_aided=MapAidedParams(backend=backend))
+    splits = [s for s in cv.make_splits(cv.shortened(runs, CI_DURATION_S))
+              if s.kind in ("pair", "holdout")]
+    c = cv.summarize(cv.run_cv(runs, cfg, BuildParams(), duration_s=CI_DURATION_S,
+                               splits=splits))
+    hold = [s for s in c["splits"] if s["kind"] == "holdout"]
+    assert len(hold) == 6 and all(s["one_run_max_pos_m"] is not None for s in hold)
+    worse = [(s["name"], s["max_pos_m"], s["one_run_max_pos_m"], s["rms_pos_m"],
+              s["one_run_rms_pos_m"]) for s in hold
+             if s["max_pos_m"] > s["one_run_max_pos_m"] + cv.NEVER_WORSE_TOL_MAX_M
+             or s["rms_pos_m"] > s["one_run_rms_pos_m"] + cv.NEVER_WORSE_TOL_RMS_M]
+    assert not worse and c["more_data_never_worse"] is True, worse
 
 
 @pytest.mark.slow

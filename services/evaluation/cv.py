@@ -8,8 +8,8 @@ one scorer (:mod:`services.scoring.metrics`):
 - ``holdout``: the map from every run with the scored stretch of the target run held
   out of it (its sightings made during the stretch are dropped); the target run is
   localised whole and scored only on that stretch. Each holdout row also carries the
-  same stretch scored on the one-run map (``one_run_*``): a map from more data must
-  not be worse;
+  same stretch scored on the best one-run map (``one_run_*``): a map from more data must
+  not be worse (within :data:`NEVER_WORSE_TOL_MAX_M`, :data:`NEVER_WORSE_TOL_RMS_M`);
 - ``region``: the map keeps only the landmarks inside a half-plane region (west, east,
   south or north cut at the target run's 30 % / 70 % quantile of x or y), and the
   target run drives out of it: in-map and out-of-map are scored separately.
@@ -66,6 +66,15 @@ REGION_QUANTILES = (0.3, 0.7)
 STANDSTILL_SPEED_MPS = 0.05
 #: ... for at least this long.
 STANDSTILL_MIN_S = 5.0
+#: "More data is never worse": a holdout stretch on the map of every run may exceed the
+#: best one-run map's max / RMS on it by at most this (m). It is the localizer's own
+#: response to a map change the size of the two-run map's frame uncertainty (alignment
+#: std 0.9 cm): translating or jittering a one-run map by 1 cm moves a stretch's max by
+#: a std of 0.2-0.8 cm and its RMS by 0.05-0.15 cm (ACFR holdouts, map and map_aided
+#: backends; two stretches whose max bifurcates under it, 17-47 cm, left out), so about
+#: twice the typical std. ``more_data_worst_margin_*`` report the margins themselves.
+NEVER_WORSE_TOL_MAX_M = 0.01
+NEVER_WORSE_TOL_RMS_M = 0.002
 #: Targets of issue [4/8] (docs/localizer.md "On data it has not seen").
 TARGETS = {
     "max_pos_in_map_m": 0.25, "max_pos_out_of_map_m": 0.40, "rms_pos_m": 0.08,
@@ -228,6 +237,15 @@ def cut_run(data: RunData, end_ns: int) -> RunData:
                    data.scan_pose[la], truth)
 
 
+def shortened(data: dict[int, RunData], duration_s: float | None) -> dict[int, RunData]:
+    """Each run up to ``duration_s`` after it starts to move (all of it when None): the
+    targets of a quick cv, whose splits (:func:`make_splits`) are made from these."""
+    if duration_s is None:
+        return data
+    return {n: cut_run(d, moving_span_ns(d)[0] + int(duration_s * NS_PER_S))
+            for n, d in data.items()}
+
+
 def standstill_drift_m(errors: Errors, truth: Truth) -> float:
     """Largest change of the position error over a standstill (the truth still for at
     least :data:`STANDSTILL_MIN_S`): repeated observations must not move the pose."""
@@ -321,10 +339,7 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
             to move (a standstill at its start is kept; the maps still use the whole
             map runs); for quick checks (CI).
     """
-    targets = data
-    if duration_s is not None:
-        targets = {n: cut_run(d, moving_span_ns(d)[0] + int(duration_s * NS_PER_S))
-                   for n, d in data.items()}
+    targets = shortened(data, duration_s)
     todo = list(splits) if splits is not None else make_splits(targets)
     out: list[SplitResult] = []
     pair_of: dict[tuple[int, int], SplitResult] = {}
@@ -346,15 +361,15 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
             continue
         others = [pair_of[(a, res.split.run)] for a in res.split.map_runs
                   if (a, res.split.run) in pair_of]
-        worst_rms, worst_max = math.nan, math.nan
-        for one in others:
+        best_rms, best_max = math.nan, math.nan
+        for one in others:  # the best one-run map: more data is never worse than any less
             assert one.localized is not None
             m = stretch_mask(one.localized.record.truth, res.split.held_out_ns)
             s = score(one.localized.record, mask=m, innovations_of=False)
-            worst_rms = np.nanmax([worst_rms, _v(s, "rms_pos_m")])
-            worst_max = np.nanmax([worst_max, _v(s, "max_pos_m")])
-        res.row["one_run_rms_pos_m"] = float(worst_rms)
-        res.row["one_run_max_pos_m"] = float(worst_max)
+            best_rms = np.nanmin([best_rms, _v(s, "rms_pos_m")])
+            best_max = np.nanmin([best_max, _v(s, "max_pos_m")])
+        res.row["one_run_rms_pos_m"] = float(best_rms)
+        res.row["one_run_max_pos_m"] = float(best_max)
     return out
 
 
@@ -373,9 +388,14 @@ def summarize(results: Sequence[SplitResult]) -> dict[str, Any]:
     hits = sum(float(r["lost_precision"]) * int(r["lost_claimed"]) for r in rows
                if r["lost_precision"] is not None and math.isfinite(float(r["lost_precision"])))
     holdouts = [r for r in rows if r["kind"] == "holdout"]
-    never_worse = all(r["max_pos_m"] <= r["one_run_max_pos_m"] + 1e-9
-                      and r["rms_pos_m"] <= r["one_run_rms_pos_m"] + 1e-9 for r in holdouts
-                      if math.isfinite(r["one_run_max_pos_m"]))
+    compared = [r for r in holdouts if math.isfinite(r["one_run_max_pos_m"])]
+    margin_max = max((r["max_pos_m"] - r["one_run_max_pos_m"] for r in compared),
+                     default=math.nan)
+    margin_rms = max((r["rms_pos_m"] - r["one_run_rms_pos_m"] for r in compared),
+                     default=math.nan)
+    never_worse = all(r["max_pos_m"] <= r["one_run_max_pos_m"] + NEVER_WORSE_TOL_MAX_M
+                      and r["rms_pos_m"] <= r["one_run_rms_pos_m"] + NEVER_WORSE_TOL_RMS_M
+                      for r in compared)
     out: dict[str, Any] = {
         "worst_max_pos_m": _worst(rows, "max_pos_in_map_m", max),
         "worst_max_pos_out_of_map_m": _worst(rows, "max_pos_out_of_map_m", max),
@@ -390,6 +410,8 @@ def summarize(results: Sequence[SplitResult]) -> dict[str, Any]:
         "worst_max_heading_moving_deg": _worst(rows, "max_heading_moving_deg", max),
         "max_standstill_drift_m": _worst(rows, "standstill_drift_m", max),
         "more_data_never_worse": bool(never_worse),
+        "more_data_worst_margin_max_m": margin_max,
+        "more_data_worst_margin_rms_m": margin_rms,
         "splits": [_clean(r) for r in rows],
     }
     return {k: (_clean_float(v) if isinstance(v, float) else v) for k, v in out.items()}
@@ -433,7 +455,7 @@ def format_table(cv: dict[str, Any]) -> str:
     """The cv table (one line per split, then the worst values and the targets)."""
     head = (f"{'split':<34} {'lms':>4} {'in%':>4} {'rms':>5} {'max':>5} {'maxin':>5} "
             f"{'maxout':>6} {'hdg':>5} {'2s_x':>5} {'2s_y':>5} {'nees':>6} {'lostP':>5} "
-            f"{'lostR':>5} {'drift':>5} {'1run':>5}")
+            f"{'lostR':>5} {'drift':>5} {'1run':>5} {'1rms':>5}")
     lines = ["cross-validation (positions in cm, heading max while moving in deg)", head,
              "-" * len(head)]
     for r in cv["splits"]:
@@ -444,7 +466,7 @@ def format_table(cv: dict[str, Any]) -> str:
             f"{_f(r['within_2sigma_x'], '5.2f', 5)} {_f(r['within_2sigma_y'], '5.2f', 5)} "
             f"{_f(r['mean_nees_pos'], '6.2f', 6)} {_f(r['lost_precision'], '5.2f', 5)} "
             f"{_f(r['lost_recall'], '5.2f', 5)} {_cm(r['standstill_drift_m'])} "
-            f"{_cm(r['one_run_max_pos_m'])}")
+            f"{_cm(r['one_run_max_pos_m'])} {_cm(r['one_run_rms_pos_m'])}")
     lines.append("-" * len(head))
     met = targets_met(cv)
     rows = [
@@ -465,6 +487,9 @@ def format_table(cv: dict[str, Any]) -> str:
         ("max standstill drift", _cm(cv["max_standstill_drift_m"]) + " cm", "", True),
         ("more data never worse", str(cv["more_data_never_worse"]), "True",
          bool(cv["more_data_never_worse"])),
+        ("  worst margin max, rms", f"{_cm(cv['more_data_worst_margin_max_m'])} "
+         f"{_cm(cv['more_data_worst_margin_rms_m'])} cm",
+         f"<= {NEVER_WORSE_TOL_MAX_M * 100:.0f}, {NEVER_WORSE_TOL_RMS_M * 100:.1f}", True),
     ]
     for name, val, target, good in rows:
         lines.append(f"{name:<28} {val:>12}  {target:<9} {'ok' if good else 'MISSED' if target else ''}")
