@@ -6,12 +6,18 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from navdata.acfr import load_run
 from protocol.paths import DATA_DIR
+from protocol.vehicle import default_geometry
 from services.evaluation.mapcmd import cli as natnav_map
+from services.evaluation.pipeline import for_mapping, run_features
 from services.mapper.cli import cli as map_cli
 from services.mapper.store import MapStore
+from services.mapper.survey import map_from_runs
+from services.scoring.replay import DEFAULT_PERSISTENCE, ExtractorChoice
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +61,25 @@ def test_merge_a_gps_run_then_info(run1_map: Path, tmp_path: Path,
     both = json.loads(capsys.readouterr().out)
     assert [r["run_id"] for r in both["runs"]] == [1, 2]
     assert both["landmarks"] == out["landmarks"]
+
+
+def test_the_built_map_is_the_map_eval_scores(tmp_path: Path) -> None:
+    """``natnav map build --runs 1 2`` = the map of ``natnav eval acfr --map-runs 1 2`` and
+    of the cv (the live extractor's features, run by run, aligned, fused, counted)."""
+    path = tmp_path / "m12.sqlite"
+    assert natnav_map(["build", "--data", str(DATA_DIR), "--runs", "1", "2", "-o",
+                       str(path)]) == 0
+    with MapStore(path, readonly=True) as store:
+        built = store.all()
+    ext = ExtractorChoice("css", persistence=DEFAULT_PERSISTENCE)
+    runs = [(r, for_mapping(run_features(r, ext))) for r in (load_run(DATA_DIR, 1),
+                                                             load_run(DATA_DIR, 2))]
+    scored = map_from_runs(runs, default_geometry())
+    a, b = np.argsort(built.ids), np.argsort(scored.ids)
+    assert len(built) == len(scored) > 50
+    assert np.allclose(built.xy_m[a], scored.xy_m[b], atol=1e-9)
+    assert np.allclose(built.cov_m2[a], scored.cov_m2[b], atol=1e-12)
+    assert np.allclose(built.exist_prob[a], scored.exist_prob[b], atol=1e-6)
 
 
 @pytest.mark.slow

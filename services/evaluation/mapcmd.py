@@ -1,8 +1,12 @@
-"""``natnav map`` with the localizer at hand: ``merge --poses localized``.
+"""``natnav map`` with the localizer at hand: ``merge --poses localized``, and the live
+extractor's features.
 
 The map tools live in :mod:`services.mapper.cli` (build, merge, info, query). Placing a
 run's scans by the localizer's poses on the map (a run without GPS) needs the offline
 replay loop, a layer above the mapper; this module gives it and runs the same command.
+It also gives the features: the live extractor's (persistence included, as
+``natnav eval acfr`` and the demo map), so that ``natnav map build --runs 1 2`` is the
+map that ``natnav eval acfr --map-runs 1 2`` and ``--cv`` score.
 """
 
 from __future__ import annotations
@@ -13,8 +17,8 @@ import numpy as np
 
 from navdata.acfr import AcfrRun
 from protocol.vehicle import VehicleGeometry
-from services.evaluation.pipeline import localize_run, run_features
-from services.extractor.features import ScanFeatures
+from services.evaluation.pipeline import for_mapping, localize_run, run_features
+from services.extractor.features import ScanFeatures, feature_fn
 from services.localizer.core import LocalizerConfig
 from services.mapper import cli as map_cli
 from services.mapper.store import Landmarks
@@ -43,7 +47,16 @@ def localized_poses(run: AcfrRun, feats: list[ScanFeatures], base: Landmarks,
     return out
 
 
+def live_features(run: AcfrRun, choice: str, progress: map_cli.Progress) -> list[ScanFeatures]:
+    """Every scan's features from the live extractor (``--features`` choice; the
+    persistence default for css, as ``natnav eval acfr``), none for a dropped scan."""
+    _, name = feature_fn(choice)
+    ext = ExtractorChoice(name, persistence=DEFAULT_PERSISTENCE and name == "css")
+    return for_mapping(run_features(run, ext, progress))
+
+
 @entry_point("map")
 def cli(argv: list[str]) -> int:
-    """Entry point of ``natnav map`` (the mapper's command, with ``--poses localized``)."""
-    return map_cli.run(argv, localize=localized_poses)
+    """Entry point of ``natnav map`` (the mapper's command, with ``--poses localized``
+    and the live extractor's features)."""
+    return map_cli.run(argv, localize=localized_poses, extract=live_features)

@@ -43,6 +43,10 @@ EXIST_BINS = ((0.9, ">=0.9"), (0.5, "0.5-0.9"), (0.0, "<0.5"))
 #: (given by the command layer above, which can run the localizer over a logged run).
 Localize = Callable[[Any, list[ScanFeatures], Landmarks, VehicleGeometry], np.ndarray]
 Progress = Callable[[str], None]
+#: ``(run, --features choice, progress) -> features of every scan`` (the command layer
+#: above gives the live extractor's, persistence included, so that a built map is the
+#: map ``natnav eval acfr`` and its ``--cv`` score; alone: the per-scan extractor).
+Extract = Callable[[Any, str, Progress], list[ScanFeatures]]
 
 
 def _build_args(p: argparse.ArgumentParser) -> None:
@@ -111,8 +115,8 @@ def _build_params(args: argparse.Namespace) -> BuildParams:
 
 
 def _located(args: argparse.Namespace, numbers: list[int], progress: Progress,
-             localize: Localize | None = None, base: Landmarks | None = None
-             ) -> list[tuple[str, list[PosedScan]]]:
+             localize: Localize | None = None, base: Landmarks | None = None,
+             extract: Extract | None = None) -> list[tuple[str, list[PosedScan]]]:
     from navdata.acfr import load_run  # noqa: PLC0415 - heavy, only here
     from services.extractor.features import extract_run, feature_fn  # noqa: PLC0415
     from services.mapper.survey import located_scans  # noqa: PLC0415
@@ -122,7 +126,8 @@ def _located(args: argparse.Namespace, numbers: list[int], progress: Progress,
     out = []
     for n in numbers:
         run = load_run(args.data, n)
-        feats = extract_run(run, fn, progress)
+        feats = (extract(run, args.features, progress) if extract is not None
+                 else extract_run(run, fn, progress))
         poses = None
         if getattr(args, "poses", "gps") == "localized":
             if localize is None:
@@ -147,13 +152,13 @@ def _merge_report(reports: list[Any], store: MapStore) -> dict[str, Any]:
     }
 
 
-def _build(args: argparse.Namespace) -> int:
+def _build(args: argparse.Namespace, extract: Extract | None = None) -> int:
     from services.mapper.merge import load_state, merge_run, save_state  # noqa: PLC0415
 
     progress = _progress()
     profile = load_profile(args.vehicle_profile)
     params = _build_params(args)
-    located = _located(args, list(args.runs), progress)
+    located = _located(args, list(args.runs), progress, extract=extract)
     from services.extractor.features import feature_fn  # noqa: PLC0415
 
     _, name = feature_fn(args.features)
@@ -172,8 +177,10 @@ def _build(args: argparse.Namespace) -> int:
     return 0
 
 
-def merge(args: argparse.Namespace, localize: Localize | None = None) -> int:
-    """``natnav map merge`` (``localize``: how to locate a run by the localizer)."""
+def merge(args: argparse.Namespace, localize: Localize | None = None,
+          extract: Extract | None = None) -> int:
+    """``natnav map merge`` (``localize``: how to locate a run by the localizer;
+    ``extract``: its features)."""
     from services.mapper.merge import load_state, merge_run, save_state  # noqa: PLC0415
 
     progress = _progress()
@@ -202,7 +209,7 @@ def merge(args: argparse.Namespace, localize: Localize | None = None) -> int:
             base = state.landmarks.take(state.landmarks.status == CONFIRMED)
             if args.poses == "localized" and len(base) == 0:
                 raise UsageError("--poses localized needs a map with landmarks to localize on")
-            for label, scans in _located(args, [args.run], progress, localize, base):
+            for label, scans in _located(args, [args.run], progress, localize, base, extract):
                 reports.append(merge_run(state, scans, label, args.poses, params))
         save_state(store, state, keep_scans=not args.no_scans)
         out = _merge_report(reports, store)
@@ -264,14 +271,15 @@ def _table(d: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run(argv: list[str], localize: Localize | None = None) -> int:
+def run(argv: list[str], localize: Localize | None = None,
+        extract: Extract | None = None) -> int:
     """``natnav map`` with an optional way to localize a run (``merge --poses
-    localized``); returns the exit code."""
+    localized``) and to extract its features; returns the exit code."""
     args = _parser().parse_args(argv)
     if args.cmd == "build":
-        return _build(args)
+        return _build(args, extract)
     if args.cmd == "merge":
-        return merge(args, localize)
+        return merge(args, localize, extract)
     with MapStore(args.map, readonly=True) as store:
         if args.cmd == "info":
             d = info(store)
