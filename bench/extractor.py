@@ -262,7 +262,10 @@ CHOICE_SWEEP: list[tuple[str, dict[str, Any]]] = [
     *[(f"seg_abs_m {a} seg_rel {r}", {"seg_abs_m": a, "seg_rel": r})
       for a, r in ((0.15, 0.03), (0.50, 0.03), (0.30, 0.0), (0.30, 0.06))],
     ("max_gap_beams 1", {"max_gap_beams": 1}),
-    *[(f"persist {k} of {n}", {"persist_k": k, "persist_n": n}) for k, n in ((1, 1), (2, 3), (3, 3), (3, 5))],
+    *[(f"persist {k} of {n}", {"persist_k": k, "persist_n": n})
+      for k, n in ((1, 1), (2, 2), (2, 3), (2, 4), (3, 3), (3, 4), (3, 5))],
+    *[(f"corner_fit_split_p {a:g}", {"corner_fit_split_p": a}) for a in (0.0, 1e-4, 0.05)],
+    *[(f"corner_fit_noise_m {s:g}", {"corner_fit_noise_m": s}) for s in (0.005, 0.02)],
 ]
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from services.extractor import CssParams, extract
+from services.extractor.core import Impl
 from services.extractor.synth import World, lms_angles, raycast
 
 P = CssParams()
@@ -207,16 +208,76 @@ def test_tracking_localises_at_sigma_min_not_sigma_max() -> None:
     """The dominant point identified at coarse scale must be localised at sigma_min.
     Without tracking (the position of the identification scale), the point lies between
     the two corners: measured median 13.3 cm without refinement, 3.2 cm with it; with
-    tracking 1.4 cm and 0. Refinement here fits at most 0.45 m per side, less than the
-    0.5 m to the second corner, so the lines are the true legs and only the choice of
-    the nearest raw point (from tracking) matters: the intersection is then exact."""
+    tracking 1.4 cm and 0. With refinement the default 1 m fit of the side towards the
+    second corner ends at it (the split test, next test), so the lines are the true legs
+    and only the choice of the nearest raw point (from tracking) matters: the
+    intersection is then exact."""
     off = double_corner_errors(P.with_(refine_corners=False))
     assert np.all(off < 0.30)
     assert np.median(off) <= 0.028, np.median(off)  # measured 0.014
-    on = double_corner_errors(P.with_(corner_fit_arc_m=0.45))
+    on = double_corner_errors(P)
     assert np.all(on < 0.30)
-    assert np.median(on) <= 1e-6, np.median(on)  # measured < 1e-9 (exact line intersection)
+    assert np.median(on) <= 1e-6, np.median(on)  # measured < 1e-14 (exact line intersection)
     assert np.percentile(on, 90) <= 1e-6, np.percentile(on, 90)
+
+
+def weak_neighbour_errors(t1: float, t2: float, gap_m: float, noise_m: float, params: CssParams,
+                          impl: Impl, n: int = 40, seed: int = 2) -> np.ndarray:
+    """Error (m) of the corner nearest the first corner of ``double_corner(t1, t2,
+    gap_m)`` (t2 below the identification floor: no dominant point) from n poses 5-15 m
+    away on its outer side, range noise ``noise_m``."""
+    world = double_corner(t1, t2, gap_m)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        d = rng.uniform(5.0, 15.0)
+        lx, ly = d * math.cos(math.radians(-40.0)), d * math.sin(math.radians(-40.0))
+        lx, ly = lx + rng.uniform(-2.0, 2.0), ly + rng.uniform(-2.0, 2.0)
+        phi = math.atan2(-ly, -lx) + rng.uniform(-0.3, 0.3)
+        r = raycast(world, (lx, ly, phi), A05, range_noise_m=noise_m, rng=rng)
+        out.append(nearest_corner_error(extract(r, A05, params, impl=impl).points, (lx, ly, phi)))
+    return np.asarray(out)
+
+
+#: (first corner deg, weak second corner deg, gap m, range noise m) -> measured median and
+#: p90 (cm) of the refined corner's error: with the split test (defaults) and without it
+#: (corner_fit_split_p 0: the fit crosses the weak corner). 40 poses, seed 2; numpy and
+#: compiled give the same errors. Unrefined (refine_corners off) for comparison: medians
+#: 1.7-2.9 cm, p90 3.4-5.9 cm.
+WEAK_NEIGHBOUR_MEASURED_CM: dict[tuple[int, int, float, float], tuple[tuple[float, float], tuple[float, float]]] = {
+    (60, 40, 0.3, 0.0): ((0.0, 0.69), (10.4, 13.4)),
+    (60, 40, 0.5, 0.0): ((0.0, 0.0), (8.45, 12.4)),
+    (60, 40, 0.3, 0.01): ((1.36, 4.45), (11.2, 15.0)),
+    (60, 40, 0.5, 0.01): ((0.94, 1.90), (8.59, 12.4)),
+    (60, 40, 0.7, 0.01): ((0.81, 2.00), (3.30, 7.25)),
+    (90, 30, 0.5, 0.01): ((1.29, 7.79), (5.93, 9.74)),
+    (90, 45, 0.5, 0.01): ((1.02, 4.79), (1.41, 9.05)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(WEAK_NEIGHBOUR_MEASURED_CM))
+def test_refinement_next_to_a_weak_corner(case: tuple[int, int, float, float]) -> None:
+    """A corner with a weaker one (below the identification floor, so no dominant point
+    bounds the fit) 0.3-0.7 m along one leg: the side's 1 m line fit must end at the weak
+    corner (refine.split_side), else the line tilts and the intersection moves 3-11 cm
+    (median, measured without the split). Bounds: 2x the measured median and p90 (1e-4
+    cm where the noiseless fit is exact: measured < 1e-12 cm); numpy and compiled agree
+    to 1e-9 m. Not bounded, reported in docs/extractor.md: a 30 deg neighbour 0.3 m away
+    (2-5 beams at 5-15 m) with 1 cm noise, where the split is found too rarely (median
+    4.8 cm, unrefined 2.8 cm)."""
+    t1, t2, gap, noise = case
+    (med, p90), (med_nosplit, _) = WEAK_NEIGHBOUR_MEASURED_CM[case]
+    e = weak_neighbour_errors(t1, t2, gap, noise, P, "compiled")
+    e_np = weak_neighbour_errors(t1, t2, gap, noise, P, "numpy")
+    assert np.allclose(e, e_np, rtol=0.0, atol=1e-9), np.abs(e - e_np).max()
+    assert np.all(e < 0.30), e.max()
+    got_med, got_p90 = float(np.median(e)) * 100, float(np.percentile(e, 90)) * 100
+    assert got_med <= max(2.0 * med, 1e-4), (got_med, med)
+    assert got_p90 <= max(2.0 * p90, 1e-4), (got_p90, p90)
+    if med_nosplit > 2.0 * max(2.0 * med, 1e-4):
+        # the geometry exercises the split: without it the bound fails
+        nosplit = weak_neighbour_errors(t1, t2, gap, noise, P.with_(corner_fit_split_p=0.0), "compiled")
+        assert float(np.median(nosplit)) * 100 > 2.0 * med, np.median(nosplit)
 
 
 # --- poles and trunks -----------------------------------------------------------------

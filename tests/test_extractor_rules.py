@@ -226,3 +226,52 @@ def test_kernel_tracks_as_the_reference_where_tracking_has_choices(noise_m: floa
         same_points(pa, extract(r, a, params, impl="compiled").points)
         n += len(pa)
     assert n >= 60  # measured 78-85: the scenes do give points
+
+
+# --- corner refinement: the fit window ends at a bend ------------------------------------
+def _polyline(legs: list[tuple[float, int]], step_m: float = 0.1) -> tuple[list[float], list[float]]:
+    """Points every ``step_m`` along legs (turn deg before the leg, points on it)."""
+    xs, ys, x, y, h = [], [], 0.0, 0.0, 0.0
+    for turn_deg, n in legs:
+        h += math.radians(turn_deg)
+        for _ in range(n):
+            x, y = x + step_m * math.cos(h), y + step_m * math.sin(h)
+            xs.append(x)
+            ys.append(y)
+    return xs, ys
+
+
+def test_split_side_ends_the_fit_window_at_the_nearest_bend() -> None:
+    """refine.split_side on hand-made noiseless sides: 3 points on a line, a 30 deg bend,
+    3 points, a 60 deg bend, 4 points. The best single break is the sharper, farther bend
+    (5 points inner); the test is repeated on the inner part, so the window ends at the
+    nearer bend: the 3 collinear points, counted from the corner at either end. Kills:
+    no repetition (5 points), no split (10), the inner part taken at the wrong end.
+    ``corner_fit_split_p`` 0 never splits; a noise floor above the bends' residuals
+    (corner_fit_noise_m 0.5 m) does not split either."""
+    from services.extractor.refine import split_side
+
+    xs, ys = _polyline([(0.0, 3), (30.0, 3), (60.0, 4)])
+    n = len(xs)
+    assert split_side(xs, ys, 0, n, False, 0.0, 0.0, P) == (0, 3)
+    assert split_side(xs[::-1], ys[::-1], 0, n, True, 0.0, 0.0, P) == (n - 3, n)
+    assert split_side(xs, ys, 0, n, False, 0.0, 0.0, P.with_(corner_fit_split_p=0.0)) == (0, n)
+    assert split_side(xs, ys, 0, n, False, 0.0, 0.0, P.with_(corner_fit_noise_m=0.5)) == (0, n)
+    straight_x, straight_y = _polyline([(0.0, 10)])
+    assert split_side(straight_x, straight_y, 0, 10, False, 0.0, 0.0, P) == (0, 10)
+
+
+def test_refinement_split_is_the_same_in_both_implementations() -> None:
+    """The split changes the refined corner only through the fit windows: on the weak
+    neighbour geometry (a 40 deg corner 0.3 m from a 60 deg one), the compiled kernel's
+    corners equal numpy's to 1e-9 m for the defaults, a stricter level and no split,
+    and differ between split and no split (so the kernel reads the parameter)."""
+    from tests.test_extractor_known import weak_neighbour_errors
+
+    runs = {}
+    for label, p in (("default", P), ("strict", P.with_(corner_fit_split_p=1e-6)),
+                     ("none", P.with_(corner_fit_split_p=0.0))):
+        e = {impl: weak_neighbour_errors(60, 40, 0.3, 0.01, p, impl, n=12) for impl in IMPLS}
+        assert np.allclose(e["numpy"], e["compiled"], rtol=0.0, atol=1e-9), label
+        runs[label] = e["compiled"]
+    assert np.median(runs["none"]) > 3.0 * np.median(runs["default"])

@@ -22,7 +22,8 @@
 /* fparams layout (float64), set by services/extractor/compiled.py */
 enum {
     F_MIN_RANGE, F_MAX_RANGE, F_SEG_ABS, F_SEG_REL, F_SMALL_EXTENT, F_H, F_MIN_KS,
-    F_FLOOR, F_GATE, F_FIT_ARC, F_MIN_CROSS, F_RANGE_NOISE, F_BEARING_NOISE, F_LOC_STD, F_SHAPE_SHARE, F_N_F
+    F_FLOOR, F_GATE, F_FIT_ARC, F_MIN_CROSS, F_RANGE_NOISE, F_BEARING_NOISE, F_LOC_STD, F_SHAPE_SHARE,
+    F_SPLIT_CHI2, F_SPLIT_VAR, F_N_F
 };
 /* iparams layout (int64) */
 enum {
@@ -30,6 +31,8 @@ enum {
     I_REFINE, I_FIT_MAX, I_J_TR, I_N_SCALES, I_P, I_STOP, I_N_I
 };
 
+/* refine.SPLIT_FLOOR_M2 */
+#define SPLIT_FLOOR_M2 1e-6
 #define SEG_GAP 1.0
 #define MIN_SAMPLES 5
 /* one output record per dominant point (float64): x_m, y_m, range_m, bearing_rad,
@@ -104,6 +107,41 @@ static void tls(const double *x, const double *y, Py_ssize_t lo, Py_ssize_t hi, 
     *uy = sin(th);
 }
 
+/* refine._sse: squared perpendicular residuals of the TLS line through points lo..hi-1 */
+static double tls_sse(const double *x, const double *y, Py_ssize_t lo, Py_ssize_t hi, double x0, double y0) {
+    Py_ssize_t k = hi - lo;
+    if (k < 3) return 0.0;
+    double sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0;
+    for (Py_ssize_t i = lo; i < hi; i++) {
+        double dx = x[i] - x0, dy = y[i] - y0;
+        sx += dx; sy += dy; sxx += dx * dx; syy += dy * dy; sxy += dx * dy;
+    }
+    double n = (double)k, mx = sx / n, my = sy / n;
+    double a = sxx / n - mx * mx, b = syy / n - my * my, c = sxy / n - mx * my;
+    double lam = 0.5 * (a + b) - sqrt(0.25 * (a - b) * (a - b) + c * c);
+    return n * (lam > 0.0 ? lam : 0.0);
+}
+
+/* refine.split_side: the fit window [*lo, *hi) ended at a bend (inner end at hi if inner_hi);
+ * chi2 = split_threshold(p) (0: never split), var_min = corner_fit_noise_m^2 */
+static void split_side(const double *x, const double *y, Py_ssize_t *lo, Py_ssize_t *hi, int inner_hi,
+                       double x0, double y0, double chi2, double var_min) {
+    if (chi2 <= 0.0) return;
+    while (*hi - *lo >= 5) {
+        Py_ssize_t k = *hi - *lo, bb = 0;
+        double one = tls_sse(x, y, *lo, *hi, x0, y0), best = one;
+        for (Py_ssize_t b = 2; b < k - 1; b++) {
+            Py_ssize_t mid = inner_hi ? *hi - b : *lo + b;
+            double t = tls_sse(x, y, *lo, mid, x0, y0) + tls_sse(x, y, mid, *hi, x0, y0);
+            if (t < best) { best = t; bb = b; }
+        }
+        double var = best / (double)(k - 4);
+        double floor = (double)k * SPLIT_FLOOR_M2, allowed = chi2 * (var > var_min ? var : var_min);
+        if (bb == 0 || one - best <= (floor > allowed ? floor : allowed)) break;
+        if (inner_hi) *lo = *hi - bb; else *hi = *lo + bb;
+    }
+}
+
 /* refine.refine_one */
 static void refine_one(const double *x, const double *y, const double *cum, Py_ssize_t m, Py_ssize_t start,
                        Py_ssize_t end, double q, double *px, double *py, const double *fp, const int64_t *ip) {
@@ -124,8 +162,11 @@ static void refine_one(const double *x, const double *y, const double *cum, Py_s
     if (c - a_lo < 2 || b_hi - (c + 1) < 2) return;
     double x0 = x[c], y0 = y[c];
     double ax, ay, adx, ady, bx, by, bdx, bdy;
-    tls(x, y, a_lo, c, x0, y0, &ax, &ay, &adx, &ady);
-    tls(x, y, c + 1, b_hi, x0, y0, &bx, &by, &bdx, &bdy);
+    Py_ssize_t al = a_lo, ah = c, bl = c + 1, bh = b_hi;
+    split_side(x, y, &al, &ah, 1, x0, y0, fp[F_SPLIT_CHI2], fp[F_SPLIT_VAR]);
+    split_side(x, y, &bl, &bh, 0, x0, y0, fp[F_SPLIT_CHI2], fp[F_SPLIT_VAR]);
+    tls(x, y, al, ah, x0, y0, &ax, &ay, &adx, &ady);
+    tls(x, y, bl, bh, x0, y0, &bx, &by, &bdx, &bdy);
     double cross = adx * bdy - ady * bdx;
     if (fabs(cross) < fp[F_MIN_CROSS]) return;
     double t = ((bx - ax) * bdy - (by - ay) * bdx) / cross;
@@ -222,6 +263,12 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
     const double *sigs = (const double *)bsigs.buf, *margin = (const double *)bmarg.buf;
     const double *bank = (const double *)bbank.buf;
     const int64_t *ip = (const int64_t *)bi.buf;
+    if (bf.len != F_N_F * (Py_ssize_t)sizeof(double) || bi.len != I_N_I * (Py_ssize_t)sizeof(int64_t)) {
+        PyBuffer_Release(&br); PyBuffer_Release(&ba); PyBuffer_Release(&bf); PyBuffer_Release(&bi);
+        PyBuffer_Release(&bbank); PyBuffer_Release(&bsig); PyBuffer_Release(&bsigs); PyBuffer_Release(&bmarg);
+        PyErr_SetString(PyExc_ValueError, "_csskernel: parameter layout differs from compiled.py's (rebuild: pip install -e .)");
+        return NULL;
+    }
     Py_ssize_t nb = br.len / (Py_ssize_t)sizeof(double);
     Py_ssize_t S = (Py_ssize_t)ip[I_N_SCALES], P = (Py_ssize_t)ip[I_P];
     PyObject *result = NULL;

@@ -21,7 +21,7 @@ from services.extractor.errors import ExtractorError
 from services.extractor.kernels import derivative_bank
 from services.extractor.params import CssParams
 from services.extractor.poles import SHAPE_SHARE
-from services.extractor.refine import MIN_CORNER_ANGLE_RAD
+from services.extractor.refine import MIN_CORNER_ANGLE_RAD, split_threshold
 from services.extractor.types import DominantPoint, ExtractionResult, Kind
 
 FloatArray = npt.NDArray[np.float64]
@@ -68,7 +68,8 @@ def _pack(p: CssParams, stop_after: int = 0) -> Packed:
         [p.min_range_m, p.max_range_m, p.seg_abs_m, p.seg_rel, p.small_extent_m, p.resample_step_m,
          p.min_kappa_sigma, p.extremum_floor, p.track_gate_sigma, p.corner_fit_arc_m,
          math.sin(MIN_CORNER_ANGLE_RAD), p.range_noise_m, p.bearing_noise_rad, p.loc_std_per_sigma,
-         SHAPE_SHARE],
+         SHAPE_SHARE, split_threshold(p.corner_fit_split_p) if p.corner_fit_split_p > 0.0 else 0.0,
+         p.corner_fit_noise_m**2],
         dtype=np.float64,
     )
     i = np.array(

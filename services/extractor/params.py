@@ -81,6 +81,12 @@ class CssParams:
                                     "(plus always the two nearest points)", gt=0.0)
     corner_fit_max_points: int = param(10, "points", "most raw points fitted on each side",
                                        ge=2)
+    corner_fit_split_p: float = param(0.01, "", "significance of the test that ends a side's "
+                                      "line fit at a bend of its raw points (a weak corner next "
+                                      "to the refined one); 0: never split", ge=0.0, lt=1.0)
+    corner_fit_noise_m: float = param(0.01, "m", "least perpendicular noise std of the raw "
+                                      "points assumed by that test (the residuals estimate it, "
+                                      "badly from a few points)", gt=0.0)
     # --- noise model of the output covariance
     range_noise_m: float = param(0.03, "m", "range noise of a beam, in the output "
                                  "covariance", ge=0.0)
@@ -114,6 +120,8 @@ class CssParams:
             (self.min_curve_points >= 5, "min_curve_points >= 5"),
             (self.small_extent_m >= 0.0 and self.small_min_points >= 1, "small objects"),
             (self.corner_fit_max_points >= 2 and self.corner_fit_arc_m > 0, "corner fit"),
+            (0.0 <= self.corner_fit_split_p < 1.0, "0 <= corner_fit_split_p < 1"),
+            (self.corner_fit_noise_m > 0.0, "corner_fit_noise_m > 0"),
             (self.range_noise_m >= 0 and self.bearing_noise_rad >= 0, "noise"),
             (self.loc_std_per_sigma >= 0, "loc_std_per_sigma >= 0"),
             (1 <= self.persist_k <= self.persist_n, "1 <= persist_k <= persist_n"),
