@@ -19,6 +19,7 @@ from services.mapper.existence import ExistParams, exist_over_runs, run_counts, 
 from services.mapper.merge import (
     MapState,
     align,
+    applied_offset,
     fuse,
     load_state,
     map_from_posed_runs,
@@ -92,6 +93,28 @@ def test_align_recovers_a_runs_gps_offset(two_runs: tuple) -> None:
     # too few pairs: not aligned, offset 0 and a large covariance
     few = align(one.take(np.arange(2)), other)
     assert not few.aligned and np.allclose(few.offset_m, 0.0) and few.cov_m2[0, 0] >= 1.0
+
+
+def test_a_merge_applies_only_a_significant_offset(two_runs: tuple) -> None:
+    run1, run2, b1, b2 = two_runs
+    # 14 cm of RTK bias at a 4 mm std: applied
+    state = MapState()
+    merge_run(state, run1, "run 1", "gps", BUILD)
+    rep = merge_run(state, run2, "run 2", "gps", BUILD)
+    assert np.hypot(*(rep.offset.offset_m - (b1 - b2))) < 0.02
+    # the same frame (another drive without bias): the estimate is noise, the frame stands
+    same = drive(np.vstack([STAY, LEAVES]), b1, seed=7)
+    state = MapState()
+    merge_run(state, run1, "run 1", "gps", BUILD)
+    est = align(state.landmarks, map_from_posed_runs([same], BUILD))
+    assert est.aligned and np.any(est.offset_m != 0.0)
+    rep = merge_run(state, same, "run 2", "gps", BUILD)
+    assert rep.offset.aligned and np.all(rep.offset.offset_m == 0.0)
+    assert np.all(rep.offset.cov_m2 == 0.0)
+    # too few pairs: not aligned, the frame stands and no offset covariance is added
+    few = applied_offset(align(state.landmarks.take(np.arange(2)), map_from_posed_runs([same],
+                                                                                   BUILD)))
+    assert not few.aligned and np.all(few.offset_m == 0.0) and np.all(few.cov_m2 == 0.0)
 
 
 def test_two_runs_give_a_better_map_than_one(two_runs: tuple) -> None:

@@ -6,9 +6,10 @@ pooling their sightings: each located run is first mapped alone
 
 1. **aligned** (:func:`align`): the translation that takes the run's landmarks onto
    the map's (information-weighted mean of the matched differences, outliers gated out),
-   with its covariance. GPS-located runs differ by a few centimetres of RTK bias each;
-   pooled without alignment, one object becomes two blurred landmarks. The map's frame
-   is its first run's.
+   with its covariance, applied when it is significant (:func:`applied_offset`): a
+   survey in another frame would otherwise make one object two landmarks, while the
+   few-centimetre estimates between RTK runs of one day are the extractor's viewpoint
+   bias, not an offset.
 2. **fused** (:func:`fuse`): a matched landmark is what the map builder makes of the
    union of the runs' sightings (their mean and spread), from the runs' own estimates
    (kept per run as history); an unmatched one is new.
@@ -172,6 +173,30 @@ def align(base: Landmarks, run: Landmarks, params: MergeParams | None = None) ->
     return Offset(d, cov, n_in, True)
 
 
+def applied_offset(off: Offset) -> Offset:
+    """The offset a merge applies: the estimate when it is significant (outside the 99 %
+    gate of its own covariance), else none (zero, no covariance): the run's located frame
+    (RTK GPS, or the localizer's poses on this map) stands.
+
+    Why: an estimate from few or one-sided pairs is mostly the extractor's viewpoint
+    bias (runs along other lanes see the CSS points elsewhere), and applying it shifts
+    every landmark of the run, its covariance added to each. Measured on ACFR (holdout
+    maps, runs 1-2): the estimates scatter by -2.0..+1.0 cm with std 0.8-1.1 cm when
+    most of a run is there (never significant); with 90 s more held out, run 1 part 1's
+    map kept 3 pairs and moved run 2 by (-5.0, +5.3) cm +- (3, 5) cm: RMS 9.0 cm against
+    5.4 cm on run 2 alone, and 5.3 cm with the frames kept. A real frame offset (a
+    survey with another base station: the synthetic tests' 14 cm at 4 mm std) is far
+    outside the gate and applied. Too few pairs (not ``aligned``): the frame stands too
+    (before, a 1 m std was added to every landmark of such a run).
+    """
+    if not off.aligned:
+        return Offset(np.zeros(2), np.zeros((2, 2)), off.pairs, False)
+    d2 = float(off.offset_m @ np.linalg.solve(off.cov_m2, off.offset_m))
+    if d2 < CHI2_2DOF_99:
+        return Offset(np.zeros(2), np.zeros((2, 2)), off.pairs, True)
+    return off
+
+
 def fuse(rows: Sequence[HistoryRow]) -> tuple[np.ndarray, np.ndarray]:
     """Fused position (2,) and covariance (2, 2) of a landmark from its per-run rows
     with sightings: what :func:`~services.mapper.build.build_map` makes of the union
@@ -276,7 +301,7 @@ def merge_run(state: MapState, scans: Sequence[PosedScan], name: str, source: st
     if len(confirmed) == 0:
         off = Offset(np.zeros(2), np.zeros((2, 2)), 0, True)
     else:
-        off = align(confirmed, own, p)
+        off = applied_offset(align(confirmed, own, p))
     shifted = [s.shifted(off.offset_m) for s in scans]
     run_id = (max(r.run_id for r in state.runs) + 1) if state.runs else 1
     oxy = own.xy_m + off.offset_m
