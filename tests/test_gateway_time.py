@@ -59,11 +59,19 @@ def _frames(n: int, rng: np.random.Generator, *, period_ns: int = PERIOD_NS,
     return fifo, true, steer
 
 
+def _adapter_ms(dev_ns: int, phase_ns: int = 0, skew: float = 0.0) -> int:
+    """An slcan adapter's timestamp of a frame at logger time ``dev_ns``: its own
+    millisecond counter (``phase_ns`` and ``skew`` against the logger), truncated,
+    modulo one minute, ns."""
+    return int((dev_ns * (1.0 + skew) + phase_ns) // 1_000_000 % 60_000) * 1_000_000
+
+
 def _odometry(ingest: CanIngest, frames: list[tuple[int, bytes, int, int, int]],
-              adapter: bool = False) -> list:  # type: ignore[type-arg]
+              adapter: bool = False, phase_ns: int = 0,
+              skew: float = 0.0) -> list:  # type: ignore[type-arg]
     out = []
     for i, d, rx, dev, _ in frames:
-        out += ingest.feed(i, d, None, rx, device_ns=(dev // 1_000_000 % 60_000) * 1_000_000
+        out += ingest.feed(i, d, None, rx, device_ns=_adapter_ms(dev, phase_ns, skew)
                            if adapter else None).messages
     return out + ingest.flush().messages
 
@@ -106,16 +114,25 @@ def test_the_counter_clock_keeps_a_late_sender_off_the_stamps() -> None:
     assert ingest.timebase.reference.stats.late > 0
 
 
-def test_slcan_adapter_time_is_unwrapped_and_tracked() -> None:
-    """The adapter's milliseconds (modulo 60 s) over 150 s, host jitter 20 ms: stamps
-    within the millisecond of the device clock (measured max 0.5 ms: the tick)."""
+@pytest.mark.parametrize("phase_ns, skew", [(0, 0.0), (730_000, 0.0), (250_000, 50e-6)])
+def test_slcan_adapter_time_is_unwrapped_and_tracked(phase_ns: int, skew: float) -> None:
+    """The adapter's milliseconds (modulo 60 s, truncated, at any phase to the logger's
+    samples and 50 ppm fast) over 150 s, host jitter 20 ms, and 2 s of frames lost
+    (five counter periods): the stamps are on the sample clock, not a truncated
+    millisecond late or early. Measured, median / max: 0.015 / 0.40 ms in all three
+    cases (the max is the tracker's line under 20 ms of jitter); with the adapter's
+    milliseconds as the local time it was 0.51 / 0.90 ms (phase-locked) and 0.13 / 1.58 ms
+    (50 ppm): the truncation."""
     rng = np.random.default_rng(3)
     frames, true, _ = _frames(6000, rng, jitter_s=0.020)
+    frames = [f for f in frames if not 3000 <= f[4] < 3080]
     ingest = CanIngest(PROFILE, clock="adapter")
-    odo = _odometry(ingest, frames, adapter=True)
+    odo = _odometry(ingest, frames, adapter=True, phase_ns=phase_ns, skew=skew)
     k = np.array([o.encoder_ticks for o in odo])
-    err = np.abs(np.array([o.header.stamp_ns for o in odo]) - true[k]) / 1e6
-    assert err[k >= 400].max() < 1.0, err[k >= 400].max()
+    # the ticks of the encoder frames are the logger's sample numbers (mod 2^16)
+    assert len(odo) == 6000 - 80 and k.max() == 5999
+    err = (np.array([o.header.stamp_ns for o in odo]) - true[k])[k >= 400] / 1e6
+    assert abs(np.median(err)) < 0.03 and np.abs(err).max() < 0.8, (np.median(err), err.max())
     assert ingest.clock == "adapter" and ingest.clock_fallbacks == 0
 
 
@@ -158,10 +175,10 @@ def test_an_unknown_layout_is_a_counted_drop_with_its_reason() -> None:
     assert r.last_error.startswith("telegram of 250 values: no LMS2xx layout")
 
 
-def _telegram_arrivals(n: int, rng: np.random.Generator, jitter_s: float, baud: int
-                       ) -> tuple[bytes, np.ndarray, np.ndarray]:
+def _telegram_arrivals(n: int, rng: np.random.Generator, jitter_s: float, baud: int,
+                       rate_hz: float = 4.68) -> tuple[bytes, np.ndarray, np.ndarray]:
     tel = encode_measured_values(np.full(361, 800, np.uint16))
-    period = 1e9 / 4.68
+    period = 1e9 / rate_hz
     true = EPOCH_NS + np.round(np.arange(n) * period).astype(np.int64)
     tx = len(tel) * 10 * 1_000_000_000 // baud if baud else 0
     rx = true + tx + np.round(rng.uniform(0, jitter_s, n) * 1e9).astype(np.int64)
@@ -178,6 +195,22 @@ def test_serial_scans_are_stamped_at_the_end_of_their_sweep() -> None:
     err = np.abs(np.array(stamps) - true)[140:] / 1e6
     assert np.percentile(err, 99) < 2.0 and err.max() < 3.0, (np.percentile(err, 99), err.max())
     assert all(s.rx_stamp_ns > 0 for s in ingest.feed(tel, int(rx[-1]) + 213_000_000).messages)
+
+
+@pytest.mark.parametrize("rate_hz", [18.75, 37.5, 75.0])
+def test_a_scan_rate_the_profile_does_not_have_is_stamped_from_the_first_scan(
+        rate_hz: float) -> None:
+    """The profile says 4.68 Hz, the scanner runs at 18.75-75 Hz on a 500 kbaud line
+    with 1 ms of host jitter: every stamp, the first ones too (before the period check
+    of the first 16 intervals), is within 2 ms of its sweep (measured max 1.0 ms; the
+    line of the nominal period dated a few of the first scans 200-400 ms late)."""
+    rng = np.random.default_rng(11)
+    tel, true, rx = _telegram_arrivals(600, rng, 0.001, 500_000, rate_hz)
+    ingest = LaserIngest(PROFILE.laser, baud=500_000)
+    stamps = [s.header.stamp_ns for t in rx for s in ingest.feed(tel, int(t)).messages]
+    err = np.abs(np.array(stamps) - true) / 1e6
+    assert len(stamps) == 600 and err.max() < 2.0, (np.flatnonzero(err > 2.0)[:10], err.max())
+    assert ingest.sweeps.period_changes == 1
 
 
 def test_a_burst_from_a_late_sender_keeps_the_sweep_stamps() -> None:

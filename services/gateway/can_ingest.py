@@ -15,8 +15,14 @@ No odometry is emitted before the first steering value.
 
 **Time.** Each frame has a local time on the clock of its source:
 
-- ``adapter``: the interface's own clock (an slcan adapter's millisecond timestamps,
-  unwrapped from their one-minute wrap);
+- ``adapter``: the logger's sample clock numbered by the interface's own clock: an
+  slcan adapter's millisecond timestamps (unwrapped from their one-minute wrap) count
+  the sample periods between frames, whole counter periods included, so a loss of any
+  length is numbered right; the local time is the sample number times the nominal
+  sample period. (The adapter's milliseconds themselves are not the local time: they
+  truncate, by 0-1 ms depending on where the frame fell in the adapter's tick, and on a
+  logger whose samples keep one phase to that tick (the ACFR logger and hw_sim: 25 ms,
+  whole milliseconds) the truncation is a constant no estimator can see, up to 1 ms.)
 - ``counter``: the logger's sample clock, the encoder counter unwrapped into a sample
   number times the nominal sample period (both frames of a sample share it);
 - ``host``: the best host stamp itself (kernel or receive time; no dejittering).
@@ -83,8 +89,6 @@ MAX_FOREIGN_IDS = 64
 CAN_CLOCKS = ("adapter", "counter", "host")
 #: The slcan adapter's timestamps wrap at one minute, ns.
 ADAPTER_WRAP_NS = 60_000_000_000
-#: The adapter counts whole milliseconds: a frame came in the middle of its one, ns.
-ADAPTER_HALF_TICK_NS = 500_000
 #: Encoder frames at the regular period, after a silence, late by half a counter period,
 #: that show whole counter periods of samples were lost (``counter`` clock).
 BEHIND_FRAMES = 3
@@ -179,6 +183,7 @@ class CanIngest:
         self._last_counter: dict[str, int] = {}
         self._adapter = WrappingClock(ADAPTER_WRAP_NS)
         self._sample: tuple[int, int, int] | None = None  # (counter, sample number, obs)
+        self._adapter_sample: tuple[int, int, int] | None = None  # (counter, number, adapter)
         self._behind: deque[bool] = deque(maxlen=BEHIND_FRAMES)
         self._gap_cycles = 0  # whole counter periods the last silence could hold
         self._last_encoder_obs_ns: int | None = None
@@ -353,11 +358,8 @@ class CanIngest:
             self.clock = "counter"
             self.clock_fallbacks += 1
         if self.clock == "adapter" and device_ns is not None:
-            # the adapter truncates to its millisecond, and the tracked line rests on the
-            # earliest arrivals, i.e. on the start of the millisecond: the frame came in
-            # its middle on average
-            stamp = self.timebase.from_reference(self._adapter.unwrap(device_ns), obs_ns)
-            stamp += ADAPTER_HALF_TICK_NS
+            stamp = self.timebase.from_reference(
+                self._adapter_sample_time(frame, self._adapter.unwrap(device_ns)), obs_ns)
             return stamp, stamp
         if self.clock == "counter":
             return self.timebase.from_reference(self._sample_time(frame, obs_ns), obs_ns), None
@@ -394,6 +396,21 @@ class CanIngest:
             k += self._periods_missed(k, obs_ns)
             self._last_encoder_obs_ns = obs_ns
         self._sample = (c, k, obs_ns)
+        return k * self.sample_period_ns
+
+    def _adapter_sample_time(self, frame: ParsedFrame, adapter_ns: int) -> int:
+        """Local time of a frame on the ``adapter`` clock: its sample number times the
+        sample period, the number advanced by the rolling counter's step plus the whole
+        counter periods the adapter's clock saw pass (``adapter_ns``: unwrapped)."""
+        c = frame.counter
+        if self._adapter_sample is None:
+            self._adapter_sample = (c, 0, adapter_ns)
+            return 0
+        c0, k0, a0 = self._adapter_sample
+        d = (c - c0) % self._modulo
+        samples = (adapter_ns - a0) / self.sample_period_ns
+        k = k0 + d + self._modulo * round((samples - d) / self._modulo)
+        self._adapter_sample = (c, k, adapter_ns)
         return k * self.sample_period_ns
 
     def _periods_missed(self, k: int, obs_ns: int) -> int:

@@ -20,7 +20,8 @@ do not move it; the line's offset is the smallest delay of the window, not the m
 The points are kept as the minimum of each ``bucket_ns`` of local time (the lower
 envelope is unchanged, the hull stays small). A point far *below* the line (earlier
 than possible: the device clock stepped, an index was wrong) is not used and counted
-``early``; :data:`EARLY_RESET` of them in a row restart the tracker on the new line.
+``early`` and stamped at its observation (no later than it was seen, whatever the
+line says); :data:`EARLY_RESET` of them in a row restart the tracker on the new line.
 
 :class:`VehicleClock` turns one tracked stream (the CAN bus, the vehicle's own sensor
 clock) into the gateway's output time base and maps host times into it, so that every
@@ -211,7 +212,10 @@ class ClockTracker:
                 self.stats.early += 1
                 self._early_run += 1
                 if self._early_run < EARLY_RESET:
-                    return f.at(local_ns)
+                    # not on the line, but never stamped later than it was observed:
+                    # the line is wrong for it (a period that is not the device's, a
+                    # stepped clock), its arrival is not
+                    return min(f.at(local_ns), obs_ns)
                 self.reset()
                 f = None
             else:
