@@ -310,3 +310,41 @@ def test_a_measured_reorder_window_uses_late_scans_in_stamp_order() -> None:
     # each refers to its scan's stamp (k * 25 ms with k % 8 == 3), and sits on the truth
     assert all((e.stamp_ns // MS) % 200 == 75 for e in in_order)
     assert all(abs(e.pose[0] - 3.0 * e.stamp_ns / 1e9) < 0.05 for e in in_order[5:])
+
+
+def test_a_scan_goes_at_its_arrival_and_in_stamp_order() -> None:
+    """40 Hz odometry arriving at its stamp, scans 15 ms after theirs (the laser path:
+    telegram bytes and extraction), with the window measured from that lateness (at
+    least 20 ms): every
+    scan is used at its arrival (it waits for its odometry, not for the window; it held
+    them 0-25 ms for the next odometry before), and the updates are those of a replay in
+    stamp order, to the bit."""
+    lms = np.array([[x, y] for x in range(5, 60, 6) for y in (-6.0, 6.0)], dtype=float)
+    cfg = LocalizerConfig(initial_pose=(0.0, 0.0, 0.0), reorder_measured=True,
+                          reorder_window_s=0.02)  # until the lateness is measured
+    inputs: list[tuple[int, str, object]] = []  # (arrival, kind, input)
+    for k in range(400):
+        inputs.append((k * 25 * MS, "odometry", odo(k * 25, v=3.0)))
+    for j in range(1, 370):  # 37.5 Hz: every phase to the odometry
+        s_ms = j * 80 // 3
+        inputs.append(((s_ms + 15) * MS, "landmarks",
+                       scan_from(np.array([3.0 * s_ms / 1e3, 0.0, 0.0]), s_ms, lms)))
+    inputs.sort(key=lambda a: a[0])
+    live = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    updates: list[PoseEstimate] = []
+    for arrival, kind, inp in inputs:
+        out = live.handle(arrival, kind, inp)  # type: ignore[arg-type]
+        got = [e for e in out if e.source == "update"]
+        if kind == "landmarks":
+            assert [e.stamp_ns for e in got] == [inp.stamp_ns]  # type: ignore[attr-defined]
+        updates += got
+    assert live.reorder_window_ns() >= 10 * MS and live.stats.late_compensated == 0
+    replay = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    ref = [e for _, kind, inp in sorted(inputs, key=lambda a: a[2].stamp_ns)  # type: ignore[attr-defined]
+           for e in replay.handle(0, kind, inp) + [] if e.source == "update"]  # type: ignore[arg-type]
+    ref += [e for e in replay.flush() if e.source == "update"]
+    assert len(updates) == len(ref) > 360
+    for a, b in zip(updates, ref, strict=True):
+        assert a.stamp_ns == b.stamp_ns
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.cov, b.cov)

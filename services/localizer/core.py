@@ -5,9 +5,11 @@ its own ``stamp_ns``. Inputs are ordered by stamp inside a reorder window; an in
 older than what was already processed is counted and dropped (a late scan within
 ``late_tolerance_s`` is moved into the current laser frame instead).
 
-Scans wait for their odometry: a landmarks input is processed once odometry has reached
-within one odometry period (the median interval) of its stamp, as a replay in stamp order
-would, whatever the two streams' relative delays (a CAN path slower than the laser path
+Scans wait for their odometry, and only for it: a landmarks input is processed (with
+every input stamped before it) once odometry has reached within one odometry period (the
+median interval) of its stamp, as a replay in stamp order would, whatever the two streams'
+relative delays and the reorder window (each stream comes in its own stamp order, so
+nothing older can still come) (a CAN path slower than the laser path
 no longer makes the odometry behind a scan "late"), or when it has waited ``scan_hold_s``
 of arrival time (:meth:`Localizer.release_held`: the odometry stopped). Before a few
 odometry inputs, and without any, inputs are released by the reorder window alone.
@@ -15,7 +17,8 @@ odometry inputs, and without any, inputs are released by the reorder window alon
 The reorder window is measured (``reorder_measured``): a quantile of how far behind the
 newest odometry the scans arrive (the extractor's time, the laser path's delay), so that
 scans are used in stamp order rather than moved by the odometry since their stamp; it
-holds the odometry that long, and never longer than ``late_tolerance_s``.
+holds the odometry (and its poses) that long, and never longer than ``late_tolerance_s``;
+a scan is not held by it.
 
 Status, decided from evidence:
 - ``tracking``: a landmark matched within ``tracking_timeout_s`` and the windowed NIS
@@ -299,6 +302,12 @@ class Localizer:
         return out
 
     def _release(self, release_until: int) -> list[PoseEstimate]:
+        # A scan whose odometry is in goes now, with everything before it, whatever the
+        # window: each stream arrives in its own stamp order, so nothing older than it
+        # can still come (the window is for a scan arriving after odometry past it)
+        ready = [s for s, _, k, _ in self._heap if k == "landmarks" and self._scan_may_go(s)]
+        if ready:
+            release_until = max(release_until, max(ready))
         out: list[PoseEstimate] = []
         while self._heap and self._heap[0][0] <= release_until:
             if self._heap[0][2] == "landmarks" and not self._scan_may_go(self._heap[0][0]):
