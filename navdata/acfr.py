@@ -240,7 +240,9 @@ def as_profile(run: AcfrRun, profile: VehicleProfile,
     ``protocol.vehicle.DEFAULT_PROFILE``); they are taken back to raw counts and through
     ``profile`` (a calibrated profile's wheel scale and steering polynomial), and the
     laser stamps get ``profile.laser.time_offset_s`` (onto the odometry's clock, as the
-    gateway does). With the nominal profile the run is returned unchanged.
+    gateway does) and the GPS stamps ``profile.gps.time_offset_s`` (onto it too: a map
+    is built from fixes at scan stamps, a run scored against fixes at pose stamps). With
+    the nominal profile the run is returned unchanged.
     """
     nominal = logged_with if logged_with is not None else default_profile()
     speed = np.asarray(run.ute.speed_mps, dtype=float)
@@ -251,9 +253,18 @@ def as_profile(run: AcfrRun, profile: VehicleProfile,
             "steer_quadratic_per_rad", "steer_cubic_per_rad2")
     if any(getattr(profile, k) != getattr(nominal, k) for k in keys):
         steer = np.asarray(profile.steer_rad(nominal.steer_raw_from_rad(steer)), dtype=float)
-    shift_ns = int(round(profile.laser.time_offset_s * 1000 * NS_PER_MS))
-    laser = run.laser
-    if shift_ns:
-        laser = LaserLog(laser.stamp_ns + shift_ns, laser.range_m, laser.intensity,
-                         laser.bearing_rad)
-    return AcfrRun(run.number, UteLog(run.ute.stamp_ns, speed, steer), laser, run.gps)
+    laser, gps = run.laser, run.gps
+    if profile.laser.time_offset_ns:
+        laser = LaserLog(laser.stamp_ns + profile.laser.time_offset_ns, laser.range_m,
+                         laser.intensity, laser.bearing_rad)
+    if profile.gps.time_offset_ns:
+        gps = GpsLog(gps.stamp_ns + profile.gps.time_offset_ns, gps.xy_m, gps.sigma_m)
+    return AcfrRun(run.number, UteLog(run.ute.stamp_ns, speed, steer), laser, gps)
+
+
+def load_profiled_run(data_dir: Path, number: int, profile: VehicleProfile) -> AcfrRun:
+    """Run ``number`` as the vehicle of ``profile`` reads it (:func:`as_profile` of
+    :func:`load_run`): the one reader of every offline path that takes a profile (eval,
+    cv, map build, relocalization, the live demo's references), so that each puts the
+    laser and the GPS on the odometry's clock as the gateway puts the laser live."""
+    return as_profile(load_run(data_dir, number, profile.laser), profile)

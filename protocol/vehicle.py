@@ -102,6 +102,12 @@ class LaserConfig:
     time_offset_s: float = 0.0
 
     @property
+    def time_offset_ns(self) -> int:
+        """``time_offset_s`` in ns: what the gateway (live) and the offline readers
+        (:func:`navdata.acfr.as_profile`) add to a laser stamp, the one conversion."""
+        return int(round(self.time_offset_s * 1e9))
+
+    @property
     def range_max_m(self) -> float:
         """Largest usable range, metres (the first status code value)."""
         return self.range_code_min_cm / 100.0
@@ -134,6 +140,27 @@ class LaserConfig:
 
 
 @dataclass(frozen=True)
+class GpsConfig:
+    """The vehicle's RTK GPS (the ground truth of a logged run: map building, scoring).
+
+    Attributes:
+        time_offset_s: optional ``[gps] time_offset_s`` (default 0): added to every GPS
+            fix stamp to put it on the odometry's clock, s, any sign; ``natnav
+            calibrate`` writes minus its ``odom_time_offset_s`` (odometry stamp + that =
+            GPS time). With ``[laser] time_offset_s`` it puts all three streams on one
+            clock: the laser's alone would pair scans on the odometry clock with fixes
+            on the GPS clock (30 ms apart on the ACFR ute).
+    """
+
+    time_offset_s: float = 0.0
+
+    @property
+    def time_offset_ns(self) -> int:
+        """``time_offset_s`` in ns (the one conversion, as :attr:`LaserConfig.time_offset_ns`)."""
+        return int(round(self.time_offset_s * 1e9))
+
+
+@dataclass(frozen=True)
 class VehicleProfile:
     """Geometry and calibration of one vehicle (see ``protocol/vehicles/acfr_ute.toml``).
 
@@ -154,6 +181,7 @@ class VehicleProfile:
         steer_raw_max_counts: largest raw steering value (12-bit A/D: 4095).
         steer_limit_rad: mechanical steering limit.
         laser: the scanning laser.
+        gps: the RTK GPS (optional ``[gps]`` section: its time offset).
     """
 
     name: str
@@ -173,6 +201,7 @@ class VehicleProfile:
     laser: LaserConfig
     steer_quadratic_per_rad: float = 0.0
     steer_cubic_per_rad2: float = 0.0
+    gps: GpsConfig = GpsConfig()
 
     @property
     def speed_mps_per_count(self) -> float:
@@ -273,7 +302,12 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
         "scan_rate_hz": ("float", "pos"),
         "time_offset_s": ("float", "optional"),
     },
+    "gps": {
+        "time_offset_s": ("float", "optional"),
+    },
 }
+#: Sections a profile may leave out (all their keys optional).
+_OPTIONAL_SECTIONS = frozenset({"gps"})
 
 
 def _check_number(where: str, v: Any, kind: str, constraint: str) -> float | int:
@@ -298,6 +332,8 @@ def _checked(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for section, keys in _SCHEMA.items():
         table = doc.get(section)
+        if table is None and section in _OPTIONAL_SECTIONS:
+            table = {}
         if not isinstance(table, dict):
             raise VehicleProfileError(f"{section}: missing section [{section}]")
         extra = sorted(set(table) - set(keys))
@@ -394,6 +430,7 @@ def profile_from_dict(doc: dict[str, Any]) -> VehicleProfile:
         laser=laser,
         steer_quadratic_per_rad=float(q2),
         steer_cubic_per_rad2=float(q3),
+        gps=GpsConfig(time_offset_s=float(s["gps"]["time_offset_s"])),
     )
 
 

@@ -122,6 +122,10 @@ def test_calibrate_cli_on_the_acfr_logs(tmp_path: Path) -> None:
     assert {x.name for x in out.iterdir()} == {
         "acfr_ute_calibrated.toml", "localizer_noise.toml", "sensors.toml", "calibration.json"}
     prof = load_profile(out / "acfr_ute_calibrated.toml")  # the written profile loads
+    # both time offsets onto the odometry's clock, or the map pairs scans with late fixes
+    assert prof.laser.time_offset_s == pytest.approx(v["laser_time_offset_s"]["value"], abs=1e-6)
+    assert prof.gps.time_offset_s == pytest.approx(-v["odom_time_offset_s"]["value"], abs=1e-6)
+    assert prof.gps.time_offset_s < -0.01  # the ute's fixes are ~30 ms behind its odometry
     nominal = load_profile("acfr_ute")
     k = v["speed_scale"]["value"]
     assert prof.speed_mps_per_count == pytest.approx(k * nominal.speed_mps_per_count, rel=1e-5)

@@ -147,6 +147,37 @@ def test_scenario_checks_its_vehicle_profile_and_steering_limit(tmp_path: Path) 
         scenario_from_dict(doc)
 
 
+def test_gps_time_offset_is_an_optional_section() -> None:
+    assert load_profile("acfr_ute").gps.time_offset_s == 0.0
+    doc = _doc()
+    doc["gps"] = {"time_offset_s": -0.03}
+    prof = profile_from_dict(doc)
+    assert prof.gps.time_offset_s == -0.03 and prof.gps.time_offset_ns == -30_000_000
+    doc["gps"] = {"time_offset_s": -0.03, "lag_s": 1.0}
+    with pytest.raises(VehicleProfileError, match="gps.lag_s: unknown key"):
+        profile_from_dict(doc)
+
+
+def test_offline_reads_put_laser_and_gps_on_the_odometry_clock_as_the_gateway() -> None:
+    """One conversion (``time_offset_ns``) for the gateway and every offline reader:
+    ``load_profiled_run`` shifts the laser and the GPS stamps by the profile's offsets,
+    never the odometry; the nominal profile changes nothing."""
+    from navdata.acfr import load_profiled_run, load_run
+
+    data = PROTOCOL_DIR.parent / "data" / "acfr-carpark-2001"
+    raw = load_run(data, 1)
+    doc = _doc()
+    doc["laser"]["time_offset_s"] = -0.0359
+    doc["gps"] = {"time_offset_s": -0.03}
+    run = load_profiled_run(data, 1, profile_from_dict(doc))
+    np.testing.assert_array_equal(run.laser.stamp_ns, raw.laser.stamp_ns - 35_900_000)
+    np.testing.assert_array_equal(run.gps.stamp_ns, raw.gps.stamp_ns - 30_000_000)
+    np.testing.assert_array_equal(run.ute.stamp_ns, raw.ute.stamp_ns)
+    same = load_profiled_run(data, 1, load_profile("acfr_ute"))
+    np.testing.assert_array_equal(same.laser.stamp_ns, raw.laser.stamp_ns)
+    np.testing.assert_array_equal(same.gps.stamp_ns, raw.gps.stamp_ns)
+
+
 def test_laser_time_offset_is_optional() -> None:
     assert load_profile("acfr_ute").laser.time_offset_s == 0.0
     doc = _doc()

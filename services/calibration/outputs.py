@@ -207,8 +207,9 @@ def calibrated_profile(profile_text: str, profile: VehicleProfile, cal: Calibrat
     """The nominal profile's TOML text with the calibrated values (joint fit) put in.
 
     The steering nonlinearity (``steering.quadratic_per_rad``, ``cubic_per_rad2``) and
-    the laser time offset (``laser.time_offset_s``) are written as keys when the profile
-    loader knows them, else as comments (the file must always load).
+    the laser and GPS time offsets onto the odometry's clock (``laser.time_offset_s``,
+    ``gps.time_offset_s``) are written as keys when the profile loader knows them, else
+    as comments (the file must always load).
     """
     j = cal.joint
     k = _v(j, "speed_scale", 1.0)
@@ -229,6 +230,12 @@ def calibrated_profile(profile_text: str, profile: VehicleProfile, cal: Calibrat
     if math.isfinite(off.value):
         optional.append(("laser", "time_offset_s", off.value,
                          "add to a scan stamp to get odometry time, s"))
+    gps = j.values["odom_time_offset_s"]
+    if math.isfinite(gps.value):
+        # both offsets or neither: the laser's alone pairs scans on the odometry clock
+        # with GPS fixes on the GPS clock (map building, scoring)
+        optional.append(("gps", "time_offset_s", -gps.value,
+                         "add to a GPS fix stamp to get odometry time, s"))
     for section, key, value, comment in optional:
         trial = _set_key(text, section, key, _num(value), comment)
         try:

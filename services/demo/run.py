@@ -36,7 +36,12 @@ import numpy as np
 from protocol.errors import NatnavError
 from protocol.pose2d import wrap_angles
 from protocol.streams import DEFAULT_VEHICLE_ID
-from protocol.vehicle import DEFAULT_PROFILE, VehicleGeometry, default_geometry, load_profile
+from protocol.vehicle import (
+    DEFAULT_PROFILE,
+    VehicleGeometry,
+    VehicleProfile,
+    load_profile,
+)
 from services.demo import stack
 from services.demo.collect import Collector, LiveRun
 from services.demo.mapping import build_and_store, posed_scans
@@ -316,14 +321,17 @@ class Demo:
 
         return load_scenario(o.scenario).profile
 
+    def _profile(self) -> VehicleProfile:
+        return load_profile(self._vehicle_profile())
+
     def _geometry(self) -> VehicleGeometry:
-        return load_profile(self._vehicle_profile()).geometry
+        return self._profile().geometry
 
     def _start_pose(self, *, mapping: bool) -> tuple[float, float, float]:
         o = self.opts
         if o.dataset is not None:
             return _dataset_start_pose(Path(o.dataset), o.map_run if mapping else o.run,
-                                       self._geometry())
+                                       self._profile())
         from hw_sim.scenario import load_scenario
 
         x, y, phi = load_scenario(o.scenario).start_laser_pose
@@ -349,7 +357,7 @@ class Demo:
         if self.opts.dataset is None:
             return data.truth
         return _dataset_reference(Path(self.opts.dataset), self.opts.map_run, data,
-                                  self._geometry())
+                                  self._profile())
 
     def _exact_truth(self, data: LiveRun) -> Truth:
         """The simulator's noise-free pose of the laser point at each ground-truth message.
@@ -400,14 +408,19 @@ class Demo:
         return out
 
     def _truth_with_heading(self, data: LiveRun, *, mapping: bool) -> Truth:
-        """The truth of a run; for RTK GPS (no heading) with the slip-corrected GPS track
-        heading of the laser point filled in (navdata.groundtruth)."""
+        """The truth of a run; for RTK GPS (no heading) on the odometry's clock (the
+        profile's ``[gps] time_offset_s``, as the offline readers) with the slip-corrected
+        GPS track heading of the laser point filled in (navdata.groundtruth)."""
         truth = data.truth
-        if self.opts.dataset is None or np.isfinite(truth.phi_rad).any():
+        if self.opts.dataset is None:
+            return truth
+        profile = self._profile()
+        truth = gps_on_odometry_clock(truth, profile)
+        if np.isfinite(truth.phi_rad).any():
             return truth
         run = self.opts.map_run if mapping else self.opts.run
         return _dataset_truth_heading(Path(self.opts.dataset), run, truth, data.truth_seq,
-                                      self._geometry())
+                                      profile)
 
     def _phase(self, name: str, col: Collector, sim_opts: stack.SimOptions,
                map_path: Path | None, start_pose: tuple[float, float, float]) -> PhaseResult:
@@ -807,50 +820,62 @@ def _sim_summary(log_path: Path) -> dict[str, Any]:
     return {}
 
 
+def gps_on_odometry_clock(truth: Truth, profile: VehicleProfile) -> Truth:
+    """RTK GPS truth received live (stamped as its fixes) on the odometry's clock: the
+    profile's ``[gps] time_offset_s`` (``protocol.vehicle.GpsConfig``), as
+    :func:`navdata.acfr.as_profile` puts it offline."""
+    g = profile.gps.time_offset_ns
+    return truth if not g else replace(truth, stamp_ns=truth.stamp_ns + g)
+
+
 def _dataset_start_pose(folder: Path, run: int,
-                        geom: VehicleGeometry | None = None) -> tuple[float, float, float]:
+                        profile: VehicleProfile | None = None) -> tuple[float, float, float]:
     """Start pose of a logged run from its RTK GPS (as in the paper)."""
-    from navdata.acfr import load_run
+    from navdata.acfr import load_profiled_run
     from services.mapper.survey import reference_poses
 
-    r = load_run(folder, run)
+    prof = profile or load_profile(DEFAULT_PROFILE)
+    r = load_profiled_run(folder, run, prof)
     t0 = int(min(r.ute.stamp_ns[0], r.gps.stamp_ns[0]))
-    p = reference_poses(r, geom or default_geometry(), np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
+    p = reference_poses(r, prof.geometry, np.array([max(t0, int(r.gps.stamp_ns[0]))]))[0]
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
 def _dataset_reference(folder: Path, run: int, data: LiveRun,
-                       geom: VehicleGeometry | None = None) -> Truth:
+                       profile: VehicleProfile | None = None) -> Truth:
     """GPS + odometry reference poses of a logged run at the stamps of its landmark
     messages (host clock), as a Truth. The host-to-log clock offset comes from the
-    truth messages: message k (``header.seq``) is fix k of the log."""
-    from navdata.acfr import load_run
+    truth messages: message k (``header.seq``) is fix k of the log (both on the
+    odometry's clock: the profile's GPS time offset)."""
+    from navdata.acfr import load_profiled_run
     from services.mapper.survey import reference_poses
 
-    r = load_run(folder, run)
+    prof = profile or load_profile(DEFAULT_PROFILE)
+    r = load_profiled_run(folder, run, prof)
     k = np.asarray(data.truth_seq, dtype=np.int64)
     ok = (k >= 0) & (k < len(r.gps.stamp_ns))
     if not ok.any() or not data.landmarks:
         return data.truth
-    offset = int(np.median(data.truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
+    truth = gps_on_odometry_clock(data.truth, prof)
+    offset = int(np.median(truth.stamp_ns[ok] - r.gps.stamp_ns[k[ok]]))
     stamps = np.array(sorted({m.header.stamp_ns for m in data.landmarks}), dtype=np.int64)
-    pose = reference_poses(r, geom or default_geometry(), stamps - offset)
+    pose = reference_poses(r, prof.geometry, stamps - offset)
     return Truth(stamps, pose[:, :2].copy(), pose[:, 2].copy(), np.zeros(len(stamps)))
 
 
 def _dataset_truth_heading(folder: Path, run: int, truth: Truth, seq: np.ndarray,
-                           geom: VehicleGeometry | None = None) -> Truth:
+                           profile: VehicleProfile | None = None) -> Truth:
     """Fill the truth heading from the dataset's slip-corrected GPS track heading.
 
     The truth messages are the run's GPS fixes, numbered from 0 by hw_sim (``seq``):
     message k carries fix k, whose heading is the track heading at that fix (NaN where
     the vehicle is too slow for a track heading).
     """
-    from navdata.acfr import load_run
+    from navdata.acfr import load_profiled_run
     from navdata.groundtruth import track_heading
 
-    r = load_run(folder, run)
-    _, hdg, valid = track_heading(r, geom or default_geometry())
+    prof = profile or load_profile(DEFAULT_PROFILE)
+    _, hdg, valid = track_heading(load_profiled_run(folder, run, prof), prof.geometry)
     phi = np.full(len(truth), np.nan)
     k = np.asarray(seq, dtype=np.int64)
     ok = (k >= 0) & (k < len(hdg))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navdata.acfr import AcfrRun, as_profile, check_runs, load_run, run_numbers
+from navdata.acfr import AcfrRun, check_runs, load_profiled_run, run_numbers
 from protocol.paths import DATA_DIR
 from protocol.vehicle import VehicleGeometry, add_vehicle_profile_argument, load_profile
 from services.evaluation.pipeline import (
@@ -184,7 +184,7 @@ def cli(argv: list[str]) -> int:
     def load(number: int) -> AcfrRun:
         """Run ``number`` as the profile reads it (a calibrated profile's steering,
         wheel scale and laser time offset)."""
-        return as_profile(load_run(args.data, number, profile.laser), profile)
+        return load_profiled_run(args.data, number, profile)
 
     map_runs = [r for r in args.map_runs if r > 0] if args.map is None else []
     check_runs(args.data, [*map_runs, args.run])

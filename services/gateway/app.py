@@ -196,7 +196,7 @@ class Gateway:
                 stamp_offset_ns=int(p.laser.stamp_offset_s * 1e9),
                 baud=p.laser.baud if p.laser.transport == "serial" else 0,
                 sweep_to_send_ns=int(round(p.laser.sweep_to_send_s * 1e9)),
-                time_offset_ns=int(round(profile.laser.time_offset_s * 1e9)),
+                time_offset_ns=profile.laser.time_offset_ns,
                 clock=p.laser.clock,
                 timebase=self.timebase,
                 source=source,

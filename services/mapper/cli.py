@@ -113,15 +113,16 @@ def _build_params(args: argparse.Namespace) -> BuildParams:
 def _located(args: argparse.Namespace, numbers: list[int], progress: Progress,
              localize: Localize | None = None, base: Landmarks | None = None
              ) -> list[tuple[str, list[PosedScan]]]:
-    from navdata.acfr import load_run  # noqa: PLC0415 - heavy, only here
+    from navdata.acfr import load_profiled_run  # noqa: PLC0415 - heavy, only here
     from services.extractor.features import extract_run, feature_fn  # noqa: PLC0415
     from services.mapper.survey import located_scans  # noqa: PLC0415
 
-    geom = load_profile(args.vehicle_profile).geometry
+    profile = load_profile(args.vehicle_profile)
+    geom = profile.geometry
     fn, _ = feature_fn(args.features)
     out = []
     for n in numbers:
-        run = load_run(args.data, n)
+        run = load_profiled_run(args.data, n, profile)
         feats = extract_run(run, fn, progress)
         poses = None
         if getattr(args, "poses", "gps") == "localized":
