@@ -178,6 +178,39 @@ def test_offline_reads_put_laser_and_gps_on_the_odometry_clock_as_the_gateway() 
     np.testing.assert_array_equal(same.gps.stamp_ns, raw.gps.stamp_ns)
 
 
+def test_the_gateway_and_the_offline_reader_shift_a_scan_alike(tmp_path: Path) -> None:
+    """Live and offline apply the laser offset from one place: the gateway's scans of a
+    profile with ``[laser] time_offset_s`` are its scans of the nominal profile shifted by
+    exactly what ``load_profiled_run`` shifts the logged scans by."""
+    from navdata.acfr import load_profiled_run, load_run
+    from protocol.lms import encode_datagram
+    from services.gateway.app import DEFAULTS, Gateway
+    from services.runtime.config import flatten
+    from services.runtime.health import HealthState
+
+    path = tmp_path / "offset.toml"
+    text = PROFILE_FILE.read_text().replace("[laser]", "[laser]\ntime_offset_s = -0.0359", 1)
+    path.write_text(text)
+    assert load_profile(path).laser.time_offset_s == -0.0359
+
+    def stamps(profile: str) -> np.ndarray:
+        cfg = flatten(DEFAULTS)
+        cfg.update({"can.enabled": False, "laser.transport": "udp", "laser.udp_port": 9,
+                    "vehicle_profile": profile})
+        gw = Gateway(cfg, publish_odometry=lambda _o: None, publish_scan=lambda _s: None,
+                     health=HealthState("gateway", "test", 0))
+        assert gw.laser is not None
+        dg = encode_datagram(np.full(361, 900, np.uint16))
+        t0 = 1_700_000_000_000_000_000
+        return np.array([s.header.stamp_ns for k in range(40)
+                         for s in gw.laser.feed_datagram(dg, t0 + k * 213_000_000).messages])
+
+    live = stamps(str(path)) - stamps("acfr_ute")
+    data = PROTOCOL_DIR.parent / "data" / "acfr-carpark-2001"
+    offline = load_profiled_run(data, 1, load_profile(path)).laser.stamp_ns - load_run(data, 1).laser.stamp_ns
+    assert len(live) == 40 and set(live.tolist()) == set(offline.tolist()) == {-35_900_000}
+
+
 def test_laser_time_offset_is_optional() -> None:
     assert load_profile("acfr_ute").laser.time_offset_s == 0.0
     doc = _doc()
