@@ -9,7 +9,7 @@ gateway's receive time of the scan behind it, same host clock), over the poses t
 follow a landmark update. CPU % per process (of one core, from /proc/<pid>/stat) is
 measured over the 37.5 Hz run.
 
-    python bench/latency.py [--json] [--duration S] [--out DIR]
+    python bench/latency.py [--json] [--duration S] [--out DIR] [--layouts]
 
 Target: p99 <= 10 ms at 75 Hz.
 
@@ -17,7 +17,11 @@ Stamp error (issue [3/8]): the gateway's stamp of each odometry message and scan
 the true time of its sample (the simulator's ``k / rate``, on the host clock through the
 ground truth's stamps), p50 / p99 / max of the absolute error. Targets: CAN p99 <= 1 ms
 (device time: slcan adapter timestamps, or the sample counter on socketcan), laser p99
-<= 2 ms (end-of-sweep stamps on the tracked sweep line).
+<= 2 ms (end-of-sweep stamps on the tracked sweep line). With ``--layouts`` the stamp
+error is also measured on every LMS2xx layout scenario (hw_sim/scenarios/lms_*: 180 deg
+at 0.5 and 1 deg, 100 deg at 0.25, 0.5 and 1 deg, 18.75-75 Hz; each a mapping and a
+localization run of ``--duration``), with the gateway on the profile's nominal rate
+(it measures the scanner's from the telegrams).
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ CPU_RATE_HZ = 37.5
 TARGET_P99_MS_AT_75HZ = 10.0
 #: Stamp error targets (p99 of |stamp - true sample time|), ms.
 TARGET_STAMP_P99_MS = {"can": 1.0, "laser": 2.0}
+#: The LMS2xx layout scenarios of ``--layouts``.
+LAYOUT_SCENARIOS = ("lms_180_05deg_37hz", "lms_180_1deg_75hz", "lms_100_025deg_19hz",
+                    "lms_100_05deg_37hz", "lms_100_1deg_75hz")
 
 
 def _run(opts: DemoOptions, log: IO[str] | None) -> dict[str, Any]:
@@ -59,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="seconds of the trial per run (default 15)")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: a temp dir)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    ap.add_argument("--layouts", action="store_true",
+                    help="also the stamp error on every LMS2xx layout scenario")
     args = ap.parse_args(argv)
     log: IO[str] | None = io.StringIO() if args.quiet else None
     with tempfile.TemporaryDirectory(prefix="natnav-latency-") as tmp:
@@ -75,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
             if map_path is None:
                 map_path = Path(res["map"]["path"])
             results[f"{rate:g}"] = res
+        layouts: dict[str, dict[str, Any]] = {}
+        for name in LAYOUT_SCENARIOS if args.layouts else ():
+            res = _run(DemoOptions(out=out / name, scenario=name, duration_s=args.duration,
+                                   figures=False, progress_period_s=0.0), log)
+            layouts[name] = res.get("stamp_error_ms", {})
     latency = {k: {q: r["latency_ms"].get(q) for q in ("p50", "p99", "max", "n")}
                for k, r in results.items()}
     stages = {k: {"scan_p50": r["latency_scan_ms"]["p50"], "scan_p99": r["latency_scan_ms"]["p99"],
@@ -83,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
               for k, r in results.items()}
     cpu = results[f"{CPU_RATE_HZ:g}"]["phases"]["localization"]["cpu_pct"]
     stamp = {k: r.get("stamp_error_ms", {}) for k, r in results.items()}
+    stamp.update(layouts)
     stamp_met = all(v.get(s_, {}).get("p99", float("inf")) <= TARGET_STAMP_P99_MS[s_]
                     for v in stamp.values() for s_ in TARGET_STAMP_P99_MS)
     p99_75 = latency[f"{RATES_HZ[-1]:g}"]["p99"]
@@ -118,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{'met' if summary['target_met'] else 'NOT met'}")
     print("stamp error |stamp - true sample time| (p50 / p99 / max ms; median signed):")
     for k, v in stamp.items():
-        print(f"{k + ' Hz':>10} " + "; ".join(
+        label = k + " Hz" if k in results else k
+        print(f"{label:>10} " + "; ".join(
             f"{s_} {e['p50']:.3f} / {e['p99']:.3f} / {e['max']:.3f} ({e['median']:+.3f})"
             for s_, e in v.items()))
     print("stamp targets (p99): " + ", ".join(f"{s_} <= {t:g} ms" for s_, t in
