@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navdata.acfr import AcfrDataError, load_run
+from navdata.acfr import AcfrDataError, load_profiled_run
 from protocol.errors import DataError, UsageError
 from protocol.vehicle import add_vehicle_profile_argument, load_profile
 from services.extractor.core import extract
@@ -50,8 +50,9 @@ def cli(argv: list[str]) -> int:
     from protocol.paths import DATA_DIR
 
     data = args.data if args.data is not None else DATA_DIR
+    profile = load_profile(args.vehicle_profile)
     try:
-        run = posed_scans(load_run(data, args.run), load_profile(args.vehicle_profile).geometry)
+        run = posed_scans(load_profiled_run(data, args.run, profile), profile.geometry)
     except (OSError, AcfrDataError) as exc:
         raise DataError(f"cannot read run {args.run}: {exc}", where=str(data)) from exc
     if not 0 <= args.scan < run.t_s.size:
