@@ -302,7 +302,12 @@ def test_slcan_line_splitter_bounds_its_buffer() -> None:
 
 def test_udp_receive_time_is_the_kernels_not_the_readers(free_port: Callable[[], int]) -> None:
     """A datagram read 300 ms after it came keeps the time it came (SO_TIMESTAMPNS), so
-    a reader thread that wakes up late does not make the laser late."""
+    a reader thread that wakes up late does not make the laser late.
+
+    Linux turns receive timestamps on for the whole stack lazily (a deferred static key,
+    on the first socket asking): until then a datagram is stamped when it is read. So
+    datagrams are first sent until one read 20 ms late keeps its arrival time (within
+    2 s; a suite at load 15 once caught the first datagram before the key was on)."""
     port = free_port()
     got: list[tuple[bytes, int]] = []
     link = UdpLink(host="127.0.0.1", port=port, on_datagram=lambda d, t: got.append((d, t)),
@@ -310,6 +315,15 @@ def test_udp_receive_time_is_the_kernels_not_the_readers(free_port: Callable[[],
     link._open()  # no reader thread: read by hand, late
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            deadline = time.monotonic() + 2.0
+            on = False
+            while not on and time.monotonic() < deadline:
+                tx.sendto(b"w", ("127.0.0.1", port))
+                sent_after_ns = time.time_ns()
+                time.sleep(0.02)
+                link._read()
+                on = got.pop()[1] <= sent_after_ns
+            assert on, "the kernel never stamped a datagram at its arrival"
             sent_ns = time.time_ns()
             tx.sendto(b"x" * 10, ("127.0.0.1", port))
             after_send_ns = time.time_ns()  # on loopback the datagram is in by now

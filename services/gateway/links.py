@@ -480,8 +480,9 @@ class UdpLink(Link):
     """A UDP socket bound to ``host:port``, one LMS telegram per datagram.
 
     On Linux each datagram's receive time is the kernel's (``SO_TIMESTAMPNS``), so a
-    reader thread that wakes up late does not make the datagram late; elsewhere it is
-    the time ``recv`` returned.
+    reader thread that wakes up late does not make the datagram late (Linux turns the
+    stamps on lazily, so the first datagrams after the first such socket opens may carry
+    their read time); elsewhere it is the time ``recv`` returned.
 
     Args:
         host: address to bind (``127.0.0.1``; never a public address in tests).
