@@ -331,3 +331,24 @@ def test_a_lost_counter_period_is_renumbered() -> None:
     assert ingest.renumbered == 1
     assert set(k.tolist()) == set(range(1200)) - lost
     assert err[k >= 530].max() < 2.5, err[k >= 530].max()
+
+
+def test_device_time_keeps_the_adapters_zero_when_can_starts_late() -> None:
+    """Device time base, a 4x simulator whose first CAN frame comes 300 ms after its start
+    (a GPS fix or a scan came first): the odometry stamps are the simulated time from the
+    device's zero, as the simulator stamps its ground truth (measured 0.13 ms, the host's
+    fastest delay; the sample line numbered from the first frame put them 225 ms off,
+    and the live 4x real-data run 50 % off the offline one)."""
+    rng = np.random.default_rng(8)
+    tb = Timebase("device")
+    can = CanIngest(PROFILE, clock="adapter", timebase=tb)
+    packer = CanPacker()
+    errs = []
+    for k in range(12, 2000):
+        sim = k * PERIOD_NS
+        host = EPOCH_NS + sim // 4 + int(rng.uniform(0, 2e5))
+        for i, d in (packer.encode_wheel_encoder(k & 0xFFFF, 40), packer.encode_steering(2022)):
+            for o in can.feed(i, d, None, host, device_ns=_adapter_ms(sim)).messages:
+                errs.append(o.header.stamp_ns - (EPOCH_NS + o.encoder_ticks * PERIOD_NS))
+    e = np.abs(np.array(errs[400:])) / 1e6
+    assert e.max() < 0.3, e.max()

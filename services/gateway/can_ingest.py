@@ -18,8 +18,8 @@ No odometry is emitted before the first steering value.
 - ``adapter``: the logger's sample clock numbered by the interface's own clock: an
   slcan adapter's millisecond timestamps (unwrapped from their one-minute wrap) count
   the sample periods between frames, whole counter periods included, so a loss of any
-  length is numbered right; the local time is the sample number times the nominal
-  sample period. (The adapter's milliseconds themselves are not the local time: they
+  length is numbered right; the local time is the adapter's time of the first frame plus
+  the sample number times the nominal sample period. (The adapter's milliseconds themselves are not the local time: they
   truncate, by 0-1 ms depending on where the frame fell in the adapter's tick, and on a
   logger whose samples keep one phase to that tick (the ACFR logger and hw_sim: 25 ms,
   whole milliseconds) the truncation is a constant no estimator can see, up to 1 ms.)
@@ -184,6 +184,7 @@ class CanIngest:
         self._adapter = WrappingClock(ADAPTER_WRAP_NS)
         self._sample: tuple[int, int, int] | None = None  # (counter, sample number, obs)
         self._adapter_sample: tuple[int, int, int] | None = None  # (counter, number, adapter)
+        self._adapter_zero_ns = 0  # adapter time of the first frame (sample number 0)
         self._behind: deque[bool] = deque(maxlen=BEHIND_FRAMES)
         self._gap_cycles = 0  # whole counter periods the last silence could hold
         self._last_encoder_obs_ns: int | None = None
@@ -405,13 +406,16 @@ class CanIngest:
         c = frame.counter
         if self._adapter_sample is None:
             self._adapter_sample = (c, 0, adapter_ns)
-            return 0
+            self._adapter_zero_ns = adapter_ns
+            return adapter_ns
         c0, k0, a0 = self._adapter_sample
         d = (c - c0) % self._modulo
         samples = (adapter_ns - a0) / self.sample_period_ns
         k = k0 + d + self._modulo * round((samples - d) / self._modulo)
         self._adapter_sample = (c, k, adapter_ns)
-        return k * self.sample_period_ns
+        # on the adapter's clock from its first frame on: the ``device`` time base keeps
+        # the device's zero (a simulator's start, where its other streams are stamped from)
+        return self._adapter_zero_ns + k * self.sample_period_ns
 
     def _periods_missed(self, k: int, obs_ns: int) -> int:
         f = self.timebase.reference.fit
