@@ -1,7 +1,8 @@
 """SLAM over kilometres: the loop table and the per-scan cost table (docs/slam.md).
 
 Runs ``natnav eval slam``'s loop (services.evaluation.slam) on simulated parks
-(hw_sim.park: trunks and poles, odometry with scale/gain/bias errors, detection noise
+(hw_sim.park: trunks and poles, odometry with scale/gain/bias errors (the park's own, and
+the real vehicle's as ``natnav calibrate`` measured them: ``--odometry``), detection noise
 that grows with the trunk and moves with the view, misses, occlusion, clutter, GPS with
 gaps) and prints, per park: route length, trunks, landmarks, final error after the loop
 closes, RMS / max against the truth and against the GPS (after the rigid alignment),
@@ -35,7 +36,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
-from hw_sim.park import ParkParams, generate  # noqa: E402
+from hw_sim.park import ParkParams, generate, odometry_errors  # noqa: E402
 from services.evaluation.slam import SlamOptions, run, summary  # noqa: E402
 from services.localizer.types import LocalizerConfig  # noqa: E402
 
@@ -43,8 +44,11 @@ MEAN_MS = 10.0
 P99_MS = 50.0
 
 
-def one(km: float, laps: int, seed: int, backend: str) -> dict[str, float | int | str]:
-    park = generate(ParkParams(seed=seed, loop_length_m=1000.0 * km / laps, laps=laps))
+def one(km: float, laps: int, seed: int, backend: str, odometry: str
+        ) -> dict[str, float | int | str]:
+    errors = {} if odometry == "park" else odometry_errors(odometry)
+    park = generate(ParkParams(seed=seed, loop_length_m=1000.0 * km / laps, laps=laps,
+                               **errors))
     start = park.data.meta["initial_pose"]
     assert isinstance(start, list)
     opt = SlamOptions(config=LocalizerConfig(initial_pose=(
@@ -53,8 +57,10 @@ def one(km: float, laps: int, seed: int, backend: str) -> dict[str, float | int 
     res = run(park.data, opt)
     s = summary(park.data, opt, res)
     t = s["truth"]
+    cal = s.get("odometry_calibration") or {}
     return {
-        "park": f"{km:g} km / {laps} lap(s), seed {seed}", "backend": backend,
+        "park": f"{km:g} km / {laps} lap(s), seed {seed}", "odometry": odometry,
+        "backend": backend,
         "route_m": round(park.route_length_m), "trunks": len(park.trees_xy_m),
         "scans": int(s["scans"]), "detections": int(s["detections"]),
         "landmarks": int(s["landmarks"]), "loop_closures": int(s.get("loop_closures", 0)),
@@ -69,6 +75,9 @@ def one(km: float, laps: int, seed: int, backend: str) -> dict[str, float | int 
         "scan_ms_p99": round(s["scan_cpu_ms_p99"], 2),
         "scan_ms_max": round(s["scan_cpu_ms_max"], 2),
         "scan_wall_ms_mean": round(s["scan_wall_ms_mean"], 2),
+        "speed_scale": round(float(cal.get("speed_scale", math.nan)), 4),
+        "steer_gain": round(float(cal.get("steer_gain", math.nan)), 4),
+        "steer_bias_deg": round(math.degrees(float(cal.get("steer_bias_rad", math.nan))), 3),
     }
 
 
@@ -80,14 +89,20 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3],
                     help="park seeds (each park is run with each; the worst is reported)")
     ap.add_argument("--backend", default="isam2", choices=("isam2", "ekf"))
+    ap.add_argument("--odometry", nargs="+", default=["park", "acfr_carpark_2001"],
+                    help="odometry errors: park (ParkParams' own: 1 %% scale, 2 %% steering "
+                    "gain, 0.3 deg bias) and/or a sensor block of hw_sim/sensors (the "
+                    "calibrated real vehicle: acfr_carpark_2001); default both")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     rows = []
     for spec in args.parks:
         km, laps = spec.split(":")
-        for seed in args.seeds:
-            rows.append(one(float(km), int(laps), seed, args.backend))
-            print(f"done {spec} seed {seed}: {rows[-1]}", file=sys.stderr, flush=True)
+        for odometry in args.odometry:
+            for seed in args.seeds:
+                rows.append(one(float(km), int(laps), seed, args.backend, odometry))
+                print(f"done {spec} {odometry} seed {seed}: {rows[-1]}", file=sys.stderr,
+                      flush=True)
     failed = [r["park"] for r in rows
               if not (float(r["scan_ms_mean"]) < MEAN_MS and float(r["scan_ms_p99"]) < P99_MS)]
     if args.json:

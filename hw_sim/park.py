@@ -33,6 +33,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial import cKDTree
 
+from hw_sim.scenario import EncoderSpec, SteeringSpec, load_sensor_block
 from hw_sim.vehicle import DriveProfile, integrate
 from navdata.slamcsv import NS_PER_S, Scan, SlamData
 from protocol.kinematics import wheel_speed_mps
@@ -66,6 +67,10 @@ class ParkParams:
     steer_gain_error: float = 0.02
     steer_bias_rad: float = math.radians(0.3)
     steer_noise_rad: float = math.radians(0.3)
+    steer_quadratic_per_rad: float = 0.0
+    steer_cubic_per_rad2: float = 0.0
+    steer_drift_std_rad: float = 0.0
+    steer_drift_tau_s: float = 4.0
     max_range_m: float = 30.0
     detect_probability: float = 0.92
     range_noise_m: float = 0.04
@@ -78,6 +83,31 @@ class ParkParams:
     gps_bias_tau_s: float = 60.0
     gps_gap_share: float = 0.25
     gps_outlier_share: float = 0.01
+
+
+def odometry_errors(sensors: str) -> dict[str, float]:
+    """The odometry errors of a sensor block (``hw_sim/sensors/<name>.toml``, e.g. the
+    ``acfr_carpark_2001`` block ``natnav calibrate`` measured on the real vehicle) as
+    :class:`ParkParams` fields: encoder scale error, slip, speed noise; steering gain,
+    bias, quadratic and cubic terms, noise and drift.
+
+    Raises:
+        ScenarioError: no such block, or a bad one.
+    """
+    block = load_sensor_block(sensors)
+    en = {**EncoderSpec().__dict__, **block.get("encoder", {})}
+    st = {**SteeringSpec().__dict__, **block.get("steering", {})}
+    return {
+        "encoder_scale_error": float(en["scale_error"]) + float(en["slip_fraction"]),
+        "slip_std": float(en["slip_std"]), "slip_tau_s": max(float(en["slip_tau_s"]), 1e-3),
+        "speed_noise_mps": float(en["speed_noise_mps"]),
+        "steer_gain_error": float(st["gain_error"]), "steer_bias_rad": float(st["bias_rad"]),
+        "steer_quadratic_per_rad": float(st["quadratic_per_rad"]),
+        "steer_cubic_per_rad2": float(st["cubic_per_rad2"]),
+        "steer_noise_rad": float(st["noise_rad"]),
+        "steer_drift_std_rad": float(st["drift_std_rad"]),
+        "steer_drift_tau_s": float(st["drift_tau_s"]),
+    }
 
 
 @dataclass(frozen=True)
@@ -224,7 +254,11 @@ def generate(p: ParkParams | None = None, geom: VehicleGeometry | None = None) -
     ve = wheel_speed_mps(v_true, g_true, geom) * (1.0 + p.encoder_scale_error + slip)
     ve = ve + p.speed_noise_mps * rng.standard_normal(len(t_o)) * (np.abs(v_true) > 0.01)
     g_meas = (g_true * (1.0 + p.steer_gain_error) + p.steer_bias_rad
+              + p.steer_quadratic_per_rad * g_true**2 + p.steer_cubic_per_rad2 * g_true**3
               + p.steer_noise_rad * rng.standard_normal(len(t_o)))
+    if p.steer_drift_std_rad > 0.0:  # (no draw without: the default parks stay as they were)
+        g_meas = g_meas + _gauss_markov(rng, len(t_o), 1.0 / p.odometry_rate_hz,
+                                        p.steer_drift_std_rad, p.steer_drift_tau_s)
     # scans
     t_s = np.arange(0.5, T, 1.0 / p.scan_rate_hz)
     poses = traj.laser_at(t_s)

@@ -186,3 +186,85 @@ def test_bad_config_exits_2() -> None:
     from services.localizer.node import cli
     assert cli(["--set", "vehicle_profile=\"no_such_vehicle\""]) == 2
     assert cli(["--set", "initial_pose=[1.0, 2.0]"]) == 2
+
+
+def _drive_straight(app: LocalizerApp, seconds: float) -> list[Pose]:
+    """1 m/s straight along x from the origin: odometry at 40 Hz, a scan of LMS every
+    0.2 s (from the true laser pose); the poses the app published."""
+    out: list[Pose] = []
+    t0 = 1_000_000_000
+    for k in range(int(seconds * 40)):
+        stamp = t0 + k * 25_000_000
+        out += app.on_odometry(odometry_msg(stamp, k, 1.0), stamp)
+        if k % 8 == 4:
+            truth = np.array([k * 0.025, 0.0, 0.0])
+            out += app.on_landmarks(landmarks_msg(truth, stamp, k), stamp)
+    return out
+
+
+def test_slam_backend_isam2_in_process() -> None:
+    cfg = load_config("localizer", defaults(), [
+        "--set", "slam=true", "--set", 'slam_backend="isam2"', "--set", "reorder_window_s=0.0",
+        "--set", "initial_pose=[0.0, 0.0, 0.0]", "--set", "initial_pose_known=true"],
+        environ={})
+    from services.localizer.node import localizer_params
+    params = localizer_params(cfg)
+    assert params.slam and params.slam_backend == "isam2"
+    app = LocalizerApp(params.filter, slam=True, slam_backend=params.slam_backend)
+    from services.localizer.smoother import SmootherSlam
+    backend = app.localizer.filter
+    assert isinstance(backend, SmootherSlam)
+    poses = _drive_straight(app, 4.0)
+    assert backend.n_landmarks == 4 and backend.keyframes >= 15
+    upd = [p for p in poses if p.updated and p.matched == 4]
+    assert upd, f"no scan matched the 4 landmarks; {len(poses)} poses"
+    last = upd[-1]
+    # exact odometry and detections: off by the float32 rounding of the ranges only
+    # (measured 5e-8 m; the ulp of a float32 range of 10-20 m is 1-2e-6 m)
+    x_true = (last.header.stamp_ns - 1_000_000_000) * 1e-9  # 1 m/s from the origin
+    assert abs(last.x_m - x_true) < 1e-6 and abs(last.y_m) < 1e-6
+    assert last.status == "tracking", last.status
+
+
+def test_slam_backend_unknown_is_a_bad_value() -> None:
+    from services.localizer.node import cli
+    assert cli(["--set", "slam=true", "--set", 'slam_backend="graph"']) == 2
+
+
+def test_subprocess_runs_the_isam2_slam_backend(
+    free_port: Callable[[], int], stop_process: StopProcess
+) -> None:
+    port = free_port()
+    vid = "locisam"
+    poses = Poses()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
+    env["PYTHONPATH"] = str(INSTALL_ROOT)
+    with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
+        sub = session.declare_subscriber(key_for("pose", vid), poses)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "localizer", "--connect",
+             f"tcp/127.0.0.1:{port}", "--vehicle-id", vid, "--set", "slam=true",
+             "--set", 'slam_backend="isam2"', "--set", "reorder_window_s=0.0",
+             "--set", "initial_pose=[0.0, 0.0, 0.0]", "--set", "initial_pose_known=true"],
+            cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and not poses.got:  # up and subscribed
+                session.put(key_for("odometry", vid), encode(odometry_msg(0, 0)))
+                time.sleep(0.05)
+            assert poses.got, "no pose from the subprocess"
+            t0 = 1_000_000_000
+            for k in range(160):  # 4 s at 1 m/s, a scan every 0.2 s
+                stamp = t0 + k * 25_000_000
+                session.put(key_for("odometry", vid), encode(odometry_msg(stamp, k + 1, 1.0)))
+                if k % 8 == 4:
+                    session.put(key_for("landmarks", vid), encode(
+                        landmarks_msg(np.array([k * 0.025, 0.0, 0.0]), stamp, k)))
+                time.sleep(0.004)
+            p = poses.wait_for(lambda p: p.updated and p.matched == 4, 10.0)
+            assert p is not None, f"no matched SLAM update; got {len(poses.got)} poses"
+            assert p.status == "tracking" and abs(p.y_m) < 0.05
+        finally:
+            stopped = stop_process(proc)
+            sub.undeclare()
+    assert stopped.returncode == 0 and not stopped.killed, stopped.stderr.decode()

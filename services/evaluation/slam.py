@@ -3,7 +3,7 @@
 Usage::
 
     natnav eval slam --data DIR [--json] [--backend isam2|ekf] [--limit-s S]
-    natnav eval slam-sim -o DIR [--length-km 4] [--laps 2] [--seed 1]
+    natnav eval slam-sim -o DIR [--length-km 4] [--laps 2] [--seed 1] [--odometry NAME]
     natnav eval slam-export -o DIR [--data data/acfr-carpark-2001] [--run 1]
 
 ``slam`` runs the localizer with a SLAM backend and no map on the dataset's odometry and
@@ -41,7 +41,7 @@ from services.extractor.poles import DEFAULT_BEAM_SPACING_RAD, trunk_cov_rb
 from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
 from services.localizer.filters import FilterBackend
 from services.localizer.model import ObservationNoise, ProcessNoise
-from services.localizer.slam import SlamFilter
+from services.localizer.slambackends import make_slam_backend
 from services.localizer.types import LocalizerConfig
 from services.runtime.command import entry_point
 from services.runtime.config import ArgumentParser
@@ -105,16 +105,8 @@ def scan_covariance(scan: Scan, noise: ObservationNoise, spacing_rad: float) -> 
 
 
 def make_backend(name: str, config: LocalizerConfig) -> FilterBackend:
-    """A fresh SLAM backend at the config's initial pose."""
-    x0 = np.asarray(config.initial_pose, dtype=float)
-    P0 = np.diag(config.initial_cov)
-    if name == "isam2":
-        from services.localizer.smoother import SmootherSlam  # noqa: PLC0415 - gtsam
-
-        return SmootherSlam(x0, P0)
-    if name == "ekf":
-        return SlamFilter(x0, P0)
-    raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+    """A fresh SLAM backend at the config's initial pose (the localizer service's)."""
+    return make_slam_backend(name, config)
 
 
 def run(data: SlamData, options: SlamOptions, progress: Progress | None = None) -> SlamRun:
@@ -208,6 +200,9 @@ def summary(data: SlamData, options: SlamOptions, result: SlamRun) -> dict[str, 
                  "post_fit_rejected", "joint_queries"):
         if hasattr(be, name):
             out[name.removeprefix("n_")] = int(getattr(be, name))
+    calibration = getattr(be, "calibration", None)
+    if calibration is not None:  # the smoother's odometry calibration at the end
+        out["odometry_calibration"] = calibration()
     out.update(_stats_ms(result.scan_cpu_ms, "scan_cpu_ms"))
     out.update(_stats_ms(result.scan_wall_ms, "scan_wall_ms"))
     out["detections"] = data.detections
@@ -346,17 +341,22 @@ def slam_cli(argv: list[str]) -> int:
 @entry_point("eval slam-sim")
 def sim_cli(argv: list[str]) -> int:
     """``natnav eval slam-sim``: write a simulated park dataset."""
-    from hw_sim.park import ParkParams, generate  # noqa: PLC0415
+    from hw_sim.park import ParkParams, generate, odometry_errors  # noqa: PLC0415
 
     ap = ArgumentParser(prog="natnav eval slam-sim", description=sim_cli.__doc__)
     ap.add_argument("-o", "--out", type=Path, required=True, help="dataset folder to write")
     ap.add_argument("--length-km", type=float, default=4.0, help="route length (km)")
     ap.add_argument("--laps", type=int, default=2, help="laps of the loop")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--odometry", default="park",
+                    help="odometry errors: park (the park's own: 1 %% encoder scale, 2 %% "
+                    "steering gain, 0.3 deg bias) or a sensor block of hw_sim/sensors, e.g. "
+                    "acfr_carpark_2001 (the real vehicle as natnav calibrate measured it)")
     args = ap.parse_args(argv)
     progress = _printer(False)
+    errors = {} if args.odometry == "park" else odometry_errors(args.odometry)
     p = ParkParams(seed=args.seed, loop_length_m=1000.0 * args.length_km / args.laps,
-                   laps=args.laps)
+                   laps=args.laps, **errors)
     park = generate(p)
     slamcsv.write(args.out, park.data)
     progress(f"{args.out}: {park.route_length_m:.0f} m, {len(park.trees_xy_m)} trunks/poles, "

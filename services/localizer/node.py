@@ -66,7 +66,7 @@ from services.localizer.mapview import MapView
 from services.localizer.offering import OfferTracker
 from services.localizer.params import LocalizerParams
 from services.localizer.relocalize import Relocalizer, RelocParams
-from services.localizer.slam import SlamFilter
+from services.localizer.slambackends import make_slam_backend
 from services.runtime.command import entry_point, service_args
 from services.runtime.config import Config
 from services.runtime.node import Node
@@ -128,19 +128,18 @@ class LocalizerApp:
     """The node's behaviour, transport-free: messages in, pose messages out (thread-safe).
 
     Args:
-        config: core config; slam: use the SLAM backend; cache: map cache parameters;
+        config: core config; slam: use a SLAM backend; slam_backend: which (``ekf`` or
+            ``isam2``); cache: map cache parameters;
         use_landmark_cov: take each scan's cov_xy as the observation covariance;
         reloc: parameters of the whole-map search while lost (None: no search; never
             with the SLAM backend).
     """
 
-    def __init__(self, config: LocalizerConfig, *, slam: bool = False,
+    def __init__(self, config: LocalizerConfig, *, slam: bool = False, slam_backend: str = "ekf",
                  cache: CacheParams | None = None, use_landmark_cov: bool = False,
                  reloc: RelocParams | None = None, session: str = "localizer") -> None:
         self.cache = MapCache(cache)
-        backend = None
-        if slam:
-            backend = SlamFilter(np.array(config.initial_pose), np.diag(config.initial_cov))
+        backend = make_slam_backend(slam_backend, config) if slam else None
         relocalizer = Relocalizer(reloc) if reloc is not None and not slam else None
         self.localizer = Localizer(config, map_provider=self._provider, backend=backend,
                                    relocalizer=relocalizer)
@@ -377,7 +376,8 @@ def main(config: Config) -> int:
         ConfigError: a bad value or vehicle profile, before the session is opened.
     """
     params = localizer_params(config)
-    app = LocalizerApp(params.filter, slam=params.slam, cache=params.cache,
+    app = LocalizerApp(params.filter, slam=params.slam, slam_backend=params.slam_backend,
+                       cache=params.cache,
                        use_landmark_cov=params.use_landmark_cov,
                        reloc=params.reloc if params.relocalize else None,
                        session=f"{SERVICE}-{os.getpid()}-{time.time_ns()}")

@@ -22,8 +22,13 @@ class LocalizerParams:
 
     vehicle_profile: str = vehicle_profile_param(
         "its geometry (L, encoder side and H, a, b) is the motion model's")
-    slam: bool = param(False, "", "EKF-SLAM backend: adds landmarks where the map has none "
-                       "(the cached map is its prior)")
+    slam: bool = param(False, "", "SLAM: adds landmarks where the map has none (the cached "
+                       "map is its prior); slam_backend says which")
+    slam_backend: str = param(
+        "ekf", "", "the SLAM backend when slam is true: ekf (EKF-SLAM, services/localizer/"
+        "slam.py; small maps, ~1 ms a scan) or isam2 (incremental smoothing on a factor graph, "
+        "services/localizer/smoother.py; long routes, thousands of landmarks, loop closure, "
+        "odometry scale and steering bias estimated; docs/slam.md)", choices=("ekf", "isam2"))
     use_landmark_cov: bool = param(False, "", "use each scan's cov_xy as the observation "
                                    "covariance instead of range_std_m / bearing_std_deg")
     map_query_timeout_s: float = param(1.0, "s", "longest wait for the map service's reply "
