@@ -30,6 +30,8 @@ import math  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 # Run as a script, sys.path[0] is bench/, whose hw_sim.py and protocol.py would shadow the
 # packages.
 _HERE = Path(__file__).resolve().parent
@@ -37,11 +39,23 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
 from hw_sim.park import ParkParams, generate, odometry_errors  # noqa: E402
+from navdata.slamcsv import SlamData  # noqa: E402
 from services.evaluation.slam import SlamOptions, run, summary  # noqa: E402
 from services.localizer.types import LocalizerConfig  # noqa: E402
 
 MEAN_MS = 10.0
 P99_MS = 50.0
+
+
+def gps_own_rms_m(data: SlamData) -> float:
+    """RMS of the simulated GPS itself against the truth (m): the floor under every
+    ``gps_rms_m`` (noise, bias, multipath outliers)."""
+    t = data.truth_stamp_ns.astype(float)
+    tg = data.gps_stamp_ns.astype(float)
+    ok = (tg >= t[0]) & (tg <= t[-1])
+    ex = data.gps_xy_m[ok, 0] - np.interp(tg[ok], t, data.truth_pose[:, 0])
+    ey = data.gps_xy_m[ok, 1] - np.interp(tg[ok], t, data.truth_pose[:, 1])
+    return float(np.sqrt(np.mean(ex * ex + ey * ey)))
 
 
 def one(km: float, laps: int, seed: int, backend: str, odometry: str
@@ -71,6 +85,7 @@ def one(km: float, laps: int, seed: int, backend: str, odometry: str
         "gps_rms_m": round(s["rms_pos_m"], 3), "gps_p95_m": round(s["p95_pos_m"], 3),
         "gps_max_m": round(s["max_pos_m"], 3),
         "gps_within_2sigma": round(s["within_2sigma_xy"], 3),
+        "gps_own_rms_m": round(gps_own_rms_m(park.data), 3),
         "scan_ms_mean": round(s["scan_cpu_ms_mean"], 2),
         "scan_ms_p99": round(s["scan_cpu_ms_p99"], 2),
         "scan_ms_max": round(s["scan_cpu_ms_max"], 2),

@@ -128,3 +128,30 @@ def test_eval_slam_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str])
                 "dropped_rows", "final_pos_m", "backend"):
         assert key in out
     assert out["detections"] == 1 and out["backend"] == "isam2"
+
+
+def test_park_odometry_errors_from_the_calibrated_sensor_block() -> None:
+    """The calibrated real vehicle's odometry errors drive a park: the steering readings
+    carry the block's gain error and drift, the encoder its scale error."""
+    import math
+
+    from hw_sim.errors import ScenarioError
+    from hw_sim.park import ParkParams, generate, odometry_errors
+
+    err = odometry_errors("acfr_carpark_2001")
+    assert err["steer_gain_error"] == pytest.approx(0.0428, abs=1e-4)
+    assert err["steer_drift_std_rad"] == pytest.approx(0.0067, abs=1e-4)
+    assert err["encoder_scale_error"] == pytest.approx(0.00135, abs=1e-5)
+    with pytest.raises(ScenarioError):
+        odometry_errors("no_such_block")
+    clean = dict.fromkeys(err, 0.0) | {"slip_tau_s": 1.0, "steer_drift_tau_s": 1.0}
+    short = {"loop_length_m": 300.0, "gps_gap_share": 0.0}
+    a = generate(ParkParams(seed=4, **short, **clean)).data  # type: ignore[arg-type]
+    b = generate(ParkParams(seed=4, **short, **(err | {"slip_std": 0.0, "speed_noise_mps": 0.0})
+                            )).data  # type: ignore[arg-type]
+    moving = np.abs(a.speed_mps) > 0.5
+    ratio = b.speed_mps[moving] / a.speed_mps[moving]
+    np.testing.assert_allclose(ratio, 1.0 + err["encoder_scale_error"], rtol=1e-12)
+    dg = b.steer_rad - a.steer_rad  # gain, quadratic, cubic, bias and drift (+ white noise)
+    assert float(np.std(dg)) > 0.5 * err["steer_drift_std_rad"]
+    assert math.isfinite(float(np.mean(dg)))

@@ -151,3 +151,24 @@ def test_loop_closure_on_a_2km_park_with_1000_landmarks() -> None:
     assert s["landmarks"] >= 0.6 * len(park.trees_xy_m)  # measured 0.73 (972 of 1,327)
     assert s["truth"]["final_pos_m"] < 1.0
     assert s["truth"]["within_2sigma_xy"] >= 0.9
+
+
+def test_calibration_jacobian_of_the_preintegration_is_the_numerical_one() -> None:
+    """Jc = d(d)/d(calibration): pre-integrating with a calibration c0 + e moves d by
+    Jc e to first order (scale error, steering gain error, steering bias)."""
+    rng = np.random.default_rng(5)
+    steps = [(rng.uniform(0.5, 4.0), rng.uniform(-0.4, 0.4), 0.025) for _ in range(60)]
+    c0 = np.array([0.01, -0.03, math.radians(0.5)])
+
+    def integrate(c: np.ndarray) -> _Preint:
+        pre = _Preint(c0=c.copy())
+        for v, g, dt in steps:
+            pre.step(v, g, dt, UTE, Q)
+        return pre
+
+    base = integrate(c0)
+    for i, h in enumerate((1e-6, 1e-6, 1e-7)):
+        e = np.zeros(3)
+        e[i] = h
+        num = (integrate(c0 + e).d - integrate(c0 - e).d) / (2 * h)
+        np.testing.assert_allclose(base.Jc[:, i], num, rtol=1e-5, atol=1e-8)

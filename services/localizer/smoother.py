@@ -103,8 +103,18 @@ class SmootherParams:
             after this much motion since the last one.
         relinearize_threshold: iSAM2 relinearisation threshold (tangent-space norm).
         relinearize_skip: iSAM2 checks for relinearisation every this many updates.
-        loop_extra_iterations: extra iSAM2 iterations after a scan re-observes a landmark
-            last seen ``loop_gap_keyframes`` keyframes earlier (a loop closure).
+        wildfire_threshold: iSAM2's back-substitution stops descending the Bayes tree
+            where a variable's update changes by less than this (tangent-space norm).
+        loop_extra_iterations: extra iSAM2 iterations after a loop closure that moved
+            the vehicle at least ``loop_iterate_shift_m`` (a closing loop's first vote;
+            the votes that follow on a second lap move it by centimetres and need none).
+        loop_iterate_shift_m: see above, m.
+        batch_keyframes: keyframes whose factors go to the solver in one update (the
+            scans between are answered with the odometry from the last solved one: their
+            association, landmark management and status are immediate); a loop closure
+            or ``exact_loop_gate`` updates at once. The cost of an update hardly grows
+            with what it adds (it is the path from the touched cliques to the root), so
+            this divides the per-scan cost.
         loop_gap_keyframes: see above.
         refresh_landmarks_every: keyframes between refreshes of every landmark's
             position from the estimate (the candidates are refreshed every scan).
@@ -122,6 +132,19 @@ class SmootherParams:
         exact_loop_gate: that gate from the exact joint marginal of the pose and the
             old landmarks (a Bayes-tree query, ~50-100 ms on a 2 km graph) instead of a
             bound from their marginals (no query; the vote does the real test).
+        estimate_calibration: estimate the odometry's calibration ``[speed scale error,
+            steering gain error, steering bias rad]``, a slowly varying state (random
+            walk), from the smoothed keyframes (see ``_calibrate``); the odometry is
+            corrected by it before pre-integration.
+        calib_prior_std: prior std of the calibration at the start (scale error, gain
+            error, bias rad): what a vehicle profile may be off by.
+        calib_walk_std_per_sqrt_km: how fast the calibration may change (tyre wear,
+            load, pressure; a steering linkage re-settling): std per sqrt(km).
+        calib_settle_keyframes: a keyframe's smoothed motion is used for the calibration
+            once this many newer keyframes (their landmark observations) have fixed it.
+        calib_noise_scale: factor on the odometry covariance as the noise of one
+            keyframe's motion residual (> 1: the smoothed motion is itself uncertain and
+            shares the odometry factor's information).
     """
 
     confirm_sightings: int = 3
@@ -137,7 +160,10 @@ class SmootherParams:
     keyframe_min_turn_rad: float = math.radians(0.5)
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 10
+    wildfire_threshold: float = 0.01
     loop_extra_iterations: int = 2
+    loop_iterate_shift_m: float = 0.3
+    batch_keyframes: int = 3
     loop_gap_keyframes: int = 200
     refresh_landmarks_every: int = 25
     local_window_keyframes: int = 100
@@ -147,6 +173,11 @@ class SmootherParams:
     loop_vote_tolerance_m: float = 0.6
     loop_vote_probability: float = 0.999
     exact_loop_gate: bool = False
+    estimate_calibration: bool = True
+    calib_prior_std: tuple[float, float, float] = (0.05, 0.10, math.radians(2.0))
+    calib_walk_std_per_sqrt_km: tuple[float, float, float] = (0.005, 0.01, math.radians(0.2))
+    calib_settle_keyframes: int = 30
+    calib_noise_scale: float = 2.0
 
 
 def _x(k: int) -> int:
@@ -182,25 +213,41 @@ def _compose(pose: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     return out, Jp, Jd
 
 
+def corrected_controls(v_mps: float, steer_rad: float, calib: np.ndarray
+                       ) -> tuple[float, float]:
+    """The odometry corrected by the calibration ``calib`` = ``[speed_scale_error,
+    steer_gain_error, steer_bias_rad]`` (3,): ``v (1 + s)``, ``g (1 + k) + b``."""
+    return (v_mps * (1.0 + float(calib[0])),
+            steer_rad * (1.0 + float(calib[1])) + float(calib[2]))
+
+
 @dataclass
 class _Preint:
     """Odometry pre-integrated since a keyframe: relative pose ``d`` (3,) in the
-    keyframe's frame and its covariance ``P`` (3, 3)."""
+    keyframe's frame, its covariance ``P`` (3, 3), the calibration it was corrected
+    with ``c0`` (3,) and the Jacobian of ``d`` with respect to the calibration ``Jc``
+    (3, 3) (first order: ``d(c) = d + Jc (c - c0)``, as an IMU's bias correction)."""
 
     d: np.ndarray = field(default_factory=lambda: np.zeros(3))
     P: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    c0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    Jc: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
     def step(self, v_mps: float, steer_rad: float, dt_s: float, geom: VehicleGeometry,
              Q: np.ndarray) -> None:
-        self.d, F, G = motion_jacobians(self.d, v_mps, steer_rad, dt_s, geom)
+        v, g = corrected_controls(v_mps, steer_rad, self.c0)
+        self.d, F, G = motion_jacobians(self.d, v, g, dt_s, geom)
         P = F @ self.P @ F.T + G @ Q @ G.T
         self.P = 0.5 * (P + P.T)
+        # d(control)/d(calibration): v' = v (1 + s), g' = g (1 + k) + b
+        Bu = np.array([[v_mps, 0.0, 0.0], [0.0, steer_rad, 1.0]])
+        self.Jc = F @ self.Jc + G @ Bu
 
     def then(self, other: _Preint) -> _Preint:
         """This motion followed by ``other`` (in this one's end frame)."""
         d, Ja, Jb = _compose(self.d, other.d)
         P = Ja @ self.P @ Ja.T + Jb @ other.P @ Jb.T
-        return _Preint(d, 0.5 * (P + P.T))
+        return _Preint(d, 0.5 * (P + P.T), other.c0, Ja @ self.Jc + Jb @ other.Jc)
 
     def moved(self, min_m: float, min_rad: float) -> bool:
         return bool(math.hypot(self.d[0], self.d[1]) >= min_m or abs(self.d[2]) >= min_rad)
@@ -212,6 +259,18 @@ class _Tentative:
     cov: np.ndarray  # (2, 2) covariance of one sighting (world), the latest
     sightings: list[tuple[int, np.ndarray, np.ndarray]]  # (keyframe, z (2,), R (2, 2))
     last_seen_ns: int
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A keyframe whose factors wait for the next solver update: its number, its matched
+    observations, how many observation factors it added (matched first, then the ones of
+    landmarks it confirmed) and their landmark slots."""
+
+    k: int
+    matched: list[_Obs]
+    n_factors: int
+    factor_lm: list[int]
 
 
 @dataclass(frozen=True)
@@ -253,6 +312,7 @@ class SmootherSlam:
         self.last_error = ""
         self._post_gate = float(chdtri(2, 1.0 - self.params.post_fit_probability))
         self._tent_gate = float(chdtri(2, 1.0 - self.params.tentative_probability))
+        self._calib = np.zeros(3)
         self._start(np.asarray(x0, dtype=float), np.asarray(P0, dtype=float), keep=None)
 
     # ------------------------------------------------------------ set-up
@@ -263,11 +323,21 @@ class SmootherSlam:
         ip = gtsam.ISAM2Params()
         ip.setRelinearizeThreshold(self.params.relinearize_threshold)
         ip.relinearizeSkip = self.params.relinearize_skip
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(self.params.wildfire_threshold)
+        ip.setOptimizationParams(gn)
         self._isam = gtsam.ISAM2(ip)
         self._k = 0
         self._kf_pose = np.array([x0[0], x0[1], wrap_angle(float(x0[2]))])
         self._kf_cov = 0.5 * (P0 + P0.T)
-        self._pre = _Preint()
+        prior_std = np.array(self.params.calib_prior_std, dtype=float)
+        self._calib_cov = np.diag(prior_std**2) if self.params.estimate_calibration else (
+            np.zeros((3, 3)))
+        if not self.params.estimate_calibration:
+            self._calib = np.zeros(3)
+        self._odo_hist: dict[int, _Preint] = {}  # keyframe -> its motion (calibration)
+        self._last_refresh = 0
+        self._pre = _Preint(c0=self._calib.copy())
         self._since_match = _Preint()
         self._matched_once = False
         self._last_loop_kf = -10**9
@@ -276,7 +346,14 @@ class SmootherSlam:
         self._win_theta = np.array([self._kf_pose[2]])
         self._win_d = self._win_rel_theta
         self._cov_cache: tuple[int, np.ndarray] | None = None
+        self._drift_cache: tuple[int, float] | None = None
         self._version = 0
+        self._pend: list[_Pending] = []
+        self._pend_g = gtsam.NonlinearFactorGraph()
+        self._pend_v = gtsam.Values()
+        self._pend_lm: set[int] = set()
+        self._removed_since_estimate = False
+        self._loop_shift_m = 0.0
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
         A = _tangent_to_world(self._kf_pose[2])
@@ -348,7 +425,7 @@ class SmootherSlam:
         if self._cov_cache is not None and self._cov_cache[0] == key:
             return self._cov_cache[1]
         _, Jp, Jd = _compose(self._kf_pose, self._pre.d)
-        P = Jp @ self._kf_cov @ Jp.T + Jd @ self._pre.P @ Jd.T
+        P = Jp @ self._kf_cov @ Jp.T + Jd @ (self._pre.P + self._calib_part(self._pre)) @ Jd.T
         P = 0.5 * (P + P.T)
         self._cov_cache = (key, P)
         return P
@@ -369,11 +446,15 @@ class SmootherSlam:
         may have drifted from the map it last saw."""
         if not self._matched_once:
             return math.inf
+        if self._drift_cache is not None and self._drift_cache[0] == self._version:
+            return self._drift_cache[1]
         rel = self._since_match.then(self._pre)
         P = rel.P[:2, :2]
         half = 0.5 * (P[0, 0] + P[1, 1])
         big = half + math.sqrt(max(0.25 * (P[0, 0] - P[1, 1]) ** 2 + P[0, 1] ** 2, 0.0))
-        return math.sqrt(max(big, 0.0))
+        std = math.sqrt(max(big, 0.0))
+        self._drift_cache = (self._version, std)
+        return std
 
     def landmarks(self) -> MapView:
         """The confirmed landmarks in use: positions, marginal covariances, ids."""
@@ -384,6 +465,7 @@ class SmootherSlam:
 
     def trajectory(self) -> np.ndarray:
         """(K, 3) smoothed laser-point pose of every keyframe (world)."""
+        self.flush()
         est = self._isam.calculateEstimate()
         return np.array([[p.x(), p.y(), p.theta()] for p in
                          (est.atPose2(_x(k)) for k in range(self._k + 1))])
@@ -501,6 +583,9 @@ class SmootherSlam:
         cov_d = B @ (self._pre.P + floor) @ B.T + np.eye(3) * _MIN_VARIANCE
         g.add(gtsam.BetweenFactorPose2(_x(k_prev), _x(k), gtsam.Pose2(*d),
                                        gtsam.noiseModel.Gaussian.Covariance(cov_d)))
+        if p.estimate_calibration:
+            self._odo_hist[k] = _Preint(d.copy(), self._pre.P + floor, self._pre.c0,
+                                        self._pre.Jc)
         v.insert(_x(k), gtsam.Pose2(*x_pred))
         matched: list[_Obs] = []
         loop = False
@@ -520,22 +605,26 @@ class SmootherSlam:
         for young, old_slot in dups:
             self._retire_duplicate(young, old_slot)
         loop = loop or self.loop_votes > votes  # old landmarks matched again
-        result = self._isam.update(g, v)
-        if loop:
-            self.loop_closures += 1
-            self._last_loop_kf = k
-            for _ in range(p.loop_extra_iterations):
-                self._isam.update()
+        self._pend_g.push_back(g)
+        self._pend_v.insert(v)
+        self._pend.append(_Pending(k, matched, len(factor_lm), factor_lm))
         self._k = k
         self.keyframes += 1
-        new_idx = list(result.getNewFactorsIndices())
-        # new_idx[0] is the between factor; the rest follow the order they were added
-        obs_idx = new_idx[1:1 + len(factor_lm)]
-        for fi, slot in zip(obs_idx, factor_lm, strict=True):
-            self._lm_factors[slot].append(int(fi))
-        self._kf_pose, self._kf_cov = self._keyframe_estimate(k)
-        # chi-square test on the smoothed estimate of this keyframe's observation factors
-        bad = self._post_fit(k, matched, obs_idx[: len(matched)])
+        # the keyframe's pose until the solver has it: the prediction
+        P_pred = Jp @ self._kf_cov @ Jp.T + Jd @ (self._pre.P + floor + self._calib_part(
+            self._pre)) @ Jd.T
+        self._kf_pose, self._kf_cov = x_pred, 0.5 * (P_pred + P_pred.T)
+        bad: set[int] = set()
+        big_loop = loop and self._loop_shift_m >= p.loop_iterate_shift_m
+        if loop or len(self._pend) >= p.batch_keyframes or p.exact_loop_gate:
+            bad = self._commit(k, matched)
+            if loop:
+                self.loop_closures += 1
+                self._last_loop_kf = k
+            if big_loop:
+                for _ in range(p.loop_extra_iterations):
+                    self._isam.update()
+                self._kf_pose, self._kf_cov = self._keyframe_estimate(k)
         used = [o for o in matched if o.m not in bad]
         out.unmatched += len(bad)
         for o in used:
@@ -547,7 +636,7 @@ class SmootherSlam:
             out.nis.append(o.nis)
             out.matched_ids.append(self._lm_ids[o.slot])
         out.matched = len(used)
-        pre, self._pre = self._pre, _Preint()
+        pre, self._pre = self._pre, _Preint(c0=self._calib.copy())
         self._window_push(d, pre.P + floor)
         if used:
             self._since_match = _Preint()
@@ -555,9 +644,96 @@ class SmootherSlam:
         else:
             self._since_match = self._since_match.then(pre)
         self._visibility(cand, {o.slot for o in used}, zp)
-        if self.keyframes % p.refresh_landmarks_every == 0:
+        if self.keyframes - self._last_refresh >= p.refresh_landmarks_every and not self._pend:
             self._refresh_positions()
         return out
+
+    def _calib_part(self, pre: _Preint) -> np.ndarray:
+        """(3, 3) covariance the calibration's uncertainty adds to ``pre``'s motion."""
+        return np.asarray(pre.Jc @ self._calib_cov @ pre.Jc.T)
+
+    def _calibrate(self, est: gtsam.Values) -> None:
+        """Update the odometry calibration from the settled keyframes' smoothed motion.
+
+        For keyframe k (at least ``calib_settle_keyframes`` old, its motion fixed by the
+        landmarks seen after it) the residual of its odometry, ``r = Log(d^-1 x_{k-1}^-1
+        x_k)``, is to first order ``B Jc (c - c0) + noise``: ``d`` and ``Jc`` were
+        pre-integrated with the calibration ``c0`` of that time, ``B`` maps the motion
+        to the tangent space at ``d``. One information-form update of the calibration
+        (a random walk over the distance driven) with all of them; the noise is the
+        odometry covariance times ``calib_noise_scale``. Kept outside the graph: a
+        calibration node on every odometry factor made each iSAM2 update 10 times
+        dearer on a second lap (measured)."""
+        p = self.params
+        ready = sorted(k for k in self._odo_hist if k <= self._k - p.calib_settle_keyframes)
+        if not ready:
+            return
+        info = np.linalg.inv(self._calib_cov)
+        rhs = np.zeros(3)
+        walk_m = 0.0
+        for k in ready:
+            pre = self._odo_hist.pop(k)
+            if not (est.exists(_x(k - 1)) and est.exists(_x(k))):
+                continue
+            rel = est.atPose2(_x(k - 1)).between(est.atPose2(_x(k)))
+            r = np.asarray(gtsam.Pose2.Logmap(gtsam.Pose2(*pre.d).between(rel)))
+            B = np.linalg.inv(_tangent_to_world(float(pre.d[2])))
+            H = B @ pre.Jc
+            Rk = p.calib_noise_scale * (B @ pre.P @ B.T) + np.eye(3) * _MIN_VARIANCE
+            y = r - H @ (self._calib - pre.c0)
+            Ri = np.linalg.inv(Rk)
+            info += H.T @ Ri @ H
+            rhs += H.T @ Ri @ y
+            walk_m += math.hypot(pre.d[0], pre.d[1])
+        C = np.linalg.inv(info)
+        self._calib = self._calib + C @ rhs
+        walk = np.array(p.calib_walk_std_per_sqrt_km) ** 2 * (walk_m / 1000.0)
+        self._calib_cov = 0.5 * (C + C.T) + np.diag(walk)
+
+    def calibration(self) -> dict[str, float]:
+        """The odometry calibration estimated now: speed scale and steering gain
+        (multipliers on the readings), steering bias (rad, added), with their stds."""
+        self.flush()
+        c, P = self._calib, self._calib_cov
+        sd = np.sqrt(np.maximum(np.diag(P), 0.0))
+        return {"speed_scale": 1.0 + float(c[0]), "speed_scale_std": float(sd[0]),
+                "steer_gain": 1.0 + float(c[1]), "steer_gain_std": float(sd[1]),
+                "steer_bias_rad": float(c[2]), "steer_bias_std_rad": float(sd[2])}
+
+    def flush(self) -> None:
+        """Give the solver the keyframes still batched (see ``batch_keyframes``)."""
+        if self._pend:
+            self._commit(self._k, [])
+
+    def _commit(self, k: int, matched: list[_Obs]) -> set[int]:
+        """One iSAM2 update with every batched keyframe's factors and values; the
+        chi-square test of their observation factors on the smoothed estimate. Returns
+        the observation indices of keyframe ``k``'s ``matched`` that failed (earlier
+        keyframes' failures are removed and counted only: their scans are answered)."""
+        result = self._isam.update(self._pend_g, self._pend_v)
+        new_idx = list(result.getNewFactorsIndices())
+        pend, self._pend = self._pend, []
+        self._pend_g, self._pend_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._pend_lm.clear()
+        at = 0
+        checks: list[tuple[int, list[_Obs], list[int]]] = []
+        for pk in pend:
+            # per keyframe: the odometry factor, then its observation factors in order
+            obs_idx = [int(i) for i in new_idx[at + 1:at + 1 + pk.n_factors]]
+            at += 1 + pk.n_factors
+            for fi, slot in zip(obs_idx, pk.factor_lm, strict=True):
+                self._lm_factors[slot].append(fi)
+            checks.append((pk.k, pk.matched, obs_idx[:len(pk.matched)]))
+        self._kf_pose, self._kf_cov = self._keyframe_estimate(k)
+        bad_last: set[int] = set()
+        for kk, mm, idx in checks:
+            bad = self._post_fit(kk, mm, idx)
+            if kk == k:
+                bad_last = bad
+        if any(bad_last) or self._removed_since_estimate:
+            self._kf_pose, self._kf_cov = self._keyframe_estimate(k)
+        self._removed_since_estimate = False
+        return bad_last
 
     def _obs_world_cov(self, z: np.ndarray, R: np.ndarray) -> np.ndarray:
         """(2, 2) world covariance of the point observed as ``z`` with ``R`` from the
@@ -585,15 +761,17 @@ class SmootherSlam:
     def _refresh(self, slots: np.ndarray) -> None:
         """Positions of ``slots`` from the current estimate."""
         for s in slots.tolist():
-            pt = self._isam.calculateEstimatePoint2(_l(s))
-            self._lm_xy[s] = pt
+            if s not in self._pend_lm:
+                self._lm_xy[s] = self._isam.calculateEstimatePoint2(_l(s))
 
     def _refresh_positions(self) -> None:
         """Every landmark's position from the estimate (after a loop closure the far
         ones move too; the radius query needs them roughly right)."""
-        if not len(self._lm_ids):
-            return
+        self.flush()
+        self._last_refresh = self.keyframes
         est = self._isam.calculateEstimate()
+        if self.params.estimate_calibration:
+            self._calibrate(est)
         for s in range(len(self._lm_ids)):
             self._lm_xy[s] = est.atPoint2(_l(s))
 
@@ -754,6 +932,7 @@ class SmootherSlam:
             self.loop_votes_ambiguous += 1
             return assoc, []
         self.loop_votes += 1
+        self._loop_shift_m = float(math.hypot(vx[b] - x_pred[0], vy[b] - x_pred[1]))
         chosen = {int(elig[e]): int(old[o]) for e, o in pairs_of[b]}
         dups = [(young_of[m], int(cand[c])) for m, c in chosen.items() if m in young_of]
         kept = [(m, c, qq) for m, c, qq in assoc.pairs if m not in chosen]
@@ -868,7 +1047,7 @@ class SmootherSlam:
             self.post_fit_rejected += len(remove)
             self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
                               remove)
-            self._kf_pose, self._kf_cov = self._keyframe_estimate(k)
+            self._removed_since_estimate = True
         return bad
 
     def _tentatives(self, stamp_ns: int, k: int, x_pred: np.ndarray, z: np.ndarray,
@@ -906,6 +1085,7 @@ class SmootherSlam:
             best.last_seen_ns = stamp_ns
             if len(best.sightings) >= p.confirm_sightings:
                 slot = self._new_slot(self._next_id(), best.xy, cw, fixed=False)
+                self._pend_lm.add(slot)
                 self._lm_cov[slot] = cw + self._kf_cov[:2, :2]  # absolute (pose + sighting)
                 v.insert(_l(slot), gtsam.Point2(*best.xy))
                 for kk, zz, RR in best.sightings:
