@@ -163,7 +163,7 @@ class SmootherParams:
     wildfire_threshold: float = 0.01
     loop_extra_iterations: int = 2
     loop_iterate_shift_m: float = 0.3
-    batch_keyframes: int = 3
+    batch_keyframes: int = 1
     loop_gap_keyframes: int = 200
     refresh_landmarks_every: int = 25
     local_window_keyframes: int = 100
