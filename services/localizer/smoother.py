@@ -114,7 +114,12 @@ class SmootherParams:
             association, landmark management and status are immediate); a loop closure
             or ``exact_loop_gate`` updates at once. The cost of an update hardly grows
             with what it adds (it is the path from the touched cliques to the root), so
-            this divides the per-scan cost.
+            this divides the per-scan cost. A batched keyframe's pose is corrected by
+            its own observations alone (an EKF step on the pose) unless that correction
+            exceeds ``batch_max_correction_sigma`` sigmas of the motion since the last
+            solve: then the solver runs at once (rough odometry, e.g. a car park's tight
+            turns, is solved every keyframe; a smooth drive is batched).
+        batch_max_correction_sigma: see above.
         loop_gap_keyframes: see above.
         refresh_landmarks_every: keyframes between refreshes of every landmark's
             position from the estimate (the candidates are refreshed every scan).
@@ -163,7 +168,8 @@ class SmootherParams:
     wildfire_threshold: float = 0.01
     loop_extra_iterations: int = 2
     loop_iterate_shift_m: float = 0.3
-    batch_keyframes: int = 1
+    batch_keyframes: int = 3
+    batch_max_correction_sigma: float = 1.0
     loop_gap_keyframes: int = 200
     refresh_landmarks_every: int = 25
     local_window_keyframes: int = 100
@@ -352,6 +358,8 @@ class SmootherSlam:
         self._pend_g = gtsam.NonlinearFactorGraph()
         self._pend_v = gtsam.Values()
         self._pend_lm: set[int] = set()
+        self._pend_rel_P = np.zeros((3, 3))  # world cov of the motion since the last solve
+        self._nis_jac: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 2, 3)), np.zeros((0, 2, 2)))
         self._removed_since_estimate = False
         self._loop_shift_m = 0.0
         g = gtsam.NonlinearFactorGraph()
@@ -574,6 +582,14 @@ class SmootherSlam:
         out.unmatched = len(assoc.unmatched)
         out.ambiguous = len(assoc.ambiguous)
         out.conflicts = len(assoc.conflicts)
+        commit = (self.loop_votes > votes or len(self._pend) + 1 >= p.batch_keyframes
+                  or p.exact_loop_gate)
+        if not commit and assoc.pairs:
+            x_upd, size = self._pose_only_update(x_pred, Jp, Jd, z, R, cand, zp, assoc)
+            if size > p.batch_max_correction_sigma:
+                commit = True  # the odometry since the last solve was off: solve now
+            else:
+                x_pred = x_upd
         # the keyframe
         k_prev, k = self._k, self._k + 1
         d = self._pre.d
@@ -611,12 +627,13 @@ class SmootherSlam:
         self._k = k
         self.keyframes += 1
         # the keyframe's pose until the solver has it: the prediction
-        P_pred = Jp @ self._kf_cov @ Jp.T + Jd @ (self._pre.P + floor + self._calib_part(
-            self._pre)) @ Jd.T
+        step = Jd @ (self._pre.P + floor + self._calib_part(self._pre)) @ Jd.T
+        P_pred = Jp @ self._kf_cov @ Jp.T + step
         self._kf_pose, self._kf_cov = x_pred, 0.5 * (P_pred + P_pred.T)
+        self._pend_rel_P = Jp @ self._pend_rel_P @ Jp.T + step
         bad: set[int] = set()
         big_loop = loop and self._loop_shift_m >= p.loop_iterate_shift_m
-        if loop or len(self._pend) >= p.batch_keyframes or p.exact_loop_gate:
+        if loop or commit:
             bad = self._commit(k, matched)
             if loop:
                 self.loop_closures += 1
@@ -647,6 +664,41 @@ class SmootherSlam:
         if self.keyframes - self._last_refresh >= p.refresh_landmarks_every and not self._pend:
             self._refresh_positions()
         return out
+
+    def _pose_only_update(self, x_pred: np.ndarray, Jp: np.ndarray, Jd: np.ndarray,
+                          z: np.ndarray, R: np.ndarray, cand: np.ndarray, zp: np.ndarray,
+                          assoc: Association) -> tuple[np.ndarray, float]:
+        """(3,) the predicted pose of a keyframe whose solve is batched, corrected by its
+        own matched observations (one EKF step on the pose alone, relative to the last
+        solved keyframe: prior = the motion since it, each landmark with its last
+        observation's covariance, as in the association gate). It is the keyframe's
+        initial value, its published pose and the base of the next prediction; the
+        solver later replaces it. The covariance is left at the prediction's
+        (conservative). Also returns the size of the correction, sqrt(dx^T P^-1 dx)
+        with P the covariance of the motion since the last solve."""
+        Hv_all, Hl_all = self._nis_jac
+        P = Jp @ self._pend_rel_P @ Jp.T + Jd @ (self._pre.P + self._calib_part(self._pre)) @ Jd.T
+        n = len(assoc.pairs)
+        H = np.zeros((2 * n, 3))
+        y = np.zeros(2 * n)
+        Rn = np.zeros((2 * n, 2 * n))
+        for i, (m, c, _) in enumerate(assoc.pairs):
+            slot = int(cand[c])
+            H[2 * i:2 * i + 2] = Hv_all[c]
+            y[2 * i] = z[m, 0] - zp[c, 0]
+            y[2 * i + 1] = wrap_angle(float(z[m, 1] - zp[c, 1]))
+            Hl = Hl_all[c]
+            Rn[2 * i:2 * i + 2, 2 * i:2 * i + 2] = R[m] + Hl @ self._lm_obs_cov[slot] @ Hl.T
+        S = H @ P @ H.T + Rn
+        try:
+            K = np.linalg.solve(S, H @ P).T
+            dx = K @ y
+            size = math.sqrt(max(float(dx @ np.linalg.solve(P, dx)), 0.0))
+        except np.linalg.LinAlgError:
+            return x_pred, math.inf
+        out = x_pred + dx
+        out[2] = wrap_angle(float(out[2]))
+        return out, size
 
     def _calib_part(self, pre: _Preint) -> np.ndarray:
         """(3, 3) covariance the calibration's uncertainty adds to ``pre``'s motion."""
@@ -715,6 +767,7 @@ class SmootherSlam:
         pend, self._pend = self._pend, []
         self._pend_g, self._pend_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self._pend_lm.clear()
+        self._pend_rel_P = np.zeros((3, 3))
         at = 0
         checks: list[tuple[int, list[_Obs], list[int]]] = []
         for pk in pend:
@@ -837,6 +890,7 @@ class SmootherSlam:
                 S[oi] = (self._joint_S(Jp, Jd, cand[oi], Hv[oi], Hl[oi], HvT[oi])
                          if self.params.exact_loop_gate
                          else self._bound_S(Jp, Jd, cand[oi], Hv[oi], Hl[oi], HvT[oi]))
+        self._nis_jac = (Hv, Hl)
         St = S[None, :, :, :] + R[:, None, :, :]
         y0 = z[:, None, 0] - zp[None, :, 0]
         y1 = wrap_angles(z[:, None, 1] - zp[None, :, 1])
