@@ -135,8 +135,8 @@ def test_loop_closure_on_a_2km_park_with_1000_landmarks() -> None:
     """2 km loop, > 1,000 trunks/poles, realistic detection noise (radius-dependent,
     view-dependent centre offsets, misses, occlusion, spurious), odometry with scale,
     gain and bias errors: the final error after the loop closes is under 1 m, the truth
-    is within 2 sigma >= 90 % of the time. Measured (seed 1): final 0.04 m, within 2 sigma 100 %,
-    mean NEES 0.65 (docs/slam.md; other seeds: bench/slam.py)."""
+    is within 2 sigma >= 90 % of the time. Measured (seed 1): final 0.028 m, within 2 sigma 100 %,
+    mean NEES 0.07-0.12, truth RMS 2.5-3.0 m (docs/slam.md; other seeds: bench/slam.py)."""
     park = generate(ParkParams(seed=1, loop_length_m=2000.0, laps=1))
     assert len(park.trees_xy_m) >= 1000 and park.route_length_m >= 2000.0
     start = park.data.meta["initial_pose"]
