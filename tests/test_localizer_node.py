@@ -151,20 +151,25 @@ def test_in_process_with_map_service(tmp_path: Path, free_port: Callable[[], int
     assert counts["map_version_changes"] >= 1 and counts["set_pose"] == 1
 
 
+def start_localizer(port: int, vid: str, *args: str) -> subprocess.Popen[bytes]:
+    """``natnav localizer`` as a subprocess connected to ``port`` (no NATNAV_ environment)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
+    env["PYTHONPATH"] = str(INSTALL_ROOT)
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "localizer", "--connect",
+         f"tcp/127.0.0.1:{port}", "--vehicle-id", vid, *args],
+        cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
 def test_subprocess_publishes_poses_and_stops_on_sigint(
     free_port: Callable[[], int], stop_process: StopProcess
 ) -> None:
     port = free_port()
     vid = "locsub"
     poses = Poses()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
-    env["PYTHONPATH"] = str(INSTALL_ROOT)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
         sub = session.declare_subscriber(key_for("pose", vid), poses)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "localizer", "--connect",
-             f"tcp/127.0.0.1:{port}", "--vehicle-id", vid, "--set", "initial_pose=[1.0, 2.0, 90.0]"],
-            cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        proc = start_localizer(port, vid, "--set", "initial_pose=[1.0, 2.0, 90.0]")
         try:
             deadline = time.monotonic() + 20.0
             k = 0
@@ -237,16 +242,12 @@ def test_subprocess_runs_the_isam2_slam_backend(
     port = free_port()
     vid = "locisam"
     poses = Poses()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("NATNAV_")}
-    env["PYTHONPATH"] = str(INSTALL_ROOT)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as session:
         sub = session.declare_subscriber(key_for("pose", vid), poses)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "localizer", "--connect",
-             f"tcp/127.0.0.1:{port}", "--vehicle-id", vid, "--set", "slam=true",
-             "--set", 'slam_backend="isam2"', "--set", "reorder_window_s=0.0",
-             "--set", "initial_pose=[0.0, 0.0, 0.0]", "--set", "initial_pose_known=true"],
-            cwd=INSTALL_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        proc = start_localizer(
+            port, vid, "--set", "slam=true", "--set", 'slam_backend="isam2"', "--set",
+            "reorder_window_s=0.0", "--set", "initial_pose=[0.0, 0.0, 0.0]", "--set",
+            "initial_pose_known=true")
         try:
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline and not poses.got:  # up and subscribed
