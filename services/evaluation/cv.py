@@ -8,8 +8,8 @@ one scorer (:mod:`services.scoring.metrics`):
 - ``holdout``: the map from every run with the scored stretch of the target run held
   out of it (its sightings made during the stretch are dropped); the target run is
   localised whole and scored only on that stretch. Each holdout row also carries the
-  same stretch scored on the one-run map (``one_run_*``): a map from more data must
-  not be worse;
+  same stretch scored on the best one-run map (``one_run_*``): a map from more data must
+  not be worse (within :data:`NEVER_WORSE_TOL_MAX_M`, :data:`NEVER_WORSE_TOL_RMS_M`);
 - ``region``: the map keeps only the landmarks inside a half-plane region (west, east,
   south or north cut at the target run's 30 % / 70 % quantile of x or y), and the
   target run drives out of it: in-map and out-of-map are scored separately.
@@ -36,13 +36,20 @@ from scipy.spatial import Delaunay
 from navdata.acfr import AcfrRun, GpsLog, LaserLog, UteLog
 from protocol.pose2d import polar_to_world
 from protocol.vehicle import VehicleGeometry
-from services.evaluation.pipeline import Localized, gps_truth, localize_run, map_view
+from services.evaluation.pipeline import (
+    Localized,
+    for_mapping,
+    gps_truth,
+    localize_run,
+    map_view,
+)
 from services.extractor.features import ScanFeatures
 from services.localizer.core import LocalizerConfig
 from services.localizer.filters import FilterBackend
-from services.mapper.build import BuildParams, PosedScan, build_map
+from services.mapper.build import BuildParams, PosedScan
+from services.mapper.merge import map_from_posed_runs
 from services.mapper.store import Landmarks
-from services.mapper.survey import reference_poses
+from services.mapper.survey import located_scans, reference_poses
 from services.scoring.metrics import Errors, Score, Truth, moving_mask, score
 
 Progress = Callable[[str], None]
@@ -59,6 +66,15 @@ REGION_QUANTILES = (0.3, 0.7)
 STANDSTILL_SPEED_MPS = 0.05
 #: ... for at least this long.
 STANDSTILL_MIN_S = 5.0
+#: "More data is never worse": a holdout stretch on the map of every run may exceed the
+#: best one-run map's max / RMS on it by at most this (m). It is the localizer's own
+#: response to a map change the size of the two-run map's frame uncertainty (alignment
+#: std 0.9 cm): translating or jittering a one-run map by 1 cm moves a stretch's max by
+#: a std of 0.2-0.8 cm and its RMS by 0.05-0.15 cm (ACFR holdouts, map and map_aided
+#: backends; two stretches whose max bifurcates under it, 17-47 cm, left out), so about
+#: twice the typical std. ``more_data_worst_margin_*`` report the margins themselves.
+NEVER_WORSE_TOL_MAX_M = 0.01
+NEVER_WORSE_TOL_RMS_M = 0.002
 #: Targets of issue [4/8] (docs/localizer.md "On data it has not seen").
 TARGETS = {
     "max_pos_in_map_m": 0.25, "max_pos_out_of_map_m": 0.40, "rms_pos_m": 0.08,
@@ -167,34 +183,31 @@ def make_splits(data: dict[int, RunData], stretches: int = HOLDOUT_STRETCHES) ->
 
 def posed_scans(data: RunData, held_out_ns: tuple[int, int] | None = None,
                 region: Region | None = None) -> list[PosedScan]:
-    """The run's scans at their reference poses, for the map builder: scans inside
-    ``held_out_ns`` dropped, observations outside ``region`` (world position) dropped."""
+    """The run's scans at their reference poses with their raw scans, as ``natnav map
+    build`` locates them (:func:`services.mapper.survey.located_scans`): scans inside
+    ``held_out_ns`` dropped, observations outside ``region`` (world position) dropped.
+    A scan without (kept) observations stays: it is evidence for the landmarks' in-view
+    counts."""
     out: list[PosedScan] = []
-    stamps = data.run.laser.stamp_ns
-    for k, f in enumerate(data.feats):
-        t = int(stamps[k])
-        if f is None or len(f.range_m) == 0:
+    for s in located_scans(data.run, for_mapping(data.feats), None, data.scan_pose):
+        if held_out_ns is not None and held_out_ns[0] <= s.stamp_ns <= held_out_ns[1]:
             continue
-        if held_out_ns is not None and held_out_ns[0] <= t <= held_out_ns[1]:
-            continue
-        pose = data.scan_pose[k]
-        r, b, kind = np.asarray(f.range_m), np.asarray(f.bearing_rad), np.asarray(f.kind)
-        if region is not None:
-            keep = region.inside(polar_to_world(pose, r, b))
-            if not keep.any():
-                continue
-            r, b, kind = r[keep], b[keep], kind[keep]
-        out.append(PosedScan(t, pose, r, b, kind))
+        if region is not None and len(s.range_m):
+            keep = region.inside(polar_to_world(s.pose, s.range_m, s.bearing_rad))
+            s = replace(s, range_m=s.range_m[keep], bearing_rad=s.bearing_rad[keep],
+                        kind=s.kind[keep])
+        out.append(s)
     return out
 
 
 def split_map(split: Split, data: dict[int, RunData], params: BuildParams) -> Landmarks:
-    """The map of a split (see :class:`Split`)."""
-    scans: list[PosedScan] = []
-    for n in split.map_runs:
-        held = split.held_out_ns if n == split.run else None
-        scans += posed_scans(data[n], held, split.region)
-    return build_map(scans, params)
+    """The map of a split (see :class:`Split`), built as ``natnav map build --runs``
+    builds it (:func:`services.mapper.merge.map_from_posed_runs`): each map run mapped
+    alone, aligned to the first, fused, and every landmark counted in every run (its
+    existence probability)."""
+    runs = [posed_scans(data[n], split.held_out_ns if n == split.run else None, split.region)
+            for n in split.map_runs]
+    return map_from_posed_runs(runs, params, names=[f"run {n}" for n in split.map_runs])
 
 
 def in_map_mask(truth: Truth, map_xy_m: np.ndarray) -> np.ndarray:
@@ -222,6 +235,15 @@ def cut_run(data: RunData, end_ns: int) -> RunData:
     truth = Truth(t.stamp_ns[g], t.xy_m[g], t.phi_rad[g], t.sigma_m[g])
     return RunData(run, [f for f, k in zip(data.feats, la, strict=True) if k],
                    data.scan_pose[la], truth)
+
+
+def shortened(data: dict[int, RunData], duration_s: float | None) -> dict[int, RunData]:
+    """Each run up to ``duration_s`` after it starts to move (all of it when None): the
+    targets of a quick cv, whose splits (:func:`make_splits`) are made from these."""
+    if duration_s is None:
+        return data
+    return {n: cut_run(d, moving_span_ns(d)[0] + int(duration_s * NS_PER_S))
+            for n, d in data.items()}
 
 
 def standstill_drift_m(errors: Errors, truth: Truth) -> float:
@@ -317,10 +339,7 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
             to move (a standstill at its start is kept; the maps still use the whole
             map runs); for quick checks (CI).
     """
-    targets = data
-    if duration_s is not None:
-        targets = {n: cut_run(d, moving_span_ns(d)[0] + int(duration_s * NS_PER_S))
-                   for n, d in data.items()}
+    targets = shortened(data, duration_s)
     todo = list(splits) if splits is not None else make_splits(targets)
     out: list[SplitResult] = []
     pair_of: dict[tuple[int, int], SplitResult] = {}
@@ -342,15 +361,15 @@ def run_cv(data: dict[int, RunData], config: LocalizerConfig, build: BuildParams
             continue
         others = [pair_of[(a, res.split.run)] for a in res.split.map_runs
                   if (a, res.split.run) in pair_of]
-        worst_rms, worst_max = math.nan, math.nan
-        for one in others:
+        best_rms, best_max = math.nan, math.nan
+        for one in others:  # the best one-run map: more data is never worse than any less
             assert one.localized is not None
             m = stretch_mask(one.localized.record.truth, res.split.held_out_ns)
             s = score(one.localized.record, mask=m, innovations_of=False)
-            worst_rms = np.nanmax([worst_rms, _v(s, "rms_pos_m")])
-            worst_max = np.nanmax([worst_max, _v(s, "max_pos_m")])
-        res.row["one_run_rms_pos_m"] = float(worst_rms)
-        res.row["one_run_max_pos_m"] = float(worst_max)
+            best_rms = np.nanmin([best_rms, _v(s, "rms_pos_m")])
+            best_max = np.nanmin([best_max, _v(s, "max_pos_m")])
+        res.row["one_run_rms_pos_m"] = float(best_rms)
+        res.row["one_run_max_pos_m"] = float(best_max)
     return out
 
 
@@ -369,9 +388,14 @@ def summarize(results: Sequence[SplitResult]) -> dict[str, Any]:
     hits = sum(float(r["lost_precision"]) * int(r["lost_claimed"]) for r in rows
                if r["lost_precision"] is not None and math.isfinite(float(r["lost_precision"])))
     holdouts = [r for r in rows if r["kind"] == "holdout"]
-    never_worse = all(r["max_pos_m"] <= r["one_run_max_pos_m"] + 1e-9
-                      and r["rms_pos_m"] <= r["one_run_rms_pos_m"] + 1e-9 for r in holdouts
-                      if math.isfinite(r["one_run_max_pos_m"]))
+    compared = [r for r in holdouts if math.isfinite(r["one_run_max_pos_m"])]
+    margin_max = max((r["max_pos_m"] - r["one_run_max_pos_m"] for r in compared),
+                     default=math.nan)
+    margin_rms = max((r["rms_pos_m"] - r["one_run_rms_pos_m"] for r in compared),
+                     default=math.nan)
+    never_worse = all(r["max_pos_m"] <= r["one_run_max_pos_m"] + NEVER_WORSE_TOL_MAX_M
+                      and r["rms_pos_m"] <= r["one_run_rms_pos_m"] + NEVER_WORSE_TOL_RMS_M
+                      for r in compared)
     out: dict[str, Any] = {
         "worst_max_pos_m": _worst(rows, "max_pos_in_map_m", max),
         "worst_max_pos_out_of_map_m": _worst(rows, "max_pos_out_of_map_m", max),
@@ -386,6 +410,8 @@ def summarize(results: Sequence[SplitResult]) -> dict[str, Any]:
         "worst_max_heading_moving_deg": _worst(rows, "max_heading_moving_deg", max),
         "max_standstill_drift_m": _worst(rows, "standstill_drift_m", max),
         "more_data_never_worse": bool(never_worse),
+        "more_data_worst_margin_max_m": margin_max,
+        "more_data_worst_margin_rms_m": margin_rms,
         "splits": [_clean(r) for r in rows],
     }
     return {k: (_clean_float(v) if isinstance(v, float) else v) for k, v in out.items()}
@@ -429,7 +455,7 @@ def format_table(cv: dict[str, Any]) -> str:
     """The cv table (one line per split, then the worst values and the targets)."""
     head = (f"{'split':<34} {'lms':>4} {'in%':>4} {'rms':>5} {'max':>5} {'maxin':>5} "
             f"{'maxout':>6} {'hdg':>5} {'2s_x':>5} {'2s_y':>5} {'nees':>6} {'lostP':>5} "
-            f"{'lostR':>5} {'drift':>5} {'1run':>5}")
+            f"{'lostR':>5} {'drift':>5} {'1run':>5} {'1rms':>5}")
     lines = ["cross-validation (positions in cm, heading max while moving in deg)", head,
              "-" * len(head)]
     for r in cv["splits"]:
@@ -440,7 +466,7 @@ def format_table(cv: dict[str, Any]) -> str:
             f"{_f(r['within_2sigma_x'], '5.2f', 5)} {_f(r['within_2sigma_y'], '5.2f', 5)} "
             f"{_f(r['mean_nees_pos'], '6.2f', 6)} {_f(r['lost_precision'], '5.2f', 5)} "
             f"{_f(r['lost_recall'], '5.2f', 5)} {_cm(r['standstill_drift_m'])} "
-            f"{_cm(r['one_run_max_pos_m'])}")
+            f"{_cm(r['one_run_max_pos_m'])} {_cm(r['one_run_rms_pos_m'])}")
     lines.append("-" * len(head))
     met = targets_met(cv)
     rows = [
@@ -461,6 +487,9 @@ def format_table(cv: dict[str, Any]) -> str:
         ("max standstill drift", _cm(cv["max_standstill_drift_m"]) + " cm", "", True),
         ("more data never worse", str(cv["more_data_never_worse"]), "True",
          bool(cv["more_data_never_worse"])),
+        ("  worst margin max, rms", f"{_cm(cv['more_data_worst_margin_max_m'])} "
+         f"{_cm(cv['more_data_worst_margin_rms_m'])} cm",
+         f"<= {NEVER_WORSE_TOL_MAX_M * 100:.0f}, {NEVER_WORSE_TOL_RMS_M * 100:.1f}", True),
     ]
     for name, val, target, good in rows:
         lines.append(f"{name:<28} {val:>12}  {target:<9} {'ok' if good else 'MISSED' if target else ''}")
