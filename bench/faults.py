@@ -2,8 +2,8 @@
 trial (hw_sim + router + gateway, extractor, map service, localizer, each its own
 process over Zenoh, as ``natnav demo``) with, in turn:
 
-- SIGKILL of each service once (gateway, extractor, mapper, localizer; the launcher
-  restarts each after 0.3 s);
+- SIGKILL of each service once (gateway, extractor, mapper, localizer, and the Zenoh
+  router every session connects through; the launcher restarts each after 0.3 s);
 - the laser link and the CAN link cut for 2 s each (hw_sim sends nothing on them);
 - 5 s of foreign CAN traffic at 2,000 frames/s (ids outside the DBC, standard and
   extended) besides the vehicle's;
@@ -91,7 +91,8 @@ FULL = (
     Fault("can-foreign", 28.5, 5.0, rate=2000.0),
     Fault("laser-garbage", 35.0, 2.0, rate=3000.0),
     Fault("kill", 39.0, target="localizer"),
-    Fault("bad-map", 44.0),
+    Fault("bad-map", 42.5),
+    Fault("kill", 46.0, target="router"),
 )
 SHORT = (
     Fault("can-foreign", 5.0, 2.0, rate=2000.0),

@@ -136,9 +136,12 @@ def test_the_judge_times_recovery_and_bounds_the_error() -> None:
 
 def test_the_short_campaign_on_the_live_stack(tmp_path: Path) -> None:
     """The CI form: foreign traffic, the corrupted map, a laser cut, a gateway kill,
-    each seen in health (or, for the map, in the mapper's own line); the mapper is not
-    restarted on the bad map, and the stack keeps tracking through the faults that do
-    not stop odometry (foreign traffic, the map service's absence)."""
+    each judged by the campaign's full rule (the issue's numbers, not tolerances of
+    ours): tracking again within 3 s of the fault's end, no pose from then to the next
+    fault more than 3 sigma off the truth, and the fault seen in health (or, for the
+    map, in the mapper's own line; the mapper is not restarted on the bad map). The
+    gateway kill stops odometry and scans for about a second: the localizer must grow
+    its covariance over the motion it did not see (it claimed tracking 3.2 m off)."""
     bench = _bench()
     rows, meta = bench.campaign(True, tmp_path / "faults", sys.stderr)
     print(bench.format_table(rows))
@@ -149,5 +152,8 @@ def test_the_short_campaign_on_the_live_stack(tmp_path: Path) -> None:
     assert "foreign CAN traffic" in by["can-foreign 2 s at 2000/s"]["health"]
     assert "not a natnav map file" in by["mapper restarted on a corrupted map"]["health"]
     assert "laser: no data" in by["laser-cut 2 s"]["health"]
-    for name in ("can-foreign 2 s at 2000/s", "mapper restarted on a corrupted map"):
-        assert by[name]["ok"], by[name]
+    assert "gateway: token lost" in by["SIGKILL gateway"]["health"]
+    for r in rows:
+        assert r["ok"], r
+        assert r["recover_s"] <= bench.RECOVER_S and r["worst_sigma"] <= bench.MAX_SIGMA
+        assert r["poses_after"] > 0

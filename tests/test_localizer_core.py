@@ -61,10 +61,70 @@ def test_prediction_holds_controls_and_flags_gaps() -> None:
     assert e.pose[0] == pytest.approx(1.0)
     e = loc.handle(2000 * MS, "odometry", odo(2000, v=0.0))[-1]
     assert "odometry_timeout" in e.flags and loc.stats.odometry_timeouts == 1
-    assert e.pose[0] == pytest.approx(1.0 + 2.0 * 1.0)  # clamped to max_predict_s = 1 s
-    assert "prediction_clamped" in e.flags
+    # the 1.5 s nobody saw: the speed interpolated from 2 to 0 m/s (1.5 m), not held
+    assert e.pose[0] == pytest.approx(1.0 + 1.5)
+    assert "blind_prediction" in e.flags
     assert loc.check_timeouts(2000 * MS + 600 * MS) == ["odometry_timeout"]
     assert loc.check_timeouts(2000 * MS + 100 * MS) == []
+
+
+def _drive_with_gap(loc: Localizer, speed: object, steer: object, gap: tuple[float, float],
+                    end_s: float) -> tuple[np.ndarray, PoseEstimate]:
+    """Drive the truth (laser point, Eq. 2 in 5 ms steps) with ``speed(t)`` /
+    ``steer(t)``, feeding odometry every 25 ms except in ``gap`` (s); the truth and the
+    estimate at the first sample after the gap."""
+    from protocol.kinematics import laser_euler_step
+
+    geom = loc.config.geometry
+    x = np.zeros(3)
+    first_after: PoseEstimate | None = None
+    truth_after = x
+    for k in range(int(end_s / 0.005) + 1):
+        t = k * 0.005
+        if k % 5 == 0 and not gap[0] < t < gap[1]:
+            out = loc.handle(k * 5 * MS, "odometry", odo(k * 5, v=speed(t), steer=steer(t)))  # type: ignore[operator]
+            if t >= gap[1] and first_after is None:
+                first_after, truth_after = out[-1], x.copy()
+        x = laser_euler_step(x, speed(t), steer(t), 0.005, geom)  # type: ignore[operator]
+    assert first_after is not None
+    return truth_after, first_after
+
+
+def _v_shape(t: float, t0: float, t1: float, top: float, rate: float) -> float:
+    """``top`` outside ``[t0, t1]``, down at ``rate`` to the middle and back up."""
+    if not t0 < t < t1:
+        return top
+    return top - rate * min(t - t0, t1 - t)
+
+
+@pytest.mark.parametrize("backend", ["map", "map_aided"])
+@pytest.mark.parametrize("case", ["steady", "step_at_start", "brake_and_go", "swerve"])
+def test_an_odometry_gap_grows_the_covariance_over_the_motion_it_missed(
+        case: str, backend: str) -> None:
+    """A gateway restart: no odometry for seconds while the vehicle drives on. The pose
+    at the first sample after the gap must be within 3 sigma of where the vehicle got
+    to, for motions the interpolation between the samples around the gap gets wrong
+    (a speed step at the gap's start, braking at 2x accel_std and going again, steering
+    out and back at steer_rate_std): before, the prediction was clamped to 1 s of held
+    controls with their ordinary noise (the campaign's 3.2 m, 80 sigma)."""
+    gap = (2.0, 5.0) if case == "steady" else (2.0, 4.0)
+    speeds = {"steady": lambda t: 5.0,
+              "step_at_start": lambda t: 5.0 if t <= 2.0 else 3.0,
+              "brake_and_go": lambda t: _v_shape(t, 2.0, 4.0, 5.0, 1.0),
+              "swerve": lambda t: 4.0}
+    steers = {"swerve": lambda t: _v_shape(t, 2.0, 4.0, 0.0, math.radians(5.0))}
+    loc = make(reorder_window_s=0.0, reorder_measured=False,
+               map_aided=MapAidedParams(backend=backend))
+    truth, e = _drive_with_gap(loc, speeds[case], steers.get(case, lambda t: 0.0), gap,
+                               gap[1] + 0.1)
+    err = e.pose[:2] - truth[:2]
+    d = math.sqrt(float(err @ np.linalg.solve(e.cov[:2, :2], err)))
+    assert "blind_prediction" in e.flags
+    assert d <= 3.0, (case, err, e.cov[:2, :2])
+    if case == "steady":  # along track: the model's bound, 0.05 T + 0.25 T^2 m (T = 2.9 s)
+        blind = gap[1] - gap[0] - loc.config.odometry_gap_s
+        bound = 0.05 * blind + 0.5 * 0.5 * blind**2
+        assert bound <= math.sqrt(e.cov[0, 0]) <= 1.05 * bound
 
 
 def test_set_pose_reinitialises() -> None:

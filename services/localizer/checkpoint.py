@@ -131,7 +131,8 @@ DEG_PER_S = Shown("deg/s", math.degrees, math.radians)
 
 @dataclass(frozen=True)
 class GapNoise:
-    """How much the unknown controls of a restart gap may differ from the interpolation.
+    """How much controls nobody saw (a restart gap, a stretch without odometry) may differ
+    from the ones assumed (interpolated between the samples around the gap, or held).
 
     Attributes:
         speed_std_mps: floor of the speed error.
@@ -140,15 +141,40 @@ class GapNoise:
         steer_rate_std_rps: steering change the gap could hide, per second of gap.
     """
 
-    speed_std_mps: float = param(0.05, "m/s", "floor of the speed error over a restart gap",
-                                 ge=0.0)
-    accel_std_mps2: float = param(0.5, "m/s^2", "speed change a restart gap could hide, per "
-                                  "second of gap", ge=0.0)
+    speed_std_mps: float = param(0.05, "m/s", "floor of the speed error over a gap (a "
+                                 "restart, no odometry)", ge=0.0)
+    accel_std_mps2: float = param(0.5, "m/s^2", "speed change a gap could hide, per second "
+                                  "of it", ge=0.0)
     steer_std_rad: float = param(math.radians(1.0), "rad", "floor of the steering error over "
-                                 "a restart gap", key="steer_std_deg", shown=DEG, ge=0.0)
-    steer_rate_std_rps: float = param(math.radians(5.0), "rad/s", "steering change a restart "
-                                      "gap could hide, per second of gap",
+                                 "a gap", key="steer_std_deg", shown=DEG, ge=0.0)
+    steer_rate_std_rps: float = param(math.radians(5.0), "rad/s", "steering change a gap "
+                                      "could hide, per second of it",
                                       key="steer_rate_std_deg_s", shown=DEG_PER_S, ge=0.0)
+
+    def blind_q(self, t0_s: float, t1_s: float, dv_mps: float = 0.0,
+                dsteer_rad: float = 0.0) -> np.ndarray:
+        """(2, 2) control covariance of one prediction step from ``t0_s`` to ``t1_s``
+        (s into a stretch without odometry, since its start).
+
+        The unseen control error is the bias of :func:`bridge` (std ``floor + |d| / 2 +
+        rate * tau / 2`` after ``tau`` s, ``d`` the change of the control over the gap
+        when the next sample is known, else 0), spread over the steps as white noise
+        whose summed effect equals it: the step's variance is the growth of
+        ``(std(tau) * tau) ** 2`` over the step divided by its length squared, so a
+        straight drive ends with the bias's position variance whatever the steps.
+        """
+        dt = t1_s - t0_s
+        if dt <= 0.0:
+            return np.zeros((2, 2))
+
+        def spread(floor: float, change: float, rate: float) -> float:
+            def d(tau: float) -> float:
+                tau = max(tau, 0.0)
+                return (floor + 0.5 * abs(change)) * tau + 0.5 * rate * tau * tau
+            return (d(t1_s) ** 2 - d(t0_s) ** 2) / (dt * dt)
+
+        return np.diag([spread(self.speed_std_mps, dv_mps, self.accel_std_mps2),
+                        spread(self.steer_std_rad, dsteer_rad, self.steer_rate_std_rps)])
 
 
 def bridge(ckpt: Checkpoint, stamp_ns: int, speed_mps: float, steer_rad: float,

@@ -78,6 +78,8 @@ __all__ = [
 ]
 
 NS_PER_S = 1_000_000_000
+#: Longest prediction step over a stretch without odometry, s.
+BLIND_STEP_S = 0.05
 #: A verifying scan counts only this far (m, dead reckoned) from the last counted one.
 VERIFY_STEP_M = 0.1
 #: Odometry intervals whose median is the odometry period, and the fewest before it counts.
@@ -355,7 +357,9 @@ class Localizer:
         flags: list[str] = []
         if kind == "odometry":
             assert isinstance(payload, OdometryInput)
-            flags += self._advance(stamp)
+            bad = self._implausible(stamp, payload)
+            u_next = None if bad else self._controls(payload)
+            flags += self._advance(stamp, u_next)
             if self._last_odom_ns is not None:
                 gap_s = (stamp - self._last_odom_ns) / NS_PER_S
                 if gap_s > self.config.odometry_timeout_s:
@@ -365,18 +369,12 @@ class Localizer:
                     self.stats.odometry_gaps += 1
                     flags.append("odometry_gap")
             self._last_odom_ns = stamp
-            bad = self._implausible(stamp, payload)
-            if bad:
+            if u_next is None:
                 self.stats.odometry_rejected += 1
                 flags.append(bad)
                 flags += self._guard()
                 return [self._estimate(stamp, "odometry", None, tuple(flags))]
-            v = (
-                axle_speed_mps(payload.speed_mps, payload.steer_rad, self.config.geometry)
-                if payload.is_encoder_wheel
-                else payload.speed_mps
-            )
-            self._u = (v, payload.steer_rad)
+            self._u = u_next
             self.stats.odometry += 1
             if self._resume is not None:
                 flags += self._apply_resume(stamp)
@@ -484,6 +482,12 @@ class Localizer:
         self.stats.verify_failed += 1
         return ["relocalization_rejected"]
 
+    def _controls(self, odo: OdometryInput) -> tuple[float, float]:
+        """``(axle speed m/s, steer rad)`` of an odometry sample."""
+        v = (axle_speed_mps(odo.speed_mps, odo.steer_rad, self.config.geometry)
+             if odo.is_encoder_wheel else odo.speed_mps)
+        return v, odo.steer_rad
+
     def _implausible(self, stamp: int, odo: OdometryInput) -> str:
         """Name of the check an odometry sample fails ("" when plausible).
 
@@ -505,31 +509,65 @@ class Localizer:
         self._last_accepted_odom = (stamp, v)
         return ""
 
-    def _advance(self, stamp: int) -> list[str]:
-        """Predict from the filter time to ``stamp`` with the held controls."""
+    def _advance(self, stamp: int,
+                 u_next: tuple[float, float] | None = None) -> list[str]:
+        """Predict from the filter time to ``stamp``.
+
+        The controls are held from the last odometry sample. Past ``odometry_gap_s``
+        after it the motion was not seen (a CAN cut, a gateway restart): that stretch
+        is predicted in steps of at most ``BLIND_STEP_S``, with the controls
+        interpolated to ``u_next`` (the sample that ends the gap, when this is it) or
+        held, and the covariance grown by ``gap_noise``'s bounded-change model
+        (:meth:`~services.localizer.checkpoint.GapNoise.blind_q`), so a gap of
+        seconds leaves a pose whose std covers the motion it missed (flag
+        ``blind_prediction``).
+        """
         if self._filter_ns is None:
             self._filter_ns = stamp
             return []
-        dt_s = (stamp - self._filter_ns) / NS_PER_S
-        self._filter_ns = stamp
-        if dt_s <= 0.0:
+        t0, self._filter_ns = self._filter_ns, stamp
+        if stamp <= t0:
             return []
-        flags = []
-        if dt_s > self.config.max_predict_s:
-            dt_s = self.config.max_predict_s
-            self.stats.clamped_predictions += 1
-            flags.append("prediction_clamped")
-        v, steer = self._u
+        c = self.config
+        v0, g0 = self._u
+        t_odom = self._last_odom_ns
+        gap_ns = int(c.odometry_gap_s * NS_PER_S)
+        blind_from = None if t_odom is None else t_odom + gap_ns
+        if blind_from is None or stamp <= blind_from:
+            self._step(v0, g0, (stamp - t0) / NS_PER_S, None)
+        else:
+            assert t_odom is not None
+            v1, g1 = u_next if u_next is not None else (v0, g0)
+            span = stamp - t_odom
+            cuts = [t0] if t0 >= blind_from else [t0, blind_from]
+            n = max(1, math.ceil((stamp - cuts[-1]) / (BLIND_STEP_S * NS_PER_S)))
+            cuts += [cuts[-1] + (stamp - cuts[-1]) * k // n for k in range(1, n + 1)]
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+                w = ((a + b) / 2 - t_odom) / span
+                blind = None
+                if b > blind_from:
+                    blind = c.gap_noise.blind_q(
+                        (max(a, blind_from) - blind_from) / NS_PER_S,
+                        (b - blind_from) / NS_PER_S, v1 - v0, g1 - g0)
+                self._step(v0 + w * (v1 - v0), g0 + w * (g1 - g0), (b - a) / NS_PER_S, blind)
+            self.stats.blind_predictions += 1
+        self._dr_track.append((stamp, self._dr.copy()))
+        horizon = stamp - int((c.late_tolerance_s + 0.5) * NS_PER_S)
+        while len(self._dr_track) > 2 and self._dr_track[1][0] < horizon:
+            self._dr_track.popleft()
+        return ["blind_prediction"] if blind_from is not None and stamp > blind_from else []
+
+    def _step(self, v: float, steer: float, dt_s: float, blind_q: np.ndarray | None) -> None:
+        """One prediction step of the filter and the dead-reckoned track."""
+        if dt_s <= 0.0:
+            return
         if abs(v) >= self.config.moving_speed_mps:
             self._unmatched_motion_s += dt_s
         Q = self.config.process_noise.q(v, dt_s)
+        if blind_q is not None:
+            Q = Q + blind_q
         self.filter.predict(v, steer, dt_s, self.config.geometry, Q)
         self._dr = laser_euler_step(self._dr, v, steer, dt_s, self.config.geometry)
-        self._dr_track.append((stamp, self._dr.copy()))
-        horizon = stamp - int((self.config.late_tolerance_s + 0.5) * NS_PER_S)
-        while len(self._dr_track) > 2 and self._dr_track[1][0] < horizon:
-            self._dr_track.popleft()
-        return flags
 
     def _can_compensate(self, stamp: int) -> bool:
         """True when a late scan at ``stamp`` is inside the odometry track we keep."""

@@ -142,7 +142,6 @@ class LocalizerConfig:
             0 drops every late input.
         odometry_gap_s: an odometry interval longer than this is flagged.
         odometry_timeout_s: no odometry for this long means dead reckoning is stale.
-        max_predict_s: a prediction step longer than this is clamped (and flagged).
         max_speed_mps / max_steer_rad: odometry beyond these is rejected (held).
         max_accel_mps2, speed_jump_tolerance_mps: a speed change larger than
             ``max_accel * dt + tolerance`` since the last accepted sample is a spike.
@@ -165,8 +164,9 @@ class LocalizerConfig:
             a relocalizer searches) and uses no landmark until a verified global fix.
         untrusted_cov: covariance published with a pose it does not trust.
         reset_cov: covariance after a divergence reset.
-        gap_noise: how a restart's unknown controls grow the resumed covariance
-            (:func:`services.localizer.checkpoint.bridge`).
+        gap_noise: how unseen controls grow the covariance: over a restart gap
+            (:func:`services.localizer.checkpoint.bridge`) and over a stretch without
+            odometry (:meth:`~services.localizer.checkpoint.GapNoise.blind_q`).
     """
 
     geometry: VehicleGeometry = derived("from the vehicle profile (vehicle_profile)",
@@ -202,8 +202,6 @@ class LocalizerConfig:
                                   "flagged odometry_gap", gt=0.0)
     odometry_timeout_s: float = param(0.5, "s", "no odometry for this long: dead reckoning "
                                       "is stale (odometry_timeout)", gt=0.0)
-    max_predict_s: float = param(1.0, "s", "a prediction step longer than this is clamped "
-                                 "(and flagged)", gt=0.0)
     max_speed_mps: float = param(20.0, "m/s", "odometry faster than this is rejected (the "
                                  "previous controls are held)", gt=0.0)
     max_steer_rad: float = param(0.8, "rad", "odometry steering beyond this is rejected",
@@ -252,8 +250,8 @@ class LocalizerConfig:
     reset_cov: tuple[float, float, float] = param(
         (5.0**2, 5.0**2, math.radians(30.0) ** 2), "m^2, m^2, rad^2", "standard deviations "
         "of the pose after a divergence reset", key="reset_std", shown=STD_M_M_DEG, ge=0.0)
-    gap_noise: GapNoise = nested(GapNoise, "gap_", "how a restart's unknown controls grow the "
-                                 "resumed covariance")
+    gap_noise: GapNoise = nested(GapNoise, "gap_", "how unseen controls grow the covariance "
+                                 "(a restart gap, a stretch without odometry)")
 
 
 @dataclass
@@ -270,7 +268,7 @@ class LocalizerStats:
     late_compensated: int = 0
     odometry_gaps: int = 0
     odometry_timeouts: int = 0
-    clamped_predictions: int = 0
+    blind_predictions: int = 0
     odometry_rejected: int = 0
     resets: int = 0
     set_poses: int = 0
