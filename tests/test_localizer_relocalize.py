@@ -209,14 +209,14 @@ def test_a_wrong_fix_fails_the_ekf_check_and_the_search_resumes() -> None:
 
         lied = False
 
-        def observe(self, stamp_ns, pose_odo, z):  # type: ignore[no-untyped-def]
+        def observe(self, stamp_ns, pose_odo, z, prior=None):  # type: ignore[no-untyped-def]
             if not self.lied and stamp_ns > 3e8:
                 self.lied = True
                 truth = trial.truth_scan[int(np.searchsorted(trial.scan_t_ns, stamp_ns))]
                 bad = truth + np.array([3.0, 0.0, 0.0])
                 h = Hypothesis(0.0, np.zeros(2), 9, 9, 1.0, 0.1)
                 return Fix(int(stamp_ns), bad, np.diag([0.05, 0.05, 1e-3]), h, 0)
-            return super().observe(stamp_ns, pose_odo, z)
+            return super().observe(stamp_ns, pose_odo, z, prior)
 
     cfg = synthetic_localizer(lms).config
     loc = Localizer(cfg, map_view=MapView.from_arrays(lms, version=1), relocalizer=Liar())
@@ -250,12 +250,12 @@ def test_lost_while_tracking_searches_and_recovers_without_a_set_pose() -> None:
     assert loc.stats.relocalized >= 1 and loc.stats.set_poses == 0
 
 
-@pytest.mark.parametrize(("case_name", "p50_limit_s"), [("acfr12", 14.0), ("paper_trial", 8.8)])
+@pytest.mark.parametrize(("case_name", "p50_limit_s"), [("acfr12", 13.6), ("paper_trial", 4.4)])
 def test_relocalization_bench_short_form(case_name: str, p50_limit_s: float) -> None:
     """bench/relocalize.py's measurement on a few random starts: every start
     relocalizes within the 30 s of driving a start is given, none is accepted at a wrong
     place, and the median driving time is at most 2x the bench's over 100 starts (ACFR
-    map 1 -> run 2: 7.0 s; paper_trial: 4.4 s)."""
+    map 1 -> run 2: 6.8 s; paper_trial: 2.2 s)."""
     from protocol.paths import DATA_DIR
     from services.evaluation.relocalize import (
         acfr_case,
@@ -273,3 +273,73 @@ def test_relocalization_bench_short_form(case_name: str, p50_limit_s: float) -> 
     assert s.relocalized == s.starts == 6, results
     assert s.drive_s_p50 <= p50_limit_s, results
     assert s.worst_m < 1.0
+
+
+@pytest.mark.parametrize("known_roughly", [True, False])
+def test_a_restart_too_long_to_trust_searches_near_its_bridged_pose(known_roughly: bool) -> None:
+    """Twin lots: the same constellation 100 m apart, so the whole-map search can never
+    tell them apart (it must not accept). A restart whose bridged pose is too wide to
+    trust (3 s without odometry at 3 m/s: std above lost_pos_std_m) is still known to
+    a few metres: the search keeps to that region, where there is no twin, and
+    relocalizes at the right lot; the same restart with a checkpoint that was not
+    trusted (no prior) stays relocalizing."""
+    from services.localizer.checkpoint import Checkpoint
+
+    rng = np.random.default_rng(21)
+    lot = rng.uniform([0.0, -15.0], [40.0, 15.0], (35, 2))
+    lms = np.vstack([lot, lot + np.array([100.0, 0.0])])
+    x0 = np.array([2.0, 0.5, 0.0])
+    trial = make_trial(rng, lms, straight(3.0), 8.0, x0, GEOM, PROCESS, OBS)
+    obs = detections(trial, rng, 0.6)
+    loc = synthetic_localizer(lms)
+    before = x0 - np.array([9.0, 0.0, 0.0])  # where it was 3 s before, driving at 3 m/s
+    loc.resume(Checkpoint(int(trial.odom_t_ns[0]) - 3_000_000_000, before,
+                          np.diag([0.05**2, 0.05**2, math.radians(1.0) ** 2]),
+                          "tracking" if known_roughly else "lost", speed_mps=3.0))
+    trace = feed(loc, trial, obs)
+    statuses = [s for _, s, _, _, _ in trace]
+    assert statuses[0] == "relocalizing"  # bridged, but too wide to trust
+    if not known_roughly:
+        assert "tracking" not in statuses  # twins: no margin, never accepted
+        assert loc.stats.relocalized == 0
+        return
+    first = statuses.index("tracking")
+    assert trace[first][0] < 5.0
+    assert max(e for _, s, _, e, _ in trace if s == "tracking") < 0.3
+
+
+def test_a_pose_too_uncertain_to_match_after_an_odometry_gap_is_found_near_itself() -> None:
+    """A gateway restart while driving among dense landmarks: 2 s without odometry or
+    scans leave a trusted pose with a std of about a metre, where the EKF gate holds
+    several landmarks at once and matches none (ambiguous). The search near the pose
+    (its covariance as the prior) finds it, the EKF verifies it, and it tracks again
+    sooner than the EKF untangles it alone, at the right place."""
+    rng = np.random.default_rng(23)
+    lms = rng.uniform([-70.0, -30.0], [70.0, 30.0], (420, 2))
+    x0 = np.array([-50.0, 0.3, 0.0])
+    trial = make_trial(rng, lms, straight(3.0), 14.0, x0, GEOM, PROCESS, OBS)
+    obs = detections(trial, rng, 0.5)
+    gap = (5.0e9, 7.0e9)
+    keep_o = (trial.odom_t_ns < gap[0]) | (trial.odom_t_ns > gap[1])
+    keep_s = (trial.scan_t_ns < gap[0]) | (trial.scan_t_ns > gap[1] + 1e8)  # odometry first
+    trial = replace(trial, odom_t_ns=trial.odom_t_ns[keep_o], speed_mps=trial.speed_mps[keep_o],
+                    steer_rad=trial.steer_rad[keep_o], scan_t_ns=trial.scan_t_ns[keep_s],
+                    obs_range_m=[r for r, k in zip(trial.obs_range_m, keep_s, strict=True) if k],
+                    obs_bearing_rad=[b for b, k in zip(trial.obs_bearing_rad, keep_s, strict=True)
+                                     if k],
+                    truth_scan=trial.truth_scan[keep_s])
+    obs = [o for o, k in zip(obs, keep_s, strict=True) if k]
+    loc = synthetic_localizer(lms)
+    loc = Localizer(replace(loc.config, start_trusted=True,
+                            initial_pose=tuple(trial.truth_odom[0])),  # type: ignore[arg-type]
+                    map_view=MapView.from_arrays(lms, version=1), relocalizer=Relocalizer())
+    trace = feed(loc, trial, obs)
+    before = [t for t in trace if t[0] < gap[0] / 1e9]
+    after = [t for t in trace if t[0] > gap[1] / 1e9]
+    assert before[-1][1] == "tracking"
+    assert after[0][1] != "tracking"  # no match: every observation is ambiguous
+    back = next(t for t in after if t[1] == "tracking")
+    # 1.6 s; the EKF alone, without the search, needs 3.0 s to untangle it
+    assert back[0] - gap[1] / 1e9 < 2.5
+    assert loc.stats.relocalized >= 1 and loc.stats.verify_failed == 0
+    assert max(e for t, s, _, e, _ in after if s == "tracking") < 0.3

@@ -175,6 +175,9 @@ class Localizer:
         self._reloc_active = False
         self._resume: Checkpoint | None = None
         self._resume_max_gap_s = 30.0
+        # an untrusted pose still known roughly (a trusted checkpoint bridged over a gap
+        # too long to trust): the relocalizer keeps to its region at first
+        self._prior_ok = False
         self.status: Status = "dead_reckoning" if c.start_trusted else "lost"
         self.status_reason = "start" if c.start_trusted else "no_trusted_pose"
         if self.reloc is not None and map_view is not None:
@@ -209,6 +212,7 @@ class Localizer:
         self.filter.reset(np.asarray(ckpt.pose, float), np.asarray(ckpt.cov, float))
         self._dr = np.asarray(ckpt.pose, float).copy()
         self._mode = "untrusted"
+        self._prior_ok = False
         self.status, self.status_reason = "lost", "resuming"
 
     def distrust(self) -> None:
@@ -216,6 +220,7 @@ class Localizer:
         status ``lost`` until a verified relocalization or a set-pose."""
         self._mode = "untrusted"
         self._resume = None
+        self._prior_ok = False
         self.filter.reset(self.filter.pose[:3].copy(), np.diag(self.config.untrusted_cov))
         self.status, self.status_reason = "lost", "no_trusted_pose"
 
@@ -408,7 +413,10 @@ class Localizer:
             self._mode = "trusted"
             return ["resumed"]
         self._mode = "untrusted"
-        self.filter.reset(x, np.diag(c.untrusted_cov))
+        if ckpt.trusted and bool(np.all(np.isfinite(P))):
+            self._prior_ok = True  # honest, only too wide: the search keeps to it first
+        else:
+            self.filter.reset(x, np.diag(c.untrusted_cov))
         return ["resumed_untrusted"]
 
     def _scan(self, stamp: int, obs: LandmarksInput, flags: list[str]) -> Correction:
@@ -421,7 +429,7 @@ class Localizer:
             if searching and self.reloc is not None:
                 self.reloc.reset()
         if searching and self.reloc is not None:
-            fix = self.reloc.observe(stamp, self._dr.copy(), z)
+            fix = self.reloc.observe(stamp, self._dr.copy(), z, self._reloc_prior())
             if fix is not None:
                 self._accept_fix(fix)
                 flags.append("relocalized")
@@ -436,16 +444,38 @@ class Localizer:
             flags += self._check_fix(corr)
         return corr
 
+    def _reloc_prior(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose and covariance the search may keep to: an untrusted pose still known
+        roughly (a bridged restart), or a trusted one not judged wrong (too uncertain
+        to match, or lost only because its covariance grew past ``lost_pos_std_m``)."""
+        if (self._mode == "untrusted" and self._prior_ok) or (
+                self._mode == "trusted" and (self.status not in ("lost", "relocalizing")
+                                             or self.status_reason == "position_std")):
+            return self.filter.pose[:3].copy(), self.filter.cov[:3, :3].copy()
+        return None
+
+    def _pos_std_m(self) -> float:
+        """Position std (sqrt of the larger eigenvalue of the position covariance), m."""
+        P = self.filter.cov
+        half_tr = 0.5 * (P[0, 0] + P[1, 1])
+        big = half_tr + math.sqrt(max(0.25 * (P[0, 0] - P[1, 1]) ** 2 + P[0, 1] ** 2, 0.0))
+        return math.sqrt(max(big, 0.0)) if math.isfinite(big) else math.inf
+
     def _searching(self) -> bool:
         if self.reloc is None or not self.reloc.has_map or self._mode == "verifying":
             return False
-        return self._mode == "untrusted" or self.status in ("lost", "relocalizing")
+        if self._mode == "untrusted" or self.status in ("lost", "relocalizing"):
+            return True
+        # trusted but too uncertain to match (after a gap): search near the pose
+        return (not getattr(self.filter, "builds_map", False)
+                and self._pos_std_m() > self.reloc.params.prior_search_std_m)
 
     def _accept_fix(self, fix: Fix) -> None:
         """Reset the filter to a relocalizer's fix and start checking it."""
         self.filter.reset(fix.pose, fix.cov)
         self._last_good = (fix.pose.copy(), fix.cov.copy())
         self._mode = "verifying"
+        self._prior_ok = False
         self._verify = [0, 0, 0]
         self._verify_from = self._dr[:2].copy()
         self._verify_last = None
@@ -690,10 +720,7 @@ class Localizer:
             return "lost", "diverged_reset"
         if getattr(self.filter, "builds_map", False):
             return self._slam_status(stamp)
-        P = self.filter.cov
-        half_tr = 0.5 * (P[0, 0] + P[1, 1])
-        big = half_tr + math.sqrt(max(0.25 * (P[0, 0] - P[1, 1]) ** 2 + P[0, 1] ** 2, 0.0))
-        if not math.isfinite(big) or math.sqrt(max(big, 0.0)) > c.lost_pos_std_m:
+        if not self._pos_std_m() <= c.lost_pos_std_m:
             return "lost", "position_std"
         no_match_s = self._unmatched_motion_s
         if no_match_s >= c.lost_after_s:

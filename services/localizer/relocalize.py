@@ -15,12 +15,15 @@ against the whole map, with no set-pose and no GPS:
    every consistent pair.
 3. **Scoring.** The best-voted bins are refined (one-to-one nearest map landmark within
    ``inlier_radius_m``, then a weighted least-squares rigid fit on the inliers, twice)
-   and scored by the sightings they explain.
+   and ranked by the local landmarks they explain *counted by fit*: each inlier counts
+   ``exp(-d^2 / 2 score_std_m^2)``. The right place fits its landmarks to 0.02-0.2 m;
+   a wrong one that explains as many within ``inlier_radius_m`` does so at 0.25-0.4 m
+   (measured on ACFR and the simulated lots), so counted by fit it falls behind.
 4. **Verification against aliasing** (rows of similar cars repeat the constellation):
    a hypothesis is offered only when (a) it explains at least ``min_inliers`` local
    landmarks and ``min_inlier_fraction`` of the sightings, (b) the best *different*
    hypothesis (more than ``distinct_m`` / ``distinct_deg`` apart at the current pose)
-   explains at least ``margin_inliers`` fewer local landmarks, (c) the same hypothesis won ``confirm_scans``
+   explains at least ``margin_inliers`` fewer local landmarks (counted by fit), (c) the same hypothesis won ``confirm_scans``
    consecutive searches (the transform agrees within ``agree_m`` / ``agree_deg``) and
    (d) its evidence spans at least ``min_travel_m`` of driving (observations from
    different places, all explained by one rigid transform: motion consistency).
@@ -31,6 +34,12 @@ against the whole map, with no set-pose and no GPS:
 
 The localizer then checks the offered pose with its EKF gate over several scans
 (:class:`services.localizer.core.Localizer`) before it reports ``tracking``.
+
+**Prior.** When the pose is still known roughly (a restart bridged over a gap too
+long to trust, a trusted pose whose covariance grew past ``prior_search_std_m`` after
+an odometry gap so that the EKF gate holds neighbouring landmarks at once) the
+localizer passes its pose and covariance: hypotheses outside it (chi-square, 3 dof,
+0.999), rivals included, are left out for the first ``prior_travel_m`` of the search.
 
 Units: metres, radians, nanoseconds. Poses are ``[x_m, y_m, phi_rad]`` of the laser point.
 """
@@ -49,6 +58,8 @@ from services.localizer.mapview import MapView
 from services.runtime.params import param
 
 NS_PER_S = 1_000_000_000
+#: Chi-square quantile (3 dof, 0.999): a hypothesis farther from the prior is outside it.
+PRIOR_GATE = 16.27
 
 
 @dataclass(frozen=True)
@@ -86,10 +97,17 @@ class RelocParams:
                              ge=3)
     min_inlier_fraction: float = param(0.6, "share", "share of the window's sightings a "
                                        "hypothesis must explain", ge=0.0, le=1.0)
-    margin_inliers: int = param(
-        2, "landmarks", "the best hypothesis must explain this many more local landmarks than "
+    margin_inliers: float = param(
+        1.5, "landmarks", "the best hypothesis must explain this many more local landmarks than "
         "the best one at a different place (an absolute count: along a row of identical cars "
-        "the share stays near 1, only the landmarks one place explains tell them apart)", ge=1)
+        "the share stays near 1, only the landmarks one place explains tell them apart), "
+        "counted by fit (score_std_m)", gt=0.0)
+    score_std_m: float = param(
+        0.2, "m", "a local landmark counts exp(-d^2 / 2 s^2) of one landmark in the ranking and "
+        "the margin, d its distance to the map landmark under the hypothesis (0 = every inlier "
+        "counts 1): the right place fits with an RMS of 0.02-0.2 m (ACFR and the simulated "
+        "lots), a wrong one that explains as many landmarks within inlier_radius_m only by "
+        "stretching it, 0.25-0.4 m", ge=0.0)
     distinct_m: float = param(1.5, "m", "hypotheses farther apart than this at the current "
                               "pose are different places", gt=0.0)
     distinct_deg: float = param(8.0, "deg", "... or whose headings differ more than this",
@@ -119,6 +137,15 @@ class RelocParams:
     verify_travel_m: float = param(1.5, "m", "the check lasts at least this much driving (a "
                                    "standing vehicle matches the same landmarks again)",
                                    ge=0.0)
+    prior_travel_m: float = param(
+        30.0, "m", "a search given a prior (a pose still known roughly: a restart bridged over "
+        "its gap, a covariance grown past lost_pos_std_m) keeps to hypotheses inside it "
+        "(chi-square, 3 dof, 0.999) for this much driving, then searches the whole map",
+        ge=0.0)
+    prior_search_std_m: float = param(
+        0.5, "m", "a trusted pose this uncertain (position std) is searched for too, near "
+        "itself (prior_travel_m): after an odometry gap or a restart the EKF gate holds "
+        "neighbouring corners at once and matches nothing", gt=0.0)
     fix_std_floor_m: float = param(0.15, "m", "floor of the offered pose's position std",
                                    ge=0.0)
     fix_std_floor_deg: float = param(1.5, "deg", "floor of the offered pose's heading std",
@@ -135,6 +162,8 @@ class Hypothesis:
         fraction: share of the window's sightings explained.
         rms_m: RMS distance of the inliers to their map landmarks.
         cond_m2: (2, 2) scatter of the inlier positions about their mean (m^2).
+        score: the inliers counted by fit (``RelocParams.score_std_m``; = inliers
+            without it).
     """
 
     theta_rad: float
@@ -144,6 +173,12 @@ class Hypothesis:
     fraction: float
     rms_m: float
     cond_m2: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    score: float = math.nan
+
+    @property
+    def fit_count(self) -> float:
+        """The inliers counted by fit (``score``), or their number when not scored."""
+        return float(self.inliers) if math.isnan(self.score) else self.score
 
     def apply(self, pose_odo: np.ndarray) -> np.ndarray:
         """(3,) world pose of an odometry-frame pose."""
@@ -174,6 +209,7 @@ class SearchStats:
     rejected_margin: int = 0
     rejected_support: int = 0
     restarts: int = 0
+    outside_prior: int = 0
 
 
 class PairTable:
@@ -273,6 +309,7 @@ class Relocalizer:
         self._last_search_ns: int | None = None
         self.best: Hypothesis | None = None
         self.second: Hypothesis | None = None
+        self._prior: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -305,10 +342,15 @@ class Relocalizer:
         self.stats.restarts += 1
 
     # ------------------------------------------------------------------ input
-    def observe(self, stamp_ns: int, pose_odo: np.ndarray, z: np.ndarray) -> Fix | None:
+    def observe(self, stamp_ns: int, pose_odo: np.ndarray, z: np.ndarray,
+                prior: tuple[np.ndarray, np.ndarray] | None = None) -> Fix | None:
         """One scan: (M, 2) ``[range_m, bearing_rad]`` seen from the odometry-frame
         laser pose ``pose_odo`` (3,) at ``stamp_ns``. Returns a :class:`Fix` when the
-        search is verified (the pose is then ``hypothesis.apply(pose_odo)``)."""
+        search is verified (the pose is then ``hypothesis.apply(pose_odo)``).
+
+        ``prior``: ``(pose (3,), cov (3, 3))`` of the world pose now when it is still
+        known roughly; hypotheses outside it (:data:`PRIOR_GATE`) are left out, rivals
+        included, for the first ``prior_travel_m`` of the search."""
         p = self.params
         pose = np.asarray(pose_odo, dtype=float).copy()
         z = np.asarray(z, dtype=float).reshape(-1, 2)
@@ -316,6 +358,10 @@ class Relocalizer:
             self._travel_total_m += math.hypot(pose[0] - self._last_pose[0],
                                                pose[1] - self._last_pose[1])
         self._last_pose = pose
+        self._prior = None
+        if prior is not None and self._travel_total_m <= p.prior_travel_m:
+            self._prior = (np.asarray(prior[0], float).reshape(3),
+                           np.asarray(prior[1], float).reshape(3, 3), pose)
         if len(z):
             self._obs.append((stamp_ns, pose, polar_to_world(pose, z[:, 0], z[:, 1]),
                               self._travel_total_m))
@@ -398,9 +444,13 @@ class Relocalizer:
         if not len(theta):
             return None, None
         scored = self._score(theta, t, loc, count, total)
+        if self._prior is not None:
+            n = len(scored)
+            scored = [h for h in scored if self._in_prior(h)]
+            self.stats.outside_prior += n - len(scored)
         if not scored:
             return None, None
-        scored.sort(key=lambda h: (h.inliers, h.sightings, -h.rms_m), reverse=True)
+        scored.sort(key=lambda h: (h.fit_count, h.inliers, h.sightings, -h.rms_m), reverse=True)
         best = scored[0]
         ref = self._current_pose()
         second = None
@@ -510,6 +560,10 @@ class Relocalizer:
             tt = np.where(fit[:, None], new_t, tt)
         res2 = dist[sel] ** 2
         sight = np.bincount(h, w, H)
+        if p.score_std_m > 0.0:
+            by_fit = np.bincount(h, np.exp(-0.5 * res2 / p.score_std_m**2), H)
+        else:
+            by_fit = n_in.astype(float)
         rms = np.sqrt(np.bincount(h, res2, H) / np.maximum(n_in, 1))
         mean_src = np.column_stack([np.bincount(h, src[:, 0], H), np.bincount(h, src[:, 1], H)]) / np.maximum(n_in, 1)[:, None]
         a = src - mean_src[h]
@@ -520,7 +574,8 @@ class Relocalizer:
         for k in np.flatnonzero(n_in >= 2):
             out.append(Hypothesis(wrap_angle(float(th[k])), tt[k].copy(), int(n_in[k]),
                                   int(sight[k]), float(sight[k]) / max(total, 1), float(rms[k]),
-                                  np.array([[sxx_[k], sxy_[k]], [sxy_[k], syy_[k]]])))
+                                  np.array([[sxx_[k], sxy_[k]], [sxy_[k], syy_[k]]]),
+                                  float(by_fit[k])))
         return out
 
     # ------------------------------------------------------------ verification
@@ -529,10 +584,22 @@ class Relocalizer:
         if best.inliers < p.min_inliers or best.fraction < p.min_inlier_fraction:
             self.stats.rejected_support += 1
             return False
-        if second is not None and best.inliers - second.inliers < p.margin_inliers:
+        if second is not None and best.fit_count - second.fit_count < p.margin_inliers:
             self.stats.rejected_margin += 1
             return False
         return True
+
+    def _in_prior(self, h: Hypothesis) -> bool:
+        """True when ``h`` puts the pose now inside the prior (:data:`PRIOR_GATE`)."""
+        assert self._prior is not None
+        mean, cov, pose_odo = self._prior
+        x = h.apply(pose_odo)
+        e = np.array([x[0] - mean[0], x[1] - mean[1], wrap_angle(float(x[2] - mean[2]))])
+        try:
+            d2 = float(e @ np.linalg.solve(cov, e))
+        except np.linalg.LinAlgError:
+            return True
+        return not d2 > PRIOR_GATE
 
     def _current_pose(self) -> np.ndarray:
         return self._obs[-1][1] if self._obs else np.zeros(3)
@@ -574,7 +641,7 @@ class Relocalizer:
                 return None, np.eye(3)
             theta, t = rigid_fit(pts[ok], table.xy[nn[ok]], w[ok])
         refit = Hypothesis(wrap_angle(theta), t, h.inliers, h.sightings, h.fraction, h.rms_m,
-                           h.cond_m2)
+                           h.cond_m2, h.score)
         pose = refit.apply(pose_odo)
         # covariance: weighted residual spread, effective number of sightings, lever arm
         c, s = math.cos(theta), math.sin(theta)
