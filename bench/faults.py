@@ -37,17 +37,22 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # python bench/faults.py from a checkout
     sys.path.insert(0, str(ROOT))
 
+from protocol.errors import ProtocolError  # noqa: E402
+from protocol.messages import Health, decode  # noqa: E402
+from protocol.streams import key_for  # noqa: E402
 from services.demo import stack  # noqa: E402
 from services.demo.collect import Collector  # noqa: E402
 from services.demo.run import Demo, DemoOptions, ServiceBadInput  # noqa: E402
@@ -83,16 +88,16 @@ class Fault:
 
 
 FULL = (
+    Fault("kill", 3.0, target="router"),
     Fault("kill", 6.0, target="gateway"),
     Fault("kill", 11.0, target="extractor"),
-    Fault("kill", 15.0, target="mapper"),
-    Fault("laser-cut", 18.0, 2.0),
-    Fault("can-cut", 23.5, 2.0),
-    Fault("can-foreign", 28.5, 5.0, rate=2000.0),
-    Fault("laser-garbage", 35.0, 2.0, rate=3000.0),
-    Fault("kill", 39.0, target="localizer"),
-    Fault("bad-map", 42.5),
-    Fault("kill", 46.0, target="router"),
+    Fault("kill", 14.0, target="mapper"),
+    Fault("laser-cut", 17.0, 2.0),
+    Fault("can-cut", 22.0, 2.0),
+    Fault("can-foreign", 26.5, 5.0, rate=2000.0),
+    Fault("laser-garbage", 33.0, 2.0, rate=3000.0),
+    Fault("kill", 37.0, target="localizer"),
+    Fault("bad-map", 44.5),
 )
 SHORT = (
     Fault("can-foreign", 5.0, 2.0, rate=2000.0),
@@ -129,7 +134,7 @@ class FaultDemo(Demo):
         self.seen = Observed()
         self._base_ns: int | None = None
         self._col: Collector | None = None
-        self._last_health: dict[tuple[str, str], int] = {}
+        self._health_lock = threading.Lock()
         from hw_sim.scenario import load_scenario
 
         self._gps_hz = float(load_scenario(opts.scenario).gps.rate_hz)
@@ -151,8 +156,13 @@ class FaultDemo(Demo):
                 with open_session("client", connect=[self.endpoint]) as session, \
                         Collector(session, self.opts.vehicle_id) as col:
                     self._col = col
+                    # every health message, not the collector's latest per service: a
+                    # degraded state shorter than the supervision loop's stalls counts
+                    sub = session.declare_subscriber(
+                        key_for("health", self.opts.vehicle_id), self._on_health)
                     loc = self._phase("localization", col, self._sim_options(mapping=False),
                                       self.map_path, self._start_pose(mapping=False))
+                    sub.undeclare()
                     return loc.data.track, self._exact_truth(loc.data)
             finally:
                 self._stop_all()
@@ -209,13 +219,6 @@ class FaultDemo(Demo):
         alive = frozenset(col.alive_services())
         if not self.seen.alive or self.seen.alive[-1][1] != alive:
             self.seen.alive.append((now, alive))
-        for svc, h in list(col.health.items()):
-            key = (svc, h.instance)
-            if self._last_health.get(key) == h.header.seq:
-                continue
-            self._last_health[key] = h.header.seq
-            self.seen.health.append((now, svc, h.instance, f"{h.status}: {h.last_error}",
-                                     dict(h.drops), dict(h.counts)))
         for i, f in enumerate(self.faults):
             if i in self.seen.fired or now < f.t_s:
                 if f.kind == "kill" and i in self.seen.fired and i not in self.seen.back \
@@ -224,6 +227,21 @@ class FaultDemo(Demo):
                 continue
             self.seen.fired[i] = now
             self._fire(f, launchers)
+
+    def _on_health(self, sample: zenoh.Sample) -> None:
+        """Record one health message at the simulated time it arrived."""
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            h = decode(sample.payload.to_bytes(), Health)
+        except ProtocolError:
+            return
+        now = self._sim_now() if self._base_ns is not None else None
+        if now is None or not isinstance(h, Health):
+            return
+        with self._health_lock:
+            self.seen.health.append((now, h.service, h.instance, f"{h.status}: {h.last_error}",
+                                     dict(h.drops), dict(h.counts)))
 
     def _fire(self, f: Fault, launchers: list[Launcher]) -> None:
         if f.kind in LINK_KINDS:
