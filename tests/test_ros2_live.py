@@ -106,8 +106,14 @@ def _run(node: Node, app: LocalizerApp, s: zenoh.Session, natnav_poses: Samples)
     nodes = [t for t in graph(s, DOMAIN) if t[5] == "NN" and t[8] == "localizer"]
     assert len(nodes) == 1 and nodes[0][2] == tok[2] and nodes[0][3] == nodes[0][4] == tok[3]
     # the other topics of the node: /tf out, /initialpose in, /diagnostics
-    kinds = {(t[5], demangle(t[9])) for t in graph(s, DOMAIN) if len(t) == 13}
-    assert {("MP", "/tf"), ("MP", "/diagnostics"), ("MS", "/initialpose")} <= kinds
+    # (each entity's token is declared on its own, so the last may come a little after the pose's)
+    want = {("MP", "/tf"), ("MP", "/diagnostics"), ("MS", "/initialpose")}
+
+    def kinds() -> set[tuple[str, str]]:
+        return {(t[5], demangle(t[9])) for t in graph(s, DOMAIN) if len(t) == 13}
+
+    wait_until(lambda: want <= kinds(), 10.0)
+    assert want <= kinds(), graph(s, DOMAIN)
     # 2. the data key from the token, and a subscriber on it
     key = f"{tok[1]}/{demangle(tok[9]).strip('/')}/{tok[10]}/{tok[11]}"
     ros_poses = Samples()
