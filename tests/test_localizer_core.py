@@ -61,10 +61,70 @@ def test_prediction_holds_controls_and_flags_gaps() -> None:
     assert e.pose[0] == pytest.approx(1.0)
     e = loc.handle(2000 * MS, "odometry", odo(2000, v=0.0))[-1]
     assert "odometry_timeout" in e.flags and loc.stats.odometry_timeouts == 1
-    assert e.pose[0] == pytest.approx(1.0 + 2.0 * 1.0)  # clamped to max_predict_s = 1 s
-    assert "prediction_clamped" in e.flags
+    # the 1.5 s nobody saw: the speed interpolated from 2 to 0 m/s (1.5 m), not held
+    assert e.pose[0] == pytest.approx(1.0 + 1.5)
+    assert "blind_prediction" in e.flags
     assert loc.check_timeouts(2000 * MS + 600 * MS) == ["odometry_timeout"]
     assert loc.check_timeouts(2000 * MS + 100 * MS) == []
+
+
+def _drive_with_gap(loc: Localizer, speed: object, steer: object, gap: tuple[float, float],
+                    end_s: float) -> tuple[np.ndarray, PoseEstimate]:
+    """Drive the truth (laser point, Eq. 2 in 5 ms steps) with ``speed(t)`` /
+    ``steer(t)``, feeding odometry every 25 ms except in ``gap`` (s); the truth and the
+    estimate at the first sample after the gap."""
+    from protocol.kinematics import laser_euler_step
+
+    geom = loc.config.geometry
+    x = np.zeros(3)
+    first_after: PoseEstimate | None = None
+    truth_after = x
+    for k in range(int(end_s / 0.005) + 1):
+        t = k * 0.005
+        if k % 5 == 0 and not gap[0] < t < gap[1]:
+            out = loc.handle(k * 5 * MS, "odometry", odo(k * 5, v=speed(t), steer=steer(t)))  # type: ignore[operator]
+            if t >= gap[1] and first_after is None:
+                first_after, truth_after = out[-1], x.copy()
+        x = laser_euler_step(x, speed(t), steer(t), 0.005, geom)  # type: ignore[operator]
+    assert first_after is not None
+    return truth_after, first_after
+
+
+def _v_shape(t: float, t0: float, t1: float, top: float, rate: float) -> float:
+    """``top`` outside ``[t0, t1]``, down at ``rate`` to the middle and back up."""
+    if not t0 < t < t1:
+        return top
+    return top - rate * min(t - t0, t1 - t)
+
+
+@pytest.mark.parametrize("backend", ["map", "map_aided"])
+@pytest.mark.parametrize("case", ["steady", "step_at_start", "brake_and_go", "swerve"])
+def test_an_odometry_gap_grows_the_covariance_over_the_motion_it_missed(
+        case: str, backend: str) -> None:
+    """A gateway restart: no odometry for seconds while the vehicle drives on. The pose
+    at the first sample after the gap must be within 3 sigma of where the vehicle got
+    to, for motions the interpolation between the samples around the gap gets wrong
+    (a speed step at the gap's start, braking at 2x accel_std and going again, steering
+    out and back at steer_rate_std): before, the prediction was clamped to 1 s of held
+    controls with their ordinary noise (the campaign's 3.2 m, 80 sigma)."""
+    gap = (2.0, 5.0) if case == "steady" else (2.0, 4.0)
+    speeds = {"steady": lambda t: 5.0,
+              "step_at_start": lambda t: 5.0 if t <= 2.0 else 3.0,
+              "brake_and_go": lambda t: _v_shape(t, 2.0, 4.0, 5.0, 1.0),
+              "swerve": lambda t: 4.0}
+    steers = {"swerve": lambda t: _v_shape(t, 2.0, 4.0, 0.0, math.radians(5.0))}
+    loc = make(reorder_window_s=0.0, reorder_measured=False,
+               map_aided=MapAidedParams(backend=backend))
+    truth, e = _drive_with_gap(loc, speeds[case], steers.get(case, lambda t: 0.0), gap,
+                               gap[1] + 0.1)
+    err = e.pose[:2] - truth[:2]
+    d = math.sqrt(float(err @ np.linalg.solve(e.cov[:2, :2], err)))
+    assert "blind_prediction" in e.flags
+    assert d <= 3.0, (case, err, e.cov[:2, :2])
+    if case == "steady":  # along track: the model's bound, 0.05 T + 0.25 T^2 m (T = 2.9 s)
+        blind = gap[1] - gap[0] - loc.config.odometry_gap_s
+        bound = 0.05 * blind + 0.5 * 0.5 * blind**2
+        assert bound <= math.sqrt(e.cov[0, 0]) <= 1.05 * bound
 
 
 def test_set_pose_reinitialises() -> None:
@@ -310,3 +370,41 @@ def test_a_measured_reorder_window_uses_late_scans_in_stamp_order() -> None:
     # each refers to its scan's stamp (k * 25 ms with k % 8 == 3), and sits on the truth
     assert all((e.stamp_ns // MS) % 200 == 75 for e in in_order)
     assert all(abs(e.pose[0] - 3.0 * e.stamp_ns / 1e9) < 0.05 for e in in_order[5:])
+
+
+def test_a_scan_goes_at_its_arrival_and_in_stamp_order() -> None:
+    """40 Hz odometry arriving at its stamp, scans 15 ms after theirs (the laser path:
+    telegram bytes and extraction), with the window measured from that lateness (at
+    least 20 ms): every
+    scan is used at its arrival (it waits for its odometry, not for the window; it held
+    them 0-25 ms for the next odometry before), and the updates are those of a replay in
+    stamp order, to the bit."""
+    lms = np.array([[x, y] for x in range(5, 60, 6) for y in (-6.0, 6.0)], dtype=float)
+    cfg = LocalizerConfig(initial_pose=(0.0, 0.0, 0.0), reorder_measured=True,
+                          reorder_window_s=0.02)  # until the lateness is measured
+    inputs: list[tuple[int, str, object]] = []  # (arrival, kind, input)
+    for k in range(400):
+        inputs.append((k * 25 * MS, "odometry", odo(k * 25, v=3.0)))
+    for j in range(1, 370):  # 37.5 Hz: every phase to the odometry
+        s_ms = j * 80 // 3
+        inputs.append(((s_ms + 15) * MS, "landmarks",
+                       scan_from(np.array([3.0 * s_ms / 1e3, 0.0, 0.0]), s_ms, lms)))
+    inputs.sort(key=lambda a: a[0])
+    live = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    updates: list[PoseEstimate] = []
+    for arrival, kind, inp in inputs:
+        out = live.handle(arrival, kind, inp)  # type: ignore[arg-type]
+        got = [e for e in out if e.source == "update"]
+        if kind == "landmarks":
+            assert [e.stamp_ns for e in got] == [inp.stamp_ns]  # type: ignore[attr-defined]
+        updates += got
+    assert live.reorder_window_ns() >= 10 * MS and live.stats.late_compensated == 0
+    replay = Localizer(cfg, map_view=MapView.from_arrays(lms))
+    ref = [e for _, kind, inp in sorted(inputs, key=lambda a: a[2].stamp_ns)  # type: ignore[attr-defined]
+           for e in replay.handle(0, kind, inp) + [] if e.source == "update"]  # type: ignore[arg-type]
+    ref += [e for e in replay.flush() if e.source == "update"]
+    assert len(updates) == len(ref) > 360
+    for a, b in zip(updates, ref, strict=True):
+        assert a.stamp_ns == b.stamp_ns
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.cov, b.cov)
