@@ -45,6 +45,43 @@ def test_radius_query_equals_brute_force() -> None:
                 assert got.last_seen_ns[0] == lms.last_seen_ns[k]
 
 
+def test_radius_query_keeps_the_circle_edge_and_every_field() -> None:
+    """The circle is tested in SQL (on the R*Tree's float32 box, then exactly): a
+    landmark exactly on the circle is in, one a hair outside is out, at coordinates no
+    float32 holds, and every column comes back as it was written (a stamp beyond 2**53
+    to the nanosecond)."""
+    cx, cy = 1234.567891, -987.654321
+    r = 5.0
+    on = np.array([cx + 3.0, cy + 4.0])  # 3-4-5: (dx^2 + dy^2) is exactly r^2
+    inside_cases = [on, np.array([cx, cy + r]), np.array([cx - r, cy])]
+    ring = [np.array([cx + r * np.cos(a), cy + r * np.sin(a)]) for a in np.linspace(0, 6, 40)]
+    xy = np.vstack([*inside_cases, *ring])
+    want = [(p[0] - cx) ** 2 + (p[1] - cy) ** 2 <= r * r for p in xy]
+    n = len(xy)
+    rng = np.random.default_rng(3)
+    lms = Landmarks.make(
+        xy, np.tile(np.array([[0.01, 0.002], [0.002, 0.03]]), (n, 1, 1)),
+        kind=rng.integers(0, 3, n), sightings=rng.integers(1, 50, n),
+        last_seen_ns=2**60 + rng.integers(0, 10**6, n), in_view=rng.integers(0, 99, n),
+        seen=rng.integers(0, 9, n), passes_in_view=rng.integers(0, 5, n),
+        passes_seen=rng.integers(0, 5, n), exist_prob=rng.uniform(0.0, 1.0, n),
+        runs=rng.integers(1, 4, n), created_version=rng.integers(1, 9, n),
+        updated_version=rng.integers(9, 19, n), seen_dirs=rng.integers(0, 2**16, n))
+    with MapStore(":memory:") as store:
+        version = store.upsert(lms)
+        got = store.query_radius(cx, cy, r)
+    lms = lms.replace(updated_version=np.full(n, version))  # what a write sets
+    assert sum(want) not in (0, n)  # both sides of the edge are exercised
+    assert sorted(got.ids.tolist()) == sorted(lms.ids[np.array(want)].tolist())
+    k = np.searchsorted(lms.ids, got.ids)
+    for name in ("ids", "xy_m", "cov_m2", "kind", "sightings", "last_seen_ns", "in_view", "seen",
+                 "passes_in_view", "passes_seen", "exist_prob", "status", "runs",
+                 "created_version", "updated_version", "seen_dirs"):
+        mine, theirs = getattr(got, name), getattr(lms, name)[k]
+        assert mine.dtype == theirs.dtype and mine.shape == theirs.shape, name
+        assert np.array_equal(mine, theirs), name
+
+
 def test_versions_and_updates(tmp_path: Path) -> None:
     path = tmp_path / "map.sqlite"
     with MapStore(path) as store:

@@ -159,6 +159,16 @@ class Landmarks:
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
+    @classmethod
+    def _of_arrays(cls, arrays: dict[str, np.ndarray]) -> Landmarks:
+        """A batch of every field's array, each already of its dtype and length (no
+        defaults, no conversion: the map query's fast path, where ``__init__`` cost more
+        than reading the rows)."""
+        self = object.__new__(cls)
+        for name in _FIELDS:
+            object.__setattr__(self, name, arrays[name])
+        return self
+
     def to_view(self, version: int = 0) -> MapView:
         """The localizer's array view of these landmarks (with kind and existence)."""
         return MapView.from_arrays(self.xy_m, self.cov_m2, self.ids, version, kind=self.kind,
@@ -248,7 +258,17 @@ class HistoryRow:
     llr: float
 
 
+#: Column positions in a row of :data:`_COLUMNS`.
+_INT_AT = [i for i, name in enumerate(_COLUMNS)
+           if name not in ("x_m", "y_m", "cxx_m2", "cxy_m2", "cyy_m2", "exist_prob")]
+_INT_NAMES = tuple("ids" if _COLUMNS[i] == "id" else _COLUMNS[i] for i in _INT_AT)
+_NS_AT = _COLUMNS.index("last_seen_ns")
+_EXIST_AT = _COLUMNS.index("exist_prob")
+
+
 def _rows_to_landmarks(rows: list[tuple], where: str) -> Landmarks:
+    # A map query returns a few dozen rows: the cost is the number of numpy calls, so the
+    # rows are converted once, as floats, and cut into columns by whole-block operations.
     if not rows:
         return Landmarks.make(np.zeros((0, 2)))
     a = np.array(rows, dtype=float)
@@ -256,26 +276,19 @@ def _rows_to_landmarks(rows: list[tuple], where: str) -> Landmarks:
         bad = int(a[~np.isfinite(a[:, 1:6]).all(axis=1), 0][0])
         raise BadFileError(f"landmark {bad} has a non-finite position or covariance",
                            where=where)
-    cov = np.zeros((len(rows), 2, 2))
-    cov[:, 0, 0] = a[:, 3]
-    cov[:, 0, 1] = cov[:, 1, 0] = a[:, 4]
-    cov[:, 1, 1] = a[:, 5]
-    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-    bad_cov = (cov[:, 0, 0] <= 0.0) | (det <= 0.0)
+    cxx, cxy, cyy = a[:, 3], a[:, 4], a[:, 5]
+    bad_cov = (cxx <= 0.0) | (cxx * cyy - cxy * cxy <= 0.0)
     if bad_cov.any():
         raise BadFileError(f"landmark {int(a[bad_cov, 0][0])} has a covariance that is not "
                            "positive definite", where=where)
-    ints = {name: np.array([r[i] for r in rows], dtype=np.int64)
-            for i, name in enumerate(_COLUMNS) if name not in
-            ("x_m", "y_m", "cxx_m2", "cxy_m2", "cyy_m2", "exist_prob")}
-    return Landmarks(
-        ints["id"], a[:, 1:3].copy(), cov, ints["kind"], ints["sightings"], ints["last_seen_ns"],
-        in_view=ints["in_view"], seen=ints["seen"], passes_in_view=ints["passes_in_view"],
-        passes_seen=ints["passes_seen"], exist_prob=np.clip(a[:, _COLUMNS.index("exist_prob")],
-                                                            0.0, 1.0),
-        status=ints["status"], runs=ints["runs"], created_version=ints["created_version"],
-        updated_version=ints["updated_version"], seen_dirs=ints["seen_dirs"],
-    )
+    cov = a[:, [3, 4, 4, 5]].reshape(-1, 2, 2)
+    # every integer column is exact in a float but a stamp in ns
+    arrays = dict(zip(_INT_NAMES, a[:, _INT_AT].T.astype(np.int64), strict=True))
+    arrays["last_seen_ns"] = np.array([r[_NS_AT] for r in rows], dtype=np.int64)
+    arrays["xy_m"] = a[:, 1:3].copy()
+    arrays["cov_m2"] = cov
+    arrays["exist_prob"] = np.clip(a[:, _EXIST_AT], 0.0, 1.0)
+    return Landmarks._of_arrays(arrays)
 
 
 class MapStore:
@@ -543,14 +556,20 @@ class MapStore:
                      provisional: bool | None = False) -> Landmarks:
         """Landmarks within ``radius_m`` of ``(x_m, y_m)``: R*Tree box, then exact circle
         (confirmed ones by default)."""
+        # The circle is tested in SQL, first on the R*Tree's (float32, rounded outwards)
+        # box of each landmark, so that the square's corners are never looked up in the
+        # table, then exactly; none of them becomes a Python row.
+        r2 = radius_m * radius_m
         rows = self._db.execute(
             f"SELECT {self._select} FROM landmarks_rtree r JOIN landmarks l ON l.id = r.id "
-            "WHERE r.min_x <= ? AND r.max_x >= ? AND r.min_y <= ? AND r.max_y >= ?"
+            "WHERE r.min_x <= :x1 AND r.max_x >= :x0 AND r.min_y <= :y1 AND r.max_y >= :y0"
+            " AND (max(r.min_x - :x, :x - r.max_x, 0.0) * max(r.min_x - :x, :x - r.max_x, 0.0)"
+            " + max(r.min_y - :y, :y - r.max_y, 0.0) * max(r.min_y - :y, :y - r.max_y, 0.0))"
+            " <= :r2 AND (l.x_m - :x) * (l.x_m - :x) + (l.y_m - :y) * (l.y_m - :y) <= :r2"
             f"{self._status_clause(provisional)}",
-            (x_m + radius_m, x_m - radius_m, y_m + radius_m, y_m - radius_m),
+            {"x": x_m, "y": y_m, "x0": x_m - radius_m, "x1": x_m + radius_m,
+             "y0": y_m - radius_m, "y1": y_m + radius_m, "r2": r2},
         ).fetchall()
-        r2 = radius_m * radius_m
-        rows = [r for r in rows if (r[1] - x_m) ** 2 + (r[2] - y_m) ** 2 <= r2]
         return _rows_to_landmarks(rows, self.path)
 
     def max_id(self) -> int:
