@@ -7,6 +7,7 @@ Subcommands::
     natnav map merge MAP.sqlite --from OTHER.sqlite [--json]
     natnav map info MAP.sqlite [--table]
     natnav map query MAP.sqlite --x 0 --y 0 --radius 10 [--json]
+    natnav map view-bias --data DIR --runs 1 2 [--json]
 
 A map from several runs is built run by run: each run is mapped alone, aligned to the
 map (a per-run offset; the first run defines the frame), and its landmarks fused with
@@ -94,6 +95,16 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--y", type=float, required=True, help="centre north (m)")
     q.add_argument("--radius", type=float, required=True, help="m")
     q.add_argument("--json", action="store_true")
+    v = sub.add_parser("view-bias", help="do the landmarks move with the viewpoint? the "
+                                         "cross-run test of the laser's range scale and "
+                                         "bearing against the GPS poses (docs/maps.md)")
+    v.add_argument("--data", type=Path, default=DATA_DIR, help="dataset folder")
+    v.add_argument("--runs", type=int, nargs="+", default=[1, 2],
+                   help="run numbers (two or more)")
+    v.add_argument("--min-per-run", type=int, default=8,
+                   help="a landmark is used when every run saw it this often")
+    v.add_argument("--json", action="store_true", help="print the result as JSON")
+    _build_args(v)
     return ap
 
 
@@ -272,6 +283,51 @@ def _table(d: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def view_bias(args: argparse.Namespace, extract: Extract | None = None) -> int:
+    """``natnav map view-bias``: each model of :data:`services.mapper.viewbias.MODELS`
+    fitted on one run and tested on the others."""
+    from services.mapper import viewbias  # noqa: PLC0415
+    from services.mapper.merge import map_from_posed_runs  # noqa: PLC0415
+
+    if len(set(args.runs)) < 2:
+        raise UsageError(f"--runs needs two runs or more, got {args.runs}")
+    if args.min_per_run < 1:
+        raise UsageError(f"--min-per-run must be >= 1, got {args.min_per_run}")
+    params = _build_params(args)
+    progress = _progress()
+    located = _located(args, list(dict.fromkeys(args.runs)), progress, extract=extract)
+    runs = [scans for _, scans in located]
+    lms = map_from_posed_runs(runs, params)
+    seen = viewbias.sightings(runs, lms, params.cluster_radius_m)
+    try:
+        models = {name: viewbias.cross_run(seen, terms, args.min_per_run)
+                  for name, terms in viewbias.MODELS.items()}
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    base = models["centre only"].mse_m2
+    rows: list[dict[str, Any]] = [
+        {"model": name, "terms": list(m.terms),
+         "cross_run_rms_m": round(float(np.sqrt(m.mse_m2)), 4),
+         "cross_run_mse_vs_centre": round(m.mse_m2 / base, 3),
+         "per_run": [{k: round(v, 5) for k, v in c.items()} for c in m.coef]}
+        for name, m in models.items()]
+    out: dict[str, Any] = {"runs": list(dict.fromkeys(args.runs)), "landmarks": len(lms),
+                           "sightings": len(seen),
+                           "landmarks_tested": models["centre only"].landmarks, "models": rows}
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"runs {out['runs']}: {out['landmarks']} landmarks, {out['sightings']} sightings; "
+          f"{out['landmarks_tested']} landmarks seen >= {args.min_per_run} times in every run")
+    print(f"{'model':<16} {'cross-run RMS':>13} {'MSE / centre':>12}  fitted per run")
+    for m in rows:
+        per = "; ".join(", ".join(f"{k} {v:+.4f}" for k, v in c.items()) or "-"
+                        for c in m["per_run"])
+        print(f"{m['model']:<16} {m['cross_run_rms_m'] * 100:>10.1f} cm "
+              f"{m['cross_run_mse_vs_centre']:>12.2f}  {per}")
+    return 0
+
+
 def run(argv: list[str], localize: Localize | None = None,
         extract: Extract | None = None) -> int:
     """``natnav map`` with an optional way to localize a run (``merge --poses
@@ -281,6 +337,8 @@ def run(argv: list[str], localize: Localize | None = None,
         return _build(args, extract)
     if args.cmd == "merge":
         return merge(args, localize, extract)
+    if args.cmd == "view-bias":
+        return view_bias(args, extract)
     with MapStore(args.map, readonly=True) as store:
         if args.cmd == "info":
             d = info(store)
@@ -307,4 +365,4 @@ def cli(argv: list[str]) -> int:
     return run(argv)
 
 
-__all__ = ["PROVISIONAL", "cli", "info", "merge", "run"]
+__all__ = ["PROVISIONAL", "cli", "info", "merge", "run", "view_bias"]
