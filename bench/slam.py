@@ -40,7 +40,7 @@ sys.path.insert(0, str(_HERE.parent))
 
 from hw_sim.park import ParkParams, generate, odometry_errors  # noqa: E402
 from navdata.slamcsv import SlamData  # noqa: E402
-from services.evaluation.slam import SlamOptions, run, summary  # noqa: E402
+from services.evaluation.slam import SlamOptions, run, start_of, summary  # noqa: E402
 from services.localizer.types import LocalizerConfig  # noqa: E402
 
 MEAN_MS = 10.0
@@ -63,11 +63,9 @@ def one(km: float, laps: int, seed: int, backend: str, odometry: str
     errors = {} if odometry == "park" else odometry_errors(odometry)
     park = generate(ParkParams(seed=seed, loop_length_m=1000.0 * km / laps, laps=laps,
                                **errors))
-    start = park.data.meta["initial_pose"]
-    assert isinstance(start, list)
-    opt = SlamOptions(config=LocalizerConfig(initial_pose=(
-        float(start[0]), float(start[1]), math.radians(float(start[2])))), backend=backend,
-        start_in_truth_frame=True)
+    pose0, cov0, _ = start_of(park.data.meta)
+    opt = SlamOptions(config=LocalizerConfig(initial_pose=pose0, initial_cov=cov0),
+                      backend=backend, start_in_truth_frame=True)
     res = run(park.data, opt)
     s = summary(park.data, opt, res)
     t = s["truth"]

@@ -293,7 +293,10 @@ def generate(p: ParkParams | None = None, geom: VehicleGeometry | None = None) -
                         f"{p.laps} x {p.loop_length_m:.0f} m loop, {len(xy_t)} trunks/poles",
          "vehicle_profile": "acfr_ute",
          "initial_pose": [round(laser0[0], 4), round(laser0[1], 4),
-                          round(math.degrees(laser0[2]), 5)]},
+                          round(math.degrees(laser0[2]), 5)],
+         # the start is the truth's (to its rounding): the SLAM frame has no error of
+         # its own (a floor for the solver, m, m, deg)
+         "initial_std": [0.001, 0.001, 0.01]},
     )
     length = float(np.sum(np.hypot(*np.diff(route, axis=0).T)))
     return Park(data, xy_t, rad_t, length)

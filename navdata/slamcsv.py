@@ -23,7 +23,8 @@ line, ``#`` comment lines allowed, columns in any order, unknown columns ignored
 - ``dataset.toml`` (optional): ``[dataset] vehicle_profile``, ``description``,
   ``range_std_m``, ``bearing_std_deg`` (defaults for detections without covariance),
   ``gps_std_m``, ``initial_pose = [x_m, y_m, phi_deg]`` (the start pose of the laser point
-  in the GPS/truth frame, when known).
+  in the GPS/truth frame, when known), ``initial_std = [x_m, y_m, phi_deg]`` (its std;
+  default: the localizer's ``initial_std``; a simulation's exact start says so).
 
 Times: seconds (float), one clock for all files, any epoch. Bad rows are not fatal: a row
 with a non-numeric or non-finite required value, a range <= 0, a bearing outside

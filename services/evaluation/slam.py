@@ -55,6 +55,35 @@ DEFAULT_GPS_STD_M = 3.0
 PROGRESS_EVERY = 500
 
 
+def start_of(meta: dict[str, object], initial_std: list[float] | None = None
+             ) -> tuple[tuple[float, float, float], tuple[float, float, float], bool]:
+    """The start pose ``(x_m, y_m, phi_rad)``, its variances ``(m^2, m^2, rad^2)`` and
+    whether the dataset knows it, from dataset.toml's ``initial_pose`` and
+    ``initial_std`` (``[x_m, y_m, phi_deg]``; ``initial_std`` wins over the file).
+    Without ``initial_pose`` the start is ``(0, 0, 0)`` (the score aligns rigidly);
+    without a std, the localizer's ``initial_std``. A simulation's start is exact and
+    says so (hw_sim.park): with the localizer's 2 deg heading std instead, a 2 km park
+    published 13 m of std for 2.5 m of error (NEES 0.07, docs/slam.md).
+
+    Raises:
+        DataError: a malformed ``initial_pose`` or ``initial_std``.
+    """
+    start = meta.get("initial_pose")
+    pose0 = (0.0, 0.0, 0.0)
+    if start is not None:
+        if not (isinstance(start, list) and len(start) == 3):
+            raise DataError("dataset.toml: initial_pose must be [x_m, y_m, phi_deg]")
+        pose0 = (float(start[0]), float(start[1]), math.radians(float(start[2])))
+    std = initial_std if initial_std is not None else meta.get("initial_std")
+    cov0 = LocalizerConfig().initial_cov
+    if std is not None:
+        if not (isinstance(std, list) and len(std) == 3 and all(
+                isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in std)):
+            raise DataError("initial_std must be three stds >= 0: [x_m, y_m, phi_deg]")
+        cov0 = (float(std[0]) ** 2, float(std[1]) ** 2, math.radians(float(std[2])) ** 2)
+    return pose0, cov0, start is not None
+
+
 @dataclass(frozen=True)
 class SlamOptions:
     """How ``eval slam`` runs a dataset.
@@ -238,6 +267,13 @@ def _add_noise_args(a: argparse.ArgumentParser) -> None:
     a.add_argument("--bearing-std-deg", type=float,
                    default=round(math.degrees(d.observation_noise.bearing_std_rad), 6),
                    help="deg: as --range-std for the bearing (default %(default)s)")
+    a.add_argument("--initial-std", type=float, nargs=3, default=None,
+                   metavar=("X_M", "Y_M", "PHI_DEG"),
+                   help="std of the start pose (default: dataset.toml's initial_std, else "
+                   "the localizer's: " + ", ".join(
+                       f"{v:g}" for v in (math.sqrt(d.initial_cov[0]), math.sqrt(
+                           d.initial_cov[1]), math.degrees(math.sqrt(d.initial_cov[2]))))
+                   + " m, m, deg)")
     a.add_argument("--gate-probability", type=float, default=d.gate_probability,
                    help="chi-square (2 dof) probability of the association gate")
     a.add_argument("--max-range", type=float, default=d.max_range_m,
@@ -283,20 +319,15 @@ def options_from(args: argparse.Namespace, data: SlamData) -> SlamOptions:
             LocalizerConfig().observation_noise.bearing_std_rad), 6):
         bearing_deg = args.bearing_std_deg
     noise = ObservationNoise(range_std, math.radians(bearing_deg))
-    start = meta.get("initial_pose")
-    pose0 = (0.0, 0.0, 0.0)
-    if start is not None:
-        if not (isinstance(start, list) and len(start) == 3):
-            raise DataError("dataset.toml: initial_pose must be [x_m, y_m, phi_deg]")
-        pose0 = (float(start[0]), float(start[1]), math.radians(float(start[2])))
-    cfg = LocalizerConfig(initial_pose=pose0,
+    pose0, cov0, known = start_of(meta, args.initial_std)
+    cfg = LocalizerConfig(initial_pose=pose0, initial_cov=cov0,
         geometry=geom,
         process_noise=ProcessNoise(args.speed_std, args.speed_scale_std,
                                    math.radians(args.steer_std_deg)),
         observation_noise=noise, gate_probability=args.gate_probability,
         max_range_m=args.max_range, lost_pos_std_m=args.lost_std)
     return SlamOptions(cfg, args.backend, noise, math.radians(args.beam_spacing_deg),
-                       args.limit_s, start is not None)
+                       args.limit_s, known)
 
 
 def _printer(quiet: bool) -> Progress:
