@@ -13,7 +13,8 @@ import pytest
 from navdata import slamcsv
 from navdata.slamcsv import Scan, SlamData
 from protocol.errors import DataError
-from services.evaluation.slam import scan_covariance, slam_cli
+from services.evaluation.slam import scan_covariance, slam_cli, start_of
+from services.localizer.types import LocalizerConfig
 from services.localizer.model import ObservationNoise
 
 
@@ -128,6 +129,33 @@ def test_eval_slam_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str])
                 "dropped_rows", "final_pos_m", "backend"):
         assert key in out
     assert out["detections"] == 1 and out["backend"] == "isam2"
+
+
+def test_start_pose_and_its_std_from_the_dataset_or_the_command_line() -> None:
+    """initial_pose / initial_std of dataset.toml (m, m, deg); --initial-std wins; without
+    a std the localizer's; without a pose (0, 0, 0), not known; malformed: DataError."""
+    pose, cov, known = start_of({})
+    assert pose == (0.0, 0.0, 0.0) and not known and cov == LocalizerConfig().initial_cov
+    meta: dict[str, object] = {"initial_pose": [1.0, 2.0, 90.0], "initial_std": [0.5, 0.2, 3.0]}
+    pose, cov, known = start_of(meta)
+    assert known and pose == pytest.approx((1.0, 2.0, math.pi / 2))
+    assert cov == pytest.approx((0.25, 0.04, math.radians(3.0) ** 2))
+    _, cov, _ = start_of(meta, [0.0, 0.0, 0.0])
+    assert cov == (0.0, 0.0, 0.0)
+    for bad in ([1.0, 2.0], [1.0, -1.0, 0.0], [1.0, float("nan"), 0.0], "0.1"):
+        with pytest.raises(DataError, match="initial_std"):
+            start_of({"initial_std": bad})
+    with pytest.raises(DataError, match="initial_pose"):
+        start_of({"initial_pose": [1.0]})
+
+
+def test_a_park_says_its_start_is_exact() -> None:
+    """hw_sim.park writes the truth's start with a std that only floors the solver."""
+    from hw_sim.park import ParkParams, generate  # noqa: PLC0415
+
+    meta = generate(ParkParams(seed=2, loop_length_m=300.0)).data.meta
+    _, cov, known = start_of(meta)
+    assert known and max(cov[:2]) <= 0.001**2 and cov[2] <= math.radians(0.01) ** 2 + 1e-15
 
 
 def test_park_odometry_errors_from_the_calibrated_sensor_block() -> None:

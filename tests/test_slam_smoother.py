@@ -13,7 +13,7 @@ from hw_sim.park import ParkParams, generate
 from protocol.kinematics import laser_euler_step
 from protocol.pose2d import wrap_angle
 from protocol.vehicle import load_profile
-from services.evaluation.slam import SlamOptions, run, summary
+from services.evaluation.slam import SlamOptions, run, start_of, summary
 from services.localizer.core import LandmarksInput, Localizer, LocalizerConfig, OdometryInput
 from services.localizer.ekf import predict
 from services.localizer.smoother import SmootherParams, SmootherSlam, _compose, _Preint
@@ -135,14 +135,17 @@ def test_loop_closure_on_a_2km_park_with_1000_landmarks() -> None:
     """2 km loop, > 1,000 trunks/poles, realistic detection noise (radius-dependent,
     view-dependent centre offsets, misses, occlusion, spurious), odometry with scale,
     gain and bias errors: the final error after the loop closes is under 1 m, the truth
-    is within 2 sigma >= 90 % of the time. Measured (seed 1): final 0.028 m, within 2 sigma 100 %,
-    mean NEES 0.07-0.12, truth RMS 2.5-3.0 m (docs/slam.md; other seeds: bench/slam.py)."""
+    is within 2 sigma >= 90 % of the time, and the covariance is neither overconfident
+    (mean position NEES at most 4 = 2x its ideal 2) nor inflated beyond half the measured
+    0.475 (seed 1: final 0.028 m, within 2 sigma 100 %, truth RMS 2.47 m; seeds 1-5 NEES
+    0.35-1.63, docs/slam.md, bench/slam.py). With the localizer's 2 deg start heading std
+    instead of the park's exact start the NEES was 0.07: 13 m of std for 2.5 m of error."""
     park = generate(ParkParams(seed=1, loop_length_m=2000.0, laps=1))
     assert len(park.trees_xy_m) >= 1000 and park.route_length_m >= 2000.0
-    start = park.data.meta["initial_pose"]
-    assert isinstance(start, list)
-    opt = SlamOptions(config=LocalizerConfig(geometry=UTE, initial_pose=(
-        start[0], start[1], math.radians(start[2]))), start_in_truth_frame=True)
+    pose0, cov0, known = start_of(park.data.meta)
+    assert known
+    opt = SlamOptions(config=LocalizerConfig(geometry=UTE, initial_pose=pose0,
+                                             initial_cov=cov0), start_in_truth_frame=True)
     res = run(park.data, opt)
     s = summary(park.data, opt, res)
     print("loop 2 km:", {k: s[k] for k in ("landmarks", "loop_closures", "scan_cpu_ms_mean")},
@@ -151,6 +154,7 @@ def test_loop_closure_on_a_2km_park_with_1000_landmarks() -> None:
     assert s["landmarks"] >= 0.6 * len(park.trees_xy_m)  # measured 0.73 (972 of 1,327)
     assert s["truth"]["final_pos_m"] < 1.0
     assert s["truth"]["within_2sigma_xy"] >= 0.9
+    assert 0.24 <= s["truth"]["mean_nees_pos"] <= 4.0
 
 
 def test_calibration_jacobian_of_the_preintegration_is_the_numerical_one() -> None:
