@@ -184,7 +184,6 @@ class SmootherParams:
     calib_walk_std_per_sqrt_km: tuple[float, float, float] = (0.005, 0.01, math.radians(0.2))
     calib_settle_keyframes: int = 30
     calib_noise_scale: float = 2.0
-    calib_in_factor: bool = False
 
 
 def _x(k: int) -> int:
@@ -597,8 +596,7 @@ class SmootherSlam:
         B = np.linalg.inv(_tangent_to_world(d[2]))  # keyframe-frame delta -> tangent at d
         dist = math.hypot(d[0], d[1])
         floor = np.diag([(_SLIP_FLOOR_M + _SLIP_PER_M * dist) ** 2] * 2 + [_SLIP_FLOOR_RAD**2])
-        cal = self._calib_part(self._pre) if p.calib_in_factor else 0.0
-        cov_d = B @ (self._pre.P + floor + cal) @ B.T + np.eye(3) * _MIN_VARIANCE
+        cov_d = B @ (self._pre.P + floor) @ B.T + np.eye(3) * _MIN_VARIANCE
         g.add(gtsam.BetweenFactorPose2(_x(k_prev), _x(k), gtsam.Pose2(*d),
                                        gtsam.noiseModel.Gaussian.Covariance(cov_d)))
         if p.estimate_calibration:
