@@ -14,8 +14,8 @@ from navdata import slamcsv
 from navdata.slamcsv import Scan, SlamData
 from protocol.errors import DataError
 from services.evaluation.slam import scan_covariance, slam_cli, start_of
-from services.localizer.types import LocalizerConfig
 from services.localizer.model import ObservationNoise
+from services.localizer.types import LocalizerConfig
 
 
 def write(tmp: Path, name: str, text: str) -> None:
