@@ -11,10 +11,17 @@ says exactly what is measured). Prints one row per case:
 - ``within_5s``: starts relocalized within 5 s of driving;
 - ``wrong``: starts whose ``tracking`` poses in the 10 s after acceptance were more than
   1 m off the truth (target 0);
-- ``worst_m``: the largest error of a ``tracking`` pose in those 10 s, any start.
+- ``worst_m``: the largest error of a ``tracking`` pose in those 10 s, any start;
+- ``out_of_reach``: starts whose first 5 s of driving show fewer than 3 distinct
+  landmarks (what the extractor reported): the 5 s target cannot be met from them;
+  ``within_5s_in_reach``: starts in reach relocalized within 5 s;
+- ``closest_wrong_margin``: the largest margin a wrong place ever had in a search
+  (the bound is ``reloc_margin_inliers``, 1.5); ``closest_wrong_llr``: the same for the
+  bank's test (``--set bank=true``; bound ``reloc_bank_llr_bound``).
 
 ``--json``: one object ``{"cases": [...], "total": {...}}``. ``--starts N`` per case
-(default 100), ``--cases acfr12,acfr21,paper_trial,...`` (default all), ``--seed``.
+(default 100), ``--cases acfr12,acfr21,paper_trial,...`` (default all), ``--seed``,
+``--bank`` (the hypothesis bank on).
 BLAS is limited to one thread (set before numpy loads) as on the shared target.
 """
 
@@ -50,6 +57,7 @@ from services.evaluation.relocalize import (  # noqa: E402
     sim_case,
     summarize,
 )
+from services.localizer.relocalize import RelocParams  # noqa: E402
 
 ACFR_CASES = {"acfr12": (1, 2), "acfr21": (2, 1)}
 
@@ -72,14 +80,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=DATA_DIR, help="ACFR data folder")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    ap.add_argument("--bank", action="store_true",
+                    help="with the hypothesis bank (reloc_bank = true; off by default)")
     args = ap.parse_args(argv)
+    params = RelocParams(bank=True) if args.bank else None
     rows = []
     everything: list[StartResult] = []
     for name in [c for c in args.cases.split(",") if c]:
         t = time.monotonic()
         case = make_case(name, args.data)
         rng = np.random.default_rng(args.seed)
-        results = [run_start(case, int(t0), rng) for t0 in random_starts(case, args.starts, rng)]
+        results = [run_start(case, int(t0), rng, params=params)
+                   for t0 in random_starts(case, args.starts, rng)]
         everything += results
         row = summarize(case.name, results).to_json()
         row["elapsed_s"] = round(time.monotonic() - t, 1)
@@ -105,7 +117,9 @@ def _line(r: dict[str, object]) -> str:
             f"drive s p50 {f(r['drive_s_p50'])} p90 {f(r['drive_s_p90'])} max "
             f"{f(r['drive_s_max'])}  within 5 s {r['within_5s']:>3}  wrong {r['wrong']}  "
             f"worst {('n/a' if worst is None else f'{worst:.2f} m')}  "
-            f"verify failed {r['verify_failed']}")
+            f"verify failed {r['verify_failed']}  out of reach {r['out_of_reach']}  "
+            f"within 5 s in reach {r['within_5s_in_reach']}/{int(r['starts']) - int(r['out_of_reach'])}  "
+            f"closest wrong margin {f(r['closest_wrong_margin'])} llr {f(r['closest_wrong_llr'])}")
 
 
 if __name__ == "__main__":

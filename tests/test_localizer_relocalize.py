@@ -14,7 +14,7 @@ from protocol.vehicle import default_geometry
 from services.localizer.core import LandmarksInput, Localizer, LocalizerConfig, OdometryInput
 from services.localizer.mapview import MapView
 from services.localizer.model import ObservationNoise, ProcessNoise
-from services.localizer.relocalize import PairTable, Relocalizer, rigid_fit
+from services.localizer.relocalize import PairTable, Relocalizer, RelocParams, rigid_fit
 from services.localizer.synthetic import SyntheticTrial, make_trial
 
 GEOM = default_geometry()
@@ -273,6 +273,9 @@ def test_relocalization_bench_short_form(case_name: str, p50_limit_s: float) -> 
     assert s.relocalized == s.starts == 6, results
     assert s.drive_s_p50 <= p50_limit_s, results
     assert s.worst_m < 1.0
+    # every start is counted in or out of reach, from what the extractor reported
+    assert all(r.landmarks_5s >= 0 for r in results)
+    assert s.out_of_reach == sum(r.landmarks_5s < 3 for r in results)
 
 
 @pytest.mark.parametrize("known_roughly", [True, False])
@@ -343,3 +346,65 @@ def test_a_pose_too_uncertain_to_match_after_an_odometry_gap_is_found_near_itsel
     assert back[0] - gap[1] / 1e9 < 2.5
     assert loc.stats.relocalized >= 1 and loc.stats.verify_failed == 0
     assert max(e for t, s, _, e, _ in after if s == "tracking") < 0.3
+
+
+def _bank_only() -> RelocParams:
+    """The hypothesis bank on, the windowed vote's own offer made impossible (a margin
+    no search reaches): every fix then comes from the bank."""
+    return RelocParams(bank=True, margin_inliers=1e6)
+
+
+def test_the_bank_alone_finds_the_pose_in_a_random_map() -> None:
+    """Hypotheses tracked scan by scan (services/localizer/hypbank.py) and tested
+    against each other: the fix is the true place, within 5 s of driving."""
+    rng = np.random.default_rng(3)
+    lms = rng.uniform([-60, -40], [60, 40], (150, 2))
+    x0 = np.array([-30.0, 4.0, 0.3])
+    trial = make_trial(rng, lms, straight(3.0), 8.0, x0, GEOM, PROCESS, OBS)
+    obs = detections(trial, rng, 0.4)
+    odo = dead_reckoned(trial)
+    rl = Relocalizer(_bank_only())
+    rl.set_map(MapView.from_arrays(lms, version=1))
+    fix = None
+    for k, (r, b) in enumerate(obs):
+        fix = rl.observe(int(trial.scan_t_ns[k]), odo[k], np.column_stack([r, b]))
+        if fix is not None:
+            break
+    assert fix is not None and rl.stats.bank_offered == 1, rl.stats
+    truth = trial.truth_scan[k]
+    assert float(np.hypot(*(fix.pose[:2] - truth[:2]))) < 0.3
+    assert abs(wrap_angle(float(fix.pose[2] - truth[2]))) < math.radians(2.0)
+    assert trial.scan_t_ns[k] / 1e9 < 5.0
+    assert fix.hypothesis.score >= rl.params.bank_llr_bound  # the ratio it passed
+
+
+def test_the_bank_refuses_identical_rows_of_cars() -> None:
+    """Along identical rows a shift by the car pitch explains every scan as well as
+    the truth: no fix. Two guards hold it (the test fails only without both): the
+    aliases of comparable fit outnumber what the bank tracks, and between tracked ones
+    the likelihood ratio stays below the bound."""
+    rng = np.random.default_rng(5)
+    lms = car_rows(0.0, 50)
+    x0 = np.array([40.0, 0.0, 0.0])
+    trial = make_trial(rng, lms, straight(4.0), 8.0, x0, GEOM, PROCESS, OBS, max_range_m=20.0)
+    obs = detections(trial, rng, 0.12)
+    odo = dead_reckoned(trial)
+    rl = Relocalizer(_bank_only())
+    rl.set_map(MapView.from_arrays(lms, version=1))
+    fixes = [rl.observe(int(trial.scan_t_ns[k]), odo[k], np.column_stack([r, b]))
+             for k, (r, b) in enumerate(obs)]
+    assert rl.bank is not None and len(rl.bank.members) >= 2  # the aliases were tracked
+    assert all(f is None for f in fixes)
+
+
+def test_out_of_reach_starts_are_counted_not_dropped() -> None:
+    """A start that saw fewer than 3 landmarks in its first 5 s of driving counts as out
+    of reach; a start with no truth to count from (-1) is in reach."""
+    from services.evaluation.relocalize import StartResult, summarize
+
+    rs = [StartResult(0.0, 3.0, 3.0, 0.1, False, 0, 7), StartResult(0.0, 9.0, 9.0, 0.1, False, 0, 2),
+          StartResult(0.0, math.nan, math.nan, math.nan, False, 0, 0),
+          StartResult(0.0, 4.0, 4.0, 0.1, False, 0, -1, 0.7)]
+    s = summarize("x", rs)
+    assert (s.starts, s.out_of_reach, s.within_5s, s.within_5s_in_reach) == (4, 2, 2, 2)
+    assert s.closest_wrong_margin == 0.7 and math.isnan(s.closest_wrong_llr)

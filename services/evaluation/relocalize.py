@@ -15,6 +15,16 @@ is scored against the truth with the one scorer.
 
 Starts are drawn among the scans that are followed by at least ``min_drive_s`` of
 driving (a start on a vehicle that never moves again cannot relocalize by design).
+
+- **out of reach in 5 s**: a start whose first ``reach_s`` (5 s) of driving shows fewer
+  than ``reach_landmarks`` (3: the fewest that fix a pose in 2D without an alias by
+  construction) distinct landmarks, counted from what the extractor reported (each
+  scan's landmarks placed by the true pose, one landmark per ``reach_cluster_m``). The
+  5 s target cannot be met from such a start; it is counted, never dropped.
+- **how close a wrong place came**: over every search before the acceptance, the
+  largest margin (``margin_inliers``) of a best hypothesis at a wrong place that had
+  the support of an offer, and (with ``reloc_bank``) the largest likelihood ratio of
+  a bank leader at a wrong place ready for an offer (``bank_llr_bound``).
 """
 
 from __future__ import annotations
@@ -80,6 +90,42 @@ class StartResult:
     worst_m: float
     wrong: bool
     verify_failed: int
+    landmarks_5s: int = -1
+    wrong_margin: float = math.nan
+    wrong_llr: float = math.nan
+
+
+#: Driving (s) of the target, the landmarks a start must see in it to be in reach, and
+#: the radius within which sightings are one landmark (the map's cluster radius).
+REACH_S = 5.0
+REACH_LANDMARKS = 3
+REACH_CLUSTER_M = 0.6
+
+
+def landmarks_in_reach(case: Case, sub: RunInputs, feats: Sequence[ScanFeatures | None],
+                       drive: np.ndarray, reach_s: float = REACH_S) -> int:
+    """Distinct landmarks the extractor reported during the first ``reach_s`` of driving
+    of a start (placed by the true laser pose; one per :data:`REACH_CLUSTER_M`)."""
+    from protocol.pose2d import polar_to_world  # noqa: PLC0415
+    from services.localizer.relocalize import cluster_points  # noqa: PLC0415
+
+    T = case.truth
+    if not len(T):
+        return -1
+    at_scan = np.interp(sub.scan_stamp_ns.astype(float), sub.odom_stamp_ns.astype(float), drive)
+    phi = np.unwrap(np.nan_to_num(T.phi_rad))
+    pts = []
+    for k, f in enumerate(feats):
+        if f is None or at_scan[k] > reach_s or not len(f.range_m):
+            continue
+        t = float(sub.scan_stamp_ns[k])
+        pose = (float(np.interp(t, T.stamp_ns, T.xy_m[:, 0])),
+                float(np.interp(t, T.stamp_ns, T.xy_m[:, 1])), float(np.interp(t, T.stamp_ns, phi)))
+        pts.append(polar_to_world(pose, f.range_m, f.bearing_rad))
+    if not pts:
+        return 0
+    _, count, _ = cluster_points(np.concatenate(pts), REACH_CLUSTER_M)
+    return int(len(count))
 
 
 def _moving_drive_s(inputs: RunInputs, moving_mps: float) -> np.ndarray:
@@ -125,8 +171,17 @@ def run_start(case: Case, t0_ns: int, rng: np.random.Generator, *,
     estimates: list[PoseEstimate] = []
     drive = _moving_drive_s(sub, cfg.moving_speed_mps)
     t_acc: int | None = None
-    for _ in replay_steps(sub, loc, feats, estimates):
+    rl = loc.reloc
+    assert rl is not None
+    searches = 0
+    wrong_margin = wrong_llr = -math.inf
+    for step in replay_steps(sub, loc, feats, estimates):
         last = estimates[-1]
+        if t_acc is None and rl.stats.searches != searches:
+            searches = rl.stats.searches
+            wrong_margin = max(wrong_margin, _wrong_margin(case, rl, step.stamp_ns, wrong_m))
+        if t_acc is None and rl.bank is not None:
+            wrong_llr = max(wrong_llr, _wrong_llr(case, rl, step.stamp_ns, wrong_m))
         if t_acc is None and last.status == "tracking":
             t_acc = last.stamp_ns
         k = int(np.searchsorted(sub.odom_stamp_ns, last.stamp_ns, side="right")) - 1
@@ -136,8 +191,11 @@ def run_start(case: Case, t0_ns: int, rng: np.random.Generator, *,
             break
     t0_s = (t0_ns - int(case.inputs.scan_stamp_ns[0])) / NS_PER_S
     failed = loc.stats.verify_failed
+    seen = landmarks_in_reach(case, sub, feats, drive)
+    wm = wrong_margin if math.isfinite(wrong_margin) else math.nan
+    wl = wrong_llr if math.isfinite(wrong_llr) else math.nan
     if t_acc is None:
-        return StartResult(t0_s, math.nan, math.nan, math.nan, False, failed)
+        return StartResult(t0_s, math.nan, math.nan, math.nan, False, failed, seen, wm, wl)
     k = int(np.searchsorted(sub.odom_stamp_ns, t_acc, side="right")) - 1
     t_end = t_acc + int(after_s * NS_PER_S)
     rec = RunRecord(Track.from_estimates(estimates), case.truth)
@@ -149,7 +207,38 @@ def run_start(case: Case, t0_ns: int, rng: np.random.Generator, *,
     sel = tracking & in_window
     worst = float(np.max(np.hypot(err.err[sel, 0], err.err[sel, 1]))) if sel.any() else math.nan
     return StartResult(t0_s, float(drive[max(k, 0)]), (t_acc - t0_ns) / NS_PER_S, worst,
-                       bool(np.isfinite(worst) and worst > wrong_m), failed)
+                       bool(np.isfinite(worst) and worst > wrong_m), failed, seen, wm, wl)
+
+
+def _truth_xy(case: Case, stamp_ns: int) -> np.ndarray:
+    T = case.truth
+    return np.array([np.interp(stamp_ns, T.stamp_ns, T.xy_m[:, 0]),
+                     np.interp(stamp_ns, T.stamp_ns, T.xy_m[:, 1])])
+
+
+def _wrong_margin(case: Case, rl: Relocalizer, stamp_ns: int, wrong_m: float) -> float:
+    """The search's margin (best minus the best elsewhere, counted by fit) when its
+    best is a wrong place with the support of an offer, else -inf: how close a wrong
+    place came to the ``margin_inliers`` bound."""
+    best, second = rl.best, rl.second
+    p = rl.params
+    if best is None or best.inliers < p.min_inliers or best.fraction < p.min_inlier_fraction:
+        return -math.inf
+    xy = best.apply(rl.current_pose())[:2]
+    if float(np.hypot(*(xy - _truth_xy(case, stamp_ns)))) <= wrong_m:
+        return -math.inf
+    return best.fit_count - (second.fit_count if second is not None else 0.0)
+
+
+def _wrong_llr(case: Case, rl: Relocalizer, stamp_ns: int, wrong_m: float) -> float:
+    """The bank's likelihood ratio of a leader ready for an offer at a wrong place,
+    else -inf: how close it came to ``bank_llr_bound``."""
+    m = rl.bank_ready()
+    if m is None or rl.bank is None:
+        return -math.inf
+    if float(np.hypot(*(m.pose[:2] - _truth_xy(case, stamp_ns)))) <= wrong_m:
+        return -math.inf
+    return rl.bank.llr(m)
 
 
 @dataclass(frozen=True)
@@ -166,6 +255,10 @@ class CaseSummary:
     wrong: int
     worst_m: float
     verify_failed: int
+    out_of_reach: int = 0
+    within_5s_in_reach: int = 0
+    closest_wrong_margin: float = math.nan
+    closest_wrong_llr: float = math.nan
 
     def to_json(self) -> dict[str, object]:
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
@@ -180,11 +273,20 @@ def summarize(name: str, results: Sequence[StartResult]) -> CaseSummary:
     def pct(q: float) -> float:
         return float(np.percentile(d[ok], q)) if ok.any() else math.nan
 
+    reach = np.array([not (0 <= r.landmarks_5s < REACH_LANDMARKS) for r in results], dtype=bool)
+    fast = np.isfinite(d) & (np.nan_to_num(d, nan=math.inf) <= REACH_S)
     return CaseSummary(name, len(results), int(ok.sum()), pct(50), pct(90),
                        float(d[ok].max()) if ok.any() else math.nan,
                        int(np.sum(d[ok] <= 5.0)), int(sum(r.wrong for r in results)),
                        float(np.nanmax(w)) if np.isfinite(w).any() else math.nan,
-                       int(sum(r.verify_failed for r in results)))
+                       int(sum(r.verify_failed for r in results)), int((~reach).sum()),
+                       int((fast & reach).sum()), _nanmax([r.wrong_margin for r in results]),
+                       _nanmax([r.wrong_llr for r in results]))
+
+
+def _nanmax(v: Sequence[float]) -> float:
+    a = np.asarray(v, dtype=float)
+    return float(np.nanmax(a)) if np.isfinite(a).any() else math.nan
 
 
 # ------------------------------------------------------------------------- cases

@@ -54,6 +54,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from protocol.pose2d import polar_to_world, to_world, wrap_angle, wrap_angles
+from services.localizer.hypbank import BankParams, HypothesisBank, Member
 from services.localizer.mapview import MapView
 from services.runtime.params import param
 
@@ -146,6 +147,37 @@ class RelocParams:
         0.5, "m", "a trusted pose this uncertain (position std) is searched for too, near "
         "itself (prior_travel_m): after an odometry gap or a restart the EKF gate holds "
         "neighbouring corners at once and matches nothing", gt=0.0)
+    bank: bool = param(False, "", "also keep every candidate place of the search alive and "
+                       "update it with each scan (services/localizer/hypbank.py): a place "
+                       "is offered once its likelihood beats all others' by bank_llr_bound "
+                       "(off: measured faster on ACFR but not safe in symmetric lots, see "
+                       "docs/localizer.md)")
+    bank_capacity: int = param(16, "hypotheses", "places the bank tracks at once; when the "
+                               "search finds more of comparable fit, none is accepted", ge=1)
+    bank_propose_delta: float = param(
+        1.5, "landmarks", "a search proposes to the bank every place whose fit (counted as "
+        "score_std_m) is within this of the best one's", ge=0.0)
+    bank_propose_min_inliers: int = param(3, "landmarks", "local landmarks a place must "
+                                          "explain to be proposed", ge=2)
+    bank_obs_std_m: float = param(0.3, "m", "std of an observed landmark about its map "
+                                  "landmark (extraction and map error), each axis", gt=0.0)
+    bank_drift_pos_m_per_sqrt_m: float = param(
+        0.04, "m/sqrt(m)", "odometry drift of a tracked place, position random walk per "
+        "metre driven", ge=0.0)
+    bank_drift_heading_deg_per_sqrt_m: float = param(
+        0.4, "deg/sqrt(m)", "... and heading random walk per metre driven", ge=0.0)
+    bank_llr_bound: float = param(
+        12.0, "log", "a place is offered when its log-likelihood beats the log-sum of every "
+        "other tracked place's, and of 'nothing seen is in the map', by this", gt=0.0)
+    bank_prune_llr: float = param(20.0, "log", "a place this far behind the best is dropped "
+                                  "and not proposed again", gt=0.0)
+    bank_min_matched: int = param(8, "observations", "gated observations a place needs "
+                                  "before it is offered", ge=1)
+    bank_min_landmarks: int = param(3, "landmarks", "distinct map landmarks among them",
+                                    ge=2)
+    bank_min_travel_m: float = param(1.0, "m", "driving since the place was proposed before "
+                                     "it is offered (sightings from different places)",
+                                     ge=0.0)
     fix_std_floor_m: float = param(0.15, "m", "floor of the offered pose's position std",
                                    ge=0.0)
     fix_std_floor_deg: float = param(1.5, "deg", "floor of the offered pose's heading std",
@@ -210,6 +242,7 @@ class SearchStats:
     rejected_support: int = 0
     restarts: int = 0
     outside_prior: int = 0
+    bank_offered: int = 0
 
 
 class PairTable:
@@ -310,6 +343,9 @@ class Relocalizer:
         self.best: Hypothesis | None = None
         self.second: Hypothesis | None = None
         self._prior: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.scored: list[Hypothesis] = []  # the last search's hypotheses, best first
+        self.bank: HypothesisBank | None = None
+        self._rivals_ok = False
 
     # ------------------------------------------------------------------ state
     @property
@@ -331,6 +367,17 @@ class Relocalizer:
         self._table = PairTable(view, p.max_pair_m, p.min_pair_m)
         self._map_version = view.version
         self._streak.clear()
+        self.bank = None
+        if p.bank and self._table.tree is not None:
+            self.bank = HypothesisBank(self._table.xy, self._table.tree, BankParams(
+                capacity=p.bank_capacity, obs_std_m=p.bank_obs_std_m,
+                ref_std_m=max(p.score_std_m, p.bank_obs_std_m),
+                drift_pos_m_per_sqrt_m=p.bank_drift_pos_m_per_sqrt_m,
+                drift_heading_rad_per_sqrt_m=math.radians(p.bank_drift_heading_deg_per_sqrt_m),
+                llr_bound=p.bank_llr_bound, prune_llr=p.bank_prune_llr,
+                min_matched=p.bank_min_matched, min_landmarks=p.bank_min_landmarks,
+                min_travel_m=p.bank_min_travel_m, same_m=p.distinct_m,
+                same_rad=math.radians(p.distinct_deg)))
 
     def reset(self) -> None:
         """Forget the observations and the winning streak (a new search)."""
@@ -339,6 +386,10 @@ class Relocalizer:
         self._last_search_ns = None
         self._last_pose = None
         self.best = self.second = None
+        self.scored = []
+        self._rivals_ok = False
+        if self.bank is not None:
+            self.bank.clear()
         self.stats.restarts += 1
 
     # ------------------------------------------------------------------ input
@@ -370,12 +421,19 @@ class Relocalizer:
             self._obs.popleft()
         if not self.has_map:
             return None
+        if self.bank is not None:
+            self.bank.step(pose, z)
+            fix = self._bank_fix(stamp_ns)
+            if fix is not None:
+                return fix
         if self._last_search_ns is not None and (
                 stamp_ns - self._last_search_ns < p.search_period_s * NS_PER_S):
             return None
         self._last_search_ns = stamp_ns
         best, second = self.search()
         self.best, self.second = best, second
+        if self.bank is not None:
+            self._propose(pose)
         if best is None:
             self._streak.clear()
             return None
@@ -400,6 +458,71 @@ class Relocalizer:
             return None
         self.stats.offered += 1
         return Fix(stamp_ns, fitted, cov, best, second.sightings if second is not None else 0)
+
+    # ------------------------------------------------------------------- bank
+    def _propose(self, pose: np.ndarray) -> None:
+        """Propose the last search's places of comparable fit to the bank; note whether
+        every one of them is tracked (else nothing is accepted: a rival is untested)."""
+        p = self.params
+        bank = self.bank
+        assert bank is not None
+        if not self.scored:
+            return
+        top = self.scored[0].fit_count
+        places: list[Hypothesis] = []
+        for h in self.scored:
+            if h.fit_count < top - p.bank_propose_delta:
+                break
+            if h.inliers < p.bank_propose_min_inliers:
+                continue
+            if any(self._same_place(h, g, pose, p.distinct_m, p.distinct_deg) for g in places):
+                continue
+            places.append(h)
+        untracked = 0
+        for h in places:
+            fitted, cov = self._local_fit(h, pose, p.bank_obs_std_m / 2.0, 0.5)
+            if fitted is None:
+                continue
+            if not bank.propose(fitted, cov, pose) and not bank.tracks(fitted, pose):
+                untracked += 1
+        self._rivals_ok = untracked == 0
+
+    def bank_ready(self) -> Member | None:
+        """The bank's leader when it meets every condition of an offer but the
+        likelihood-ratio bound (``bank.llr(m) >= bank_llr_bound`` makes it an offer):
+        its own support, every comparable place of the last search tracked, and inside
+        the prior when one is given."""
+        bank = self.bank
+        if bank is None:
+            return None
+        m = bank.leader()
+        if m is None or not self._rivals_ok or not bank.supported(m):
+            return None
+        theta, t = m.transform()
+        here = Hypothesis(theta, t, 0, 0, 0.0, 0.0)
+        if self._prior is not None and not self._in_prior(here):
+            return None
+        return m
+
+    def _bank_fix(self, stamp_ns: int) -> Fix | None:
+        """A :class:`Fix` from the bank's leader when it is ready and passes the bound."""
+        bank = self.bank
+        assert bank is not None
+        m = self.bank_ready()
+        if m is None or bank.llr(m) < self.params.bank_llr_bound:
+            return None
+        theta, t = m.transform()
+        h = Hypothesis(theta, t, len(m.landmarks), m.matched, m.matched / max(m.judged, 1),
+                       math.nan, np.zeros((2, 2)), bank.llr(m))
+        cov = m.cov.copy()
+        cov[0, 0] += self.params.fix_std_floor_m**2
+        cov[1, 1] += self.params.fix_std_floor_m**2
+        cov[2, 2] += math.radians(self.params.fix_std_floor_deg) ** 2
+        rivals = [o for o in bank.members if o is not m]
+        second = max(rivals, key=lambda o: o.loglik) if rivals else None
+        self.stats.offered += 1
+        self.stats.bank_offered += 1
+        return Fix(stamp_ns, m.pose.copy(), cov, h, second.matched if second is not None else 0)
 
     # ----------------------------------------------------------------- search
     def local_landmarks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -426,11 +549,13 @@ class Relocalizer:
         if table is None or table.tree is None:
             return None, None
         self.stats.searches += 1
+        self.scored = []
         loc, raw, label = self.local_landmarks()
         recency = np.full(len(loc), -1, dtype=np.int64)
         seen = label >= 0
         np.maximum.at(recency, label[seen], np.flatnonzero(seen))
-        if len(loc) < max(p.min_inliers, 2):
+        least = min(p.min_inliers, p.bank_propose_min_inliers) if p.bank else p.min_inliers
+        if len(loc) < max(least, 2):
             return None, None
         # the best-seen first (capped: a long look is not more evidence), the most
         # recently seen among equals (what differs between two places may just have
@@ -451,8 +576,9 @@ class Relocalizer:
         if not scored:
             return None, None
         scored.sort(key=lambda h: (h.fit_count, h.inliers, h.sightings, -h.rms_m), reverse=True)
+        self.scored = scored
         best = scored[0]
-        ref = self._current_pose()
+        ref = self.current_pose()
         second = None
         for h in scored[1:]:
             if not self._same_place(best, h, ref, p.distinct_m, p.distinct_deg):
@@ -601,7 +727,8 @@ class Relocalizer:
             return True
         return not d2 > PRIOR_GATE
 
-    def _current_pose(self) -> np.ndarray:
+    def current_pose(self) -> np.ndarray:
+        """(3,) odometry-frame pose of the latest scan with observations."""
         return self._obs[-1][1] if self._obs else np.zeros(3)
 
     @staticmethod
@@ -620,9 +747,11 @@ class Relocalizer:
             return 0.0
         return self._obs[-1][3] - self._obs[0][3]
 
-    def _local_fit(self, h: Hypothesis, pose_odo: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    def _local_fit(self, h: Hypothesis, pose_odo: np.ndarray, floor_m: float | None = None,
+                   floor_deg: float | None = None) -> tuple[np.ndarray | None, np.ndarray]:
         """The pose now under ``h`` refitted on every sighting of the window, recent ones
-        weighted more (see the module docstring), and its (3, 3) covariance."""
+        weighted more (see the module docstring), and its (3, 3) covariance, floored by
+        ``floor_m`` / ``floor_deg`` (default ``fix_std_floor_*``)."""
         p = self.params
         table = self._table
         assert table is not None and table.tree is not None
@@ -658,8 +787,10 @@ class Relocalizer:
         # independent sightings are fewer than n_eff (a landmark seen many times):
         # count the local landmarks instead when smaller
         n_ind = max(min(n_eff, float(h.inliers)), 1.0)
-        var_phi = var_pt / max(spread, 1e-3) / n_ind + math.radians(p.fix_std_floor_deg) ** 2
+        fm = p.fix_std_floor_m if floor_m is None else floor_m
+        fd = p.fix_std_floor_deg if floor_deg is None else floor_deg
+        var_phi = var_pt / max(spread, 1e-3) / n_ind + math.radians(fd) ** 2
         lever2 = float((pose[0] - mean[0]) ** 2 + (pose[1] - mean[1]) ** 2)
-        var_pos = var_pt / n_ind + lever2 * var_phi + p.fix_std_floor_m**2
+        var_pos = var_pt / n_ind + lever2 * var_phi + fm**2
         cov = np.diag([var_pos, var_pos, var_phi])
         return pose, cov
