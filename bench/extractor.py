@@ -35,29 +35,22 @@ settings on the scenario suite of ``natnav bench suite`` (worst scenario).
 
 from __future__ import annotations
 
-import os
+import _boot  # bench/_boot.py: one BLAS thread, the checkout first on sys.path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: one process, one thread
+import argparse
+import json
+import math
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable
+from typing import Any
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-import tracemalloc  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from navdata.acfr import load_run  # noqa: E402
-from protocol.paths import DATA_DIR  # noqa: E402
-from services.extractor import (  # noqa: E402
+from navdata.acfr import load_run
+from protocol.paths import DATA_DIR
+from services.extractor import (
     NORMALISED_DEFAULTS,
     CssParams,
     PersistenceTracker,
@@ -66,9 +59,9 @@ from services.extractor import (  # noqa: E402
     css,
     extract,
 )
-from services.extractor.evaluate import posed_scans, run_repeatability  # noqa: E402
-from services.extractor.segment import check_scan, segment_scan  # noqa: E402
-from services.extractor.synth import car_park, lms_angles, raycast  # noqa: E402
+from services.extractor.evaluate import posed_scans, run_repeatability
+from services.extractor.segment import check_scan, segment_scan
+from services.extractor.synth import car_park, lms_angles, raycast
 
 
 def _best_rate(fn: Callable[[], int], repeats: int, clock: Callable[[], float] = time.process_time) -> float:
@@ -191,7 +184,7 @@ def measure(repeats: int, stages_only: bool = False) -> dict[str, Any]:
 
         return run_batch
 
-    sys.path.insert(0, str(_HERE.parent / "tests"))
+    sys.path.insert(0, str(_boot.REPO_ROOT / "tests"))
     from css_oracle import extract_oracle
 
     p_no_refine = p.with_(refine_corners=False)

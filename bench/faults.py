@@ -29,6 +29,8 @@ corrupted map, a laser cut, a gateway kill, in a 26 s run.
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import contextlib
 import json
@@ -46,18 +48,14 @@ from typing import IO, Any
 import numpy as np
 import zenoh
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # python bench/faults.py from a checkout
-    sys.path.insert(0, str(ROOT))
-
-from protocol.errors import ProtocolError  # noqa: E402
-from protocol.messages import Health, decode  # noqa: E402
-from protocol.streams import key_for  # noqa: E402
-from services.demo import stack  # noqa: E402
-from services.demo.collect import Collector  # noqa: E402
-from services.demo.run import Demo, DemoOptions, ServiceBadInput  # noqa: E402
-from services.runtime.launch import Launcher  # noqa: E402
-from services.scoring.metrics import Track, Truth  # noqa: E402
+from protocol.errors import ProtocolError
+from protocol.messages import Health, decode
+from protocol.streams import key_for
+from services.demo import stack
+from services.demo.collect import Collector
+from services.demo.run import Demo, DemoOptions, ServiceBadInput
+from services.runtime.launch import Launcher
+from services.scoring.metrics import Track, Truth
 
 #: Recovery bound: tracking again this long after a fault ended, s.
 RECOVER_S = 3.0

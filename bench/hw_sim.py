@@ -17,23 +17,18 @@ Prints one JSON object (``--json``) or a table. Keys:
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import json
 import os
 import socket
-import sys
 import threading
 import time
 import uuid
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-# This file is named like the package it measures: put the repo root, not bench/, first.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
 
 
 def _world() -> Any:

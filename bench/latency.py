@@ -26,6 +26,8 @@ localization run of ``--duration``), with the gateway on the profile's nominal r
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import io
 import json
@@ -34,12 +36,7 @@ import tempfile
 from pathlib import Path
 from typing import IO, Any
 
-# Run as a script, sys.path[0] is bench/, whose protocol.py would shadow the package.
-_REPO = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _REPO / "bench"]
-sys.path.insert(0, str(_REPO))
-
-from services.demo.run import Demo, DemoOptions  # noqa: E402
+from services.demo.run import Demo, DemoOptions
 
 #: Scan rates measured, Hz (the LMS200 modes).
 RATES_HZ = (5.0, 37.5, 75.0)

@@ -17,6 +17,8 @@ of offline in the same map, NEES within 2x.
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import json
 import sys
@@ -25,21 +27,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-# Run as a script, sys.path[0] is bench/, whose protocol.py would shadow the package.
-_REPO = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _REPO / "bench"]
-sys.path.insert(0, str(_REPO))
-
-from navdata.acfr import load_run  # noqa: E402
-from protocol.paths import DATA_DIR  # noqa: E402
-from protocol.vehicle import default_geometry  # noqa: E402
-from services.demo.run import Demo, DemoOptions  # noqa: E402
-from services.evaluation.pipeline import for_mapping, run_features  # noqa: E402
-from services.mapper.build import BuildParams  # noqa: E402
-from services.mapper.store import MapStore  # noqa: E402
-from services.mapper.survey import map_from_runs  # noqa: E402
-from services.scoring.replay import ExtractorChoice  # noqa: E402
-from tests import live_offline as lo  # noqa: E402
+from navdata.acfr import load_run
+from protocol.paths import DATA_DIR
+from protocol.vehicle import default_geometry
+from services.demo.run import Demo, DemoOptions
+from services.evaluation.pipeline import for_mapping, run_features
+from services.mapper.build import BuildParams
+from services.mapper.store import MapStore
+from services.mapper.survey import map_from_runs
+from services.scoring.replay import ExtractorChoice
+from tests import live_offline as lo
 
 #: Metrics of the table: (demo result key, offline score key, label, scale, unit).
 ROWS = (("rms_pos_m", "rms_pos_m", "RMS position", 100.0, "cm"),

@@ -24,36 +24,26 @@ BLAS is limited to one thread (set before numpy loads) as on the shared target.
 
 from __future__ import annotations
 
-import os
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
+import argparse
+import json
+import math
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import numpy as np
 
-# Run as a script, sys.path[0] is bench/, whose hw_sim.py and protocol.py would shadow the
-# packages.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-import numpy as np  # noqa: E402
-
-from protocol.vehicle import default_geometry  # noqa: E402
-from services.localizer.ekf import gate_threshold, observe  # noqa: E402
-from services.localizer.filters import MapFilter, MatchParams  # noqa: E402
-from services.localizer.mapview import MapIndex, MapView  # noqa: E402
-from services.localizer.model import ObservationNoise, ProcessNoise  # noqa: E402
-from services.localizer.slam import SlamFilter, SlamParams  # noqa: E402
-from services.mapper.store import Landmarks, MapStore  # noqa: E402
+from protocol.vehicle import default_geometry
+from services.localizer.ekf import gate_threshold, observe
+from services.localizer.filters import MapFilter, MatchParams
+from services.localizer.mapview import MapIndex, MapView
+from services.localizer.model import ObservationNoise, ProcessNoise
+from services.localizer.slam import SlamFilter, SlamParams
+from services.mapper.store import Landmarks, MapStore
 
 R = ObservationNoise(0.05, math.radians(0.5)).r()
 

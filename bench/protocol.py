@@ -22,26 +22,24 @@ time ``time.thread_time``: the cost on one core, whatever else the shared machin
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import json
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from protocol.can import CanPacker, CanParser  # noqa: E402
-from protocol.lms import (  # noqa: E402
+from protocol.can import CanPacker, CanParser
+from protocol.lms import (
     LmsStreamParser,
     crc16,
     decode_telegram,
     encode_measured_values,
 )
-from protocol.paths import DATA_DIR  # noqa: E402
-from protocol.vehicle import default_profile  # noqa: E402
+from protocol.paths import DATA_DIR
+from protocol.vehicle import default_profile
 
 
 def best_us(fn: Callable[[], object], *, batch: int, repeat: int,

@@ -20,28 +20,19 @@ BLAS is limited to one thread (set before numpy loads) as on the shared target.
 
 from __future__ import annotations
 
-import os
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import numpy as np
 
-# Run as a script, sys.path[0] is bench/, whose hw_sim.py would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-import numpy as np  # noqa: E402
-
-from hw_sim.scenario import SCENARIOS_DIR  # noqa: E402
-from protocol.paths import DATA_DIR  # noqa: E402
-from services.evaluation.relocalize import (  # noqa: E402
+from hw_sim.scenario import SCENARIOS_DIR
+from protocol.paths import DATA_DIR
+from services.evaluation.relocalize import (
     Case,
     StartResult,
     acfr_case,

@@ -22,6 +22,8 @@ The machine is shared: run it twice, the numbers move by tens of percent.
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import json
 import os
@@ -29,21 +31,18 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from protocol.messages import Header, Landmarks, LaserScan, Message, Odometry, Pose  # noqa: E402
-from protocol.ros2 import cdr  # noqa: E402
-from protocol.ros2.rmw_zenoh import fully_qualified_name, topic_key  # noqa: E402
-from protocol.ros2.topics import TOPICS  # noqa: E402
-from protocol.streams import key_for  # noqa: E402
-from services.runtime.config import load_config  # noqa: E402
-from services.runtime.node import Node  # noqa: E402
-from services.runtime.session import open_session  # noqa: E402
+from protocol.messages import Header, Landmarks, LaserScan, Message, Odometry, Pose
+from protocol.ros2 import cdr
+from protocol.ros2.rmw_zenoh import fully_qualified_name, topic_key
+from protocol.ros2.topics import TOPICS
+from protocol.streams import key_for
+from services.runtime.config import load_config
+from services.runtime.node import Node
+from services.runtime.session import open_session
 
 VID = "bench"
 RATES_HZ = {"scan": 37.5, "landmarks": 37.5, "odometry": 40.0, "pose": 77.5}

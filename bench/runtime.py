@@ -9,6 +9,8 @@ two sessions of this process on loopback, at 75 Hz.
 
 from __future__ import annotations
 
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
+
 import argparse
 import io
 import json
@@ -17,17 +19,14 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from protocol.messages import Header, Pose, decode, encode  # noqa: E402
-from services.runtime.launch import Launcher, wait_tcp_ready  # noqa: E402
-from services.runtime.profile import load_profile  # noqa: E402
-from services.runtime.session import open_session  # noqa: E402
+from protocol.messages import Header, Pose, decode, encode
+from services.runtime.launch import Launcher, wait_tcp_ready
+from services.runtime.profile import load_profile
+from services.runtime.session import open_session
 
 NATNAV = [sys.executable, "-m", "services.cli"]
 

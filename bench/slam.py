@@ -18,30 +18,19 @@ every park (the target of issue [8/8]); exit status 1 when a target fails.
 
 from __future__ import annotations
 
-import os
+import _boot  # noqa: F401  (bench/_boot.py: one BLAS thread, the checkout first on sys.path)
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
+import argparse
+import json
+import math
+import sys
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-# Run as a script, sys.path[0] is bench/, whose hw_sim.py and protocol.py would shadow the
-# packages.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from hw_sim.park import ParkParams, generate, odometry_errors  # noqa: E402
-from navdata.slamcsv import SlamData  # noqa: E402
-from services.evaluation.slam import SlamOptions, run, summary  # noqa: E402
-from services.localizer.types import LocalizerConfig  # noqa: E402
+from hw_sim.park import ParkParams, generate, odometry_errors
+from navdata.slamcsv import SlamData
+from services.evaluation.slam import SlamOptions, run, summary
+from services.localizer.types import LocalizerConfig
 
 MEAN_MS = 10.0
 P99_MS = 50.0

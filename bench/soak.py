@@ -25,6 +25,8 @@ first sample to the last: no growth and no backlog is the pass condition.
 
 from __future__ import annotations
 
+import _boot  # bench/_boot.py: one BLAS thread, the checkout first on sys.path
+
 import argparse
 import importlib.util
 import math
@@ -41,14 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
+from protocol import messages as pm
+from protocol.streams import key_for
+from services.extractor.synth import car_park, lms_angles, raycast
+from services.runtime.session import open_session
 
-from protocol import messages as pm  # noqa: E402
-from protocol.streams import key_for  # noqa: E402
-from services.extractor.synth import car_park, lms_angles, raycast  # noqa: E402
-from services.runtime.session import open_session  # noqa: E402
-
+REPO = _boot.REPO_ROOT
 VID = "ute1"
 PAGE_KIB = os.sysconf("SC_PAGE_SIZE") // 1024
 CLK_TCK = os.sysconf("SC_CLK_TCK")
