@@ -54,7 +54,9 @@ def test_pole_covariance_grows_with_radius_and_range(impl: str) -> None:
                   for rr in (rad - half, rad + half))
         sr2 = DEFAULT_PARAMS.range_noise_m**2
         sb2 = DEFAULT_PARAMS.bearing_noise_rad**2
-        assert sr2 + lo - 1e-12 <= rb[0, 0] <= sr2 + hi + 1e-12
+        # along the ray the radius ambiguity may add up to (D Delta)^2 (poles.
+        # radius_ambiguity_std_m: the RMS depth change over one beam spacing of width)
+        assert sr2 + lo - 1e-12 <= rb[0, 0] <= sr2 + hi + (dq * SPACING) ** 2 + 1e-12
         assert sb2 + lo / dq**2 - 1e-12 <= rb[1, 1] <= sb2 + hi / dq**2 + 1e-12
         out[(d, rad)] = rb
     assert out[(8.0, 0.19)][0, 0] > 1.2 * out[(8.0, 0.1)][0, 0]  # the radius term

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -288,13 +289,27 @@ POLE_RANGES = (2.0, 5.0, 10.0, 15.0, 20.0, 28.0)
 P_TRUNKS = P.with_(small_extent_m=1.0)
 
 
+class PoleCell(NamedTuple):
+    """One cell of the pole table: over the beam phases where the pole was detected,
+    the mean centre error along the ray (radial) and across it (lateral), the RMS error
+    (m), and the RMS of the along-ray error in units of the detection's own stated
+    along-ray std (1 = honest, > 1 overconfident), and the mean stated std (m)."""
+
+    detected: float
+    radial_m: float
+    lateral_m: float
+    rms_m: float
+    radial_nrms: float
+    radial_std_m: float
+
+
 def pole_cell(radius_m: float, dist_m: float, noise_m: float, phases: int = 96, seed: int = 0,
-              params: CssParams = P_TRUNKS) -> tuple[float, float, float, float]:
-    """(detection rate, mean radial error, mean lateral error, RMS error), m, of a pole
-    of radius R at range D, over ``phases`` beam phases evenly spread over one beam
-    spacing (the mean is then the expectation over the phase), random bearing."""
+              params: CssParams = P_TRUNKS) -> PoleCell:
+    """:class:`PoleCell` of a pole of radius R at range D, over ``phases`` beam phases
+    evenly spread over one beam spacing (the mean is then the expectation over the
+    phase), random bearing."""
     rng = np.random.default_rng(seed)
-    rad, lat, tot = [], [], []
+    rad, lat, tot, nrad, std = [], [], [], [], []
     for i in range(phases):
         psi = round(rng.uniform(-0.5, 0.5) / DA) * DA  # on a beam: phi alone sets the phase
         cx, cy = dist_m * math.cos(psi), dist_m * math.sin(psi)
@@ -308,40 +323,69 @@ def pole_cell(radius_m: float, dist_m: float, noise_m: float, phases: int = 96, 
         tx, ty = c * cx + s * cy, -s * cx + c * cy
         ux, uy = tx / dist_m, ty / dist_m
         ex, ey = pts[0].x_m - tx, pts[0].y_m - ty
+        u = np.array([ux, uy])
+        sd = math.sqrt(float(u @ pts[0].cov_xy @ u))
         rad.append(ex * ux + ey * uy)
         lat.append(-ex * uy + ey * ux)
         tot.append(math.hypot(ex, ey))
+        nrad.append(rad[-1] / sd)
+        std.append(sd)
     if not tot:
-        return 0.0, math.nan, math.nan, math.nan
-    return len(tot) / phases, float(np.mean(rad)), float(np.mean(lat)), float(np.sqrt(np.mean(np.square(tot))))
+        return PoleCell(0.0, math.nan, math.nan, math.nan, math.nan, math.nan)
+    return PoleCell(len(tot) / phases, float(np.mean(rad)), float(np.mean(lat)),
+                    float(np.sqrt(np.mean(np.square(tot)))), float(np.sqrt(np.mean(np.square(nrad)))),
+                    float(np.mean(std)))
 
 
-def pole_table(noise_m: float, cell: Callable[..., tuple[float, float, float, float]] = pole_cell) -> list[tuple[float, float, float, float, float, float]]:
-    return [(r, d, *cell(r, d, noise_m)) for r in POLE_RADII for d in POLE_RANGES]
+def pole_table(noise_m: float, cell: Callable[..., PoleCell] = pole_cell) -> list[tuple[float, float, PoleCell]]:
+    return [(r, d, cell(r, d, noise_m)) for r in POLE_RADII for d in POLE_RANGES]
 
 
 @pytest.mark.parametrize("noise_m", [0.0, 0.01])
-def test_pole_centre_is_unbiased(noise_m: float) -> None:
-    """Poles and trunks R 0.03-0.40 m at 2-28 m. Where the pole spans >= 2 beam spacings
-    (2 R / D >= 2 Delta: always >= 2 beams, always detected), the mean centre error over
-    the beam phase (radial and lateral) is <= 2 cm (measured: radial <= 1.7 cm, at R
-    0.25 m, 28 m, where 2 beams hit; lateral 0.0 by symmetry); the RMS of one scan is
-    <= 2x the beam-spacing model D Delta / sqrt(12) + 1 cm (measured ratio <= 1.1).
-    Narrower poles are detected only in the beam phases that put 2 beams on them, which
-    overstate their width by up to one spacing: the table reports them (radial bias up to
-    +13 cm at 1.2 beams), unbounded: no estimator from those beams knows the width."""
+def test_pole_centre_is_unbiased_where_resolved_and_honest_elsewhere(noise_m: float) -> None:
+    """Poles and trunks R 0.03-0.40 m at 2-28 m; w = 2 asin(R/D) / Delta is the pole's
+    width in beam spacings, and a pole shows floor(w) or floor(w) + 1 hits over the beam
+    phase (small_min_points = 2 needed). Three kinds of cell (docs/extractor.md):
+
+    - w >= 2 (resolved: always >= 2 hits, always detected, every phase counts): the mean
+      centre error over the phase, along and across the ray, is <= 2 cm (measured: along
+      <= 1.7 cm, at R 0.25 m, 28 m, w 2.0; across 0.0 by symmetry), and one scan's RMS is
+      <= 2x the beam-spacing model D Delta / sqrt(12) + 1 cm (measured ratio <= 1.1).
+    - 1 <= w < 2 (unresolved): detected only in the phases that put 2 hits on it, whose
+      width then reads one spacing, more than the truth: the centre lies too far by up
+      to 13 cm (R 0.15 m at 28 m, w 1.2). One scan cannot know: two hit ranges fit every
+      radius of the width interval. So 2 cm is out of reach there, and the detection's
+      stated along-ray std carries the radius ambiguity: the along-ray error in units of
+      that std has RMS <= 2 (measured <= 1.4 noiseless and at 1 cm), i.e. the bias is
+      inside the stated 2 sigma.
+    - w < 1: one hit at most, never detected (checked: rate 0).
+    In every detected cell the along-ray RMS in stated stds is <= 2 (honest or
+    conservative; measured <= 1.4)."""
     rows = pole_table(noise_m)
-    print(f"\npole centres, {noise_m * 100:.0f} cm noise\n| R m | D m | beams | detected | radial cm | lateral cm | RMS cm |\n|---|---|---|---|---|---|---|")
-    checked = 0
-    for radius, dist, det, rad, lat, rms in rows:
+    print(f"\npole centres, {noise_m * 100:.0f} cm noise\n"
+          "| R m | D m | beams w | detected | radial cm | lateral cm | RMS cm | stated radial std cm | radial RMS / std |\n"
+          "|---|---|---|---|---|---|---|---|---|")
+    kinds = {"resolved": 0, "unresolved": 0, "unseen": 0}
+    for radius, dist, c in rows:
         width_beams = 2.0 * math.asin(min(radius / dist, 1.0)) / DA
-        print(f"| {radius:.2f} | {dist:.0f} | {width_beams:.1f} | {det:.2f} | {rad * 100:.1f} | {lat * 100:.1f} | {rms * 100:.1f} |")
+        print(f"| {radius:.2f} | {dist:.0f} | {width_beams:.1f} | {c.detected:.2f} | {c.radial_m * 100:.1f} | "
+              f"{c.lateral_m * 100:.1f} | {c.rms_m * 100:.1f} | {c.radial_std_m * 100:.1f} | {c.radial_nrms:.2f} |")
         if width_beams >= 2.0:
-            assert det == 1.0, (radius, dist, det)
-            assert abs(rad) <= 0.02 and abs(lat) <= 0.02, (radius, dist, rad, lat)
-            assert rms <= 2.0 * (dist * DA / math.sqrt(12.0) + 0.01), (radius, dist, rms)
-            checked += 1
-    assert checked >= 20
+            assert c.detected == 1.0, (radius, dist, c)
+            assert abs(c.radial_m) <= 0.02 and abs(c.lateral_m) <= 0.02, (radius, dist, c)
+            assert c.rms_m <= 2.0 * (dist * DA / math.sqrt(12.0) + 0.01), (radius, dist, c)
+            kinds["resolved"] += 1
+        elif width_beams >= 1.0:
+            assert 0.0 < c.detected < 1.0, (radius, dist, c)
+            assert abs(c.lateral_m) <= 0.02, (radius, dist, c)
+            assert abs(c.radial_m) <= 2.0 * c.radial_std_m, (radius, dist, c)
+            kinds["unresolved"] += 1
+        else:
+            assert c.detected == 0.0, (radius, dist, c)
+            kinds["unseen"] += 1
+        if c.detected > 0.0:
+            assert c.radial_nrms <= 2.0, (radius, dist, c)
+    assert kinds == {"resolved": 22, "unresolved": 6, "unseen": 8}, kinds
 
 
 def test_tracking_takes_the_higher_curvature_of_two_candidates() -> None:

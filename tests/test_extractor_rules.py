@@ -17,7 +17,12 @@ import numpy as np
 import pytest
 
 from services.extractor import CssParams, DominantPoint, extract
-from services.extractor.poles import circle_centre, trunk_extra_std_m
+from services.extractor.poles import (
+    circle_centre,
+    pole_extra_std_m,
+    radius_ambiguity_std_m,
+    trunk_extra_std_m,
+)
 from services.extractor.refine import covariance_one
 from services.extractor.synth import World, car_park, raycast
 from tests.test_extractor_known import (
@@ -142,10 +147,11 @@ def _one(impl: Impl, r: np.ndarray, a: np.ndarray, p: CssParams, kind: str) -> D
 @pytest.mark.parametrize("impl", IMPLS)
 def test_covariances_are_the_documented_sums(impl: Impl) -> None:
     """A corner's covariance is the polar range/bearing noise through the Jacobian plus
-    (loc_std_per_sigma x sigma_min)^2 I; a pole's the polar noise plus
-    trunk_extra_std_m^2 I ((D Delta / sqrt(12))^2, the beam spacing's uniform error, plus
-    (0.15 R)^2, the shape term). Exact (1e-12 m^2). Kills: the localisation term, the
-    bearing term or the pole's extra term dropped."""
+    (loc_std_per_sigma x sigma_min)^2 I; a pole's the polar noise plus, across the ray,
+    trunk_extra_std_m^2 ((D Delta / sqrt(12))^2, the beam spacing's uniform error, plus
+    (0.15 R)^2, the shape term) and, along it, the radius ambiguity (larger than the
+    spacing term for 3 hits) plus the shape term. Exact (1e-12 m^2). Kills: the
+    localisation term, the bearing term, the pole's extra term or its ambiguity dropped."""
     world = corner_world(90, convex=True)
     pose = (8.0, 0.5, math.pi)
     r = raycast(world, pose, A05)
@@ -162,10 +168,22 @@ def test_covariances_are_the_documented_sums(impl: Impl) -> None:
     ranges = np.full(A05.size, np.nan)
     ranges[180:183] = [10.0, 9.95, 10.0]
     q = _one(impl, ranges, A05, P, "point")
-    _, _, radius = circle_centre(ranges[180:183].tolist(), A05[180:183].tolist(), DA)
+    hits_r, hits_b = ranges[180:183].tolist(), A05[180:183].tolist()
+    _, _, radius = circle_centre(hits_r, hits_b, DA)
     extra = float(trunk_extra_std_m(q.range_m, radius, DA))
     assert extra > q.range_m * DA / math.sqrt(12.0)  # the spacing term and the shape term
-    assert np.allclose(q.cov_xy, covariance_one(q.range_m, q.bearing_rad, extra, P), rtol=0.0, atol=1e-12)
+    amb = radius_ambiguity_std_m(hits_r, hits_b, DA)
+    along, across = pole_extra_std_m(q.range_m, radius, DA, amb)
+    assert across == pytest.approx(extra, abs=1e-15)
+    # 3 hits: the radius ambiguity along the ray exceeds the beam-spacing term
+    assert amb > 1.2 * q.range_m * DA / math.sqrt(12.0)
+    assert along == pytest.approx(math.sqrt(amb**2 + (0.15 * radius) ** 2), abs=1e-12)
+    assert np.allclose(q.cov_xy, covariance_one(q.range_m, q.bearing_rad, across, P, along),
+                       rtol=0.0, atol=1e-12)
+    u = np.array([math.cos(q.bearing_rad), math.sin(q.bearing_rad)])
+    v = np.array([-u[1], u[0]])
+    assert u @ q.cov_xy @ u == pytest.approx(P.range_noise_m**2 + along**2, abs=1e-12)
+    assert v @ q.cov_xy @ v == pytest.approx((q.range_m * P.bearing_noise_rad) ** 2 + across**2, abs=1e-12)
 
 
 # --- small objects (poles and trunks) ------------------------------------------------------

@@ -179,19 +179,34 @@ static void refine_one(const double *x, const double *y, const double *cum, Py_s
     *py = ey + y0;
 }
 
-/* poles.circle_centre; th are the bearings, r the ranges (increasing bearing) */
-static void circle_centre(const double *r, const double *th, Py_ssize_t n, double spacing, double *rng,
-                          double *brg, double *radius) {
-    double psi = 0.5 * (th[0] + th[n - 1]);
-    double alpha = 0.5 * (th[n - 1] - th[0] + spacing);
+/* poles._centre_range: mean far root of the circle equation for half-angle alpha */
+static double centre_range(const double *r, const double *th, Py_ssize_t n, double psi, double alpha) {
     double ca = cos(alpha), ca2 = ca * ca, total = 0.0;
     for (Py_ssize_t i = 0; i < n; i++) {
         double cp = cos(th[i] - psi), d = cp * cp - ca2;
         total += r[i] * (cp + sqrt(d > 0.0 ? d : 0.0)) / ca2;
     }
-    *rng = total / (double)n;
+    return total / (double)n;
+}
+
+#define AMBIGUITY_NODES 8 /* poles.AMBIGUITY_NODES */
+
+/* poles.circle_centre and poles.radius_ambiguity_std_m; th are the bearings, r the ranges
+ * (increasing bearing) */
+static void circle_centre(const double *r, const double *th, Py_ssize_t n, double spacing, double *rng,
+                          double *brg, double *radius, double *ambiguity) {
+    double psi = 0.5 * (th[0] + th[n - 1]);
+    double alpha = 0.5 * (th[n - 1] - th[0] + spacing);
+    double d0 = centre_range(r, th, n, psi, alpha), acc = 0.0;
+    for (int k = 0; k < AMBIGUITY_NODES; k++) {
+        double t = (k + 0.5) / AMBIGUITY_NODES - 0.5;
+        double dk = centre_range(r, th, n, psi, alpha + spacing * t) - d0;
+        acc += dk * dk;
+    }
+    *rng = d0;
     *brg = psi;
-    *radius = *rng * sin(alpha);
+    *radius = d0 * sin(alpha);
+    *ambiguity = sqrt(acc / AMBIGUITY_NODES);
 }
 
 /* A3/A4 for every curve segment and scale: |kappa| (T, S) from the padded x, y (see
@@ -238,10 +253,12 @@ static void convolve(const double *restrict bank, Py_ssize_t S, Py_ssize_t P, co
 }
 
 /* refine.covariance_one: polar range/bearing noise plus an isotropic extra std (m) */
-static int push_point(dbuf *out, double x, double y, double rng, double brg, double extra, double sigma,
-                      double kappa, double seg, double kind, double s, const double *fp) {
-    double cb = cos(brg), sb = sin(brg), sr2 = fp[F_RANGE_NOISE] * fp[F_RANGE_NOISE];
-    double sbr = rng * fp[F_BEARING_NOISE], sb2 = sbr * sbr, e2 = extra * extra;
+/* refine.covariance_one: extra_along (>= extra) along the ray, extra across it */
+static int push_point(dbuf *out, double x, double y, double rng, double brg, double extra, double extra_along,
+                      double sigma, double kappa, double seg, double kind, double s, const double *fp) {
+    double cb = cos(brg), sb = sin(brg), e2 = extra * extra;
+    double sr2 = fp[F_RANGE_NOISE] * fp[F_RANGE_NOISE] + extra_along * extra_along - e2;
+    double sbr = rng * fp[F_BEARING_NOISE], sb2 = sbr * sbr;
     double rec[RECORD_FIELDS] = {x, y, rng, brg, cb * cb * sr2 + sb * sb * sb2 + e2, sb * sb * sr2 + cb * cb * sb2 + e2,
                                  cb * sb * (sr2 - sb2), sigma, kappa, seg, kind, s};
     for (int i = 0; i < RECORD_FIELDS; i++)
@@ -558,7 +575,7 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
             double py = y[jj - 1] + w * (y[jj] - y[jj - 1]);
             if (ip[I_REFINE]) refine_one(x, y, cum, m, st, en, q, &px, &py, fp, ip);
             double loc = fp[F_LOC_STD] * sig[0] * (normalised ? length : 1.0);
-            if (push_point(&corners, px, py, hypot(px, py), atan2(py, px), loc, sig[best_at[pos]], a1, (double)k, 0.0,
+            if (push_point(&corners, px, py, hypot(px, py), atan2(py, px), loc, loc, sig[best_at[pos]], a1, (double)k, 0.0,
                            u / length, fp)) {
                 free(best_at);
                 goto nomem;
@@ -583,7 +600,7 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
         }
         if (!free_) continue;
         Py_ssize_t n = en - st;
-        double rng, brg, spacing, radius;
+        double rng, brg, spacing, radius, ambiguity;
         double th0 = angles[b0 - 1], th_first = angles[b0], th_last = angles[b1], th1 = angles[b1 + 1];
         if (th1 < th0) {
             double *rr = malloc((size_t)n * sizeof(double)), *bb = malloc((size_t)n * sizeof(double));
@@ -593,16 +610,19 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
                 bb[i] = b[en - 1 - i];
             }
             spacing = 0.5 * (th_last - th1 + th0 - th_first);
-            circle_centre(rr, bb, n, spacing, &rng, &brg, &radius);
+            circle_centre(rr, bb, n, spacing, &rng, &brg, &radius, &ambiguity);
             free(rr);
             free(bb);
         } else {
             spacing = 0.5 * (th_first - th0 + th1 - th_last);
-            circle_centre(r + st, b + st, n, spacing, &rng, &brg, &radius);
+            circle_centre(r + st, b + st, n, spacing, &rng, &brg, &radius, &ambiguity);
         }
-        /* poles.trunk_extra_std_m: beam-grid quantisation and the shape term */
+        /* poles.pole_extra_std_m: beam-grid quantisation (along the ray: or the radius
+         * ambiguity, the larger) and the shape term */
         double qz = rng * spacing / sqrt(12.0), shp = fp[F_SHAPE_SHARE] * (radius > 0.0 ? radius : 0.0);
-        if (push_point(&corners, rng * cos(brg), rng * sin(brg), rng, brg, sqrt(qz * qz + shp * shp), NAN, 0.0,
+        double qa = ambiguity > qz ? ambiguity : qz;
+        if (push_point(&corners, rng * cos(brg), rng * sin(brg), rng, brg, sqrt(qz * qz + shp * shp),
+                       sqrt(qa * qa + shp * shp), NAN, 0.0,
                        (double)k, 1.0, 0.5, fp))
             goto nomem;
     }

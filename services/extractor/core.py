@@ -20,7 +20,7 @@ import numpy.typing as npt
 from services.extractor import compiled, css
 from services.extractor.errors import ExtractorError
 from services.extractor.params import CssParams
-from services.extractor.poles import circle_centre, trunk_extra_std_m
+from services.extractor.poles import circle_centre, pole_extra_std_m, radius_ambiguity_std_m
 from services.extractor.refine import (
     SMALL_BATCH,
     covariance_one,
@@ -108,11 +108,12 @@ def small_points(
     both neighbour beams invalid or farther than the segment's nearest point (not at
     the edge of the scan). Poles, trunks: the centre of the circle through the hits by
     :func:`services.extractor.poles.circle_centre` (unbiased over the beam phase; see
-    its docstring). Covariance: the polar range/bearing noise plus the isotropic
-    :func:`services.extractor.poles.trunk_extra_std_m` of the range D and the fitted
-    radius R: (D Delta / sqrt(12))^2, the spread of a uniform error over one beam
-    spacing Delta, and (0.15 R)^2, the view-dependent centre of a real trunk. A few
-    segments per scan: plain Python.
+    its docstring). Covariance: the polar range/bearing noise plus
+    :func:`services.extractor.poles.pole_extra_std_m` of the range D and the fitted
+    radius R: across the ray (D Delta / sqrt(12))^2, the spread of a uniform error over
+    one beam spacing Delta, along it the larger of that and the radius ambiguity
+    (:func:`services.extractor.poles.radius_ambiguity_std_m`), and on both (0.15 R)^2,
+    the view-dependent centre of a real trunk. A few segments per scan: plain Python.
     """
     out = []
     n = ranges_m.size
@@ -137,7 +138,8 @@ def small_points(
             rr, bb = segs.range_m[st:en].tolist(), segs.bearing_rad[st:en].tolist()
         spacing = 0.5 * (th[1] - th[0] + th[-1] - th[-2])
         rng, brg, radius = circle_centre(rr, bb, spacing)
-        cov = covariance_one(rng, brg, float(trunk_extra_std_m(rng, radius, spacing)), params)
+        along, across = pole_extra_std_m(rng, radius, spacing, radius_ambiguity_std_m(rr, bb, spacing))
+        cov = covariance_one(rng, brg, across, params, along)
         out.append(
             DominantPoint(rng * math.cos(brg), rng * math.sin(brg), rng, brg, cov, math.nan, 0.0, sid, "point", 0.5)
         )

@@ -40,6 +40,17 @@ import math
 import numpy as np
 
 
+def _centre_range(ranges_m: list[float], bearings_rad: list[float], psi: float, alpha: float) -> float:
+    """Mean over the hits of the far root D_i of the circle equation for half-angle alpha."""
+    ca = math.cos(alpha)
+    ca2 = ca * ca
+    total = 0.0
+    for r, th in zip(ranges_m, bearings_rad, strict=True):
+        cp = math.cos(th - psi)
+        total += r * (cp + math.sqrt(max(cp * cp - ca2, 0.0))) / ca2
+    return total / len(ranges_m)
+
+
 def circle_centre(
     ranges_m: list[float], bearings_rad: list[float], spacing_rad: float
 ) -> tuple[float, float, float]:
@@ -48,14 +59,41 @@ def circle_centre(
     ``spacing_rad`` is the beam spacing at the circle's edges (> 0)."""
     psi = 0.5 * (bearings_rad[0] + bearings_rad[-1])
     alpha = 0.5 * (bearings_rad[-1] - bearings_rad[0] + spacing_rad)
-    ca = math.cos(alpha)
-    ca2 = ca * ca
-    total = 0.0
-    for r, th in zip(ranges_m, bearings_rad, strict=True):
-        cp = math.cos(th - psi)
-        total += r * (cp + math.sqrt(max(cp * cp - ca2, 0.0))) / ca2
-    d = total / len(ranges_m)
+    d = _centre_range(ranges_m, bearings_rad, psi, alpha)
     return d, psi, d * math.sin(alpha)
+
+
+#: Nodes of the quadrature over the half-angle's law (midpoints of equal bins).
+AMBIGUITY_NODES = 8
+
+
+def radius_ambiguity_std_m(
+    ranges_m: list[float], bearings_rad: list[float], spacing_rad: float
+) -> float:
+    """Std (m) along the ray of :func:`circle_centre`'s range from the radius ambiguity.
+
+    n hits say only that the circle's angular width 2 alpha lies in [n - 1, n + 1) beam
+    spacings Delta, so alpha lies within alpha_hat +- Delta/2 (alpha_hat = n Delta / 2),
+    and nothing in one scan says where: the two hit ranges of a 2-beam pole fit every
+    radius of that interval (three unknowns, centre range, bearing and radius, against
+    two ranges). Within the interval the law is not known either: over the beam phase
+    it is triangular for a flat prior on the width, but poles narrower than two spacings
+    are seen only at n = 2, so the prior weighs. Taken: alpha uniform on the interval
+    (its worst spread). The centre range D(alpha) of :func:`circle_centre` moves with
+    alpha by about D dalpha where many beams hit (the std is then D Delta / sqrt(12),
+    the quantisation term across the ray), but more for 2-3 hits near the circle's
+    edge, where the hits' depth behind the front, sqrt(R^2 - y^2), is steep in R.
+    Returned: the RMS of D(alpha) - D(alpha_hat) over that law (midpoint quadrature,
+    :data:`AMBIGUITY_NODES` nodes)."""
+    psi = 0.5 * (bearings_rad[0] + bearings_rad[-1])
+    alpha = 0.5 * (bearings_rad[-1] - bearings_rad[0] + spacing_rad)
+    d0 = _centre_range(ranges_m, bearings_rad, psi, alpha)
+    acc = 0.0
+    for k in range(AMBIGUITY_NODES):
+        t = (k + 0.5) / AMBIGUITY_NODES - 0.5
+        dk = _centre_range(ranges_m, bearings_rad, psi, alpha + spacing_rad * t) - d0
+        acc += dk * dk
+    return math.sqrt(acc / AMBIGUITY_NODES)
 
 
 #: Default beam spacing of a trunk detector when the source does not say (SICK LMS, 0.5 deg).
@@ -75,6 +113,19 @@ def trunk_extra_std_m(range_m: np.ndarray | float, radius_m: np.ndarray | float,
     d = np.asarray(range_m, dtype=float)
     rad = np.maximum(np.asarray(radius_m, dtype=float), 0.0)
     return np.asarray(np.hypot(d * spacing_rad / math.sqrt(12.0), shape_share * rad))
+
+
+def pole_extra_std_m(range_m: float, radius_m: float, spacing_rad: float, ambiguity_m: float,
+                     shape_share: float = SHAPE_SHARE) -> tuple[float, float]:
+    """(along, across) the ray: the std (m) of an extracted pole or trunk centre beyond
+    the beam's range/bearing noise. Across, :func:`trunk_extra_std_m` (the bearing's
+    quantisation D Delta / sqrt(12) and the shape term); along, the larger of that
+    quantisation and :func:`radius_ambiguity_std_m`'s ``ambiguity_m`` (what one scan's
+    hits leave open of the radius), with the same shape term."""
+    across = float(trunk_extra_std_m(range_m, radius_m, spacing_rad, shape_share))
+    quant = range_m * spacing_rad / math.sqrt(12.0)
+    along = math.sqrt(across * across + max(ambiguity_m * ambiguity_m - quant * quant, 0.0))
+    return along, across
 
 
 def trunk_cov_rb(range_m: np.ndarray, radius_m: np.ndarray, range_noise_m: float,

@@ -298,11 +298,16 @@ def covariance_xy(
     return cov
 
 
-def covariance_one(range_m: float, bearing_rad: float, extra_std_m: float, params: CssParams) -> FloatArray:
-    """:func:`covariance_xy` for one point given in polar form (2, 2)."""
+def covariance_one(range_m: float, bearing_rad: float, extra_std_m: float, params: CssParams,
+                   along_extra_m: float | None = None) -> FloatArray:
+    """:func:`covariance_xy` for one point given in polar form (2, 2). ``along_extra_m``
+    (>= ``extra_std_m``; default: the same) replaces the extra std along the ray (a
+    pole's radius ambiguity), ``extra_std_m`` stays across it."""
     cb, sb = math.cos(bearing_rad), math.sin(bearing_rad)
     sr2 = params.range_noise_m**2
     sb2 = (range_m * params.bearing_noise_rad) ** 2
     e2 = extra_std_m * extra_std_m
+    a2 = e2 if along_extra_m is None else along_extra_m * along_extra_m
+    sr2 += a2 - e2  # the along-ray excess is range variance
     off = cb * sb * (sr2 - sb2)
     return np.array([[cb * cb * sr2 + sb * sb * sb2 + e2, off], [off, sb * sb * sr2 + cb * cb * sb2 + e2]])
