@@ -242,17 +242,19 @@ def weak_neighbour_errors(t1: float, t2: float, gap_m: float, noise_m: float, pa
 
 #: (first corner deg, weak second corner deg, gap m, range noise m) -> measured median and
 #: p90 (cm) of the refined corner's error: with the split test (defaults) and without it
-#: (corner_fit_split_p 0: the fit crosses the weak corner). 40 poses, seed 2; numpy and
-#: compiled give the same errors. Unrefined (refine_corners off) for comparison: medians
-#: 1.7-2.9 cm, p90 3.4-5.9 cm.
-WEAK_NEIGHBOUR_MEASURED_CM: dict[tuple[int, int, float, float], tuple[tuple[float, float], tuple[float, float]]] = {
-    (60, 40, 0.3, 0.0): ((0.0, 0.69), (10.4, 13.4)),
-    (60, 40, 0.5, 0.0): ((0.0, 0.0), (8.45, 12.4)),
-    (60, 40, 0.3, 0.01): ((1.36, 4.45), (11.2, 15.0)),
-    (60, 40, 0.5, 0.01): ((0.94, 1.90), (8.59, 12.4)),
-    (60, 40, 0.7, 0.01): ((0.81, 2.00), (3.30, 7.25)),
-    (90, 30, 0.5, 0.01): ((1.29, 7.79), (5.93, 9.74)),
-    (90, 45, 0.5, 0.01): ((1.02, 4.79), (1.41, 9.05)),
+#: (corner_fit_split_p 0: the fit crosses the weak corner), and the unrefined corner's
+#: median (refine_corners off). 40 poses, seed 2; numpy and compiled give the same errors.
+WEAK_NEIGHBOUR_MEASURED_CM: dict[tuple[int, int, float, float],
+                                 tuple[tuple[float, float], tuple[float, float], float]] = {
+    (60, 40, 0.3, 0.0): ((0.0, 0.11), (10.4, 13.4), 1.80),
+    (60, 40, 0.5, 0.0): ((0.0, 0.0), (8.45, 12.4), 1.67),
+    (60, 40, 0.3, 0.01): ((1.45, 5.31), (11.2, 15.0), 2.66),
+    (60, 40, 0.5, 0.01): ((0.94, 1.90), (8.59, 12.4), 2.22),
+    (60, 40, 0.7, 0.01): ((0.81, 2.19), (3.30, 7.25), 2.41),
+    (90, 30, 0.5, 0.01): ((1.07, 4.72), (5.93, 9.74), 2.78),
+    (90, 45, 0.5, 0.01): ((1.02, 2.29), (1.41, 9.05), 2.86),
+    (90, 30, 0.3, 0.01): ((1.77, 12.05), (8.3, 12.2), 2.76),
+    (60, 40, 0.5, 0.03): ((3.44, 12.53), (9.4, 14.6), 4.33),
 }
 
 
@@ -263,11 +265,14 @@ def test_refinement_next_to_a_weak_corner(case: tuple[int, int, float, float]) -
     corner (refine.split_side), else the line tilts and the intersection moves 3-11 cm
     (median, measured without the split). Bounds: 2x the measured median and p90 (1e-4
     cm where the noiseless fit is exact: measured < 1e-12 cm); numpy and compiled agree
-    to 1e-9 m. Not bounded, reported in docs/extractor.md: a 30 deg neighbour 0.3 m away
-    (2-5 beams at 5-15 m) with 1 cm noise, where the split is found too rarely (median
-    4.8 cm, unrefined 2.8 cm)."""
+    to 1e-9 m; and in every case the refined median beats the unrefined corner's (the
+    split test runs from 4 points, and its noise floor is the window's own robust noise:
+    without them a 30 deg neighbour 0.3 m away gave 4.8 cm, 3 cm noise 4.6 cm, against
+    2.8 and 4.3 cm unrefined). Still worse than unrefined at p90 in two cases
+    (docs/extractor.md): a 30 deg neighbour 0.3 m away, where the short piece shows 2 raw
+    points and the fit takes the far leg, and 3 cm noise."""
     t1, t2, gap, noise = case
-    (med, p90), (med_nosplit, _) = WEAK_NEIGHBOUR_MEASURED_CM[case]
+    (med, p90), (med_nosplit, _), med_unrefined = WEAK_NEIGHBOUR_MEASURED_CM[case]
     e = weak_neighbour_errors(t1, t2, gap, noise, P, "compiled")
     e_np = weak_neighbour_errors(t1, t2, gap, noise, P, "numpy")
     assert np.allclose(e, e_np, rtol=0.0, atol=1e-9), np.abs(e - e_np).max()
@@ -275,6 +280,9 @@ def test_refinement_next_to_a_weak_corner(case: tuple[int, int, float, float]) -
     got_med, got_p90 = float(np.median(e)) * 100, float(np.percentile(e, 90)) * 100
     assert got_med <= max(2.0 * med, 1e-4), (got_med, med)
     assert got_p90 <= max(2.0 * p90, 1e-4), (got_p90, p90)
+    unrefined = weak_neighbour_errors(t1, t2, gap, noise, P.with_(refine_corners=False), "compiled")
+    assert float(np.median(unrefined)) * 100 == pytest.approx(med_unrefined, abs=0.01)
+    assert got_med < float(np.median(unrefined)) * 100, (got_med, np.median(unrefined))
     if med_nosplit > 2.0 * max(2.0 * med, 1e-4):
         # the geometry exercises the split: without it the bound fails
         nosplit = weak_neighbour_errors(t1, t2, gap, noise, P.with_(corner_fit_split_p=0.0), "compiled")

@@ -18,10 +18,12 @@ from services.scoring.metrics import Track, Truth
 
 
 def _bench() -> ModuleType:
-    boot = importlib.util.spec_from_file_location("_boot", INSTALL_ROOT / "bench" / "_boot.py")
-    assert boot is not None and boot.loader is not None  # bench/faults.py imports it first
-    sys.modules["_boot"] = importlib.util.module_from_spec(boot)
-    boot.loader.exec_module(sys.modules["_boot"])
+    # bench/faults.py imports bench/_boot.py first, the preamble of a bench run as a script
+    # (sys.path, one BLAS thread): this process has its path already, and its environment
+    # (which later tests' subprocesses inherit) stays as it is
+    boot = ModuleType("_boot")
+    boot.REPO_ROOT = INSTALL_ROOT  # type: ignore[attr-defined]
+    sys.modules.setdefault("_boot", boot)
     spec = importlib.util.spec_from_file_location("bench_faults", INSTALL_ROOT / "bench" / "faults.py")
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from rosbags.interfaces import Qos
-from rosbags.rosbag2.metadata import dump_qos_v9
 
 from protocol.ros2 import cdr
 from protocol.ros2.rmw_zenoh import ROS_DISTRO, fully_qualified_name, qos
@@ -52,6 +51,11 @@ class ChannelSpec:
 def qos_yaml(profile: Qos) -> str:
     """``offered_qos_profiles`` of a channel: the v9 YAML list (written as JSON, which
     YAML parsers read)."""
+    # here, not at the top: rosbags.rosbag2 pulls in ~100 modules (its sqlite3 and mcap
+    # storages, ruamel.yaml, zstd), ~8 MiB of every recorder's RSS, and only a rosbag2
+    # recording needs it
+    from rosbags.rosbag2.metadata import dump_qos_v9
+
     return json.dumps(dump_qos_v9([profile]))
 
 
