@@ -122,33 +122,8 @@ static double tls_sse(const double *x, const double *y, Py_ssize_t lo, Py_ssize_
     return n * (lam > 0.0 ? lam : 0.0);
 }
 
-/* refine.chord_distance: |distance| of point i from the chord of i - 1 and i + 1 (-1: they coincide) */
-static double chord_distance(const double *x, const double *y, Py_ssize_t i) {
-    double vx = x[i + 1] - x[i - 1], vy = y[i + 1] - y[i - 1], nn = sqrt(vx * vx + vy * vy);
-    if (nn <= 0.0) return -1.0;
-    return fabs((x[i] - x[i - 1]) * vy - (y[i] - y[i - 1]) * vx) / nn;
-}
-
-/* refine.NOISE_MAD_SCALE */
-#define NOISE_MAD_SCALE (1.0 / (0.6744897501960817 * sqrt(1.5)))
-
-/* refine.window_noise_m of the raw points [lo, hi) around c; buf holds hi - lo doubles */
-static double window_noise(const double *x, const double *y, Py_ssize_t lo, Py_ssize_t hi, Py_ssize_t c,
-                           double *buf) {
-    Py_ssize_t n = 0;
-    for (Py_ssize_t i = lo + 1; i < hi - 1; i++) {
-        if (i >= c - 1 && i <= c + 1) continue;
-        double d = chord_distance(x, y, i);
-        if (d < 0.0) continue;
-        Py_ssize_t j = n++; /* insertion sort: a window has at most 2 corner_fit_max_points + 1 */
-        while (j > 0 && buf[j - 1] > d) { buf[j] = buf[j - 1]; j--; }
-        buf[j] = d;
-    }
-    return n ? buf[n / 2] * NOISE_MAD_SCALE : 0.0;
-}
-
 /* refine.split_side: the fit window [*lo, *hi) ended at a bend (inner end at hi if inner_hi);
- * chi2 = split_threshold(p) (0: never split), var_min = max(corner_fit_noise_m, window noise)^2 */
+ * chi2 = split_threshold(p) (0: never split), var_min = corner_fit_noise_m^2 */
 static void split_side(const double *x, const double *y, Py_ssize_t *lo, Py_ssize_t *hi, int inner_hi,
                        double x0, double y0, double chi2, double var_min) {
     if (chi2 <= 0.0) return;
@@ -168,8 +143,8 @@ static void split_side(const double *x, const double *y, Py_ssize_t *lo, Py_ssiz
 }
 
 /* refine.refine_one */
-static int refine_one(const double *x, const double *y, const double *cum, Py_ssize_t m, Py_ssize_t start,
-                      Py_ssize_t end, double q, double *px, double *py, const double *fp, const int64_t *ip) {
+static void refine_one(const double *x, const double *y, const double *cum, Py_ssize_t m, Py_ssize_t start,
+                       Py_ssize_t end, double q, double *px, double *py, const double *fp, const int64_t *ip) {
     Py_ssize_t j = lower_bound(cum, m, q);
     if (j < start) j = start;
     if (j > end - 1) j = end - 1;
@@ -184,32 +159,24 @@ static int refine_one(const double *x, const double *y, const double *cum, Py_ss
     Py_ssize_t b_hi = hi_b > c + 3 ? hi_b : c + 3;
     if (b_hi > c + kmax + 1) b_hi = c + kmax + 1;
     if (b_hi > end) b_hi = end;
-    if (c - a_lo < 2 || b_hi - (c + 1) < 2) return 0;
+    if (c - a_lo < 2 || b_hi - (c + 1) < 2) return;
     double x0 = x[c], y0 = y[c];
     double ax, ay, adx, ady, bx, by, bdx, bdy;
     Py_ssize_t al = a_lo, ah = c, bl = c + 1, bh = b_hi;
-    if (fp[F_SPLIT_CHI2] > 0.0) {
-        double *buf = malloc((size_t)(b_hi - a_lo) * sizeof(double));
-        if (!buf) return -1;
-        double noise = window_noise(x, y, a_lo, b_hi, c, buf), var_min = fp[F_SPLIT_VAR];
-        free(buf);
-        if (noise * noise > var_min) var_min = noise * noise;
-        split_side(x, y, &al, &ah, 1, x0, y0, fp[F_SPLIT_CHI2], var_min);
-        split_side(x, y, &bl, &bh, 0, x0, y0, fp[F_SPLIT_CHI2], var_min);
-    }
+    split_side(x, y, &al, &ah, 1, x0, y0, fp[F_SPLIT_CHI2], fp[F_SPLIT_VAR]);
+    split_side(x, y, &bl, &bh, 0, x0, y0, fp[F_SPLIT_CHI2], fp[F_SPLIT_VAR]);
     tls(x, y, al, ah, x0, y0, &ax, &ay, &adx, &ady);
     tls(x, y, bl, bh, x0, y0, &bx, &by, &bdx, &bdy);
     double cross = adx * bdy - ady * bdx;
-    if (fabs(cross) < fp[F_MIN_CROSS]) return 0;
+    if (fabs(cross) < fp[F_MIN_CROSS]) return;
     double t = ((bx - ax) * bdy - (by - ay) * bdx) / cross;
     double ex = ax + t * adx, ey = ay + t * ady;
     Py_ssize_t cl = c - 1 > start ? c - 1 : start, cr = c + 1 < end - 1 ? c + 1 : end - 1;
     double r1 = cc - cum[cl], r2 = cum[cr] - cc;
     double reach = (r1 > r2 ? r1 : r2) + 0.05;
-    if (ex * ex + ey * ey > reach * reach) return 0;
+    if (ex * ex + ey * ey > reach * reach) return;
     *px = ex + x0;
     *py = ey + y0;
-    return 0;
 }
 
 /* poles._centre_range: mean far root of the circle equation for half-angle alpha */
@@ -606,10 +573,7 @@ static PyObject *extract_scan(PyObject *self, PyObject *args) {
             double w = cc1 > cc0 ? (q - cc0) / (cc1 - cc0) : 0.0;
             double px = x[jj - 1] + w * (x[jj] - x[jj - 1]);
             double py = y[jj - 1] + w * (y[jj] - y[jj - 1]);
-            if (ip[I_REFINE] && refine_one(x, y, cum, m, st, en, q, &px, &py, fp, ip)) {
-                free(best_at);
-                goto nomem;
-            }
+            if (ip[I_REFINE]) refine_one(x, y, cum, m, st, en, q, &px, &py, fp, ip);
             double loc = fp[F_LOC_STD] * sig[0] * (normalised ? length : 1.0);
             if (push_point(&corners, px, py, hypot(px, py), atan2(py, px), loc, loc, sig[best_at[pos]], a1, (double)k, 0.0,
                            u / length, fp)) {

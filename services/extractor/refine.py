@@ -85,43 +85,16 @@ def _sse(xs: list[float], ys: list[float], lo: int, hi: int, x0: float, y0: floa
     return n * max(lam, 0.0)
 
 
-#: 1 / (Phi^-1(0.75) sqrt(1.5)): the median |d| of a point's distance d to the chord of
-#: its two neighbours, on a straight run of evenly spaced points with perpendicular noise
-#: sigma, is sigma sqrt(1.5) Phi^-1(0.75) (d = n_i - (n_(i-1) + n_(i+1)) / 2).
-NOISE_MAD_SCALE = 1.0 / (0.6744897501960817 * math.sqrt(1.5))
-
-
-def chord_distance(xs: list[float], ys: list[float], i: int) -> float:
-    """|Distance| (m) of point i from the chord of points i - 1 and i + 1 (-1: they coincide)."""
-    vx, vy = xs[i + 1] - xs[i - 1], ys[i + 1] - ys[i - 1]
-    nn = math.sqrt(vx * vx + vy * vy)
-    if nn <= 0.0:
-        return -1.0
-    return abs((xs[i] - xs[i - 1]) * vy - (ys[i] - ys[i - 1]) * vx) / nn
-
-
-def window_noise_m(xs: list[float], ys: list[float], lo: int, hi: int, c: int) -> float:
-    """Perpendicular noise std (m) of the raw points [lo, hi) around the corner's nearest
-    raw point c, robust to the bends in them: NOISE_MAD_SCALE x the (upper) median of the
-    chord distances of every point with both neighbours in the window, but not of c - 1,
-    c, c + 1 (they straddle the corner); 0 when none is left. A weak bend touches two
-    of them, the median ignores it."""
-    ds = sorted(d for i in range(lo + 1, hi - 1) if abs(i - c) > 1
-                for d in (chord_distance(xs, ys, i),) if d >= 0.0)
-    return ds[len(ds) // 2] * NOISE_MAD_SCALE if ds else 0.0
-
-
 def split_side(
     xs: list[float], ys: list[float], lo: int, hi: int, inner_hi: bool, x0: float, y0: float,
-    params: CssParams, noise_m: float = 0.0,
+    params: CssParams,
 ) -> tuple[int, int]:
     """The fit window [lo, hi) of one side, ended at a bend: while it has k >= 4 points,
     the break b (the inner part keeps >= 2 points, the outer >= 2) that minimises the
     two lines' residuals S2 is found. The likelihood ratio of one line (residuals S1)
     against two is (S1 - S2) / sigma^2, chi-square(2) under one line; sigma^2 is
-    estimated by S2 / (k - 4) (none for k = 4), but no lower than the larger of
-    ``corner_fit_noise_m`` and ``noise_m`` (the window's own noise,
-    :func:`window_noise_m`) squared (a few points estimate it badly). Above
+    estimated by S2 / (k - 4) (none for k = 4: the two 2-point lines fit exactly), but no
+    lower than ``corner_fit_noise_m`` squared (a few points estimate it badly). Above
     ``split_threshold(corner_fit_split_p)`` (and above ``SPLIT_FLOOR_M2`` per point)
     the window keeps only the inner part (the points nearer the corner: at ``hi`` when
     ``inner_hi``, else at ``lo``) and is tested again. The best of several breaks is
@@ -131,8 +104,7 @@ def split_side(
     if p <= 0.0:
         return lo, hi
     chi2 = split_threshold(p)
-    floor_m = max(params.corner_fit_noise_m, noise_m)
-    var_min = floor_m * floor_m
+    var_min = params.corner_fit_noise_m * params.corner_fit_noise_m
     while hi - lo >= 4:
         k = hi - lo
         one = _sse(xs, ys, lo, hi, x0, y0)
@@ -177,9 +149,8 @@ def refine_one(
         return px, py
     x0, y0 = float(x_m[c]), float(y_m[c])
     xs, ys = x_m[a_lo:b_hi].tolist(), y_m[a_lo:b_hi].tolist()
-    noise = window_noise_m(xs, ys, 0, b_hi - a_lo, c - a_lo)
-    al, ah = split_side(xs, ys, 0, c - a_lo, True, x0, y0, params, noise)
-    bl, bh = split_side(xs, ys, c + 1 - a_lo, b_hi - a_lo, False, x0, y0, params, noise)
+    al, ah = split_side(xs, ys, 0, c - a_lo, True, x0, y0, params)
+    bl, bh = split_side(xs, ys, c + 1 - a_lo, b_hi - a_lo, False, x0, y0, params)
     ax, ay, adx, ady = _tls(xs[al:ah], ys[al:ah], x0, y0)
     bx, by, bdx, bdy = _tls(xs[bl:bh], ys[bl:bh], x0, y0)
     cross = adx * bdy - ady * bdx
@@ -245,8 +216,7 @@ def refine_corners(
     np.cumsum(np.column_stack((dx, dy, dx * dx, dy * dy, dx * dy)), axis=0, out=pre[1:])
     if params.corner_fit_split_p > 0.0:
         inner_hi = np.arange(2 * n_p) < n_p  # side A ends at c, side B starts after it
-        noise = _window_noises(x_m, y_m, a_lo, b_hi, c)
-        lo, hi = _split_sides(pre, lo, hi, inner_hi, np.concatenate((noise, noise)), params)
+        lo, hi = _split_sides(pre, lo, hi, inner_hi, params)
     sums = pre[hi] - pre[lo]  # (2P, 5)
     cnt = hi - lo
     inv = 1.0 / np.maximum(cnt, 1)
@@ -284,38 +254,15 @@ def _sse_v(pre: FloatArray, lo: IntArray, hi: IntArray) -> FloatArray:
     return np.where(n >= 3, n * np.maximum(lam, 0.0), 0.0)
 
 
-def _window_noises(x_m: FloatArray, y_m: FloatArray, a_lo: IntArray, b_hi: IntArray, c: IntArray) -> FloatArray:
-    """:func:`window_noise_m` of every corner's window [a_lo, b_hi) (P,)."""
-    m = x_m.size
-    d = np.full(m, -1.0)
-    if m >= 3:
-        vx, vy = x_m[2:] - x_m[:-2], y_m[2:] - y_m[:-2]
-        nn = np.sqrt(vx * vx + vy * vy)
-        num = np.abs((x_m[1:-1] - x_m[:-2]) * vy - (y_m[1:-1] - y_m[:-2]) * vx)
-        d[1:-1] = np.where(nn > 0.0, num / np.where(nn > 0.0, nn, 1.0), -1.0)
-    out = np.zeros(c.size)
-    for k, (lo, hi, cc) in enumerate(zip(a_lo.tolist(), b_hi.tolist(), c.tolist(), strict=True)):
-        idx = np.arange(lo + 1, hi - 1)
-        w = d[idx[np.abs(idx - cc) > 1]]
-        w = np.sort(w[w >= 0.0])
-        if w.size:
-            out[k] = w[w.size // 2] * NOISE_MAD_SCALE
-    return out
-
-
 def _split_sides(
-    pre: FloatArray, lo: IntArray, hi: IntArray, inner_hi: npt.NDArray[np.bool_], noise_m: FloatArray,
-    params: CssParams,
+    pre: FloatArray, lo: IntArray, hi: IntArray, inner_hi: npt.NDArray[np.bool_], params: CssParams
 ) -> tuple[IntArray, IntArray]:
-    """:func:`split_side` of every side at once (windows [lo, hi), prefix sums ``pre``,
-    each side's window noise ``noise_m``)."""
+    """:func:`split_side` of every side at once (windows [lo, hi), prefix sums ``pre``)."""
     chi2 = split_threshold(params.corner_fit_split_p)
-    floor_m = np.maximum(params.corner_fit_noise_m, noise_m)
-    var_min_all = floor_m * floor_m
+    var_min = params.corner_fit_noise_m * params.corner_fit_noise_m
     lo, hi = lo.copy(), hi.copy()
     active = np.flatnonzero(hi - lo >= 4)
     while active.size:
-        var_min = var_min_all[active]
         lo_a, hi_a, inn = lo[active], hi[active], inner_hi[active]
         k = hi_a - lo_a
         one = _sse_v(pre, lo_a, hi_a)
