@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -169,7 +170,8 @@ def test_corner_detection_and_localisation_per_angle(noise_m: float) -> None:
 
 
 #: Bounds (cm) for (median, p90) of detected corners: 2x the worst measured over angles
-#: (1 cm noise: medians 0.7-1.3, p90 1.7-2.7; 3 cm: medians 2.2-3.9, p90 5.3-8.5).
+#: (1 cm noise: medians 0.7-1.3, p90 1.7-2.7; 3 cm: medians 2.2-3.9, p90 5.3-8.5; since the
+#: 4-point split test, 3 cm at the default 1 cm corner_fit_noise_m: medians 2.0-4.3, p90 5.4-14.3).
 CORNER_BOUNDS_CM = {0.01: (2.6, 5.4), 0.03: (7.8, 17.0)}
 
 
@@ -240,18 +242,22 @@ def weak_neighbour_errors(t1: float, t2: float, gap_m: float, noise_m: float, pa
 
 
 #: (first corner deg, weak second corner deg, gap m, range noise m) -> measured median and
-#: p90 (cm) of the refined corner's error: with the split test (defaults) and without it
-#: (corner_fit_split_p 0: the fit crosses the weak corner). 40 poses, seed 2; numpy and
-#: compiled give the same errors. Unrefined (refine_corners off) for comparison: medians
-#: 1.7-2.9 cm, p90 3.4-5.9 cm.
-WEAK_NEIGHBOUR_MEASURED_CM: dict[tuple[int, int, float, float], tuple[tuple[float, float], tuple[float, float]]] = {
-    (60, 40, 0.3, 0.0): ((0.0, 0.69), (10.4, 13.4)),
-    (60, 40, 0.5, 0.0): ((0.0, 0.0), (8.45, 12.4)),
-    (60, 40, 0.3, 0.01): ((1.36, 4.45), (11.2, 15.0)),
-    (60, 40, 0.5, 0.01): ((0.94, 1.90), (8.59, 12.4)),
-    (60, 40, 0.7, 0.01): ((0.81, 2.00), (3.30, 7.25)),
-    (90, 30, 0.5, 0.01): ((1.29, 7.79), (5.93, 9.74)),
-    (90, 45, 0.5, 0.01): ((1.02, 4.79), (1.41, 9.05)),
+#: p90 (cm) of the refined corner's error: with the split test (defaults, but
+#: corner_fit_noise_m = the range noise where it exceeds the default 1 cm: the parameter
+#: states the scanner's noise) and without it (corner_fit_split_p 0: the fit crosses the
+#: weak corner), and the unrefined corner's median (refine_corners off). 40 poses, seed
+#: 2; numpy and compiled give the same errors.
+WEAK_NEIGHBOUR_MEASURED_CM: dict[tuple[int, int, float, float],
+                                 tuple[tuple[float, float], tuple[float, float], float]] = {
+    (60, 40, 0.3, 0.0): ((0.0, 0.11), (10.4, 13.4), 1.80),
+    (60, 40, 0.5, 0.0): ((0.0, 0.0), (8.45, 12.4), 1.67),
+    (60, 40, 0.3, 0.01): ((1.36, 4.45), (11.2, 15.0), 2.66),
+    (60, 40, 0.5, 0.01): ((0.94, 1.90), (8.59, 12.4), 2.22),
+    (60, 40, 0.7, 0.01): ((0.81, 2.00), (3.30, 7.25), 2.41),
+    (90, 30, 0.5, 0.01): ((1.07, 3.49), (5.93, 9.74), 2.78),
+    (90, 45, 0.5, 0.01): ((1.02, 2.29), (1.41, 9.05), 2.86),
+    (90, 30, 0.3, 0.01): ((1.77, 12.05), (8.26, 12.2), 2.76),
+    (60, 40, 0.5, 0.03): ((3.52, 11.72), (9.41, 14.6), 4.33),
 }
 
 
@@ -262,21 +268,28 @@ def test_refinement_next_to_a_weak_corner(case: tuple[int, int, float, float]) -
     corner (refine.split_side), else the line tilts and the intersection moves 3-11 cm
     (median, measured without the split). Bounds: 2x the measured median and p90 (1e-4
     cm where the noiseless fit is exact: measured < 1e-12 cm); numpy and compiled agree
-    to 1e-9 m. Not bounded, reported in docs/extractor.md: a 30 deg neighbour 0.3 m away
-    (2-5 beams at 5-15 m) with 1 cm noise, where the split is found too rarely (median
-    4.8 cm, unrefined 2.8 cm)."""
+    to 1e-9 m; and in every case the refined median beats the unrefined corner's (the
+    split test runs from 4 points: from 5, a 30 deg neighbour 0.3 m away gave 4.8 cm
+    against 2.8 cm unrefined; with 3 cm noise corner_fit_noise_m must say so: at the
+    default 1 cm, 5.5 cm against 4.3). Still worse than unrefined at p90 in those two
+    cases (docs/extractor.md): a 30 deg neighbour 0.3 m away, where the short piece shows
+    2 raw points and the fit takes the far leg, and 3 cm noise."""
     t1, t2, gap, noise = case
-    (med, p90), (med_nosplit, _) = WEAK_NEIGHBOUR_MEASURED_CM[case]
-    e = weak_neighbour_errors(t1, t2, gap, noise, P, "compiled")
-    e_np = weak_neighbour_errors(t1, t2, gap, noise, P, "numpy")
+    (med, p90), (med_nosplit, _), med_unrefined = WEAK_NEIGHBOUR_MEASURED_CM[case]
+    params = P.with_(corner_fit_noise_m=max(noise, P.corner_fit_noise_m))
+    e = weak_neighbour_errors(t1, t2, gap, noise, params, "compiled")
+    e_np = weak_neighbour_errors(t1, t2, gap, noise, params, "numpy")
     assert np.allclose(e, e_np, rtol=0.0, atol=1e-9), np.abs(e - e_np).max()
     assert np.all(e < 0.30), e.max()
     got_med, got_p90 = float(np.median(e)) * 100, float(np.percentile(e, 90)) * 100
     assert got_med <= max(2.0 * med, 1e-4), (got_med, med)
     assert got_p90 <= max(2.0 * p90, 1e-4), (got_p90, p90)
+    unrefined = weak_neighbour_errors(t1, t2, gap, noise, params.with_(refine_corners=False), "compiled")
+    assert float(np.median(unrefined)) * 100 == pytest.approx(med_unrefined, abs=0.01)
+    assert got_med < float(np.median(unrefined)) * 100, (got_med, np.median(unrefined))
     if med_nosplit > 2.0 * max(2.0 * med, 1e-4):
         # the geometry exercises the split: without it the bound fails
-        nosplit = weak_neighbour_errors(t1, t2, gap, noise, P.with_(corner_fit_split_p=0.0), "compiled")
+        nosplit = weak_neighbour_errors(t1, t2, gap, noise, params.with_(corner_fit_split_p=0.0), "compiled")
         assert float(np.median(nosplit)) * 100 > 2.0 * med, np.median(nosplit)
 
 
@@ -288,13 +301,27 @@ POLE_RANGES = (2.0, 5.0, 10.0, 15.0, 20.0, 28.0)
 P_TRUNKS = P.with_(small_extent_m=1.0)
 
 
+class PoleCell(NamedTuple):
+    """One cell of the pole table: over the beam phases where the pole was detected,
+    the mean centre error along the ray (radial) and across it (lateral), the RMS error
+    (m), and the RMS of the along-ray error in units of the detection's own stated
+    along-ray std (1 = honest, > 1 overconfident), and the mean stated std (m)."""
+
+    detected: float
+    radial_m: float
+    lateral_m: float
+    rms_m: float
+    radial_nrms: float
+    radial_std_m: float
+
+
 def pole_cell(radius_m: float, dist_m: float, noise_m: float, phases: int = 96, seed: int = 0,
-              params: CssParams = P_TRUNKS) -> tuple[float, float, float, float]:
-    """(detection rate, mean radial error, mean lateral error, RMS error), m, of a pole
-    of radius R at range D, over ``phases`` beam phases evenly spread over one beam
-    spacing (the mean is then the expectation over the phase), random bearing."""
+              params: CssParams = P_TRUNKS) -> PoleCell:
+    """:class:`PoleCell` of a pole of radius R at range D, over ``phases`` beam phases
+    evenly spread over one beam spacing (the mean is then the expectation over the
+    phase), random bearing."""
     rng = np.random.default_rng(seed)
-    rad, lat, tot = [], [], []
+    rad, lat, tot, nrad, std = [], [], [], [], []
     for i in range(phases):
         psi = round(rng.uniform(-0.5, 0.5) / DA) * DA  # on a beam: phi alone sets the phase
         cx, cy = dist_m * math.cos(psi), dist_m * math.sin(psi)
@@ -308,40 +335,69 @@ def pole_cell(radius_m: float, dist_m: float, noise_m: float, phases: int = 96, 
         tx, ty = c * cx + s * cy, -s * cx + c * cy
         ux, uy = tx / dist_m, ty / dist_m
         ex, ey = pts[0].x_m - tx, pts[0].y_m - ty
+        u = np.array([ux, uy])
+        sd = math.sqrt(float(u @ pts[0].cov_xy @ u))
         rad.append(ex * ux + ey * uy)
         lat.append(-ex * uy + ey * ux)
         tot.append(math.hypot(ex, ey))
+        nrad.append(rad[-1] / sd)
+        std.append(sd)
     if not tot:
-        return 0.0, math.nan, math.nan, math.nan
-    return len(tot) / phases, float(np.mean(rad)), float(np.mean(lat)), float(np.sqrt(np.mean(np.square(tot))))
+        return PoleCell(0.0, math.nan, math.nan, math.nan, math.nan, math.nan)
+    return PoleCell(len(tot) / phases, float(np.mean(rad)), float(np.mean(lat)),
+                    float(np.sqrt(np.mean(np.square(tot)))), float(np.sqrt(np.mean(np.square(nrad)))),
+                    float(np.mean(std)))
 
 
-def pole_table(noise_m: float, cell: Callable[..., tuple[float, float, float, float]] = pole_cell) -> list[tuple[float, float, float, float, float, float]]:
-    return [(r, d, *cell(r, d, noise_m)) for r in POLE_RADII for d in POLE_RANGES]
+def pole_table(noise_m: float, cell: Callable[..., PoleCell] = pole_cell) -> list[tuple[float, float, PoleCell]]:
+    return [(r, d, cell(r, d, noise_m)) for r in POLE_RADII for d in POLE_RANGES]
 
 
 @pytest.mark.parametrize("noise_m", [0.0, 0.01])
-def test_pole_centre_is_unbiased(noise_m: float) -> None:
-    """Poles and trunks R 0.03-0.40 m at 2-28 m. Where the pole spans >= 2 beam spacings
-    (2 R / D >= 2 Delta: always >= 2 beams, always detected), the mean centre error over
-    the beam phase (radial and lateral) is <= 2 cm (measured: radial <= 1.7 cm, at R
-    0.25 m, 28 m, where 2 beams hit; lateral 0.0 by symmetry); the RMS of one scan is
-    <= 2x the beam-spacing model D Delta / sqrt(12) + 1 cm (measured ratio <= 1.1).
-    Narrower poles are detected only in the beam phases that put 2 beams on them, which
-    overstate their width by up to one spacing: the table reports them (radial bias up to
-    +13 cm at 1.2 beams), unbounded: no estimator from those beams knows the width."""
+def test_pole_centre_is_unbiased_where_resolved_and_honest_elsewhere(noise_m: float) -> None:
+    """Poles and trunks R 0.03-0.40 m at 2-28 m; w = 2 asin(R/D) / Delta is the pole's
+    width in beam spacings, and a pole shows floor(w) or floor(w) + 1 hits over the beam
+    phase (small_min_points = 2 needed). Three kinds of cell (docs/extractor.md):
+
+    - w >= 2 (resolved: always >= 2 hits, always detected, every phase counts): the mean
+      centre error over the phase, along and across the ray, is <= 2 cm (measured: along
+      <= 1.7 cm, at R 0.25 m, 28 m, w 2.0; across 0.0 by symmetry), and one scan's RMS is
+      <= 2x the beam-spacing model D Delta / sqrt(12) + 1 cm (measured ratio <= 1.1).
+    - 1 <= w < 2 (unresolved): detected only in the phases that put 2 hits on it, whose
+      width then reads one spacing, more than the truth: the centre lies too far by up
+      to 13 cm (R 0.15 m at 28 m, w 1.2). One scan cannot know: two hit ranges fit every
+      radius of the width interval. So 2 cm is out of reach there, and the detection's
+      stated along-ray std carries the radius ambiguity: the along-ray error in units of
+      that std has RMS <= 2 (measured <= 1.4 noiseless and at 1 cm), i.e. the bias is
+      inside the stated 2 sigma.
+    - w < 1: one hit at most, never detected (checked: rate 0).
+    In every detected cell the along-ray RMS in stated stds is <= 2 (honest or
+    conservative; measured <= 1.4)."""
     rows = pole_table(noise_m)
-    print(f"\npole centres, {noise_m * 100:.0f} cm noise\n| R m | D m | beams | detected | radial cm | lateral cm | RMS cm |\n|---|---|---|---|---|---|---|")
-    checked = 0
-    for radius, dist, det, rad, lat, rms in rows:
+    print(f"\npole centres, {noise_m * 100:.0f} cm noise\n"
+          "| R m | D m | beams w | detected | radial cm | lateral cm | RMS cm | stated radial std cm | radial RMS / std |\n"
+          "|---|---|---|---|---|---|---|---|---|")
+    kinds = {"resolved": 0, "unresolved": 0, "unseen": 0}
+    for radius, dist, c in rows:
         width_beams = 2.0 * math.asin(min(radius / dist, 1.0)) / DA
-        print(f"| {radius:.2f} | {dist:.0f} | {width_beams:.1f} | {det:.2f} | {rad * 100:.1f} | {lat * 100:.1f} | {rms * 100:.1f} |")
+        print(f"| {radius:.2f} | {dist:.0f} | {width_beams:.1f} | {c.detected:.2f} | {c.radial_m * 100:.1f} | "
+              f"{c.lateral_m * 100:.1f} | {c.rms_m * 100:.1f} | {c.radial_std_m * 100:.1f} | {c.radial_nrms:.2f} |")
         if width_beams >= 2.0:
-            assert det == 1.0, (radius, dist, det)
-            assert abs(rad) <= 0.02 and abs(lat) <= 0.02, (radius, dist, rad, lat)
-            assert rms <= 2.0 * (dist * DA / math.sqrt(12.0) + 0.01), (radius, dist, rms)
-            checked += 1
-    assert checked >= 20
+            assert c.detected == 1.0, (radius, dist, c)
+            assert abs(c.radial_m) <= 0.02 and abs(c.lateral_m) <= 0.02, (radius, dist, c)
+            assert c.rms_m <= 2.0 * (dist * DA / math.sqrt(12.0) + 0.01), (radius, dist, c)
+            kinds["resolved"] += 1
+        elif width_beams >= 1.0:
+            assert 0.0 < c.detected < 1.0, (radius, dist, c)
+            assert abs(c.lateral_m) <= 0.02, (radius, dist, c)
+            assert abs(c.radial_m) <= 2.0 * c.radial_std_m, (radius, dist, c)
+            kinds["unresolved"] += 1
+        else:
+            assert c.detected == 0.0, (radius, dist, c)
+            kinds["unseen"] += 1
+        if c.detected > 0.0:
+            assert c.radial_nrms <= 2.0, (radius, dist, c)
+    assert kinds == {"resolved": 22, "unresolved": 6, "unseen": 8}, kinds
 
 
 def test_tracking_takes_the_higher_curvature_of_two_candidates() -> None:

@@ -18,6 +18,12 @@ from services.scoring.metrics import Track, Truth
 
 
 def _bench() -> ModuleType:
+    # bench/faults.py imports bench/_boot.py first, the preamble of a bench run as a script
+    # (sys.path, one BLAS thread): this process has its path already, and its environment
+    # (which later tests' subprocesses inherit) stays as it is
+    boot = ModuleType("_boot")
+    boot.REPO_ROOT = INSTALL_ROOT  # type: ignore[attr-defined]
+    sys.modules.setdefault("_boot", boot)
     spec = importlib.util.spec_from_file_location("bench_faults", INSTALL_ROOT / "bench" / "faults.py")
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)

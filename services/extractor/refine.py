@@ -89,22 +89,23 @@ def split_side(
     xs: list[float], ys: list[float], lo: int, hi: int, inner_hi: bool, x0: float, y0: float,
     params: CssParams,
 ) -> tuple[int, int]:
-    """The fit window [lo, hi) of one side, ended at a bend: while it has k >= 5 points,
+    """The fit window [lo, hi) of one side, ended at a bend: while it has k >= 4 points,
     the break b (the inner part keeps >= 2 points, the outer >= 2) that minimises the
     two lines' residuals S2 is found. The likelihood ratio of one line (residuals S1)
     against two is (S1 - S2) / sigma^2, chi-square(2) under one line; sigma^2 is
-    estimated by S2 / (k - 4), but no lower than ``corner_fit_noise_m`` squared (a few
-    points estimate it badly). Above ``split_threshold(corner_fit_split_p)`` (and above
-    ``SPLIT_FLOOR_M2`` per point) the window keeps only the inner part (the points
-    nearer the corner: at ``hi`` when ``inner_hi``, else at ``lo``) and is tested
-    again. The best of several breaks is taken, so the true level is above p: a
-    choice, measured in docs/extractor.md. ``corner_fit_split_p`` 0 never splits."""
+    estimated by S2 / (k - 4) (none for k = 4: the two 2-point lines fit exactly), but no
+    lower than ``corner_fit_noise_m`` squared (a few points estimate it badly). Above
+    ``split_threshold(corner_fit_split_p)`` (and above ``SPLIT_FLOOR_M2`` per point)
+    the window keeps only the inner part (the points nearer the corner: at ``hi`` when
+    ``inner_hi``, else at ``lo``) and is tested again. The best of several breaks is
+    taken, so the true level is above p: a choice, measured in docs/extractor.md.
+    ``corner_fit_split_p`` 0 never splits."""
     p = params.corner_fit_split_p
     if p <= 0.0:
         return lo, hi
     chi2 = split_threshold(p)
     var_min = params.corner_fit_noise_m * params.corner_fit_noise_m
-    while hi - lo >= 5:
+    while hi - lo >= 4:
         k = hi - lo
         one = _sse(xs, ys, lo, hi, x0, y0)
         best, bb = one, 0
@@ -113,7 +114,8 @@ def split_side(
             t = _sse(xs, ys, lo, mid, x0, y0) + _sse(xs, ys, mid, hi, x0, y0)
             if t < best:
                 best, bb = t, b
-        if bb == 0 or one - best <= max(k * SPLIT_FLOOR_M2, chi2 * max(best / (k - 4), var_min)):
+        var = max(best / (k - 4), var_min) if k > 4 else var_min
+        if bb == 0 or one - best <= max(k * SPLIT_FLOOR_M2, chi2 * var):
             break
         if inner_hi:
             lo = hi - bb
@@ -259,7 +261,7 @@ def _split_sides(
     chi2 = split_threshold(params.corner_fit_split_p)
     var_min = params.corner_fit_noise_m * params.corner_fit_noise_m
     lo, hi = lo.copy(), hi.copy()
-    active = np.flatnonzero(hi - lo >= 5)
+    active = np.flatnonzero(hi - lo >= 4)
     while active.size:
         lo_a, hi_a, inn = lo[active], hi[active], inner_hi[active]
         k = hi_a - lo_a
@@ -267,16 +269,17 @@ def _split_sides(
         best = np.full(active.size, np.inf)
         bb = np.zeros(active.size, dtype=np.intp)
         for b in range(2, int(k.max()) - 1):
-            mid = np.where(inn, hi_a - b, lo_a + b)
+            mid = np.clip(np.where(inn, hi_a - b, lo_a + b), lo_a, hi_a)  # b > k - 2: unused
             t = np.where(b <= k - 2, _sse_v(pre, lo_a, mid) + _sse_v(pre, mid, hi_a), np.inf)
             better = t < best
             best = np.where(better, t, best)
             bb = np.where(better, b, bb)
-        allowed = chi2 * np.maximum(best / (k - 4), var_min)
+        var = np.where(k > 4, best / np.maximum(k - 4, 1), 0.0)
+        allowed = chi2 * np.maximum(var, var_min)
         split = (best < one) & (one - best > np.maximum(k * SPLIT_FLOOR_M2, allowed))
         lo[active] = np.where(split & inn, hi_a - bb, lo_a)
         hi[active] = np.where(split & ~inn, lo_a + bb, hi_a)
-        active = active[split & (hi[active] - lo[active] >= 5)]
+        active = active[split & (hi[active] - lo[active] >= 4)]
     return lo, hi
 
 
@@ -298,11 +301,16 @@ def covariance_xy(
     return cov
 
 
-def covariance_one(range_m: float, bearing_rad: float, extra_std_m: float, params: CssParams) -> FloatArray:
-    """:func:`covariance_xy` for one point given in polar form (2, 2)."""
+def covariance_one(range_m: float, bearing_rad: float, extra_std_m: float, params: CssParams,
+                   along_extra_m: float | None = None) -> FloatArray:
+    """:func:`covariance_xy` for one point given in polar form (2, 2). ``along_extra_m``
+    (>= ``extra_std_m``; default: the same) replaces the extra std along the ray (a
+    pole's radius ambiguity), ``extra_std_m`` stays across it."""
     cb, sb = math.cos(bearing_rad), math.sin(bearing_rad)
     sr2 = params.range_noise_m**2
     sb2 = (range_m * params.bearing_noise_rad) ** 2
     e2 = extra_std_m * extra_std_m
+    a2 = e2 if along_extra_m is None else along_extra_m * along_extra_m
+    sr2 += a2 - e2  # the along-ray excess is range variance
     off = cb * sb * (sr2 - sb2)
     return np.array([[cb * cb * sr2 + sb * sb * sb2 + e2, off], [off, sb * sb * sr2 + cb * cb * sb2 + e2]])
