@@ -54,6 +54,33 @@ def test_stamps_converge_with_20ms_jitter_and_a_skewed_scanner(rate_hz: float, s
     assert clock.renumbered == 0
 
 
+@pytest.mark.parametrize("off", [1.03, 1 / 1.03], ids=["3%-fast", "3%-slow"])
+@pytest.mark.parametrize(("rate_hz", "jitter_s", "baud"), [(5.0, 0.020, 38400),
+                                                          (37.5, 0.005, 500_000)])
+@pytest.mark.parametrize("seed", range(2))
+def test_a_scanner_3_percent_off_its_nominal_rate_gets_its_true_period(
+        off: float, rate_hz: float, jitter_s: float, baud: int, seed: int) -> None:
+    """A profile rate 3 % off the scanner's (between the 1 % the sweep line's skew fits
+    and a whole number of sweeps): the period check measures the true period on the
+    first telegrams' lower support line and the line fits the rest. Measured over seeds
+    0-4: p99 / max after 30 s 0.99 / 1.07 ms at 5 Hz with 20 ms of jitter (as on the
+    nominal rate), 0.05 ms at 37.5 Hz with 5 ms; after 10 s at 37.5 Hz at most 0.21 ms;
+    the period (nominal x (1 + skew)) within 1.3e-5 of the true one. Before, the line's
+    skew stopped at 1 %: 18 ms (3 % fast) and 1.1 s (3 % slow) after 30 s."""
+    true, rx = _arrivals(rate_hz * off, 200.0 if rate_hz < 10 else 100.0, jitter_s, baud, seed)
+    clock = SweepClock(int(1e9 / rate_hz), baud)
+    err = np.abs(_errors_ms(clock, true, rx))
+    late = err[int(30 * rate_hz):]
+    if rate_hz < 10:
+        assert np.percentile(late, 99) < 2.0 and late.max() < 2.5, (np.percentile(late, 99),
+                                                                   late.max())
+    else:
+        assert late.max() < 0.1 and err[int(10 * rate_hz):].max() < 0.5, late.max()
+    period = clock.period_ns * (1.0 + clock.tracker.skew)
+    assert period == pytest.approx(1e9 / (rate_hz * off) * (1.0 - SHORT), rel=2.6e-5)
+    assert clock.period_changes == 1 and clock.renumbered == 0 and clock.tracker.stats.early == 0
+
+
 def test_a_fast_stream_through_a_stalling_reader() -> None:
     true, rx = _arrivals(37.5, 100.0, 0.005, 500_000, 0, stall_s=0.3)
     clock = SweepClock(int(1e9 / 37.5), 500_000)

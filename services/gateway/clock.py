@@ -281,11 +281,11 @@ class ClockTracker:
         if len(t) < 2 or span < p.min_span_ns:
             skew = p.prior_skew
         else:
-            skew = _support_slope(t, d, -min(p.max_skew, MAX_SLOWDOWN), p.max_skew)
+            skew = support_slope(t, d, -min(p.max_skew, MAX_SLOWDOWN), p.max_skew)
         self._fit = Fit(self._base, float(np.min(d - skew * t)), skew, ref)
 
 
-def _support_slope(t: np.ndarray, d: np.ndarray, lo: float, hi: float) -> float:
+def support_slope(t: np.ndarray, d: np.ndarray, lo: float, hi: float) -> float:
     """Slope in ``[lo, hi]`` of the support line under the points ``(t, d)`` that is
     highest at their mean ``t`` (the Moon et al. LP).
 

@@ -23,10 +23,15 @@ burst, then catches up, and a sender that falls behind does so without a silence
 numbering moves on by the sweeps missed, and a telegram more than half a period before
 the line (a sweep counted twice) is numbered back (``renumbered``).
 
-The nominal period is checked against the first :data:`PERIOD_CHECK_SAMPLES` arrival
-intervals: when their median differs by more than :data:`PERIOD_TOLERANCE` (a profile
-rate that is not the scanner's mode), the measured one, as a whole number of 75 Hz
-sweeps, replaces it (``period_changes``).
+The nominal period is checked on the first :data:`PERIOD_CHECK_SAMPLES` telegrams (and
+:data:`PERIOD_CHECK_SPAN_NS`) of a regular stream: their period is measured as the slope of their lower support line (the
+tracker's estimator, robust to late arrivals, not the median interval: with 20 ms of
+jitter at 5 Hz that is off by 1-3 %). When it differs from the nominal by more than
+:data:`KEEP_NOMINAL` (a profile rate that is not the scanner's mode, or not its rate), the
+measured period, as a whole number of 75 Hz sweeps when it is one, replaces it
+(``period_changes``) and the sweep line is refitted at once on those telegrams. Either
+way what is left is within the sweep line's skew bound (:data:`MAX_PERIOD_ERROR`), which
+the line fits.
 """
 
 from __future__ import annotations
@@ -34,21 +39,36 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-from services.gateway.clock import ClockParams, ClockTracker
+import numpy as np
+
+from services.gateway.clock import MAX_SLOWDOWN, ClockParams, ClockTracker, support_slope
 
 #: Bits on the serial line per byte (start + 8 data + stop).
 BITS_PER_BYTE = 10
 #: Consecutive telegrams at the regular period but later than the line by more than
 #: half a period (sweeps skipped silently) that restart it.
 BEHIND_SAMPLES = 3
-#: Telegrams whose arrival intervals check the nominal period at the start.
+#: Telegrams, and their span (ns), on which the nominal period is checked at the start.
 PERIOD_CHECK_SAMPLES = 16
-#: Relative difference between the measured and the nominal period that replaces it.
-PERIOD_TOLERANCE = 0.05
+PERIOD_CHECK_SPAN_NS = 1_000_000_000
 #: The sweep line's skew is the nominal period's error (the scanner's own clock, 0.14 %
-#: on the ACFR ute), fitted after this span of sweeps, ns, within this fraction.
+#: on the ACFR ute), fitted after this span of sweeps, ns, within this fraction (wider
+#: would take a sender that falls behind for a slower scanner).
 SKEW_SPAN_NS = 2_000_000_000
 MAX_PERIOD_ERROR = 0.01
+#: A measured period within this fraction of the nominal (or of a whole number of
+#: sweeps) keeps it: half the skew bound, the other half for the measurement's own error
+#: (within 0.5 % with 20 ms of jitter at 5 Hz, 5 ms at 37.5 Hz).
+KEEP_NOMINAL = MAX_PERIOD_ERROR / 2
+#: Largest nominal-to-measured period ratio the check can see (a 75 Hz scanner on a
+#: profile of 0.75 Hz).
+MAX_PERIOD_RATIO = 100.0
+#: The check's telegrams must be regular: this fraction of their intervals within
+#: :data:`REGULAR_FRACTION` of the median (a reader's burst or a gap is not).
+REGULAR_SHARE = 0.75
+REGULAR_FRACTION = 0.25
+#: ... and none longer than this many median intervals.
+SILENCE_INTERVALS = 1.5
 #: The LMS2xx mirror turns at 75 Hz: every telegram period is a multiple of its sweep.
 LMS_SWEEP_NS = 13_333_333
 
@@ -95,7 +115,7 @@ class SweepClock:
         self._behind: deque[bool] = deque(maxlen=BEHIND_SAMPLES)
         self._gap_next = False
         self._silence = False  # a silence of more than a sweep since the line was met
-        self._intervals: list[int] = []
+        self._recent: deque[int] = deque()  # raw ends of the telegrams in a row to check
         self._period_checked = False
         self.renumbered = 0
         self.period_changes = 0
@@ -122,8 +142,16 @@ class SweepClock:
             k = self._k + max(1, self._sweeps_since(raw))
         else:
             k = self._k + 1
-        if self._k is not None and not gap and self._check_period(raw - self._last_raw):
-            k = 0
+        if gap:
+            self._recent.clear()
+        if not self._period_checked:
+            rc = self._recent
+            rc.append(raw)
+            while len(rc) > PERIOD_CHECK_SAMPLES and rc[-1] - rc[1] >= PERIOD_CHECK_SPAN_NS:
+                rc.popleft()
+        renumbered_from = self._check_period()
+        if renumbered_from is not None:
+            k = renumbered_from  # the line was refitted on the ones before
         k = self._renumber_if_early(k, raw)
         stamp = self.tracker.update(k * self.period_ns, raw)
         interval = raw - self._last_raw if self._k is not None else self.period_ns
@@ -179,32 +207,41 @@ class SweepClock:
         expected = f.at(self._k * self.period_ns)
         return round((raw_ns - expected) / (self.period_ns * (1.0 + f.skew)))
 
-    def _check_period(self, interval_ns: int) -> bool:
-        """Check the nominal period on the first regular intervals; True when it was
-        replaced (the caller restarts the numbering)."""
-        if self._period_checked:
-            return False
-        iv = self._intervals
-        iv.append(interval_ns)
-        if len(iv) > PERIOD_CHECK_SAMPLES:
-            iv.pop(0)
-        if len(iv) < PERIOD_CHECK_SAMPLES:
-            return False
-        measured = sorted(iv)[PERIOD_CHECK_SAMPLES // 2]
-        if measured <= 0 or sum(abs(x - measured) <= 0.1 * measured for x in iv) \
-                < 0.75 * PERIOD_CHECK_SAMPLES:
-            return False  # bursts or gaps: not a regular stream yet, keep looking
+    def _check_period(self) -> int | None:
+        """Check the nominal period on the first :data:`PERIOD_CHECK_SAMPLES` telegrams in
+        a row (and :data:`PERIOD_CHECK_SPAN_NS`) of a regular stream. When it is
+        replaced, the line is refitted on those telegrams but the last, numbered from 0,
+        and the last one's number is returned (None: not replaced)."""
+        rc = self._recent
+        if (self._period_checked or len(rc) < PERIOD_CHECK_SAMPLES
+                or rc[-1] - rc[0] < PERIOD_CHECK_SPAN_NS):
+            return None
+        raw = np.array(self._recent, dtype=np.int64)
+        iv = np.diff(raw)
+        med = float(np.median(iv))
+        if (med <= 0 or np.mean(np.abs(iv - med) <= REGULAR_FRACTION * med) < REGULAR_SHARE
+                or iv.max() > SILENCE_INTERVALS * med):
+            # bursts, or a silence (a sweep skipped, numbered as the next): not a regular
+            # stream yet, keep looking
+            return None
         self._period_checked = True
-        if abs(measured - self.period_ns) <= PERIOD_TOLERANCE * self.period_ns:
-            return False
-        sweeps = max(1, round(measured / LMS_SWEEP_NS))
-        whole = sweeps * LMS_SWEEP_NS
-        self.period_ns = whole if abs(whole - measured) <= PERIOD_TOLERANCE * measured \
-            else measured
+        t = np.arange(len(raw), dtype=np.float64) * self.period_ns
+        rel = (raw - raw[0]).astype(np.float64) - t
+        measured = self.period_ns * (1.0 + support_slope(t, rel, -MAX_SLOWDOWN, MAX_PERIOD_RATIO))
+        if abs(measured - self.period_ns) <= KEEP_NOMINAL * self.period_ns:
+            rc.clear()
+            return None
+        whole = max(1, round(measured / LMS_SWEEP_NS)) * LMS_SWEEP_NS
+        self.period_ns = whole if abs(whole - measured) <= KEEP_NOMINAL * measured \
+            else int(round(measured))
         self.period_changes += 1
         self.tracker.reset()
         self._restart()
-        return True
+        for i, r in enumerate(raw[:-1]):
+            self.tracker.update(i * self.period_ns, int(r))
+        self.tracker.stats.samples -= len(raw) - 1  # counted once, before
+        rc.clear()
+        return len(raw) - 1
 
     def _restart(self) -> None:
         self._behind.clear()
