@@ -15,7 +15,9 @@ simulated time from the run's first event)::
   telegrams (the gateway must find every telegram among them).
 
 The sinks wrap the real ones (:class:`FaultyCanSink`, :class:`FaultyByteSink`); the
-player's device time (``t_ns``) decides what is due. Pure apart from the wrapped sink.
+player's device time (``t_ns``) decides what is due (the CAN device's from the first CAN
+sample, the laser's from the first event: the same on a simulated run, where every
+stream starts at 0). Pure apart from the wrapped sink.
 """
 
 from __future__ import annotations

@@ -7,10 +7,15 @@ sweep (the scanner's output delay and, on a serial line, its bytes at the baud);
 fixes become :class:`~protocol.messages.GroundTruth` messages stamped
 ``stamp_base_ns + t_sim``.
 
-**Device time.** Every sink is given the simulated time of what it sends (``t_ns``, ns
-from the run's first event): the slcan adapter serves it as its Lawicel timestamps, the
-UDP laser sink in its stamped carriage. A sender that falls behind (``stall``, or a busy
-machine) then delays the bytes but not their device time.
+**Device time.** Every sink is given the simulated time of what it sends (``t_ns``): the
+slcan adapter serves it as its Lawicel timestamps, the UDP laser sink in its stamped
+carriage. A sender that falls behind (``stall``, or a busy machine) then delays the bytes
+but not their device time. The CAN device's zero is the run's first CAN sample, and the
+ground truth is stamped on that clock (``stamp_base_ns`` + the wall time the first CAN
+sample is due after the first event + simulated time since it): a gateway that counts
+samples (socketcan carries no device time) numbers from there, so its time base is the
+truth's also when a fix or a scan came first, at any pace. The laser's device time is
+from the run's first event (its own clock: never negative in the carriage).
 """
 
 from __future__ import annotations
@@ -106,9 +111,9 @@ def play(
         run: the streams.
         pacer: when each event is due; its ``stop`` event ends the run early.
         can, laser, truth: sinks; None skips that stream.
-        stamp_base_ns: added to simulated time for ground-truth stamps; default the
-            wall clock (``time.time_ns()``) at the first event, so stamps track real
-            time in ``realtime`` mode.
+        stamp_base_ns: the wall time of the first event (``time.time_ns()`` clock),
+            default now; the ground truth is stamped from it on the CAN device's clock
+            (module doc): in ``realtime`` mode its stamps track real time.
         stall: make the sender stop now and then (a late sender, for tests).
     """
     laser_delay = 0
@@ -120,6 +125,10 @@ def play(
         return stats
     base = time.time_ns() if stamp_base_ns is None else stamp_base_ns
     t_first = int(sched.t_ns[0])
+    # the CAN device's zero (see the module doc), on the truth's clock
+    t_zero = int(run.can_t_ns[0]) if len(run.can_t_ns) else t_first
+    truth_zero = base + (0 if math.isinf(pacer.mode.scale)
+                         else int(round((t_zero - t_first) / pacer.mode.scale)))
     pacer.start(t_first)
     wall0 = time.monotonic()
     can_ids = run.can_id.tolist()
@@ -139,18 +148,17 @@ def play(
         if not pacer.wait_until(t_ns):
             stats.stopped = True
             break
-        device_ns = t_ns - t_first
         if stream == Stream.CAN:
             if can is not None:
-                can.send(can_ids[idx], payload, t_ns=device_ns)
+                can.send(can_ids[idx], payload, t_ns=t_ns - t_zero)
             stats.can_frames += 1
         elif stream == Stream.SCAN:
             if laser is not None:
-                laser.send(payload, t_ns=device_ns)
+                laser.send(payload, t_ns=t_ns - t_first)
             stats.scans += 1
         else:
             if truth is not None:
-                truth.send(truth_message(run, idx, stats.fixes, base + t_ns - t_first))
+                truth.send(truth_message(run, idx, stats.fixes, truth_zero + t_ns - t_zero))
             stats.fixes += 1
         stats.events += 1
         stats.sim_s = (t_ns - t_first) / 1e9

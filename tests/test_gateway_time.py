@@ -352,3 +352,71 @@ def test_device_time_keeps_the_adapters_zero_when_can_starts_late() -> None:
                 errs.append(o.header.stamp_ns - (EPOCH_NS + o.encoder_ticks * PERIOD_NS))
     e = np.abs(np.array(errs[400:])) / 1e6
     assert e.max() < 0.3, e.max()
+
+
+class _FakeWall:
+    """A monotonic wall clock that advances only when the pacer sleeps."""
+
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def now(self) -> int:
+        return self.ns
+
+    def sleep(self, s: float) -> None:
+        self.ns += max(1, int(s * 1e9))
+
+
+@pytest.mark.parametrize("lost_samples", [0, 5])
+def test_device_time_on_the_sample_counter_keeps_the_simulators_zero(lost_samples: int) -> None:
+    """The socketcan twin of the test above, end to end from hw_sim's player: a 4x
+    simulator whose first CAN sample comes 300 ms (simulated) after its first event (a GPS
+    fix came first), frames with no device time (socketcan: the gateway's ``counter``
+    clock), the gateway's first ``lost_samples`` samples missed (it came up late). The
+    odometry stamps are the simulated time on the ground truth's clock (measured 0.06 and
+    0.12 ms, the host delay; before, the truth was stamped from the first event and the
+    sample line from the first frame received: 319 ms off, 94 ms with hw_sim's zero at its
+    first CAN sample but the missed samples not counted)."""
+    import dataclasses
+
+    from hw_sim.clock import ClockMode, Pacer
+    from hw_sim.player import play
+    from hw_sim.scenario import load_scenario
+    from hw_sim.sim import simulate
+
+    run = simulate(dataclasses.replace(load_scenario("paper_trial"), duration_s=6.0))
+    late_ns = 300_000_000
+    keep = run.can_t_ns + late_ns <= int(6e9)
+    run = dataclasses.replace(run, can_t_ns=run.can_t_ns[keep] + late_ns,
+                              can_id=run.can_id[keep], can_data=run.can_data[keep])
+    wall = _FakeWall()
+    rng = np.random.default_rng(9)
+    can = CanIngest(PROFILE, clock="counter", timebase=Timebase("device"))
+    sim_t = dict(zip(range(len(run.can_t_ns)), run.can_t_ns.tolist(), strict=True))
+    sent: list[int] = []
+    odo: list[tuple[int, int]] = []  # (stamp, simulated time of its sample)
+
+    class CanToIngest:
+        def send(self, arbitration_id: int, data: bytes, t_ns: int | None = None) -> bool:
+            i = len(sent)
+            sent.append(i)
+            if i >= 2 * lost_samples:
+                host = EPOCH_NS + wall.now() + int(rng.uniform(0, 2e5))
+                for o in can.feed(arbitration_id, data, None, host).messages:
+                    odo.append((o.header.stamp_ns, sim_t[i]))
+            return True
+
+    truth: list[tuple[int, int]] = []  # (stamp, simulated time)
+
+    class Truth:
+        def send(self, msg: object) -> bool:
+            truth.append((msg.header.stamp_ns, int(run.gps_t_ns[len(truth)])))  # type: ignore[attr-defined]
+            return True
+
+    play(run, Pacer(ClockMode.parse("scaled:4"), now_ns=wall.now, sleep=wall.sleep),
+         can=CanToIngest(), truth=Truth(), stamp_base_ns=EPOCH_NS)  # type: ignore[arg-type]
+    zero = {s - t for s, t in truth}
+    assert len(zero) == 1  # the truth's clock is the simulated time from one zero
+    z = zero.pop()
+    err = np.abs(np.array([s - (z + t) for s, t in odo[40:]])) / 1e6
+    assert len(odo) > 200 and err.max() < 0.25, err.max()

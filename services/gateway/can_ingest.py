@@ -24,7 +24,8 @@ No odometry is emitted before the first steering value.
   logger whose samples keep one phase to that tick (the ACFR logger and hw_sim: 25 ms,
   whole milliseconds) the truncation is a constant no estimator can see, up to 1 ms.)
 - ``counter``: the logger's sample clock, the encoder counter unwrapped into a sample
-  number times the nominal sample period (both frames of a sample share it);
+  number times the nominal sample period (both frames of a sample share it), numbered
+  from the counter's 0 (the logger's first sample: the first frames missed are counted);
 - ``host``: the best host stamp itself (kernel or receive time; no dejittering).
 
 The local times go through the gateway's :class:`~services.gateway.clock.Timebase`
@@ -382,8 +383,13 @@ class CanIngest:
         """
         c = frame.counter
         if self._sample is None:
-            self._sample = (c, 0, obs_ns)
-            return 0
+            # a logger's rolling counter is 0 at its first sample (protocol.can's packer,
+            # hw_sim's): the first frame received is sample ``c``, whichever came before
+            # it was missed, so the ``device`` time base keeps the device's zero (the
+            # simulator's, where its truth is stamped from). Whole counter periods missed
+            # are not seen; on the ``host`` time base the offset is the line's.
+            self._sample = (c, c, obs_ns)
+            return c * self.sample_period_ns
         c0, k0, t0 = self._sample
         d = (c - c0) % self._modulo
         k = k0 + d
