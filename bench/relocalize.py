@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from hw_sim.scenario import SCENARIOS_DIR  # noqa: E402
 from protocol.paths import DATA_DIR  # noqa: E402
+from protocol.vehicle import VehicleProfile, add_vehicle_profile_argument, load_profile  # noqa: E402
 from services.evaluation.relocalize import (  # noqa: E402
     Case,
     StartResult,
@@ -58,9 +59,9 @@ def all_case_names() -> list[str]:
     return [*ACFR_CASES, *sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))]
 
 
-def make_case(name: str, data_dir: Path) -> Case:
+def make_case(name: str, data_dir: Path, profile: VehicleProfile | None = None) -> Case:
     if name in ACFR_CASES:
-        return acfr_case(data_dir, *ACFR_CASES[name])
+        return acfr_case(data_dir, *ACFR_CASES[name], profile=profile)
     return sim_case(name)
 
 
@@ -72,12 +73,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=DATA_DIR, help="ACFR data folder")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_vehicle_profile_argument(ap)  # the ACFR cases' (a calibrated one's offsets)
     args = ap.parse_args(argv)
+    profile = load_profile(args.vehicle_profile)
     rows = []
     everything: list[StartResult] = []
     for name in [c for c in args.cases.split(",") if c]:
         t = time.monotonic()
-        case = make_case(name, args.data)
+        case = make_case(name, args.data, profile)
         rng = np.random.default_rng(args.seed)
         results = [run_start(case, int(t0), rng) for t0 in random_starts(case, args.starts, rng)]
         everything += results

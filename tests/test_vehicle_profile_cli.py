@@ -219,3 +219,32 @@ def test_laser_time_offset_is_optional() -> None:
     doc["laser"]["time_offset_s"] = float("nan")
     with pytest.raises(VehicleProfileError, match="laser.time_offset_s: expected a finite"):
         profile_from_dict(doc)
+
+
+def test_relocalization_and_the_slam_export_read_the_profiles_offsets(tmp_path: Path) -> None:
+    """``acfr_case`` (bench/relocalize.py) and ``natnav eval slam-export`` read the ACFR
+    runs through ``load_profiled_run``: with a profile's ``[laser]`` and ``[gps]
+    time_offset_s`` their scans and fixes are the nominal ones shifted by exactly those
+    (before, both ignored the profile: a calibrated profile changed nothing)."""
+    from navdata import slamcsv
+    from services.evaluation.relocalize import acfr_case
+    from services.evaluation.slam import export_cli
+
+    path = tmp_path / "offsets.toml"
+    text = PROFILE_FILE.read_text().replace("[laser]", "[laser]\ntime_offset_s = -0.0359", 1)
+    path.write_text(text + "\n[gps]\ntime_offset_s = -0.030\n")
+    prof = load_profile(path)
+    assert (prof.laser.time_offset_ns, prof.gps.time_offset_ns) == (-35_900_000, -30_000_000)
+    data = PROTOCOL_DIR.parent / "data" / "acfr-carpark-2001"
+
+    nominal, shifted = (acfr_case(data, 2, 1, profile=p) for p in (None, prof))
+    np.testing.assert_array_equal(shifted.inputs.odom_stamp_ns, nominal.inputs.odom_stamp_ns)
+    assert set((shifted.inputs.scan_stamp_ns - nominal.inputs.scan_stamp_ns).tolist()) == {-35_900_000}
+    assert set((shifted.truth.stamp_ns - nominal.truth.stamp_ns).tolist()) == {-30_000_000}
+
+    for name, extra in (("nominal", []), ("shifted", ["--vehicle-profile", str(path)])):
+        assert export_cli(["-o", str(tmp_path / name), "--data", str(data), "--run", "1", *extra]) == 0
+    a, b = (slamcsv.load(tmp_path / n) for n in ("nominal", "shifted"))
+    np.testing.assert_array_equal(b.odom_stamp_ns, a.odom_stamp_ns)
+    assert {s.stamp_ns - t.stamp_ns for s, t in zip(b.scans, a.scans, strict=True)} == {-35_900_000}
+    assert set((b.gps_stamp_ns - a.gps_stamp_ns).tolist()) == {-30_000_000}

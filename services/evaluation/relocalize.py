@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.vehicle import VehicleGeometry, default_geometry
+from protocol.vehicle import DEFAULT_PROFILE, VehicleProfile, load_profile
 from services.extractor.features import ScanFeatures
 from services.localizer.core import Localizer, LocalizerConfig, PoseEstimate
 from services.localizer.mapview import MapView
@@ -189,18 +189,21 @@ def summarize(name: str, results: Sequence[StartResult]) -> CaseSummary:
 
 # ------------------------------------------------------------------------- cases
 def acfr_case(data_dir: Path, map_run: int, run: int, *, extractor: ExtractorChoice | None = None,
-              geometry: VehicleGeometry | None = None, progress: Progress | None = None) -> Case:
-    """Map of ACFR run ``map_run`` (GPS-referenced), run ``run`` to relocalize in it."""
-    from navdata.acfr import load_run  # noqa: PLC0415 - reads files
+              profile: VehicleProfile | None = None, progress: Progress | None = None) -> Case:
+    """Map of ACFR run ``map_run`` (GPS-referenced), run ``run`` to relocalize in it, both
+    read as the vehicle ``profile`` (default the shipped one) reads them: its geometry,
+    laser layout and time offsets (:func:`navdata.acfr.load_profiled_run`, as eval)."""
+    from navdata.acfr import load_profiled_run  # noqa: PLC0415 - reads files
     from services.evaluation.pipeline import for_mapping, gps_truth, run_features  # noqa: PLC0415
     from services.mapper.survey import map_from_runs  # noqa: PLC0415
 
-    geom = geometry or default_geometry()
+    prof = profile or load_profile(DEFAULT_PROFILE)
+    geom = prof.geometry
     ex = extractor or ExtractorChoice()
-    mrun = load_run(data_dir, map_run)
+    mrun = load_profiled_run(data_dir, map_run, prof)
     lms = map_from_runs([(mrun, for_mapping(run_features(mrun, ex, progress)))], geom,
                         MAP_PARAMS)
-    target = load_run(data_dir, run)
+    target = load_profiled_run(data_dir, run, prof)
     feats = run_features(target, ex, progress)
     return Case(f"acfr map {map_run} -> run {run}", lms.to_view(1), RunInputs.from_acfr(target),
                 list(feats), gps_truth(target, geom), LocalizerConfig(geometry=geom))

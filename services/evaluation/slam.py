@@ -36,7 +36,7 @@ from navdata import slamcsv
 from navdata.slamcsv import NS_PER_S, Scan, SlamData
 from protocol.errors import DataError
 from protocol.paths import DATA_DIR
-from protocol.vehicle import DEFAULT_PROFILE, load_profile
+from protocol.vehicle import DEFAULT_PROFILE, add_vehicle_profile_argument, load_profile
 from services.extractor.poles import DEFAULT_BEAM_SPACING_RAD, trunk_cov_rb
 from services.localizer.core import LandmarksInput, Localizer, OdometryInput, PoseEstimate
 from services.localizer.filters import FilterBackend
@@ -374,8 +374,9 @@ def export_cli(argv: list[str]) -> int:
     ap.add_argument("-o", "--out", type=Path, required=True, help="dataset folder to write")
     ap.add_argument("--data", type=Path, default=DATA_DIR, help="ACFR dataset folder")
     ap.add_argument("--run", type=int, default=1, help="run number")
+    add_vehicle_profile_argument(ap)  # written into dataset.toml for natnav eval slam
     args = ap.parse_args(argv)
-    data = export_acfr(args.data, args.run)
+    data = export_acfr(args.data, args.run, profile=args.vehicle_profile)
     slamcsv.write(args.out, data)
     _printer(False)(f"{args.out}: {len(data.scans)} scans, {data.detections} detections, "
                     f"{len(data.gps_stamp_ns)} GPS fixes")

@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from navdata.acfr import load_run
+from navdata.acfr import load_profiled_run
 from navdata.slamcsv import Scan, SlamData
 from protocol.pose2d import range_bearing_covariance
+from protocol.vehicle import DEFAULT_PROFILE, load_profile
 from services.extractor.core import extract
 from services.extractor.params import CssParams
 
@@ -29,9 +30,13 @@ def rb_from_xy(range_m: np.ndarray, bearing_rad: np.ndarray, cov_xy: np.ndarray)
     return range_bearing_covariance(r * np.cos(b), r * np.sin(b), cov_xy)
 
 
-def export_acfr(folder: Path, run: int, params: CssParams | None = None) -> SlamData:
-    """The dataset of ACFR run ``run`` in ``folder`` (data/acfr-carpark-2001 layout)."""
-    r = load_run(folder, run)
+def export_acfr(folder: Path, run: int, params: CssParams | None = None,
+                profile: str = DEFAULT_PROFILE) -> SlamData:
+    """The dataset of ACFR run ``run`` in ``folder`` (data/acfr-carpark-2001 layout), read
+    as the vehicle ``profile`` (NAME|PATH) reads it (:func:`navdata.acfr.load_profiled_run`:
+    its laser layout, and the laser and GPS on the odometry's clock by its time offsets,
+    as eval and the gateway)."""
+    r = load_profiled_run(folder, run, load_profile(profile))
     p = params or CssParams()
     scans = []
     for t, ranges in zip(r.laser.stamp_ns.tolist(), r.laser.range_m, strict=True):
@@ -47,4 +52,4 @@ def export_acfr(folder: Path, run: int, params: CssParams | None = None) -> Slam
         np.asarray(r.gps.stamp_ns, np.int64), np.asarray(r.gps.xy_m, float),
         np.asarray(r.gps.sigma_m, float),
         meta={"description": f"ACFR car park 2001, run {run} (natnav eval slam-export): CSS "
-                             "landmarks per scan, RTK GPS", "vehicle_profile": "acfr_ute"})
+                             "landmarks per scan, RTK GPS", "vehicle_profile": profile})
