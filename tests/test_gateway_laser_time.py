@@ -81,6 +81,31 @@ def test_a_scanner_3_percent_off_its_nominal_rate_gets_its_true_period(
     assert clock.period_changes == 1 and clock.renumbered == 0 and clock.tracker.stats.early == 0
 
 
+@pytest.mark.parametrize(("rate_hz", "baud", "bound_ms"), [(5.0, 38400, 0.6), (37.5, 500_000, 0.4)])
+def test_before_the_period_check_a_mode_that_is_not_the_profiles_is_dated_on_its_sweeps(
+        rate_hz: float, baud: int, bound_ms: float) -> None:
+    """The bench's 5 Hz trial: a scanner at 5 Hz (or 37.5 Hz) on a profile of 4.67 Hz, its
+    telegrams mostly 0-0.5 ms late, 8 % of them up to 15 ms (a loaded reader). Before
+    the period check (the first 16 telegrams, 1 s) the nominal line dated each late one
+    at its receive estimate (up to 13-15 ms off: the bench's laser p99 of 4-8 ms at 5 Hz);
+    on the envelope of a whole number of sweeps they are within 0.3 / 0.2 ms (worst of
+    seeds 0-19) from the 4th on."""
+    worst = 0.0
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        n = int(6 * rate_hz)
+        true = EPOCH_NS + np.round(np.arange(n) * 1e9 / rate_hz).astype(np.int64)
+        delay = rng.uniform(0.0, 0.0005, n)
+        spike = rng.random(n) < 0.08
+        delay[spike] = rng.uniform(0.0, 0.015, int(spike.sum()))
+        tx = TELEGRAM_BYTES * 10 * 1_000_000_000 // baud
+        rx = true + tx + np.round(delay * 1e9).astype(np.int64)
+        clock = SweepClock(int(1e9 / 4.67), baud)
+        err = np.abs(_errors_ms(clock, true, rx))
+        worst = max(worst, float(err[3:].max()))
+    assert worst < bound_ms, worst
+
+
 def test_a_fast_stream_through_a_stalling_reader() -> None:
     true, rx = _arrivals(37.5, 100.0, 0.005, 500_000, 0, stall_s=0.3)
     clock = SweepClock(int(1e9 / 37.5), 500_000)

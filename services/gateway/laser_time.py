@@ -51,6 +51,12 @@ BEHIND_SAMPLES = 3
 #: Telegrams, and their span (ns), on which the nominal period is checked at the start.
 PERIOD_CHECK_SAMPLES = 16
 PERIOD_CHECK_SPAN_NS = 1_000_000_000
+#: Before the check, from this many telegrams on, the stamps are on the likeliest period
+#: (the nominal or a whole number of sweeps, :meth:`SweepClock._sweep_guess_stamp`).
+SWEEP_GUESS_SAMPLES = 4
+#: ... when its envelope leaves less than this fraction of the nominal's delay above it
+#: (a scanner between two whole numbers of sweeps, not an LMS mode, keeps the nominal).
+SWEEP_GUESS_GAIN = 0.5
 #: The sweep line's skew is the nominal period's error (the scanner's own clock, 0.14 %
 #: on the ACFR ute), fitted after this span of sweeps, ns, within this fraction (wider
 #: would take a sender that falls behind for a slower scanner).
@@ -154,6 +160,8 @@ class SweepClock:
             k = renumbered_from  # the line was refitted on the ones before
         k = self._renumber_if_early(k, raw)
         stamp = self.tracker.update(k * self.period_ns, raw)
+        if not self._period_checked and len(self._recent) >= SWEEP_GUESS_SAMPLES:
+            stamp = self._sweep_guess_stamp(stamp)
         interval = raw - self._last_raw if self._k is not None else self.period_ns
         regular = abs(interval - self.period_ns) < self.period_ns // 4
         late = raw - stamp
@@ -206,6 +214,31 @@ class SweepClock:
             return round((raw_ns - self._last_raw) / self.period_ns)
         expected = f.at(self._k * self.period_ns)
         return round((raw_ns - expected) / (self.period_ns * (1.0 + f.skew)))
+
+    def _sweep_guess_stamp(self, line_stamp: int) -> int:
+        """Before the period check: the stamp of the newest telegram on the lower envelope
+        of the telegrams so far at a whole number of sweeps near their median interval
+        when that envelope leaves clearly less delay above it than the nominal period's
+        (:data:`SWEEP_GUESS_GAIN`; an LMS period is a whole number of sweeps, so a few
+        telegrams tell a profile rate that is not the scanner's mode: the nominal line
+        would date each of them a period error late). ``line_stamp``: the nominal
+        line's stamp, kept otherwise."""
+        raw = np.array(self._recent, dtype=np.int64)
+        rel = (raw - raw[0]).astype(np.float64)
+        i = np.arange(len(raw), dtype=np.float64)
+        sweeps = round(float(np.median(np.diff(raw))) / LMS_SWEEP_NS)
+        def cost(period: float) -> float:
+            d = rel - i * period
+            return float(np.mean(d - d.min()))
+
+        nominal = cost(float(self.period_ns))
+        best, best_cost = min(((float(n * LMS_SWEEP_NS), cost(n * LMS_SWEEP_NS))
+                               for n in range(max(1, sweeps - 1), sweeps + 2)),
+                              key=lambda pc: pc[1])
+        if not best_cost < SWEEP_GUESS_GAIN * nominal:
+            return line_stamp  # no whole number of sweeps fits clearly better
+        d = rel - i * best
+        return int(raw[0]) + int(round(float(d.min()) + i[-1] * best))
 
     def _check_period(self) -> int | None:
         """Check the nominal period on the first :data:`PERIOD_CHECK_SAMPLES` telegrams in
