@@ -39,6 +39,7 @@ import numpy as np
 
 from hw_sim.scenario import SCENARIOS_DIR
 from protocol.paths import DATA_DIR
+from protocol.vehicle import VehicleProfile, add_vehicle_profile_argument, load_profile
 from services.evaluation.relocalize import (
     Case,
     StartResult,
@@ -48,7 +49,7 @@ from services.evaluation.relocalize import (
     sim_case,
     summarize,
 )
-from services.localizer.relocalize import RelocParams  # noqa: E402
+from services.localizer.relocalize import RelocParams
 
 ACFR_CASES = {"acfr12": (1, 2), "acfr21": (2, 1)}
 
@@ -57,9 +58,9 @@ def all_case_names() -> list[str]:
     return [*ACFR_CASES, *sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))]
 
 
-def make_case(name: str, data_dir: Path) -> Case:
+def make_case(name: str, data_dir: Path, profile: VehicleProfile | None = None) -> Case:
     if name in ACFR_CASES:
-        return acfr_case(data_dir, *ACFR_CASES[name])
+        return acfr_case(data_dir, *ACFR_CASES[name], profile=profile)
     return sim_case(name)
 
 
@@ -73,13 +74,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     ap.add_argument("--bank", action="store_true",
                     help="with the hypothesis bank (reloc_bank = true; off by default)")
+    add_vehicle_profile_argument(ap)  # the ACFR cases' (a calibrated one's offsets)
     args = ap.parse_args(argv)
     params = RelocParams(bank=True) if args.bank else None
+    profile = load_profile(args.vehicle_profile)
     rows = []
     everything: list[StartResult] = []
     for name in [c for c in args.cases.split(",") if c]:
         t = time.monotonic()
-        case = make_case(name, args.data)
+        case = make_case(name, args.data, profile)
         rng = np.random.default_rng(args.seed)
         results = [run_start(case, int(t0), rng, params=params)
                    for t0 in random_starts(case, args.starts, rng)]
