@@ -47,20 +47,21 @@ GATE_2DOF = 9.21
 @dataclass(frozen=True)
 class BankParams:
     """What the bank needs from :class:`~services.localizer.relocalize.RelocParams`
-    (units in the names)."""
+    (units in the names). The fields without a default come from RelocParams' ``bank_*``
+    keys, whose declarations hold the defaults (one place, no second set here)."""
 
-    capacity: int = 8
-    obs_std_m: float = 0.12
-    ref_std_m: float = 0.2
-    drift_pos_m_per_sqrt_m: float = 0.04
-    drift_heading_rad_per_sqrt_m: float = math.radians(0.4)
-    llr_bound: float = 12.0
-    prune_llr: float = 24.0
-    min_matched: int = 8
-    min_landmarks: int = 4
-    min_travel_m: float = 1.5
-    same_m: float = 1.5
-    same_rad: float = math.radians(8.0)
+    capacity: int
+    obs_std_m: float
+    ref_std_m: float
+    drift_pos_m_per_sqrt_m: float
+    drift_heading_rad_per_sqrt_m: float
+    llr_bound: float
+    prune_llr: float
+    min_matched: int
+    min_landmarks: int
+    min_travel_m: float
+    same_m: float
+    same_rad: float
     forget_pruned_m: float = 10.0
     sighting_cap: int = 3
     cell_m: float = 1.0
